@@ -1,0 +1,97 @@
+"""Throughput of ``PKMTrack-v0`` next to Gymnasium's ``Pendulum-v1`` in the same run.
+
+Measures steps per second of the single environment (``gymnasium.make``, with its default
+wrappers) under random actions from a seeded action space, and environment-steps per second
+of the native batched vector environment (``gymnasium.make_vec``) at several sizes, and
+prints each as a ratio to ``Pendulum-v1``::
+
+    python benchmarks/bench_env.py --steps 20000
+
+Targets: single >= 0.15x Pendulum (aim 0.3x); vector at 256 copies >= 5x (aim 10x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import pkm_env  # noqa: F401  (registers the environments)
+
+TARGETS = {"single": (0.15, 0.3), "vector-256": (5.0, 10.0)}
+
+
+def single_rate(env_id: str, steps: int, seed: int = 0) -> float:
+    """Steps per second of one environment under random actions (resets included)."""
+    env = gym.make(env_id)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps / elapsed
+
+
+def vector_rate(env_id: str, num_envs: int, steps: int, seed: int = 0) -> float:
+    """Environment-steps per second of the native vector environment (autoresets included).
+
+    ``steps`` is the total number of environment-steps; at least 20 batched calls are made.
+    """
+    env = gym.make_vec(env_id, num_envs=num_envs)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    calls = max(20, steps // num_envs)
+    actions = [env.action_space.sample() for _ in range(calls)]
+    start = time.perf_counter()
+    for action in actions:
+        env.step(action)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return calls * num_envs / elapsed
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20000,
+                        help="environment-steps per measurement (default 20000)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 256],
+                        help="vector environment sizes (default 1 16 256)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="repetitions per measurement; the best is reported (default 3)")
+    parser.add_argument("--env-id", default="PKMTrack-v0")
+    args = parser.parse_args(argv)
+    if args.steps < 1 or args.repeats < 1 or any(n < 1 for n in args.sizes):
+        parser.error("--steps, --repeats and --sizes must be positive")
+
+    def best(fn, *a) -> float:
+        return max(fn(*a) for _ in range(args.repeats))
+
+    pendulum = best(single_rate, "Pendulum-v1", args.steps)
+    rows = [("Pendulum-v1 (make)", pendulum, None)]
+    single = best(single_rate, args.env_id, args.steps)
+    rows.append((f"{args.env_id} (make)", single, TARGETS["single"]))
+    for n in args.sizes:
+        rate = best(vector_rate, args.env_id, n, args.steps)
+        rows.append((f"{args.env_id} (make_vec, {n})", rate, TARGETS.get(f"vector-{n}")))
+
+    print(f"steps per measurement: {args.steps}, best of {args.repeats}, numpy {np.__version__}")
+    print(f"{'environment':<32} {'env-steps/s':>12} {'x Pendulum':>11}  target (min / aim)")
+    for name, rate, target in rows:
+        ratio = rate / pendulum
+        goal = ""
+        if target is not None:
+            verdict = "ok" if ratio >= target[0] else "BELOW MIN"
+            verdict += ", aim met" if ratio >= target[1] else ""
+            goal = f"{target[0]:g}x / {target[1]:g}x  ({verdict})"
+        print(f"{name:<32} {rate:>12,.0f} {ratio:>10.2f}x  {goal}")
+
+
+if __name__ == "__main__":
+    main()

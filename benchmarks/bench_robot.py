@@ -1,0 +1,105 @@
+"""Timing of the simulator and of the LSU model build.
+
+Prints microseconds per RK4 control period (``PKMRobot.step`` at the default substeps) and per
+``discretize`` call (``A_t, B_t`` at one state), for one state and per state of a batch::
+
+    python benchmarks/bench_robot.py --repeat 7 [--blas-threads 1]
+
+``scipy.linalg.expm`` (inside ``discretize``) runs OpenBLAS kernels; with more than one BLAS
+thread on a busy two-core machine it was measured ~25-500x slower than with one, so the
+thread count in force is printed and can be set with ``--blas-threads``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+_BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _states(robot, n: int, seed: int = 0):
+    """``n`` states in the workspace with representative velocities (0.3 m/s, 0.5 rad/s)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        pose = rng.uniform(-1, 1, 3) * [0.1, 0.1, 0.3]
+        if robot.in_workspace(pose):
+            out.append(pose)
+    vel = rng.uniform(-1, 1, (n, 3)) * [0.3, 0.3, 0.5]
+    return np.concatenate([np.array(out), vel], axis=-1)
+
+
+def _time(fun, repeat: int, min_time: float) -> float:
+    """Median seconds per call of ``fun`` over ``repeat`` rounds of at least ``min_time``."""
+    fun()  # warm up
+    calls = 1
+    while True:
+        start = time.perf_counter()
+        for _ in range(calls):
+            fun()
+        if time.perf_counter() - start >= min_time:
+            break
+        calls *= 2
+    rounds = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fun()
+        rounds.append((time.perf_counter() - start) / calls)
+    return statistics.median(rounds)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=5, help="timing rounds (median is shown)")
+    parser.add_argument("--batch", type=int, default=256, help="batch size")
+    parser.add_argument("--ts", type=float, default=0.01, help="control period [s]")
+    parser.add_argument(
+        "--min-time", type=float, default=0.05, help="shortest duration of one round [s]"
+    )
+    parser.add_argument(
+        "--blas-threads", type=int, default=None,
+        help="set OPENBLAS/OMP/MKL_NUM_THREADS before numpy loads (default: inherit)",
+    )
+    args = parser.parse_args(argv)
+    if args.repeat < 1 or args.batch < 1:
+        parser.error("--repeat and --batch must be positive")
+    if args.blas_threads is not None:
+        for name in _BLAS_VARS:
+            os.environ[name] = str(args.blas_threads)
+    # Imported here so that --blas-threads takes effect before BLAS starts its threads.
+    import numpy as np
+
+    from pkm_env.lsu import discretize
+    from pkm_env.robot import PKMRobot
+
+    robot = PKMRobot()
+    batch = _states(robot, args.batch)
+    one = batch[0]
+    torque = np.full((args.batch, 4), 0.5 * robot.params.torque_limit)
+    rows = [
+        ("robot.step (RK4 period)", "1 state",
+         _time(lambda: robot.step(one, torque[0], args.ts), args.repeat, args.min_time), 1),
+        ("robot.step (RK4 period)", f"batch {args.batch}",
+         _time(lambda: robot.step(batch, torque, args.ts), args.repeat, args.min_time),
+         args.batch),
+        ("discretize (A_t, B_t)", "1 state",
+         _time(lambda: discretize(robot, one, args.ts), args.repeat, args.min_time), 1),
+        ("discretize (A_t, B_t)", f"batch {args.batch}",
+         _time(lambda: discretize(robot, batch, args.ts), args.repeat, args.min_time),
+         args.batch),
+    ]
+    blas = ", ".join(f"{name}={os.environ.get(name, 'unset')}" for name in _BLAS_VARS)
+    print(f"Ts = {args.ts * 1e3:g} ms, median of {args.repeat} rounds, {blas}")
+    print(f"{'operation':<26}{'input':<12}{'us / call':>12}{'us / state':>12}")
+    for name, what, seconds, n in rows:
+        print(f"{name:<26}{what:<12}{seconds * 1e6:>12.1f}{seconds * 1e6 / n:>12.2f}")
+
+
+if __name__ == "__main__":
+    main()

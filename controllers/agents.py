@@ -1,0 +1,184 @@
+"""Learned policies: stable-baselines3 agents and the residual agent on top of the MPC.
+
+* :class:`ResidualMPCEnv` — a Gymnasium wrapper for *training* the residual agent: the
+  agent's action ``a_res`` in [-1, 1]^4 is added, scaled by ``residual_scale``, to the action
+  of an :class:`~controllers.policies.MPCPolicy` that runs inside the wrapper on the same
+  observations; the agent observes the environment's observation followed by the MPC action.
+* :class:`AgentPolicy` — a trained agent (SB3 model + observation normalisation) behind the
+  common ``predict`` signature, taking raw ``PKMTrack`` observations; for a residual agent it
+  runs its MPC itself.
+* :func:`load_agent` — load a run directory written by ``experiments.train``
+  (``model.zip``, ``normalization.json``, ``metadata.json``).
+
+stable-baselines3 and torch are imported lazily: they are the ``rl`` extra.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from controllers.policies import MPCPolicy, nominal_model_of
+
+__all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC"]
+
+#: The MPC under the residual agent: the paper's positional algorithm with the point
+#: estimate (Exp. 1), the cheapest variant that tracks the default machine well.
+RESIDUAL_MPC = {"algorithm": "positional", "estimate": "point"}
+
+
+class ResidualMPCEnv(gym.Wrapper):
+    """Training wrapper: action = clip(MPC action + ``residual_scale`` × agent action).
+
+    Observation: the wrapped observation followed by the MPC's (clipped, normalised) action,
+    so the agent sees what it corrects.  ``info["mpc_action"]`` records it too.
+    """
+
+    def __init__(self, env: gym.Env, residual_scale: float = 0.05, mpc_kwargs=None) -> None:
+        super().__init__(env)
+        if not 0 < residual_scale <= 1:
+            raise ValueError(f"residual_scale must be in (0, 1], got {residual_scale}")
+        self.residual_scale = float(residual_scale)
+        self.mpc = MPCPolicy(nominal_model_of(env), **(mpc_kwargs or RESIDUAL_MPC))
+        low = np.concatenate([env.observation_space.low, -np.ones(4, np.float32)])
+        high = np.concatenate([env.observation_space.high, np.ones(4, np.float32)])
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
+        self._mpc_action = np.zeros(4, np.float32)
+
+    def _augment(self, obs, start: bool) -> np.ndarray:
+        self._mpc_action, _ = self.mpc.predict(obs, episode_start=np.array([start]))
+        return np.concatenate([obs, self._mpc_action]).astype(np.float32)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return self._augment(obs, True), info
+
+    def step(self, action):
+        residual = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        combined = np.clip(self._mpc_action + self.residual_scale * residual, -1.0, 1.0)
+        obs, reward, terminated, truncated, info = self.env.step(combined)
+        info["mpc_action"] = self._mpc_action
+        return self._augment(obs, False), reward, terminated, truncated, info
+
+
+class AgentPolicy:
+    """A trained SB3 agent with the common ``predict`` signature on raw observations.
+
+    Parameters
+    ----------
+    model : a stable-baselines3 model.
+    obs_mean, obs_var : observation-normalisation statistics (``VecNormalize``), or None.
+    clip_obs, epsilon : ``VecNormalize``'s clipping and epsilon.
+    residual : for a residual agent, ``(MPCPolicy, residual_scale)``.
+    frame_stack : number of consecutive (normalised) observations the agent sees, as
+        stable-baselines3's ``VecFrameStack``: a single observation holds no velocity.
+    name : label used by the leaderboard.
+    """
+
+    def __init__(self, model, obs_mean=None, obs_var=None, clip_obs: float = 10.0,
+                 epsilon: float = 1e-8, residual=None, frame_stack: int = 1,
+                 name: str = "agent") -> None:
+        self.model = model
+        self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64)
+        self.obs_var = None if obs_var is None else np.asarray(obs_var, dtype=np.float64)
+        self.clip_obs, self.epsilon = clip_obs, epsilon
+        self.residual = residual
+        self.frame_stack = int(frame_stack)
+        self.name = name
+        self._stack: np.ndarray | None = None
+
+    def _normalize(self, obs: np.ndarray) -> np.ndarray:
+        if self.obs_mean is None:
+            return obs.astype(np.float32)
+        z = (obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon)
+        return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        batch = obs[None] if single else obs
+        if self.residual is not None:
+            mpc, scale = self.residual
+            base, _ = mpc.predict(batch, episode_start=episode_start)
+            agent_obs = np.concatenate([batch, base], axis=1)
+        else:
+            agent_obs = batch
+        action, _ = self.model.predict(self._stacked(self._normalize(agent_obs), episode_start),
+                                       deterministic=deterministic)
+        action = np.clip(action, -1.0, 1.0)
+        if self.residual is not None:
+            action = np.clip(base + scale * action, -1.0, 1.0)
+        action = action.astype(np.float32)
+        return (action[0] if single else action), state
+
+
+    def _stacked(self, obs: np.ndarray, episode_start) -> np.ndarray:
+        """Append ``obs`` to each row's history; a new episode starts from zeros (as SB3)."""
+        if self.frame_stack == 1:
+            return obs
+        n, d = obs.shape
+        starts = (np.ones(n, dtype=bool) if self._stack is None or self._stack.shape[0] != n
+                  else np.broadcast_to(np.asarray(
+                      False if episode_start is None else episode_start, dtype=bool), (n,)))
+        if self._stack is None or self._stack.shape[0] != n:
+            self._stack = np.zeros((n, d * self.frame_stack), dtype=np.float32)
+        self._stack[starts] = 0.0
+        self._stack = np.roll(self._stack, -d, axis=1)
+        self._stack[:, -d:] = obs
+        return self._stack.copy()
+
+
+def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
+    """Load a run written by ``experiments.train`` (``model.zip``, ``normalization.json``,
+    ``metadata.json``).  ``env`` (a ``PKMTrack`` environment) is needed for residual agents,
+    whose MPC is rebuilt from its nominal model.
+
+    Raises ``ValueError`` naming the file if one is missing or cannot be read.
+    """
+    run_dir = Path(run_dir)
+    meta_path = run_dir / "metadata.json"
+    model_path = run_dir / "model.zip"
+    for path in (meta_path, model_path):
+        if not path.is_file():
+            raise ValueError(f"agent checkpoint incomplete: {path} is missing")
+    try:
+        meta = json.loads(meta_path.read_text())
+        algo = meta["algo"]
+    except (ValueError, KeyError) as exc:
+        raise ValueError(f"agent metadata {meta_path} is corrupt: {exc}") from exc
+    import stable_baselines3 as sb3
+
+    classes = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}
+    if algo not in classes:
+        raise ValueError(f"{meta_path}: unknown algo {algo!r}")
+    try:
+        model = classes[algo].load(model_path, device="cpu")
+    except (zipfile.BadZipFile, ValueError, KeyError, RuntimeError, EOFError) as exc:
+        raise ValueError(f"agent model {model_path} is corrupt: {exc}") from exc
+    mean = var = None
+    clip_obs, epsilon = 10.0, 1e-8
+    norm_path = run_dir / "normalization.json"
+    if meta.get("normalize"):
+        if not norm_path.is_file():
+            raise ValueError(f"agent checkpoint incomplete: {norm_path} is missing")
+        try:
+            stats = json.loads(norm_path.read_text())
+            mean, var = np.asarray(stats["obs_mean"]), np.asarray(stats["obs_var"])
+            clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"agent normalisation {norm_path} is corrupt: {exc}") from exc
+    residual = None
+    if algo == "residual":
+        if env is None:
+            raise ValueError("a residual agent needs env= to rebuild its MPC")
+        residual = (MPCPolicy.from_env(env, **meta.get("mpc", RESIDUAL_MPC)),
+                    float(meta["residual_scale"]))
+    name = f"{algo}-seed{meta.get('seed', '?')}"
+    return AgentPolicy(model, mean, var, clip_obs, epsilon, residual,
+                       frame_stack=int(meta.get("frame_stack", 1)), name=name)

@@ -1,0 +1,832 @@
+"""Output predictions and the square-root MPC solution, paper eq. (20)-(39).
+
+Two algorithms are provided, both solved by an orthogonal-triangular (QR) decomposition of an
+over-determined system whose right-hand side is affine in the chosen point estimate ``x_hat``
+of the set estimate (18):
+
+- *positional* (eq. 20, 26, 31, 33, 38): decision ``U_t = [u_t; ...; u_{t+N-1}]``;
+- *incremental* (eq. 21-25, 27, 34, 35, 39): decision ``dU_t = [du_t; ...; du_{t+N-1}]``.
+
+Because the QR factors do not depend on ``x_hat``, :meth:`SquareRootMPC.setup` factorises once
+per step and returns an :class:`MPCStep` in which the loss vector ``c_z`` (eq. 37) and the
+control (eq. 38/39) are affine functions of ``x_hat``.  Choosing ``x_hat`` to minimise
+``||c_z||`` over the box is a bounded-variable least-squares problem, solved by :func:`bvls`.
+
+Shapes: ``nx`` states, ``ny`` outputs, ``nu`` inputs, horizon ``N``.
+"""
+
+from __future__ import annotations
+
+import functools
+import operator
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import blas, lapack
+
+__all__ = [
+    "positional_predictions",
+    "incremental_predictions",
+    "block_penalty",
+    "MPCWeights",
+    "SquareRootMPC",
+    "MPCStep",
+    "bvls",
+    "STRATEGIES",
+]
+
+_EPS = np.finfo(float).eps
+_dgeqrf, _dormqr, _dgelsy = lapack.get_lapack_funcs(("geqrf", "ormqr", "gelsy"), dtype=np.float64)
+(_dtrsm,) = blas.get_blas_funcs(("trsm",), dtype=np.float64)
+
+# ufunc reductions called directly: ndarray.any()/np.clip go through Python wrappers that cost
+# more than the arithmetic on these 6-vectors.
+_any = np.logical_or.reduce
+_all = np.logical_and.reduce
+
+
+def _clip(x, lo, hi):
+    """In-place clip of x to [lo, hi]."""
+    np.maximum(x, lo, out=x)
+    np.minimum(x, hi, out=x)
+
+
+STRATEGIES = ("center", "vertices", "grid:k", "random:m", "optimal")
+_MAX_GRID = 1_000_000
+_CHUNK = 1 << 15  # candidate points per cost() block: bounds memory for large grids
+
+
+# ---------------------------------------------------------------------------- validation
+def _as_array(name, value, shape):
+    """Float array of an exact shape (``None`` entries are free), finite, else ValueError."""
+    arr = np.asarray(value, dtype=float)
+    _check_shape(name, arr, shape)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+def _check_shape(name, arr, shape):
+    if arr.ndim != len(shape) or any(
+        s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)
+    ):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+
+
+def _horizon(N):
+    if isinstance(N, bool):
+        raise ValueError("N must be an integer >= 1")
+    try:
+        N = operator.index(N)
+    except TypeError:
+        raise ValueError(f"N must be an integer >= 1, got {N!r}") from None
+    if N < 1:
+        raise ValueError(f"N must be an integer >= 1, got {N}")
+    return N
+
+
+def _model(A, B, C):
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"A must be square (nx, nx), got {A.shape}")
+    nx = A.shape[0]
+    A = _as_array("A", A, (nx, nx))
+    B = _as_array("B", B, (nx, None))
+    C = _as_array("C", C, (None, nx))
+    return A, B, C
+
+
+def _box(lower, upper, nx):
+    lo = _as_array("lower", lower, (nx,))
+    hi = _as_array("upper", upper, (nx,))
+    if (lo > hi).any():
+        raise ValueError("lower must be <= upper elementwise")
+    return lo, hi
+
+
+# ---------------------------------------------------------------------------- predictions
+@functools.lru_cache(maxsize=64)
+def _toeplitz_gather(N, p, q):
+    """Flat gather index (N p, N q) building a lower block-Toeplitz matrix in one ``take``.
+
+    Entry ``(j p + a, k q + b)`` points at element ``(a, b)`` of block ``M_{j-k}`` in
+    ``[0, M_0.ravel(), ..., M_{N-1}.ravel()]`` for ``j >= k`` and at the leading zero above the
+    block diagonal.
+    """
+    j = np.arange(N)[:, None, None, None]
+    a = np.arange(p)[None, :, None, None]
+    k = np.arange(N)[None, None, :, None]
+    b = np.arange(q)[None, None, None, :]
+    lag = j - k
+    idx = np.where(lag >= 0, 1 + lag * (p * q) + a * q + b, 0).reshape(N * p, N * q)
+    idx.setflags(write=False)
+    return idx
+
+
+def _block_toeplitz(M):
+    """Lower block-Toeplitz matrix with first block column M (N, p, q) -> (N p, N q)."""
+    N, p, q = M.shape
+    flat = np.concatenate((np.zeros(1), M.ravel()))
+    return np.take(flat, _toeplitz_gather(N, p, q))
+
+
+def _output_powers(A, C, N):
+    """Stack H_j = C A^j for j = 0..N, shape (N + 1, ny, nx), one product per step."""
+    H = np.empty((N + 1,) + C.shape)
+    H[0] = C
+    for j in range(N):
+        np.dot(H[j], A, out=H[j + 1])
+    return H
+
+
+def _positional(A, B, C, N):
+    H = _output_powers(A, C, N)
+    markov = np.matmul(H[:N], B)  # C A^j B, j = 0..N-1
+    return H[1:].reshape(-1, A.shape[0]), _block_toeplitz(markov)
+
+
+def _incremental_f2g2(A, B, C, N):
+    H = _output_powers(A, C, N)
+    markov = np.matmul(H[:N], B)
+    # Eq. (24) sums the increments (23): row j of F2 is sum_{i<=j} C A^i and block (j, k) of
+    # G2 is sum_{i=0}^{j-k} C A^i B, i.e. cumulative sums of the positional blocks.
+    F2 = np.cumsum(H[1:], axis=0).reshape(-1, A.shape[0])
+    G2 = _block_toeplitz(np.cumsum(markov, axis=0))
+    return F2, G2
+
+
+def _incremental(A, B, C, N):
+    F2, G2 = _incremental_f2g2(A, B, C, N)
+    F1 = np.tile(np.eye(C.shape[0]), (N, 1))
+    return F1, F2, G2
+
+
+def positional_predictions(A, B, C, N):
+    """Prediction matrices of the positional algorithm, eq. (20).
+
+    ``Y_hat = [y_{t+1}; ...; y_{t+N}] = F x_hat_t + G U_t`` (the paper's ``F_1``, ``G_1``).
+
+    Parameters
+    ----------
+    A : array_like, shape (nx, nx)
+    B : array_like, shape (nx, nu)
+    C : array_like, shape (ny, nx)
+    N : int
+        Prediction horizon, ``N >= 1``.
+
+    Returns
+    -------
+    F : ndarray, shape (N ny, nx)
+        Rows ``C A^j``, ``j = 1..N``.
+    G : ndarray, shape (N ny, N nu)
+        Lower block-Toeplitz, block ``(j, k) = C A^{j-k} B`` for ``j >= k``.
+    """
+    A, B, C = _model(A, B, C)
+    return _positional(A, B, C, _horizon(N))
+
+
+def incremental_predictions(A, B, C, N):
+    """Prediction matrices of the incremental algorithm, eq. (21)-(25).
+
+    ``Y_hat = F1 y_t + F2 dx_hat_t + G2 dU_t`` with ``dx_hat_t = x_hat_t - x_hat_{t-1}``.
+
+    Parameters
+    ----------
+    A : array_like, shape (nx, nx)
+    B : array_like, shape (nx, nu)
+    C : array_like, shape (ny, nx)
+    N : int
+        Prediction horizon, ``N >= 1``.
+
+    Returns
+    -------
+    F1 : ndarray, shape (N ny, ny)
+        ``[I; ...; I]``.
+    F2 : ndarray, shape (N ny, nx)
+        Row block ``j`` is ``sum_{i=1}^{j} C A^i``.
+    G2 : ndarray, shape (N ny, N nu)
+        Block ``(j, k) = sum_{i=1}^{j-k+1} C A^{i-1} B`` for ``j >= k``.
+    """
+    A, B, C = _model(A, B, C)
+    return _incremental(A, B, C, _horizon(N))
+
+
+def block_penalty(Q, N):
+    """Block-diagonal penalty ``blkdiag(Q, ..., Q)`` (N blocks), eq. (32).
+
+    Parameters
+    ----------
+    Q : array_like, shape (k, k)
+        Square-root weight of one step (``Q_yw``, ``Q_u`` or ``Q_du``).
+    N : int
+        Number of blocks (the horizon).
+
+    Returns
+    -------
+    ndarray, shape (N k, N k)
+        ``Q_diamond`` with ``Q_diamond^T Q_diamond = blkdiag(Q^T Q, ...)``.
+    """
+    Q = np.asarray(Q, dtype=float)
+    if Q.ndim != 2 or Q.shape[0] != Q.shape[1]:
+        raise ValueError(f"Q must be square, got shape {Q.shape}")
+    Q = _as_array("Q", Q, Q.shape)
+    return np.kron(np.eye(_horizon(N)), Q)
+
+
+# ---------------------------------------------------------------------------- weights
+@dataclass(frozen=True, eq=False)
+class MPCWeights:
+    """Square-root weights of the cost functions (26)/(27).
+
+    The cost of one step is ``||q_yw (y - w)||^2 + ||q_u u||^2`` (positional) or
+    ``||q_yw (y - w)||^2 + ||q_du du||^2`` (incremental).  Arrays are stored read-only;
+    ``eq=False`` because element-wise array equality has no single truth value.
+
+    Attributes
+    ----------
+    q_yw : ndarray, shape (ny, ny)
+        Tracking-error weight ``Q_yw`` (1/output unit).
+    q_u : ndarray, shape (nu, nu)
+        Input weight ``Q_u`` (1/input unit).
+    q_du : ndarray, shape (nu, nu)
+        Input-increment weight ``Q_du`` (1/input unit).
+    """
+
+    q_yw: np.ndarray
+    q_u: np.ndarray
+    q_du: np.ndarray
+
+    def __post_init__(self):
+        for name in ("q_yw", "q_u", "q_du"):
+            arr = np.array(getattr(self, name), dtype=float)
+            if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+                raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise ValueError(f"{name} must be finite")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        if self.q_u.shape != self.q_du.shape:
+            raise ValueError(
+                f"q_u and q_du must have the same shape, got {self.q_u.shape}, {self.q_du.shape}"
+            )
+
+    @classmethod
+    def paper(cls, ny: int = 3, nu: int = 4) -> MPCWeights:
+        """The paper's weights (Sec. 5.1): ``Q_yw = I``, ``Q_u = 1e-2 I``, ``Q_du = 2.5e-5 I``."""
+        return cls(np.eye(ny), 1e-2 * np.eye(nu), 2.5e-5 * np.eye(nu))
+
+    @property
+    def ny(self) -> int:
+        """Output dimension."""
+        return self.q_yw.shape[0]
+
+    @property
+    def nu(self) -> int:
+        """Input dimension."""
+        return self.q_u.shape[0]
+
+
+# ---------------------------------------------------------------------------- BVLS
+def _lstsq_min_norm(M, b):
+    """Minimum-norm least-squares solution of ``M d = b`` (complete orthogonal factorisation).
+
+    ``M`` has at least as many rows as columns here; LAPACK ?gelsy decides the rank by the
+    column-pivoted QR with a relative threshold, which is what makes rank-deficient ``Z`` safe.
+    """
+    p, k = M.shape
+    _, sol, _, _, info = _dgelsy(M, b, np.zeros(k, dtype=np.int32), 1e-13, 8 * (p + k) + 64)
+    if info != 0:  # pragma: no cover - LAPACK argument errors only
+        raise np.linalg.LinAlgError(f"dgelsy failed (info={info})")
+    return sol[:k]
+
+
+@functools.lru_cache(maxsize=16)
+def _upper_mask(n):
+    mask = np.triu(np.ones((n, n)))
+    mask.setflags(write=False)
+    return mask
+
+
+def _compress(Z, z0):
+    """``(M, v)`` with ``n + 1`` rows and ``||Z x - z0|| = ||M x - v||`` for every x.
+
+    ``M, v`` are the columns of the triangular factor of ``[Z z0]``; fewer rows than ``n + 1``
+    are zero-padded instead.
+    """
+    m, n = Z.shape
+    aug = np.empty((max(m, n + 1), n + 1), order="F")
+    aug[:m, :n] = Z
+    aug[:m, n] = z0
+    if m > n + 1:
+        qr, _, _, info = _dgeqrf(aug, lwork=8 * (n + 1), overwrite_a=1)
+        if info != 0:  # pragma: no cover
+            raise np.linalg.LinAlgError(f"dgeqrf failed (info={info})")
+        aug = qr[: n + 1] * _upper_mask(n + 1)
+    else:
+        aug[m:] = 0.0
+    return aug[:, :n], aug[:, n]
+
+
+def _bvls(Z, z0, lo, hi):
+    """Exact minimiser of ``||z0 - Z x||`` on ``lo <= x <= hi`` (inputs already validated)."""
+    M, v = _compress(Z, z0)
+    x = _bvls_core(M, v, lo, hi)
+    if x is None:  # pragma: no cover - cycling safety net, never seen in the tests
+        x = _bvls_fallback(Z, z0, lo, hi)
+    return x
+
+
+def _bvls_core(M, v, lo, hi):
+    """Lawson-Hanson BVLS (active set) for a small system ``min ||v - M x||``, lo <= x <= hi.
+
+    Axes that are fixed (lo == hi) or do not enter the cost (zero column) are eliminated first;
+    the latter are put at the box centre.  Sub-problems are solved on the masked matrix
+    ``M diag(free)``, whose minimum-norm solution is zero on the bound variables: this avoids
+    re-indexing, and numpy-call count (not flops) is what costs for n ~ 6.  Returns None if
+    the iteration cap is hit.
+    """
+    x = 0.5 * (lo + hi)
+    colnorm = np.sqrt(np.einsum("ij,ij->j", M, M))
+    var = (hi > lo) & (colnorm > 0)
+    if _all(var):
+        idx = None
+    else:
+        if not _any(var):
+            return x
+        v = v - np.dot(M[:, ~var], x[~var])
+        idx = np.flatnonzero(var)
+        M = M[:, idx]
+        colnorm = colnorm[idx]
+        lo = lo[idx]
+        hi = hi[idx]
+        x_full = x
+        x = x[idx]
+    # Unconstrained minimum-norm step from the centre: if it is feasible we are done, and for a
+    # rank-deficient M it picks, among the minimisers, one close to the centre (eq. 19).
+    s = x + _lstsq_min_norm(M, v - np.dot(M, x))
+    at_lo = s < lo
+    at_hi = s > hi
+    if _any(at_lo) or _any(at_hi):
+        s = _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi)
+        if s is None:
+            return None
+    if idx is None:
+        return s
+    x_full[idx] = s
+    return x_full
+
+
+def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):
+    """Lawson-Hanson iterations from the clipped unconstrained solution ``s``."""
+    k = M.shape[1]
+    _clip(s, lo, hi)  # bound variables sit exactly on their bounds
+    free = ~(at_lo | at_hi)
+    # Optimality tolerance of gradient entry j: the round-off level of M_j^T (v - M s).
+    scale = float(np.sqrt(np.dot(v, v))) + float(np.dot(colnorm, np.maximum(-lo, hi)))
+    tol = (64.0 * _EPS * scale) * colnorm
+    stuck = np.zeros(k, dtype=bool)
+    any_stuck = False
+    just_freed = -1
+    solves = 0
+    max_solves = 10 * k + 20
+    while True:
+        # ---- inner loop: optimise the free variables, the bound ones held fixed
+        while _any(free):
+            solves += 1
+            if solves > max_solves:
+                return None
+            d = _lstsq_min_norm(M * free, v - np.dot(M, s))
+            d *= free
+            trial = s + d
+            out = (trial < lo) | (trial > hi)
+            if not _any(out):
+                s = trial
+                if any_stuck:
+                    stuck[:] = False
+                    any_stuck = False
+                break
+            # Only coordinates that end outside can block a step of length <= 1.
+            steps = np.divide(np.where(d > 0, hi - s, lo - s), d, out=np.full(k, np.inf),
+                              where=out)
+            i = int(steps.argmin())
+            alpha = min(max(float(steps[i]), 0.0), 1.0)
+            if alpha == 0.0 and i == just_freed:
+                # The variable just released leaves through its own bound at once: its
+                # multiplier was round-off.  Pin it back and skip it until progress.
+                free[i] = False
+                at_lo[i] = d[i] < 0
+                at_hi[i] = d[i] > 0
+                stuck[i] = True
+                any_stuck = True
+                break
+            if alpha > 0.0 and any_stuck:
+                stuck[:] = False
+                any_stuck = False
+            s = s + alpha * d
+            s[i] = hi[i] if d[i] > 0 else lo[i]
+            _clip(s, lo, hi)
+            # Whatever now sits on a bound (the blocking variable, ties) becomes bound.
+            at_lo = s <= lo
+            at_hi = s >= hi
+            free = ~(at_lo | at_hi)
+            just_freed = -1
+        just_freed = -1
+        # ---- optimality (KKT) test of the bound variables
+        w = np.dot(v - np.dot(M, s), M)  # minus the gradient
+        gain = np.where(at_lo, w, -w)
+        np.copyto(gain, -np.inf, where=free | stuck)
+        j = int(gain.argmax())
+        if not gain[j] > tol[j]:
+            return s
+        at_lo[j] = False
+        at_hi[j] = False
+        free[j] = True
+        just_freed = j
+
+
+def _bvls_fallback(Z, z0, lo, hi):  # pragma: no cover - safety net for cycling
+    from scipy.optimize import lsq_linear
+
+    fixed = lo == hi
+    x = 0.5 * (lo + hi)
+    if fixed.all():
+        return x
+    keep = ~fixed
+    res = lsq_linear(Z[:, keep], z0 - np.dot(Z[:, fixed], x[fixed]),
+                     bounds=(lo[keep], hi[keep]), method="bvls")
+    x[keep] = np.clip(res.x, lo[keep], hi[keep])
+    return x
+
+
+def bvls(Z, z0, lower, upper):
+    """Bounded-variable least squares: ``argmin ||z0 - Z x||`` s.t. ``lower <= x <= upper``.
+
+    An exact active-set method (Lawson & Hanson, 1995, ch. 23) specialised to few variables:
+    the problem is first compressed to ``n + 1`` rows by a QR of ``[Z z0]``, and every
+    sub-problem is a rank-revealing minimum-norm least-squares solve, so degenerate boxes
+    (``lower == upper`` on some axes) and rank-deficient ``Z`` are handled.  The result
+    agrees with ``scipy.optimize.lsq_linear(Z, z0, bounds=(lower, upper), method="bvls")``
+    in cost; when the minimiser is not unique a point near the box centre is preferred.
+
+    Parameters
+    ----------
+    Z : array_like, shape (m, n)
+    z0 : array_like, shape (m,)
+    lower, upper : array_like, shape (n,)
+        Box bounds, ``lower <= upper``.
+
+    Returns
+    -------
+    x : ndarray, shape (n,)
+    """
+    Z = np.asarray(Z, dtype=float)
+    if Z.ndim != 2:
+        raise ValueError(f"Z must be 2-D (m, n), got shape {Z.shape}")
+    Z = _as_array("Z", Z, Z.shape)
+    m, n = Z.shape
+    z0 = _as_array("z0", z0, (m,))
+    lo, hi = _box(lower, upper, n)
+    return _bvls(Z, z0, lo, hi)
+
+
+# ---------------------------------------------------------------------------- selection
+@functools.lru_cache(maxsize=16)
+def _sign_table(nx):
+    """All 2^nx sign vectors, shape (2^nx, nx), entries +-1 (read-only)."""
+    bits = (np.arange(1 << nx)[:, None] >> np.arange(nx)[None, :]) & 1
+    table = 2.0 * bits - 1.0
+    table.setflags(write=False)
+    return table
+
+
+_sign_table(6)  # the paper's nx = 6: built once at import
+
+
+def _parse_strategy(strategy):
+    if not isinstance(strategy, str):
+        raise ValueError(f"strategy must be a string; valid: {', '.join(STRATEGIES)}")
+    name, sep, arg = strategy.partition(":")
+    if name in ("center", "vertices", "optimal") and not sep:
+        return name, None
+    if name in ("grid", "random") and sep:
+        try:
+            count = int(arg)
+        except ValueError:
+            count = None
+        if count is not None:
+            if name == "grid" and count < 2:
+                raise ValueError(f"grid:k needs k >= 2, got {strategy!r}")
+            if name == "random" and count < 1:
+                raise ValueError(f"random:m needs m >= 1, got {strategy!r}")
+            return name, count
+    raise ValueError(f"unknown strategy {strategy!r}; valid: {', '.join(STRATEGIES)}")
+
+
+class MPCStep:
+    """Per-step solution of eq. (33)/(35), affine in the point estimate ``x_hat``.
+
+    Created by :meth:`SquareRootMPC.setup`.  With ``Q^T b(x_hat) = [c1; c_z]`` (eq. 36-37)::
+
+        c_z(x_hat)  = z0 - Z x_hat                  loss vector, J_t = ||c_z||^2
+        U(x_hat)    = U0 - KU x_hat                 solution of R1 U = c1
+        u_t(x_hat)  = u0 - K x_hat                  eq. (38) / (39)
+
+    Attributes
+    ----------
+    algorithm : str
+        ``"positional"`` (``U`` is ``U_t``) or ``"incremental"`` (``U`` is ``dU_t``).
+    z0 : ndarray, shape (m,)
+        Loss offset, ``m = N ny`` (read-only).
+    Z : ndarray, shape (m, nx)
+        Loss sensitivity to ``x_hat`` (read-only).
+    U0 : ndarray, shape (N nu,)
+        Decision at ``x_hat = 0`` (read-only).
+    KU : ndarray, shape (N nu, nx)
+        Decision sensitivity to ``x_hat`` (read-only).
+    """
+
+    __slots__ = ("algorithm", "N", "nx", "nu", "z0", "Z", "U0", "KU", "_ZT", "_u0", "_K",
+                 "_u_prev")
+
+    def __init__(self, algorithm, N, z0, Z, U0, KU, u_prev=None):
+        self.algorithm = algorithm
+        self.N = N
+        self.nx = Z.shape[1]
+        self.nu = U0.shape[0] // N
+        for arr in (z0, Z, U0, KU):
+            arr.setflags(write=False)
+        self.z0 = z0
+        self.Z = Z
+        self.U0 = U0
+        self.KU = KU
+        self._ZT = np.ascontiguousarray(Z.T)
+        nu = self.nu
+        self._K = np.ascontiguousarray(KU[:nu])
+        # Eq. (39): u_t = u_{t-1} + M dU_t; u_{t-1} is folded into the offset once.
+        self._u0 = U0[:nu] + (u_prev if u_prev is not None else 0.0)
+        self._u_prev = u_prev
+
+    def _point(self, point):
+        p = np.asarray(point, dtype=float)
+        if p.shape != (self.nx,):
+            raise ValueError(f"point must have shape ({self.nx},), got {p.shape}")
+        return p
+
+    def cost(self, points):
+        """Cost ``J_t = ||c_z||^2`` (eq. 37) of candidate point estimates.
+
+        Parameters
+        ----------
+        points : array_like, shape (k, nx) or (nx,)
+
+        Returns
+        -------
+        ndarray, shape (k,), or float for a single point.
+        """
+        p = np.asarray(points, dtype=float)
+        if p.ndim == 1:
+            r = self.z0 - np.dot(self.Z, self._point(p))
+            return float(np.dot(r, r))
+        if p.ndim != 2 or p.shape[1] != self.nx:
+            raise ValueError(f"points must have shape (k, {self.nx}), got {p.shape}")
+        k = p.shape[0]
+        if k <= _CHUNK:
+            return self._cost_block(p)
+        out = np.empty(k)
+        for start in range(0, k, _CHUNK):
+            out[start:start + _CHUNK] = self._cost_block(p[start:start + _CHUNK])
+        return out
+
+    def _cost_block(self, p):
+        E = np.dot(p, self._ZT)  # = Z x for every row: the only product per candidate
+        E -= self.z0
+        return np.einsum("ij,ij->i", E, E)
+
+    def loss_vector(self, point):
+        """Loss vector ``c_z = z0 - Z x_hat``, shape (m,) (eq. 37)."""
+        return self.z0 - np.dot(self.Z, self._point(point))
+
+    def control(self, point):
+        """Control ``u_t`` for the point estimate, shape (nu,) (eq. 38 or 39)."""
+        return self._u0 - np.dot(self._K, self._point(point))
+
+    def sequence(self, point):
+        """Planned inputs ``u_t, ..., u_{t+N-1}``, shape (N, nu).
+
+        Positional: ``U_t`` reshaped; incremental: ``u_{t-1} + cumsum(dU_t)``.
+        """
+        U = (self.U0 - np.dot(self.KU, self._point(point))).reshape(self.N, self.nu)
+        if self._u_prev is None:
+            return U
+        return self._u_prev + np.cumsum(U, axis=0)
+
+    def optimal_point(self, lower, upper):
+        """Point of the box ``[lower, upper]`` (eq. 18) minimising ``||c_z||``, shape (nx,)."""
+        lo, hi = _box(lower, upper, self.nx)
+        return _bvls(self.Z, self.z0, lo, hi)
+
+    def select(self, lower, upper, strategy="optimal", rng=None):
+        """Choose the point estimate from the box by a strategy (Sec. 4.3).
+
+        Parameters
+        ----------
+        lower, upper : array_like, shape (nx,)
+            Set estimate (18).
+        strategy : str
+            ``"center"`` (eq. 19), ``"vertices"`` (2^nx corners and the centre),
+            ``"grid:k"`` (k points per axis including the bounds, k >= 2, k^nx <= 1e6),
+            ``"random:m"`` (m uniform points from ``rng`` and the centre) or ``"optimal"``
+            (exact minimiser over the box, :func:`bvls`).
+        rng : numpy.random.Generator, optional
+            Required by ``"random:m"``.
+
+        Returns
+        -------
+        point : ndarray, shape (nx,)
+        J : float
+            Its cost ``||c_z||^2``.
+        """
+        name, count = _parse_strategy(strategy)
+        lo, hi = _box(lower, upper, self.nx)
+        if name == "optimal":
+            x = _bvls(self.Z, self.z0, lo, hi)
+            r = self.z0 - np.dot(self.Z, x)
+            return x, float(np.dot(r, r))
+        c = 0.5 * (lo + hi)
+        if name == "center":
+            r = self.z0 - np.dot(self.Z, c)
+            return c, float(np.dot(r, r))
+        if name == "vertices":
+            # Corners are taken from lower/upper themselves: c +- rad can round out of the box.
+            pts = np.vstack((c, np.where(_sign_table(self.nx) > 0, hi, lo)))
+        elif name == "random":
+            if rng is None:
+                raise ValueError("rng (numpy.random.Generator) is required for 'random:m'")
+            pts = np.vstack((c, rng.uniform(lo, hi, size=(count, self.nx))))
+        else:
+            return self._select_grid(lo, hi, count)
+        J = self.cost(pts)
+        i = int(np.argmin(J))
+        return pts[i].copy(), float(J[i])
+
+    def _select_grid(self, lo, hi, k):
+        nx = self.nx
+        total = k ** nx
+        if total > _MAX_GRID:
+            raise ValueError(f"grid:{k} gives {k}^{nx} = {total} points > {_MAX_GRID}")
+        axis = lo + (hi - lo) * (np.arange(k) / (k - 1))[:, None]  # (k, nx), exact bounds
+        axis[-1] = hi
+        radix = k ** np.arange(nx)
+        best_J = np.inf
+        best = None
+        # Mixed-radix enumeration in blocks keeps memory at O(_CHUNK nx) for large grids.
+        for start in range(0, total, _CHUNK):
+            digits = (np.arange(start, min(start + _CHUNK, total))[:, None] // radix) % k
+            pts = axis[digits, np.arange(nx)]
+            J = self._cost_block(pts)
+            i = int(np.argmin(J))
+            if J[i] < best_J:
+                best_J = float(J[i])
+                best = pts[i].copy()
+        return best, best_J
+
+
+class SquareRootMPC:
+    """Square-root (QR) solution of the positional or incremental MPC, eq. (30)-(39).
+
+    Parameters
+    ----------
+    N : int
+        Prediction horizon, ``N >= 1``.
+    weights : MPCWeights
+        Square-root weights; ``q_u`` is used by ``"positional"``, ``q_du`` by
+        ``"incremental"``.
+    algorithm : {"positional", "incremental"}
+
+    Notes
+    -----
+    The stacked system (33)/(35) is ``A_s U = b(x_hat)`` with
+    ``A_s = [[Q_YW G], [Q_in]]`` and ``b(x_hat) = b0 - Bx x_hat``.  It is factorised by a
+    complete QR held in LAPACK's Householder form (``?geqrf``); ``Q^T`` is applied to the
+    ``1 + nx`` columns ``[b0 Bx]`` with ``?ormqr``, which yields ``[c1; c_z]`` of eq. (36)-(37)
+    for every ``x_hat`` at once without forming the square ``Q`` explicitly.
+    """
+
+    def __init__(self, N, weights, algorithm="positional"):
+        self.N = _horizon(N)
+        if not isinstance(weights, MPCWeights):
+            raise ValueError("weights must be an MPCWeights instance")
+        if algorithm not in ("positional", "incremental"):
+            raise ValueError(
+                f"algorithm must be 'positional' or 'incremental', got {algorithm!r}"
+            )
+        self.weights = weights
+        self.algorithm = algorithm
+        N = self.N
+        ny = weights.ny
+        nu = weights.nu
+        q_in = weights.q_u if algorithm == "positional" else weights.q_du
+        self._ny = ny
+        self._nu = nu
+        self._q_yw = weights.q_yw
+        self._q_ywT = np.ascontiguousarray(weights.q_yw.T)
+        # The lower block Q_U / Q_dU of the stacked matrix does not change between steps.
+        template = np.zeros((N * (ny + nu), N * nu), order="F")
+        template[N * ny:] = block_penalty(q_in, N)
+        self._template = template
+
+    def setup(self, A, B, C, W, *, y=None, x_prev=None, u_prev=None) -> MPCStep:
+        """Factorise the step's least-squares problem, eq. (33) or (35).
+
+        Parameters
+        ----------
+        A : array_like, shape (nx, nx)
+        B : array_like, shape (nx, nu)
+        C : array_like, shape (ny, nx)
+            Model of the step (eq. 7-8).
+        W : array_like, shape (N, ny)
+            References ``w_{t+1}, ..., w_{t+N}`` (eq. 29), in output units.
+        y : array_like, shape (ny,)
+            Incremental only: measured output ``y_t``.
+        x_prev : array_like, shape (nx,)
+            Incremental only: the point estimate chosen at the previous step,
+            ``x_hat_{t-1}`` (``dx_hat_t = x_hat_t - x_prev``).
+        u_prev : array_like, shape (nu,)
+            Incremental only: the applied input ``u_{t-1}``.
+
+        Returns
+        -------
+        MPCStep
+            The positional algorithm ignores ``y``, ``x_prev`` and ``u_prev``.
+        """
+        # Shapes are checked here; finiteness once, on the factorised result (below).
+        A = np.asarray(A, dtype=float)
+        B = np.asarray(B, dtype=float)
+        C = np.asarray(C, dtype=float)
+        W = np.asarray(W, dtype=float)
+        N, ny, nu = self.N, self._ny, self._nu
+        if A.ndim != 2 or A.shape[0] != A.shape[1]:
+            raise ValueError(f"A must be square (nx, nx), got {A.shape}")
+        nx = A.shape[0]
+        if B.shape != (nx, nu):
+            raise ValueError(f"B must have shape ({nx}, {nu}), got {B.shape}")
+        if C.shape != (ny, nx):
+            raise ValueError(f"C must have shape ({ny}, {nx}), got {C.shape}")
+        if W.shape != (N, ny):
+            raise ValueError(f"W must have shape ({N}, {ny}), got {W.shape}")
+        inputs = [("A", A), ("B", B), ("C", C), ("W", W)]
+        incremental = self.algorithm == "incremental"
+        if incremental:
+            if y is None or x_prev is None or u_prev is None:
+                raise ValueError("the incremental algorithm needs y, x_prev and u_prev")
+            y = _as_array("y", y, (ny,))
+            x_prev = _as_array("x_prev", x_prev, (nx,))
+            u_prev = _as_array("u_prev", u_prev, (nu,))
+            F, G = _incremental_f2g2(A, B, C, N)  # F1 y is applied as W - y
+        else:
+            F, G = _positional(A, B, C, N)
+        nrow = N * ny
+        nU = N * nu
+        q = self._q_yw
+        # Q_YW is block diagonal: apply q_yw block by block instead of a dense (N ny)^2 product.
+        stacked = self._template.copy(order="F")
+        stacked[:nrow] = np.matmul(q, G.reshape(N, ny, nU)).reshape(nrow, nU)
+        rhs = np.zeros((stacked.shape[0], 1 + nx), order="F")
+        QF = np.matmul(q, F.reshape(N, ny, nx)).reshape(nrow, nx)
+        rhs[:nrow, 1:] = QF
+        if incremental:
+            # Z = W - F1 y - F2 (x_hat - x_prev): the x_hat-free part goes into b0.
+            rhs[:nrow, 0] = np.dot(W - y, self._q_ywT).ravel() + np.dot(QF, x_prev)
+        else:
+            rhs[:nrow, 0] = np.dot(W, self._q_ywT).ravel()
+        qr, tau, _, info = _dgeqrf(stacked, lwork=8 * nU, overwrite_a=1)
+        if info != 0:  # pragma: no cover
+            raise np.linalg.LinAlgError(f"dgeqrf failed (info={info})")
+        qtb, _, info = _dormqr("L", "T", qr, tau, rhs, lwork=64 * (1 + nx), overwrite_c=1)
+        if info != 0:  # pragma: no cover
+            raise np.linalg.LinAlgError(f"dormqr failed (info={info})")
+        # Every input reaches Q^T b through the Householder vectors or b itself, and NaN/inf
+        # propagate through them, so one test here replaces a test per argument.
+        if not np.isfinite(qtb).all():
+            for name, arr in inputs:
+                if not np.isfinite(arr).all():
+                    raise ValueError(f"{name} must be finite")
+            raise ValueError("setup overflowed: the model or references are too large")
+        diag = np.abs(np.diagonal(qr)[:nU])
+        if not diag.min() > 1e3 * _EPS * stacked.shape[0] * diag.max():
+            raise ValueError(
+                "the stacked system (33)/(35) is rank deficient: the input weight "
+                f"({'q_du' if incremental else 'q_u'}) must make it full column rank"
+            )
+        # R1 U = c1 (eq. 36) by BLAS ?trsm on the upper triangle of qr (the Householder
+        # vectors below it are not read).  Not LAPACK ?trtrs: OpenBLAS runs that one
+        # multi-threaded even at this size, and waking its threads costs milliseconds on a
+        # loaded machine.
+        sol = _dtrsm(1.0, np.asfortranarray(qr[:nU, :nU]), qtb[:nU])
+        # b(x_hat) = b0 - Bx x_hat, so Q^T b = [c1; c_z] is affine with these two columns.
+        z0 = qtb[nU:, 0].copy()
+        Z = np.ascontiguousarray(qtb[nU:, 1:])
+        U0 = sol[:nU, 0].copy()
+        KU = np.ascontiguousarray(sol[:nU, 1:])
+        return MPCStep(self.algorithm, N, z0, Z, U0, KU, u_prev if incremental else None)

@@ -1,0 +1,136 @@
+"""Figures 3–8 of the paper, reproduced: ``python -m experiments.figures``.
+
+* Figures 3, 4, 6, 7 — time histories of the control errors ``w - y`` (true and measured)
+  and of the drive torques for Exp. 1–4 (one noise seed).
+* Figures 5 and 8 — ``||c_z||`` (eq. 37) over the candidate points of the set estimate
+  (the 2^6 box corners and the centre) at t = 1 … 6 s for Exp. 2 and Exp. 4, the chosen
+  minimum marked with a filled blue circle and the exact box minimum (BVLS) as a line.
+
+PNGs are written to ``results/figures/`` with matplotlib's Agg backend.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from controllers.mpc import MPCWeights
+from controllers.policies import MPCPolicy
+from experiments.table1 import EXPERIMENTS, PAPER_SETTINGS, env_kwargs
+
+HISTORY_FIGURES = {"Exp.1": 3, "Exp.2": 4, "Exp.3": 6, "Exp.4": 7}
+COST_FIGURES = {"Exp.2": 5, "Exp.4": 8}
+COST_TIMES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+_AXES = ("x [mm]", "y [mm]", "φ [mrad]")
+
+
+def _rollout(name: str, seed: int):
+    algorithm, estimate, selection = EXPERIMENTS[name]
+    env = gym.make("PKMTrack-v0", **env_kwargs())
+    policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
+                                selection=selection, N=PAPER_SETTINGS["N"],
+                                weights=MPCWeights.paper())
+    Ts = policy.model.Ts
+    snapshot_steps = {int(round(t / Ts)) for t in COST_TIMES}
+    obs, _ = env.reset(seed=seed)
+    true_err, meas_err, torque, snapshots = [], [], [], {}
+    step = 0
+    while True:
+        action, _ = policy.predict(obs, episode_start=np.array([step == 0]))
+        diag = policy.diagnostics()
+        if step in snapshot_steps:
+            corners = np.array(list(itertools.product(*zip(diag.lower, diag.upper,
+                                                            strict=True))))
+            candidates = np.vstack([0.5 * (diag.lower + diag.upper), corners])
+            best = diag.problem.optimal_point(diag.lower, diag.upper)
+            snapshots[step * Ts] = (
+                np.sqrt(diag.problem.cost(candidates)),
+                np.sqrt(diag.cost),
+                np.sqrt(diag.problem.cost(best)),
+            )
+        obs, _, terminated, truncated, info = env.step(action)
+        true_err.append(-info["tracking_error"])
+        meas_err.append(info["reference"] - obs[:3])
+        torque.append(info["torque"])
+        step += 1
+        if terminated or truncated:
+            break
+    t = np.arange(1, step + 1) * Ts
+    return t, np.array(true_err), np.array(meas_err), np.array(torque), snapshots
+
+
+def history_figure(name: str, number: int, data, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    t, true_err, meas_err, torque, _ = data
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    for i, ax in enumerate(axes[:3]):
+        ax.plot(t, 1e3 * meas_err[:, i], color="0.75", lw=0.6, label="w - y measured")
+        ax.plot(t, 1e3 * true_err[:, i], color="C0", lw=1.0, label="w - y true")
+        ax.set_ylabel(_AXES[i])
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right", fontsize=8)
+    for j in range(torque.shape[1]):
+        axes[3].plot(t, torque[:, j], lw=0.8, label=f"u{j + 1}")
+    axes[3].set_ylabel("torque [N·m]")
+    axes[3].set_xlabel("t [s]")
+    axes[3].legend(loc="upper right", fontsize=8, ncol=4)
+    axes[3].grid(alpha=0.3)
+    algorithm, estimate, selection = EXPERIMENTS[name]
+    fig.suptitle(f"Figure {number}: control errors and actions ({name}: {algorithm}, "
+                 f"{estimate}{'' if selection is None else ' / ' + selection})")
+    fig.tight_layout()
+    path = out / f"figure{number}_{name.replace('.', '').lower()}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def cost_figure(name: str, number: int, data, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    snapshots = data[4]
+    fig, axes = plt.subplots(2, 3, figsize=(10, 6))
+    for ax, (time, (costs, chosen, optimum)) in zip(axes.ravel(), sorted(snapshots.items()),
+                                                     strict=False):
+        ax.plot(np.arange(len(costs)), costs, "o", ms=3, mfc="none", color="0.4",
+                label="candidates (0 = centre)")
+        k = int(np.argmin(costs))
+        ax.plot(k, chosen, "o", ms=7, color="C0", label="chosen minimum")
+        ax.axhline(optimum, color="C3", lw=0.8, ls="--", label="box minimum (BVLS)")
+        ax.set_title(f"t = {time:.0f} s")
+        ax.set_xlabel("candidate point")
+        ax.set_ylabel("‖c_z‖")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"Figure {number}: cost over the set estimate ({name})")
+    fig.tight_layout()
+    path = out / f"figure{number}_{name.replace('.', '').lower()}_cost.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("results/figures"))
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, number in HISTORY_FIGURES.items():
+        data = _rollout(name, args.seed)
+        print(history_figure(name, number, data, args.out))
+        if name in COST_FIGURES:
+            print(cost_figure(name, COST_FIGURES[name], data, args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,250 @@
+"""Tests of the native batched vector environment (``pkm_env.vector_env``).
+
+The central property: ``make_vec(id, num_envs=n)`` is step for step the same as ``n``
+single environments ``make(id)`` seeded ``seed + i``, including Gymnasium's NEXT_STEP
+autoreset, so training on the fast vector environment is training on the documented task.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import pkm_env  # noqa: F401  (registers the environments)
+from pkm_env.robot import RobotParams
+from pkm_env.vector_env import PKMTrackVectorEnv
+
+# The single environment integrates one machine with Python floats, the vector environment
+# all machines with numpy: the same equations, rounded differently.  Float64 quantities agree
+# to ~1e-12 relative; the float32 observations to float32 rounding.
+RTOL = 1e-12
+ATOL = 1e-14
+OBS_ATOL = 1e-7
+
+ARRAY_KEYS = ("true_pose", "true_velocity", "tracking_error", "reference", "torque")
+
+
+def short_reference(n: int = 25) -> np.ndarray:
+    """A short moving reference so episodes end (truncate) quickly."""
+    s = np.linspace(0.0, 1.0, n)[:, None]
+    return s * np.array([0.01, -0.008, 0.03])
+
+
+def test_make_vec_returns_native_vector_env():
+    env = gym.make_vec("PKMTrack-v0", num_envs=4)
+    assert isinstance(env.unwrapped, PKMTrackVectorEnv)
+    assert env.num_envs == 4
+    assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert env.unwrapped.max_episode_steps == 700
+    assert env.single_observation_space == gym.make("PKMTrack-v0").observation_space
+    assert env.single_action_space == gym.make("PKMTrack-v0").action_space
+    assert env.observation_space.shape == (4, 37)
+    assert env.action_space.shape == (4, 4)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (4, 37) and obs.dtype == np.float32
+    assert obs in env.observation_space
+    assert env.unwrapped.nominal_model.preview == 10
+    env.close()
+
+
+def _compare_step(vec_out, singles_out, i):
+    """Compare sub-environment ``i`` of a vector step with the single environment's step."""
+    obs, rewards, terminated, truncated, infos = vec_out
+    s_obs, s_reward, s_term, s_trunc, s_info = singles_out
+    np.testing.assert_allclose(obs[i], s_obs, rtol=0, atol=OBS_ATOL)
+    assert rewards[i] == pytest.approx(s_reward, rel=RTOL, abs=1e-300)
+    assert bool(terminated[i]) == s_term and bool(truncated[i]) == s_trunc
+    for key in ARRAY_KEYS:
+        assert infos["_" + key][i], key
+        np.testing.assert_allclose(infos[key][i], s_info[key], rtol=RTOL, atol=ATOL, err_msg=key)
+    assert bool(infos["clipped"][i]) == s_info["clipped"]
+    assert int(infos["clip_count"][i]) == s_info["clip_count"]
+    if "termination" in s_info:
+        assert infos["_termination"][i] and infos["termination"][i] == s_info["termination"]
+    else:
+        assert not infos["_termination"][i]
+
+
+def _lockstep(vec, singles, seed, actions_fn, steps):
+    """Step ``vec`` and ``singles`` side by side, comparing every sub-environment; returns
+    counts of what happened."""
+    n = len(singles)
+    obs, _ = vec.reset(seed=seed)
+    for i, env in enumerate(singles):
+        s_obs, _ = env.reset(seed=seed + i)
+        np.testing.assert_array_equal(obs[i], s_obs)
+    needs_reset = np.zeros(n, dtype=bool)
+    counts = {"terminated": 0, "truncated": 0, "autoreset": 0, "one_active": 0}
+    for k in range(steps):
+        actions = actions_fn(k)
+        counts["one_active"] += int((~needs_reset).sum() == 1)
+        out = vec.step(actions)
+        obs, rewards, terminated, truncated, infos = out
+        for i, env in enumerate(singles):
+            if needs_reset[i]:
+                # NEXT_STEP: this call reset sub-environment i; its generator continues, so
+                # the single environment is reset without a seed.
+                s_obs, _ = env.reset()
+                np.testing.assert_array_equal(obs[i], s_obs)
+                assert rewards[i] == 0.0 and not terminated[i] and not truncated[i]
+                for key in ARRAY_KEYS + ("termination", "clipped", "clip_count"):
+                    assert not infos["_" + key][i], key
+                counts["autoreset"] += 1
+            else:
+                _compare_step(out, env.step(actions[i]), i)
+        needs_reset = terminated | truncated
+        counts["terminated"] += int(terminated.sum())
+        counts["truncated"] += int(truncated.sum())
+    return counts
+
+
+@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+def test_vector_equals_single_envs_across_autoreset(env_id):
+    n = 4
+    # Strong drives so that random actions end some episodes early.
+    kwargs = {"robot_params": RobotParams(torque_limit=5.0)}
+    if env_id == "PKMTrack-v0":
+        kwargs["reference"] = short_reference()
+    vec = gym.make_vec(env_id, num_envs=n, **kwargs)
+    singles = [gym.make(env_id, **kwargs) for _ in range(n)]
+    rng = np.random.default_rng(0)
+
+    def actions(_k):
+        a = rng.uniform(-1.2, 1.2, (n, 4)) * rng.uniform(0.0, 0.5, (n, 1))
+        return a.astype(np.float32)  # some beyond [-1, 1]: clipped
+
+    counts = _lockstep(vec, singles, 10, actions, 120)
+    # The comparison covered every way through an episode.
+    assert counts["autoreset"] >= 4
+    assert counts["terminated"] >= 2
+    if env_id == "PKMTrack-v0":
+        assert counts["truncated"] >= 2
+    vec.close()
+
+
+def test_vector_equals_single_envs_with_one_active_copy():
+    # While copy 0 resets, the batched step has a single row (the one-machine code path).
+    ref = short_reference(40)
+    vec = gym.make_vec("PKMTrack-v0", num_envs=2, reference=ref)
+    singles = [gym.make("PKMTrack-v0", reference=ref) for _ in range(2)]
+    push = np.array([[1.0, 1.0, -1.0, -1.0], [0.0, 0.0, 0.0, 0.0]], dtype=np.float32)
+    counts = _lockstep(vec, singles, 5, lambda _k: push, 45)
+    assert counts["one_active"] >= 1
+    assert counts["terminated"] >= 1 and counts["truncated"] >= 1
+
+
+def test_vector_bad_actions_rejected_state_untouched():
+    vec = gym.make_vec("PKMTrack-v0", num_envs=3)
+    twin = gym.make_vec("PKMTrack-v0", num_envs=3)
+    vec.reset(seed=1)
+    twin.reset(seed=1)
+    state = vec.unwrapped._task.state.copy()
+    for bad in (np.zeros((2, 4)), np.zeros((3, 5)), np.zeros(4), np.zeros((4, 3)),
+                np.where(np.eye(3, 4) == 1, np.nan, 0.0),
+                np.where(np.eye(3, 4) == 1, np.inf, 0.0)):
+        with pytest.raises(ValueError, match="action"):
+            vec.step(bad)
+    np.testing.assert_array_equal(vec.unwrapped._task.state, state)
+    actions = np.full((3, 4), 0.1)
+    for _ in range(3):
+        a, b = vec.step(actions), twin.step(actions)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_vector_constructor_validation():
+    with pytest.raises(ValueError, match="num_envs"):
+        PKMTrackVectorEnv(num_envs=0)
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        PKMTrackVectorEnv(num_envs=2, max_episode_steps=0)
+    with pytest.raises(ValueError, match="render_mode"):
+        PKMTrackVectorEnv(num_envs=2, render_mode="human")
+    with pytest.raises(ValueError, match="rho"):
+        PKMTrackVectorEnv(num_envs=2, rho=-1.0)
+    vec = PKMTrackVectorEnv(num_envs=2)
+    with pytest.raises(RuntimeError, match="reset"):
+        vec.step(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="seed"):
+        vec.reset(seed=[1, 2, 3])
+
+
+def test_vector_max_episode_steps_truncation():
+    n, limit = 3, 5
+    vec = gym.make_vec("PKMTrack-v0", num_envs=n, max_episode_steps=limit)
+    single = gym.make("PKMTrack-v0", max_episode_steps=limit)
+    obs, _ = vec.reset(seed=0)
+    single.reset(seed=0)
+    zero = np.zeros((n, 4), dtype=np.float32)
+    for k in range(1, limit + 1):
+        obs, rewards, terminated, truncated, infos = vec.step(zero)
+        _, _, s_term, s_trunc, _ = single.step(zero[0])
+        assert not terminated.any()
+        assert np.all(truncated == (k == limit)) and s_trunc == (k == limit) and not s_term
+        assert np.all(rewards > 0)
+    # The next call resets all of them.
+    obs, rewards, terminated, truncated, infos = vec.step(zero)
+    assert np.all(rewards == 0.0) and not truncated.any() and not terminated.any()
+    s_obs, _ = single.reset()
+    np.testing.assert_array_equal(obs[0], s_obs)
+    assert np.all(vec.unwrapped._task.t == 0)
+    obs, rewards, terminated, truncated, infos = vec.step(zero)
+    assert np.all(infos["_true_pose"]) and np.all(rewards > 0)
+
+
+def test_vector_random_reference_per_copy():
+    vec = gym.make_vec("PKMTrackRandom-v0", num_envs=3)
+    slc = vec.unwrapped.nominal_model.slices["reference_preview"]
+    obs, _ = vec.reset(seed=0)
+    previews = obs[:, slc]
+    assert np.max(np.abs(previews[0] - previews[1])) > 1e-3
+    assert np.max(np.abs(previews[1] - previews[2])) > 1e-3
+    again, _ = vec.reset(seed=0)
+    np.testing.assert_array_equal(again, obs)
+    vec.action_space.seed(0)
+    for _ in range(30):
+        obs, rewards, terminated, truncated, _ = vec.step(vec.action_space.sample())
+        assert obs in vec.observation_space
+        assert np.all((rewards >= 0.0) & (rewards <= 1.0))
+
+
+def test_vector_reset_options_apply_to_every_copy():
+    ref = short_reference(30)
+    vec = gym.make_vec("PKMTrack-v0", num_envs=3, r=0.0)
+    obs, _ = vec.reset(seed=0, options={"reference": ref, "initial_offset": (1e-3, 0.0, 0.0)})
+    np.testing.assert_allclose(obs[:, :3], np.tile([1e-3, 0.0, 0.0], (3, 1)), atol=1e-8)
+    slc = vec.unwrapped.nominal_model.slices["reference_preview"]
+    np.testing.assert_allclose(obs[:, slc], np.tile(ref[1:11].ravel(), (3, 1)), atol=1e-7)
+    with pytest.raises(ValueError):
+        vec.reset(seed=0, options={"bogus": 1})
+
+
+def test_vector_seed_list_and_independent_copies():
+    vec = gym.make_vec("PKMTrack-v0", num_envs=3)
+    obs_a, _ = vec.reset(seed=[4, 4, 7])
+    np.testing.assert_array_equal(obs_a[0], obs_a[1])
+    assert not np.array_equal(obs_a[0], obs_a[2])
+    single = gym.make("PKMTrack-v0")
+    np.testing.assert_array_equal(single.reset(seed=7)[0], obs_a[2])
+
+
+def test_vector_render():
+    vec = gym.make_vec("PKMTrack-v0", num_envs=2, render_mode="rgb_array")
+    vec.reset(seed=0)
+    frames = vec.render()
+    assert len(frames) == 2
+    for frame in frames:
+        assert frame.dtype == np.uint8 and frame.shape == (400, 400, 3)
+    assert gym.make_vec("PKMTrack-v0", num_envs=2).render() is None
+
+
+def test_vector_info_keys_match_single_env():
+    vec = gym.make_vec("PKMTrack-v0", num_envs=2)
+    single = gym.make("PKMTrack-v0")
+    _, v_info = vec.reset(seed=0)
+    _, s_info = single.reset(seed=0)
+    assert set(s_info) <= set(v_info)
+    _, _, _, _, v_info = vec.step(np.zeros((2, 4)))
+    _, _, _, _, s_info = single.step(np.zeros(4))
+    assert set(s_info) - {"termination"} <= set(v_info)
