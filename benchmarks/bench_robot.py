@@ -4,6 +4,7 @@ Prints microseconds per RK4 control period (``PKMRobot.step`` at the default sub
 ``discretize`` call (``A_t, B_t`` at one state), for one state and per state of a batch::
 
     python benchmarks/bench_robot.py --repeat 7 [--blas-threads 1]
+    python benchmarks/bench_robot.py --integration-error   # RK4 against DOP853 (docs/model.md)
 
 ``scipy.linalg.expm`` (inside ``discretize``) runs OpenBLAS kernels; with more than one BLAS
 thread on a busy two-core machine it was measured ~25-500x slower than with one, so the
@@ -54,6 +55,41 @@ def _time(fun, repeat: int, min_time: float) -> float:
     return statistics.median(rounds)
 
 
+def integration_error(samples: int = 40, seed: int = 0) -> None:
+    """Error of one period of RK4 against DOP853 (rtol 1e-12) at representative states:
+    speed 0.2 m/s, |omega| <= 0.5 rad/s, torques uniform within the torque limit."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    from pkm_env.robot import PKMRobot
+
+    robot = PKMRobot()
+    rng = np.random.default_rng(seed)
+    cases = []
+    while len(cases) < samples:
+        pose = np.r_[rng.uniform(-0.08, 0.08, 2), rng.uniform(-0.2, 0.2)]
+        if not robot.in_workspace(pose):
+            continue
+        direction = rng.normal(size=2)
+        state = np.r_[pose, 0.2 * direction / np.linalg.norm(direction), rng.uniform(-0.5, 0.5)]
+        cases.append((state, rng.uniform(-1, 1, 4) * robot.params.torque_limit))
+    print(f"{'Ts':>6} {'substeps':>8}  pose error max (median)   velocity error max (median)")
+    for Ts in (0.01, 0.005):
+        for substeps in (1, 2, 4):
+            pose_err, vel_err = [], []
+            for state, u in cases:
+                exact = solve_ivp(
+                    lambda _t, x, u=u: np.r_[x[3:], robot.acceleration(x[:3], x[3:], u)],
+                    (0.0, Ts), state, method="DOP853", rtol=1e-12, atol=1e-14,
+                ).y[:, -1]
+                err = np.abs(robot.step(state, u, Ts, substeps) - exact)
+                pose_err.append(err[:3].max())
+                vel_err.append(err[3:].max())
+            print(f"{Ts * 1e3:>4.0f}ms {substeps:>8}  {max(pose_err):.1e} "
+                  f"({np.median(pose_err):.1e}) m       {max(vel_err):.1e} "
+                  f"({np.median(vel_err):.1e}) m/s")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=5, help="timing rounds (median is shown)")
@@ -66,7 +102,12 @@ def main(argv=None) -> None:
         "--blas-threads", type=int, default=None,
         help="set OPENBLAS/OMP/MKL_NUM_THREADS before numpy loads (default: inherit)",
     )
+    parser.add_argument("--integration-error", action="store_true",
+                        help="print the RK4 integration error table instead of timings")
     args = parser.parse_args(argv)
+    if args.integration_error:
+        integration_error()
+        return
     if args.repeat < 1 or args.batch < 1:
         parser.error("--repeat and --batch must be positive")
     if args.blas_threads is not None:

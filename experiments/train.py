@@ -132,12 +132,17 @@ class _CurveCallback:
 
 
 def _git_commit() -> str:
+    """HEAD of the repository, with ``+dirty`` if tracked files had uncommitted changes."""
+    def git(*args) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, timeout=10).stdout.strip()
+
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, timeout=10)
-        return out.stdout.strip() or "unknown"
+        commit = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+    return (commit or "unknown") + ("+dirty" if commit and dirty else "")
 
 
 def _versions() -> dict:

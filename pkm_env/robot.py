@@ -458,6 +458,12 @@ class PKMRobot:
         """
         pose = _as_array(pose, "pose", POSE_DIM)
         vels = _as_array(vels, "vels", POSE_DIM)
+        if pose.ndim == 1 and vels.ndim == 2:
+            mass, jac, forces = self._scalar_dynamics(*pose.tolist(), vels.tolist())
+            chol = _cholesky3(mass)
+            drift = [_solve_spd3(chol, f) for f in forces]
+            g = [_solve_spd3(chol, row) for row in jac]  # columns of M^-1 J^T
+            return np.array(drift), np.array(g).T
         geo = self._geometry(pose)
         weighted = self._body_jacobians(geo)
         mass = self._mass_matrix(geo, weighted)
@@ -523,7 +529,7 @@ class PKMRobot:
             [state[..., 3:], self._acceleration(state[..., :3], state[..., 3:], torque)], axis=-1
         )
 
-    def step(self, state, torque, dt: float, substeps: int = 2) -> np.ndarray:
+    def step(self, state, torque, dt: float, substeps: int = 1) -> np.ndarray:
         """State ``[y, y_dot]`` (..., 6) after ``dt`` seconds with ``torque`` held (ZOH).
 
         Classical fixed-step RK4 with ``substeps`` steps over ``dt``.  Raises
@@ -571,23 +577,34 @@ class PKMRobot:
         return x
 
     def _scalar_acceleration(self, x: list, u: list) -> list:
-        """Platform acceleration of one machine with Python floats (same equations as
-        ``_terms``; the test suite checks the two agree to rounding)."""
+        """Platform acceleration of one machine with Python floats."""
+        mass, _, (force,) = self._scalar_dynamics(x[0], x[1], x[2], (x[3:],), u)
+        return _solve_spd3(_cholesky3(mass), force)
+
+    def _scalar_dynamics(self, x: float, y: float, phi: float, vels, torque=(0.0,) * 4):
+        """One pose with Python floats: the mass matrix (m00, m11, m22, m01, m02, m12), the
+        actuator Jacobian rows (4 x 3), and ``J^T u - (c + D v)`` for each velocity of
+        ``vels`` (``u = torque``, zero by default).
+
+        The same equations as the batched ``_terms`` (the test suite checks the two agree to
+        rounding); numpy's per-call overhead on (4,)-arrays makes this ~8x faster for one
+        machine, which is what the single environment and the controllers evaluate.
+        """
         p = self.params
         l1, l2 = p.proximal_length, p.distal_length
         i_d, m2, i2, b = self._drive_inertia, p.distal_mass, p.distal_inertia, p.drive_friction
         inv_l2sq = 1.0 / (l2 * l2)
-        px_, py_, phi, vx, vy, w = x
         c, s = math.cos(phi), math.sin(phi)
         m00 = m11 = p.platform_mass
         m22 = p.platform_inertia
         m01 = m02 = m12 = 0.0
-        f0 = f1 = f2 = 0.0  # J^T u - c - D v
-        for (cx, cy, ax, ay, branch), ui in zip(self._arms, u, strict=True):
+        forces = [[0.0, 0.0, 0.0] for _ in vels]
+        jac = []
+        for (cx, cy, ax, ay, branch), ui in zip(self._arms, torque, strict=True):
             rx = c * cx - s * cy
             ry = s * cx + c * cy
-            qx = px_ + rx - ax
-            qy = py_ + ry - ay
+            qx = x + rx - ax
+            qy = y + ry - ay
             dist2 = qx * qx + qy * qy
             # A joint on its drive axis (dist2 == 0) cannot be assembled either.
             cos_beta = (l1 * l1 + dist2 - l2 * l2) / (2.0 * l1 * math.sqrt(dist2)) if (
@@ -602,7 +619,7 @@ class PKMRobot:
             dx, dy = qx - ux, qy - uy
             cross = ux * dy - uy * dx
             j0, j1, j2 = dx / cross, dy / cross, (rx * dy - ry * dx) / cross
-            thd = j0 * vx + j1 * vy + j2 * w
+            jac.append((j0, j1, j2))
             # Distal centre of mass and rotation: velocity Jacobian rows.
             gx0, gx1, gx2 = 0.5 * (1.0 - uy * j0), 0.5 * (-uy * j1), 0.5 * (-ry - uy * j2)
             gy0, gy1, gy2 = 0.5 * (ux * j0), 0.5 * (1.0 + ux * j1), 0.5 * (rx + ux * j2)
@@ -615,31 +632,43 @@ class PKMRobot:
             m01 += i_d * j0 * j1 + m2 * (gx0 * gx1 + gy0 * gy1) + i2 * jw0 * jw1
             m02 += i_d * j0 * j2 + m2 * (gx0 * gx2 + gy0 * gy2) + i2 * jw0 * jw2
             m12 += i_d * j1 * j2 + m2 * (gx1 * gx2 + gy1 * gy2) + i2 * jw1 * jw2
-            # Accelerations at zero platform acceleration (see _bias_accelerations).
-            acx, acy = -w * w * rx, -w * w * ry
-            ddx = vx - w * ry + thd * uy
-            ddy = vy + w * rx - thd * ux
-            thdd = (dx * acx + dy * acy + thd * thd * (dx * ux + dy * uy)
-                    + ddx * ddx + ddy * ddy) / cross
-            abx = -thdd * uy - thd * thd * ux
-            aby = thdd * ux - thd * thd * uy
-            agx, agy = 0.5 * (abx + acx), 0.5 * (aby + acy)
-            alpha = (dx * (acy - aby) - dy * (acx - abx)) * inv_l2sq
-            drive = ui - i_d * thdd - b * thd
-            f0 += j0 * drive - m2 * (gx0 * agx + gy0 * agy) - i2 * jw0 * alpha
-            f1 += j1 * drive - m2 * (gx1 * agx + gy1 * agy) - i2 * jw1 * alpha
-            f2 += j2 * drive - m2 * (gx2 * agx + gy2 * agy) - i2 * jw2 * alpha
-        # Solve the symmetric 3x3 system M a = f by Cholesky.
-        l00 = math.sqrt(m00)
-        l10 = m01 / l00
-        l20 = m02 / l00
-        l11 = math.sqrt(m11 - l10 * l10)
-        l21 = (m12 - l20 * l10) / l11
-        l22 = math.sqrt(m22 - l20 * l20 - l21 * l21)
-        z0 = f0 / l00
-        z1 = (f1 - l10 * z0) / l11
-        z2 = (f2 - l20 * z0 - l21 * z1) / l22
-        a2 = z2 / l22
-        a1 = (z1 - l21 * a2) / l11
-        a0 = (z0 - l10 * a1 - l20 * a2) / l00
-        return [a0, a1, a2]
+            for (vx, vy, w), force in zip(vels, forces):
+                thd = j0 * vx + j1 * vy + j2 * w
+                # Accelerations at zero platform acceleration (see _bias_accelerations).
+                acx, acy = -w * w * rx, -w * w * ry
+                ddx = vx - w * ry + thd * uy
+                ddy = vy + w * rx - thd * ux
+                thdd = (dx * acx + dy * acy + thd * thd * (dx * ux + dy * uy)
+                        + ddx * ddx + ddy * ddy) / cross
+                abx = -thdd * uy - thd * thd * ux
+                aby = thdd * ux - thd * thd * uy
+                agx, agy = 0.5 * (abx + acx), 0.5 * (aby + acy)
+                alpha = (dx * (acy - aby) - dy * (acx - abx)) * inv_l2sq
+                drive = ui - i_d * thdd - b * thd
+                force[0] += j0 * drive - m2 * (gx0 * agx + gy0 * agy) - i2 * jw0 * alpha
+                force[1] += j1 * drive - m2 * (gx1 * agx + gy1 * agy) - i2 * jw1 * alpha
+                force[2] += j2 * drive - m2 * (gx2 * agx + gy2 * agy) - i2 * jw2 * alpha
+        return (m00, m11, m22, m01, m02, m12), jac, forces
+
+
+def _cholesky3(m) -> tuple:
+    """Cholesky factor of the symmetric positive-definite 3x3 (m00, m11, m22, m01, m02, m12)."""
+    m00, m11, m22, m01, m02, m12 = m
+    l00 = math.sqrt(m00)
+    l10 = m01 / l00
+    l20 = m02 / l00
+    l11 = math.sqrt(m11 - l10 * l10)
+    l21 = (m12 - l20 * l10) / l11
+    l22 = math.sqrt(m22 - l20 * l20 - l21 * l21)
+    return l00, l10, l20, l11, l21, l22
+
+
+def _solve_spd3(chol, f) -> list:
+    """Solve ``L L^T a = f`` for the factor of :func:`_cholesky3`."""
+    l00, l10, l20, l11, l21, l22 = chol
+    z0 = f[0] / l00
+    z1 = (f[1] - l10 * z0) / l11
+    z2 = (f[2] - l20 * z0 - l21 * z1) / l22
+    a2 = z2 / l22
+    a1 = (z1 - l21 * a2) / l11
+    return [(z0 - l10 * a1 - l20 * a2) / l00, a1, a2]

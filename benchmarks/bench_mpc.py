@@ -1,0 +1,85 @@
+"""Timing of one complete MPC control step: ``python benchmarks/bench_mpc.py``.
+
+One step = filter time and data update, model update (linear-like decomposition and exact
+discretisation), square-root MPC and point selection, i.e. one ``MPCPolicy.predict`` call on
+a ``PKMTrack-v0`` observation.  Prints the median over an episode for the selections
+``center`` (point estimate), ``vertices`` and ``optimal`` and both algorithms, and, on the same
+problems, the exact box selection by ``controllers.mpc.bvls`` beside
+``scipy.optimize.lsq_linear(method="bvls")``.  Target: at most 250 µs per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # see experiments/__init__.py
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.optimize import lsq_linear  # noqa: E402
+
+import pkm_env  # noqa: E402,F401
+from controllers.mpc import bvls  # noqa: E402
+from controllers.policies import MPCPolicy  # noqa: E402
+from pkm_env.robot import RobotParams  # noqa: E402
+
+CONFIGS = (
+    ("positional", "point", None),
+    ("positional", "set", "vertices"),
+    ("positional", "set", "optimal"),
+    ("incremental", "point", None),
+    ("incremental", "set", "vertices"),
+    ("incremental", "set", "optimal"),
+)
+
+
+def _median_us(fun, repeat: int = 20) -> float:
+    times = []
+    for _ in range(repeat):
+        tic = time.perf_counter()
+        fun()
+        times.append(time.perf_counter() - tic)
+    return 1e6 * float(np.median(times))
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=700, help="control steps per config")
+    parser.add_argument("--solver-samples", type=int, default=50,
+                        help="steps at which the box-selection solvers are compared")
+    args = parser.parse_args(argv)
+    env = gym.make("PKMTrack-v0", robot_params=RobotParams(torque_limit=1e4))
+    print(f"{'algorithm':<12}{'estimate':<18}{'median µs/step':>15}{'p90':>8}"
+          f"{'bvls µs':>10}{'lsq_linear µs':>15}")
+    for algorithm, estimate, selection in CONFIGS:
+        policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
+                                    selection=selection)
+        obs, _ = env.reset(seed=0)
+        step_times, problems = [], []
+        every = max(1, args.steps // args.solver_samples)
+        for k in range(args.steps):
+            tic = time.perf_counter()
+            action, _ = policy.predict(obs, episode_start=np.array([k == 0]))
+            step_times.append(time.perf_counter() - tic)
+            diag = policy.diagnostics()
+            if k % every == 0:
+                problems.append((diag.problem, diag.lower, diag.upper))
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        ours = np.median([_median_us(lambda p=p: bvls(p[0].Z, p[0].z0, p[1], p[2]))
+                          for p in problems])
+        scipy_ = np.median([_median_us(lambda p=p: lsq_linear(
+            p[0].Z, p[0].z0, bounds=(p[1], p[2]), method="bvls"), repeat=5)
+            for p in problems])
+        label = estimate if selection is None else f"set/{selection}"
+        print(f"{algorithm:<12}{label:<18}{1e6 * np.median(step_times):>15.0f}"
+              f"{1e6 * np.percentile(step_times, 90):>8.0f}{ours:>10.0f}{scipy_:>15.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
