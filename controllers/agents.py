@@ -16,7 +16,6 @@ stable-baselines3 and torch are imported lazily: they are the ``rl`` extra.
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -76,8 +75,9 @@ class AgentPolicy:
     obs_mean, obs_var : observation-normalisation statistics (``VecNormalize``), or None.
     clip_obs, epsilon : ``VecNormalize``'s clipping and epsilon.
     residual : for a residual agent, ``(MPCPolicy, residual_scale)``.
-    frame_stack : number of consecutive (normalised) observations the agent sees, as
-        stable-baselines3's ``VecFrameStack``: a single observation holds no velocity.
+    frame_stack : number of consecutive observations the agent sees, as stable-baselines3's
+        ``VecFrameStack`` (a single observation holds no velocity); the normalisation
+        statistics are those of the stacked observation.
     name : label used by the leaderboard.
     """
 
@@ -109,8 +109,8 @@ class AgentPolicy:
             agent_obs = np.concatenate([batch, base], axis=1)
         else:
             agent_obs = batch
-        action, _ = self.model.predict(self._stacked(self._normalize(agent_obs), episode_start),
-                                       deterministic=deterministic)
+        stacked = self._stacked(agent_obs.astype(np.float32), episode_start)
+        action, _ = self.model.predict(self._normalize(stacked), deterministic=deterministic)
         action = np.clip(action, -1.0, 1.0)
         if self.residual is not None:
             action = np.clip(base + scale * action, -1.0, 1.0)
@@ -119,16 +119,15 @@ class AgentPolicy:
 
 
     def _stacked(self, obs: np.ndarray, episode_start) -> np.ndarray:
-        """Append ``obs`` to each row's history; a new episode starts from zeros (as SB3)."""
+        """Append ``obs`` (n, d) to each row's history; a new episode starts from zeros, as
+        SB3's ``VecFrameStack``.  Rows are new episodes when the batch size changes."""
         if self.frame_stack == 1:
             return obs
         n, d = obs.shape
-        starts = (np.ones(n, dtype=bool) if self._stack is None or self._stack.shape[0] != n
-                  else np.broadcast_to(np.asarray(
-                      False if episode_start is None else episode_start, dtype=bool), (n,)))
         if self._stack is None or self._stack.shape[0] != n:
             self._stack = np.zeros((n, d * self.frame_stack), dtype=np.float32)
-        self._stack[starts] = 0.0
+        elif episode_start is not None:
+            self._stack[np.broadcast_to(np.asarray(episode_start, dtype=bool), (n,))] = 0.0
         self._stack = np.roll(self._stack, -d, axis=1)
         self._stack[:, -d:] = obs
         return self._stack.copy()
@@ -150,8 +149,8 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     try:
         meta = json.loads(meta_path.read_text())
         algo = meta["algo"]
-    except (ValueError, KeyError) as exc:
-        raise ValueError(f"agent metadata {meta_path} is corrupt: {exc}") from exc
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"agent metadata {meta_path} is corrupt: {exc!r}") from exc
     import stable_baselines3 as sb3
 
     classes = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}
@@ -159,8 +158,8 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
         raise ValueError(f"{meta_path}: unknown algo {algo!r}")
     try:
         model = classes[algo].load(model_path, device="cpu")
-    except (zipfile.BadZipFile, ValueError, KeyError, RuntimeError, EOFError) as exc:
-        raise ValueError(f"agent model {model_path} is corrupt: {exc}") from exc
+    except Exception as exc:  # noqa: BLE001 - zip, pickle, torch and SB3 errors all mean corrupt
+        raise ValueError(f"agent model {model_path} is corrupt: {exc!r}") from exc
     mean = var = None
     clip_obs, epsilon = 10.0, 1e-8
     norm_path = run_dir / "normalization.json"
@@ -172,7 +171,11 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
             mean, var = np.asarray(stats["obs_mean"]), np.asarray(stats["obs_var"])
             clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
         except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"agent normalisation {norm_path} is corrupt: {exc}") from exc
+            raise ValueError(f"agent normalisation {norm_path} is corrupt: {exc!r}") from exc
+        size = model.observation_space.shape[0]
+        if mean.shape != (size,) or var.shape != (size,):
+            raise ValueError(f"agent normalisation {norm_path} has statistics of shape "
+                             f"{mean.shape}, the model observes {size} values")
     residual = None
     if algo == "residual":
         if env is None:

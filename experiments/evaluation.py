@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -11,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "write_json_atomic"]
+__all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "write_json_atomic",
+           "progress_bar"]
 
 
 @dataclass
@@ -101,3 +103,23 @@ def write_json_atomic(path: str | Path, data) -> None:
     except BaseException:
         os.unlink(tmp)
         raise
+
+
+def progress_bar(total: int, desc: str, enabled: bool = True):
+    """A tqdm bar on stderr, or a silent stand-in when disabled or tqdm is missing."""
+    if enabled and total:
+        try:
+            from tqdm import tqdm
+
+            return tqdm(total=total, desc=desc, unit="run", file=sys.stderr)
+        except ImportError:  # tqdm comes with the rl extra
+            pass
+
+    class _Silent:
+        def update(self, _n=1):
+            pass
+
+        def close(self):
+            pass
+
+    return _Silent()

@@ -42,7 +42,12 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env
-from experiments.evaluation import episode_metrics, run_episode, write_json_atomic
+from experiments.evaluation import (
+    episode_metrics,
+    progress_bar,
+    run_episode,
+    write_json_atomic,
+)
 
 #: Tracks: environment id, keyword arguments, first evaluation seed.  Training uses seeds
 #: 0-2 (plus their sub-environment offsets) and evaluates at 900 000+: disjoint from these.
@@ -174,8 +179,9 @@ def run_job(job: Job, runs_dir: str, agent_dir: str) -> dict:
 
 
 def _init_worker(paths: list[str]) -> None:
-    # Spawned workers start with a fresh interpreter: one BLAS thread each (see
-    # experiments/__init__.py) and the user's import path for --policy modules.
+    """Set up a spawned worker: one BLAS and one torch thread (see experiments/__init__.py;
+    a torch reduction split over other thread counts could change an agent's last digits)
+    and the user's import path for --policy modules."""
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     sys.path[:0] = [p for p in paths if p not in sys.path]
@@ -200,7 +206,7 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
             except ValueError:  # a torn file cannot exist (atomic writes); be safe anyway
                 pass
         todo.append(job)
-    bar = _progress(len(todo), progress)
+    bar = progress_bar(len(todo), "episodes", progress)
     if workers > 1 and len(todo) > 1:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
@@ -210,6 +216,7 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
                 records[job.key] = future.result()
                 bar.update(1)
     else:
+        _init_worker([])
         for job in todo:
             records[job.key] = run_job(job, str(runs_dir), str(agent_dir))
             bar.update(1)
@@ -331,24 +338,6 @@ def plot(board: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
-
-
-def _progress(total: int, enabled: bool):
-    try:
-        from tqdm import tqdm
-    except ImportError:
-        enabled = False
-    if enabled and total:
-        return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr)
-
-    class _Null:
-        def update(self, _):
-            pass
-
-        def close(self):
-            pass
-
-    return _Null()
 
 
 def _meta() -> dict:

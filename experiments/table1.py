@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -24,7 +23,12 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
-from experiments.evaluation import episode_metrics, run_episode, write_json_atomic
+from experiments.evaluation import (
+    episode_metrics,
+    progress_bar,
+    run_episode,
+    write_json_atomic,
+)
 from pkm_env.robot import RobotParams
 
 #: The experiments: (algorithm, estimate, selection).  Exp. 2 and 4 use the paper's
@@ -80,7 +84,7 @@ def run_table(seeds: int, workers: int, names=tuple(EXPERIMENTS), progress: bool
     """Run the experiments and return the per-experiment summary (the JSON's content)."""
     jobs = [(name, seed) for name in names for seed in range(seeds)]
     results: dict[str, list[dict]] = {name: [None] * seeds for name in names}
-    bar = _progress(len(jobs), progress)
+    bar = progress_bar(len(jobs), "Table 1", progress)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
             for name, seed, metrics in pool.map(_run, jobs, chunksize=2):
@@ -191,24 +195,6 @@ def format_table(table: dict) -> str:
             f"{1e6 * row['median_solve_time']:.0f} | {row['failures']} |"
         )
     return "\n".join(lines)
-
-
-def _progress(total: int, enabled: bool):
-    try:
-        from tqdm import tqdm
-    except ImportError:  # the plot/rl extras are optional
-        enabled = False
-    if enabled:
-        return tqdm(total=total, desc="Table 1", unit="run", file=sys.stderr)
-
-    class _Null:
-        def update(self, _):
-            pass
-
-        def close(self):
-            pass
-
-    return _Null()
 
 
 def main(argv=None) -> int:

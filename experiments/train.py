@@ -75,10 +75,12 @@ def make_env(env_id: str, algo: str, n_envs: int, seed: int, residual_scale: flo
 
     venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, wrapper_class=wrapper,
                         env_kwargs=env_kwargs)
+    # Stack, then normalise the stacked observation: off-policy algorithms store the
+    # un-normalised observation of the outermost VecNormalize in their replay buffer.
+    if frame_stack > 1:
+        venv = VecFrameStack(venv, frame_stack)
     if normalize is not None:
         venv = VecNormalize(venv, **normalize)
-    if frame_stack > 1:  # as RL Zoo: normalise, then stack
-        venv = VecFrameStack(venv, frame_stack)
     return venv
 
 

@@ -16,6 +16,7 @@ __all__ = ["PKMTrackEnv", "NominalModel", "TrackingTask", "TERMINATIONS"]
 
 #: Reasons an episode can end early, as reported in ``info["termination"]``.
 TERMINATIONS = ("workspace", "singularity", "tracking_error")
+_REASONS = np.array(("",) + TERMINATIONS, dtype=object)
 
 
 @dataclass(frozen=True)
@@ -119,9 +120,10 @@ class TaskConfig:
 
 
 def _bound(value, size: int, name: str) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (size,)) if np.ndim(value) == 0 else (
-        np.asarray(value, dtype=float)
-    )
+    """A scalar or a (size,) vector of finite non-negative numbers, as a (size,) array."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
     if arr.shape != (size,):
         raise ValueError(f"{name} must be a scalar or have shape ({size},), got {arr.shape}")
     if not np.all(np.isfinite(arr)) or np.any(arr < 0):
@@ -243,13 +245,14 @@ class TrackingTask:
         privileged info fields.  ``rngs[k]`` is the generator of copy ``idx[k]``.
         """
         cfg = self.config
-        ended = self.t[idx] >= self.length[idx] - 1
-        if np.any(ended):
+        # All copies at once (the single env, a vector env without resets): views, not copies.
+        sel = slice(None) if len(idx) == self.n else idx
+        if np.any(self.t[sel] >= self.length[sel] - 1):
             raise RuntimeError("the reference has ended: call reset() before step()")
         clipped_action = np.clip(action, -1.0, 1.0)
         clipped = np.any(clipped_action != action, axis=1)
         torque = clipped_action * cfg.robot_params.torque_limit
-        state = self.state[idx]
+        state = self.state[sel]
         failed = np.zeros(len(idx), dtype=bool)
         try:
             new_state = self.plant._rk4(state, torque, cfg.Ts, cfg.substeps)
@@ -263,31 +266,28 @@ class TrackingTask:
                     failed[k] = True
         noise = np.array([rng.uniform(-1.0, 1.0, STATE_DIM + POSE_DIM) for rng in rngs])
         new_state[~failed] += noise[~failed, :STATE_DIM] * cfg.rho
-        self.state[idx] = new_state
-        self.meas_noise[idx] = noise[:, STATE_DIM:] * cfg.r
-        self.t[idx] += 1
-        self.prev_action[idx] = clipped_action
-        self.clip_count[idx] += clipped
+        self.state[sel] = new_state
+        self.meas_noise[sel] = noise[:, STATE_DIM:] * cfg.r
+        self.t[sel] += 1
+        self.prev_action[sel] = clipped_action
+        self.clip_count[sel] += clipped
 
         t = self.t[idx]
         pose = new_state[:, :POSE_DIM]
         reference = self.refs[idx, t]
         error = pose - reference
-        termination = np.full(len(idx), "", dtype=object)
-        termination[failed] = "workspace"
-        in_box = np.all(np.abs(pose) <= self._box, axis=1) & ~failed
-        termination[~in_box & ~failed] = "workspace"
-        # Inside the box but not usable means an arm is (near) singular.
-        usable = self.plant.in_workspace(pose[0] if len(idx) == 1 else pose)
-        termination[in_box & ~usable] = "singularity"
-        far = (termination == "") & np.any(np.abs(error) > cfg.max_tracking_error, axis=1)
-        termination[far] = "tracking_error"
-        terminated = termination != ""
+        # Termination codes index TERMINATIONS (0: none); later assignments take precedence.
+        code = np.zeros(len(idx), dtype=np.int64)
+        code[~self.plant.in_workspace(pose[0] if len(idx) == 1 else pose)] = 2  # singular arm
+        code[np.any(np.abs(pose) > self._box, axis=1) | failed] = 1  # left the workspace
+        code[(code == 0) & np.any(np.abs(error) > cfg.max_tracking_error, axis=1)] = 3
+        terminated = code > 0
         cost = ((error / cfg.error_scale) ** 2).sum(axis=1) + (
             cfg.action_cost / N_DRIVES
         ) * (clipped_action**2).sum(axis=1)
         reward = np.where(terminated, 0.0, 1.0 / (1.0 + cost))
         truncated = ~terminated & (t >= self.length[idx] - 1)
+        termination = _REASONS[code]
         return {
             "reward": reward,
             "terminated": terminated,
@@ -341,8 +341,9 @@ class PKMTrackEnv(gym.Env):
     and ``action_cost = 0.1``: the MPC's quadratic error-plus-effort cost (paper eq. 26)
     mapped to a bounded reward whose slow decay (1 mm: 0.96, 5 mm: 0.5, 2 cm: 0.06) still
     rewards a learner that is centimetres off.  The step that terminates an episode pays 0,
-    and every other reward is positive, so ending early never pays more than staying alive.  A perfect tracker
-    earns one per step: the return of a full ``paper`` episode is at most 700.
+    and every other reward is positive, so ending early never pays more than staying alive.
+    A perfect tracker earns one per step: the return of a full ``paper`` episode is at most
+    700.
 
     ## Starting State
     At rest at the first reference pose plus a uniform offset in ``±initial_offset``

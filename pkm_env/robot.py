@@ -632,7 +632,7 @@ class PKMRobot:
             m01 += i_d * j0 * j1 + m2 * (gx0 * gx1 + gy0 * gy1) + i2 * jw0 * jw1
             m02 += i_d * j0 * j2 + m2 * (gx0 * gx2 + gy0 * gy2) + i2 * jw0 * jw2
             m12 += i_d * j1 * j2 + m2 * (gx1 * gx2 + gy1 * gy2) + i2 * jw1 * jw2
-            for (vx, vy, w), force in zip(vels, forces):
+            for (vx, vy, w), force in zip(vels, forces, strict=True):
                 thd = j0 * vx + j1 * vy + j2 * w
                 # Accelerations at zero platform acceleration (see _bias_accelerations).
                 acx, acy = -w * w * rx, -w * w * ry

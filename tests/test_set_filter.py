@@ -4,25 +4,12 @@ import itertools
 
 import numpy as np
 import pytest
+from _systems import C0, NU, NX, NY, TS, double_integrator
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
 from controllers.set_filter import UniformSetFilter, polytope_bounding_box
-
-TS = 0.01
-NX, NY, NU = 6, 3, 4
-C0 = np.hstack([np.eye(NY), np.zeros((NY, NX - NY))])
-
-
-def double_integrator(rng, ts=TS):
-    """Discretised double integrator with mild damping and a well-conditioned input matrix."""
-    u_, _, vt = np.linalg.svd(rng.standard_normal((NY, NU)), full_matrices=False)
-    b_inp = u_ @ np.diag(rng.uniform(0.5, 2.0, NY)) @ vt
-    damping = np.diag(rng.uniform(0.5, 2.0, NY))
-    A = np.block([[np.eye(NY), ts * np.eye(NY)], [np.zeros((NY, NY)), np.eye(NY) - ts * damping]])
-    B = np.vstack([0.5 * ts**2 * b_inp, ts * b_inp])
-    return A, B
 
 
 def random_box(rng, scale=1.0):

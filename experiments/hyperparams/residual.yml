@@ -1,6 +1,7 @@
 # Residual SAC: SAC learns a bounded correction on top of MPCPolicy's torque (positional,
 # point estimate).  Same settings as sac.yml; the residual is at most residual_scale times the
 # torque limit, and log_std_init -3 starts it near zero so early episodes are MPC episodes.
+# For experiments.train only (RL Zoo knows neither the residual wrapper nor residual_scale).
 default: &default
   n_timesteps: !!float 3e4
   policy: 'MlpPolicy'

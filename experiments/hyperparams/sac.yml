@@ -5,6 +5,9 @@
 # - normalize observations only (see ppo.yml); use_sde with log_std_init -3 so that the initial
 #   exploration is a few per cent of the torque limit rather than all of it.
 # - net_arch 64x64 (SB3: 256x256) keeps updates fast on the CPU and checkpoints < 1 MB.
+# - frame_stack 8, as in ppo.yml.
+# For experiments.train (stack, then normalise).  RL Zoo normalises before it stacks, which
+# breaks its off-policy replay buffer with frame_stack + normalize: use ppo.yml with RL Zoo.
 default: &default
   n_timesteps: !!float 6e4
   policy: 'MlpPolicy'

@@ -4,6 +4,9 @@
 # - noise_std 0.02: exploration noise of 10 % of the torque limit already drives the platform
 #   out of the workspace; the useful torques are a few per cent.
 # - normalize observations only; net_arch 64x64.
+# - frame_stack 8, as in ppo.yml.
+# For experiments.train (stack, then normalise).  RL Zoo normalises before it stacks, which
+# breaks its off-policy replay buffer with frame_stack + normalize: use ppo.yml with RL Zoo.
 default: &default
   n_timesteps: !!float 6e4
   policy: 'MlpPolicy'
