@@ -288,8 +288,9 @@ def format_markdown(board: dict) -> str:
              "TV(u) in N·m; saturation = share of steps with a drive at its limit.", ""]
     for track, entries in board["tracks"].items():
         env_id, kwargs, seed0 = TRACKS[track]
+        settings = "".join(f", {k}={v}" for k, v in kwargs.items())
         lines += [f"## Track `{track}`", "",
-                  f"`{env_id}` {kwargs or ''}, evaluation seeds {seed0}…", "",
+                  f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
                   "| # | entry | true RMSE x, y, φ | mean [95 % CI] | measured RMSE x, y, φ "
                   "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | failures "
                   "| compute [µs] | runs |",

@@ -42,14 +42,13 @@ def linear_like_decomposition(robot: PKMRobot, pose, vel) -> np.ndarray:
     polarisation, ``df/dv_j (a) = f(a + e_j) - f(a) - q(e_j)`` with ``q`` the quadratic part,
     not by finite differences.
     """
-    return _decomposition(robot, pose, vel)[0]
+    pose = _as_array(pose, "pose", POSE_DIM)
+    vel = _as_array(vel, "vel", POSE_DIM)
+    return _decomposition(robot, *np.broadcast_arrays(pose, vel))[0]
 
 
 def _decomposition(robot: PKMRobot, pose, vel) -> tuple[np.ndarray, np.ndarray]:
-    """(a1, g) at one geometry per pose; see :func:`linear_like_decomposition`."""
-    pose = _as_array(pose, "pose", POSE_DIM)
-    vel = _as_array(vel, "vel", POSE_DIM)
-    pose, vel = np.broadcast_arrays(pose, vel)
+    """(a1, g) at one geometry per pose for validated ``pose``, ``vel`` of equal shape."""
     # Velocities with components zeroed in the order x, y, phi: a_0 = v, a_1, a_2 (a_3 = 0).
     zeroed = vel[..., None, :] * _ZEROING
     f_zeroed, g = robot.drift_and_input(pose, zeroed)  # f(a_0), f(a_1), f(a_2); g(y)
@@ -78,7 +77,7 @@ def continuous_matrices(robot: PKMRobot, state) -> tuple[np.ndarray, np.ndarray]
     """``A_c`` (..., 6, 6) and ``B_c`` (..., 6, 4) of eq. (5) at ``state = [y, y_dot]``."""
     state = _as_array(state, "state", STATE_DIM)
     pose, vel = state[..., :POSE_DIM], state[..., POSE_DIM:]
-    a1, g = _decomposition(robot, pose, vel)
+    a1, g = _decomposition(robot, pose, vel)  # validated above, as one array
     batch = state.shape[:-1]
     a_c = np.zeros(batch + (STATE_DIM, STATE_DIM))
     a_c[..., :POSE_DIM, POSE_DIM:] = np.eye(POSE_DIM)

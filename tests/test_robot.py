@@ -58,10 +58,14 @@ torques = st.tuples(*[st.floats(-10.0, 10.0)] * 4).map(np.array)
 
 
 def _fd_along(fun, pose, direction, h=1e-6):
-    """Central difference of ``fun`` along ``direction`` at ``pose``."""
-    return (np.asarray(fun(pose + h * direction)) - np.asarray(fun(pose - h * direction))) / (
-        2 * h
-    )
+    """Fourth-order central difference of ``fun`` along ``direction`` at ``pose``.
+
+    (Second order left truncation errors of 1e-7 relative where the geometry curves fast.)
+    """
+    def f(k):
+        return np.asarray(fun(pose + k * h * direction))
+
+    return (8 * (f(1) - f(-1)) - (f(2) - f(-2))) / (12 * h)
 
 
 def _power(robot, pose, vel, torque):
