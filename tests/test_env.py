@@ -427,9 +427,8 @@ def _assert_terminated(steps, rewards, info, terminated, truncated, reason):
     assert info["termination"] == reason
     assert reason in TERMINATIONS
     assert rewards[-1] == 0.0
-    # Before the end every reward is non-negative; far from the reference (the tests raise
-    # max_tracking_error) exp(-cost) underflows to 0.0, so only the first is surely positive.
-    assert np.all(rewards[:-1] >= 0.0) and (steps == 1 or rewards[0] > 0.0)
+    # Before the end every reward is positive: 1 / (1 + cost) never reaches 0.
+    assert np.all(rewards[:-1] > 0.0)
     assert steps > 1 or reason == "tracking_error"
 
 
