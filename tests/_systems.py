@@ -15,3 +15,13 @@ def double_integrator(rng, ts=TS):
     A = np.block([[np.eye(NY), ts * np.eye(NY)], [np.zeros((NY, NY)), np.eye(NY) - ts * damping]])
     B = np.vstack([0.5 * ts**2 * b_inp, ts * b_inp])
     return A, B
+
+
+def workspace_poses(robot, rng, n, extent=(0.1, 0.1, 0.3)):
+    """``n`` poses uniform in ``±extent`` that lie in the robot's usable workspace, (n, 3)."""
+    out = []
+    while len(out) < n:
+        pose = rng.uniform(-1, 1, 3) * np.asarray(extent)
+        if robot.in_workspace(pose):
+            out.append(pose)
+    return np.array(out)

@@ -6,6 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
+from _systems import workspace_poses
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.linalg import expm
@@ -208,11 +209,7 @@ def test_lsu_prediction_is_exact_at_rest_without_torque():
 def _batch(shape, seed=11):
     rng = np.random.default_rng(seed)
     n = int(np.prod(shape))
-    out = []
-    while len(out) < n:
-        pose = rng.uniform(-1, 1, 3) * [0.1, 0.1, 0.3]
-        if ROBOT.in_workspace(pose):
-            out.append(pose)
+    out = workspace_poses(ROBOT, rng, n)
     vel = rng.uniform(-1, 1, (n, 3)) * [0.3, 0.3, 0.5]
     vel[0, 1] = 0.0  # one exact zero takes the limit branch in part of the batch
     vel[-1] = 0.0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _systems import workspace_poses
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
@@ -445,12 +446,8 @@ def test_step_raises_when_the_motion_leaves_the_assemblable_set():
 def _batch(shape, seed=3):
     rng = np.random.default_rng(seed)
     n = int(np.prod(shape))
-    out = []
-    while len(out) < n:
-        pose = rng.uniform(-1, 1, 3) * [0.1, 0.1, 0.3]
-        if ROBOT.in_workspace(pose):
-            out.append(pose)
-    pose = np.array(out).reshape(shape + (3,))
+    out = workspace_poses(ROBOT, rng, n)
+    pose = out.reshape(shape + (3,))
     vel = (rng.uniform(-1, 1, (n, 3)) * [0.2, 0.2, 0.5]).reshape(shape + (3,))
     torque = rng.uniform(-10, 10, shape + (4,))
     return pose, vel, torque
