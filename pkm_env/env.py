@@ -170,6 +170,8 @@ class TrackingTask:
 
     # -------------------------------------------------------------- episodes
     def _reference(self, rng: np.random.Generator, choice) -> np.ndarray:
+        if choice is self.config.reference and not isinstance(choice, str):
+            return choice  # validated once, by TaskConfig
         if isinstance(choice, str):
             if choice == "paper":
                 return self._paper if self._paper is not None else paper_reference(

@@ -202,6 +202,8 @@ class PKMRobot:
         object.__setattr__(self, "_cy", diag * p.platform_half_size * np.sin(corner))
         object.__setattr__(self, "_branch", np.asarray(p.elbow_branch, dtype=float))
         object.__setattr__(self, "_drive_inertia", p.drive_inertia)
+        object.__setattr__(self, "_platform_mass_matrix",
+                           np.diag([p.platform_mass, p.platform_mass, p.platform_inertia]))
         # The same constants as Python floats for the one-machine path (numpy scalars are slow).
         arms = zip(self._cx, self._cy, self._ax, self._ay, self._branch, strict=True)
         object.__setattr__(self, "_arms", tuple(tuple(float(v) for v in arm) for arm in arms))
@@ -394,12 +396,8 @@ class PKMRobot:
             axis=-2,
         )
 
-    def _platform_diag(self) -> np.ndarray:
-        p = self.params
-        return np.array([p.platform_mass, p.platform_mass, p.platform_inertia])
-
     def _mass_matrix(self, geo: Geometry, weighted: np.ndarray) -> np.ndarray:
-        return np.swapaxes(weighted, -1, -2) @ weighted + np.diag(self._platform_diag())
+        return np.swapaxes(weighted, -1, -2) @ weighted + self._platform_mass_matrix
 
     def _bias_accelerations(self, geo: Geometry, vel: np.ndarray) -> np.ndarray:
         """Mass-weighted body accelerations at zero platform acceleration, shape (..., 16).
