@@ -503,7 +503,8 @@ def _sign_table(nx):
 _sign_table(6)  # the paper's nx = 6: built once at import
 
 
-def _parse_strategy(strategy):
+def parse_strategy(strategy):
+    """``(name, count)`` of a strategy string (see :meth:`MPCStep.select`), else ValueError."""
     if not isinstance(strategy, str):
         raise ValueError(f"strategy must be a string; valid: {', '.join(STRATEGIES)}")
     name, sep, arg = strategy.partition(":")
@@ -647,7 +648,7 @@ class MPCStep:
         J : float
             Its cost ``||c_z||^2``.
         """
-        name, count = _parse_strategy(strategy)
+        name, count = parse_strategy(strategy)
         lo, hi = _box(lower, upper, self.nx)
         if name == "optimal":
             x = _bvls(self.Z, self.z0, lo, hi)
@@ -692,6 +693,9 @@ class MPCStep:
         return best, best_J
 
 
+INCREMENTAL_FORMS = ("model", "printed")
+
+
 class SquareRootMPC:
     """Square-root (QR) solution of the positional or incremental MPC, eq. (30)-(39).
 
@@ -703,17 +707,40 @@ class SquareRootMPC:
         Square-root weights; ``q_u`` is used by ``"positional"``, ``q_du`` by
         ``"incremental"``.
     algorithm : {"positional", "incremental"}
+    incremental_form : {"model", "printed"}
+        How the incremental free response (eq. 25) is formed; ignored by ``"positional"``.
+
+        - ``"model"`` (default): the nominal parts of model (7)-(8) in incremental form
+          (eq. 21), started from the candidate point itself:
+          ``Y_hat = F1 C x_hat + F2 dx_hat(x_hat) + G2 dU`` with the model's own increment
+          ``dx_hat(x_hat) = A^-1 [(A - I) x_hat + B u_{t-1}]`` (the step that leads to
+          ``x_hat``).  Telescoping the sums gives ``F1 C + F2 A^-1 (A - I) = F`` (rows
+          ``C A^j``, eq. 20) and ``F2 A^-1 B = [sum_{i<j} C A^i B]_j``, so no inverse of
+          ``A`` is formed: ``Y_hat = F x_hat + S u_{t-1} + G2 dU``.  The loss stays affine in
+          ``x_hat`` and every selection strategy applies unchanged.
+        - ``"printed"``: eq. (25) as printed, ``Y_hat = F1 y_t + F2 (x_hat - x_{t-1}) +
+          G2 dU`` with the measured ``y_t`` and the previously chosen point ``x_{t-1}``.
+
+        Both coincide when the estimates follow the nominal model
+        (``x_hat = A x_{t-1} + B u_{t-1}``, ``y_t = C x_hat``); see ``docs/model.md``.
 
     Notes
     -----
     The stacked system (33)/(35) is ``A_s U = b(x_hat)`` with
-    ``A_s = [[Q_YW G], [Q_in]]`` and ``b(x_hat) = b0 - Bx x_hat``.  It is factorised by a
-    complete QR held in LAPACK's Householder form (``?geqrf``); ``Q^T`` is applied to the
-    ``1 + nx`` columns ``[b0 Bx]`` with ``?ormqr``, which yields ``[c1; c_z]`` of eq. (36)-(37)
-    for every ``x_hat`` at once without forming the square ``Q`` explicitly.
+    ``A_s = [[Q_YW G], [Q_in]]`` and ``b(x_hat) = b0 - Bx x_hat`` (:meth:`stack`).  It is
+    factorised by a complete QR held in LAPACK's Householder form (``?geqrf``); ``Q^T`` is
+    applied to the ``1 + nx`` columns ``[b0 Bx]`` with ``?ormqr``, which yields ``[c1; c_z]``
+    of eq. (36)-(37) for every ``x_hat`` at once without forming the square ``Q`` explicitly
+    (:meth:`factor`).
+
+    *Kick bound.*  ``dU = 0`` is feasible, so at the optimum
+    ``||Q_dU dU||^2 <= J_free(x_hat)``, the cost (27) of the free response.  Hence the first
+    incremental move obeys ``||u_t - u_{t-1}||_2 <= sqrt(J_free) / sigma_min(q_du)``; for the
+    first step after a reset (``x_hat`` = measured pose at rest, ``u_{t-1} = 0``) ``J_free`` is
+    ``sum_j ||Q_yw (w_{t+j} - y_t)||^2``.
     """
 
-    def __init__(self, N, weights, algorithm="positional"):
+    def __init__(self, N, weights, algorithm="positional", incremental_form="model"):
         self.N = _horizon(N)
         if not isinstance(weights, MPCWeights):
             raise ValueError("weights must be an MPCWeights instance")
@@ -721,8 +748,13 @@ class SquareRootMPC:
             raise ValueError(
                 f"algorithm must be 'positional' or 'incremental', got {algorithm!r}"
             )
+        if incremental_form not in INCREMENTAL_FORMS:
+            raise ValueError(
+                f"incremental_form must be 'model' or 'printed', got {incremental_form!r}"
+            )
         self.weights = weights
         self.algorithm = algorithm
+        self.incremental_form = incremental_form
         N = self.N
         ny = weights.ny
         nu = weights.nu
@@ -736,8 +768,15 @@ class SquareRootMPC:
         template[N * ny:] = block_penalty(q_in, N)
         self._template = template
 
+    @property
+    def needs(self) -> tuple[str, ...]:
+        """Keyword inputs :meth:`setup` requires besides ``A, B, C, W``."""
+        if self.algorithm == "positional":
+            return ()
+        return ("u_prev",) if self.incremental_form == "model" else ("y", "x_prev", "u_prev")
+
     def setup(self, A, B, C, W, *, y=None, x_prev=None, u_prev=None) -> MPCStep:
-        """Factorise the step's least-squares problem, eq. (33) or (35).
+        """Stack and factorise the step's least-squares problem, eq. (33) or (35).
 
         Parameters
         ----------
@@ -748,19 +787,30 @@ class SquareRootMPC:
         W : array_like, shape (N, ny)
             References ``w_{t+1}, ..., w_{t+N}`` (eq. 29), in output units.
         y : array_like, shape (ny,)
-            Incremental only: measured output ``y_t``.
+            Incremental ``"printed"`` form only: measured output ``y_t``.
         x_prev : array_like, shape (nx,)
-            Incremental only: the point estimate chosen at the previous step,
-            ``x_hat_{t-1}`` (``dx_hat_t = x_hat_t - x_prev``).
+            Incremental ``"printed"`` form only: the point estimate chosen at the previous
+            step, ``x_hat_{t-1}`` (``dx_hat_t = x_hat_t - x_prev``).
         u_prev : array_like, shape (nu,)
             Incremental only: the applied input ``u_{t-1}``.
 
         Returns
         -------
         MPCStep
-            The positional algorithm ignores ``y``, ``x_prev`` and ``u_prev``.
+            Inputs the algorithm does not use (:attr:`needs`) are ignored.
         """
-        # Shapes are checked here; finiteness once, on the factorised result (below).
+        stacked, rhs, inputs, u_prev = self.stack(A, B, C, W, y=y, x_prev=x_prev, u_prev=u_prev)
+        return self.factor(stacked, rhs, inputs, u_prev)
+
+    def stack(self, A, B, C, W, *, y=None, x_prev=None, u_prev=None):
+        """The stacked system of eq. (33)/(35): ``(A_s, [b0 Bx], inputs, u_prev)``.
+
+        ``A_s`` has shape ``(N (ny + nu), N nu)`` (Fortran order) and the right-hand side
+        ``(N (ny + nu), 1 + nx)`` with ``b(x_hat) = b0 - Bx x_hat``; ``inputs`` are the
+        named arrays (for the finiteness report of :meth:`factor`), ``u_prev`` the validated
+        ``u_{t-1}`` (None for the positional algorithm).
+        """
+        # Shapes are checked here; finiteness once, on the factorised result (factor).
         A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float)
         C = np.asarray(C, dtype=float)
@@ -776,16 +826,32 @@ class SquareRootMPC:
         if W.shape != (N, ny):
             raise ValueError(f"W must have shape ({N}, {ny}), got {W.shape}")
         inputs = [("A", A), ("B", B), ("C", C), ("W", W)]
-        incremental = self.algorithm == "incremental"
-        if incremental:
-            if y is None or x_prev is None or u_prev is None:
-                raise ValueError("the incremental algorithm needs y, x_prev and u_prev")
-            y = _as_array("y", y, (ny,))
-            x_prev = _as_array("x_prev", x_prev, (nx,))
+        algorithm = self.algorithm
+        printed = algorithm == "incremental" and self.incremental_form == "printed"
+        if algorithm == "incremental":
+            missing = [n for n, v in (("y", y), ("x_prev", x_prev), ("u_prev", u_prev))
+                       if n in self.needs and v is None]
+            if missing:
+                raise ValueError(
+                    f"the incremental algorithm ({self.incremental_form} form) needs "
+                    + ", ".join(self.needs) + "; missing " + ", ".join(missing)
+                )
             u_prev = _as_array("u_prev", u_prev, (nu,))
-            F, G = _incremental_f2g2(A, B, C, N)  # F1 y is applied as W - y
+            if printed:
+                y = _as_array("y", y, (ny,))
+                x_prev = _as_array("x_prev", x_prev, (nx,))
         else:
-            F, G = _positional(A, B, C, N)
+            u_prev = None
+        H = _output_powers(A, C, N)
+        markov = np.matmul(H[:N], B)  # C A^j B, j = 0..N-1
+        if algorithm == "positional":
+            F, G = H[1:].reshape(-1, nx), _block_toeplitz(markov)
+        else:
+            # Eq. (24) sums the increments (23): block (j, k) of G2 is sum_{i=0}^{j-k} C A^i B.
+            S = np.cumsum(markov, axis=0)
+            G = _block_toeplitz(S)
+            # Printed: row j of F2 is sum_{i<=j} C A^i.  Model: F1 C + F2 A^-1 (A - I) = C A^j.
+            F = np.cumsum(H[1:], axis=0).reshape(-1, nx) if printed else H[1:].reshape(-1, nx)
         nrow = N * ny
         nU = N * nu
         q = self._q_yw
@@ -795,11 +861,25 @@ class SquareRootMPC:
         rhs = np.zeros((stacked.shape[0], 1 + nx), order="F")
         QF = np.matmul(q, F.reshape(N, ny, nx)).reshape(nrow, nx)
         rhs[:nrow, 1:] = QF
-        if incremental:
+        if algorithm == "positional":
+            rhs[:nrow, 0] = np.dot(W, self._q_ywT).ravel()
+        elif printed:
             # Z = W - F1 y - F2 (x_hat - x_prev): the x_hat-free part goes into b0.
             rhs[:nrow, 0] = np.dot(W - y, self._q_ywT).ravel() + np.dot(QF, x_prev)
+            inputs += [("y", y), ("x_prev", x_prev), ("u_prev", u_prev)]
         else:
-            rhs[:nrow, 0] = np.dot(W, self._q_ywT).ravel()
+            # Z = W - F x_hat - F2 A^-1 B u_{t-1}, with F2 A^-1 B = S (telescoped, no inverse).
+            rhs[:nrow, 0] = np.dot(W - np.dot(S, u_prev), self._q_ywT).ravel()
+            inputs.append(("u_prev", u_prev))
+        return stacked, rhs, inputs, u_prev
+
+    def factor(self, stacked, rhs, inputs=(), u_prev=None) -> MPCStep:
+        """QR of the stacked system (eq. 36-37) and the affine solution, an :class:`MPCStep`.
+
+        ``stacked`` and ``rhs`` come from :meth:`stack` and are overwritten.
+        """
+        nU = self.N * self._nu
+        nx = rhs.shape[1] - 1
         qr, tau, _, info = _dgeqrf(stacked, lwork=8 * nU, overwrite_a=1)
         if info != 0:  # pragma: no cover
             raise np.linalg.LinAlgError(f"dgeqrf failed (info={info})")
@@ -814,7 +894,8 @@ class SquareRootMPC:
                     raise ValueError(f"{name} must be finite")
             raise ValueError("setup overflowed: the model or references are too large")
         diag = np.abs(np.diagonal(qr)[:nU])
-        if not diag.min() > 1e3 * _EPS * stacked.shape[0] * diag.max():
+        if not diag.min() > 1e3 * _EPS * qr.shape[0] * diag.max():
+            incremental = self.algorithm == "incremental"
             raise ValueError(
                 "the stacked system (33)/(35) is rank deficient: the input weight "
                 f"({'q_du' if incremental else 'q_u'}) must make it full column rank"
@@ -829,4 +910,4 @@ class SquareRootMPC:
         Z = np.ascontiguousarray(qtb[nU:, 1:])
         U0 = sol[:nU, 0].copy()
         KU = np.ascontiguousarray(sol[:nU, 1:])
-        return MPCStep(self.algorithm, N, z0, Z, U0, KU, u_prev if incremental else None)
+        return MPCStep(self.algorithm, self.N, z0, Z, U0, KU, u_prev)

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.kalman import KalmanFilter
-from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC
+from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, parse_strategy
 from controllers.set_filter import UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
@@ -155,6 +155,9 @@ class MPCPolicy(BasePolicy):
     initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
         prior pose box is the first measurement ``± r`` (what that measurement proves).
     seed : seed of the generator used by ``random:m`` selection.
+    incremental_form : ``"model"`` (default) or ``"printed"``: how the incremental algorithm
+        forms its free response (see :class:`controllers.mpc.SquareRootMPC`); ``"printed"``
+        is eq. (25) read literally (measured ``y_t``, difference of chosen points).
     """
 
     def __init__(
@@ -168,6 +171,7 @@ class MPCPolicy(BasePolicy):
         filter: str = "set",
         initial_velocity_bound: float | np.ndarray = 1e-3,
         seed: int = 0,
+        incremental_form: str = "model",
     ) -> None:
         super().__init__(model)
         if algorithm not in ("positional", "incremental"):
@@ -191,26 +195,27 @@ class MPCPolicy(BasePolicy):
         )
         self.N = int(N)
         self.weights = MPCWeights.paper() if weights is None else weights
-        self.mpc = SquareRootMPC(self.N, self.weights, algorithm)
+        self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
+        self.incremental_form = incremental_form
         self.robot = PKMRobot(model.robot_params)
         self.velocity_bound = np.broadcast_to(
             np.asarray(initial_velocity_bound, dtype=float), (3,)
         ).copy()
         if not np.all(np.isfinite(self.velocity_bound)) or np.any(self.velocity_bound < 0):
             raise ValueError("initial_velocity_bound must be finite and non-negative")
+        # Validate the strategy name now rather than at the first step, without drawing from
+        # the generator (a fresh policy and a reset one must act alike).
+        parse_strategy(self.selection)
         self.rng = np.random.default_rng(seed)
         self._seed = seed
-        # Validate the strategy name now rather than at the first step.
-        self.mpc.setup(
-            np.eye(6), np.zeros((6, 4)), OUTPUT_MATRIX, np.zeros((self.N, 3)),
-            y=np.zeros(3), x_prev=np.zeros(6), u_prev=np.zeros(4),
-        ).select(np.zeros(6), np.zeros(6), self.selection, self.rng)
 
     @property
     def name(self) -> str:
         est = self.estimate if self.filter == "set" else "kalman"
         sel = f"/{self.selection}" if self.estimate == "set" else ""
-        return f"mpc-{self.algorithm}-{est}{sel}"
+        printed = self.algorithm == "incremental" and self.incremental_form == "printed"
+        form = "-printed" if printed else ""
+        return f"mpc-{self.algorithm}{form}-{est}{sel}"
 
     def reset(self) -> None:
         super().reset()

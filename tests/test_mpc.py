@@ -185,7 +185,7 @@ def test_positional_solution_matches_independent_least_squares(seed, N):
 
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("N", [1, 10])
-def test_incremental_solution_matches_independent_least_squares(seed, N):
+def test_printed_incremental_solution_matches_independent_least_squares(seed, N):
     rng = np.random.default_rng(50 + seed)
     A, B = double_integrator(rng)
     weights = MPCWeights.paper() if seed % 2 == 0 else random_weights(rng)
@@ -194,7 +194,7 @@ def test_incremental_solution_matches_independent_least_squares(seed, N):
     x_prev = rng.standard_normal(NX) * 0.1
     x_hat = x_prev + rng.standard_normal(NX) * 0.01
     u_prev = rng.standard_normal(NU)
-    step = SquareRootMPC(N, weights, "incremental").setup(
+    step = SquareRootMPC(N, weights, "incremental", "printed").setup(
         A, B, C0, W, y=y, x_prev=x_prev, u_prev=u_prev
     )
 
@@ -234,12 +234,14 @@ def test_cost_is_vectorised_and_consistent():
 
 # ---------------------------------------------------------------------------- selection
 def _step_and_box(seed, algorithm, scale):
+    """A step of ``algorithm`` (``"incremental-printed"`` for the printed form) and a box."""
     rng = np.random.default_rng(seed)
     A, B = double_integrator(rng)
     N = 10
     x_true = rng.standard_normal(NX) * 0.1
     W = C0 @ x_true + np.cumsum(rng.standard_normal((N, NY)) * 0.01, axis=0)
-    step = SquareRootMPC(N, MPCWeights.paper(), algorithm).setup(
+    algorithm, _, form = algorithm.partition("-")
+    step = SquareRootMPC(N, MPCWeights.paper(), algorithm, form or "model").setup(
         A, B, C0, W, y=C0 @ x_true, x_prev=x_true + rng.standard_normal(NX) * 1e-3,
         u_prev=rng.standard_normal(NU),
     )
@@ -255,7 +257,7 @@ def _lsq_cost(step, lo, hi):
 @settings(max_examples=40, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
-    algorithm=st.sampled_from(["positional", "incremental"]),
+    algorithm=st.sampled_from(["positional", "incremental", "incremental-printed"]),
     scale=st.floats(1e-2, 1e2),
 )
 def test_optimal_is_never_worse_and_matches_lsq_linear(seed, algorithm, scale):
@@ -403,7 +405,8 @@ def test_setup_and_constructor_validation():
     A, B = double_integrator(rng)
     W = np.zeros((10, NY))
     mpc = SquareRootMPC(10, MPCWeights.paper())
-    inc = SquareRootMPC(10, MPCWeights.paper(), "incremental")
+    inc = SquareRootMPC(10, MPCWeights.paper(), "incremental", "printed")
+    model_form = SquareRootMPC(10, MPCWeights.paper(), "incremental")
     bad_w = W.copy()
     bad_w[3, 1] = np.nan
     bad_b = B.copy()
@@ -419,8 +422,12 @@ def test_setup_and_constructor_validation():
     ):
         with pytest.raises(ValueError, match=match):
             mpc.setup(*args)
-    with pytest.raises(ValueError, match="y, x_prev and u_prev"):
+    with pytest.raises(ValueError, match="printed form.*missing y, x_prev, u_prev"):
         inc.setup(A, B, C0, W)
+    with pytest.raises(ValueError, match="model form.*missing u_prev"):
+        model_form.setup(A, B, C0, W, y=np.zeros(NY), x_prev=np.zeros(NX))
+    with pytest.raises(ValueError, match="incremental_form"):
+        SquareRootMPC(10, MPCWeights.paper(), "incremental", "literal")
     with pytest.raises(ValueError, match="^x_prev "):
         inc.setup(A, B, C0, W, y=np.zeros(NY), x_prev=np.zeros(NX - 1), u_prev=np.zeros(NU))
     with pytest.raises(ValueError, match="^u_prev "):
@@ -441,3 +448,114 @@ def test_setup_and_constructor_validation():
         positional_predictions(A, B, C0, 0)
     with pytest.raises(ValueError, match="^C "):
         incremental_predictions(A, B, np.ones((NY, NX + 1)), 3)
+
+
+# ---------------------------------------------------------------------------- model form
+def model_increment(A, B, x_hat, u_prev):
+    """dx_hat(x_hat) = A^-1 [(A - I) x_hat + B u_{t-1}] (issue 8 §1), by a linear solve."""
+    return np.linalg.solve(A, (A - np.eye(len(x_hat))) @ x_hat + B @ u_prev)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("N", [1, 10])
+def test_model_form_solution_matches_independent_least_squares(seed, N):
+    """Eq. (21) and (24) with y_t -> C x_hat and dx_hat from the model, solved by lstsq."""
+    rng = np.random.default_rng(90 + seed)
+    A, B = double_integrator(rng)
+    A[NY:, :NY] += rng.standard_normal((NX - NY, NY)) * 0.05  # not block triangular
+    weights = MPCWeights.paper() if seed % 2 == 0 else random_weights(rng)
+    W = rng.standard_normal((N, NY)) * 0.1
+    u_prev = rng.standard_normal(NU)
+    step = SquareRootMPC(N, weights, "incremental").setup(A, B, C0, W, u_prev=u_prev)
+
+    def reference(x_hat):
+        dx = model_increment(A, B, x_hat, u_prev)
+
+        def residual(du_flat):
+            dU = du_flat.reshape(N, NU)
+            Y = simulate_incremental(A, B, C0, C0 @ x_hat, dx, dU)
+            return np.concatenate(
+                [((Y - W) @ weights.q_yw.T).ravel(), (dU @ weights.q_du.T).ravel()]
+            )
+
+        J, r0 = square_root_by_simulation(residual, N * NU)
+        dU_ref, *_ = np.linalg.lstsq(J, -r0, rcond=None)
+        return dU_ref, float(np.sum((J @ dU_ref + r0) ** 2))
+
+    x_hat = rng.standard_normal(NX) * 0.1
+    # The second point checks that the loss is affine in x_hat with the step's (z0, Z).
+    for point in (x_hat, x_hat + rng.standard_normal(NX) * 0.05):
+        dU_ref, J_ref = reference(point)
+        dU = step.U0 - step.KU @ point
+        scale = np.abs(dU_ref).max()
+        np.testing.assert_allclose(dU, dU_ref, rtol=1e-8, atol=1e-8 * scale)
+        np.testing.assert_allclose(step.control(point), u_prev + dU_ref[:NU], rtol=1e-8,
+                                   atol=1e-8 * scale)
+        assert step.cost(point) == pytest.approx(J_ref, rel=1e-8)
+
+
+def test_model_form_equals_printed_form_when_estimates_follow_the_model():
+    """Closed loop on an exact, noise-free LTI plant with x_hat = x: the two readings agree."""
+    rng = np.random.default_rng(7)
+    A, B = double_integrator(rng)
+    N = 10
+    weights = MPCWeights.paper()
+    model = SquareRootMPC(N, weights, "incremental", "model")
+    printed = SquareRootMPC(N, weights, "incremental", "printed")
+    x_prev = rng.standard_normal(NX) * 0.01
+    u_prev = rng.standard_normal(NU) * 0.1
+    x = A @ x_prev + B @ u_prev
+    ref = np.cumsum(rng.standard_normal((60 + N, NY)) * 1e-3, axis=0)
+    steps = 0
+    for t in range(60):
+        W = ref[t:t + N]
+        s_m = model.setup(A, B, C0, W, u_prev=u_prev)
+        s_p = printed.setup(A, B, C0, W, y=C0 @ x, x_prev=x_prev, u_prev=u_prev)
+        np.testing.assert_allclose(s_m.loss_vector(x), s_p.loss_vector(x), rtol=1e-9,
+                                   atol=1e-12)
+        u_m, u_p = s_m.control(x), s_p.control(x)
+        np.testing.assert_allclose(u_m, u_p, rtol=1e-9, atol=1e-9 * np.abs(u_p).max())
+        np.testing.assert_allclose(s_m.sequence(x), s_p.sequence(x), rtol=1e-9,
+                                   atol=1e-9 * np.abs(u_p).max())
+        x_prev, u_prev, x = x, u_m, A @ x + B @ u_m
+        steps += 1
+    assert steps == 60
+    # Off the model the two readings differ: a measurement that is not C x_hat moves only the
+    # printed form, and a point that is not A x_prev + B u_prev changes dx_hat differently.
+    W = ref[:N]
+    s_m = model.setup(A, B, C0, W, u_prev=u_prev)
+    s_p = printed.setup(A, B, C0, W, y=C0 @ x + 1e-3, x_prev=x_prev, u_prev=u_prev)
+    assert not np.allclose(s_m.control(x), s_p.control(x), rtol=1e-6)
+
+
+def test_model_form_needs_no_inverse_on_the_machine():
+    """On the machine's LSU matrices: cond(A) is small over the workspace, and the telescoped
+    free response (rows C A^j, S u_{t-1}) equals the printed F1 C + F2 D with D solved."""
+    from _systems import workspace_poses
+
+    from pkm_env.lsu import discretize
+    from pkm_env.robot import PKMRobot, RobotParams
+
+    robot = PKMRobot(RobotParams())
+    rng = np.random.default_rng(3)
+    poses = workspace_poses(robot, rng, 40)
+    vel_env = np.array([0.5, 0.5, 2.0])  # m/s, m/s, rad/s: far beyond the tracks' speeds
+    N = 10
+    conds = []
+    for pose in poses:
+        x_hat = np.concatenate([pose, rng.uniform(-1, 1, 3) * vel_env])
+        A, B = discretize(robot, x_hat, 0.01)
+        conds.append(np.linalg.cond(A))
+        u_prev = rng.uniform(-1, 1, NU)
+        F1, F2, G2 = incremental_predictions(A, B, C0, N)
+        free_literal = F1 @ (C0 @ x_hat) + F2 @ model_increment(A, B, x_hat, u_prev)
+        W = np.zeros((N, NY))
+        mpc = SquareRootMPC(N, MPCWeights.paper(), "incremental")
+        _, rhs, _, _ = mpc.stack(A, B, C0, W, u_prev=u_prev)
+        # b(x_hat) = Q_YW (W - free response) with W = 0, Q_yw = I.
+        free_code = -(rhs[: N * NY, 0] - rhs[: N * NY, 1:] @ x_hat)
+        np.testing.assert_allclose(free_code, free_literal, rtol=1e-10,
+                                   atol=1e-12 * np.abs(free_literal).max())
+        step = mpc.setup(A, B, C0, W, u_prev=u_prev)
+        assert np.isfinite(step.control(x_hat)).all()
+    assert max(conds) < 10.0, max(conds)

@@ -406,8 +406,9 @@ def test_incremental_mpc_uses_the_previous_applied_action():
     assert not np.array_equal(inc[0], inc[1])
 
 
-def test_incremental_action_shifts_by_the_previous_action():
-    """Eq. (39): u_t = u_{t-1} + M dU_t, and dU_t of the first step does not involve u_{t-1}."""
+def test_printed_incremental_action_shifts_by_the_previous_action():
+    """Eq. (39): u_t = u_{t-1} + M dU_t, and in the printed form dU_t of the first step does
+    not involve u_{t-1} (in the model form u_{t-1} also drives the free response)."""
     from experiments.table1 import env_kwargs
 
     env = make_env(**env_kwargs())  # torque limit lifted: nothing clips
@@ -416,8 +417,9 @@ def test_incremental_action_shifts_by_the_previous_action():
     delta = np.array([0.02, -0.01, 0.03, 0.04], dtype=np.float32)
     altered = obs.copy()
     altered[sl] += delta
-    a0, _ = MPCPolicy.from_env(env, algorithm="incremental").predict(obs)
-    a1, _ = MPCPolicy.from_env(env, algorithm="incremental").predict(altered)
+    kw = {"algorithm": "incremental", "incremental_form": "printed"}
+    a0, _ = MPCPolicy.from_env(env, **kw).predict(obs)
+    a1, _ = MPCPolicy.from_env(env, **kw).predict(altered)
     np.testing.assert_allclose(a1 - a0, delta, atol=1e-6)
 
 
@@ -508,3 +510,64 @@ def test_vertices_policy_picks_the_best_of_the_65_candidates():
         np.testing.assert_allclose(d.cost, costs.min(), rtol=1e-12)
         assert any(np.array_equal(d.point, c) for c in candidates)
         obs, *_ = env.step(action)
+
+
+# ----------------------------------------------------------------------------- model form
+@pytest.mark.parametrize("estimate, selection", [("point", None), ("set", "optimal"),
+                                                 ("set", "vertices")])
+@pytest.mark.parametrize("lifted", [True, False], ids=["table1-machine", "default-machine"])
+def test_first_incremental_action_after_reset_is_within_the_kick_bound(estimate, selection,
+                                                                        lifted):
+    """SquareRootMPC's kick bound: ||u_t - u_{t-1}|| <= sqrt(J_free(x_hat)) / sigma_min(q_du),
+    with J_free the cost (27) of dU = 0, here simulated from the step's own (A, B)."""
+    from experiments.table1 import env_kwargs
+
+    env = make_env(**(env_kwargs() if lifted else {}))
+    policy = policy_for(env, "incremental", estimate, selection)
+    w = policy.weights
+    sigma = np.linalg.svd(w.q_du, compute_uv=False).min()
+    for seed in (0, 1, 2):
+        obs, _ = env.reset(seed=seed)
+        policy.reset()
+        policy.predict(obs)  # a first step to move away from rest
+        obs, *_ = env.step(policy.predict(obs)[0])
+        policy.reset()
+        action, _ = policy.predict(obs)
+        d = policy.diagnostics()
+        A, B = policy._rows[0].model
+        _, preview, prev_action = policy.model.split(obs)
+        u_prev = prev_action * policy.model.torque_limit
+        x, J_free = d.point.copy(), 0.0
+        for j in range(policy.N):
+            x = A @ x + B @ u_prev
+            J_free += np.sum((w.q_yw @ (OUTPUT_MATRIX @ x - preview[j])) ** 2)
+        kick = np.linalg.norm(d.torque - u_prev)
+        assert np.isfinite(action).all() and np.isfinite(d.torque).all()
+        assert kick <= np.sqrt(J_free) / sigma * (1 + 1e-9), (kick, np.sqrt(J_free) / sigma)
+        assert kick > 0
+
+
+def test_random_selection_acts_alike_fresh_and_after_reset():
+    env = make_env()
+    obs, _ = env.reset(seed=0)
+    policy = policy_for(env, "positional", "set", "random:8", seed=3)
+    first = [policy.predict(obs)[0], policy.diagnostics().point]
+    policy.reset()
+    again = [policy.predict(obs)[0], policy.diagnostics().point]
+    other = policy_for(env, "positional", "set", "random:8", seed=3)
+    third = [other.predict(obs)[0], other.diagnostics().point]
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(first, third, strict=True):
+        np.testing.assert_array_equal(a, b)
+    d = policy.diagnostics()
+    assert not np.array_equal(d.point, 0.5 * (d.lower + d.upper))  # a random point won
+
+
+def test_incremental_form_is_validated_and_named():
+    env = make_env()
+    with pytest.raises(ValueError, match="incremental_form"):
+        MPCPolicy.from_env(env, algorithm="incremental", incremental_form="literal")
+    names = {MPCPolicy.from_env(env, algorithm="incremental", incremental_form=f).name
+             for f in ("model", "printed")}
+    assert len(names) == 2
