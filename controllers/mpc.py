@@ -10,7 +10,9 @@ of the set estimate (18):
 Because the QR factors do not depend on ``x_hat``, :meth:`SquareRootMPC.setup` factorises once
 per step and returns an :class:`MPCStep` in which the loss vector ``c_z`` (eq. 37) and the
 control (eq. 38/39) are affine functions of ``x_hat``.  Choosing ``x_hat`` to minimise
-``||c_z||`` over the box is a bounded-variable least-squares problem, solved by :func:`bvls`.
+``||c_z||`` over the box is a bounded-variable least-squares problem, solved by :func:`bvls`
+(``controllers/bvls.py``); the other point-selection strategies live in
+``controllers/selection.py``.
 
 Shapes: ``nx`` states, ``ny`` outputs, ``nu`` inputs, horizon ``N``.
 """
@@ -18,11 +20,14 @@ Shapes: ``nx`` states, ``ny`` outputs, ``nu`` inputs, horizon ``N``.
 from __future__ import annotations
 
 import functools
-import operator
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import blas, lapack
+
+from controllers._checks import as_array, box, horizon, model_matrices
+from controllers.bvls import _bvls, bvls
+from controllers.selection import STRATEGIES, costs, parse_strategy, select_point
 
 __all__ = [
     "positional_predictions",
@@ -33,76 +38,13 @@ __all__ = [
     "MPCStep",
     "bvls",
     "STRATEGIES",
+    "INCREMENTAL_FORMS",
+    "parse_strategy",
 ]
 
 _EPS = np.finfo(float).eps
-_dgeqrf, _dormqr, _dgelsy = lapack.get_lapack_funcs(("geqrf", "ormqr", "gelsy"), dtype=np.float64)
+_dgeqrf, _dormqr = lapack.get_lapack_funcs(("geqrf", "ormqr"), dtype=np.float64)
 (_dtrsm,) = blas.get_blas_funcs(("trsm",), dtype=np.float64)
-
-# ufunc reductions called directly: ndarray.any()/np.clip go through Python wrappers that cost
-# more than the arithmetic on these 6-vectors.
-_any = np.logical_or.reduce
-_all = np.logical_and.reduce
-
-
-def _clip(x, lo, hi):
-    """In-place clip of x to [lo, hi]."""
-    np.maximum(x, lo, out=x)
-    np.minimum(x, hi, out=x)
-
-
-STRATEGIES = ("center", "vertices", "grid:k", "random:m", "optimal")
-_MAX_GRID = 1_000_000
-_CHUNK = 1 << 15  # candidate points per cost() block: bounds memory for large grids
-
-
-# ---------------------------------------------------------------------------- validation
-def _as_array(name, value, shape):
-    """Float array of an exact shape (``None`` entries are free), finite, else ValueError."""
-    arr = np.asarray(value, dtype=float)
-    _check_shape(name, arr, shape)
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite")
-    return arr
-
-
-def _check_shape(name, arr, shape):
-    if arr.ndim != len(shape) or any(
-        s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)
-    ):
-        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-
-
-def _horizon(N):
-    if isinstance(N, bool):
-        raise ValueError("N must be an integer >= 1")
-    try:
-        N = operator.index(N)
-    except TypeError:
-        raise ValueError(f"N must be an integer >= 1, got {N!r}") from None
-    if N < 1:
-        raise ValueError(f"N must be an integer >= 1, got {N}")
-    return N
-
-
-def _model(A, B, C):
-    A = np.asarray(A, dtype=float)
-    if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"A must be square (nx, nx), got {A.shape}")
-    nx = A.shape[0]
-    A = _as_array("A", A, (nx, nx))
-    B = _as_array("B", B, (nx, None))
-    C = _as_array("C", C, (None, nx))
-    return A, B, C
-
-
-def _box(lower, upper, nx):
-    lo = _as_array("lower", lower, (nx,))
-    hi = _as_array("upper", upper, (nx,))
-    if (lo > hi).any():
-        raise ValueError("lower must be <= upper elementwise")
-    return lo, hi
 
 
 # ---------------------------------------------------------------------------- predictions
@@ -182,8 +124,8 @@ def positional_predictions(A, B, C, N):
     G : ndarray, shape (N ny, N nu)
         Lower block-Toeplitz, block ``(j, k) = C A^{j-k} B`` for ``j >= k``.
     """
-    A, B, C = _model(A, B, C)
-    return _positional(A, B, C, _horizon(N))
+    A, B, C = model_matrices(A, B, C)
+    return _positional(A, B, C, horizon(N))
 
 
 def incremental_predictions(A, B, C, N):
@@ -208,8 +150,8 @@ def incremental_predictions(A, B, C, N):
     G2 : ndarray, shape (N ny, N nu)
         Block ``(j, k) = sum_{i=1}^{j-k+1} C A^{i-1} B`` for ``j >= k``.
     """
-    A, B, C = _model(A, B, C)
-    return _incremental(A, B, C, _horizon(N))
+    A, B, C = model_matrices(A, B, C)
+    return _incremental(A, B, C, horizon(N))
 
 
 def block_penalty(Q, N):
@@ -230,8 +172,8 @@ def block_penalty(Q, N):
     Q = np.asarray(Q, dtype=float)
     if Q.ndim != 2 or Q.shape[0] != Q.shape[1]:
         raise ValueError(f"Q must be square, got shape {Q.shape}")
-    Q = _as_array("Q", Q, Q.shape)
-    return np.kron(np.eye(_horizon(N)), Q)
+    Q = as_array("Q", Q, Q.shape)
+    return np.kron(np.eye(horizon(N)), Q)
 
 
 # ---------------------------------------------------------------------------- weights
@@ -287,243 +229,7 @@ class MPCWeights:
         return self.q_u.shape[0]
 
 
-# ---------------------------------------------------------------------------- BVLS
-def _lstsq_min_norm(M, b):
-    """Minimum-norm least-squares solution of ``M d = b`` (complete orthogonal factorisation).
-
-    ``M`` has at least as many rows as columns here; LAPACK ?gelsy decides the rank by the
-    column-pivoted QR with a relative threshold, which is what makes rank-deficient ``Z`` safe.
-    """
-    p, k = M.shape
-    _, sol, _, _, info = _dgelsy(M, b, np.zeros(k, dtype=np.int32), 1e-13, 8 * (p + k) + 64)
-    if info != 0:  # pragma: no cover - LAPACK argument errors only
-        raise np.linalg.LinAlgError(f"dgelsy failed (info={info})")
-    return sol[:k]
-
-
-@functools.lru_cache(maxsize=16)
-def _upper_mask(n):
-    mask = np.triu(np.ones((n, n)))
-    mask.setflags(write=False)
-    return mask
-
-
-def _compress(Z, z0):
-    """``(M, v)`` with ``n + 1`` rows and ``||Z x - z0|| = ||M x - v||`` for every x.
-
-    ``M, v`` are the columns of the triangular factor of ``[Z z0]``; fewer rows than ``n + 1``
-    are zero-padded instead.
-    """
-    m, n = Z.shape
-    aug = np.empty((max(m, n + 1), n + 1), order="F")
-    aug[:m, :n] = Z
-    aug[:m, n] = z0
-    if m > n + 1:
-        qr, _, _, info = _dgeqrf(aug, lwork=8 * (n + 1), overwrite_a=1)
-        if info != 0:  # pragma: no cover
-            raise np.linalg.LinAlgError(f"dgeqrf failed (info={info})")
-        aug = qr[: n + 1] * _upper_mask(n + 1)
-    else:
-        aug[m:] = 0.0
-    return aug[:, :n], aug[:, n]
-
-
-def _bvls(Z, z0, lo, hi):
-    """Exact minimiser of ``||z0 - Z x||`` on ``lo <= x <= hi`` (inputs already validated)."""
-    M, v = _compress(Z, z0)
-    x = _bvls_core(M, v, lo, hi)
-    if x is None:  # pragma: no cover - cycling safety net, never seen in the tests
-        x = _bvls_fallback(Z, z0, lo, hi)
-    return x
-
-
-def _bvls_core(M, v, lo, hi):
-    """Lawson-Hanson BVLS (active set) for a small system ``min ||v - M x||``, lo <= x <= hi.
-
-    Axes that are fixed (lo == hi) or do not enter the cost (zero column) are eliminated first;
-    the latter are put at the box centre.  Sub-problems are solved on the masked matrix
-    ``M diag(free)``, whose minimum-norm solution is zero on the bound variables: this avoids
-    re-indexing, and numpy-call count (not flops) is what costs for n ~ 6.  Returns None if
-    the iteration cap is hit.
-    """
-    x = 0.5 * (lo + hi)
-    colnorm = np.sqrt(np.einsum("ij,ij->j", M, M))
-    var = (hi > lo) & (colnorm > 0)
-    if _all(var):
-        idx = None
-    else:
-        if not _any(var):
-            return x
-        v = v - np.dot(M[:, ~var], x[~var])
-        idx = np.flatnonzero(var)
-        M = M[:, idx]
-        colnorm = colnorm[idx]
-        lo = lo[idx]
-        hi = hi[idx]
-        x_full = x
-        x = x[idx]
-    # Unconstrained minimum-norm step from the centre: if it is feasible we are done, and for a
-    # rank-deficient M it picks, among the minimisers, one close to the centre (eq. 19).
-    s = x + _lstsq_min_norm(M, v - np.dot(M, x))
-    at_lo = s < lo
-    at_hi = s > hi
-    if _any(at_lo) or _any(at_hi):
-        s = _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi)
-        if s is None:
-            return None
-    if idx is None:
-        return s
-    x_full[idx] = s
-    return x_full
-
-
-def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):
-    """Lawson-Hanson iterations from the clipped unconstrained solution ``s``."""
-    k = M.shape[1]
-    _clip(s, lo, hi)  # bound variables sit exactly on their bounds
-    free = ~(at_lo | at_hi)
-    # Optimality tolerance of gradient entry j: the round-off level of M_j^T (v - M s).
-    scale = float(np.sqrt(np.dot(v, v))) + float(np.dot(colnorm, np.maximum(-lo, hi)))
-    tol = (64.0 * _EPS * scale) * colnorm
-    stuck = np.zeros(k, dtype=bool)
-    any_stuck = False
-    just_freed = -1
-    solves = 0
-    max_solves = 10 * k + 20
-    while True:
-        # ---- inner loop: optimise the free variables, the bound ones held fixed
-        while _any(free):
-            solves += 1
-            if solves > max_solves:
-                return None
-            d = _lstsq_min_norm(M * free, v - np.dot(M, s))
-            d *= free
-            trial = s + d
-            out = (trial < lo) | (trial > hi)
-            if not _any(out):
-                s = trial
-                if any_stuck:
-                    stuck[:] = False
-                    any_stuck = False
-                break
-            # Only coordinates that end outside can block a step of length <= 1.
-            steps = np.divide(np.where(d > 0, hi - s, lo - s), d, out=np.full(k, np.inf),
-                              where=out)
-            i = int(steps.argmin())
-            alpha = min(max(float(steps[i]), 0.0), 1.0)
-            if alpha == 0.0 and i == just_freed:
-                # The variable just released leaves through its own bound at once: its
-                # multiplier was round-off.  Pin it back and skip it until progress.
-                free[i] = False
-                at_lo[i] = d[i] < 0
-                at_hi[i] = d[i] > 0
-                stuck[i] = True
-                any_stuck = True
-                break
-            if alpha > 0.0 and any_stuck:
-                stuck[:] = False
-                any_stuck = False
-            s = s + alpha * d
-            s[i] = hi[i] if d[i] > 0 else lo[i]
-            _clip(s, lo, hi)
-            # Whatever now sits on a bound (the blocking variable, ties) becomes bound.
-            at_lo = s <= lo
-            at_hi = s >= hi
-            free = ~(at_lo | at_hi)
-            just_freed = -1
-        just_freed = -1
-        # ---- optimality (KKT) test of the bound variables
-        w = np.dot(v - np.dot(M, s), M)  # minus the gradient
-        gain = np.where(at_lo, w, -w)
-        np.copyto(gain, -np.inf, where=free | stuck)
-        j = int(gain.argmax())
-        if not gain[j] > tol[j]:
-            return s
-        at_lo[j] = False
-        at_hi[j] = False
-        free[j] = True
-        just_freed = j
-
-
-def _bvls_fallback(Z, z0, lo, hi):  # pragma: no cover - safety net for cycling
-    from scipy.optimize import lsq_linear
-
-    fixed = lo == hi
-    x = 0.5 * (lo + hi)
-    if fixed.all():
-        return x
-    keep = ~fixed
-    res = lsq_linear(Z[:, keep], z0 - np.dot(Z[:, fixed], x[fixed]),
-                     bounds=(lo[keep], hi[keep]), method="bvls")
-    x[keep] = np.clip(res.x, lo[keep], hi[keep])
-    return x
-
-
-def bvls(Z, z0, lower, upper):
-    """Bounded-variable least squares: ``argmin ||z0 - Z x||`` s.t. ``lower <= x <= upper``.
-
-    An exact active-set method (Lawson & Hanson, 1995, ch. 23) specialised to few variables:
-    the problem is first compressed to ``n + 1`` rows by a QR of ``[Z z0]``, and every
-    sub-problem is a rank-revealing minimum-norm least-squares solve, so degenerate boxes
-    (``lower == upper`` on some axes) and rank-deficient ``Z`` are handled.  The result
-    agrees with ``scipy.optimize.lsq_linear(Z, z0, bounds=(lower, upper), method="bvls")``
-    in cost; when the minimiser is not unique a point near the box centre is preferred.
-
-    Parameters
-    ----------
-    Z : array_like, shape (m, n)
-    z0 : array_like, shape (m,)
-    lower, upper : array_like, shape (n,)
-        Box bounds, ``lower <= upper``.
-
-    Returns
-    -------
-    x : ndarray, shape (n,)
-    """
-    Z = np.asarray(Z, dtype=float)
-    if Z.ndim != 2:
-        raise ValueError(f"Z must be 2-D (m, n), got shape {Z.shape}")
-    Z = _as_array("Z", Z, Z.shape)
-    m, n = Z.shape
-    z0 = _as_array("z0", z0, (m,))
-    lo, hi = _box(lower, upper, n)
-    return _bvls(Z, z0, lo, hi)
-
-
-# ---------------------------------------------------------------------------- selection
-@functools.lru_cache(maxsize=16)
-def _sign_table(nx):
-    """All 2^nx sign vectors, shape (2^nx, nx), entries +-1 (read-only)."""
-    bits = (np.arange(1 << nx)[:, None] >> np.arange(nx)[None, :]) & 1
-    table = 2.0 * bits - 1.0
-    table.setflags(write=False)
-    return table
-
-
-_sign_table(6)  # the paper's nx = 6: built once at import
-
-
-def parse_strategy(strategy):
-    """``(name, count)`` of a strategy string (see :meth:`MPCStep.select`), else ValueError."""
-    if not isinstance(strategy, str):
-        raise ValueError(f"strategy must be a string; valid: {', '.join(STRATEGIES)}")
-    name, sep, arg = strategy.partition(":")
-    if name in ("center", "vertices", "optimal") and not sep:
-        return name, None
-    if name in ("grid", "random") and sep:
-        try:
-            count = int(arg)
-        except ValueError:
-            count = None
-        if count is not None:
-            if name == "grid" and count < 2:
-                raise ValueError(f"grid:k needs k >= 2, got {strategy!r}")
-            if name == "random" and count < 1:
-                raise ValueError(f"random:m needs m >= 1, got {strategy!r}")
-            return name, count
-    raise ValueError(f"unknown strategy {strategy!r}; valid: {', '.join(STRATEGIES)}")
-
-
+# ---------------------------------------------------------------------------- step
 class MPCStep:
     """Per-step solution of eq. (33)/(35), affine in the point estimate ``x_hat``.
 
@@ -591,18 +297,7 @@ class MPCStep:
             return float(np.dot(r, r))
         if p.ndim != 2 or p.shape[1] != self.nx:
             raise ValueError(f"points must have shape (k, {self.nx}), got {p.shape}")
-        k = p.shape[0]
-        if k <= _CHUNK:
-            return self._cost_block(p)
-        out = np.empty(k)
-        for start in range(0, k, _CHUNK):
-            out[start:start + _CHUNK] = self._cost_block(p[start:start + _CHUNK])
-        return out
-
-    def _cost_block(self, p):
-        E = np.dot(p, self._ZT)  # = Z x for every row: the only product per candidate
-        E -= self.z0
-        return np.einsum("ij,ij->i", E, E)
+        return costs(self._ZT, self.z0, p)
 
     def loss_vector(self, point):
         """Loss vector ``c_z = z0 - Z x_hat``, shape (m,) (eq. 37)."""
@@ -624,7 +319,7 @@ class MPCStep:
 
     def optimal_point(self, lower, upper):
         """Point of the box ``[lower, upper]`` (eq. 18) minimising ``||c_z||``, shape (nx,)."""
-        lo, hi = _box(lower, upper, self.nx)
+        lo, hi = box(lower, upper, self.nx)
         return _bvls(self.Z, self.z0, lo, hi)
 
     def select(self, lower, upper, strategy="optimal", rng=None):
@@ -638,7 +333,8 @@ class MPCStep:
             ``"center"`` (eq. 19), ``"vertices"`` (2^nx corners and the centre),
             ``"grid:k"`` (k points per axis including the bounds, k >= 2, k^nx <= 1e6),
             ``"random:m"`` (m uniform points from ``rng`` and the centre) or ``"optimal"``
-            (exact minimiser over the box, :func:`bvls`).
+            (exact minimiser over the box, :func:`bvls`); see
+            :func:`controllers.selection.select_point`.
         rng : numpy.random.Generator, optional
             Required by ``"random:m"``.
 
@@ -648,49 +344,9 @@ class MPCStep:
         J : float
             Its cost ``||c_z||^2``.
         """
-        name, count = parse_strategy(strategy)
-        lo, hi = _box(lower, upper, self.nx)
-        if name == "optimal":
-            x = _bvls(self.Z, self.z0, lo, hi)
-            r = self.z0 - np.dot(self.Z, x)
-            return x, float(np.dot(r, r))
-        c = 0.5 * (lo + hi)
-        if name == "center":
-            r = self.z0 - np.dot(self.Z, c)
-            return c, float(np.dot(r, r))
-        if name == "vertices":
-            # Corners are taken from lower/upper themselves: c +- rad can round out of the box.
-            pts = np.vstack((c, np.where(_sign_table(self.nx) > 0, hi, lo)))
-        elif name == "random":
-            if rng is None:
-                raise ValueError("rng (numpy.random.Generator) is required for 'random:m'")
-            pts = np.vstack((c, rng.uniform(lo, hi, size=(count, self.nx))))
-        else:
-            return self._select_grid(lo, hi, count)
-        J = self.cost(pts)
-        i = int(np.argmin(J))
-        return pts[i].copy(), float(J[i])
-
-    def _select_grid(self, lo, hi, k):
-        nx = self.nx
-        total = k ** nx
-        if total > _MAX_GRID:
-            raise ValueError(f"grid:{k} gives {k}^{nx} = {total} points > {_MAX_GRID}")
-        axis = lo + (hi - lo) * (np.arange(k) / (k - 1))[:, None]  # (k, nx), exact bounds
-        axis[-1] = hi
-        radix = k ** np.arange(nx)
-        best_J = np.inf
-        best = None
-        # Mixed-radix enumeration in blocks keeps memory at O(_CHUNK nx) for large grids.
-        for start in range(0, total, _CHUNK):
-            digits = (np.arange(start, min(start + _CHUNK, total))[:, None] // radix) % k
-            pts = axis[digits, np.arange(nx)]
-            J = self._cost_block(pts)
-            i = int(np.argmin(J))
-            if J[i] < best_J:
-                best_J = float(J[i])
-                best = pts[i].copy()
-        return best, best_J
+        parse_strategy(strategy)
+        lo, hi = box(lower, upper, self.nx)
+        return select_point(self.Z, self.z0, lo, hi, strategy, rng, self._ZT)
 
 
 INCREMENTAL_FORMS = ("model", "printed")
@@ -741,7 +397,7 @@ class SquareRootMPC:
     """
 
     def __init__(self, N, weights, algorithm="positional", incremental_form="model"):
-        self.N = _horizon(N)
+        self.N = horizon(N)
         if not isinstance(weights, MPCWeights):
             raise ValueError("weights must be an MPCWeights instance")
         if algorithm not in ("positional", "incremental"):
@@ -836,10 +492,10 @@ class SquareRootMPC:
                     f"the incremental algorithm ({self.incremental_form} form) needs "
                     + ", ".join(self.needs) + "; missing " + ", ".join(missing)
                 )
-            u_prev = _as_array("u_prev", u_prev, (nu,))
+            u_prev = as_array("u_prev", u_prev, (nu,))
             if printed:
-                y = _as_array("y", y, (ny,))
-                x_prev = _as_array("x_prev", x_prev, (nx,))
+                y = as_array("y", y, (ny,))
+                x_prev = as_array("x_prev", x_prev, (nx,))
         else:
             u_prev = None
         H = _output_powers(A, C, N)

@@ -17,7 +17,8 @@ between episodes.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -28,7 +29,50 @@ from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
 
-__all__ = ["BasePolicy", "MPCPolicy", "MPCDiagnostics", "nominal_model_of", "prior_box"]
+__all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "nominal_model_of",
+           "prior_box"]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything that acts on ``PKMTrack`` observations: stable-baselines3's ``predict``.
+
+    The MPC and classical policies of :mod:`controllers`, the trained agents of
+    :mod:`controllers.agents` and an SB3 model itself all satisfy it, so evaluation code takes
+    a ``Policy`` and never asks which kind it got (``isinstance(obj, Policy)`` checks that the
+    method exists, not its signature).
+    """
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple | None]:
+        """Get the action for an observation (and optional hidden state).
+
+        Parameters
+        ----------
+        observation : ndarray, shape (obs_dim,) or (n_envs, obs_dim)
+            Observation of ``PKMTrack-v0`` (one env) or of a vector env (one row per env).
+        state : tuple, optional
+            The last hidden state (recurrent policies); policies without one return it
+            unchanged (``None``).
+        episode_start : ndarray of bool, shape (n_envs,), optional
+            True for the rows whose episode begins with this observation: their internal
+            estimate (filter box, frame stack, hidden state) is reset.
+        deterministic : bool
+            Whether to return deterministic actions (model-based policies always are).
+
+        Returns
+        -------
+        action : ndarray, float32, shape (4,) or (n_envs, 4)
+            Normalised drive torques in ``[-1, 1]``.
+        state : tuple or None
+            The next hidden state.
+        """
+        ...
 
 
 def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
@@ -75,7 +119,14 @@ class BasePolicy:
         """Forget every episode in progress."""
         self._rows.clear()
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple | None]:
+        """The :class:`Policy` protocol; each observation row keeps its own estimator."""
         obs = np.asarray(observation, dtype=float)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
@@ -126,7 +177,22 @@ class _MPCRow:
     x_prev: np.ndarray
     model: tuple[np.ndarray, np.ndarray] | None = None  # (A, B) used for the next time update
     first: bool = True
-    diagnostics: MPCDiagnostics | None = field(default=None)
+    # (point, cost, torque, solve_time, step) of the last step; MPCDiagnostics is built from it
+    # (and the estimator's box) only when asked for, off the control path.
+    last: tuple | None = None
+    _diagnostics: MPCDiagnostics | None = None
+
+    def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
+        if self._diagnostics is None and self.last is not None:
+            point, cost, torque, solve_time, step = self.last
+            est = self.estimator
+            self._diagnostics = MPCDiagnostics(
+                point=point, cost=float(cost), lower=est.lower, upper=est.upper,
+                torque=torque, saturated=bool(np.any(np.abs(torque) > torque_limit)),
+                solve_time=solve_time, inconsistencies=getattr(est, "inconsistencies", 0),
+                problem=step,
+            )
+        return self._diagnostics
 
 
 class MPCPolicy(BasePolicy):
@@ -224,7 +290,7 @@ class MPCPolicy(BasePolicy):
     def diagnostics(self, row: int = 0) -> MPCDiagnostics | None:
         """Diagnostics of the last step of observation row ``row``."""
         entry = self._rows.get(row)
-        return None if entry is None else entry.diagnostics
+        return None if entry is None else entry.diagnostics(self.model.torque_limit)
 
     def _new_row(self, obs: np.ndarray) -> _MPCRow:
         y, _, _ = self.model.split(obs)
@@ -261,11 +327,6 @@ class MPCPolicy(BasePolicy):
         row.model = (A, B)
         row.x_prev = np.asarray(point, dtype=float)
         row.first = False
-        row.diagnostics = MPCDiagnostics(
-            point=row.x_prev, cost=float(cost), lower=est.lower, upper=est.upper,
-            torque=torque, saturated=bool(np.any(np.abs(torque) > limit)),
-            solve_time=time.perf_counter() - start,
-            inconsistencies=getattr(est, "inconsistencies", 0),
-            problem=step,
-        )
+        row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step)
+        row._diagnostics = None
         return action

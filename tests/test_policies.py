@@ -571,3 +571,13 @@ def test_incremental_form_is_validated_and_named():
     names = {MPCPolicy.from_env(env, algorithm="incremental", incremental_form=f).name
              for f in ("model", "printed")}
     assert len(names) == 2
+
+
+def test_policies_satisfy_the_policy_protocol():
+    from controllers.baselines import ComputedTorquePolicy, ZeroPolicy
+    from controllers.policies import Policy
+
+    env = make_env()
+    for cls in (MPCPolicy, ComputedTorquePolicy, ZeroPolicy):
+        assert isinstance(cls.from_env(env), Policy), cls
+    assert not isinstance(object(), Policy)

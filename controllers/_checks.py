@@ -1,0 +1,58 @@
+"""Argument checks shared by the controller modules (shapes, finiteness, boxes, horizons).
+
+Each raises ``ValueError`` naming the argument.
+"""
+
+from __future__ import annotations
+
+import operator
+
+import numpy as np
+
+
+def as_array(name, value, shape):
+    """Float array of an exact shape (``None`` entries are free), finite, else ValueError."""
+    arr = np.asarray(value, dtype=float)
+    check_shape(name, arr, shape)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+def check_shape(name, arr, shape):
+    if arr.ndim != len(shape) or any(
+        s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)
+    ):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+
+
+def horizon(N):
+    if isinstance(N, bool):
+        raise ValueError("N must be an integer >= 1")
+    try:
+        N = operator.index(N)
+    except TypeError:
+        raise ValueError(f"N must be an integer >= 1, got {N!r}") from None
+    if N < 1:
+        raise ValueError(f"N must be an integer >= 1, got {N}")
+    return N
+
+
+def model_matrices(A, B, C):
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"A must be square (nx, nx), got {A.shape}")
+    nx = A.shape[0]
+    A = as_array("A", A, (nx, nx))
+    B = as_array("B", B, (nx, None))
+    C = as_array("C", C, (None, nx))
+    return A, B, C
+
+
+def box(lower, upper, nx):
+    lo = as_array("lower", lower, (nx,))
+    hi = as_array("upper", upper, (nx,))
+    if (lo > hi).any():
+        raise ValueError("lower must be <= upper elementwise")
+    return lo, hi
