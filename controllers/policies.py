@@ -22,12 +22,35 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from controllers import kernels as _kernels
+from controllers.bvls import _bvls
 from controllers.kalman import KalmanFilter
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, parse_strategy
 from controllers.set_filter import UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
+
+_C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
+
+
+def _kernel_args(mpc: SquareRootMPC, selection: str):
+    """(mode, qy, lam, strategy) for :func:`controllers.kernels.mpc_step`, or None if the
+    compiled path does not cover this configuration."""
+    strategies = {"center": _kernels.CENTER, "vertices": _kernels.VERTICES,
+                  "optimal": _kernels.OPTIMAL}
+    w = mpc.weights
+    q_in = w.q_u if mpc.algorithm == "positional" else w.q_du
+    diagonal = all(np.array_equal(q, np.diag(np.diag(q))) for q in (w.q_yw, q_in))
+    if selection not in strategies or not diagonal or not np.all(np.diag(q_in) != 0):
+        return None
+    if mpc.algorithm == "positional":
+        mode = _kernels.POSITIONAL
+    else:
+        mode = _kernels.MODEL if mpc.incremental_form == "model" else _kernels.PRINTED
+    return (mode, np.ascontiguousarray(np.diag(w.q_yw), dtype=np.float64),
+            np.ascontiguousarray(np.diag(q_in), dtype=np.float64), strategies[selection])
+
 
 __all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "nominal_model_of",
            "prior_box"]
@@ -185,6 +208,9 @@ class _MPCRow:
     def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
         if self._diagnostics is None and self.last is not None:
             point, cost, torque, solve_time, step = self.last
+            if isinstance(step, tuple):
+                step = MPCStep(*step)
+                self.last = (point, cost, torque, solve_time, step)
             est = self.estimator
             self._diagnostics = MPCDiagnostics(
                 point=point, cost=float(cost), lower=est.lower, upper=est.upper,
@@ -224,6 +250,12 @@ class MPCPolicy(BasePolicy):
     incremental_form : ``"model"`` (default) or ``"printed"``: how the incremental algorithm
         forms its free response (see :class:`controllers.mpc.SquareRootMPC`); ``"printed"``
         is eq. (25) read literally (measured ``y_t``, difference of chosen points).
+    backend : ``"auto"`` (default) runs the control step in compiled code
+        (:mod:`controllers.kernels`) whenever it covers the configuration — the set filter with
+        ``C = [I 0]``, diagonal weights with a nonsingular input weight, selection ``center``,
+        ``vertices`` or ``optimal`` — and numpy/scipy otherwise; ``"numpy"`` always uses the
+        numpy/scipy reference path (bit for bit the behaviour before the compiled path).  The
+        two agree to ~1e-12 relative per step.
     """
 
     def __init__(
@@ -238,6 +270,7 @@ class MPCPolicy(BasePolicy):
         initial_velocity_bound: float | np.ndarray = 1e-3,
         seed: int = 0,
         incremental_form: str = "model",
+        backend: str = "auto",
     ) -> None:
         super().__init__(model)
         if algorithm not in ("positional", "incremental"):
@@ -263,6 +296,10 @@ class MPCPolicy(BasePolicy):
         self.weights = MPCWeights.paper() if weights is None else weights
         self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
         self.incremental_form = incremental_form
+        if backend not in ("auto", "numpy"):
+            raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
+        self.backend = backend
+        self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
         self.velocity_bound = np.broadcast_to(
             np.asarray(initial_velocity_bound, dtype=float), (3,)
@@ -310,19 +347,30 @@ class MPCPolicy(BasePolicy):
         limit = self.model.torque_limit
         u_prev = prev_action * limit
         est = row.estimator
+        compiled = (self._kernel_args is not None and isinstance(est, UniformSetFilter)
+                    and est.uses_closed_form)
         if not row.first:
-            est.time_update(row.model[0], row.model[1], u_prev)
-            est.data_update(y)
+            if compiled:
+                est.update(row.model[0], row.model[1], u_prev, y)
+            else:
+                est.time_update(row.model[0], row.model[1], u_prev)
+                est.data_update(y)
         center = est.center
         A, B = discretize(self.robot, center, self.model.Ts)
-        step = self.mpc.setup(
-            A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_prev
-        )
-        if self.estimate == "point":
-            point, cost = center, float(step.cost(center))
+        solved = None
+        if compiled:
+            solved = self._compiled_step(A, B, preview, y, row.x_prev, u_prev, est)
+        if solved is None:
+            step = self.mpc.setup(
+                A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_prev
+            )
+            if self.estimate == "point":
+                point, cost = center, float(step.cost(center))
+            else:
+                point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
+            torque = step.control(point)
         else:
-            point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
-        torque = step.control(point)
+            step, point, cost, torque = solved
         action = np.clip(torque / limit, -1.0, 1.0)
         row.model = (A, B)
         row.x_prev = np.asarray(point, dtype=float)
@@ -330,3 +378,27 @@ class MPCPolicy(BasePolicy):
         row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step)
         row._diagnostics = None
         return action
+
+    def _compiled_step(self, A, B, preview, y, x_prev, u_prev, est):
+        """MPC and selection in one compiled call; None if the numpy path must take over."""
+        mode, qy, lam, strategy = self._kernel_args
+        lo, hi = est.lower, est.upper
+        f64 = np.float64
+        status, cost, point, torque, z0, Z, U0, KU = _kernels.mpc_step(
+            np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,
+            np.ascontiguousarray(preview[: self.N], dtype=f64), np.ascontiguousarray(y, f64),
+            np.ascontiguousarray(x_prev, f64), np.ascontiguousarray(u_prev, f64), mode, qy,
+            lam, lo, hi, strategy,
+        )
+        if status == 2:
+            return None
+        incremental = mode != _kernels.POSITIONAL
+        if status == 1:  # BVLS sub-problem rank deficient: the numpy BVLS decides
+            point = _bvls(Z, z0, lo, hi)
+            r = z0 - np.dot(Z, point)
+            cost = float(np.dot(r, r))
+            nu = lam.shape[0]
+            torque = U0[:nu] - np.dot(KU[:nu], point) + (u_prev if incremental else 0.0)
+        # The MPCStep is only built if diagnostics() asks for it.
+        step = (self.mpc.algorithm, self.N, z0, Z, U0, KU, u_prev if incremental else None)
+        return step, point, float(cost), torque

@@ -16,6 +16,8 @@ import math
 import numpy as np
 from scipy.optimize import linprog
 
+from controllers import kernels as _kernels
+
 __all__ = ["UniformSetFilter", "polytope_bounding_box"]
 
 _EPS = np.finfo(float).eps
@@ -335,6 +337,36 @@ class UniformSetFilter:
             raise ValueError("time update overflowed (A, B, u too large for the box)")
         np.subtract(cn, radn, out=lo)
         np.add(cn, radn, out=hi)
+
+    def update(self, A, B, u, y) -> None:
+        """:meth:`time_update` with ``(A, B, u)``, then :meth:`data_update` with ``y``.
+
+        For ``C = [I 0]`` both run in one compiled call (:func:`controllers.kernels.filter_update`,
+        the same arithmetic to rounding); the box is left unchanged when an argument is rejected.
+        """
+        if not self._closed_form:
+            self.time_update(A, B, u)
+            self.data_update(y)
+            return
+        nx, ny = self._nx, self._ny
+        A = np.ascontiguousarray(A, dtype=np.float64)
+        B = np.ascontiguousarray(B, dtype=np.float64)
+        u = np.ascontiguousarray(u, dtype=np.float64)
+        y = np.ascontiguousarray(y, dtype=np.float64)
+        if A.shape != (nx, nx) or B.ndim != 2 or B.shape[0] != nx or u.shape != (B.shape[1],):
+            self.time_update(A, B, u)  # raises the shape error
+        if y.shape != (ny,):
+            raise ValueError(f"y must have shape ({ny},), got {y.shape}")
+        vrec = -1.0 if self._vrec is None else self._vrec
+        status = _kernels.filter_update(self._lo, self._hi, A, B, u, y, self._r, self._rho_g,
+                                        _GUARD, vrec)
+        if status == 1:
+            self.inconsistencies += 1
+        elif status == 2:
+            self.time_update(A, B, u)  # raises the finiteness / overflow error
+            raise AssertionError("unreachable")  # pragma: no cover
+        elif status == 3:
+            raise ValueError("y must be finite")
 
     def data_update(self, y) -> None:
         """Condition the box on ``y_t - r <= C x_t <= y_t + r``, eq. (17).

@@ -1,0 +1,569 @@
+"""Compiled (numba) control step: set-filter update, prediction matrices, stacked least squares
+and point selection of the paper's MPC (eq. 15-17, 20-25, 33-39), in scalar loops.
+
+The numpy/scipy implementation in :mod:`controllers.set_filter`, :mod:`controllers.mpc`,
+:mod:`controllers.bvls` and :mod:`controllers.selection` is the reference and the fallback; the
+kernels here cover the configuration the paper uses and are tested equal to it to ~1e-12:
+
+- filter: closed-form data update for ``C = [I 0]`` (with the velocity recovery);
+- weights: diagonal ``Q_yw`` and diagonal, nonsingular ``Q_u`` / ``Q_du``;
+- selection: ``center``, ``vertices``, ``optimal`` (BVLS).
+
+*Least squares through the dual, by QR.*  With diagonal weights the stacked problem
+(33)/(35) is ``min ||G~ U - b||^2 + ||Lam U||^2`` with ``G~ = Q_YW G`` (N ny x N nu, here
+30 x 40) and ``b = b0 - Bx x_hat``.  With ``H = G~ Lam^-1`` and ``M = I + H H^T`` the optimum is
+``Lam U = H^T M^-1 b`` and its cost ``J = b^T M^-1 b``.  ``M`` is not formed: a Householder QR
+of ``K = [H^T; I] = Q R`` (70 x 30, ``M = R^T R``) gives ``c_z = R^-T b`` (a loss vector of the
+same norm as the QR one of eq. 37; the two differ by an orthogonal map) and
+``Lam U = Q_top c_z`` (because ``H^T = Q_top R``), both with the accuracy of a QR of a matrix
+of condition ``cond(R) = sqrt(cond M)``, like the primal QR.  A Cholesky of ``M`` would square
+that: on the machine with ``Q_du = 2.5e-5``, ``cond(M) ~ 1e8`` and ``s_min(H) < 1``, and it
+lost two to three more digits than the QR in our mpmath comparison.  ``K`` is block
+triangular: column ``c`` is nonzero only in rows ``[c, top(c))`` of ``H^T`` and the first
+``c + 1`` rows of ``I``, so the QR costs ~30k flops instead of ~110k.
+
+*BVLS.*  The Lawson-Hanson active set of :mod:`controllers.bvls` on the problem compressed to
+``nx + 1`` rows, with Householder QR sub-solves.  A rank-deficient sub-problem or the
+iteration cap returns a status and the caller falls back to :func:`controllers.bvls.bvls`.
+
+Status codes returned by :func:`mpc_step`: 0 ok, 1 BVLS needs the fallback (the rest of the
+outputs are valid), 2 a result is not finite (use the numpy path, which reports the cause).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["filter_update", "mpc_step", "bvls_box", "POSITIONAL", "MODEL", "PRINTED",
+           "CENTER", "VERTICES", "OPTIMAL"]
+
+#: Algorithm codes of :func:`mpc_step`.
+POSITIONAL, MODEL, PRINTED = 0, 1, 2
+#: Selection codes of :func:`mpc_step`.
+CENTER, VERTICES, OPTIMAL = 0, 1, 2
+
+_EPS = np.finfo(np.float64).eps
+
+
+# ---------------------------------------------------------------------------- filter
+@njit(cache=True)
+def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cover - compiled
+    """Time update (eq. 15-16) and closed-form data update (eq. 17, ``C = [I 0]``) in place.
+
+    Same arithmetic as ``UniformSetFilter.time_update`` / ``data_update`` (centre/radius form
+    with the outward-rounding ``guard``; ``rho_g = rho (1 + guard)``); ``vrec < 0`` means no
+    velocity recovery.  Returns 0 (consistent), 1 (empty intersection, resolved as the numpy
+    filter does) or 2 (non-finite ``A``, ``B``, ``u`` or overflow: nothing is changed) or 3
+    (non-finite ``y``: nothing is changed).
+    """
+    nx = lo.shape[0]
+    nu = u.shape[0]
+    ny = y.shape[0]
+    for i in range(ny):
+        if not math.isfinite(y[i]):
+            return 3
+    cn = np.empty(nx)
+    radn = np.empty(nx)
+    total = 0.0
+    for i in range(nx):
+        c = 0.0
+        rad = 0.0
+        for j in range(nx):
+            v = lo[j] + hi[j]
+            c += A[i, j] * v
+            rad += abs(A[i, j]) * (abs(v) * guard + (hi[j] - lo[j]))
+        for j in range(nu):
+            v = u[j] + u[j]
+            c += B[i, j] * v
+            rad += abs(B[i, j]) * (abs(v) * guard)
+        cn[i] = 0.5 * c
+        radn[i] = rad * (0.5 * (1.0 + guard)) + rho_g[i]
+        total += radn[i]
+    if not math.isfinite(total):
+        return 2
+    for i in range(nx):
+        lo[i] = cn[i] - radn[i]
+        hi[i] = cn[i] + radn[i]
+    status = 0
+    half = nx // 2
+    for i in range(ny):
+        ylo = y[i] - r[i]
+        yhi = y[i] + r[i]
+        nlo = max(lo[i], ylo)
+        nhi = min(hi[i], yhi)
+        if nlo > nhi:
+            status = 1
+            if vrec >= 0.0:
+                if ylo > hi[i]:
+                    hi[half + i] += (ylo - hi[i]) * vrec
+                else:
+                    lo[half + i] -= (lo[i] - yhi) * vrec
+            nlo = ylo
+            nhi = yhi
+        lo[i] = nlo
+        hi[i] = nhi
+    return status
+
+
+# ---------------------------------------------------------------------------- small LS
+@njit(cache=True)
+def _householder_r(M):  # pragma: no cover - compiled
+    """In-place Householder QR of M (p, k), p >= k: upper triangle = R; returns nothing.
+
+    Columns beyond the first ``min(p, k)`` (e.g. an appended right-hand side) are transformed
+    too, so ``[A b] -> [R Q^T b]``.
+    """
+    p, k = M.shape
+    steps = min(p - 1, k)
+    for j in range(steps):
+        norm = 0.0
+        for i in range(j, p):
+            norm += M[i, j] * M[i, j]
+        norm = math.sqrt(norm)
+        if norm == 0.0:
+            continue
+        alpha = -norm if M[j, j] >= 0.0 else norm
+        v0 = M[j, j] - alpha
+        # v = [v0, M[j+1:, j]], H = I - 2 v v^T / (v^T v); v^T v = 2 norm (norm + |M_jj|)
+        vtv = v0 * v0
+        for i in range(j + 1, p):
+            vtv += M[i, j] * M[i, j]
+        for c in range(j + 1, k):
+            s = v0 * M[j, c]
+            for i in range(j + 1, p):
+                s += M[i, j] * M[i, c]
+            f = 2.0 * s / vtv
+            M[j, c] -= f * v0
+            for i in range(j + 1, p):
+                M[i, c] -= f * M[i, j]
+        M[j, j] = alpha
+        for i in range(j + 1, p):
+            M[i, j] = 0.0
+
+
+@njit(cache=True)
+def _lstsq_free(M, rhs, free):  # pragma: no cover - compiled
+    """Least squares ``min ||rhs - M[:, free] d||``; returns (d (k,) zero off ``free``, ok)."""
+    p, k = M.shape
+    nf = 0
+    for j in range(k):
+        if free[j]:
+            nf += 1
+    d = np.zeros(k)
+    if nf == 0:
+        return d, True
+    W = np.empty((p, nf + 1))
+    c = 0
+    for j in range(k):
+        if free[j]:
+            for i in range(p):
+                W[i, c] = M[i, j]
+            c += 1
+    for i in range(p):
+        W[i, nf] = rhs[i]
+    if p < nf:
+        return d, False
+    _householder_r(W)
+    rmax = 0.0
+    for j in range(nf):
+        rmax = max(rmax, abs(W[j, j]))
+    for j in range(nf):
+        if not abs(W[j, j]) > 1e-12 * rmax:
+            return d, False
+    sol = np.empty(nf)
+    for j in range(nf - 1, -1, -1):
+        s = W[j, nf]
+        for c2 in range(j + 1, nf):
+            s -= W[j, c2] * sol[c2]
+        sol[j] = s / W[j, j]
+    c = 0
+    for j in range(k):
+        if free[j]:
+            d[j] = sol[c]
+            c += 1
+    return d, True
+
+
+# ---------------------------------------------------------------------------- BVLS
+@njit(cache=True)
+def bvls_box(Z, z0, lo, hi):  # pragma: no cover - compiled
+    """``argmin ||z0 - Z x||`` on ``lo <= x <= hi``; returns ``(x, ok)``.
+
+    The algorithm of :func:`controllers.bvls._bvls_core` / ``_active_set``.  ``ok`` is False
+    if a sub-problem is rank deficient or the iteration cap is hit (then ``x`` is the centre
+    and the caller must fall back).
+    """
+    m, n = Z.shape
+    x_full = 0.5 * (lo + hi)
+    # Compress to n + 1 rows: R of [Z z0].
+    p = max(m, n + 1)
+    aug = np.zeros((p, n + 1))
+    for i in range(m):
+        for j in range(n):
+            aug[i, j] = Z[i, j]
+        aug[i, n] = z0[i]
+    _householder_r(aug)
+    colnorm_all = np.empty(n)
+    for j in range(n):
+        s = 0.0
+        for i in range(m):
+            s += Z[i, j] * Z[i, j]
+        colnorm_all[j] = math.sqrt(s)
+    nv = 0
+    for j in range(n):
+        if hi[j] > lo[j] and colnorm_all[j] > 0.0:
+            nv += 1
+    if nv == 0:
+        return x_full, True
+    idx = np.empty(nv, dtype=np.int64)
+    c = 0
+    for j in range(n):
+        if hi[j] > lo[j] and colnorm_all[j] > 0.0:
+            idx[c] = j
+            c += 1
+    q = n + 1
+    M = np.empty((q, nv))
+    v = np.empty(q)
+    for i in range(q):
+        s = aug[i, n]
+        for j in range(n):
+            if not (hi[j] > lo[j] and colnorm_all[j] > 0.0):
+                s -= aug[i, j] * x_full[j]
+        v[i] = s
+        for c in range(nv):
+            M[i, c] = aug[i, idx[c]]
+    lo_v = np.empty(nv)
+    hi_v = np.empty(nv)
+    colnorm = np.empty(nv)
+    x = np.empty(nv)
+    for c in range(nv):
+        lo_v[c] = lo[idx[c]]
+        hi_v[c] = hi[idx[c]]
+        colnorm[c] = colnorm_all[idx[c]]
+        x[c] = x_full[idx[c]]
+    # Unconstrained step from the centre.
+    res = _residual(M, v, x)
+    allfree = np.ones(nv, dtype=np.bool_)
+    d, ok = _lstsq_free(M, res, allfree)
+    if not ok:
+        return x_full, False
+    s = x + d
+    at_lo = s < lo_v
+    at_hi = s > hi_v
+    if at_lo.any() or at_hi.any():
+        s, ok = _active_set(M, v, lo_v, hi_v, colnorm, s, at_lo, at_hi)
+        if not ok:
+            return x_full, False
+    for c in range(nv):
+        x_full[idx[c]] = s[c]
+    return x_full, True
+
+
+@njit(cache=True)
+def _residual(M, v, s):  # pragma: no cover - compiled
+    q, k = M.shape
+    out = np.empty(q)
+    for i in range(q):
+        acc = v[i]
+        for j in range(k):
+            acc -= M[i, j] * s[j]
+        out[i] = acc
+    return out
+
+
+@njit(cache=True)
+def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - compiled
+    k = M.shape[1]
+    for j in range(k):
+        s[j] = min(max(s[j], lo[j]), hi[j])
+    free = ~(at_lo | at_hi)
+    vnorm = 0.0
+    for i in range(v.shape[0]):
+        vnorm += v[i] * v[i]
+    scale = math.sqrt(vnorm)
+    for j in range(k):
+        scale += colnorm[j] * max(-lo[j], hi[j])
+    tol = (64.0 * _EPS * scale) * colnorm
+    stuck = np.zeros(k, dtype=np.bool_)
+    any_stuck = False
+    just_freed = -1
+    solves = 0
+    max_solves = 10 * k + 20
+    while True:
+        while free.any():
+            solves += 1
+            if solves > max_solves:
+                return s, False
+            d, ok = _lstsq_free(M, _residual(M, v, s), free)
+            if not ok:
+                return s, False
+            trial = s + d
+            out = (trial < lo) | (trial > hi)
+            if not out.any():
+                s = trial
+                if any_stuck:
+                    stuck[:] = False
+                    any_stuck = False
+                break
+            i = 0
+            best = np.inf
+            for j in range(k):
+                if out[j]:
+                    step = ((hi[j] - s[j]) if d[j] > 0 else (lo[j] - s[j])) / d[j]
+                    if step < best:
+                        best = step
+                        i = j
+            alpha = min(max(best, 0.0), 1.0)
+            if alpha == 0.0 and i == just_freed:
+                free[i] = False
+                at_lo[i] = d[i] < 0
+                at_hi[i] = d[i] > 0
+                stuck[i] = True
+                any_stuck = True
+                break
+            if alpha > 0.0 and any_stuck:
+                stuck[:] = False
+                any_stuck = False
+            s = s + alpha * d
+            s[i] = hi[i] if d[i] > 0 else lo[i]
+            for j in range(k):
+                s[j] = min(max(s[j], lo[j]), hi[j])
+            at_lo = s <= lo
+            at_hi = s >= hi
+            free = ~(at_lo | at_hi)
+            just_freed = -1
+        just_freed = -1
+        r = _residual(M, v, s)
+        j_best = -1
+        g_best = -np.inf
+        for j in range(k):
+            if free[j] or stuck[j]:
+                continue
+            w = 0.0
+            for i2 in range(M.shape[0]):
+                w += r[i2] * M[i2, j]
+            gain = w if at_lo[j] else -w
+            if gain > g_best:
+                g_best = gain
+                j_best = j
+        if j_best < 0 or not g_best > tol[j_best]:
+            return s, True
+        at_lo[j_best] = False
+        at_hi[j_best] = False
+        free[j_best] = True
+        just_freed = j_best
+
+
+# ---------------------------------------------------------------------------- MPC
+@njit(cache=True)
+def _cost(Z, z0, x):  # pragma: no cover - compiled
+    m, n = Z.shape
+    J = 0.0
+    for i in range(m):
+        e = -z0[i]
+        for j in range(n):
+            e += Z[i, j] * x[j]
+        J += e * e
+    return J
+
+
+@njit(cache=True)
+def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
+             strategy):  # pragma: no cover - compiled
+    """One square-root MPC step with diagonal weights and its point selection.
+
+    Parameters
+    ----------
+    A (nx, nx), B (nx, nu), C (ny, nx) : model of the step (eq. 7-8).
+    W (N, ny) : references (eq. 29).
+    y (ny,), x_prev (nx,) : used by ``mode == PRINTED`` only.
+    u_prev (nu,) : used by the incremental modes.
+    mode : POSITIONAL, MODEL or PRINTED (see ``SquareRootMPC``).
+    qy (ny,), lam (nu,) : diagonals of ``Q_yw`` and ``Q_u`` / ``Q_du``.
+    lo, hi (nx,) : set estimate (18).
+    strategy : CENTER, VERTICES or OPTIMAL.
+
+    Returns
+    -------
+    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), U0 (N nu,),
+    KU (N nu, nx)) with ``c_z = z0 - Z x``, ``U = U0 - KU x`` and the torque of eq. (38)/(39).
+    """
+    N, ny = W.shape
+    nx = A.shape[0]
+    nu = B.shape[1]
+    nrow = N * ny
+    nU = N * nu
+    # C A^j, j = 0..N
+    Hp = np.empty((N + 1, ny, nx))
+    for a in range(ny):
+        for b in range(nx):
+            Hp[0, a, b] = C[a, b]
+    for j in range(N):
+        for a in range(ny):
+            for b in range(nx):
+                s = 0.0
+                for c in range(nx):
+                    s += Hp[j, a, c] * A[c, b]
+                Hp[j + 1, a, b] = s
+    # Markov blocks C A^j B (cumulated for the incremental algorithm)
+    blk = np.empty((N, ny, nu))
+    for j in range(N):
+        for a in range(ny):
+            for b in range(nu):
+                s = 0.0
+                for c in range(nx):
+                    s += Hp[j, a, c] * B[c, b]
+                blk[j, a, b] = s
+    if mode != POSITIONAL:
+        for j in range(1, N):
+            for a in range(ny):
+                for b in range(nu):
+                    blk[j, a, b] += blk[j - 1, a, b]
+    # Right-hand side [b0 Bx] (nrow, 1 + nx): b(x) = Q_YW (W' - F x)
+    rhs = np.empty((nrow, 1 + nx))
+    acc = np.zeros((ny, nx))
+    for j in range(N):
+        for a in range(ny):
+            row = j * ny + a
+            q = qy[a]
+            for b in range(nx):
+                if mode == PRINTED:
+                    acc[a, b] += Hp[j + 1, a, b]
+                    rhs[row, 1 + b] = q * acc[a, b]
+                else:
+                    rhs[row, 1 + b] = q * Hp[j + 1, a, b]
+            w = W[j, a]
+            if mode == MODEL:
+                for b in range(nu):
+                    w -= blk[j, a, b] * u_prev[b]
+            elif mode == PRINTED:
+                w -= y[a]
+                for b in range(nx):
+                    w += acc[a, b] * x_prev[b]
+            rhs[row, 0] = q * w
+    # T_l = Q_yw blk_l Lam^-1: H = G~ Lam^-1 is block lower Toeplitz in the T_l.
+    T = np.empty((N, ny, nu))
+    for j in range(N):
+        for a in range(ny):
+            for b in range(nu):
+                T[j, a, b] = qy[a] * blk[j, a, b] / lam[b]
+    # Householder QR of K = [H^T; I] (nU + nrow, nrow), stored transposed (KT[c] = column c)
+    # so that a column is contiguous.  Column c is nonzero only in rows [c, top(c)) of H^T and
+    # [nU, nU + c] of I (fill-in included), which the reflectors exploit.
+    nK = nU + nrow
+    KT = np.zeros((nrow, nK))
+    for j in range(N):
+        for a in range(ny):
+            c = j * ny + a
+            for k in range(j + 1):
+                for b in range(nu):
+                    KT[c, k * nu + b] = T[j - k, a, b]
+            KT[c, nU + c] = 1.0
+    top = np.empty(nrow, dtype=np.int64)
+    beta = np.empty(nrow)
+    rdiag = np.empty(nrow)
+    for c in range(nrow):
+        t = min(nU, (c // ny + 1) * nu)
+        top[c] = max(t, c + 1)
+    for c in range(nrow):
+        t = top[c]
+        norm = 0.0
+        for i in range(c, t):
+            norm += KT[c, i] * KT[c, i]
+        for i in range(nU, nU + c + 1):
+            norm += KT[c, i] * KT[c, i]
+        norm = math.sqrt(norm)  # >= 1: the identity block keeps M = I + H H^T >= I
+        alpha = -norm if KT[c, c] >= 0.0 else norm
+        KT[c, c] -= alpha
+        vtv = 0.0
+        for i in range(c, t):
+            vtv += KT[c, i] * KT[c, i]
+        for i in range(nU, nU + c + 1):
+            vtv += KT[c, i] * KT[c, i]
+        beta[c] = 2.0 / vtv
+        rdiag[c] = alpha
+        for c2 in range(c + 1, nrow):
+            s = 0.0
+            for i in range(c, t):
+                s += KT[c, i] * KT[c2, i]
+            for i in range(nU, nU + c + 1):
+                s += KT[c, i] * KT[c2, i]
+            s *= beta[c]
+            for i in range(c, t):
+                KT[c2, i] -= s * KT[c, i]
+            for i in range(nU, nU + c + 1):
+                KT[c2, i] -= s * KT[c, i]
+    # [z0 Z] = R^-T [b0 Bx] (R[k, i] = KT[i, k] for k < i): c_z(x) = z0 - Z x, J = ||c_z||^2
+    ncol = 1 + nx
+    Y = rhs
+    for i in range(nrow):
+        for c in range(ncol):
+            s = Y[i, c]
+            for k in range(i):
+                s -= KT[i, k] * Y[k, c]
+            Y[i, c] = s / rdiag[i]
+    z0 = Y[:, 0].copy()
+    Zs = Y[:, 1:].copy()
+    # Lam U = H^T M^-1 b = Q_top R^-T b: apply Q to [z; 0] (reflectors in reverse order).
+    X = np.zeros((nK, ncol))
+    for i in range(nrow):
+        for c in range(ncol):
+            X[i, c] = Y[i, c]
+    for c in range(nrow - 1, -1, -1):
+        t = top[c]
+        for c2 in range(ncol):
+            s = 0.0
+            for i in range(c, t):
+                s += KT[c, i] * X[i, c2]
+            for i in range(nU, nU + c + 1):
+                s += KT[c, i] * X[i, c2]
+            s *= beta[c]
+            for i in range(c, t):
+                X[i, c2] -= s * KT[c, i]
+            for i in range(nU, nU + c + 1):
+                X[i, c2] -= s * KT[c, i]
+    U0 = np.empty(nU)
+    KU = np.empty((nU, nx))
+    for k in range(nU):
+        inv = 1.0 / lam[k % nu]
+        U0[k] = X[k, 0] * inv
+        for c in range(nx):
+            KU[k, c] = X[k, 1 + c] * inv
+    # Point selection
+    status = 0
+    point = 0.5 * (lo + hi)
+    if strategy == OPTIMAL:
+        x, ok = bvls_box(Zs, z0, lo, hi)
+        if ok:
+            point = x
+        else:
+            status = 1
+    elif strategy == VERTICES:
+        best = _cost(Zs, z0, point)
+        best_i = -1
+        cand = np.empty(nx)
+        for i in range(1 << nx):
+            for b in range(nx):
+                cand[b] = hi[b] if (i >> b) & 1 else lo[b]
+            J = _cost(Zs, z0, cand)
+            if J < best:
+                best = J
+                best_i = i
+        if best_i >= 0:
+            for b in range(nx):
+                point[b] = hi[b] if (best_i >> b) & 1 else lo[b]
+    cost = _cost(Zs, z0, point)
+    torque = np.empty(nu)
+    for b in range(nu):
+        s = U0[b]
+        for c in range(nx):
+            s -= KU[b, c] * point[c]
+        if mode != POSITIONAL:
+            s += u_prev[b]
+        torque[b] = s
+    if not (math.isfinite(cost) and np.isfinite(torque).all()):
+        status = 2
+    return status, cost, point, torque, z0, Zs, U0, KU
