@@ -2,10 +2,13 @@
 
 One step = filter time and data update, model update (linear-like decomposition and exact
 discretisation), square-root MPC and point selection, i.e. one ``MPCPolicy.predict`` call on
-a ``PKMTrack-v0`` observation.  Prints the median over an episode for the selections
-``center`` (point estimate), ``vertices`` and ``optimal`` and both algorithms, and, on the same
-problems, the exact box selection by ``controllers.mpc.bvls`` beside
-``scipy.optimize.lsq_linear(method="bvls")``.  Target: at most 250 µs per step.
+a ``PKMTrack-v0`` observation.  Prints the median (and 90th percentile) over an episode for
+the selections ``center`` (point estimate), ``vertices`` and ``optimal``, both algorithms
+(incremental in the default model form) and both backends (``auto``: compiled kernels of
+``controllers/kernels.py``; ``numpy``: the reference path), the share of the model update
+(``pkm_env.lsu.discretize``) in it, and, on the same problems, the exact box selection by
+``controllers.mpc.bvls`` beside ``scipy.optimize.lsq_linear(method="bvls")``.
+Targets (issue 9): full step at most 100 µs, goal 50 µs.
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ from scipy.optimize import lsq_linear  # noqa: E402
 import pkm_env  # noqa: E402,F401
 from controllers.mpc import bvls  # noqa: E402
 from controllers.policies import MPCPolicy  # noqa: E402
-from pkm_env.robot import RobotParams  # noqa: E402
+from pkm_env.lsu import discretize  # noqa: E402
+from pkm_env.robot import PKMRobot, RobotParams  # noqa: E402
 
 CONFIGS = (
     ("positional", "point", None),
@@ -52,32 +56,40 @@ def main(argv=None) -> int:
                         help="steps at which the box-selection solvers are compared")
     args = parser.parse_args(argv)
     env = gym.make("PKMTrack-v0", robot_params=RobotParams(torque_limit=1e4))
-    print(f"{'algorithm':<12}{'estimate':<18}{'median µs/step':>15}{'p90':>8}"
-          f"{'bvls µs':>10}{'lsq_linear µs':>15}")
+    robot = PKMRobot(env.unwrapped.nominal_model.robot_params)
+    print(f"{'algorithm':<12}{'estimate':<16}{'backend':<8}{'median µs/step':>15}{'p90':>8}"
+          f"{'model upd. µs':>14}{'bvls µs':>10}{'lsq_linear µs':>15}")
     for algorithm, estimate, selection in CONFIGS:
-        policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
-                                    selection=selection)
-        obs, _ = env.reset(seed=0)
-        step_times, problems = [], []
-        every = max(1, args.steps // args.solver_samples)
-        for k in range(args.steps):
-            tic = time.perf_counter()
-            action, _ = policy.predict(obs, episode_start=np.array([k == 0]))
-            step_times.append(time.perf_counter() - tic)
-            diag = policy.diagnostics()
-            if k % every == 0:
-                problems.append((diag.problem, diag.lower, diag.upper))
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
-        ours = np.median([_median_us(lambda p=p: bvls(p[0].Z, p[0].z0, p[1], p[2]))
-                          for p in problems])
-        scipy_ = np.median([_median_us(lambda p=p: lsq_linear(
-            p[0].Z, p[0].z0, bounds=(p[1], p[2]), method="bvls"), repeat=5)
-            for p in problems])
-        label = estimate if selection is None else f"set/{selection}"
-        print(f"{algorithm:<12}{label:<18}{1e6 * np.median(step_times):>15.0f}"
-              f"{1e6 * np.percentile(step_times, 90):>8.0f}{ours:>10.0f}{scipy_:>15.0f}")
+        for backend in ("auto", "numpy"):
+            policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
+                                        selection=selection, backend=backend)
+            obs, _ = env.reset(seed=0)
+            step_times, problems, centers = [], [], []
+            every = max(1, args.steps // args.solver_samples)
+            for k in range(args.steps):
+                tic = time.perf_counter()
+                action, _ = policy.predict(obs, episode_start=np.array([k == 0]))
+                step_times.append(time.perf_counter() - tic)
+                if k % every == 0:
+                    diag = policy.diagnostics()
+                    problems.append((diag.problem, diag.lower, diag.upper))
+                    centers.append(0.5 * (diag.lower + diag.upper))
+                obs, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    break
+            model = np.median([_median_us(lambda c=c: discretize(robot, c, 0.01))
+                               for c in centers[:10]])
+            label = estimate if selection is None else f"set/{selection}"
+            line = (f"{algorithm:<12}{label:<16}{backend:<8}{1e6 * np.median(step_times):>15.0f}"
+                    f"{1e6 * np.percentile(step_times, 90):>8.0f}{model:>14.0f}")
+            if selection == "optimal" and backend == "numpy":
+                ours = np.median([_median_us(lambda p=p: bvls(p[0].Z, p[0].z0, p[1], p[2]))
+                                  for p in problems])
+                scipy_ = np.median([_median_us(lambda p=p: lsq_linear(
+                    p[0].Z, p[0].z0, bounds=(p[1], p[2]), method="bvls"), repeat=5)
+                    for p in problems])
+                line += f"{ours:>10.0f}{scipy_:>15.0f}"
+            print(line, flush=True)
     return 0
 
 

@@ -16,9 +16,11 @@ kernels here cover the configuration the paper uses and are tested equal to it t
 of ``K = [H^T; I] = Q R`` (70 x 30, ``M = R^T R``) gives ``c_z = R^-T b`` (a loss vector of the
 same norm as the QR one of eq. 37; the two differ by an orthogonal map) and
 ``Lam U = Q_top c_z`` (because ``H^T = Q_top R``), both with the accuracy of a QR of a matrix
-of condition ``cond(R) = sqrt(cond M)``, like the primal QR.  A Cholesky of ``M`` would square
-that: on the machine with ``Q_du = 2.5e-5``, ``cond(M) ~ 1e8`` and ``s_min(H) < 1``, and it
-lost two to three more digits than the QR in our mpmath comparison.  ``K`` is block
+of condition ``cond(R) = sqrt(cond M) ~ cond(K)``, the stacked matrix: against a 60-digit
+solution on the machine's incremental problem (``cond(K) ~ 7e3-9e3``) the error is
+0.1-2.3e-12 relative, LAPACK's QR 0.5-7e-13 (``tests/test_control_kernels.py``).  A Cholesky
+of ``M`` would square the condition: with ``Q_du = 2.5e-5``, ``cond(M) ~ 1e8`` because
+``s_min(H) < 1``, and it lost two more digits in the same comparison.  ``K`` is block
 triangular: column ``c`` is nonzero only in rows ``[c, top(c))`` of ``H^T`` and the first
 ``c + 1`` rows of ``I``, so the QR costs ~30k flops instead of ~110k.
 

@@ -101,10 +101,11 @@ def mp_reference(stacked, rhs, point):
 
 
 @pytest.mark.parametrize("mode_name", sorted(MODES))
-@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("seed", range(8))
 def test_qr_and_compiled_solutions_match_a_60_digit_reference(mode_name, seed):
-    """Both solvers keep ~1e-12 on the incremental problem, whose stacked matrix has
-    condition ~1e4 here (Q_du = 2.5e-5); plain normal equations would square that."""
+    """Both solvers keep an error of a few cond(K) eps (~1e-12 on the incremental problem,
+    whose stacked matrix has condition ~1e4 here with Q_du = 2.5e-5); plain normal equations
+    square the condition and lose about four more digits."""
     p = machine_problem(100 + seed)
     weights = MPCWeights.paper()
     algorithm, form, _ = MODES[mode_name]
@@ -117,7 +118,7 @@ def test_qr_and_compiled_solutions_match_a_60_digit_reference(mode_name, seed):
     step = numpy_step(p, mode_name, weights)
     out = run_kernel(p, mode_name, weights, "center")
     scale = np.abs(U_ref).max()
-    tol = 2e-12 if algorithm == "incremental" else 1e-13
+    tol = max(8.0 * cond, 500.0) * np.finfo(float).eps
     for U, J in ((step.U0 - step.KU @ x, step.cost(x)), (out[6] - out[7] @ x,
                                                         float(np.sum((out[4] - out[5] @ x) ** 2)))):
         assert np.abs(U - U_ref).max() <= tol * scale
