@@ -10,9 +10,37 @@ import operator
 import numpy as np
 
 
+def real_array(name, value) -> np.ndarray:
+    """``value`` as a float64 array, else ValueError naming ``name``.
+
+    Rejects what ``np.asarray(value, dtype=float)`` would turn into a crash deep inside numpy
+    or silently change: strings, ``None``, objects, ragged nesting, integers beyond float
+    range and complex numbers (whose imaginary part numpy would drop).
+    """
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):  # ragged nesting
+        raise ValueError(f"{name} must be an array of real numbers, got {value!r:.80}") from None
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(
+            f"{name} must be an array of real numbers, got {value!r:.80} (dtype {arr.dtype})"
+        )
+    return arr.astype(np.float64, copy=False)
+
+
+def choice(name, value, options):
+    """``value`` if it is one of the strings ``options``, else ValueError naming ``name``."""
+    if not isinstance(value, str) or value not in options:
+        valid = ", ".join(repr(o) for o in options)
+        raise ValueError(f"{name} must be one of {valid}, got {value!r:.80}")
+    return value
+
+
 def as_array(name, value, shape):
     """Float array of an exact shape (``None`` entries are free), finite, else ValueError."""
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     check_shape(name, arr, shape)
     if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite")
@@ -40,7 +68,7 @@ def horizon(N):
 
 
 def model_matrices(A, B, C):
-    A = np.asarray(A, dtype=float)
+    A = real_array("A", A)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ValueError(f"A must be square (nx, nx), got {A.shape}")
     nx = A.shape[0]

@@ -11,7 +11,7 @@ import functools
 import numpy as np
 from scipy.linalg import lapack
 
-from controllers._checks import as_array, box
+from controllers._checks import as_array, box, real_array
 
 __all__ = ["bvls"]
 
@@ -222,7 +222,7 @@ def bvls(Z, z0, lower, upper):
     -------
     x : ndarray, shape (n,)
     """
-    Z = np.asarray(Z, dtype=float)
+    Z = real_array("Z", Z)
     if Z.ndim != 2:
         raise ValueError(f"Z must be 2-D (m, n), got shape {Z.shape}")
     Z = as_array("Z", Z, Z.shape)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import blas, lapack
 
-from controllers._checks import as_array, box, horizon, model_matrices
+from controllers._checks import as_array, box, choice, horizon, model_matrices, real_array
 from controllers.bvls import _bvls, bvls
 from controllers.selection import STRATEGIES, costs, parse_strategy, select_point
 
@@ -169,7 +169,7 @@ def block_penalty(Q, N):
     ndarray, shape (N k, N k)
         ``Q_diamond`` with ``Q_diamond^T Q_diamond = blkdiag(Q^T Q, ...)``.
     """
-    Q = np.asarray(Q, dtype=float)
+    Q = real_array("Q", Q)
     if Q.ndim != 2 or Q.shape[0] != Q.shape[1]:
         raise ValueError(f"Q must be square, got shape {Q.shape}")
     Q = as_array("Q", Q, Q.shape)
@@ -201,7 +201,7 @@ class MPCWeights:
 
     def __post_init__(self):
         for name in ("q_yw", "q_u", "q_du"):
-            arr = np.array(getattr(self, name), dtype=float)
+            arr = real_array(name, getattr(self, name)).copy()
             if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
                 raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
             if not np.isfinite(arr).all():
@@ -275,7 +275,7 @@ class MPCStep:
         self._u_prev = u_prev
 
     def _point(self, point):
-        p = np.asarray(point, dtype=float)
+        p = real_array("point", point)
         if p.shape != (self.nx,):
             raise ValueError(f"point must have shape ({self.nx},), got {p.shape}")
         return p
@@ -291,7 +291,7 @@ class MPCStep:
         -------
         ndarray, shape (k,), or float for a single point.
         """
-        p = np.asarray(points, dtype=float)
+        p = real_array("points", points)
         if p.ndim == 1:
             r = self.z0 - np.dot(self.Z, self._point(p))
             return float(np.dot(r, r))
@@ -344,8 +344,12 @@ class MPCStep:
         J : float
             Its cost ``||c_z||^2``.
         """
-        parse_strategy(strategy)
+        name, _ = parse_strategy(strategy, self.nx)
         lo, hi = box(lower, upper, self.nx)
+        if name == "random" and not isinstance(rng, np.random.Generator):
+            raise ValueError(
+                f"rng must be a numpy.random.Generator for 'random:m', got {rng!r:.80}"
+            )
         return select_point(self.Z, self.z0, lo, hi, strategy, rng, self._ZT)
 
 
@@ -400,14 +404,8 @@ class SquareRootMPC:
         self.N = horizon(N)
         if not isinstance(weights, MPCWeights):
             raise ValueError("weights must be an MPCWeights instance")
-        if algorithm not in ("positional", "incremental"):
-            raise ValueError(
-                f"algorithm must be 'positional' or 'incremental', got {algorithm!r}"
-            )
-        if incremental_form not in INCREMENTAL_FORMS:
-            raise ValueError(
-                f"incremental_form must be 'model' or 'printed', got {incremental_form!r}"
-            )
+        choice("algorithm", algorithm, ("positional", "incremental"))
+        choice("incremental_form", incremental_form, INCREMENTAL_FORMS)
         self.weights = weights
         self.algorithm = algorithm
         self.incremental_form = incremental_form
@@ -467,10 +465,10 @@ class SquareRootMPC:
         ``u_{t-1}`` (None for the positional algorithm).
         """
         # Shapes are checked here; finiteness once, on the factorised result (factor).
-        A = np.asarray(A, dtype=float)
-        B = np.asarray(B, dtype=float)
-        C = np.asarray(C, dtype=float)
-        W = np.asarray(W, dtype=float)
+        A = real_array("A", A)
+        B = real_array("B", B)
+        C = real_array("C", C)
+        W = real_array("W", W)
         N, ny, nu = self.N, self._ny, self._nu
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square (nx, nx), got {A.shape}")

@@ -23,6 +23,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from controllers import kernels as _kernels
+from controllers._checks import horizon, real_array
 from controllers.bvls import _bvls
 from controllers.kalman import KalmanFilter
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, parse_strategy
@@ -32,6 +33,41 @@ from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
 
 _C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
+
+
+def _episode_starts(episode_start, n: int) -> np.ndarray:
+    """``episode_start`` as n booleans (None: no row starts), else ValueError."""
+    if episode_start is None:
+        return np.zeros(n, dtype=bool)
+    try:
+        arr = np.asarray(episode_start)
+    except (TypeError, ValueError):
+        arr = np.asarray(None)
+    if arr.dtype.kind not in "biuf" or arr.shape not in ((), (1,), (n,)):
+        raise ValueError(f"episode_start must be a boolean or {n} booleans, got "
+                         f"{episode_start!r:.80}")
+    if not np.isin(arr, (0, 1)).all():
+        raise ValueError(f"episode_start must hold booleans (0/1), got {episode_start!r:.80}")
+    return np.broadcast_to(arr.astype(bool), (n,))
+
+
+def _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
+                     incremental_form, backend, seed) -> None:
+    """Types of MPCPolicy's arguments (values are checked where they are used)."""
+    if not isinstance(model, NominalModel):
+        raise ValueError(f"model must be a NominalModel (use MPCPolicy.from_env(env)), got "
+                         f"{type(model).__name__}")
+    for name, value in (("algorithm", algorithm), ("estimate", estimate), ("filter", filter),
+                        ("incremental_form", incremental_form), ("backend", backend)):
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r:.80}")
+    if selection is not None and not isinstance(selection, str):
+        raise ValueError(f"selection must be a string or None, got {selection!r:.80}")
+    horizon(N)
+    if weights is not None and not isinstance(weights, MPCWeights):
+        raise ValueError(f"weights must be an MPCWeights instance, got {type(weights).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r:.80}")
 
 
 def _kernel_args(mpc: SquareRootMPC, selection: str):
@@ -150,7 +186,7 @@ class BasePolicy:
         deterministic: bool = True,
     ) -> tuple[np.ndarray, tuple | None]:
         """The :class:`Policy` protocol; each observation row keeps its own estimator."""
-        obs = np.asarray(observation, dtype=float)
+        obs = real_array("observation", observation)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         if batch.ndim != 2 or batch.shape[1] != self.model.obs_dim:
@@ -160,11 +196,7 @@ class BasePolicy:
             )
         if not np.all(np.isfinite(batch)):
             raise ValueError("observation must be finite")
-        starts = (
-            np.zeros(len(batch), dtype=bool)
-            if episode_start is None
-            else np.broadcast_to(np.asarray(episode_start, dtype=bool), (len(batch),))
-        )
+        starts = _episode_starts(episode_start, len(batch))
         actions = np.empty((len(batch), N_DRIVES), dtype=np.float32)
         for i, row_obs in enumerate(batch):
             if starts[i] or i not in self._rows:
@@ -272,6 +304,8 @@ class MPCPolicy(BasePolicy):
         incremental_form: str = "model",
         backend: str = "auto",
     ) -> None:
+        _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
+                         incremental_form, backend, seed)
         super().__init__(model)
         if algorithm not in ("positional", "incremental"):
             raise ValueError(f"algorithm must be 'positional' or 'incremental', got {algorithm!r}")
@@ -294,6 +328,9 @@ class MPCPolicy(BasePolicy):
         )
         self.N = int(N)
         self.weights = MPCWeights.paper() if weights is None else weights
+        if (self.weights.ny, self.weights.nu) != (3, N_DRIVES):
+            raise ValueError(f"weights must be for 3 outputs and {N_DRIVES} inputs, got "
+                             f"{self.weights.ny} and {self.weights.nu}")
         self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
         self.incremental_form = incremental_form
         if backend not in ("auto", "numpy"):
@@ -301,14 +338,19 @@ class MPCPolicy(BasePolicy):
         self.backend = backend
         self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
-        self.velocity_bound = np.broadcast_to(
-            np.asarray(initial_velocity_bound, dtype=float), (3,)
-        ).copy()
+        bound = real_array("initial_velocity_bound", initial_velocity_bound)
+        if bound.shape not in ((), (1,), (3,)):
+            raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
+                             f"{bound.shape}")
+        self.velocity_bound = np.broadcast_to(bound, (3,)).copy()
         if not np.all(np.isfinite(self.velocity_bound)) or np.any(self.velocity_bound < 0):
             raise ValueError("initial_velocity_bound must be finite and non-negative")
         # Validate the strategy name now rather than at the first step, without drawing from
         # the generator (a fresh policy and a reset one must act alike).
-        parse_strategy(self.selection)
+        try:
+            parse_strategy(self.selection, 6)
+        except ValueError as exc:
+            raise ValueError(f"selection: {exc}") from None
         self.rng = np.random.default_rng(seed)
         self._seed = seed
 
@@ -326,7 +368,9 @@ class MPCPolicy(BasePolicy):
 
     def diagnostics(self, row: int = 0) -> MPCDiagnostics | None:
         """Diagnostics of the last step of observation row ``row``."""
-        entry = self._rows.get(row)
+        if isinstance(row, bool) or not isinstance(row, (int, np.integer)):
+            raise ValueError(f"row must be an integer, got {row!r:.80}")
+        entry = self._rows.get(int(row))
         return None if entry is None else entry.diagnostics(self.model.torque_limit)
 
     def _new_row(self, obs: np.ndarray) -> _MPCRow:

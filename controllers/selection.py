@@ -33,8 +33,11 @@ def _sign_table(nx):
 _sign_table(6)  # the paper's nx = 6: built once at import
 
 
-def parse_strategy(strategy) -> tuple[str, int | None]:
-    """``(name, count)`` of a strategy string (see :func:`select_point`), else ValueError."""
+def parse_strategy(strategy, nx: int | None = None) -> tuple[str, int | None]:
+    """``(name, count)`` of a strategy string (see :func:`select_point`), else ValueError.
+
+    With ``nx`` given, a grid of more than 1e6 points is rejected here as well.
+    """
     if not isinstance(strategy, str):
         raise ValueError(f"strategy must be a string; valid: {', '.join(STRATEGIES)}")
     name, sep, arg = strategy.partition(":")
@@ -50,6 +53,9 @@ def parse_strategy(strategy) -> tuple[str, int | None]:
                 raise ValueError(f"grid:k needs k >= 2, got {strategy!r}")
             if name == "random" and count < 1:
                 raise ValueError(f"random:m needs m >= 1, got {strategy!r}")
+            if name == "grid" and nx is not None and count ** nx > _MAX_GRID:
+                raise ValueError(f"grid:{count} gives {count}^{nx} = {count ** nx} points "
+                                 f"> {_MAX_GRID}")
             return name, count
     raise ValueError(f"unknown strategy {strategy!r}; valid: {', '.join(STRATEGIES)}")
 

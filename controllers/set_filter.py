@@ -17,6 +17,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from controllers import kernels as _kernels
+from controllers._checks import real_array
 
 __all__ = ["UniformSetFilter", "polytope_bounding_box"]
 
@@ -33,7 +34,7 @@ _MAX_ENLARGE = 30
 
 
 def _vector(name, value, n=None, *, nonnegative=False):
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
         want = f"({n},)" if n is not None else "1-D"
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
@@ -45,7 +46,7 @@ def _vector(name, value, n=None, *, nonnegative=False):
 
 
 def _matrix(name, value, shape):
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.isfinite(arr).all():
@@ -94,7 +95,7 @@ def polytope_bounding_box(lower, upper, C, y, r):
     """
     lo, hi = _box(lower, upper)
     nx = lo.shape[0]
-    C = np.asarray(C, dtype=float)
+    C = real_array("C", C)
     if C.ndim != 2 or C.shape[1] != nx:
         raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
     if not np.isfinite(C).all():
@@ -220,7 +221,11 @@ class UniformSetFilter:
         self._C = Cm
         self._C.setflags(write=False)
         if velocity_recovery is not None:
-            velocity_recovery = float(velocity_recovery)
+            rate = real_array("velocity_recovery", velocity_recovery)
+            if rate.ndim != 0:
+                raise ValueError(f"velocity_recovery must be a scalar rate (1/s), got shape "
+                                 f"{rate.shape}")
+            velocity_recovery = float(rate)
             if not np.isfinite(velocity_recovery) or velocity_recovery < 0:
                 raise ValueError("velocity_recovery must be a finite non-negative rate (1/s)")
             if not self._closed_form:
@@ -278,7 +283,7 @@ class UniformSetFilter:
 
     def contains(self, x) -> bool:
         """True if the state ``x`` (shape (nx,)) lies in the closed posterior box."""
-        x = np.asarray(x, dtype=float)
+        x = real_array("x", x)
         if x.shape != (self._nx,):
             raise ValueError(f"x must have shape ({self._nx},), got {x.shape}")
         return bool(((x >= self._lo) & (x <= self._hi)).all())
@@ -301,9 +306,9 @@ class UniformSetFilter:
         ``rad' = |A| rad``, then widened by ``rho`` (eq. 15).  Eq. (16) prints ``B_i u``
         inside the sum over ``j``; it is a shift of the whole row and is added once.
         """
-        A = np.asarray(A, dtype=float)
-        B = np.asarray(B, dtype=float)
-        u = np.asarray(u, dtype=float)
+        A = real_array("A", A)
+        B = real_array("B", B)
+        u = real_array("u", u)
         nx = self._nx
         if A.shape != (nx, nx):
             raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
@@ -349,10 +354,10 @@ class UniformSetFilter:
             self.data_update(y)
             return
         nx, ny = self._nx, self._ny
-        A = np.ascontiguousarray(A, dtype=np.float64)
-        B = np.ascontiguousarray(B, dtype=np.float64)
-        u = np.ascontiguousarray(u, dtype=np.float64)
-        y = np.ascontiguousarray(y, dtype=np.float64)
+        A = np.ascontiguousarray(real_array("A", A))
+        B = np.ascontiguousarray(real_array("B", B))
+        u = np.ascontiguousarray(real_array("u", u))
+        y = np.ascontiguousarray(real_array("y", y))
         if A.shape != (nx, nx) or B.ndim != 2 or B.shape[0] != nx or u.shape != (B.shape[1],):
             self.time_update(A, B, u)  # raises the shape error
         if y.shape != (ny,):
@@ -384,7 +389,7 @@ class UniformSetFilter:
         :func:`polytope_bounding_box`.  Empty intersections are handled as described in the
         class notes.
         """
-        y = np.asarray(y, dtype=float)
+        y = real_array("y", y)
         ny = self._ny
         if y.shape != (ny,):
             raise ValueError(f"y must have shape ({ny},), got {y.shape}")
