@@ -55,15 +55,21 @@ def check_shape(name, arr, shape):
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
 
 
+#: Largest prediction horizon accepted: the stacked system (33)/(35) has N^2 (ny + nu) nu
+#: entries, 28 million at N = 1000 for the machine.
+MAX_HORIZON = 1000
+
+
 def horizon(N):
+    """``N`` as an int in ``[1, MAX_HORIZON]`` (bool, float, str rejected), else ValueError."""
     if isinstance(N, bool):
         raise ValueError("N must be an integer >= 1")
     try:
         N = operator.index(N)
     except TypeError:
         raise ValueError(f"N must be an integer >= 1, got {N!r}") from None
-    if N < 1:
-        raise ValueError(f"N must be an integer >= 1, got {N}")
+    if not 1 <= N <= MAX_HORIZON:
+        raise ValueError(f"N must be an integer in [1, {MAX_HORIZON}], got {str(N):.80}")
     return N
 
 

@@ -50,11 +50,11 @@ def parse_strategy(strategy, nx: int | None = None) -> tuple[str, int | None]:
             count = None
         if count is not None:
             if name == "grid" and count < 2:
-                raise ValueError(f"grid:k needs k >= 2, got {strategy!r}")
+                raise ValueError(f"strategy grid:k needs k >= 2, got {strategy!r}")
             if name == "random" and count < 1:
-                raise ValueError(f"random:m needs m >= 1, got {strategy!r}")
+                raise ValueError(f"strategy random:m needs m >= 1, got {strategy!r}")
             if name == "grid" and nx is not None and count ** nx > _MAX_GRID:
-                raise ValueError(f"grid:{count} gives {count}^{nx} = {count ** nx} points "
+                raise ValueError(f"strategy grid:{count} gives {count ** nx} points "
                                  f"> {_MAX_GRID}")
             return name, count
     raise ValueError(f"unknown strategy {strategy!r}; valid: {', '.join(STRATEGIES)}")
@@ -132,7 +132,7 @@ def _select_grid(ZT, z0, lo, hi, k):
     nx = lo.shape[0]
     total = k ** nx
     if total > _MAX_GRID:
-        raise ValueError(f"grid:{k} gives {k}^{nx} = {total} points > {_MAX_GRID}")
+        raise ValueError(f"strategy grid:{k} gives {k}^{nx} = {total} points > {_MAX_GRID}")
     axis = lo + (hi - lo) * (np.arange(k) / (k - 1))[:, None]  # (k, nx), exact bounds
     axis[-1] = hi
     radix = k ** np.arange(nx)

@@ -286,6 +286,8 @@ class UniformSetFilter:
         x = real_array("x", x)
         if x.shape != (self._nx,):
             raise ValueError(f"x must have shape ({self._nx},), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError("x must be finite")
         return bool(((x >= self._lo) & (x <= self._hi)).all())
 
     def time_update(self, A, B, u) -> None:
