@@ -320,42 +320,86 @@ def test_kalman_prior_from_box_matches_the_uniform_moments():
 
 
 # ----------------------------------------------------------------------------- nonlinear plant
+def oracle_box_update(lo, hi, A, B, u, y, rho, r, rate):
+    """The interval filter written independently: time update as the extreme images of the
+    2^6 box corners (eq. 15-16), data update as interval intersection (eq. 17) with the
+    documented recovery of an empty intersection (strip taken, velocity widened by gap*rate)."""
+    import itertools
+
+    corners = np.array(list(itertools.product(*zip(lo, hi, strict=True))))
+    images = corners @ A.T + B @ u
+    lo, hi = images.min(axis=0) - rho, images.max(axis=0) + rho
+    for i in range(len(y)):
+        y_lo, y_hi = y[i] - r[i], y[i] + r[i]
+        if y_lo > hi[i]:
+            hi[3 + i] += (y_lo - hi[i]) * rate
+            lo[i], hi[i] = y_lo, y_hi
+        elif y_hi < lo[i]:
+            lo[3 + i] -= (lo[i] - y_hi) * rate
+            lo[i], hi[i] = y_lo, y_hi
+        else:
+            lo[i], hi[i] = max(lo[i], y_lo), min(hi[i], y_hi)
+    return lo, hi
+
+
 def containment(policy, env, seed):
-    """Fractions of the steps of one episode whose true state lies in the policy's box."""
+    """One episode: the fractions of steps whose true state lies in the policy's box, the same
+    fractions for the boxes of :func:`oracle_box_update` replayed on the recorded models,
+    inputs and measurements, and the largest box difference between the two."""
+    model = policy.model
     obs, _ = env.reset(seed=seed)
     x = true_state(env)
-    pose_in = full_in = steps = 0
+    states, boxes, oracle, worst = [], [], [], 0.0
     info = None
+    lo = hi = model_ab = None
     while True:
         action, _ = policy.predict(obs, episode_start=info is None)
         diag = policy.diagnostics()  # the box of the state at this step, x
-        inside = (x >= diag.lower) & (x <= diag.upper)
-        pose_in += bool(inside[:3].all())
-        full_in += bool(inside.all())
-        steps += 1
+        y, _, prev_action = model.split(obs)
+        if lo is None:
+            lo, hi = diag.lower.copy(), diag.upper.copy()  # the prior box (eq. 14)
+        else:
+            lo, hi = oracle_box_update(lo, hi, *model_ab, prev_action * model.torque_limit, y,
+                                       model.rho, model.r, 1.0 / model.Ts)
+        scale = np.maximum(np.abs(diag.upper - diag.lower), 1e-9)
+        worst = max(worst, float(np.max(np.abs(np.concatenate(
+            [(lo - diag.lower) / scale, (hi - diag.upper) / scale])))))
+        model_ab = policy._rows[0].model  # the model of this step, used by the next time update
+        states.append(x)
+        boxes.append((diag.lower, diag.upper))
+        oracle.append((lo.copy(), hi.copy()))
         obs, _, terminated, truncated, info = env.step(action)
         x = true_state(env, info)
         if terminated or truncated:
             break
     assert not terminated
-    return steps, pose_in / steps, full_in / steps, diag.inconsistencies
+    states = np.array(states)
+
+    def fractions(bxs):
+        inside = np.array([(s >= b[0]) & (s <= b[1]) for s, b in zip(states, bxs, strict=True)])
+        return inside[:, :3].all(axis=1).mean(), inside.all(axis=1).mean()
+
+    return len(states), fractions(boxes), fractions(oracle), worst, diag.inconsistencies
 
 
-@pytest.mark.parametrize(("algorithm", "minimum"), [("positional", 0.95), ("incremental", 0.8)])
-def test_filter_box_containment_on_the_nonlinear_machine(algorithm, minimum):
-    """How often the true state of PKMTrack-v0 lies in MPCPolicy's box (point estimate).
+@pytest.mark.parametrize("algorithm", ["positional", "incremental"])
+def test_filter_box_containment_on_the_nonlinear_machine(algorithm):
+    """How often the true state of PKMTrack-v0 lies in MPCPolicy's box (point estimate),
+    checked against the same figure from an independent interval filter.
 
     The filter's model is the LSU linearisation at the box centre, so on the nonlinear machine
-    the box is not guaranteed; the paper's positional MPC (Exp. 1) must keep the pose in it.
+    the box is not guaranteed (issue 8 §3); the figure is reported, the filter is checked.
     """
     env = make_env()
-    steps, pose_fraction, full_fraction, bad = containment(
+    steps, (pose_f, full_f), (pose_o, full_o), worst, bad = containment(
         MPCPolicy.from_env(env, algorithm=algorithm), env, seed=0)
     print(f"\n{algorithm} point: filter box containment over {steps} steps: pose "
-          f"{pose_fraction:.4f}, full state {full_fraction:.4f}, inconsistencies {bad}")
+          f"{pose_f:.4f} (oracle {pose_o:.4f}), full state {full_f:.4f} (oracle {full_o:.4f}), "
+          f"inconsistencies {bad}, largest box difference {worst:.1e} of the width")
     assert steps == 700
-    assert 0.0 <= full_fraction <= pose_fraction <= 1.0
-    assert pose_fraction >= minimum
+    assert worst < 1e-6  # the two filters agree far below any box width
+    assert abs(pose_f - pose_o) <= 1 / steps and abs(full_f - full_o) <= 1 / steps
+    assert full_f <= pose_f
 
 
 # ----------------------------------------------------------------------------- saturation
@@ -430,26 +474,53 @@ def test_printed_incremental_action_shifts_by_the_previous_action():
     ids=COMBO_IDS + ["positional-vertices", "incremental-vertices"],
 )
 def test_diagnostics_are_consistent(algorithm, estimate, selection):
+    """Every diagnostic against an oracle: the cost (26)/(27) and its minimiser rebuilt by
+    simulating the step's model (A_t, B_t) from the chosen point and solving the least squares
+    with numpy.linalg.lstsq, independently of controllers.mpc."""
     env = make_env()
     policy = policy_for(env, algorithm, estimate, selection)
     limit = policy.model.torque_limit
+    w = policy.weights
     obs, _ = env.reset(seed=8)
+    N = policy.N
     for k in range(25):
         action, _ = policy.predict(obs, episode_start=k == 0)
         d = policy.diagnostics()
         assert isinstance(d, MPCDiagnostics)
-        assert d.cost >= 0.0 and np.isfinite(d.cost)
         assert d.solve_time > 0.0
         assert d.point.shape == d.lower.shape == d.upper.shape == (6,)
         assert np.all(d.lower <= d.upper)
         assert np.all(d.lower <= d.point) and np.all(d.point <= d.upper)
         if estimate == "point":
             np.testing.assert_allclose(d.point, 0.5 * (d.lower + d.upper), rtol=0, atol=1e-15)
-        np.testing.assert_allclose(d.problem.cost(d.point), d.cost, rtol=1e-12, atol=1e-18)
-        np.testing.assert_allclose(d.problem.control(d.point), d.torque, rtol=1e-12,
-                                   atol=1e-15)
+        A, B = policy._rows[0].model
+        _, preview, prev_action = policy.model.split(obs)
+        u_prev = prev_action * limit
+
+        def residual(u_flat, A=A, B=B, preview=preview, u_prev=u_prev, point=d.point):
+            U = u_flat.reshape(N, 4)
+            x, out = point.copy(), []
+            for j in range(N):
+                x = A @ x + B @ U[j]
+                out.append(w.q_yw @ (OUTPUT_MATRIX @ x - preview[j]))
+            if algorithm == "positional":
+                out += [w.q_u @ u for u in U]
+            else:
+                out += [w.q_du @ du for du in np.diff(np.vstack([u_prev, U]), axis=0)]
+            return np.concatenate(out)
+
+        r0 = residual(np.zeros(4 * N))
+        J_mat = np.column_stack([residual(e) - r0 for e in np.eye(4 * N)])
+        U_ref, *_ = np.linalg.lstsq(J_mat, -r0, rcond=None)
+        J_ref = float(np.sum((J_mat @ U_ref + r0) ** 2))
+        planned = d.problem.sequence(d.point).ravel()
+        assert d.cost == pytest.approx(J_ref, rel=1e-7)
+        assert float(np.sum(residual(planned) ** 2)) == pytest.approx(J_ref, rel=1e-7)
+        scale = np.abs(U_ref[:4]).max()
+        np.testing.assert_allclose(d.torque, U_ref[:4], rtol=1e-7, atol=1e-7 * scale)
         np.testing.assert_array_equal(action,
                                       np.clip(d.torque / limit, -1, 1).astype(np.float32))
+        assert d.saturated == bool(np.any(np.abs(d.torque) > limit))
         assert isinstance(d.inconsistencies, int) and d.inconsistencies >= 0
         obs, *_ = env.step(action)
 
