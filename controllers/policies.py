@@ -46,7 +46,7 @@ def _episode_starts(episode_start, n: int) -> np.ndarray:
     if arr.dtype.kind not in "biuf" or arr.shape not in ((), (1,), (n,)):
         raise ValueError(f"episode_start must be a boolean or {n} booleans, got "
                          f"{episode_start!r:.80}")
-    if not np.isin(arr, (0, 1)).all():
+    if not ((arr == 0) | (arr == 1)).all():
         raise ValueError(f"episode_start must hold booleans (0/1), got {episode_start!r:.80}")
     return np.broadcast_to(arr.astype(bool), (n,))
 
@@ -338,6 +338,9 @@ class MPCPolicy(BasePolicy):
         self.backend = backend
         self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
+        # Model update (eq. 3-8): the nominal model's compiled one-state path where it exists
+        # (pkm_env.nominal.NominalModel.discretize), else pkm_env.lsu.discretize.
+        self._model_discretizes = callable(getattr(model, "discretize", None))
         bound = real_array("initial_velocity_bound", initial_velocity_bound)
         if bound.shape not in ((), (1,), (3,)):
             raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
@@ -400,7 +403,10 @@ class MPCPolicy(BasePolicy):
                 est.time_update(row.model[0], row.model[1], u_prev)
                 est.data_update(y)
         center = est.center
-        A, B = discretize(self.robot, center, self.model.Ts)
+        if self._model_discretizes:
+            A, B = self.model.discretize(center)
+        else:
+            A, B = discretize(self.robot, center, self.model.Ts)
         solved = None
         if compiled:
             solved = self._compiled_step(A, B, preview, y, row.x_prev, u_prev, est)
