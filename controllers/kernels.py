@@ -361,6 +361,57 @@ def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - c
 
 # ---------------------------------------------------------------------------- MPC
 @njit(cache=True)
+def _apply_q(KT, beta, top, nU, Y):  # pragma: no cover - compiled
+    """First ``nU`` rows of ``Q [Y; 0]`` for the Householder factor of :func:`mpc_step`."""
+    nrow, nK = KT.shape
+    ncol = Y.shape[1]
+    X = np.zeros((nK, ncol))
+    for i in range(nrow):
+        for c in range(ncol):
+            X[i, c] = Y[i, c]
+    for c in range(nrow - 1, -1, -1):  # Q = H_0 ... H_{n-1}: the last reflector acts first
+        t = top[c]
+        for c2 in range(ncol):
+            s = 0.0
+            for i in range(c, t):
+                s += KT[c, i] * X[i, c2]
+            for i in range(nU, nU + c + 1):
+                s += KT[c, i] * X[i, c2]
+            s *= beta[c]
+            for i in range(c, t):
+                X[i, c2] -= s * KT[c, i]
+            for i in range(nU, nU + c + 1):
+                X[i, c2] -= s * KT[c, i]
+    return X[:nU]
+
+
+@njit(cache=True)
+def decision(KT, beta, top, z0, Z, lam):  # pragma: no cover - compiled
+    """``(U0, KU)`` with ``U(x) = U0 - KU x`` (eq. 36) from the factor of :func:`mpc_step`.
+
+    Not needed for the control (which uses the chosen point only): the policy calls it when
+    diagnostics or a fallback ask for the whole plan.
+    """
+    nrow, nx = Z.shape
+    nU = KT.shape[1] - nrow
+    nu = lam.shape[0]
+    Y = np.empty((nrow, 1 + nx))
+    for i in range(nrow):
+        Y[i, 0] = z0[i]
+        for c in range(nx):
+            Y[i, 1 + c] = Z[i, c]
+    X = _apply_q(KT, beta, top, nU, Y)
+    U0 = np.empty(nU)
+    KU = np.empty((nU, nx))
+    for k in range(nU):
+        inv = 1.0 / lam[k % nu]
+        U0[k] = X[k, 0] * inv
+        for c in range(nx):
+            KU[k, c] = X[k, 1 + c] * inv
+    return U0, KU
+
+
+@njit(cache=True)
 def _cost(Z, z0, x):  # pragma: no cover - compiled
     m, n = Z.shape
     J = 0.0
@@ -390,8 +441,9 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
 
     Returns
     -------
-    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), U0 (N nu,),
-    KU (N nu, nx)) with ``c_z = z0 - Z x``, ``U = U0 - KU x`` and the torque of eq. (38)/(39).
+    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), KT, beta, top) with
+    ``c_z = z0 - Z x`` and the torque of eq. (38)/(39); ``(KT, beta, top)`` is the Householder
+    factor, from which :func:`decision` gives the whole plan ``U = U0 - KU x``.
     """
     N, ny = W.shape
     nx = A.shape[0]
@@ -509,31 +561,6 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
             Y[i, c] = s / rdiag[i]
     z0 = Y[:, 0].copy()
     Zs = Y[:, 1:].copy()
-    # Lam U = H^T M^-1 b = Q_top R^-T b: apply Q to [z; 0] (reflectors in reverse order).
-    X = np.zeros((nK, ncol))
-    for i in range(nrow):
-        for c in range(ncol):
-            X[i, c] = Y[i, c]
-    for c in range(nrow - 1, -1, -1):
-        t = top[c]
-        for c2 in range(ncol):
-            s = 0.0
-            for i in range(c, t):
-                s += KT[c, i] * X[i, c2]
-            for i in range(nU, nU + c + 1):
-                s += KT[c, i] * X[i, c2]
-            s *= beta[c]
-            for i in range(c, t):
-                X[i, c2] -= s * KT[c, i]
-            for i in range(nU, nU + c + 1):
-                X[i, c2] -= s * KT[c, i]
-    U0 = np.empty(nU)
-    KU = np.empty((nU, nx))
-    for k in range(nU):
-        inv = 1.0 / lam[k % nu]
-        U0[k] = X[k, 0] * inv
-        for c in range(nx):
-            KU[k, c] = X[k, 1 + c] * inv
     # Point selection
     status = 0
     point = 0.5 * (lo + hi)
@@ -557,15 +584,19 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
         if best_i >= 0:
             for b in range(nx):
                 point[b] = hi[b] if (best_i >> b) & 1 else lo[b]
-    cost = _cost(Zs, z0, point)
+    # The control needs Lam U at the chosen point only: one column through Q.
+    cz = np.empty((nrow, 1))
+    cost = 0.0
+    for i in range(nrow):
+        e = z0[i]
+        for c in range(nx):
+            e -= Zs[i, c] * point[c]
+        cz[i, 0] = e
+        cost += e * e
+    X = _apply_q(KT, beta, top, nU, cz)
     torque = np.empty(nu)
     for b in range(nu):
-        s = U0[b]
-        for c in range(nx):
-            s -= KU[b, c] * point[c]
-        if mode != POSITIONAL:
-            s += u_prev[b]
-        torque[b] = s
+        torque[b] = X[b, 0] / lam[b] + (u_prev[b] if mode != POSITIONAL else 0.0)
     if not (math.isfinite(cost) and np.isfinite(torque).all()):
         status = 2
-    return status, cost, point, torque, z0, Zs, U0, KU
+    return status, cost, point, torque, z0, Zs, KT, beta, top

@@ -16,6 +16,7 @@ between episodes.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -33,6 +34,12 @@ from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
 
 _C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
+
+
+def _compiled_problem(algorithm, N, z0, Z, KT, beta, top, lam, u_prev) -> MPCStep:
+    """The :class:`MPCStep` of a compiled step (plan from the stored Householder factor)."""
+    U0, KU = _kernels.decision(KT, beta, top, z0, Z, lam)
+    return MPCStep(algorithm, N, z0, Z, U0, KU, u_prev)
 
 
 def _episode_starts(episode_start, n: int) -> np.ndarray:
@@ -240,8 +247,8 @@ class _MPCRow:
     def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
         if self._diagnostics is None and self.last is not None:
             point, cost, torque, solve_time, step = self.last
-            if isinstance(step, tuple):
-                step = MPCStep(*step)
+            if not isinstance(step, MPCStep):
+                step = step()
                 self.last = (point, cost, torque, solve_time, step)
             est = self.estimator
             self._diagnostics = MPCDiagnostics(
@@ -434,7 +441,7 @@ class MPCPolicy(BasePolicy):
         mode, qy, lam, strategy = self._kernel_args
         lo, hi = est.lower, est.upper
         f64 = np.float64
-        status, cost, point, torque, z0, Z, U0, KU = _kernels.mpc_step(
+        status, cost, point, torque, z0, Z, KT, beta, top = _kernels.mpc_step(
             np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,
             np.ascontiguousarray(preview[: self.N], dtype=f64), np.ascontiguousarray(y, f64),
             np.ascontiguousarray(x_prev, f64), np.ascontiguousarray(u_prev, f64), mode, qy,
@@ -443,12 +450,12 @@ class MPCPolicy(BasePolicy):
         if status == 2:
             return None
         incremental = mode != _kernels.POSITIONAL
+        # The MPCStep (the whole plan) is only built if diagnostics() or the fallback ask.
+        step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, z0, Z, KT, beta,
+                                 top, lam, u_prev if incremental else None)
         if status == 1:  # BVLS sub-problem rank deficient: the numpy BVLS decides
+            step = step()
             point = _bvls(Z, z0, lo, hi)
-            r = z0 - np.dot(Z, point)
-            cost = float(np.dot(r, r))
-            nu = lam.shape[0]
-            torque = U0[:nu] - np.dot(KU[:nu], point) + (u_prev if incremental else 0.0)
-        # The MPCStep is only built if diagnostics() asks for it.
-        step = (self.mpc.algorithm, self.N, z0, Z, U0, KU, u_prev if incremental else None)
+            cost = step.cost(point)
+            torque = step.control(point)
         return step, point, float(cost), torque

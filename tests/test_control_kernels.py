@@ -48,6 +48,10 @@ def weights_for(rng):
                       np.diag(rng.uniform(1e-5, 1e-3, NU)))
 
 
+def lam_of(weights, algorithm):
+    return np.diag(weights.q_u if algorithm == "positional" else weights.q_du).copy()
+
+
 def run_kernel(p, mode_name, weights, strategy):
     algorithm, _, mode = MODES[mode_name]
     q_in = weights.q_u if algorithm == "positional" else weights.q_du
@@ -69,8 +73,11 @@ def numpy_step(p, mode_name, weights):
 def test_compiled_step_matches_the_numpy_path(seed, mode_name, strategy, paper_weights):
     p = machine_problem(seed)
     weights = weights_for(None if paper_weights else np.random.default_rng(seed))
-    status, cost, point, torque, z0, Z, U0, KU = run_kernel(p, mode_name, weights, strategy)
+    status, cost, point, torque, z0, Z, KT, beta, top = run_kernel(p, mode_name, weights,
+                                                                   strategy)
     assert status == 0
+    algorithm = MODES[mode_name][0]
+    U0, KU = kernels.decision(KT, beta, top, z0, Z, lam_of(weights, algorithm))
     step = numpy_step(p, mode_name, weights)
     x_ref, J_ref = step.select(p["lo"], p["hi"], strategy)
     assert cost == pytest.approx(J_ref, rel=1e-12, abs=1e-14 * float(step.z0 @ step.z0))
@@ -117,10 +124,10 @@ def test_qr_and_compiled_solutions_match_a_60_digit_reference(mode_name, seed):
     U_ref, J_ref = mp_reference(stacked, rhs, x)
     step = numpy_step(p, mode_name, weights)
     out = run_kernel(p, mode_name, weights, "center")
+    U0, KU = kernels.decision(*out[6:9], out[4], out[5], lam_of(weights, algorithm))
     scale = np.abs(U_ref).max()
     tol = max(8.0 * cond, 500.0) * np.finfo(float).eps
-    for U, J in ((step.U0 - step.KU @ x, step.cost(x)), (out[6] - out[7] @ x,
-                                                        float(np.sum((out[4] - out[5] @ x) ** 2)))):
+    for U, J in ((step.U0 - step.KU @ x, step.cost(x)), (U0 - KU @ x, out[1])):
         assert np.abs(U - U_ref).max() <= tol * scale
         assert abs(J - J_ref) <= tol * J_ref
     if algorithm == "incremental":
