@@ -24,11 +24,12 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import lsq_linear  # noqa: E402
 
+import controllers.policies  # noqa: E402
 import pkm_env  # noqa: E402,F401
 from controllers.mpc import bvls  # noqa: E402
 from controllers.policies import MPCPolicy  # noqa: E402
 from pkm_env.lsu import discretize  # noqa: E402
-from pkm_env.robot import PKMRobot, RobotParams  # noqa: E402
+from pkm_env.robot import RobotParams  # noqa: E402
 
 CONFIGS = (
     ("positional", "point", None),
@@ -49,6 +50,17 @@ def _median_us(fun, repeat: int = 20) -> float:
     return 1e6 * float(np.median(times))
 
 
+_MODEL_TIMES: list[float] = []
+
+
+def _timed_discretize(robot, state, Ts):
+    """pkm_env.lsu.discretize, timed: the model update's share of each step."""
+    tic = time.perf_counter()
+    out = discretize(robot, state, Ts)
+    _MODEL_TIMES.append(time.perf_counter() - tic)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=700, help="control steps per config")
@@ -56,15 +68,16 @@ def main(argv=None) -> int:
                         help="steps at which the box-selection solvers are compared")
     args = parser.parse_args(argv)
     env = gym.make("PKMTrack-v0", robot_params=RobotParams(torque_limit=1e4))
-    robot = PKMRobot(env.unwrapped.nominal_model.robot_params)
+    controllers.policies.discretize = _timed_discretize
     print(f"{'algorithm':<12}{'estimate':<16}{'backend':<8}{'median µs/step':>15}{'p90':>8}"
-          f"{'model upd. µs':>14}{'bvls µs':>10}{'lsq_linear µs':>15}")
+          f"{'model upd. µs':>14}{'rest µs':>9}{'bvls µs':>10}{'lsq_linear µs':>15}")
     for algorithm, estimate, selection in CONFIGS:
         for backend in ("auto", "numpy"):
             policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
                                         selection=selection, backend=backend)
             obs, _ = env.reset(seed=0)
-            step_times, problems, centers = [], [], []
+            step_times, problems = [], []
+            _MODEL_TIMES.clear()
             every = max(1, args.steps // args.solver_samples)
             for k in range(args.steps):
                 tic = time.perf_counter()
@@ -73,15 +86,16 @@ def main(argv=None) -> int:
                 if k % every == 0:
                     diag = policy.diagnostics()
                     problems.append((diag.problem, diag.lower, diag.upper))
-                    centers.append(0.5 * (diag.lower + diag.upper))
                 obs, _, terminated, truncated, _ = env.step(action)
                 if terminated or truncated:
                     break
-            model = np.median([_median_us(lambda c=c: discretize(robot, c, 0.01))
-                               for c in centers[:10]])
+            # The nominal model's own compiled path, when it has one, is not timed here.
+            model = 1e6 * np.median(_MODEL_TIMES) if _MODEL_TIMES else float("nan")
+            rest = 1e6 * np.median(np.array(step_times) - np.array(_MODEL_TIMES)) \
+                if len(_MODEL_TIMES) == len(step_times) else float("nan")
             label = estimate if selection is None else f"set/{selection}"
             line = (f"{algorithm:<12}{label:<16}{backend:<8}{1e6 * np.median(step_times):>15.0f}"
-                    f"{1e6 * np.percentile(step_times, 90):>8.0f}{model:>14.0f}")
+                    f"{1e6 * np.percentile(step_times, 90):>8.0f}{model:>14.0f}{rest:>9.0f}")
             if selection == "optimal" and backend == "numpy":
                 ours = np.median([_median_us(lambda p=p: bvls(p[0].Z, p[0].z0, p[1], p[2]))
                                   for p in problems])
