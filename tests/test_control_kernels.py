@@ -236,3 +236,33 @@ def test_compiled_policy_tracks_the_numpy_policy(algorithm, form, estimate, sele
         assert d_fast.problem.cost(d_fast.point) == pytest.approx(d_fast.cost, rel=1e-12)
         obs, *_ = env.step(a_ref)
     assert fast._kernel_args is not None and ref._kernel_args is None
+
+
+@pytest.mark.parametrize("status", [1, 2])
+def test_policy_falls_back_when_the_kernel_asks(monkeypatch, status):
+    """Status 1 (BVLS needs the numpy solver) and 2 (numpy path): same actions as numpy."""
+    env = gym.make("PKMTrack-v0")
+    kw = dict(algorithm="incremental", estimate="set", selection="optimal")
+    ref = MPCPolicy.from_env(env, backend="numpy", **kw)
+    obs, _ = env.reset(seed=4)
+    observations = [obs]
+    for _ in range(5):
+        obs, *_ = env.step(ref.predict(obs)[0])
+        observations.append(obs)
+    ref.reset()
+    expected = [ref.predict(o)[0] for o in observations]
+    real = kernels.mpc_step
+    calls = []
+
+    def degraded(*args):
+        out = real(*args)
+        calls.append(1)
+        return (status,) + out[1:]
+
+    monkeypatch.setattr(kernels, "mpc_step", degraded)
+    fast = MPCPolicy.from_env(env, **kw)
+    for o, a in zip(observations, expected, strict=True):
+        np.testing.assert_allclose(fast.predict(o)[0], a, rtol=1e-6, atol=1e-7)
+        d = fast.diagnostics()
+        assert d.problem.cost(d.point) == pytest.approx(d.cost, rel=1e-12)
+    assert len(calls) == len(observations)
