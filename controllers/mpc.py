@@ -5,7 +5,10 @@ over-determined system whose right-hand side is affine in the chosen point estim
 of the set estimate (18):
 
 - *positional* (eq. 20, 26, 31, 33, 38): decision ``U_t = [u_t; ...; u_{t+N-1}]``;
-- *incremental* (eq. 21-25, 27, 34, 35, 39): decision ``dU_t = [du_t; ...; du_{t+N-1}]``.
+- *incremental* (eq. 21-25, 27, 34, 35, 39): decision ``dU_t = [du_t; ...; du_{t+N-1}]``,
+  with the free response in the *model form* (default: the nominal model's own increment into
+  the candidate point) or as *printed* in eq. (25) (measured ``y_t``, difference of chosen
+  points); see :class:`SquareRootMPC` and ``docs/model.md`` section 9.
 
 Because the QR factors do not depend on ``x_hat``, :meth:`SquareRootMPC.setup` factorises once
 per step and returns an :class:`MPCStep` in which the loss vector ``c_z`` (eq. 37) and the
