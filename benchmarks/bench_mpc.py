@@ -5,9 +5,11 @@ discretisation), square-root MPC and point selection, i.e. one ``MPCPolicy.predi
 a ``PKMTrack-v0`` observation.  Prints the median (and 90th percentile) over an episode for
 the selections ``center`` (point estimate), ``vertices`` and ``optimal``, both algorithms
 (incremental in the default model form) and both backends (``auto``: compiled kernels of
-``controllers/kernels.py``; ``numpy``: the reference path), the share of the model update
-(``pkm_env.lsu.discretize``) in it, and, on the same problems, the exact box selection by
-``controllers.mpc.bvls`` beside ``scipy.optimize.lsq_linear(method="bvls")``.
+``controllers/kernels.py``; ``numpy``: the reference path), the model update alone (the
+nominal model's ``discretize`` if it has one, else ``pkm_env.lsu.discretize``; timed in a
+tight loop, so "rest" = step - model update is an upper estimate of the controller's share),
+and, on the same problems, the exact box selection by ``controllers.mpc.bvls`` beside
+``scipy.optimize.lsq_linear(method="bvls")``.
 Targets (issue 9): full step at most 100 µs, goal 50 µs.
 """
 
@@ -24,12 +26,11 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import lsq_linear  # noqa: E402
 
-import controllers.policies  # noqa: E402
 import pkm_env  # noqa: E402,F401
 from controllers.mpc import bvls  # noqa: E402
 from controllers.policies import MPCPolicy  # noqa: E402
 from pkm_env.lsu import discretize  # noqa: E402
-from pkm_env.robot import RobotParams  # noqa: E402
+from pkm_env.robot import PKMRobot, RobotParams  # noqa: E402
 
 CONFIGS = (
     ("positional", "point", None),
@@ -50,17 +51,6 @@ def _median_us(fun, repeat: int = 20) -> float:
     return 1e6 * float(np.median(times))
 
 
-_MODEL_TIMES: list[float] = []
-
-
-def _timed_discretize(robot, state, Ts):
-    """pkm_env.lsu.discretize, timed: the model update's share of each step."""
-    tic = time.perf_counter()
-    out = discretize(robot, state, Ts)
-    _MODEL_TIMES.append(time.perf_counter() - tic)
-    return out
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=700, help="control steps per config")
@@ -68,7 +58,13 @@ def main(argv=None) -> int:
                         help="steps at which the box-selection solvers are compared")
     args = parser.parse_args(argv)
     env = gym.make("PKMTrack-v0", robot_params=RobotParams(torque_limit=1e4))
-    controllers.policies.discretize = _timed_discretize
+    nominal = env.unwrapped.nominal_model
+    robot = PKMRobot(nominal.robot_params)
+    # The model update the policy runs: the nominal model's own one-state path if it has one.
+    model_update = getattr(nominal, "discretize", None)
+    if not callable(model_update):
+        def model_update(state):
+            return discretize(robot, state, nominal.Ts)
     print(f"{'algorithm':<12}{'estimate':<16}{'backend':<8}{'median µs/step':>15}{'p90':>8}"
           f"{'model upd. µs':>14}{'rest µs':>9}{'bvls µs':>10}{'lsq_linear µs':>15}")
     for algorithm, estimate, selection in CONFIGS:
@@ -76,8 +72,7 @@ def main(argv=None) -> int:
             policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
                                         selection=selection, backend=backend)
             obs, _ = env.reset(seed=0)
-            step_times, problems = [], []
-            _MODEL_TIMES.clear()
+            step_times, problems, centers = [], [], []
             every = max(1, args.steps // args.solver_samples)
             for k in range(args.steps):
                 tic = time.perf_counter()
@@ -86,13 +81,12 @@ def main(argv=None) -> int:
                 if k % every == 0:
                     diag = policy.diagnostics()
                     problems.append((diag.problem, diag.lower, diag.upper))
+                    centers.append(0.5 * (diag.lower + diag.upper))
                 obs, _, terminated, truncated, _ = env.step(action)
                 if terminated or truncated:
                     break
-            # The nominal model's own compiled path, when it has one, is not timed here.
-            model = 1e6 * np.median(_MODEL_TIMES) if _MODEL_TIMES else float("nan")
-            rest = 1e6 * np.median(np.array(step_times) - np.array(_MODEL_TIMES)) \
-                if len(_MODEL_TIMES) == len(step_times) else float("nan")
+            model = np.median([_median_us(lambda c=c: model_update(c)) for c in centers[:10]])
+            rest = 1e6 * np.median(step_times) - model
             label = estimate if selection is None else f"set/{selection}"
             line = (f"{algorithm:<12}{label:<16}{backend:<8}{1e6 * np.median(step_times):>15.0f}"
                     f"{1e6 * np.percentile(step_times, 90):>8.0f}{model:>14.0f}{rest:>9.0f}")
