@@ -600,3 +600,25 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
     if not (math.isfinite(cost) and np.isfinite(torque).all()):
         status = 2
     return status, cost, point, torque, z0, Zs, KT, beta, top
+
+
+def warmup() -> None:
+    """Compile (or load from the cache) every kernel for the signatures the policies use.
+
+    Call once in a parent process before forking workers, so that they share the compiled
+    code instead of each compiling it (~25 s cold on the 2-core VM, ~0.4 s from the cache).
+    """
+    nx, nu, ny, N = 6, 4, 3, 10
+    A = np.eye(nx)
+    B = np.zeros((nx, nu))
+    B[ny:] = np.eye(ny, nu)
+    C = np.ascontiguousarray(np.eye(ny, nx))
+    lo, hi = -np.ones(nx), np.ones(nx)
+    for mode in (POSITIONAL, MODEL, PRINTED):
+        for strategy in (CENTER, VERTICES, OPTIMAL):
+            out = mpc_step(A, B, C, np.zeros((N, ny)), np.zeros(ny), np.zeros(nx),
+                           np.zeros(nu), mode, np.ones(ny), np.ones(nu), lo, hi, strategy)
+    decision(out[6], out[7], out[8], out[4], out[5], np.ones(nu))
+    filter_update(lo.copy(), hi.copy(), A, B, np.zeros(nu), np.zeros(ny), np.ones(ny),
+                  np.zeros(nx), 1e-15, -1.0)
+    bvls_box(np.eye(nx), np.ones(nx), lo, hi)

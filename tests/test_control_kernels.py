@@ -266,3 +266,21 @@ def test_policy_falls_back_when_the_kernel_asks(monkeypatch, status):
         d = fast.diagnostics()
         assert d.problem.cost(d.point) == pytest.approx(d.cost, rel=1e-12)
     assert len(calls) == len(observations)
+
+
+def test_warmup_compiles_the_signatures_the_policy_uses():
+    kernels.warmup()
+    before = {f: len(f.signatures) for f in (kernels.mpc_step, kernels.filter_update,
+                                             kernels.decision, kernels.bvls_box)}
+    assert all(n >= 1 for n in before.values())
+    env = gym.make("PKMTrack-v0")
+    obs, _ = env.reset(seed=0)
+    for kw in ({}, dict(algorithm="incremental", estimate="set", selection="optimal"),
+               dict(algorithm="incremental", incremental_form="printed", estimate="set",
+                    selection="vertices")):
+        policy = MPCPolicy.from_env(env, **kw)
+        for _ in range(3):
+            obs, *_ = env.step(policy.predict(obs)[0])
+        policy.diagnostics().problem.sequence(policy.diagnostics().point)
+    # No new specialisation: a fresh process pays no compilation after warmup().
+    assert {f: len(f.signatures) for f in before} == before
