@@ -3,6 +3,7 @@ and against a 60-digit mpmath solution of the stacked least squares (eq. 33/35).
 
 import gymnasium as gym
 import mpmath
+import numba
 import numpy as np
 import pytest
 from _systems import C0, NU, NX, NY, double_integrator, workspace_poses
@@ -268,6 +269,7 @@ def test_policy_falls_back_when_the_kernel_asks(monkeypatch, status):
     assert len(calls) == len(observations)
 
 
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="no dispatchers with NUMBA_DISABLE_JIT=1")
 def test_warmup_compiles_the_signatures_the_policy_uses():
     kernels.warmup()
     before = {f: len(f.signatures) for f in (kernels.mpc_step, kernels.filter_update,
