@@ -46,6 +46,11 @@ def _episode_starts(episode_start, n: int) -> np.ndarray:
     """``episode_start`` as n booleans (None: no row starts), else ValueError."""
     if episode_start is None:
         return np.zeros(n, dtype=bool)
+    if type(episode_start) is np.ndarray and episode_start.dtype == np.bool_ \
+            and episode_start.shape == (n,):
+        return episode_start  # what stable-baselines3 passes: nothing to check
+    if type(episode_start) is bool:
+        return np.full(n, episode_start)
     try:
         arr = np.asarray(episode_start)
     except (TypeError, ValueError):
@@ -55,7 +60,7 @@ def _episode_starts(episode_start, n: int) -> np.ndarray:
                          f"{episode_start!r:.80}")
     if not ((arr == 0) | (arr == 1)).all():
         raise ValueError(f"episode_start must hold booleans (0/1), got {episode_start!r:.80}")
-    return np.broadcast_to(arr.astype(bool), (n,))
+    return np.full(n, arr.astype(bool)) if arr.ndim == 0 else np.resize(arr.astype(bool), n)
 
 
 def _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
@@ -428,7 +433,7 @@ class MPCPolicy(BasePolicy):
             torque = step.control(point)
         else:
             step, point, cost, torque = solved
-        action = np.clip(torque / limit, -1.0, 1.0)
+        action = np.minimum(np.maximum(torque / limit, -1.0), 1.0)  # np.clip: 2 µs of wrapper
         row.model = (A, B)
         row.x_prev = np.asarray(point, dtype=float)
         row.first = False
