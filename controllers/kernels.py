@@ -571,16 +571,33 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
         else:
             status = 1
     elif strategy == VERTICES:
+        # The centre, then the 2^nx corners in Gray-code order: consecutive corners differ on
+        # one axis, so each loss vector is the previous one plus one column (nrow flops, not
+        # nrow nx).  Equal costs keep the lowest corner index, as the numpy selection does.
         best = _cost(Zs, z0, point)
         best_i = -1
-        cand = np.empty(nx)
-        for i in range(1 << nx):
+        e = np.empty(nrow)
+        for r in range(nrow):
+            acc = z0[r]
             for b in range(nx):
-                cand[b] = hi[b] if (i >> b) & 1 else lo[b]
-            J = _cost(Zs, z0, cand)
-            if J < best:
+                acc -= Zs[r, b] * lo[b]
+            e[r] = acc
+        corner = 0
+        for k in range(1 << nx):
+            if k > 0:
+                b = 0
+                while not (k >> b) & 1:  # the bit that flips from Gray(k - 1) to Gray(k)
+                    b += 1
+                corner ^= 1 << b
+                step = hi[b] - lo[b] if (corner >> b) & 1 else lo[b] - hi[b]
+                for r in range(nrow):
+                    e[r] -= Zs[r, b] * step
+            J = 0.0
+            for r in range(nrow):
+                J += e[r] * e[r]
+            if J < best or (J == best and 0 <= best_i and corner < best_i):
                 best = J
-                best_i = i
+                best_i = corner
         if best_i >= 0:
             for b in range(nx):
                 point[b] = hi[b] if (best_i >> b) & 1 else lo[b]
