@@ -90,8 +90,14 @@ BAD_POLICY_ARGS = {
                          st.just(MPCWeights(np.eye(2), np.eye(4), np.eye(4))),
                          st.just(np.eye(3))),
     "filter": st.one_of(GARBAGE, st.sampled_from(["Set", "particle"])),
-    "initial_velocity_bound": st.one_of(bad_array((3,)), st.sampled_from([-1.0, [1, -1, 1]])),
-    "seed": st.one_of(GARBAGE, st.sampled_from([-1, 1.5, True, "3"])),
+    # (a scalar bound is valid: it applies to all three velocities)
+    "initial_velocity_bound": st.one_of(
+        bad_array((3,)).filter(lambda v: not (isinstance(v, np.ndarray) and v.shape == ()
+                                              and np.isfinite(v) and v >= 0)),
+        st.sampled_from([-1.0, [1, -1, 1]])),
+    # Any non-negative int is a valid seed (numpy's SeedSequence takes big ints too).
+    "seed": st.one_of(GARBAGE.filter(lambda v: not isinstance(v, int)),
+                      st.sampled_from([-1, 1.5, True, "3"])),
     "incremental_form": st.one_of(GARBAGE, st.sampled_from(["literal", "Model"])),
     "backend": st.one_of(GARBAGE, st.sampled_from(["numba", "jax"])),
 }
@@ -200,7 +206,9 @@ def test_filter_constructor_rejects_bad_arguments(data, name):
     kw[name] = value
     if name == "C":
         kw["velocity_recovery"] = None
-    raises_naming(lambda: UniformSetFilter(**kw), name, "lower", "upper")
+    # A length that is valid alone may contradict another argument: that one may be named.
+    raises_naming(lambda: UniformSetFilter(**kw), name, *(kw if name in ("rho", "r") else
+                                                          ("lower", "upper")))
     fresh = UniformSetFilter(RHO, R, LO, HI, velocity_recovery=100.0)
     np.testing.assert_array_equal(filter_trace(fresh), FILTER_REFERENCE)
 
