@@ -16,19 +16,134 @@ between episodes.
 
 from __future__ import annotations
 
+import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from controllers import kernels as _kernels
+from controllers._checks import horizon, real_array
+from controllers.bvls import _bvls
 from controllers.kalman import KalmanFilter
-from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC
+from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, parse_strategy
 from controllers.set_filter import UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
 
-__all__ = ["BasePolicy", "MPCPolicy", "MPCDiagnostics", "nominal_model_of", "prior_box"]
+_C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
+
+
+def _compiled_problem(algorithm, N, z0, Z, KT, beta, top, lam, u_prev) -> MPCStep:
+    """The :class:`MPCStep` of a compiled step (plan from the stored Householder factor)."""
+    U0, KU = _kernels.decision(KT, beta, top, z0, Z, lam)
+    return MPCStep(algorithm, N, z0, Z, U0, KU, u_prev)
+
+
+def _episode_starts(episode_start, n: int) -> np.ndarray:
+    """``episode_start`` as n booleans (None: no row starts), else ValueError."""
+    if episode_start is None:
+        return np.zeros(n, dtype=bool)
+    if type(episode_start) is np.ndarray and episode_start.dtype == np.bool_ \
+            and episode_start.shape == (n,):
+        return episode_start  # what stable-baselines3 passes: nothing to check
+    if type(episode_start) is bool:
+        return np.full(n, episode_start)
+    try:
+        arr = np.asarray(episode_start)
+    except (TypeError, ValueError):
+        arr = np.asarray(None)
+    if arr.dtype.kind not in "biuf" or arr.shape not in ((), (1,), (n,)):
+        raise ValueError(f"episode_start must be a boolean or {n} booleans, got "
+                         f"{episode_start!r:.80}")
+    if not ((arr == 0) | (arr == 1)).all():
+        raise ValueError(f"episode_start must hold booleans (0/1), got {episode_start!r:.80}")
+    return np.full(n, arr.astype(bool)) if arr.ndim == 0 else np.resize(arr.astype(bool), n)
+
+
+def _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
+                     incremental_form, backend, seed) -> None:
+    """Types of MPCPolicy's arguments (values are checked where they are used)."""
+    if not isinstance(model, NominalModel):
+        raise ValueError(f"model must be a NominalModel (use MPCPolicy.from_env(env)), got "
+                         f"{type(model).__name__}")
+    for name, value in (("algorithm", algorithm), ("estimate", estimate), ("filter", filter),
+                        ("incremental_form", incremental_form), ("backend", backend)):
+        if not isinstance(value, str):
+            raise ValueError(f"{name} must be a string, got {value!r:.80}")
+    if selection is not None and not isinstance(selection, str):
+        raise ValueError(f"selection must be a string or None, got {selection!r:.80}")
+    horizon(N)
+    if weights is not None and not isinstance(weights, MPCWeights):
+        raise ValueError(f"weights must be an MPCWeights instance, got {type(weights).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r:.80}")
+
+
+def _kernel_args(mpc: SquareRootMPC, selection: str):
+    """(mode, qy, lam, strategy) for :func:`controllers.kernels.mpc_step`, or None if the
+    compiled path does not cover this configuration."""
+    strategies = {"center": _kernels.CENTER, "vertices": _kernels.VERTICES,
+                  "optimal": _kernels.OPTIMAL}
+    w = mpc.weights
+    q_in = w.q_u if mpc.algorithm == "positional" else w.q_du
+    diagonal = all(np.array_equal(q, np.diag(np.diag(q))) for q in (w.q_yw, q_in))
+    if selection not in strategies or not diagonal or not np.all(np.diag(q_in) != 0):
+        return None
+    if mpc.algorithm == "positional":
+        mode = _kernels.POSITIONAL
+    else:
+        mode = _kernels.MODEL if mpc.incremental_form == "model" else _kernels.PRINTED
+    return (mode, np.ascontiguousarray(np.diag(w.q_yw), dtype=np.float64),
+            np.ascontiguousarray(np.diag(q_in), dtype=np.float64), strategies[selection])
+
+
+__all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "nominal_model_of",
+           "prior_box"]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything that acts on ``PKMTrack`` observations: stable-baselines3's ``predict``.
+
+    The MPC and classical policies of :mod:`controllers`, the trained agents of
+    :mod:`controllers.agents` and an SB3 model itself all satisfy it, so evaluation code takes
+    a ``Policy`` and never asks which kind it got (``isinstance(obj, Policy)`` checks that the
+    method exists, not its signature).
+    """
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple | None]:
+        """Get the action for an observation (and optional hidden state).
+
+        Parameters
+        ----------
+        observation : ndarray, shape (obs_dim,) or (n_envs, obs_dim)
+            Observation of ``PKMTrack-v0`` (one env) or of a vector env (one row per env).
+        state : tuple, optional
+            The last hidden state (recurrent policies); policies without one return it
+            unchanged (``None``).
+        episode_start : ndarray of bool, shape (n_envs,), optional
+            True for the rows whose episode begins with this observation: their internal
+            estimate (filter box, frame stack, hidden state) is reset.
+        deterministic : bool
+            Whether to return deterministic actions (model-based policies always are).
+
+        Returns
+        -------
+        action : ndarray, float32, shape (4,) or (n_envs, 4)
+            Normalised drive torques in ``[-1, 1]``.
+        state : tuple or None
+            The next hidden state.
+        """
+        ...
 
 
 def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
@@ -75,8 +190,15 @@ class BasePolicy:
         """Forget every episode in progress."""
         self._rows.clear()
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        obs = np.asarray(observation, dtype=float)
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, tuple | None]:
+        """The :class:`Policy` protocol; each observation row keeps its own estimator."""
+        obs = real_array("observation", observation)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         if batch.ndim != 2 or batch.shape[1] != self.model.obs_dim:
@@ -86,11 +208,7 @@ class BasePolicy:
             )
         if not np.all(np.isfinite(batch)):
             raise ValueError("observation must be finite")
-        starts = (
-            np.zeros(len(batch), dtype=bool)
-            if episode_start is None
-            else np.broadcast_to(np.asarray(episode_start, dtype=bool), (len(batch),))
-        )
+        starts = _episode_starts(episode_start, len(batch))
         actions = np.empty((len(batch), N_DRIVES), dtype=np.float32)
         for i, row_obs in enumerate(batch):
             if starts[i] or i not in self._rows:
@@ -126,7 +244,25 @@ class _MPCRow:
     x_prev: np.ndarray
     model: tuple[np.ndarray, np.ndarray] | None = None  # (A, B) used for the next time update
     first: bool = True
-    diagnostics: MPCDiagnostics | None = field(default=None)
+    # (point, cost, torque, solve_time, step) of the last step; MPCDiagnostics is built from it
+    # (and the estimator's box) only when asked for, off the control path.
+    last: tuple | None = None
+    _diagnostics: MPCDiagnostics | None = None
+
+    def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
+        if self._diagnostics is None and self.last is not None:
+            point, cost, torque, solve_time, step = self.last
+            if not isinstance(step, MPCStep):
+                step = step()
+                self.last = (point, cost, torque, solve_time, step)
+            est = self.estimator
+            self._diagnostics = MPCDiagnostics(
+                point=point, cost=float(cost), lower=est.lower, upper=est.upper,
+                torque=torque, saturated=bool(np.any(np.abs(torque) > torque_limit)),
+                solve_time=solve_time, inconsistencies=getattr(est, "inconsistencies", 0),
+                problem=step,
+            )
+        return self._diagnostics
 
 
 class MPCPolicy(BasePolicy):
@@ -155,6 +291,15 @@ class MPCPolicy(BasePolicy):
     initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
         prior pose box is the first measurement ``± r`` (what that measurement proves).
     seed : seed of the generator used by ``random:m`` selection.
+    incremental_form : ``"model"`` (default) or ``"printed"``: how the incremental algorithm
+        forms its free response (see :class:`controllers.mpc.SquareRootMPC`); ``"printed"``
+        is eq. (25) read literally (measured ``y_t``, difference of chosen points).
+    backend : ``"auto"`` (default) runs the control step in compiled code
+        (:mod:`controllers.kernels`) whenever it covers the configuration — the set filter with
+        ``C = [I 0]``, diagonal weights with a nonsingular input weight, selection ``center``,
+        ``vertices`` or ``optimal`` — and numpy/scipy otherwise; ``"numpy"`` always uses the
+        numpy/scipy reference path (bit for bit the behaviour before the compiled path).  The
+        two agree to ~1e-12 relative per step.
     """
 
     def __init__(
@@ -168,7 +313,11 @@ class MPCPolicy(BasePolicy):
         filter: str = "set",
         initial_velocity_bound: float | np.ndarray = 1e-3,
         seed: int = 0,
+        incremental_form: str = "model",
+        backend: str = "auto",
     ) -> None:
+        _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
+                         incremental_form, backend, seed)
         super().__init__(model)
         if algorithm not in ("positional", "incremental"):
             raise ValueError(f"algorithm must be 'positional' or 'incremental', got {algorithm!r}")
@@ -191,26 +340,42 @@ class MPCPolicy(BasePolicy):
         )
         self.N = int(N)
         self.weights = MPCWeights.paper() if weights is None else weights
-        self.mpc = SquareRootMPC(self.N, self.weights, algorithm)
+        if (self.weights.ny, self.weights.nu) != (3, N_DRIVES):
+            raise ValueError(f"weights must be for 3 outputs and {N_DRIVES} inputs, got "
+                             f"{self.weights.ny} and {self.weights.nu}")
+        self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
+        self.incremental_form = incremental_form
+        if backend not in ("auto", "numpy"):
+            raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
+        self.backend = backend
+        self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
-        self.velocity_bound = np.broadcast_to(
-            np.asarray(initial_velocity_bound, dtype=float), (3,)
-        ).copy()
+        # Model update (eq. 3-8): the nominal model's compiled one-state path where it exists
+        # (pkm_env.nominal.NominalModel.discretize), else pkm_env.lsu.discretize.
+        self._model_discretizes = callable(getattr(model, "discretize", None))
+        bound = real_array("initial_velocity_bound", initial_velocity_bound)
+        if bound.shape not in ((), (1,), (3,)):
+            raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
+                             f"{bound.shape}")
+        self.velocity_bound = np.broadcast_to(bound, (3,)).copy()
         if not np.all(np.isfinite(self.velocity_bound)) or np.any(self.velocity_bound < 0):
             raise ValueError("initial_velocity_bound must be finite and non-negative")
+        # Validate the strategy name now rather than at the first step, without drawing from
+        # the generator (a fresh policy and a reset one must act alike).
+        try:
+            parse_strategy(self.selection, 6)
+        except ValueError as exc:
+            raise ValueError(f"selection: {exc}") from None
         self.rng = np.random.default_rng(seed)
         self._seed = seed
-        # Validate the strategy name now rather than at the first step.
-        self.mpc.setup(
-            np.eye(6), np.zeros((6, 4)), OUTPUT_MATRIX, np.zeros((self.N, 3)),
-            y=np.zeros(3), x_prev=np.zeros(6), u_prev=np.zeros(4),
-        ).select(np.zeros(6), np.zeros(6), self.selection, self.rng)
 
     @property
     def name(self) -> str:
         est = self.estimate if self.filter == "set" else "kalman"
         sel = f"/{self.selection}" if self.estimate == "set" else ""
-        return f"mpc-{self.algorithm}-{est}{sel}"
+        printed = self.algorithm == "incremental" and self.incremental_form == "printed"
+        form = "-printed" if printed else ""
+        return f"mpc-{self.algorithm}{form}-{est}{sel}"
 
     def reset(self) -> None:
         super().reset()
@@ -218,8 +383,10 @@ class MPCPolicy(BasePolicy):
 
     def diagnostics(self, row: int = 0) -> MPCDiagnostics | None:
         """Diagnostics of the last step of observation row ``row``."""
-        entry = self._rows.get(row)
-        return None if entry is None else entry.diagnostics
+        if isinstance(row, bool) or not isinstance(row, (int, np.integer)):
+            raise ValueError(f"row must be an integer, got {row!r:.80}")
+        entry = self._rows.get(int(row))
+        return None if entry is None else entry.diagnostics(self.model.torque_limit)
 
     def _new_row(self, obs: np.ndarray) -> _MPCRow:
         y, _, _ = self.model.split(obs)
@@ -239,28 +406,61 @@ class MPCPolicy(BasePolicy):
         limit = self.model.torque_limit
         u_prev = prev_action * limit
         est = row.estimator
+        compiled = (self._kernel_args is not None and isinstance(est, UniformSetFilter)
+                    and est.uses_closed_form)
         if not row.first:
-            est.time_update(row.model[0], row.model[1], u_prev)
-            est.data_update(y)
+            if compiled:
+                est.update(row.model[0], row.model[1], u_prev, y)
+            else:
+                est.time_update(row.model[0], row.model[1], u_prev)
+                est.data_update(y)
         center = est.center
-        A, B = discretize(self.robot, center, self.model.Ts)
-        step = self.mpc.setup(
-            A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_prev
-        )
-        if self.estimate == "point":
-            point, cost = center, float(step.cost(center))
+        if self._model_discretizes:
+            A, B = self.model.discretize(center)
         else:
-            point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
-        torque = step.control(point)
-        action = np.clip(torque / limit, -1.0, 1.0)
+            A, B = discretize(self.robot, center, self.model.Ts)
+        solved = None
+        if compiled:
+            solved = self._compiled_step(A, B, preview, y, row.x_prev, u_prev, est)
+        if solved is None:
+            step = self.mpc.setup(
+                A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_prev
+            )
+            if self.estimate == "point":
+                point, cost = center, float(step.cost(center))
+            else:
+                point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
+            torque = step.control(point)
+        else:
+            step, point, cost, torque = solved
+        action = np.minimum(np.maximum(torque / limit, -1.0), 1.0)  # np.clip: 2 µs of wrapper
         row.model = (A, B)
         row.x_prev = np.asarray(point, dtype=float)
         row.first = False
-        row.diagnostics = MPCDiagnostics(
-            point=row.x_prev, cost=float(cost), lower=est.lower, upper=est.upper,
-            torque=torque, saturated=bool(np.any(np.abs(torque) > limit)),
-            solve_time=time.perf_counter() - start,
-            inconsistencies=getattr(est, "inconsistencies", 0),
-            problem=step,
-        )
+        row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step)
+        row._diagnostics = None
         return action
+
+    def _compiled_step(self, A, B, preview, y, x_prev, u_prev, est):
+        """MPC and selection in one compiled call; None if the numpy path must take over."""
+        mode, qy, lam, strategy = self._kernel_args
+        lo, hi = est.lower, est.upper
+        f64 = np.float64
+        status, cost, point, torque, z0, Z, KT, beta, top = _kernels.mpc_step(
+            np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,
+            np.ascontiguousarray(preview[: self.N], dtype=f64), np.ascontiguousarray(y, f64),
+            np.ascontiguousarray(x_prev, f64), np.ascontiguousarray(u_prev, f64), mode, qy,
+            lam, lo, hi, strategy,
+        )
+        if status == 2:
+            return None
+        incremental = mode != _kernels.POSITIONAL
+        # The MPCStep (the whole plan) is only built if diagnostics() or the fallback ask.
+        step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, z0, Z, KT, beta,
+                                 top, lam, u_prev if incremental else None)
+        if status == 1:  # BVLS sub-problem rank deficient: the numpy BVLS decides
+            step = step()
+            point = _bvls(Z, z0, lo, hi)
+            cost = step.cost(point)
+            torque = step.control(point)
+        return step, point, float(cost), torque

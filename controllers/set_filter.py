@@ -16,6 +16,9 @@ import math
 import numpy as np
 from scipy.optimize import linprog
 
+from controllers import kernels as _kernels
+from controllers._checks import real_array
+
 __all__ = ["UniformSetFilter", "polytope_bounding_box"]
 
 _EPS = np.finfo(float).eps
@@ -31,7 +34,7 @@ _MAX_ENLARGE = 30
 
 
 def _vector(name, value, n=None, *, nonnegative=False):
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
         want = f"({n},)" if n is not None else "1-D"
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
@@ -43,7 +46,7 @@ def _vector(name, value, n=None, *, nonnegative=False):
 
 
 def _matrix(name, value, shape):
-    arr = np.asarray(value, dtype=float)
+    arr = real_array(name, value)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.isfinite(arr).all():
@@ -92,7 +95,7 @@ def polytope_bounding_box(lower, upper, C, y, r):
     """
     lo, hi = _box(lower, upper)
     nx = lo.shape[0]
-    C = np.asarray(C, dtype=float)
+    C = real_array("C", C)
     if C.ndim != 2 or C.shape[1] != nx:
         raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
     if not np.isfinite(C).all():
@@ -218,7 +221,11 @@ class UniformSetFilter:
         self._C = Cm
         self._C.setflags(write=False)
         if velocity_recovery is not None:
-            velocity_recovery = float(velocity_recovery)
+            rate = real_array("velocity_recovery", velocity_recovery)
+            if rate.ndim != 0:
+                raise ValueError(f"velocity_recovery must be a scalar rate (1/s), got shape "
+                                 f"{rate.shape}")
+            velocity_recovery = float(rate)
             if not np.isfinite(velocity_recovery) or velocity_recovery < 0:
                 raise ValueError("velocity_recovery must be a finite non-negative rate (1/s)")
             if not self._closed_form:
@@ -276,9 +283,11 @@ class UniformSetFilter:
 
     def contains(self, x) -> bool:
         """True if the state ``x`` (shape (nx,)) lies in the closed posterior box."""
-        x = np.asarray(x, dtype=float)
+        x = real_array("x", x)
         if x.shape != (self._nx,):
             raise ValueError(f"x must have shape ({self._nx},), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError("x must be finite")
         return bool(((x >= self._lo) & (x <= self._hi)).all())
 
     def time_update(self, A, B, u) -> None:
@@ -299,9 +308,9 @@ class UniformSetFilter:
         ``rad' = |A| rad``, then widened by ``rho`` (eq. 15).  Eq. (16) prints ``B_i u``
         inside the sum over ``j``; it is a shift of the whole row and is added once.
         """
-        A = np.asarray(A, dtype=float)
-        B = np.asarray(B, dtype=float)
-        u = np.asarray(u, dtype=float)
+        A = real_array("A", A)
+        B = real_array("B", B)
+        u = real_array("u", u)
         nx = self._nx
         if A.shape != (nx, nx):
             raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
@@ -336,6 +345,36 @@ class UniformSetFilter:
         np.subtract(cn, radn, out=lo)
         np.add(cn, radn, out=hi)
 
+    def update(self, A, B, u, y) -> None:
+        """:meth:`time_update` with ``(A, B, u)``, then :meth:`data_update` with ``y``.
+
+        For ``C = [I 0]`` both run in one compiled call (:func:`controllers.kernels.filter_update`,
+        the same arithmetic to rounding); the box is left unchanged when an argument is rejected.
+        """
+        if not self._closed_form:
+            self.time_update(A, B, u)
+            self.data_update(y)
+            return
+        nx, ny = self._nx, self._ny
+        A = np.ascontiguousarray(real_array("A", A))
+        B = np.ascontiguousarray(real_array("B", B))
+        u = np.ascontiguousarray(real_array("u", u))
+        y = np.ascontiguousarray(real_array("y", y))
+        if A.shape != (nx, nx) or B.ndim != 2 or B.shape[0] != nx or u.shape != (B.shape[1],):
+            self.time_update(A, B, u)  # raises the shape error
+        if y.shape != (ny,):
+            raise ValueError(f"y must have shape ({ny},), got {y.shape}")
+        vrec = -1.0 if self._vrec is None else self._vrec
+        status = _kernels.filter_update(self._lo, self._hi, A, B, u, y, self._r, self._rho_g,
+                                        _GUARD, vrec)
+        if status == 1:
+            self.inconsistencies += 1
+        elif status == 2:
+            self.time_update(A, B, u)  # raises the finiteness / overflow error
+            raise AssertionError("unreachable")  # pragma: no cover
+        elif status == 3:
+            raise ValueError("y must be finite")
+
     def data_update(self, y) -> None:
         """Condition the box on ``y_t - r <= C x_t <= y_t + r``, eq. (17).
 
@@ -352,7 +391,7 @@ class UniformSetFilter:
         :func:`polytope_bounding_box`.  Empty intersections are handled as described in the
         class notes.
         """
-        y = np.asarray(y, dtype=float)
+        y = real_array("y", y)
         ny = self._ny
         if y.shape != (ny,):
             raise ValueError(f"y must have shape ({ny},), got {y.shape}")
