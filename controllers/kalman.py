@@ -11,7 +11,13 @@ import numpy as np
 
 from pkm_env.lsu import OUTPUT_MATRIX
 
-__all__ = ["KalmanFilter"]
+__all__ = ["KalmanFilter", "TUNED_PROCESS_SCALE"]
+
+#: Inflation ``(pose block, velocity block)`` of ``Q = diag(rho^2 / 3)`` used by
+#: ``MPCPolicy(filter="kalman-tuned")``: the best of the log-grid search of
+#: ``experiments/kalman_tuning.py`` on the ``paper`` track, training seeds 100-104
+#: (``docs/tuning.md`` has the table).
+TUNED_PROCESS_SCALE = (1.0, 1.0)
 
 
 class KalmanFilter:
@@ -40,12 +46,32 @@ class KalmanFilter:
         self.cov = np.array(cov, dtype=float)
         if self.mean.shape != (nx,) or self.cov.shape != (nx, nx):
             raise ValueError(f"mean must be ({nx},) and cov ({nx}, {nx})")
+        self.process_scale = (1.0, 1.0)
 
     @classmethod
-    def from_box(cls, rho, r, lower, upper, C=None) -> KalmanFilter:
-        """Prior with the mean and the variances of the uniform density on ``[lower, upper]``."""
+    def from_box(cls, rho, r, lower, upper, C=None, *, process_scale=(1.0, 1.0)) -> KalmanFilter:
+        """Prior with the mean and the variances of the uniform density on ``[lower, upper]``.
+
+        ``process_scale = (s_pose, s_vel)`` multiplies the process covariance
+        ``Q = diag(rho^2 / 3)``: its first ``nx // 2`` (pose) diagonal entries by ``s_pose``,
+        the others (velocity) by ``s_vel``.  ``(1, 1)`` is the textbook filter that believes
+        the model to ``rho``; larger values tell it the model is worse (tuning, see
+        ``experiments/kalman_tuning.py``).
+        """
         lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
-        return cls(rho, r, 0.5 * (lower + upper), np.diag((upper - lower) ** 2 / 12.0), C)
+        if lower.shape != upper.shape or lower.ndim != 1:
+            raise ValueError(f"lower and upper must be 1-D of one shape, got {lower.shape} "
+                             f"and {upper.shape}")
+        if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))) or np.any(
+            lower > upper
+        ):
+            raise ValueError("lower and upper must be finite with lower <= upper")
+        scale = _process_scale(process_scale)
+        kf = cls(rho, r, 0.5 * (lower + upper), np.diag((upper - lower) ** 2 / 12.0), C)
+        nx = kf.Q.shape[0]
+        kf.Q = kf.Q * np.diag(np.where(np.arange(nx) < nx // 2, scale[0], scale[1]))
+        kf.process_scale = scale
+        return kf
 
     @property
     def center(self) -> np.ndarray:
@@ -73,3 +99,16 @@ class KalmanFilter:
         # Joseph form keeps the covariance symmetric positive semi-definite.
         ikc = np.eye(len(self.mean)) - gain @ C
         self.cov = ikc @ self.cov @ ikc.T + gain @ self.R @ gain.T
+
+
+def _process_scale(value) -> tuple[float, float]:
+    """``(s_pose, s_vel)``: two finite positive numbers (a scalar means both)."""
+    arr = np.asarray(value, dtype=float) if not isinstance(value, str) else np.array([np.nan])
+    if arr.ndim == 0:
+        arr = np.array([arr, arr])
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise ValueError(
+            f"process_scale must be a positive number or a pair (pose, velocity) of positive "
+            f"numbers, got {value!r}"
+        )
+    return float(arr[0]), float(arr[1])

@@ -21,14 +21,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controllers.kalman import KalmanFilter
+from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
+from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC
 from controllers.set_filter import UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
 
-__all__ = ["BasePolicy", "MPCPolicy", "MPCDiagnostics", "nominal_model_of", "prior_box"]
+__all__ = ["BasePolicy", "MPCPolicy", "MPCDiagnostics", "FILTERS", "nominal_model_of",
+           "prior_box"]
+
+#: State estimators of ``MPCPolicy``: the paper's set filter, the set filter with rho widened
+#: by the model-error bound (``controllers.model_error``), the Kalman filter with the textbook
+#: ``Q = diag(rho^2 / 3)`` and with ``Q`` inflated by ``controllers.kalman.TUNED_PROCESS_SCALE``.
+FILTERS = ("set", "sound", "kalman", "kalman-tuned")
 
 
 def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +158,11 @@ class MPCPolicy(BasePolicy):
     N : prediction horizon (at most the observation's preview length).
     weights : ``MPCWeights`` (default: the paper's ``Q_yw = I``, ``Q_u = 1e-2 I``,
         ``Q_du = 2.5e-5 I``).
-    filter : ``"set"`` (the paper's uniform filter) or ``"kalman"``.
+    filter : one of :data:`FILTERS`: ``"set"`` (the paper's uniform filter, eq. 15–17),
+        ``"sound"`` (the same with ``rho`` widened by ``model_error_bound(model)``, so that
+        the box holds the true state of the nonlinear machine), ``"kalman"`` (Gaussian,
+        ``Q = diag(rho^2/3)``) or ``"kalman-tuned"`` (``Q`` inflated per block by
+        ``TUNED_PROCESS_SCALE``, chosen by ``experiments/kalman_tuning.py``).
     initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
         prior pose box is the first measurement ``± r`` (what that measurement proves).
     seed : seed of the generator used by ``random:m`` selection.
@@ -174,8 +185,8 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"algorithm must be 'positional' or 'incremental', got {algorithm!r}")
         if estimate not in ("point", "set"):
             raise ValueError(f"estimate must be 'point' or 'set', got {estimate!r}")
-        if filter not in ("set", "kalman"):
-            raise ValueError(f"filter must be 'set' or 'kalman', got {filter!r}")
+        if filter not in FILTERS:
+            raise ValueError(f"filter must be one of {FILTERS}, got {filter!r}")
         if int(N) != N or not 1 <= N <= model.preview:
             raise ValueError(f"N must be an integer in [1, preview={model.preview}], got {N}")
         if estimate == "point":
@@ -184,7 +195,7 @@ class MPCPolicy(BasePolicy):
             selection = "center"
         elif selection is None:
             selection = "vertices"
-        if filter == "kalman" and estimate == "set":
+        if filter.startswith("kalman") and estimate == "set":
             raise ValueError("the Kalman filter gives a point estimate; use estimate='point'")
         self.algorithm, self.estimate, self.selection, self.filter = (
             algorithm, estimate, selection, filter
@@ -208,7 +219,8 @@ class MPCPolicy(BasePolicy):
 
     @property
     def name(self) -> str:
-        est = self.estimate if self.filter == "set" else "kalman"
+        est = {"set": self.estimate, "sound": f"sound-{self.estimate}"}.get(
+            self.filter, self.filter)
         sel = f"/{self.selection}" if self.estimate == "set" else ""
         return f"mpc-{self.algorithm}-{est}{sel}"
 
@@ -224,13 +236,17 @@ class MPCPolicy(BasePolicy):
     def _new_row(self, obs: np.ndarray) -> _MPCRow:
         y, _, _ = self.model.split(obs)
         lower, upper = prior_box(y, self.model.r, self.velocity_bound)
-        if self.filter == "set":
+        if self.filter in ("set", "sound"):
             estimator = UniformSetFilter(
                 self.model.rho, self.model.r, lower, upper,
                 velocity_recovery=1.0 / self.model.Ts,
+                model_error=model_error_bound(self.model) if self.filter == "sound" else None,
             )
         else:
-            estimator = KalmanFilter.from_box(self.model.rho, self.model.r, lower, upper)
+            estimator = KalmanFilter.from_box(
+                self.model.rho, self.model.r, lower, upper,
+                process_scale=TUNED_PROCESS_SCALE if self.filter == "kalman-tuned" else (1, 1),
+            )
         return _MPCRow(estimator=estimator, x_prev=0.5 * (lower + upper))
 
     def _act(self, row: _MPCRow, obs: np.ndarray) -> np.ndarray:

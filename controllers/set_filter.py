@@ -173,6 +173,11 @@ class UniformSetFilter:
     velocity_recovery : float, optional
         Rate in 1/s (typically ``1/Ts``) used when a measurement is inconsistent with the
         prior, see below.  Only valid with ``C = [I 0]`` and ``nx >= 2 ny``.
+    model_error : array_like, shape (nx,), optional
+        Non-negative bound on the one-step error of the linear model on the real plant, in
+        state units, added to ``rho`` in the time update (the *sound* mode; see
+        :func:`controllers.model_error.model_error_bound`).  ``None`` means zero: the box is
+        then guaranteed for the linear model only.
 
     Notes
     -----
@@ -198,8 +203,12 @@ class UniformSetFilter:
     that satisfies the model is never excluded by round-off.
     """
 
-    def __init__(self, rho, r, lower, upper, C=None, *, velocity_recovery=None):
+    def __init__(self, rho, r, lower, upper, C=None, *, velocity_recovery=None,
+                 model_error=None):
         self._rho = _vector("rho", rho, nonnegative=True).copy()
+        if model_error is not None:
+            self._rho += _vector("model_error", model_error, self._rho.shape[0],
+                                 nonnegative=True)
         self._r = _vector("r", r, nonnegative=True).copy()
         nx = self._rho.shape[0]
         ny = self._r.shape[0]

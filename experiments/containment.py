@@ -1,0 +1,171 @@
+"""Does the filter's box hold the true state?  ``python -m experiments.containment``.
+
+Privileged evaluation (the policy never sees it): after every ``env.step`` the true state
+``x_t = (info["true_pose"], info["true_velocity"])`` is compared with the box
+``[lower, upper]`` that the policy's filter reports for that step
+(``policy.diagnostics(0)`` after ``predict`` on the observation of ``x_t``).  The fractions of
+steps with each state component inside, with the whole pose inside and with the whole state
+inside are the *containment* figures of ``results/table1.md`` and of the MPC entries of the
+leaderboard.
+
+The CLI runs the study of ``docs/model.md`` ("Model-error bound"): positional and
+incremental point MPC with the paper's rho (``filter="set"``) and the sound filter
+(``filter="sound"``) on ``PKMTrack-v0``, ``PKMTrackRandom-v0`` and the +20 % mass track,
+printing containment per axis and the true RMSE (the price of the wider box).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import pkm_env  # noqa: F401  (registers the environments)
+from pkm_env.robot import POSE_DIM
+
+__all__ = ["containment_episode", "summarize_containment", "TRACKS", "main"]
+
+#: The three tracks of the study: (env id, env kwargs).
+TRACKS = {
+    "paper": ("PKMTrack-v0", {}),
+    "random": ("PKMTrackRandom-v0", {}),
+    "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}),
+}
+
+AXES = ("x", "y", "phi", "x_dot", "y_dot", "phi_dot")
+
+
+def containment_episode(env, policy, seed: int, options: dict | None = None) -> dict:
+    """Run one episode and compare the policy's box with the true state at every step.
+
+    ``policy`` must have ``predict`` and ``diagnostics(row)`` returning an object with
+    ``lower`` and ``upper`` (6,) (``MPCPolicy``).  Returns arrays over the ``T`` steps after
+    the first one: ``inside (T, 6)`` bool, ``excess (T, 6)`` (distance outside the box,
+    0 inside), ``half_width (T, 6)``, and ``true_error (T, 3)`` (true pose minus reference),
+    ``termination`` ("" if the episode ran to its end).
+    """
+    obs, _ = env.reset(seed=seed, options=options)
+    action, _ = policy.predict(obs, episode_start=np.array([True]))
+    inside, excess, half, true_error = [], [], [], []
+    termination = ""
+    while True:
+        obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
+        x = np.concatenate([info["true_pose"], info["true_velocity"]])
+        true_error.append(info["tracking_error"])
+        # The box of x_t is the one the filter holds after processing the observation of x_t.
+        action, _ = policy.predict(obs, episode_start=np.array([False]))
+        diag = policy.diagnostics(0)
+        lower, upper = np.asarray(diag.lower), np.asarray(diag.upper)
+        inside.append((x >= lower) & (x <= upper))
+        excess.append(np.maximum(lower - x, 0.0) + np.maximum(x - upper, 0.0))
+        half.append(0.5 * (upper - lower))
+        if terminated or truncated:
+            termination = info.get("termination", "") if terminated else ""
+            break
+    return {
+        "inside": np.array(inside),
+        "excess": np.array(excess),
+        "half_width": np.array(half),
+        "true_error": np.array(true_error),
+        "termination": termination,
+    }
+
+
+def summarize_containment(episodes: list[dict]) -> dict:
+    """Containment over all steps of ``episodes`` (pooled), per axis and as a whole."""
+    inside = np.concatenate([e["inside"] for e in episodes])
+    excess = np.concatenate([e["excess"] for e in episodes])
+    half = np.concatenate([e["half_width"] for e in episodes])
+    err = [np.sqrt(np.mean(e["true_error"] ** 2, axis=0)) for e in episodes]
+    return {
+        "steps": int(len(inside)),
+        "state_per_axis": inside.mean(axis=0).tolist(),
+        "pose": float(inside[:, :POSE_DIM].all(axis=1).mean()),
+        "state": float(inside.all(axis=1).mean()),
+        "max_excess": excess.max(axis=0).tolist(),
+        "median_half_width": np.median(half, axis=0).tolist(),
+        "rmse_true": np.mean(err, axis=0).tolist(),
+        "failures": int(sum(e["termination"] != "" for e in episodes)),
+    }
+
+
+def _study(track: str, algorithm: str, filt: str, seeds, incremental_form) -> dict:
+    from controllers.policies import MPCPolicy
+
+    env_id, kwargs = TRACKS[track]
+    env = gym.make(env_id, **kwargs)
+    extra = {} if incremental_form is None else {"incremental_form": incremental_form}
+    policy = MPCPolicy.from_env(env, algorithm=algorithm, filter=filt, **extra)
+    episodes = [containment_episode(env, policy, seed) for seed in seeds]
+    env.close()
+    return summarize_containment(episodes)
+
+
+def _format(rows: list[dict]) -> str:
+    lines = [
+        "| track | algorithm | filter | state in box per axis (x, y, φ, ẋ, ẏ, φ̇) [%] "
+        "| pose [%] | state [%] | true RMSE x, y, φ [1e-3] | failures |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        c = r["containment"]
+        per = ", ".join(f"{100 * v:.2f}" for v in c["state_per_axis"])
+        rmse = ", ".join(f"{1e3 * v:.3f}" for v in c["rmse_true"])
+        lines.append(f"| {r['track']} | {r['algorithm']} | {r['filter']} | {per} | "
+                     f"{100 * c['pose']:.2f} | {100 * c['state']:.2f} | {rmse} | "
+                     f"{c['failures']} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=5, help="noise seeds per configuration")
+    parser.add_argument("--first-seed", type=int, default=40000)
+    parser.add_argument("--tracks", nargs="+", default=list(TRACKS), choices=list(TRACKS))
+    parser.add_argument("--algorithms", nargs="+", default=["positional", "incremental"],
+                        choices=["positional", "incremental"])
+    parser.add_argument("--filters", nargs="+", default=["set", "sound"],
+                        choices=["set", "sound"])
+    parser.add_argument("--incremental-form", choices=["model", "printed"], default=None,
+                        help="passed to MPCPolicy (default: the policy's own default)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="JSON file to write (default: print only)")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error("--seeds must be at least 1")
+    if args.first_seed < 0:
+        parser.error("--first-seed must be non-negative")
+    if args.out is not None and args.out.exists() and args.out.is_dir():
+        parser.error(f"--out {args.out} is a directory; give a file name")
+    from controllers.model_error import model_error_bound
+    from controllers.policies import nominal_model_of
+    from experiments.evaluation import write_json_atomic
+
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    bound = model_error_bound(nominal_model_of(gym.make("PKMTrack-v0")))
+    print("model-error bound (x, y, φ, ẋ, ẏ, φ̇):", ", ".join(f"{v:.3g}" for v in bound))
+    rows = []
+    tic = time.perf_counter()
+    for track in args.tracks:
+        for algorithm in args.algorithms:
+            for filt in args.filters:
+                form = args.incremental_form if algorithm == "incremental" else None
+                rows.append({"track": track, "algorithm": algorithm, "filter": filt,
+                             "incremental_form": form,
+                             "containment": _study(track, algorithm, filt, seeds, form)})
+                print(_format(rows[-1:]).splitlines()[-1], file=sys.stderr)
+    print(_format(rows))
+    print(f"\n{len(rows)} configurations x {len(seeds)} seeds (seeds {seeds[0]}-{seeds[-1]}) "
+          f"in {time.perf_counter() - tic:.0f} s")
+    if args.out is not None:
+        write_json_atomic(args.out, {"seeds": seeds, "model_error_bound": bound.tolist(),
+                                     "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
