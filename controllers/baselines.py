@@ -4,6 +4,10 @@
   feed-forward along the reference plus PD feedback on a Kalman-filtered pose and velocity,
   the platform wrench distributed over the four redundant drives by the minimum-norm
   solution of ``J_theta^T u = F``.
+* :class:`TaskSpacePDPolicy` — what a newcomer writes first: PD on the platform pose with
+  the velocity from low-pass-filtered measurement differences and the commanded
+  acceleration mapped to minimum-norm drive torques through ``g(y)``; no model of the
+  dynamics beyond ``g``, no state estimator.
 * :class:`ZeroPolicy` and :class:`RandomPolicy` — floors.
 
 The MPC with a Kalman filter instead of the set filter is ``MPCPolicy(filter="kalman")``.
@@ -13,13 +17,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.kalman import KalmanFilter
+from controllers.kalman import KalmanFilter, process_scale_pair
 from controllers.policies import BasePolicy, prior_box
 from pkm_env.env import NominalModel
 from pkm_env.lsu import discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
 
-__all__ = ["ComputedTorquePolicy", "ZeroPolicy", "RandomPolicy"]
+__all__ = ["ComputedTorquePolicy", "TaskSpacePDPolicy", "ZeroPolicy", "RandomPolicy",
+           "TUNED_CT_PROCESS_SCALE"]
+
+#: Inflation ``(pose block, velocity block)`` of the Kalman filter's ``Q = diag(rho^2 / 3)``
+#: for ``ComputedTorquePolicy`` (the ``computed-torque-tuned`` entry): the best of the
+#: log-grid search of ``experiments/kalman_tuning.py`` on the ``paper`` track, training seeds
+#: 100-104 (``docs/tuning.md`` has the table).
+TUNED_CT_PROCESS_SCALE = (10.0, 1000.0)
 
 
 class ComputedTorquePolicy(BasePolicy):
@@ -39,24 +50,42 @@ class ComputedTorquePolicy(BasePolicy):
         chatter.
     damping : damping ratio ``zeta`` (default 1, critically damped).
     initial_velocity_bound : prior velocity half-width of the filter [m/s, m/s, rad/s].
+    process_scale : ``(s_pose, s_vel)`` inflation of the filter's ``Q = diag(rho^2 / 3)``
+        (``KalmanFilter.from_box``); ``(1, 1)`` is the textbook filter, ``"tuned"`` means
+        :data:`TUNED_CT_PROCESS_SCALE`.
     """
 
     def __init__(self, model: NominalModel, natural_frequency: float = 25.0,
-                 damping: float = 1.0, initial_velocity_bound: float = 1e-3) -> None:
+                 damping: float = 1.0, initial_velocity_bound: float = 1e-3,
+                 process_scale=(1.0, 1.0)) -> None:
         super().__init__(model)
         if not natural_frequency > 0 or not damping > 0:
             raise ValueError("natural_frequency and damping must be positive")
+        if isinstance(process_scale, str):
+            if process_scale != "tuned":
+                raise ValueError(f"process_scale must be 'tuned' or a pair of positive "
+                                 f"numbers, got {process_scale!r}")
+            process_scale = TUNED_CT_PROCESS_SCALE
+        self.process_scale = process_scale_pair(process_scale)
         self.kp = natural_frequency**2
         self.kd = 2.0 * damping * natural_frequency
         self.robot = PKMRobot(model.robot_params)
         self.velocity_bound = np.full(3, float(initial_velocity_bound))
 
-    name = "computed-torque"
+    @property
+    def name(self) -> str:
+        if self.process_scale == (1.0, 1.0):
+            return "computed-torque"
+        if self.process_scale == process_scale_pair(TUNED_CT_PROCESS_SCALE):
+            return "computed-torque-tuned"
+        return "computed-torque-q{:g},{:g}".format(*self.process_scale)
 
     def _new_row(self, obs):
         y, preview, _ = self.model.split(obs)
         lower, upper = prior_box(y, self.model.r, self.velocity_bound)
-        return {"kf": KalmanFilter.from_box(self.model.rho, self.model.r, lower, upper),
+        kf = KalmanFilter.from_box(self.model.rho, self.model.r, lower, upper,
+                                   process_scale=self.process_scale)
+        return {"kf": kf,
                 "model": None, "w_now": preview[0]}
 
     def _act(self, row, obs):
@@ -83,6 +112,71 @@ class ComputedTorquePolicy(BasePolicy):
         jac = self.robot.actuator_jacobian(pose)
         torque = jac @ np.linalg.solve(jac.T @ jac, force)
         return np.clip(torque / limit, -1.0, 1.0)
+
+
+class TaskSpacePDPolicy(BasePolicy):
+    """Task-space PD with a filtered-difference velocity and minimum-norm torques.
+
+    At step ``t`` with measured pose ``y_t`` and preview ``w_{t+1}, w_{t+2}, ...``::
+
+        v_t = v_{t-1} + k ((y_t - y_{t-1}) / Ts - v_{t-1}),   k = Ts / (tau + Ts)
+        a_t = K_p (w_{t+1} - y_t) + K_d ((w_{t+2} - w_{t+1}) / Ts - v_t)
+        u_t = g(y_t)^T (g(y_t) g(y_t)^T)^-1 a_t
+
+    ``v`` is a first-order low-pass filter (time constant ``tau``, backward Euler) of the
+    measurement differences, started at rest (``v = 0``, ``y_{-1} = y_0``); ``u_t`` is the
+    minimum-norm solution of ``g(y) u = a`` (paper eq. 1: ``y_dd = f + g u``), i.e. of
+    ``J_theta^T u = M a``.  Drift ``f`` (Coriolis, friction) is not compensated.  With
+    ``K_p = omega^2``, ``K_d = 2 zeta omega`` the error dynamics are those of a damped
+    oscillator where ``f`` is small.
+
+    Parameters
+    ----------
+    model : the environment's nominal model (for ``g``, ``Ts`` and the torque limit).
+    natural_frequency : ``omega`` [rad/s].  Default 10 rad/s (``omega Ts = 0.1``): higher
+        gains pass more measurement noise into the torques (at 30 rad/s the 1 N·m drives
+        saturate in a third of the steps), lower ones lag the reference.
+    damping : ``zeta`` (default 1, critically damped).
+    velocity_time_constant : ``tau`` of the velocity filter [s].  Default 0.03 s: the raw
+        difference of two measurements has a noise of ``sqrt(2/3) r / Ts`` = 0.08 m/s at
+        ``r = 1 mm``; ``tau = 3 Ts`` divides it by ~3 for a 30 ms lag.
+    The defaults were picked by hand from a 4 x 3 grid on the training seeds 100–104 of the
+    ``paper`` track (``docs/tuning.md``).
+    """
+
+    name = "task-space-pd"
+
+    def __init__(self, model: NominalModel, natural_frequency: float = 10.0,
+                 damping: float = 1.0, velocity_time_constant: float = 0.03) -> None:
+        super().__init__(model)
+        for label, value in (("natural_frequency", natural_frequency), ("damping", damping)):
+            if not (isinstance(value, (int, float, np.floating, np.integer))
+                    and np.isfinite(value) and value > 0):
+                raise ValueError(f"{label} must be a positive finite number, got {value!r}")
+        if not (isinstance(velocity_time_constant, (int, float, np.floating, np.integer))
+                and np.isfinite(velocity_time_constant) and velocity_time_constant >= 0):
+            raise ValueError("velocity_time_constant must be a non-negative finite number [s], "
+                             f"got {velocity_time_constant!r}")
+        self.kp = float(natural_frequency) ** 2
+        self.kd = 2.0 * float(damping) * float(natural_frequency)
+        self.filter_gain = model.Ts / (float(velocity_time_constant) + model.Ts)
+        self.robot = PKMRobot(model.robot_params)
+
+    def _new_row(self, obs):
+        y, _, _ = self.model.split(obs)
+        return {"y_prev": y.copy(), "velocity": np.zeros(3)}
+
+    def _act(self, row, obs):
+        y, preview, _ = self.model.split(obs)
+        Ts = self.model.Ts
+        difference = (y - row["y_prev"]) / Ts
+        row["velocity"] = row["velocity"] + self.filter_gain * (difference - row["velocity"])
+        row["y_prev"] = y.copy()
+        v_ref = (preview[1] - preview[0]) / Ts if len(preview) > 1 else np.zeros(3)
+        accel = self.kp * (preview[0] - y) + self.kd * (v_ref - row["velocity"])
+        g = self.robot.g(y)
+        torque = g.T @ np.linalg.solve(g @ g.T, accel)
+        return np.clip(torque / self.model.torque_limit, -1.0, 1.0)
 
 
 class ZeroPolicy(BasePolicy):

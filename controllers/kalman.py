@@ -11,13 +11,13 @@ import numpy as np
 
 from pkm_env.lsu import OUTPUT_MATRIX
 
-__all__ = ["KalmanFilter", "TUNED_PROCESS_SCALE"]
+__all__ = ["KalmanFilter", "TUNED_PROCESS_SCALE", "process_scale_pair"]
 
 #: Inflation ``(pose block, velocity block)`` of ``Q = diag(rho^2 / 3)`` used by
 #: ``MPCPolicy(filter="kalman-tuned")``: the best of the log-grid search of
 #: ``experiments/kalman_tuning.py`` on the ``paper`` track, training seeds 100-104
 #: (``docs/tuning.md`` has the table).
-TUNED_PROCESS_SCALE = (1.0, 1.0)
+TUNED_PROCESS_SCALE = (10.0, 1000.0)
 
 
 class KalmanFilter:
@@ -66,7 +66,7 @@ class KalmanFilter:
             lower > upper
         ):
             raise ValueError("lower and upper must be finite with lower <= upper")
-        scale = _process_scale(process_scale)
+        scale = process_scale_pair(process_scale)
         kf = cls(rho, r, 0.5 * (lower + upper), np.diag((upper - lower) ** 2 / 12.0), C)
         nx = kf.Q.shape[0]
         kf.Q = kf.Q * np.diag(np.where(np.arange(nx) < nx // 2, scale[0], scale[1]))
@@ -101,9 +101,13 @@ class KalmanFilter:
         self.cov = ikc @ self.cov @ ikc.T + gain @ self.R @ gain.T
 
 
-def _process_scale(value) -> tuple[float, float]:
-    """``(s_pose, s_vel)``: two finite positive numbers (a scalar means both)."""
-    arr = np.asarray(value, dtype=float) if not isinstance(value, str) else np.array([np.nan])
+def process_scale_pair(value) -> tuple[float, float]:
+    """``(s_pose, s_vel)`` as two floats; a scalar means both.  ``ValueError`` unless finite
+    and positive."""
+    try:
+        arr = np.asarray(value, dtype=float) if not isinstance(value, str) else np.array([])
+    except (TypeError, ValueError):
+        arr = np.array([])
     if arr.ndim == 0:
         arr = np.array([arr, arr])
     if arr.shape != (2,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):

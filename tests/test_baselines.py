@@ -13,7 +13,14 @@ import pytest
 from scipy.linalg import null_space
 
 import pkm_env  # noqa: F401  (registers the environments)
-from controllers.baselines import ComputedTorquePolicy, RandomPolicy, ZeroPolicy
+from controllers.baselines import (
+    TUNED_CT_PROCESS_SCALE,
+    ComputedTorquePolicy,
+    RandomPolicy,
+    TaskSpacePDPolicy,
+    ZeroPolicy,
+)
+from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
 from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
 from pkm_env.robot import PKMRobot
@@ -21,6 +28,10 @@ from pkm_env.robot import PKMRobot
 FACTORIES = {
     "computed-torque": lambda env: ComputedTorquePolicy.from_env(env),
     "mpc-kalman": lambda env: MPCPolicy.from_env(env, filter="kalman"),
+    "mpc-kalman-tuned": lambda env: MPCPolicy.from_env(env, filter="kalman-tuned"),
+    "computed-torque-tuned": lambda env: ComputedTorquePolicy.from_env(env,
+                                                                       process_scale="tuned"),
+    "task-space-pd": lambda env: TaskSpacePDPolicy.from_env(env),
     "zero": lambda env: ZeroPolicy.from_env(env),
     "random": lambda env: RandomPolicy.from_env(env, seed=3),
 }
@@ -50,7 +61,8 @@ def test_predict_signature_and_output(name):
         policy.predict(obs[:-1])
 
 
-@pytest.mark.parametrize("name", ["computed-torque", "mpc-kalman"])
+@pytest.mark.parametrize("name", ["computed-torque", "mpc-kalman", "mpc-kalman-tuned",
+                                  "computed-torque-tuned"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_model_based_baselines_track_the_paper_reference(name, seed):
     env = make_env()
@@ -141,3 +153,134 @@ def test_computed_torque_keeps_the_nominal_model_under_mismatch():
     m = episode_metrics(run_episode(env, policy, seed=0))
     assert policy.robot.params == env.unwrapped.nominal_model.robot_params
     assert not m["failed"]
+
+
+# ----------------------------------------------------------------------------- Kalman tuning
+def _lti(rng):
+    from _systems import double_integrator
+
+    return double_integrator(rng)
+
+
+@pytest.mark.parametrize("scale", [(1.0, 1.0), (1e2, 1e6), (1e4, 1e0)])
+def test_inflated_kalman_filter_converges_to_the_riccati_solution(scale):
+    """The filter's predicted covariance after many steps solves the discrete algebraic
+    Riccati equation with Q = diag(rho^2/3) * (s_pose on the pose block, s_vel on the
+    velocity block) — scipy.linalg.solve_discrete_are as the independent oracle."""
+    from scipy.linalg import solve_discrete_are
+
+    rng = np.random.default_rng(0)
+    A, B = _lti(rng)
+    rho, r = np.full(6, 1e-4), np.full(3, 1e-3)
+    kf = KalmanFilter.from_box(rho, r, -np.ones(6) * 1e-2, np.ones(6) * 1e-2,
+                               process_scale=scale)
+    for _ in range(3000):
+        kf.time_update(A, B, np.zeros(4))
+        predicted = kf.cov.copy()
+        kf.data_update(np.zeros(3))
+    q = np.diag(rho**2 / 3 * np.repeat(scale, 3))
+    C = np.hstack([np.eye(3), np.zeros((3, 3))])
+    expected = solve_discrete_are(A.T, C.T, q, np.diag(r**2 / 3))
+    np.testing.assert_allclose(predicted, expected, rtol=1e-6, atol=1e-12 * np.abs(expected).max())
+    assert kf.process_scale == scale
+
+
+def test_velocity_inflation_makes_the_filter_trust_measurements_more():
+    rng = np.random.default_rng(1)
+    A, B = _lti(rng)
+    gains = []
+    for s_vel in (1.0, 1e4, 1e8):
+        kf = KalmanFilter.from_box(np.full(6, 1e-6), np.full(3, 1e-3), -np.ones(6) * 1e-3,
+                                   np.ones(6) * 1e-3, process_scale=(1.0, s_vel))
+        for _ in range(500):
+            kf.time_update(A, B, np.zeros(4))
+            kf.data_update(np.zeros(3))
+        gains.append(np.trace(kf.cov[3:, 3:]))
+    assert gains[0] < gains[1] < gains[2]
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, (1.0,), (1.0, 2.0, 3.0), (1.0, np.nan), "big",
+                                 (1.0, float("inf")), None])
+def test_process_scale_is_validated(bad):
+    with pytest.raises(ValueError, match="process_scale"):
+        KalmanFilter.from_box(np.ones(6), np.ones(3), -np.ones(6), np.ones(6), process_scale=bad)
+    env = make_env()
+    with pytest.raises(ValueError, match="process_scale"):
+        ComputedTorquePolicy.from_env(env, process_scale=bad)
+
+
+def test_tuned_filters_use_the_tuned_constants():
+    env = make_env()
+    obs, _ = env.reset(seed=0)
+    mpc = MPCPolicy.from_env(env, filter="kalman-tuned")
+    mpc.predict(obs)
+    assert mpc._rows[0].estimator.process_scale == tuple(map(float, TUNED_PROCESS_SCALE))
+    assert mpc.name == "mpc-positional-kalman-tuned"
+    ct = ComputedTorquePolicy.from_env(env, process_scale="tuned")
+    ct.predict(obs)
+    assert ct._rows[0]["kf"].process_scale == tuple(map(float, TUNED_CT_PROCESS_SCALE))
+    assert ComputedTorquePolicy.from_env(env).name == "computed-torque"
+
+
+# ----------------------------------------------------------------------------- task-space PD
+def test_task_space_pd_velocity_filter_follows_a_ramp():
+    """Noise-free measurements of a pose moving at constant velocity v: the filtered
+    difference approaches v as v (1 - (1 - k)^n) with k = Ts / (tau + Ts)."""
+    env = make_env()
+    model = env.unwrapped.nominal_model
+    policy = TaskSpacePDPolicy(model, velocity_time_constant=0.05)
+    obs, _ = env.reset(seed=0)
+    sl = model.slices["measured_pose"]
+    v = np.array([0.02, -0.01, 0.05])
+    start = obs[sl].astype(float)
+    k = model.Ts / (0.05 + model.Ts)
+    for n in range(40):
+        o = obs.copy()
+        o[sl] = start + n * model.Ts * v
+        policy.predict(o, episode_start=n == 0)
+        expected = v * (1 - (1 - k) ** n)
+        np.testing.assert_allclose(policy._rows[0]["velocity"], expected, rtol=1e-4,
+                                   atol=1e-6)
+
+
+def test_task_space_pd_torque_is_minimum_norm_and_realises_the_pd_acceleration():
+    env = make_env()
+    model = env.unwrapped.nominal_model
+    policy = TaskSpacePDPolicy.from_env(env, natural_frequency=10.0, velocity_time_constant=0.0)
+    robot = PKMRobot(model.robot_params)
+    obs, _ = env.reset(seed=4)
+    y_prev = None
+    checked = 0
+    for k in range(60):
+        y, preview, _ = model.split(obs)
+        action, _ = policy.predict(obs, episode_start=k == 0)
+        torque = np.asarray(action, dtype=float) * model.torque_limit
+        # tau = 0: the velocity is the raw difference (zero at the first step).
+        vel = np.zeros(3) if y_prev is None else (y - y_prev) / model.Ts
+        accel = 100.0 * (preview[0] - y) + 20.0 * ((preview[1] - preview[0]) / model.Ts - vel)
+        g = robot.g(y)
+        if np.all(np.abs(action) < 1.0):
+            np.testing.assert_allclose(g @ torque, accel, rtol=1e-5, atol=1e-9)
+            kernel = null_space(g)  # torques that do not move the platform
+            assert abs(kernel[:, 0] @ torque) <= 1e-6 * np.linalg.norm(torque) + 1e-12
+            checked += 1
+        y_prev = y
+        obs, *_ = env.step(action)
+    assert checked >= 50
+
+
+def test_task_space_pd_tracks_but_the_reference_mpc_beats_it_on_paper():
+    env = make_env()
+    pd = episode_metrics(run_episode(env, TaskSpacePDPolicy.from_env(env), seed=0))
+    mpc = episode_metrics(run_episode(env, MPCPolicy.from_env(env), seed=0))
+    assert not pd["failed"] and pd["length"] == 700 and pd["saturation"] == 0.0
+    assert np.all(np.array(pd["rmse_true"]) < 2e-3), pd["rmse_true"]
+    assert np.all(np.array(mpc["rmse_true"]) < np.array(pd["rmse_true"]))
+
+
+def test_task_space_pd_rejects_bad_gains():
+    env = make_env()
+    for kwargs in ({"natural_frequency": 0.0}, {"damping": float("nan")},
+                   {"velocity_time_constant": -0.01}, {"natural_frequency": "20"}):
+        with pytest.raises(ValueError, match=next(iter(kwargs))):
+            TaskSpacePDPolicy.from_env(env, **kwargs)

@@ -1,0 +1,211 @@
+"""Tune the Kalman filter's process covariance for a fair Gaussian rival:
+``python -m experiments.kalman_tuning``.
+
+The textbook Kalman filter of the LSU model takes ``Q = diag(rho^2 / 3)``, i.e. it believes
+the linearised model to 1e-6 — no practitioner would run it so on a nonlinear machine.  This
+script searches the inflation ``(s_pose, s_vel)`` of ``Q`` (pose block and velocity block,
+``KalmanFilter.from_box(..., process_scale=...)``) on a log grid, for the MPC with a Kalman
+filter (``MPCPolicy(filter="kalman")``, positional, point estimate) and for the
+computed-torque baseline, on the nominal ``paper`` track with *training* seeds (default
+100–104) disjoint from every evaluation seed of the leaderboard (paper 20000+, heldout 10000+,
+mismatch 30000+).
+
+Score of one configuration: the mean over the training seeds of
+``sum_i RMSE_true,i / error_scale_i`` (x, y, phi normalised by the env's error scale 5 mm,
+5 mm, 10 mrad, so that millimetres and milliradians are not added raw); an episode that ends
+early scores infinity.  The search is a coarse grid (every second decade) followed by one
+refinement to the neighbouring decades of the best point.  The chosen values are the
+constants ``controllers.kalman.TUNED_PROCESS_SCALE`` and
+``controllers.baselines.TUNED_CT_PROCESS_SCALE``; ``docs/tuning.md`` holds the table.
+
+Outputs (``kalman_tuning.json``, ``kalman_tuning.md``) go to ``--out`` (default
+``/tmp/pkm-track/kalman_tuning``), written atomically once the search is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import pkm_env  # noqa: F401  (registers the environments)
+from controllers.baselines import ComputedTorquePolicy
+from controllers.kalman import KalmanFilter
+from controllers.policies import MPCPolicy, prior_box
+from experiments.evaluation import episode_metrics, run_episode, write_json_atomic
+
+__all__ = ["POLICIES", "score", "search", "main"]
+
+#: Leaderboard evaluation seeds start here; training seeds must stay below.
+FIRST_EVALUATION_SEED = 10000
+
+#: Normalisation of the per-axis errors: ``PKMTrack-v0``'s default ``error_scale``
+#: (5 mm, 5 mm, 10 mrad), the scale of its reward.
+ERROR_SCALE = (5e-3, 5e-3, 1e-2)
+
+
+class _ScaledKalmanMPC(MPCPolicy):
+    """``MPCPolicy(filter="kalman")`` with ``Q`` inflated by a given ``process_scale``."""
+
+    def __init__(self, model, process_scale, **kwargs) -> None:
+        super().__init__(model, filter="kalman", **kwargs)
+        self.process_scale = process_scale
+
+    def _new_row(self, obs):
+        row = super()._new_row(obs)
+        y, _, _ = self.model.split(obs)
+        lower, upper = prior_box(y, self.model.r, self.velocity_bound)
+        row.estimator = KalmanFilter.from_box(self.model.rho, self.model.r, lower, upper,
+                                              process_scale=self.process_scale)
+        return row
+
+
+#: The tuned policies: name -> factory(env, process_scale).
+POLICIES = {
+    "mpc-kalman": lambda env, scale: _ScaledKalmanMPC.from_env(env, process_scale=scale),
+    "computed-torque": lambda env, scale: ComputedTorquePolicy.from_env(
+        env, process_scale=scale),
+}
+
+
+def score(metrics: list[dict], error_scale) -> float:
+    """Mean over episodes of ``sum_i rmse_true_i / error_scale_i``; inf if any episode failed."""
+    if any(m["failed"] for m in metrics):
+        return float("inf")
+    scale = np.asarray(error_scale, dtype=float)
+    return float(np.mean([np.sum(np.asarray(m["rmse_true"]) / scale) for m in metrics]))
+
+
+def _evaluate(policy_name: str, scale: tuple[float, float], seeds) -> dict:
+    env = gym.make("PKMTrack-v0")
+    policy = POLICIES[policy_name](env, scale)
+    metrics = [episode_metrics(run_episode(env, policy, seed=s)) for s in seeds]
+    env.close()
+    return {
+        "policy": policy_name,
+        "process_scale": list(scale),
+        "score": score(metrics, ERROR_SCALE),
+        "rmse_true": np.mean([m["rmse_true"] for m in metrics], axis=0).tolist(),
+        "failures": int(sum(m["failed"] for m in metrics)),
+    }
+
+
+def search(policy_name: str, pose_exponents, velocity_exponents, seeds,
+           refine: bool = True, log=None) -> list[dict]:
+    """Evaluate the grid ``10^pose_exponents x 10^velocity_exponents`` (then the neighbouring
+    decades of the best point if ``refine``); returns every evaluated row."""
+    done: dict[tuple[int, int], dict] = {}
+
+    def run(points):
+        for p, v in points:
+            if (p, v) in done:
+                continue
+            row = _evaluate(policy_name, (10.0**p, 10.0**v), seeds)
+            row["exponents"] = [p, v]
+            done[(p, v)] = row
+            if log is not None:
+                print(f"{policy_name}: 1e{p:+d}, 1e{v:+d} -> score {row['score']:.4f}", file=log)
+
+    run(itertools.product(pose_exponents, velocity_exponents))
+    if refine:
+        p0, v0 = min(done, key=lambda k: done[k]["score"])
+        run(itertools.product((p0 - 1, p0, p0 + 1), (v0 - 1, v0, v0 + 1)))
+    return sorted(done.values(), key=lambda r: tuple(r["exponents"]))
+
+
+def format_tables(results: dict[str, list[dict]]) -> str:
+    """One Markdown table per policy: score over the (pose, velocity) grid, best in bold."""
+    out = []
+    for name, rows in results.items():
+        best = min(rows, key=lambda r: r["score"])
+        pose = sorted({r["exponents"][0] for r in rows})
+        vel = sorted({r["exponents"][1] for r in rows})
+        table = {tuple(r["exponents"]): r for r in rows}
+        out.append(f"### {name}\n\nScore (mean of Σ RMSE_true,i / error_scale_i; lower is "
+                   "better) per `process_scale = (s_pose, s_vel)`; – not evaluated.\n")
+        out.append("| s_pose \\ s_vel | " + " | ".join(f"1e{v}" for v in vel) + " |")
+        out.append("|---|" + "---|" * len(vel))
+        for p in pose:
+            cells = []
+            for v in vel:
+                row = table.get((p, v))
+                if row is None:
+                    cells.append("–")
+                else:
+                    text = f"{row['score']:.4f}" if np.isfinite(row["score"]) else "fail"
+                    cells.append(f"**{text}**" if row is best else text)
+            out.append(f"| 1e{p} | " + " | ".join(cells) + " |")
+        rmse = ", ".join(f"{1e3 * v:.3f}" for v in best["rmse_true"])
+        out.append(f"\nBest: `process_scale = (1e{best['exponents'][0]}, "
+                   f"1e{best['exponents'][1]})`, true RMSE x, y, φ = {rmse} (1e-3 m, m, rad).")
+        base = table.get((0, 0))
+        if base is not None:
+            rmse0 = ", ".join(f"{1e3 * v:.3f}" for v in base["rmse_true"])
+            out.append(f"Untuned (1, 1): score {base['score']:.4f}, true RMSE {rmse0}.\n")
+    return "\n".join(out)
+
+
+def _exponents(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip() != ""]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one exponent")
+    if any(abs(v) > 20 for v in values):
+        raise argparse.ArgumentTypeError("exponents must lie in [-20, 20]")
+    return values
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
+    parser.add_argument("--pose-exponents", type=_exponents, default=[0, 2, 4, 6],
+                        help="log10 of s_pose, comma-separated (default 0,2,4,6)")
+    parser.add_argument("--velocity-exponents", type=_exponents, default=[0, 2, 4, 6, 8],
+                        help="log10 of s_vel, comma-separated (default 0,2,4,6,8)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104],
+                        help="training seeds on the paper track (below 10000)")
+    parser.add_argument("--no-refine", action="store_true")
+    parser.add_argument("--workers", type=int, default=1, help="only 1 is supported")
+    parser.add_argument("--out", type=Path, default=Path("/tmp/pkm-track/kalman_tuning"))
+    args = parser.parse_args(argv)
+    if args.workers != 1:
+        parser.error("--workers must be 1 (the search is small and runs sequentially)")
+    if any(s < 0 or s >= FIRST_EVALUATION_SEED for s in args.seeds):
+        parser.error(f"--seeds must lie in [0, {FIRST_EVALUATION_SEED}): the leaderboard "
+                     "evaluates from there")
+    if len(set(args.seeds)) != len(args.seeds):
+        parser.error("--seeds must be distinct")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
+    if args.out.resolve() == (Path.cwd() / "results").resolve():
+        parser.error("--out must not be results/ itself (committed results belong to the lead)")
+    tic = time.perf_counter()
+    results = {name: search(name, args.pose_exponents, args.velocity_exponents, args.seeds,
+                            refine=not args.no_refine, log=sys.stderr)
+               for name in args.policies}
+    wall = time.perf_counter() - tic
+    text = format_tables(results)
+    print(text)
+    print(f"\n{sum(len(r) for r in results.values())} configurations x {len(args.seeds)} "
+          f"seeds in {wall:.0f} s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    md = (f"# Kalman process-covariance search\n\nProduced by `python -m "
+          f"experiments.kalman_tuning` (paper track, seeds {args.seeds}).\n\n{text}\n")
+    tmp_md = args.out / "kalman_tuning.md.tmp"
+    tmp_md.write_text(md)
+    write_json_atomic(args.out / "kalman_tuning.json",
+                      {"seeds": args.seeds, "wall_time_s": wall, "results": results})
+    tmp_md.replace(args.out / "kalman_tuning.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
