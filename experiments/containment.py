@@ -27,7 +27,8 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from pkm_env.robot import POSE_DIM
 
-__all__ = ["containment_episode", "summarize_containment", "TRACKS", "main"]
+__all__ = ["BoxRecorder", "TrueStateRecorder", "containment_episode", "containment_fractions",
+           "summarize_containment", "TRACKS", "main"]
 
 #: The three tracks of the study: (env id, env kwargs).
 TRACKS = {
@@ -39,39 +40,81 @@ TRACKS = {
 AXES = ("x", "y", "phi", "x_dot", "y_dot", "phi_dot")
 
 
+class TrueStateRecorder(gym.Wrapper):
+    """Records the true state ``(info["true_pose"], info["true_velocity"])`` after each step."""
+
+    def __init__(self, env) -> None:
+        super().__init__(env)
+        self.states: list[np.ndarray] = []
+
+    def reset(self, **kwargs):
+        self.states = []
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        out = self.env.step(action)
+        info = out[-1]
+        self.states.append(np.concatenate([info["true_pose"], info["true_velocity"]]))
+        return out
+
+
+class BoxRecorder:
+    """A policy proxy that records ``diagnostics(0).lower/upper`` after every ``predict``."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+        self.boxes: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        out = self.policy.predict(observation, state=state, episode_start=episode_start,
+                                  deterministic=deterministic)
+        if episode_start is not None and np.any(episode_start):
+            self.boxes = []
+        diag = self.policy.diagnostics(0)
+        self.boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
+        return out
+
+    def diagnostics(self, row: int = 0):
+        return self.policy.diagnostics(row)
+
+
 def containment_episode(env, policy, seed: int, options: dict | None = None) -> dict:
-    """Run one episode and compare the policy's box with the true state at every step.
+    """Run one episode (``experiments.evaluation.run_episode``) and compare the policy's box
+    with the true state at every step.
 
     ``policy`` must have ``predict`` and ``diagnostics(row)`` returning an object with
-    ``lower`` and ``upper`` (6,) (``MPCPolicy``).  Returns arrays over the ``T`` steps after
-    the first one: ``inside (T, 6)`` bool, ``excess (T, 6)`` (distance outside the box,
-    0 inside), ``half_width (T, 6)``, and ``true_error (T, 3)`` (true pose minus reference),
-    ``termination`` ("" if the episode ran to its end).
+    ``lower`` and ``upper`` (6,) (``MPCPolicy``).  The box the policy reports after ``predict``
+    on the observation of ``x_t`` is compared with ``x_t`` for ``t = 1 … T-1`` (the prior box
+    of ``t = 0`` is not a filter output; after the last step nothing is predicted).  Returns
+    ``record`` (the ``EpisodeRecord``), ``inside (T-1, 6)`` bool, ``excess (T-1, 6)``
+    (distance outside the box, 0 inside), ``half_width (T-1, 6)``, ``true_error (T, 3)`` and
+    ``termination``.
     """
-    obs, _ = env.reset(seed=seed, options=options)
-    action, _ = policy.predict(obs, episode_start=np.array([True]))
-    inside, excess, half, true_error = [], [], [], []
-    termination = ""
-    while True:
-        obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
-        x = np.concatenate([info["true_pose"], info["true_velocity"]])
-        true_error.append(info["tracking_error"])
-        # The box of x_t is the one the filter holds after processing the observation of x_t.
-        action, _ = policy.predict(obs, episode_start=np.array([False]))
-        diag = policy.diagnostics(0)
-        lower, upper = np.asarray(diag.lower), np.asarray(diag.upper)
-        inside.append((x >= lower) & (x <= upper))
-        excess.append(np.maximum(lower - x, 0.0) + np.maximum(x - upper, 0.0))
-        half.append(0.5 * (upper - lower))
-        if terminated or truncated:
-            termination = info.get("termination", "") if terminated else ""
-            break
+    from experiments.evaluation import run_episode
+
+    recorder = TrueStateRecorder(env)
+    boxes = BoxRecorder(policy)
+    record = run_episode(recorder, boxes, seed=seed, options=options)
+    states = np.array(recorder.states[:-1])
+    lower = np.array([b[0] for b in boxes.boxes[1:]])
+    upper = np.array([b[1] for b in boxes.boxes[1:]])
     return {
-        "inside": np.array(inside),
-        "excess": np.array(excess),
-        "half_width": np.array(half),
-        "true_error": np.array(true_error),
-        "termination": termination,
+        "record": record,
+        "inside": (states >= lower) & (states <= upper),
+        "excess": np.maximum(lower - states, 0.0) + np.maximum(states - upper, 0.0),
+        "half_width": 0.5 * (upper - lower),
+        "true_error": record.true_error,
+        "termination": record.termination,
+    }
+
+
+def containment_fractions(inside: np.ndarray) -> dict:
+    """Per-axis, whole-pose and whole-state fractions of the steps in ``inside (T, 6)``."""
+    inside = np.asarray(inside, dtype=bool)
+    return {
+        "state_per_axis": inside.mean(axis=0).tolist(),
+        "pose": float(inside[:, :POSE_DIM].all(axis=1).mean()),
+        "state": float(inside.all(axis=1).mean()),
     }
 
 
@@ -83,9 +126,7 @@ def summarize_containment(episodes: list[dict]) -> dict:
     err = [np.sqrt(np.mean(e["true_error"] ** 2, axis=0)) for e in episodes]
     return {
         "steps": int(len(inside)),
-        "state_per_axis": inside.mean(axis=0).tolist(),
-        "pose": float(inside[:, :POSE_DIM].all(axis=1).mean()),
-        "state": float(inside.all(axis=1).mean()),
+        **containment_fractions(inside),
         "max_excess": excess.max(axis=0).tolist(),
         "median_half_width": np.median(half, axis=0).tolist(),
         "rmse_true": np.mean(err, axis=0).tolist(),

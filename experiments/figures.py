@@ -6,21 +6,24 @@
   (the 2^6 box corners and the centre) at t = 1 … 6 s for Exp. 2 and Exp. 4, the chosen
   minimum marked with a filled blue circle and the exact box minimum (BVLS) as a line.
 
-PNGs are written to ``results/figures/`` with matplotlib's Agg backend.
+PNGs are written with matplotlib's Agg backend to ``--out`` (default
+``results/user/figures``; ``--out results/figures`` regenerates the committed ones), all of
+them renamed into place only once every figure is complete.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
+import os
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
-from controllers.mpc import MPCWeights
-from controllers.policies import MPCPolicy
-from experiments.table1 import EXPERIMENTS, PAPER_SETTINGS, env_kwargs
+from experiments.table1 import EXPERIMENTS, env_kwargs, make_policy
 
 HISTORY_FIGURES = {"Exp.1": 3, "Exp.2": 4, "Exp.3": 6, "Exp.4": 7}
 COST_FIGURES = {"Exp.2": 5, "Exp.4": 8}
@@ -29,11 +32,8 @@ _AXES = ("x [mm]", "y [mm]", "φ [mrad]")
 
 
 def _rollout(name: str, seed: int):
-    algorithm, estimate, selection = EXPERIMENTS[name]
     env = gym.make("PKMTrack-v0", **env_kwargs())
-    policy = MPCPolicy.from_env(env, algorithm=algorithm, estimate=estimate,
-                                selection=selection, N=PAPER_SETTINGS["N"],
-                                weights=MPCWeights.paper())
+    policy = make_policy(env, name)
     Ts = policy.model.Ts
     snapshot_steps = {int(round(t / Ts)) for t in COST_TIMES}
     obs, _ = env.reset(seed=seed)
@@ -80,13 +80,12 @@ def history_figure(name: str, number: int, data, out: Path) -> Path:
     axes[3].set_xlabel("t [s]")
     axes[3].legend(loc="upper right", fontsize=8, ncol=4)
     axes[3].grid(alpha=0.3)
-    algorithm, estimate, selection = EXPERIMENTS[name]
+    algorithm, estimate, selection, _ = EXPERIMENTS[name]
     fig.suptitle(f"Figure {number}: control errors and actions ({name}: {algorithm}, "
                  f"{estimate}{'' if selection is None else ' / ' + selection})")
     fig.tight_layout()
     path = out / f"figure{number}_{name.replace('.', '').lower()}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -110,9 +109,17 @@ def cost_figure(name: str, number: int, data, out: Path) -> Path:
     fig.suptitle(f"Figure {number}: cost over the set estimate ({name})")
     fig.tight_layout()
     path = out / f"figure{number}_{name.replace('.', '').lower()}_cost.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    try:
+        fig.savefig(path, dpi=110, format="png")
+    finally:
+        plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -120,15 +127,33 @@ def main(argv=None) -> int:
 
     matplotlib.use("Agg")
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("results/figures"))
+    parser.add_argument("--seed", type=int, default=0, help="noise seed of the runs")
+    parser.add_argument("--out", type=Path, default=Path("results/user/figures"))
     args = parser.parse_args(argv)
+    if args.seed < 0:
+        parser.error("--seed must be non-negative")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
     args.out.mkdir(parents=True, exist_ok=True)
-    for name, number in HISTORY_FIGURES.items():
-        data = _rollout(name, args.seed)
-        print(history_figure(name, number, data, args.out))
-        if name in COST_FIGURES:
-            print(cost_figure(name, COST_FIGURES[name], data, args.out))
+    # Draw everything into a scratch directory beside the target, then move the PNGs into
+    # place: a failure half-way leaves the previous figures untouched.
+    scratch = Path(tempfile.mkdtemp(dir=args.out, prefix=".figures-"))
+    try:
+        paths = []
+        for name, number in HISTORY_FIGURES.items():
+            data = _rollout(name, args.seed)
+            paths.append(history_figure(name, number, data, scratch))
+            if name in COST_FIGURES:
+                paths.append(cost_figure(name, COST_FIGURES[name], data, scratch))
+        for path in paths:
+            os.chmod(path, 0o644)
+            os.replace(path, args.out / path.name)
+            print(args.out / path.name)
+    finally:
+        for leftover in scratch.glob("*"):
+            with contextlib.suppress(FileNotFoundError):
+                leftover.unlink()
+        scratch.rmdir()
     return 0
 
 

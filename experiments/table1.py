@@ -3,19 +3,31 @@
 ``python -m experiments.table1`` runs every experiment over ``--seeds`` noise seeds (default
 20) on the ``paper`` reference with the paper's settings (section 5.1: rho = 1e-6,
 r = 1e-3, N = 10, Q_yw = I, Q_u = 1e-2 I, Q_du = 2.5e-5 I) and a torque limit high enough
-never to act, prints the table with the paper's twelve RMSE values and the ratios, checks
-the paper's claims (PASS/FAIL lines), and writes ``results/table1.json`` and
-``results/table1.md``.  Exp. 2* and 4* use the exact (``optimal``) point selection.
+never to act, and prints the table with the paper's twelve RMSE values and the ratios, the
+true-output RMSE beside the value the paper's numbers imply for it, torques, saturation,
+filter containment per axis, and the paper's claims (PASS/FAIL lines).  Nothing is written
+unless ``--out DIR`` is given; then ``DIR/table1.json`` and ``DIR/table1.md`` appear together,
+only once both are complete (``--out results`` regenerates the committed files).
+
+Rows: Exp. 1–4 as in the paper, the incremental ones in the MPC's default form (the model
+form of ``docs/model.md``); Exp. 3p and 4p the incremental MPC as printed
+(``incremental_form="printed"``, eq. 24–25 taken literally); Exp. 2* and 4* the exact
+(``optimal``) point selection.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import inspect
+import json
 import os
 import platform
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -23,23 +35,39 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
-from experiments.evaluation import (
-    episode_metrics,
-    progress_bar,
-    run_episode,
-    write_json_atomic,
-)
+from experiments.containment import containment_episode, containment_fractions
+from experiments.evaluation import episode_metrics, progress_bar
 from pkm_env.robot import RobotParams
 
-#: The experiments: (algorithm, estimate, selection).  Exp. 2 and 4 use the paper's
-#: "properly selected points": the 2^6 box corners and the centre.
+
+class Experiment(NamedTuple):
+    """One row of the table: the ``MPCPolicy`` configuration."""
+
+    algorithm: str
+    estimate: str
+    selection: str | None
+    incremental_form: str | None = None
+    """Passed to ``MPCPolicy`` when not ``None``; ``None`` keeps the policy's default."""
+
+    def policy_kwargs(self) -> dict:
+        kwargs = {"algorithm": self.algorithm, "estimate": self.estimate,
+                  "selection": self.selection}
+        if self.incremental_form is not None:
+            kwargs["incremental_form"] = self.incremental_form
+        return kwargs
+
+
+#: The experiments.  Exp. 2 and 4 use the paper's "properly selected points": the 2^6 box
+#: corners and the centre.
 EXPERIMENTS = {
-    "Exp.1": ("positional", "point", None),
-    "Exp.2": ("positional", "set", "vertices"),
-    "Exp.3": ("incremental", "point", None),
-    "Exp.4": ("incremental", "set", "vertices"),
-    "Exp.2*": ("positional", "set", "optimal"),
-    "Exp.4*": ("incremental", "set", "optimal"),
+    "Exp.1": Experiment("positional", "point", None),
+    "Exp.2": Experiment("positional", "set", "vertices"),
+    "Exp.3": Experiment("incremental", "point", None),
+    "Exp.4": Experiment("incremental", "set", "vertices"),
+    "Exp.3p": Experiment("incremental", "point", None, "printed"),
+    "Exp.4p": Experiment("incremental", "set", "vertices", "printed"),
+    "Exp.2*": Experiment("positional", "set", "optimal"),
+    "Exp.4*": Experiment("incremental", "set", "optimal"),
 }
 
 #: Table 1 of the paper: RMSE_i (eq. 40) of x, y, phi [m, m, rad].
@@ -56,6 +84,25 @@ UNCONSTRAINED_TORQUE = 1.0e4
 #: Section 5.1 of the paper.
 PAPER_SETTINGS = {"rho": 1e-6, "r": 1e-3, "N": 10}
 
+#: The paper's bands for a reproduced entry (relative to the paper's value).
+TARGET_BAND, AIM_BAND = 0.25, 0.15
+
+
+def paper_row(name: str) -> str:
+    """The paper's experiment a row reproduces: ``Exp.3p``, ``Exp.3*`` -> ``Exp.3``."""
+    return name.rstrip("*").removesuffix("p")
+
+
+def implied_true_rmse(measured_rmse, r=PAPER_SETTINGS["r"]) -> np.ndarray:
+    """The true-output RMSE that a measured RMSE (eq. 40) implies: ``sqrt(RMSE^2 - r^2/3)``.
+
+    The measurement noise ``n_t ~ U(-r, r)`` is independent of the tracking error and has
+    variance ``r^2/3``, so ``E[(e + n)^2] = E[e^2] + r^2/3``.  A measured RMSE below the
+    noise floor implies 0.
+    """
+    measured = np.asarray(measured_rmse, dtype=float)
+    return np.sqrt(np.maximum(measured**2 - np.asarray(r, dtype=float) ** 2 / 3.0, 0.0))
+
 
 def env_kwargs() -> dict:
     """The environment of the study: the default machine with the torque limit lifted."""
@@ -67,15 +114,29 @@ def env_kwargs() -> dict:
     }
 
 
+def make_policy(env, name: str, seed: int = 0) -> MPCPolicy:
+    """The ``MPCPolicy`` of experiment ``name`` with the paper's weights and horizon."""
+    return MPCPolicy.from_env(env, **EXPERIMENTS[name].policy_kwargs(), N=PAPER_SETTINGS["N"],
+                              weights=MPCWeights.paper(), seed=seed)
+
+
+def unavailable(names) -> list[str]:
+    """The experiments of ``names`` that this ``MPCPolicy`` cannot run (with the reason)."""
+    accepted = inspect.signature(MPCPolicy).parameters
+    return [f"{n} needs MPCPolicy(incremental_form=...), which this version lacks (issue 8 §1)"
+            for n in names
+            if EXPERIMENTS[n].incremental_form is not None and "incremental_form" not in accepted]
+
+
 def _run(job: tuple[str, int]) -> tuple[str, int, dict]:
     name, seed = job
-    algorithm, estimate, selection = EXPERIMENTS[name]
     env = gym.make("PKMTrack-v0", **env_kwargs())
-    policy = MPCPolicy.from_env(
-        env, algorithm=algorithm, estimate=estimate, selection=selection,
-        N=PAPER_SETTINGS["N"], weights=MPCWeights.paper(), seed=seed,
-    )
-    metrics = episode_metrics(run_episode(env, policy, seed=seed))
+    policy = make_policy(env, name, seed)
+    episode = containment_episode(env, policy, seed=seed)
+    metrics = episode_metrics(episode["record"])
+    metrics["containment"] = containment_fractions(episode["inside"])
+    metrics["incremental_form"] = (getattr(policy, "incremental_form", None)
+                                   if policy.algorithm == "incremental" else None)
     env.close()
     return name, seed, metrics
 
@@ -106,12 +167,15 @@ def summarize(name: str, runs: list[dict]) -> dict:
         values = np.array([run[key] for run in runs], dtype=float)
         return values.mean(axis=0).tolist(), values.std(axis=0, ddof=1).tolist()
 
+    exp = EXPERIMENTS[name]
     meas, meas_std = stat("rmse_measured")
     true, true_std = stat("rmse_true")
+    cont = [run["containment"] for run in runs]
     out = {
-        "algorithm": EXPERIMENTS[name][0],
-        "estimate": EXPERIMENTS[name][1],
-        "selection": EXPERIMENTS[name][2] or "center",
+        "algorithm": exp.algorithm,
+        "estimate": exp.estimate,
+        "selection": exp.selection or "center",
+        "incremental_form": runs[0]["incremental_form"],
         "seeds": len(runs),
         "rmse_measured": meas,
         "rmse_measured_std": meas_std,
@@ -119,15 +183,23 @@ def summarize(name: str, runs: list[dict]) -> dict:
         "rmse_true_std": true_std,
         "max_abs_u": float(np.mean([r["max_abs_u"] for r in runs])),
         "tv_u": float(np.mean([r["tv_u"] for r in runs])),
+        "saturation": float(np.mean([r["saturation"] for r in runs])),
         "mean_cost": float(np.mean([r["mean_cost"] for r in runs])),
         "inconsistencies": float(np.mean([r["inconsistencies"] for r in runs])),
+        "containment": np.mean([c["state_per_axis"] for c in cont], axis=0).tolist(),
+        "containment_pose": float(np.mean([c["pose"] for c in cont])),
+        "containment_state": float(np.mean([c["state"] for c in cont])),
         "median_solve_time": float(np.median([r["median_compute"] for r in runs])),
         "failures": int(sum(r["failed"] for r in runs)),
     }
-    base = name.rstrip("*")
+    base = paper_row(name)
     if base in PAPER_RMSE:
+        paper = np.array(PAPER_RMSE[base])
+        implied = implied_true_rmse(paper)
         out["paper"] = PAPER_RMSE[base]
-        out["ratio"] = (np.array(meas) / np.array(PAPER_RMSE[base])).tolist()
+        out["ratio"] = (np.array(meas) / paper).tolist()
+        out["paper_implied_true"] = implied.tolist()
+        out["ratio_true"] = (np.array(true) / implied).tolist()
     return out
 
 
@@ -158,8 +230,32 @@ def claims(table: dict) -> list[tuple[str, bool, str]]:
     return out
 
 
+def band_summary(table: dict) -> list[str]:
+    """How many of the paper's 12 entries lie within ±25 % (and ±15 %), per incremental form."""
+    lines = []
+    for rows in (("Exp.1", "Exp.2", "Exp.3", "Exp.4"), ("Exp.1", "Exp.2", "Exp.3p", "Exp.4p")):
+        if not all(r in table for r in rows):
+            continue
+        label = f"incremental {table[rows[2]].get('incremental_form') or 'default'} form"
+        dev = np.abs(np.concatenate([np.array(table[r]["ratio"]) for r in rows]) - 1.0)
+        lines.append(f"{label} ({', '.join(rows)}): {int(np.sum(dev <= TARGET_BAND))} of 12 "
+                     f"entries within ±{100 * TARGET_BAND:.0f} % of the paper, "
+                     f"{int(np.sum(dev <= AIM_BAND))} within ±{100 * AIM_BAND:.0f} %")
+    return lines
+
+
 def _mm(v) -> str:
     return "(" + ", ".join(f"{1e3 * x:.3f}" for x in v) + ")e-3"
+
+
+def _triple(values) -> str:
+    return ", ".join(f"{1e3 * v:.3f}" for v in values)
+
+
+def _estimate(row) -> str:
+    est = row["estimate"] if row["estimate"] == "point" else f"set ({row['selection']})"
+    form = row.get("incremental_form")
+    return est if row["algorithm"] != "incremental" or form is None else f"{est}, {form}"
 
 
 def format_table(table: dict) -> str:
@@ -174,48 +270,114 @@ def format_table(table: dict) -> str:
             f"{1e3 * m:.3f} ± {1e3 * s:.3f}"
             for m, s in zip(row["rmse_measured"], row["rmse_measured_std"], strict=True)
         ]
-        paper = ", ".join(f"{1e3 * v:.3f}" for v in row["paper"]) if "paper" in row else "–"
+        paper = _triple(row["paper"]) if "paper" in row else "–"
         ratio = ", ".join(f"{v:.2f}" for v in row["ratio"]) if "ratio" in row else "–"
-        est = row["estimate"] if row["estimate"] == "point" else f"set ({row['selection']})"
-        lines.append(f"| {name} | {row['algorithm']} | {est} | " + " | ".join(cells)
+        lines.append(f"| {name} | {row['algorithm']} | {_estimate(row)} | " + " | ".join(cells)
                      + f" | {paper} | {ratio} |")
     lines += [
         "",
-        "RMSE in 1e-3 (m, m, rad), on the measured outputs as in eq. (40).  Beyond the paper:",
+        "RMSE in 1e-3 (m, m, rad), on the measured outputs as in eq. (40).  The measured RMSE",
+        "cannot fall far below the noise floor r/√3 = 0.577e-3; the true-output RMSE and the",
+        "value the paper's entry implies for it, √(RMSE² − r²/3), show what that floor hides:",
         "",
-        "| Exp. | true RMSE x, y, φ [1e-3] | max abs(u) [N·m] | TV(u) [N·m] | mean J_t "
-        "| filter inconsistencies | median step [µs] | failures |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Exp. | true RMSE x, y, φ [1e-3] | paper implied √(RMSE² − r²/3) | ratio true/implied "
+        "| max abs(u) [N·m] | TV(u) [N·m] | saturated | mean J_t | filter inconsistencies "
+        "| median step [µs] | failures |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, row in table.items():
-        true = ", ".join(f"{1e3 * v:.3f}" for v in row["rmse_true"])
+        implied = _triple(row["paper_implied_true"]) if "paper_implied_true" in row else "–"
+        ratio = (", ".join(f"{v:.2f}" for v in row["ratio_true"]) if "ratio_true" in row
+                 else "–")
         lines.append(
-            f"| {name} | {true} | {row['max_abs_u']:.3g} | {row['tv_u']:.3g} | "
+            f"| {name} | {_triple(row['rmse_true'])} | {implied} | {ratio} | "
+            f"{row['max_abs_u']:.3g} | {row['tv_u']:.3g} | {100 * row['saturation']:.1f} % | "
             f"{row['mean_cost']:.4g} | {row['inconsistencies']:.1f} | "
             f"{1e6 * row['median_solve_time']:.0f} | {row['failures']} |"
         )
+    lines += [
+        "",
+        "TV(u) = Σ_t Σ_j |u_t,j − u_t−1,j| over the episode (u_0 = 0); saturated: share of steps",
+        "with a drive at its torque limit (never, with the limit lifted as here).  Filter",
+        "containment (privileged: the true state against the filter's box, steps 1 … T−1):",
+        "",
+        "| Exp. | x | y | φ | ẋ | ẏ | φ̇ | whole pose | whole state |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, row in table.items():
+        cells = " | ".join(f"{100 * v:.2f} %" for v in row["containment"])
+        lines.append(f"| {name} | {cells} | {100 * row['containment_pose']:.2f} % | "
+                     f"{100 * row['containment_state']:.2f} % |")
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def _write_all(files: dict[Path, str]) -> None:
+    """Write every file to a temporary beside it, then rename all into place: all or none."""
+    temps: dict[Path, Path] = {}
+    try:
+        for path, text in files.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+            temps[path] = Path(tmp)
+            with os.fdopen(fd, "w") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.chmod(tmp, 0o644)
+        for path, tmp in temps.items():
+            os.replace(tmp, path)
+    finally:
+        for tmp in temps.values():
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+
+def _parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20, help="noise seeds per experiment")
-    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS),
+                        choices=list(EXPERIMENTS), metavar="NAME",
+                        help=f"rows to run (default all: {' '.join(EXPERIMENTS)})")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="directory for table1.json and table1.md (default: print only)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (a standard deviation needs two runs)")
+    if args.workers < 1:
+        parser.error("--workers must be at least 1")
+    if len(set(args.experiments)) != len(args.experiments):
+        parser.error("--experiments must not repeat a name")
+    if args.out is not None:
+        if args.out.exists() and not args.out.is_dir():
+            parser.error(f"--out {args.out} exists and is not a directory")
+        for name in ("table1.json", "table1.md"):
+            if (args.out / name).is_dir():
+                parser.error(f"--out: {args.out / name} is a directory")
+    missing = unavailable(args.experiments)
+    if missing:
+        parser.error("; ".join(missing) + ".  Choose rows with --experiments.")
+    return args
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    names = [n for n in EXPERIMENTS if n in args.experiments]  # the table's own order
     tic = time.perf_counter()
-    table = run_table(args.seeds, args.workers, progress=not args.no_progress)
+    table = run_table(args.seeds, args.workers, names=names, progress=not args.no_progress)
     wall = time.perf_counter() - tic
     text = format_table(table)
-    verdicts = claims(table)
+    needed = {"Exp.1", "Exp.2", "Exp.3", "Exp.4"}
+    verdicts = claims(table) if needed <= set(table) else []
     claim_lines = [f"{'PASS' if ok else 'FAIL'}  {claim}: {why}" for claim, ok, why in verdicts]
+    bands = band_summary(table)
     print(text)
     print()
-    print("\n".join(claim_lines))
-    print(f"\n{len(EXPERIMENTS)} experiments x {args.seeds} seeds in {wall:.1f} s")
+    print("\n".join(claim_lines + bands))
+    print(f"\n{len(names)} experiments x {args.seeds} seeds in {wall:.1f} s")
+    if args.out is None:
+        return 0
     meta = {
         "settings": {**PAPER_SETTINGS, "Q_yw": 1.0, "Q_u": 1e-2, "Q_du": 2.5e-5,
                      "torque_limit": UNCONSTRAINED_TORQUE, "reference": "paper"},
@@ -225,17 +387,17 @@ def main(argv=None) -> int:
         "numpy": np.__version__,
         "machine": platform.machine(),
     }
-    write_json_atomic(args.out / "table1.json", {
+    data = {
         **table,
         "claims": [{"claim": c, "passed": ok, "evidence": why} for c, ok, why in verdicts],
+        "bands": bands,
         "meta": meta,
-    })
+    }
     md = ("# Table 1 reproduced\n\nProduced by `python -m experiments.table1` "
           f"({args.seeds} noise seeds per experiment).\n\n{text}\n\n## The paper's claims\n\n"
-          + "\n".join(f"- {line}" for line in claim_lines) + "\n")
-    tmp = args.out / "table1.md.tmp"
-    tmp.write_text(md)
-    os.replace(tmp, args.out / "table1.md")
+          + "\n".join(f"- {line}" for line in claim_lines + bands) + "\n")
+    _write_all({args.out / "table1.json": json.dumps(data, indent=1, sort_keys=True) + "\n",
+                args.out / "table1.md": md})
     return 0
 
 

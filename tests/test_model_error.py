@@ -205,10 +205,12 @@ def test_containment_episode_matches_a_direct_count():
     policy = MPCPolicy.from_env(env, filter="set")
     ep = containment_episode(env, policy, seed=40001)
     direct = _direct_containment(MPCPolicy.from_env(env, filter="set"), env, 40001, 700)
-    # The direct loop stops before the last step's box: compare the first 699 boxes.
-    np.testing.assert_allclose(ep["inside"][:699].mean(axis=0), direct, rtol=0, atol=1e-12)
+    # Both compare the boxes of steps 1 ... 699 with the true states.
+    assert ep["inside"].shape == (699, 6)
+    np.testing.assert_allclose(ep["inside"].mean(axis=0), direct, rtol=0, atol=1e-12)
+    assert ep["record"].true_error.shape == (700, 3)
     summary = summarize_containment([ep])
-    assert summary["steps"] == 700
+    assert summary["steps"] == 699
     np.testing.assert_allclose(summary["state_per_axis"], ep["inside"].mean(axis=0))
     assert summary["state"] <= min(summary["state_per_axis"]) <= 1.0
     assert summary["pose"] == pytest.approx(ep["inside"][:, :3].all(axis=1).mean())
