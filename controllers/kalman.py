@@ -35,17 +35,24 @@ class KalmanFilter:
     """
 
     def __init__(self, rho, r, mean, cov, C=None) -> None:
-        self.C = OUTPUT_MATRIX if C is None else np.asarray(C, dtype=float)
-        rho, r = np.asarray(rho, dtype=float), np.asarray(r, dtype=float)
-        nx, ny = self.C.shape[1], self.C.shape[0]
-        if rho.shape != (nx,) or r.shape != (ny,) or np.any(rho < 0) or np.any(r < 0):
-            raise ValueError("rho must be (nx,) and r (ny,), both non-negative")
+        C = OUTPUT_MATRIX if C is None else _array("C", C, ndim=2)
+        ny, nx = C.shape
+        rho = _array("rho", rho, shape=(nx,))
+        r = _array("r", r, shape=(ny,))
+        for name, value in (("rho", rho), ("r", r)):
+            if np.any(value < 0):
+                raise ValueError(f"{name} must be non-negative, got {value}")
+        self.C = C
         self.Q = np.diag(rho**2 / 3.0)
         self.R = np.diag(r**2 / 3.0)
-        self.mean = np.array(mean, dtype=float)
-        self.cov = np.array(cov, dtype=float)
-        if self.mean.shape != (nx,) or self.cov.shape != (nx, nx):
-            raise ValueError(f"mean must be ({nx},) and cov ({nx}, {nx})")
+        if not np.all(np.diag(self.R) > 0):
+            raise ValueError(f"r must be positive (a zero measurement noise has no Kalman "
+                             f"gain), got {r}")
+        self.mean = _array("mean", mean, shape=(nx,)).copy()
+        self.cov = _array("cov", cov, shape=(nx, nx)).copy()
+        if not np.allclose(self.cov, self.cov.T) or np.any(np.linalg.eigvalsh(
+                0.5 * (self.cov + self.cov.T)) < -1e-12 * max(1.0, np.abs(self.cov).max())):
+            raise ValueError("cov must be symmetric positive semi-definite")
         self.process_scale = (1.0, 1.0)
 
     @classmethod
@@ -58,14 +65,10 @@ class KalmanFilter:
         the model to ``rho``; larger values tell it the model is worse (tuning, see
         ``experiments/kalman_tuning.py``).
         """
-        lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
-        if lower.shape != upper.shape or lower.ndim != 1:
-            raise ValueError(f"lower and upper must be 1-D of one shape, got {lower.shape} "
-                             f"and {upper.shape}")
-        if not (np.all(np.isfinite(lower)) and np.all(np.isfinite(upper))) or np.any(
-            lower > upper
-        ):
-            raise ValueError("lower and upper must be finite with lower <= upper")
+        lower = _array("lower", lower, ndim=1)
+        upper = _array("upper", upper, shape=lower.shape)
+        if np.any(lower > upper):
+            raise ValueError("lower must be <= upper elementwise")
         scale = process_scale_pair(process_scale)
         kf = cls(rho, r, 0.5 * (lower + upper), np.diag((upper - lower) ** 2 / 12.0), C)
         nx = kf.Q.shape[0]
@@ -86,12 +89,20 @@ class KalmanFilter:
         return self.mean + np.sqrt(3.0 * np.diag(self.cov))
 
     def time_update(self, A, B, u) -> None:
-        A, B, u = (np.asarray(v, dtype=float) for v in (A, B, u))
+        """Predict through ``x_t = A x_{t-1} + B u_{t-1}``: ``A (nx, nx)``, ``B (nx, nu)``,
+        ``u (nu,)``."""
+        nx = self.mean.shape[0]
+        A = _array("A", A, shape=(nx, nx))
+        B = _array("B", B, ndim=2)
+        if B.shape[0] != nx:
+            raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
+        u = _array("u", u, shape=(B.shape[1],))
         self.mean = A @ self.mean + B @ u
         self.cov = A @ self.cov @ A.T + self.Q
 
     def data_update(self, y) -> None:
-        y = np.asarray(y, dtype=float)
+        """Condition on the measurement ``y (ny,)``."""
+        y = _array("y", y, shape=(self.C.shape[0],))
         C = self.C
         innovation_cov = C @ self.cov @ C.T + self.R
         gain = np.linalg.solve(innovation_cov, C @ self.cov).T
@@ -99,6 +110,21 @@ class KalmanFilter:
         # Joseph form keeps the covariance symmetric positive semi-definite.
         ikc = np.eye(len(self.mean)) - gain @ C
         self.cov = ikc @ self.cov @ ikc.T + gain @ self.R @ gain.T
+
+
+def _array(name, value, *, shape=None, ndim=None) -> np.ndarray:
+    """``value`` as a finite float array of the given shape (or dimension), else ValueError."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a numeric array, got {value!r}") from None
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if ndim is not None and arr.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-D, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return arr
 
 
 def process_scale_pair(value) -> tuple[float, float]:

@@ -80,8 +80,9 @@ def history_figure(name: str, number: int, data, out: Path) -> Path:
     axes[3].set_xlabel("t [s]")
     axes[3].legend(loc="upper right", fontsize=8, ncol=4)
     axes[3].grid(alpha=0.3)
-    algorithm, estimate, selection, _ = EXPERIMENTS[name]
-    fig.suptitle(f"Figure {number}: control errors and actions ({name}: {algorithm}, "
+    algorithm, estimate, selection, form = EXPERIMENTS[name]
+    form = f", {form or 'default'} form" if algorithm == "incremental" else ""
+    fig.suptitle(f"Figure {number}: control errors and actions ({name}: {algorithm}{form}, "
                  f"{estimate}{'' if selection is None else ' / ' + selection})")
     fig.tight_layout()
     path = out / f"figure{number}_{name.replace('.', '').lower()}.png"

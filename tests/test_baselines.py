@@ -284,3 +284,33 @@ def test_task_space_pd_rejects_bad_gains():
                    {"velocity_time_constant": -0.01}, {"natural_frequency": "20"}):
         with pytest.raises(ValueError, match=next(iter(kwargs))):
             TaskSpacePDPolicy.from_env(env, **kwargs)
+
+
+def test_kalman_filter_rejects_bad_input_naming_the_argument():
+    rho, r = np.full(6, 1e-6), np.full(3, 1e-3)
+    lo, hi = -np.ones(6) * 1e-3, np.ones(6) * 1e-3
+    bad_ctor = [({"rho": np.ones(5)}, "rho"), ({"rho": -np.ones(6)}, "rho"),
+                ({"r": np.full(3, np.nan)}, "r"), ({"r": np.zeros(3)}, "r"),
+                ({"lower": np.ones(6)}, "lower"), ({"upper": np.ones(5)}, "upper"),
+                ({"C": np.ones(6)}, "C"), ({"lower": "abc"}, "lower")]
+    for change, name in bad_ctor:
+        kwargs = {"rho": rho, "r": r, "lower": lo, "upper": hi, **change}
+        with pytest.raises(ValueError, match=name):
+            KalmanFilter.from_box(**kwargs)
+    with pytest.raises(ValueError, match="cov"):
+        KalmanFilter(rho, r, np.zeros(6), -np.eye(6))
+    kf = KalmanFilter.from_box(rho, r, lo, hi)
+    before = (kf.mean.copy(), kf.cov.copy())
+    A, B = np.eye(6), np.zeros((6, 4))
+    for args, name in (((np.eye(5), B, np.zeros(4)), "A"),
+                       ((A, np.zeros((5, 4)), np.zeros(4)), "B"),
+                       ((A, B, np.zeros(3)), "u"), ((A, B, [np.inf, 0, 0, 0]), "u"),
+                       ((np.full((6, 6), np.nan), B, np.zeros(4)), "A")):
+        with pytest.raises(ValueError, match=name):
+            kf.time_update(*args)
+    for y in (np.zeros(2), [np.nan, 0, 0], "y"):
+        with pytest.raises(ValueError, match="y"):
+            kf.data_update(y)
+    # A rejected call leaves the filter as it was.
+    np.testing.assert_array_equal(kf.mean, before[0])
+    np.testing.assert_array_equal(kf.cov, before[1])
