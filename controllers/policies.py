@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
-from controllers.model_error import model_error_bound
+from controllers.model_error import SoundSetFilter, model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC
 from controllers.set_filter import UniformSetFilter
 from pkm_env.env import NominalModel
@@ -159,9 +159,10 @@ class MPCPolicy(BasePolicy):
     weights : ``MPCWeights`` (default: the paper's ``Q_yw = I``, ``Q_u = 1e-2 I``,
         ``Q_du = 2.5e-5 I``).
     filter : one of :data:`FILTERS`: ``"set"`` (the paper's uniform filter, eq. 15–17),
-        ``"sound"`` (the same with ``rho`` widened by ``model_error_bound(model)``, so that
-        the box holds the true state of the nonlinear machine), ``"kalman"`` (Gaussian,
-        ``Q = diag(rho^2/3)``) or ``"kalman-tuned"`` (``Q`` inflated per block by
+        ``"sound"`` (``SoundSetFilter``: the box of the set filter with ``rho`` widened by
+        ``model_error_bound(model)``, so that it holds the true state of the nonlinear
+        machine, and the paper filter's centre clipped into it as the point), ``"kalman"``
+        (Gaussian, ``Q = diag(rho^2/3)``) or ``"kalman-tuned"`` (``Q`` inflated per block by
         ``TUNED_PROCESS_SCALE``, chosen by ``experiments/kalman_tuning.py``).
     initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
         prior pose box is the first measurement ``± r`` (what that measurement proves).
@@ -236,11 +237,15 @@ class MPCPolicy(BasePolicy):
     def _new_row(self, obs: np.ndarray) -> _MPCRow:
         y, _, _ = self.model.split(obs)
         lower, upper = prior_box(y, self.model.r, self.velocity_bound)
-        if self.filter in ("set", "sound"):
+        if self.filter == "set":
             estimator = UniformSetFilter(
                 self.model.rho, self.model.r, lower, upper,
                 velocity_recovery=1.0 / self.model.Ts,
-                model_error=model_error_bound(self.model) if self.filter == "sound" else None,
+            )
+        elif self.filter == "sound":
+            estimator = SoundSetFilter(
+                self.model.rho, self.model.r, lower, upper, model_error_bound(self.model),
+                velocity_recovery=1.0 / self.model.Ts,
             )
         else:
             estimator = KalmanFilter.from_box(

@@ -16,6 +16,7 @@ from scipy.signal import cont2discrete
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.model_error import (
     ModelErrorEnvelope,
+    SoundSetFilter,
     model_error_bound,
     one_step_error,
     sample_envelope,
@@ -172,6 +173,37 @@ def test_model_error_makes_the_box_sound_under_a_bounded_model_error():
     assert lost > 100
 
 
+def test_sound_set_filter_reports_the_sound_box_and_a_point_inside_it():
+    rng = np.random.default_rng(2)
+    A, B = double_integrator(rng)
+    rho, r = np.full(NX, 1e-7), np.full(NY, 1e-3)
+    error = np.array([2e-5, 2e-5, 2e-5, 5e-4, 5e-4, 5e-4])
+    lo, hi = -1e-3 * np.ones(NX), 1e-3 * np.ones(NX)
+    both = SoundSetFilter(rho, r, lo, hi, error, velocity_recovery=100.0)
+    sound = UniformSetFilter(rho, r, lo, hi, model_error=error, velocity_recovery=100.0)
+    nominal = UniformSetFilter(rho, r, lo, hi, velocity_recovery=100.0)
+    x = np.zeros(NX)
+    clipped = 0
+    for k in range(500):
+        u = rng.uniform(-1, 1, NU)
+        x = A @ x + B @ u + error * np.sign(np.sin(0.01 * k + np.arange(NX)))
+        y = C0 @ x + rng.uniform(-r, r)
+        for f in (both, sound, nominal):
+            f.time_update(A, B, u)
+            f.data_update(y)
+        np.testing.assert_array_equal(both.lower, sound.lower)
+        np.testing.assert_array_equal(both.upper, sound.upper)
+        c = both.center
+        assert np.all((c >= both.lower) & (c <= both.upper))
+        inside = np.all((nominal.center >= sound.lower) & (nominal.center <= sound.upper))
+        if inside:
+            np.testing.assert_array_equal(c, nominal.center)
+        clipped += not inside
+        assert both.contains(x)
+    assert both.inconsistencies == sound.inconsistencies == 0
+    assert both.nominal_inconsistencies == nominal.inconsistencies > 0
+
+
 # ----------------------------------------------------------------------------- the policy
 def _direct_containment(policy, env, seed, steps):
     """Containment per axis computed here, independently of experiments.containment."""
@@ -216,6 +248,21 @@ def test_containment_episode_matches_a_direct_count():
     assert summary["pose"] == pytest.approx(ep["inside"][:, :3].all(axis=1).mean())
     outside = ~ep["inside"]
     assert np.all(ep["excess"][outside] > 0) and np.all(ep["excess"][~outside] == 0)
+
+
+def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
+    """With the point estimate, filter="sound" linearises at and controls from the paper
+    filter's centre whenever it lies in the sound box (always, on this run): same actions."""
+    env = gym.make("PKMTrack-v0")
+    paper, sound = MPCPolicy.from_env(env), MPCPolicy.from_env(env, filter="sound")
+    obs, _ = env.reset(seed=5)
+    for k in range(200):
+        a, _ = paper.predict(obs, episode_start=k == 0)
+        b, _ = sound.predict(obs, episode_start=k == 0)
+        np.testing.assert_array_equal(a, b)
+        d_paper, d_sound = paper.diagnostics(), sound.diagnostics()
+        assert np.all(d_sound.lower <= d_paper.lower) and np.all(d_sound.upper >= d_paper.upper)
+        obs, *_ = env.step(a)
 
 
 def test_sound_policy_name_and_validation():
