@@ -196,6 +196,12 @@ class MPCPolicy(BasePolicy):
             selection = "center"
         elif selection is None:
             selection = "vertices"
+        if filter == "sound" and estimate == "set":
+            raise ValueError(
+                "filter='sound' takes estimate='point': the sound box's velocity intervals "
+                "carry no information (docs/model.md, section 10), so a point chosen in it by "
+                "cost is a wishful estimate (episodes fail)"
+            )
         if filter.startswith("kalman") and estimate == "set":
             raise ValueError("the Kalman filter gives a point estimate; use estimate='point'")
         self.algorithm, self.estimate, self.selection, self.filter = (

@@ -268,8 +268,8 @@ def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
 def test_sound_policy_name_and_validation():
     env = gym.make("PKMTrack-v0")
     assert MPCPolicy.from_env(env, filter="sound").name == "mpc-positional-sound-point"
-    assert MPCPolicy.from_env(env, filter="sound", estimate="set").name == (
-        "mpc-positional-sound-set/vertices")
+    with pytest.raises(ValueError, match="sound"):
+        MPCPolicy.from_env(env, filter="sound", estimate="set")
     with pytest.raises(ValueError, match="filter"):
         MPCPolicy.from_env(env, filter="Sound")
     with pytest.raises(ValueError):
