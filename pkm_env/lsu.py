@@ -16,15 +16,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm
 
-from pkm_env.robot import N_DRIVES, POSE_DIM, STATE_DIM, PKMRobot, _as_array
+from pkm_env import kernels
+from pkm_env.kernels import TINY_VELOCITY
+from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM
+from pkm_env.robot import PKMRobot
+from pkm_env.validation import array as _as_array
+from pkm_env.validation import bound, fixed_array, period
 
-__all__ = ["linear_like_decomposition", "continuous_matrices", "discretize", "LSUModel"]
-
-#: A velocity component below this magnitude [m/s or rad/s] is "tiny" in eq. (4): its
-#: difference quotient is replaced by its limit, the partial derivative of f.
-TINY_VELOCITY = 1e-9
+__all__ = [
+    "linear_like_decomposition", "continuous_matrices", "discretize", "LSUModel", "TINY_VELOCITY",
+]
 
 #: Output matrix C = [I 0] of eq. (6): the pose is measured, the velocity is not.
 OUTPUT_MATRIX = np.hstack([np.eye(POSE_DIM), np.zeros((POSE_DIM, POSE_DIM))])
@@ -40,7 +42,7 @@ def linear_like_decomposition(robot: PKMRobot, pose, vel) -> np.ndarray:
     with components ``0..j`` zeroed.  Because ``f`` is a quadratic form plus a linear
     friction term in ``y_dot`` (at fixed pose), that derivative is computed exactly by
     polarisation, ``df/dv_j (a) = f(a + e_j) - f(a) - q(e_j)`` with ``q`` the quadratic part,
-    not by finite differences.
+    not by finite differences (:func:`pkm_env.kernels.decomposition_into`).
     """
     pose = _as_array(pose, "pose", POSE_DIM)
     vel = _as_array(vel, "vel", POSE_DIM)
@@ -48,29 +50,15 @@ def linear_like_decomposition(robot: PKMRobot, pose, vel) -> np.ndarray:
 
 
 def _decomposition(robot: PKMRobot, pose, vel) -> tuple[np.ndarray, np.ndarray]:
-    """(a1, g) at one geometry per pose for validated ``pose``, ``vel`` of equal shape."""
-    # Velocities with components zeroed in the order x, y, phi: a_0 = v, a_1, a_2 (a_3 = 0).
-    zeroed = vel[..., None, :] * _ZEROING
-    f_zeroed, g = robot.drift_and_input(pose, zeroed)  # f(a_0), f(a_1), f(a_2); g(y)
-    f_next = np.concatenate([f_zeroed[..., 1:, :], np.zeros_like(f_zeroed[..., :1, :])], axis=-2)
-    vj = vel[..., :, None]  # one velocity per column
-    tiny = np.abs(vj) < TINY_VELOCITY
-    columns = (f_zeroed - f_next) / np.where(tiny, 1.0, vj)  # rows here are the columns of a1
-    if np.any(tiny):
-        # Limit of the quotient: df/dv_j at a_{j+1}.  f = q + l (quadratic + linear friction),
-        # so df/dv_j(a) = f(a + e_j) - f(a) - q(e_j) exactly, with q(e_j) = f(e_j) - l(e_j).
-        unit = np.broadcast_to(np.eye(POSE_DIM), zeroed.shape)
-        shifted = np.concatenate([zeroed[..., 1:, :], np.zeros_like(zeroed[..., :1, :])], axis=-2)
-        f_probe, _ = robot.drift_and_input(pose, np.concatenate([shifted + unit, unit], axis=-2))
-        linear = -np.linalg.solve(robot.mass_matrix(pose), robot.friction_matrix(pose))
-        quad_unit = f_probe[..., 3:, :] - np.swapaxes(linear, -1, -2)
-        limit = f_probe[..., :3, :] - f_next - quad_unit
-        columns = np.where(tiny, limit, columns)
-    return np.swapaxes(columns, -1, -2), g
-
-
-# Row k zeroes the velocity components before k (eq. 4: y_dot, y_dot_x, y_dot_y).
-_ZEROING = np.array([[1.0, 1.0, 1.0], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]])
+    """(a1, g) for validated ``pose``, ``vel`` of equal shape (..., 3)."""
+    batch = pose.shape[:-1]
+    flat_p = np.ascontiguousarray(pose.reshape(-1, POSE_DIM))
+    flat_v = np.ascontiguousarray(vel.reshape(-1, POSE_DIM))
+    n = flat_p.shape[0]
+    a1, g = np.empty((n, POSE_DIM, POSE_DIM)), np.empty((n, POSE_DIM, N_DRIVES))
+    if kernels.decomposition_batch(robot.kernel_constants, flat_p, flat_v, a1, g) >= 0:
+        robot.inverse_kinematics(pose)  # raises, naming the arm's reach
+    return a1.reshape(batch + (POSE_DIM, POSE_DIM)), g.reshape(batch + (POSE_DIM, N_DRIVES))
 
 
 def continuous_matrices(robot: PKMRobot, state) -> tuple[np.ndarray, np.ndarray]:
@@ -90,18 +78,21 @@ def continuous_matrices(robot: PKMRobot, state) -> tuple[np.ndarray, np.ndarray]
 def discretize(robot: PKMRobot, state, Ts: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold ``A_t = e^{A_c Ts}``, ``B_t = int_0^Ts e^{A_c tau} dtau B_c``.
 
-    Both come from one block matrix exponential ``expm([[A_c, B_c], [0, 0]] Ts)`` (eq. 7).
+    Eq. (7), in closed form for ``A_c = [[0, I], [0, a1]]``: ``A_t = [[I, Psi1], [0,
+    e^{a1 Ts}]]``, ``B_t = [[Psi2 g], [Psi1 g]]`` with ``Psi1``, ``Psi2`` the first and second
+    integrals of ``e^{a1 t}`` (fixed-order Taylor with scaling and squaring, see
+    :func:`pkm_env.kernels.zoh_into`; agrees with ``expm`` of the block matrix to rounding).
     Shapes (..., 6, 6) and (..., 6, 4).
     """
-    if not np.isfinite(Ts) or Ts <= 0:
-        raise ValueError(f"Ts must be a positive finite number, got {Ts}")
-    a_c, b_c = continuous_matrices(robot, state)
-    n, m = STATE_DIM, N_DRIVES
-    block = np.zeros(a_c.shape[:-2] + (n + m, n + m))
-    block[..., :n, :n] = a_c * Ts
-    block[..., :n, n:] = b_c * Ts
-    phi = expm(block)
-    return phi[..., :n, :n], phi[..., :n, n:]
+    Ts = period(Ts)
+    state = _as_array(state, "state", STATE_DIM)
+    batch = state.shape[:-1]
+    flat = np.ascontiguousarray(state.reshape(-1, STATE_DIM))
+    n = flat.shape[0]
+    A, B = np.empty((n, STATE_DIM, STATE_DIM)), np.empty((n, STATE_DIM, N_DRIVES))
+    if kernels.discretize_batch(robot.kernel_constants, flat, Ts, A, B) >= 0:
+        robot.inverse_kinematics(state[..., :POSE_DIM])
+    return A.reshape(batch + (STATE_DIM, STATE_DIM)), B.reshape(batch + (STATE_DIM, N_DRIVES))
 
 
 @dataclass(frozen=True)
@@ -126,26 +117,22 @@ class LSUModel:
     def __post_init__(self) -> None:
         shapes = {"A": (6, 6), "B": (6, 4), "C": (3, 6), "rho": (6,), "r": (3,)}
         for name, shape in shapes.items():
-            value = np.asarray(getattr(self, name), dtype=float)
-            if value.shape != shape:
-                raise ValueError(f"{name} must have shape {shape}, got {value.shape}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"{name} must be finite")
+            value = fixed_array(getattr(self, name), name, shape)
             if name in ("rho", "r") and np.any(value < 0):
                 raise ValueError(f"{name} must be non-negative, got {value}")
+            value.setflags(write=False)
             object.__setattr__(self, name, value)
-        if not np.isfinite(self.Ts) or self.Ts <= 0:
-            raise ValueError(f"Ts must be a positive finite number, got {self.Ts}")
+        object.__setattr__(self, "Ts", period(self.Ts))
 
     @classmethod
     def from_state(cls, robot: PKMRobot, state, Ts: float, rho, r) -> LSUModel:
         """The model linearised (eq. 4) and discretised (eq. 7) at a state estimate (6,)."""
-        state = _as_array(state, "state", STATE_DIM)
-        if state.shape != (STATE_DIM,):
-            raise ValueError(f"state must have shape (6,), got {state.shape}")
+        state = fixed_array(state, "state", (STATE_DIM,))
         A, B = discretize(robot, state, Ts)
-        return cls(A, B, OUTPUT_MATRIX, np.broadcast_to(rho, (6,)), np.broadcast_to(r, (3,)), Ts)
+        return cls(A, B, OUTPUT_MATRIX, bound(rho, STATE_DIM, "rho"), bound(r, POSE_DIM, "r"), Ts)
 
     def predict(self, x, u) -> np.ndarray:
-        """Nominal next state ``A x + B u`` (eq. 7 without noise)."""
-        return self.A @ np.asarray(x, dtype=float) + self.B @ np.asarray(u, dtype=float)
+        """Nominal next state ``A x + B u`` (6,) (eq. 7 without noise); ``x`` (6,), ``u`` (4,)."""
+        x = fixed_array(x, "x", (STATE_DIM,))
+        u = fixed_array(u, "u", (N_DRIVES,))
+        return self.A @ x + self.B @ u

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pkm_env.robot import PKMRobot
+from pkm_env.validation import period
 
 __all__ = [
     "PaperReference",
@@ -148,12 +149,17 @@ def random_reference(
 
 
 def validate_reference(robot: PKMRobot, reference, preview: int) -> np.ndarray:
-    """Check a user-supplied reference and return it as a float array ``(T, 3)``.
+    """Check a user-supplied reference and return a read-only float64 copy ``(T, 3)``.
 
     Raises ``ValueError`` if it is not ``(T, 3)``, not finite, shorter than ``preview + 2``
     samples, or leaves the machine's usable workspace.
     """
-    ref = np.asarray(reference, dtype=float)
+    if isinstance(reference, (str, bytes, dict)) or reference is None:
+        raise ValueError(f"reference must be an array of shape (T, 3), got {reference!r}")
+    try:
+        ref = np.array(reference, dtype=float)  # a copy: the caller may change theirs later
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ValueError(f"reference must be an array of finite numbers: {err}") from err
     if ref.ndim != 2 or ref.shape[1] != 3:
         raise ValueError(f"reference must have shape (T, 3), got {ref.shape}")
     if not np.all(np.isfinite(ref)):
@@ -166,9 +172,9 @@ def validate_reference(robot: PKMRobot, reference, preview: int) -> np.ndarray:
     if np.any(outside):
         k = int(np.argmax(outside))
         raise ValueError(f"reference sample {k} {ref[k]} lies outside the usable workspace")
+    ref.setflags(write=False)
     return ref
 
 
 def _check_period(Ts: float) -> None:
-    if not np.isfinite(Ts) or Ts <= 0:
-        raise ValueError(f"Ts must be a positive finite number, got {Ts}")
+    period(Ts)

@@ -1,4 +1,4 @@
-"""Native batched vector environment: many machines stepped in one numpy call."""
+"""Native batched vector environment: many machines stepped in one compiled call."""
 
 from __future__ import annotations
 
@@ -7,9 +7,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from pkm_env.env import TaskConfig, TrackingTask
+from pkm_env import validation
+from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.render import render_machine
-from pkm_env.robot import N_DRIVES, POSE_DIM
+from pkm_env.task import RESET_OPTIONS, TaskConfig, TrackingTask
+from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackVectorEnv"]
 
@@ -30,14 +32,16 @@ _INFO_FIELDS = {
 class PKMTrackVectorEnv(VectorEnv):
     """``num_envs`` copies of :class:`~pkm_env.env.PKMTrackEnv` in one batched simulation.
 
-    Step for step equal to ``num_envs`` single environments where sub-environment ``i`` is
-    seeded with ``seed + i`` (as Gymnasium's vector environments do): each copy draws its
-    noise from its own generator in the same order.  Sub-environments that end are reset on
-    the *next* call to :meth:`step` (``AutoresetMode.NEXT_STEP``), which returns their reset
-    observation with reward 0.  Infos follow Gymnasium's vector convention: arrays with a
-    boolean ``_key`` mask.  Constructor arguments are those of ``PKMTrackEnv`` plus
-    ``max_episode_steps`` (what ``gymnasium.make_vec`` passes from the registration; the
-    single environment gets a ``TimeLimit`` wrapper instead).
+    Bit-identical to ``num_envs`` single environments where sub-environment ``i`` is seeded
+    with ``seed + i`` (as Gymnasium's vector environments do): every copy runs the same
+    compiled step kernel as the single environment and draws its noise from its own
+    generator in the same order.  Sub-environments that end are reset on the *next* call to
+    :meth:`step` (``AutoresetMode.NEXT_STEP``), which returns their reset observation with
+    reward 0.  Infos follow Gymnasium's vector convention: arrays with a boolean ``_key``
+    mask.  Constructor arguments are those of ``PKMTrackEnv`` plus ``max_episode_steps``
+    (what ``gymnasium.make_vec`` passes from the registration; the single environment gets
+    a ``TimeLimit`` wrapper instead).  ``reset`` validates every argument before it resets
+    any copy.
     """
 
     metadata = {
@@ -52,18 +56,13 @@ class PKMTrackVectorEnv(VectorEnv):
         max_episode_steps: int | None = None,
         **kwargs,
     ) -> None:
-        if int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs}")
+        num_envs = validation.positive_int(num_envs, "num_envs")
         if render_mode is not None and render_mode != "rgb_array":
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        if max_episode_steps is not None and (
-            int(max_episode_steps) != max_episode_steps or max_episode_steps < 1
-        ):
-            raise ValueError(
-                f"max_episode_steps must be a positive integer, got {max_episode_steps}"
-            )
+        if max_episode_steps is not None:
+            max_episode_steps = validation.positive_int(max_episode_steps, "max_episode_steps")
         self.max_episode_steps = max_episode_steps
-        self.num_envs = int(num_envs)
+        self.num_envs = num_envs
         self.render_mode = render_mode
         self._task = TrackingTask(TaskConfig(**kwargs), self.num_envs)
         self.single_observation_space = self._task.observation_space
@@ -74,7 +73,7 @@ class PKMTrackVectorEnv(VectorEnv):
         self.spec = None
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self._all = np.arange(self.num_envs)
+        self._all = np.arange(self.num_envs, dtype=np.int64)
         self._started = False
 
     @property
@@ -86,19 +85,42 @@ class PKMTrackVectorEnv(VectorEnv):
     def np_random_generators(self) -> list[np.random.Generator]:
         return list(self._rngs)
 
-    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+    def _seeds(self, seed) -> list:
+        n = self.num_envs
         if seed is None:
-            seeds = [None] * self.num_envs
-        elif isinstance(seed, (int, np.integer)):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"seed list must have {self.num_envs} entries, got {len(seeds)}")
+            return [None] * n
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            if seed < 0:
+                raise ValueError(f"seed must be non-negative, got {seed}")
+            return [int(seed) + i for i in range(n)]
+        if not isinstance(seed, (list, tuple)):
+            raise ValueError(
+                f"seed must be None, an integer or a list of {n} integers or None, got {seed!r}"
+            )
+        if len(seed) != n:
+            raise ValueError(f"seed list must have {n} entries, got {len(seed)}")
+        for s in seed:
+            if s is not None and (
+                isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 0
+            ):
+                raise ValueError(f"seed entries must be None or non-negative integers, got {s!r}")
+        return [None if s is None else int(s) for s in seed]
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        seeds = self._seeds(seed)
+        options = validation.options(options, RESET_OPTIONS)
+        # All-or-nothing: draw and validate every copy's episode on trial generators first.
+        trials, plans = [], []
         for i, s in enumerate(seeds):
             if s is not None or not self._started:
-                self._rngs[i] = seeding.np_random(s)[0]
-            self._task.reset(i, self._rngs[i], options)
+                rng = seeding.np_random(s)[0]
+            else:
+                rng = _copy_generator(self._rngs[i])
+            plans.append(self._task.check_reset(rng, options))
+            trials.append(rng)
+        for i, (rng, (ref, pose)) in enumerate(zip(trials, plans, strict=True)):
+            self._rngs[i] = rng
+            self._task.apply_reset(i, rng, ref, pose)
         self._autoreset[:] = False
         self._started = True
         return self._task.observe(), {"step": np.zeros(self.num_envs, dtype=np.int64),
@@ -107,8 +129,9 @@ class PKMTrackVectorEnv(VectorEnv):
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        act = self._task.check_action(actions, (self.num_envs, N_DRIVES))
+        task = self._task
         n = self.num_envs
+        act = task.check_action(actions, (n, N_DRIVES))
         rewards = np.zeros(n)
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
@@ -117,32 +140,41 @@ class PKMTrackVectorEnv(VectorEnv):
             infos[key] = np.full((n,) + shape, None, dtype=object) if dtype is object else (
                 np.zeros((n,) + shape, dtype=dtype))
             infos["_" + key] = np.zeros(n, dtype=bool)
-        restart = self._all[self._autoreset]
-        for i in restart:
-            self._task.reset(int(i), self._rngs[i], None)
-        active = self._all[~self._autoreset]
+        if self._autoreset.any():
+            for i in self._all[self._autoreset]:
+                task.reset(int(i), self._rngs[i], None)
+            active = self._all[~self._autoreset]
+        else:
+            active = self._all
         if len(active):
-            out = self._task.step(act[active], [self._rngs[i] for i in active], active)
+            term, trunc = task.step(
+                act if len(active) == n else np.ascontiguousarray(act[active]), self._rngs,
+                active,
+            )
+            out = task.outputs(active)
             rewards[active] = out.pop("reward")
-            terminated[active] = out.pop("terminated")
-            truncated[active] = out.pop("truncated")
+            code = out.pop("code")
+            terminated[active] = term
+            truncated[active] = trunc
             if self.max_episode_steps is not None:
-                truncated[active] |= ~terminated[active] & (
-                    self._task.t[active] >= self.max_episode_steps
-                )
-            ended = active[out["termination"] != ""]
+                truncated[active] |= ~term & (task.t[active] >= self.max_episode_steps)
             for key, value in out.items():
                 infos[key][active] = value
-                infos["_" + key][ended if key == "termination" else active] = True
-            infos["termination"][~infos["_termination"]] = None
+                infos["_" + key][active] = True
+            ended = active[term]
+            infos["termination"][ended] = task.reasons(code[term])
+            infos["_termination"][ended] = True
         self._autoreset = terminated | truncated
-        return self._task.observe(), rewards, terminated, truncated, infos
+        return task.observe(), rewards, terminated, truncated, infos
 
     def render(self):
         if self.render_mode != "rgb_array":
             return None
+        if not self._started:
+            raise RuntimeError("call reset() before render()")
         task = self._task
         return tuple(
             render_machine(task.plant, task.state[i, :POSE_DIM], task.refs[i, task.t[i]])
             for i in range(self.num_envs)
         )
+

@@ -311,3 +311,107 @@ def test_decomposition_rejects_unassemblable_or_non_finite_state():
         linear_like_decomposition(ROBOT, np.zeros(3), np.array([np.nan, 0.0, 0.0]))
     with pytest.raises(ValueError):
         continuous_matrices(ROBOT, np.zeros(5))
+
+
+# ---------------------------------------------------------------------------- the kernels
+
+
+@SETTINGS
+@given(poses(), velocities, st.sampled_from([1e-3, 5e-3, 1e-2, 5e-2]))
+def test_closed_form_zoh_matches_expm_and_cont2discrete_to_rounding(pose, vel, ts):
+    # The kernel's ZOH exploits A_c = [[0, I], [0, a1]]; scipy exponentiates the whole block.
+    state = _state(pose, vel)
+    a_c, b_c = continuous_matrices(ROBOT, state)
+    block = np.zeros((10, 10))
+    block[:6, :6], block[:6, 6:] = a_c * ts, b_c * ts
+    phi = expm(block)
+    a_t, b_t = discretize(ROBOT, state, ts)
+    assert np.abs(a_t - phi[:6, :6]).max() <= 1e-14 * np.abs(phi[:6, :6]).max()
+    assert np.abs(b_t - phi[:6, 6:]).max() <= 1e-14 * np.abs(phi[:6, 6:]).max()
+    a_ref, b_ref, *_ = cont2discrete((a_c, b_c, OUTPUT_MATRIX, np.zeros((3, 4))), ts, "zoh")
+    assert np.abs(a_t - a_ref).max() <= 1e-14 * np.abs(a_ref).max()
+    assert np.abs(b_t - b_ref).max() <= 1e-14 * np.abs(b_ref).max()
+
+
+@pytest.mark.parametrize("scale", [1.0, 30.0, 300.0])
+def test_zoh_with_scaling_and_squaring_matches_a_40_digit_reference(scale):
+    # A generic a1 of large norm exercises the squaring phase; mpmath gives the exact value.
+    import mpmath
+
+    from pkm_env.kernels import zoh_into
+
+    rng = np.random.default_rng(int(scale))
+    a1, g, ts = rng.standard_normal((3, 3)) * scale, rng.standard_normal((3, 4)), 0.01
+    a_t, b_t = np.empty((6, 6)), np.empty((6, 4))
+    zoh_into(a1, g, ts, a_t, b_t)
+    block = np.zeros((10, 10))
+    block[:3, 3:6] = np.eye(3) * ts
+    block[3:6, 3:6], block[3:6, 6:] = a1 * ts, g * ts
+    with mpmath.workdps(40):
+        exact = np.array(mpmath.expm(mpmath.matrix(block.tolist())).tolist(), dtype=float)
+    assert np.abs(a_t - exact[:6, :6]).max() <= 1e-14 * np.abs(exact[:6, :6]).max()
+    assert np.abs(b_t - exact[:6, 6:]).max() <= 1e-14 * np.abs(exact[:6, 6:]).max()
+
+
+@SETTINGS
+@given(poses(), velocities)
+def test_decomposition_agrees_with_the_numpy_oracle(pose, vel):
+    # The oracle takes the limit of a tiny component by a central difference of step 1
+    # (exact for quadratic-plus-linear f), the kernel by polarisation.
+    from oracle import OracleRobot
+
+    oracle = OracleRobot(ROBOT.params)
+    a1 = linear_like_decomposition(ROBOT, pose, vel)
+    want = oracle.decomposition(pose, vel)
+    np.testing.assert_allclose(a1, want, rtol=1e-10, atol=1e-12 * (1 + np.abs(want).max()))
+    a_t, b_t = discretize(ROBOT, _state(pose, vel), 0.01)
+    a_o, b_o = oracle.discretize(_state(pose, vel), 0.01)
+    np.testing.assert_allclose(a_t, a_o, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(b_t, b_o, rtol=1e-10, atol=1e-16)
+
+
+def test_discretize_one_equals_the_python_wrapper():
+    from pkm_env.kernels import discretize_one
+
+    state = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2])
+    a_t, b_t = discretize_one(ROBOT.kernel_constants, state, 0.01)
+    a_w, b_w = discretize(ROBOT, state, 0.01)
+    np.testing.assert_array_equal(a_t, a_w)
+    np.testing.assert_array_equal(b_t, b_w)
+    with pytest.raises(ValueError, match="assembled"):
+        discretize_one(ROBOT.kernel_constants, np.array([0.6, 0, 0, 0, 0, 0.0]), 0.01)
+    assert not ROBOT.kernel_constants.flags.writeable
+
+
+_NO_JIT_SCRIPT = """
+import json
+import numpy as np
+import numba.core.config
+assert numba.core.config.DISABLE_JIT
+from pkm_env.robot import PKMRobot
+from pkm_env.lsu import discretize
+robot = PKMRobot()
+state = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2])
+nxt = robot.step(np.stack([state, state]), np.array([0.3, -0.2, 0.1, 0.5]), 0.01, 2)
+A, B = discretize(robot, state, 0.01)
+print(json.dumps([nxt.tolist(), A.tolist(), B.tolist(), bool(robot.in_workspace(state[:3]))]))
+"""
+
+
+def test_the_same_source_runs_without_jit():
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+    out = subprocess.run([sys.executable, "-c", _NO_JIT_SCRIPT], env=env, capture_output=True,
+                         text=True, check=True, timeout=300)
+    nxt, A, B, inside = json.loads(out.stdout)
+    state = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2])
+    want = ROBOT.step(np.stack([state, state]), np.array([0.3, -0.2, 0.1, 0.5]), 0.01, 2)
+    np.testing.assert_allclose(nxt, want, rtol=1e-14, atol=1e-16)
+    a_t, b_t = discretize(ROBOT, state, 0.01)
+    np.testing.assert_allclose(A, a_t, rtol=1e-14, atol=1e-16)
+    np.testing.assert_allclose(B, b_t, rtol=1e-14, atol=1e-18)
+    assert inside

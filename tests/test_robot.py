@@ -12,6 +12,7 @@ import pytest
 from _systems import workspace_poses
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from oracle import OracleRobot
 from scipy.integrate import solve_ivp
 from scipy.linalg import null_space
 
@@ -21,6 +22,8 @@ ROBOT = PKMRobot()
 P = ROBOT.params
 FRICTIONLESS = PKMRobot(P.replace(drive_friction=0.0))
 MIRROR = PKMRobot(P.replace(elbow_branch=(-1, -1, -1, -1)))
+ORACLE = OracleRobot(P)
+EPS = np.finfo(float).eps
 
 SETTINGS = settings(max_examples=40, deadline=None, derandomize=True, database=None)
 FEW = settings(max_examples=12, deadline=None, derandomize=True, database=None)
@@ -121,7 +124,7 @@ def test_energy_change_over_a_step_equals_work(pose, vel, torque):
     assert abs(change - work) < 1e-7 * scale
 
 
-@SETTINGS
+@settings(max_examples=40, deadline=None, database=None)
 @given(poses(), velocities())
 def test_velocity_product_follows_lagrange_equations_of_the_mass_matrix(pose, vel):
     # No potential energy: c = (dM/dt) v - 1/2 grad_y (v^T M v), from M alone.
@@ -132,8 +135,20 @@ def test_velocity_product_follows_lagrange_equations_of_the_mass_matrix(pose, ve
     )
     expected = mass_rate @ vel - 0.5 * grad
     got = ROBOT.velocity_product(pose, vel)
-    scale = np.abs(mass_rate @ vel).max() + np.abs(grad).max() + 1e-12
-    np.testing.assert_allclose(got, expected, atol=1e-8 * scale)
+    scale = np.abs(mass_rate @ vel).max() + np.abs(grad).max()
+    # Round-off floor of the difference quotients: entries of M carry ~eps |M| of rounding,
+    # which the 4th-order stencil divides by h (1.5 / h in total), once along v (times |v|)
+    # and once in the gradient of v^T M v (times |v|^2).
+    speed = np.abs(vel).max()
+    floor = 20 * EPS * np.abs(ROBOT.mass_matrix(pose)).max() * (speed + speed**2) / h
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-8 * scale + floor)
+
+
+def test_lagrange_check_holds_at_tiny_velocity():
+    # The case that a tolerance without a round-off floor failed: c ~ |v|^2 ~ 1e-8.
+    test_velocity_product_follows_lagrange_equations_of_the_mass_matrix.hypothesis.inner_test(
+        np.zeros(3), np.array([0.0, 0.0, 1e-4])
+    )
 
 
 @SETTINGS
@@ -440,6 +455,44 @@ def test_step_raises_when_the_motion_leaves_the_assemblable_set():
         ROBOT.step(state, np.zeros(4), 0.01)
 
 
+# ---------------------------------------------------------------------------- the oracle
+
+
+@SETTINGS
+@given(poses(), velocities(), torques)
+def test_kernel_agrees_with_the_numpy_oracle(pose, vel, torque):
+    # tests/oracle.py: the matrix-form derivation (S^T S, S^T dS/dt v, LU solves).
+    mass = ORACLE.mass_matrix(pose)
+    np.testing.assert_allclose(ROBOT.mass_matrix(pose), mass, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(ROBOT.actuator_jacobian(pose), ORACLE.geometry(pose).jac,
+                               rtol=1e-13, atol=1e-14)
+    c = ORACLE.velocity_product(pose, vel)
+    np.testing.assert_allclose(ROBOT.velocity_product(pose, vel), c, rtol=1e-12,
+                               atol=1e-14 * (1 + np.abs(c).max()))
+    acc = ORACLE.acceleration(pose, vel, torque)
+    np.testing.assert_allclose(ROBOT.acceleration(pose, vel, torque), acc, rtol=1e-11,
+                               atol=1e-13 * (1 + np.abs(acc).max()))
+    np.testing.assert_allclose(ROBOT.f(pose, vel), ORACLE.f(pose, vel), rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(ROBOT.g(pose), ORACLE.g(pose), rtol=1e-12, atol=1e-14)
+    state = np.concatenate([pose, vel])
+    np.testing.assert_allclose(ROBOT.step(state, torque, 0.01, 2),
+                               ORACLE.step(state, torque, 0.01, 2), rtol=1e-12, atol=1e-13)
+
+
+def test_a_wrong_singularity_measure_is_caught():
+    # The elbow sine is checked against the geometry, not against itself: a 10 % error in the
+    # measure moves the workspace boundary, which the oracle's geometry sees.
+    rng = np.random.default_rng(2)
+    poses_ = workspace_poses(ROBOT, rng, 50, extent=(0.15, 0.15, 0.5))
+    for pose in poses_:
+        geo = ORACLE.geometry(pose)
+        sine = -ORACLE._branch * geo.cross / (P.proximal_length * P.distal_length)
+        np.testing.assert_allclose(ROBOT.singularity_measure(pose), sine, rtol=1e-12)
+        inside = (np.abs(pose[:2]) <= P.workspace_half_width).all() and abs(pose[2]) <= (
+            P.workspace_max_rotation) and sine.min() >= P.singularity_threshold
+        assert bool(ROBOT.in_workspace(pose)) == bool(inside)
+
+
 # ---------------------------------------------------------------------------- batching
 
 
@@ -487,6 +540,24 @@ def test_batched_equals_looped(name, shape):
     ).reshape(batched.shape)
     assert batched.shape[: len(shape)] == shape
     np.testing.assert_allclose(batched, looped, rtol=1e-12, atol=1e-13)
+
+
+ORACLE_PUBLIC = {
+    "mass_matrix": (ROBOT.mass_matrix, ORACLE.mass_matrix, 1),
+    "velocity_product": (ROBOT.velocity_product, ORACLE.velocity_product, 2),
+    "f": (ROBOT.f, ORACLE.f, 2),
+    "g": (ROBOT.g, ORACLE.g, 1),
+    "acceleration": (ROBOT.acceleration, ORACLE.acceleration, 3),
+}
+
+
+@pytest.mark.parametrize("name", sorted(ORACLE_PUBLIC))
+def test_batched_kernel_equals_looped_oracle(name):
+    kernel, oracle, nargs = ORACLE_PUBLIC[name]
+    args = _batch((2, 3), seed=5)[:nargs]
+    batched = kernel(*args)
+    looped = np.array([oracle(*(a[i] for a in args)) for i in np.ndindex((2, 3))])
+    np.testing.assert_allclose(batched, looped.reshape(batched.shape), rtol=1e-11, atol=1e-13)
 
 
 def test_in_workspace_batch_mixes_true_and_false():

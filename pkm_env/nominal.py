@@ -1,0 +1,106 @@
+"""What a model-based policy may know about the task: the nominal model, never the state."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from pkm_env import kernels
+from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
+from pkm_env.robot import PKMRobot, UnassemblableError
+from pkm_env.validation import fixed_array
+
+__all__ = ["NominalModel"]
+
+
+@dataclass(frozen=True, eq=False)
+class NominalModel:
+    """What a model-based policy may know about the task — never the state.
+
+    Attributes
+    ----------
+    robot_params : the *nominal* machine (the simulated one may differ by ``mass_mismatch``).
+    Ts : sample period [s].
+    rho : (6,) process-noise bound [m, m, rad, m/s, m/s, rad/s] (paper eq. 7).
+    r : (3,) measurement-noise bound [m, m, rad] (paper eq. 8).
+    preview : number of future reference samples ``H`` in the observation.
+
+    Besides the observation layout it offers the nominal dynamics and the constraints a
+    model-based policy needs: :meth:`discretize` (the LSU model's ``A_t``, ``B_t`` at a state
+    estimate, eq. 4-7), :meth:`in_workspace` and :attr:`torque_limit`.
+    """
+
+    robot_params: RobotParams
+    Ts: float
+    rho: np.ndarray
+    r: np.ndarray
+    preview: int
+
+    def __post_init__(self) -> None:
+        for name in ("rho", "r"):
+            value = np.array(getattr(self, name), dtype=float)
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+
+    @property
+    def torque_limit(self) -> float:
+        """Drive torque of a unit action [N·m]; actions are clipped to [-1, 1]."""
+        return self.robot_params.torque_limit
+
+    @property
+    def obs_dim(self) -> int:
+        return POSE_DIM * (1 + self.preview) + N_DRIVES
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        """Named slices of the observation vector."""
+        h = self.preview
+        return {
+            "measured_pose": slice(0, POSE_DIM),
+            "reference_preview": slice(POSE_DIM, POSE_DIM * (1 + h)),
+            "previous_action": slice(POSE_DIM * (1 + h), POSE_DIM * (1 + h) + N_DRIVES),
+        }
+
+    def split(self, observation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(measured pose (..., 3), preview (..., H, 3), previous action (..., 4)) as float64."""
+        obs = np.asarray(observation, dtype=float)
+        if obs.ndim == 0 or obs.shape[-1] != self.obs_dim:
+            raise ValueError(f"observation must have length {self.obs_dim}, got {obs.shape}")
+        s = self.slices
+        preview = obs[..., s["reference_preview"]].reshape(obs.shape[:-1] + (self.preview, 3))
+        return obs[..., s["measured_pose"]], preview, obs[..., s["previous_action"]]
+
+    @cached_property
+    def _robot(self) -> PKMRobot:
+        return PKMRobot(self.robot_params)
+
+    def robot(self) -> PKMRobot:
+        """The nominal machine (one shared instance)."""
+        return self._robot
+
+    @property
+    def kernel_constants(self) -> np.ndarray:
+        """The nominal machine's parameter vector for :mod:`pkm_env.kernels`."""
+        return self._robot.kernel_constants
+
+    def discretize(self, state) -> tuple[np.ndarray, np.ndarray]:
+        """``(A_t (6, 6), B_t (6, 4))`` of the LSU model at one state estimate (6,) (eq. 4-7).
+
+        The same numbers as ``pkm_env.lsu.discretize(self.robot(), state, self.Ts)``, without
+        its batch handling.  Raises ``UnassemblableError`` if the pose cannot be assembled.
+        """
+        if not (type(state) is np.ndarray and state.dtype == np.float64 and state.shape == (6,)
+                and state.flags.c_contiguous):
+            state = fixed_array(state, "state", (STATE_DIM,))
+        elif not np.isfinite(state).all():
+            raise ValueError(f"state must be finite, got {state}")
+        A, B = np.empty((STATE_DIM, STATE_DIM)), np.empty((STATE_DIM, N_DRIVES))
+        if kernels.discretize_into(self.kernel_constants, state, self.Ts, A, B) != kernels.OK:
+            raise UnassemblableError(f"state {state}: the pose cannot be assembled")
+        return A, B
+
+    def in_workspace(self, pose) -> bool | np.ndarray:
+        """True where ``pose`` (..., 3) lies in the usable workspace (see ``PKMRobot``)."""
+        return self._robot.in_workspace(pose)

@@ -1,0 +1,311 @@
+"""The tracking task: the noisy machine, its reference and its score, for ``n`` copies.
+
+:class:`TaskConfig` validates the constructor arguments shared by the single and the vector
+environment; :class:`TrackingTask` holds the state of ``n`` independent copies and advances
+them with the one compiled step kernel (:func:`pkm_env.kernels.task_step`), so a copy of the
+vector environment computes bit for bit what a single environment computes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from gymnasium import spaces
+from numba import typed
+
+from pkm_env import kernels, validation
+from pkm_env.nominal import NominalModel
+from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
+from pkm_env.robot import PKMRobot
+from pkm_env.trajectories import paper_reference, random_reference, validate_reference
+
+__all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "observation_bounds", "copy_generator"]
+
+#: Reasons an episode can end early, as reported in ``info["termination"]``.
+TERMINATIONS = ("workspace", "singularity", "tracking_error")
+_REASONS = np.array(("",) + TERMINATIONS, dtype=object)
+
+#: ``reset(options=...)`` keys.
+RESET_OPTIONS = ("reference", "initial_offset")
+
+
+@dataclass
+class TaskConfig:
+    """Validated constructor arguments shared by the single and the vector environment."""
+
+    reference: str | np.ndarray = "paper"
+    preview: int = 10
+    Ts: float = 0.01
+    rho: float | np.ndarray = 1e-6
+    r: float | np.ndarray = 1e-3
+    robot_params: RobotParams = field(default_factory=RobotParams)
+    mass_mismatch: float = 1.0
+    initial_offset: float | np.ndarray = (2e-3, 2e-3, 5e-3)
+    max_tracking_error: float | np.ndarray = (0.03, 0.03, 0.15)
+    error_scale: float | np.ndarray = (5e-3, 5e-3, 1e-2)
+    action_cost: float = 0.1
+    substeps: int = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.robot_params, RobotParams):
+            raise ValueError(
+                f"robot_params must be a RobotParams, got {type(self.robot_params).__name__}"
+            )
+        self.Ts = validation.period(self.Ts)
+        self.preview = validation.positive_int(self.preview, "preview")
+        self.substeps = validation.positive_int(self.substeps, "substeps")
+        self.rho = _frozen(validation.bound(self.rho, STATE_DIM, "rho"))
+        self.r = _frozen(validation.bound(self.r, POSE_DIM, "r"))
+        self.initial_offset = _frozen(
+            validation.bound(self.initial_offset, POSE_DIM, "initial_offset")
+        )
+        self.max_tracking_error = _frozen(
+            validation.bound(self.max_tracking_error, POSE_DIM, "max_tracking_error")
+        )
+        self.error_scale = _frozen(validation.bound(self.error_scale, POSE_DIM, "error_scale"))
+        if np.any(self.max_tracking_error <= 0):
+            raise ValueError(f"max_tracking_error must be positive, got {self.max_tracking_error}")
+        if np.any(self.error_scale <= 0):
+            raise ValueError(f"error_scale must be positive, got {self.error_scale}")
+        self.action_cost = validation.non_negative(self.action_cost, "action_cost")
+        self.mass_mismatch = validation.positive(self.mass_mismatch, "mass_mismatch")
+        if isinstance(self.reference, str):
+            if self.reference not in ("paper", "random"):
+                raise ValueError(
+                    f"reference must be 'paper', 'random' or an array, got {self.reference!r}"
+                )
+        else:
+            self.reference = validate_reference(
+                PKMRobot(self.robot_params), self.reference, self.preview
+            )
+
+
+def copy_generator(rng: np.random.Generator) -> np.random.Generator:
+    """An independent generator in the same state as ``rng`` (to validate a reset on)."""
+    bit = type(rng.bit_generator)()
+    bit.state = rng.bit_generator.state
+    return np.random.Generator(bit)
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
+
+
+def observation_bounds(config: TaskConfig) -> np.ndarray:
+    """Upper bounds of the observation (lower = minus this), float32 (3 (1 + H) + 4,).
+
+    * Measured pose: an assemblable pose has every platform joint within ``l1 + l2`` of its
+      drive at ``(±a, ±a)`` and the TCP within ``sqrt(2) b`` of each joint, so
+      ``|x|, |y| <= l1 + l2 + sqrt(2) b - a``; ``|phi|`` is at most ``workspace_max_rotation``
+      before the step that ends an episode, and one period adds less than ``pi / 2``; plus
+      the process noise of that step and the measurement noise.  Never below the frame
+      half-size ``a`` (x, y) and ``pi`` (phi), the bounds of version 0.
+    * Reference preview: every reference lies in the usable workspace, inside ``(a, a, pi)``.
+    * Previous action: [-1, 1].
+    """
+    p = config.robot_params
+    reach = p.proximal_length + p.distal_length + math.sqrt(2.0) * p.platform_half_size
+    noise = config.rho[:POSE_DIM] + config.r
+    pose = np.array([
+        max(p.frame_half_size, reach - p.frame_half_size + noise[0]),
+        max(p.frame_half_size, reach - p.frame_half_size + noise[1]),
+        max(math.pi, p.workspace_max_rotation + math.pi / 2 + noise[2]),
+    ])
+    preview = np.array([p.frame_half_size, p.frame_half_size, math.pi])
+    high = np.concatenate([pose, np.tile(preview, config.preview), np.ones(N_DRIVES)])
+    # Round up to float32, so that a float32 observation below the float64 bound stays inside.
+    high32 = high.astype(np.float32)
+    low_side = high32.astype(np.float64) < high
+    high32[low_side] = np.nextafter(high32[low_side], np.float32(np.inf))
+    return high32
+
+
+class TrackingTask:
+    """The noisy machine and the tracking task for ``n`` independent copies (batched).
+
+    The single environment is ``n = 1``; the native vector environment steps all copies in
+    one kernel call.  Randomness is never drawn here from a private generator: ``reset``
+    takes the generator of the copy, ``step`` the list of all copies' generators, so the
+    owner decides seeding.
+    """
+
+    def __init__(self, config: TaskConfig, n: int) -> None:
+        self.config = config
+        self.n = n
+        self.nominal = NominalModel(
+            config.robot_params, float(config.Ts), config.rho.copy(), config.r.copy(),
+            config.preview,
+        )
+        self.plant = PKMRobot(config.robot_params.scaled_masses(config.mass_mismatch))
+        self._consts = self.plant.kernel_constants
+        self._paper = paper_reference(config.Ts) if isinstance(config.reference, str) else None
+        self.state = np.zeros((n, STATE_DIM))
+        self.meas_noise = np.zeros((n, POSE_DIM))
+        self.prev_action = np.zeros((n, N_DRIVES))
+        self.t = np.zeros(n, dtype=np.int64)
+        self.length = np.zeros(n, dtype=np.int64)
+        self.clip_count = np.zeros(n, dtype=np.int64)
+        self.refs = np.zeros((n, 0, POSE_DIM))
+        #: Copies whose episode has ended (terminated or reference over) since their reset.
+        self.ended = np.zeros(n, dtype=bool)
+        high = observation_bounds(config)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (N_DRIVES,), dtype=np.float32)
+        self._all = np.arange(n, dtype=np.int64)
+        # Per-step outputs, reused (callers copy what they keep).
+        self._reward = np.zeros(n)
+        self._code = np.zeros(n, dtype=np.int64)
+        self._clipped = np.zeros(n, dtype=bool)
+        self._torque = np.zeros((n, N_DRIVES))
+        self._error = np.zeros((n, POSE_DIM))
+        self._rngs = None
+        self._rng_ids: list[int] = []
+
+    # -------------------------------------------------------------- episodes
+    def _reference(self, rng: np.random.Generator, choice) -> np.ndarray:
+        if choice is self.config.reference and not isinstance(choice, str):
+            return choice  # validated (and frozen) once, by TaskConfig
+        if isinstance(choice, str):
+            if choice == "paper":
+                return self._paper if self._paper is not None else paper_reference(
+                    self.config.Ts
+                )
+            if choice == "random":
+                return random_reference(rng, self.config.Ts)
+            raise ValueError(f"reference must be 'paper', 'random' or an array, got {choice!r}")
+        return validate_reference(self.plant, choice, self.config.preview)
+
+    def check_reset(self, rng: np.random.Generator, options) -> tuple:
+        """Validate reset ``options``; returns what :meth:`apply_reset` needs.
+
+        Draws the random reference and offset from ``rng`` (as a reset does), so call it on
+        the generator of the copy, once per reset, and apply the result.
+        """
+        options = validation.options(options, RESET_OPTIONS)
+        if "initial_offset" in options:
+            offset = validation.fixed_array(options["initial_offset"], "initial_offset",
+                                            (POSE_DIM,))
+        else:
+            offset = None
+        ref = self._reference(rng, options.get("reference", self.config.reference))
+        if offset is None:
+            offset = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.initial_offset
+        pose = ref[0] + offset
+        if not self.plant.in_workspace(pose):
+            raise ValueError(
+                f"initial_offset: the initial pose {pose} lies outside the usable workspace"
+            )
+        return ref, pose
+
+    def reset(self, i: int, rng: np.random.Generator, options: dict | None) -> None:
+        """Start a new episode in copy ``i``."""
+        ref, pose = self.check_reset(rng, options)
+        self.apply_reset(i, rng, ref, pose)
+
+    def apply_reset(self, i: int, rng: np.random.Generator, ref: np.ndarray, pose) -> None:
+        self._store_reference(i, ref)
+        self.state[i, :POSE_DIM] = pose
+        self.state[i, POSE_DIM:] = 0.0
+        self.meas_noise[i] = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.r
+        self.prev_action[i] = 0.0
+        self.t[i] = 0
+        self.clip_count[i] = 0
+        self.ended[i] = False
+
+    def _store_reference(self, i: int, ref: np.ndarray) -> None:
+        # Pad with the final pose so the preview past the end shows the machine at rest.
+        need = ref.shape[0] + self.config.preview + 1
+        if self.refs.shape[1] < need:
+            grown = np.zeros((self.n, need, POSE_DIM))
+            grown[:, : self.refs.shape[1]] = self.refs
+            if self.refs.shape[1]:
+                grown[:, self.refs.shape[1] :] = self.refs[:, -1:]
+            self.refs = grown
+        self.refs[i, : ref.shape[0]] = ref
+        self.refs[i, ref.shape[0] :] = ref[-1]
+        self.length[i] = ref.shape[0]
+
+    # -------------------------------------------------------------- observation
+    def observe(self, idx=None) -> np.ndarray:
+        """Observations (k, obs_dim) float32 of the copies ``idx`` (default: all)."""
+        idx = self._all if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
+        out = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
+        kernels.task_observe(idx, self.state, self.meas_noise, self.refs, self.t,
+                             self.prev_action, self.config.preview, out)
+        return out
+
+    # -------------------------------------------------------------- dynamics
+    def check_action(self, action, shape) -> np.ndarray:
+        """``action`` as a finite float64 array of ``shape`` (a ``ValueError`` otherwise)."""
+        if type(action) is np.ndarray and action.shape == shape and action.dtype.kind == "f":
+            act = action.astype(np.float64)  # the fast path of every policy
+            if not np.isfinite(act).all():
+                raise ValueError(f"action must be finite, got {action}")
+            return act
+        return validation.fixed_array(action, "action", shape)
+
+    def generators(self, rngs) -> typed.List:
+        """The copies' generators as a cached ``numba.typed.List`` (rebuilt when one changes).
+
+        Passing one ``Generator`` to compiled code costs ~8 µs of unboxing per call; a typed
+        list is unboxed once.  The kernel draws from the same generator objects, so the
+        numbers are those ``rng.uniform`` would give.
+        """
+        ids = [id(g) for g in rngs]
+        if self._rngs is None or ids != self._rng_ids:
+            self._rngs = typed.List(rngs)
+            self._rng_ids = ids
+            self._rng_refs = list(rngs)  # keep them alive while their ids are cached
+        return self._rngs
+
+    def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> None:
+        """Advance the copies ``idx`` (int64 array, k) by one period under ``action`` (k, 4).
+
+        ``rngs`` is the list of generators of *all* copies.  The outputs are left in
+        :attr:`last` (see :meth:`outputs`).
+        """
+        if np.any(self.ended[idx]):
+            raise RuntimeError(
+                "the episode has ended (terminated or reference over): call reset() before "
+                "step()"
+            )
+        if np.any(self.t[idx] >= self.length[idx] - 1):
+            raise RuntimeError("the reference has ended: call reset() before step()")
+        cfg = self.config
+        k = len(idx)
+        kernels.task_step(
+            self._consts, idx, self.generators(rngs), action, cfg.Ts, cfg.substeps, cfg.rho,
+            cfg.r, cfg.max_tracking_error, cfg.error_scale, cfg.action_cost, self.state,
+            self.meas_noise, self.prev_action, self.t, self.clip_count, self.refs,
+            self._reward[:k], self._code[:k], self._clipped[:k], self._torque[:k],
+            self._error[:k],
+        )
+        terminated = self._code[:k] > 0
+        truncated = ~terminated & (self.t[idx] >= self.length[idx] - 1)
+        self.ended[idx] = terminated | truncated
+        return terminated, truncated
+
+    def outputs(self, idx: np.ndarray) -> dict:
+        """The per-step arrays of the last :meth:`step` over ``idx`` (fresh copies)."""
+        k = len(idx)
+        t = self.t[idx]
+        return {
+            "reward": self._reward[:k].copy(),
+            "code": self._code[:k].copy(),
+            "true_pose": self.state[idx, :POSE_DIM],
+            "true_velocity": self.state[idx, POSE_DIM:],
+            "tracking_error": self._error[:k].copy(),
+            "reference": self.refs[idx, t],
+            "torque": self._torque[:k].copy(),
+            "clipped": self._clipped[:k].copy(),
+            "clip_count": self.clip_count[idx],
+            "step": t,
+        }
+
+    @staticmethod
+    def reasons(code: np.ndarray) -> np.ndarray:
+        """``info["termination"]`` strings ("" while running) for termination codes."""
+        return _REASONS[code]

@@ -1,0 +1,124 @@
+"""Argument validation for every public entry point of ``pkm_env``.
+
+Each function returns the validated value in canonical form or raises ``ValueError`` whose
+message starts with the argument's name, so a user sees what is wrong and where — never a
+NaN, a silent clip, or an exception from deep inside numpy.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+__all__ = [
+    "array",
+    "fixed_array",
+    "bound",
+    "real",
+    "positive",
+    "non_negative",
+    "positive_int",
+    "period",
+    "options",
+]
+
+
+def _float_array(value, name: str) -> np.ndarray:
+    if isinstance(value, (str, bytes, dict)) or value is None:
+        raise ValueError(f"{name} must be an array of numbers, got {value!r}")
+    try:
+        return np.array(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ValueError(f"{name} must be an array of finite numbers, got {value!r}") from err
+
+
+def array(value, name: str, last: int) -> np.ndarray:
+    """A finite float64 array of shape ``(..., last)`` (a new array, never the caller's)."""
+    arr = _float_array(value, name)
+    if arr.ndim == 0 or arr.shape[-1] != last:
+        raise ValueError(f"{name} must have shape (..., {last}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    return arr
+
+
+def fixed_array(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """A finite float64 array of exactly ``shape``."""
+    arr = _float_array(value, name)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    return arr
+
+
+def bound(value, size: int, name: str) -> np.ndarray:
+    """A scalar or a (size,) vector of finite non-negative numbers, as a new (size,) array."""
+    arr = _float_array(value, name)
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
+    if arr.shape != (size,):
+        raise ValueError(f"{name} must be a scalar or have shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise ValueError(f"{name} must be finite and non-negative, got {arr}")
+    return arr
+
+
+def real(value, name: str) -> float:
+    """A finite real number (not a bool, not a string) as a Python float."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    try:
+        out = float(value)
+    except OverflowError as err:
+        raise ValueError(f"{name} must be a finite number, got {value!r}") from err
+    if not np.isfinite(out):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return out
+
+
+def positive(value, name: str) -> float:
+    """A finite number > 0."""
+    out = real(value, name)
+    if out <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return out
+
+
+def non_negative(value, name: str) -> float:
+    """A finite number >= 0."""
+    out = real(value, name)
+    if out < 0:
+        raise ValueError(f"{name} must be a non-negative finite number, got {value!r}")
+    return out
+
+
+def positive_int(value, name: str) -> int:
+    """An integer >= 1 (an integral float such as 2.0 is accepted)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    try:
+        ok = np.isfinite(value) and int(value) == value and value >= 1
+    except (OverflowError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def period(value, name: str = "Ts") -> float:
+    """A sample period or time step: a positive finite number [s]."""
+    return positive(value, name)
+
+
+def options(value, allowed: tuple[str, ...], name: str = "options") -> dict:
+    """``None`` or a dict of reset options whose keys are among ``allowed``, as a new dict."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ValueError(f"{name} must be a dict or None, got {type(value).__name__}")
+    unknown = sorted(str(k) for k in set(value) - set(allowed))
+    if unknown:
+        raise ValueError(f"{name}: unknown reset options {unknown}; allowed: {list(allowed)}")
+    return dict(value)
