@@ -1,6 +1,6 @@
 """Tests of the native batched vector environment (``pkm_env.vector_env``).
 
-The central property: ``make_vec(id, num_envs=n)`` is step for step the same as ``n``
+The central property: ``make_vec(id, num_envs=n)`` is bit for bit the same as ``n``
 single environments ``make(id)`` seeded ``seed + i``, including Gymnasium's NEXT_STEP
 autoreset, so training on the fast vector environment is training on the documented task.
 """
@@ -15,13 +15,6 @@ from gymnasium.vector import AutoresetMode
 import pkm_env  # noqa: F401  (registers the environments)
 from pkm_env.robot import RobotParams
 from pkm_env.vector_env import PKMTrackVectorEnv
-
-# The single environment integrates one machine with Python floats, the vector environment
-# all machines with numpy: the same equations, rounded differently.  Float64 quantities agree
-# to ~1e-12 relative; the float32 observations to float32 rounding.
-RTOL = 1e-12
-ATOL = 1e-14
-OBS_ATOL = 1e-7
 
 ARRAY_KEYS = ("true_pose", "true_velocity", "tracking_error", "reference", "torque")
 
@@ -53,12 +46,13 @@ def _compare_step(vec_out, singles_out, i):
     """Compare sub-environment ``i`` of a vector step with the single environment's step."""
     obs, rewards, terminated, truncated, infos = vec_out
     s_obs, s_reward, s_term, s_trunc, s_info = singles_out
-    np.testing.assert_allclose(obs[i], s_obs, rtol=0, atol=OBS_ATOL)
-    assert rewards[i] == pytest.approx(s_reward, rel=RTOL, abs=1e-300)
+    # One kernel, one operation order: exact equality, not a tolerance.
+    np.testing.assert_array_equal(obs[i], s_obs)
+    assert rewards[i] == s_reward
     assert bool(terminated[i]) == s_term and bool(truncated[i]) == s_trunc
     for key in ARRAY_KEYS:
         assert infos["_" + key][i], key
-        np.testing.assert_allclose(infos[key][i], s_info[key], rtol=RTOL, atol=ATOL, err_msg=key)
+        np.testing.assert_array_equal(infos[key][i], s_info[key], err_msg=key)
     assert bool(infos["clipped"][i]) == s_info["clipped"]
     assert int(infos["clip_count"][i]) == s_info["clip_count"]
     if "termination" in s_info:
@@ -124,6 +118,25 @@ def test_vector_equals_single_envs_across_autoreset(env_id):
     vec.close()
 
 
+def test_vector_is_bit_identical_to_single_envs_over_1000_steps():
+    # Issue 12 item 11: every float of every step, through terminations, truncations and
+    # NEXT_STEP autoresets, on the random-reference task with strong drives and noise.
+    n = 3
+    kwargs = {"robot_params": RobotParams(torque_limit=4.0), "rho": 1e-5, "r": 2e-3}
+    vec = gym.make_vec("PKMTrackRandom-v0", num_envs=n, **kwargs)
+    singles = [gym.make("PKMTrackRandom-v0", **kwargs) for _ in range(n)]
+    rng = np.random.default_rng(1)
+
+    def actions(_k):
+        return (rng.uniform(-1.1, 1.1, (n, 4)) * rng.uniform(0.0, 0.3, (n, 1))).astype(
+            np.float32
+        )
+
+    counts = _lockstep(vec, singles, 3, actions, 1000)
+    assert counts["autoreset"] >= 3 and counts["terminated"] >= 3
+    vec.close()
+
+
 def test_vector_equals_single_envs_with_one_active_copy():
     # While copy 0 resets, the batched step has a single row (the one-machine code path).
     ref = short_reference(40)
@@ -168,6 +181,48 @@ def test_vector_constructor_validation():
         vec.step(np.zeros((2, 4)))
     with pytest.raises(ValueError, match="seed"):
         vec.reset(seed=[1, 2, 3])
+
+
+@pytest.mark.parametrize("seed", [[7, 8, -1], [7, 8, 1.5], [7, "8", 9], 1.5, -3, "7", (7,)])
+def test_vector_reset_is_all_or_nothing(seed):
+    # Issue 12 item 8: a rejected reset touches no copy (and names the seed).
+    vec = PKMTrackVectorEnv(num_envs=3)
+    twin = PKMTrackVectorEnv(num_envs=3)
+    vec.reset(seed=0)
+    twin.reset(seed=0)
+    for _ in range(3):
+        vec.step(np.full((3, 4), 0.2))
+        twin.step(np.full((3, 4), 0.2))
+    state = vec._task.state.copy()
+    with pytest.raises(ValueError, match="seed"):
+        vec.reset(seed=seed)
+    np.testing.assert_array_equal(vec._task.state, state)
+    np.testing.assert_array_equal(vec._task.t, twin._task.t)
+    a, b = vec.step(np.full((3, 4), 0.1)), twin.step(np.full((3, 4), 0.1))
+    np.testing.assert_array_equal(a[0], b[0])
+
+
+def test_vector_reset_with_a_bad_option_touches_no_copy():
+    # Issue 12 item 8: the offset of the last copy leaves the workspace; none is reset.
+    vec = PKMTrackVectorEnv(num_envs=2, reference="random")
+    vec.reset(seed=0)
+    vec.step(np.full((2, 4), 0.2))
+    state, t = vec._task.state.copy(), vec._task.t.copy()
+    with pytest.raises(ValueError, match="initial_offset"):
+        vec.reset(seed=1, options={"initial_offset": (0.0, 0.0, 0.9)})
+    np.testing.assert_array_equal(vec._task.state, state)
+    np.testing.assert_array_equal(vec._task.t, t)
+
+
+def test_vector_render_before_reset_is_the_single_env_error():
+    # Issue 12 item 9: a RuntimeError naming reset, as the single environment raises.
+    from pkm_env.env import PKMTrackEnv
+
+    with pytest.raises(RuntimeError, match="reset") as vec_err:
+        PKMTrackVectorEnv(num_envs=2, render_mode="rgb_array").render()
+    with pytest.raises(RuntimeError, match="reset") as single_err:
+        PKMTrackEnv(render_mode="rgb_array").render()
+    assert str(vec_err.value) == str(single_err.value)
 
 
 def test_vector_max_episode_steps_truncation():
