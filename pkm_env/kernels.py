@@ -403,8 +403,8 @@ def acceleration_batch(consts, states, torques, out):
 @njit(cache=True)
 def rk4_into(consts, state, torque, dt, substeps, out):
     """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4,) held, from ``state``
-    (6,) into ``out`` (6,) (may be the same array).  Returns a status; on failure ``out`` is
-    left unchanged."""
+    (6,) into ``out`` (6,) (may be the same array).  Returns a status, ``UNASSEMBLABLE`` if a
+    stage or the final pose cannot be assembled; on failure ``out`` is left unchanged."""
     work = np.empty((11, 6))
     x = work[0]
     x2 = work[1]
@@ -443,6 +443,10 @@ def rk4_into(consts, state, torque, dt, substeps, out):
             pos = x[i] + h / 6.0 * (x[i + 3] + 2.0 * x2[i + 3] + 2.0 * x3[i + 3] + x4[i + 3])
             x[i + 3] = x[i + 3] + h / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
             x[i] = pos
+    # The end of the period must be a pose of the machine too (a fast motion can jump out
+    # of the assemblable set between the stages).
+    if min_singularity(consts, x[0], x[1], x[2]) == -math.inf:
+        return UNASSEMBLABLE
     for i in range(6):
         out[i] = x[i]
     return OK

@@ -281,12 +281,12 @@ class PKMRobot:
         """State ``[y, y_dot]`` (..., 6) after ``dt`` seconds with ``torque`` held (ZOH).
 
         Classical fixed-step RK4 with ``substeps`` steps over ``dt``.  Raises
-        ``UnassemblableError`` if an intermediate pose cannot be assembled.
+        ``UnassemblableError`` if an intermediate or the final pose cannot be assembled.
         """
         state = _as_array(state, "state", STATE_DIM)
         torque = _as_array(torque, "torque", N_DRIVES)
         dt = period(dt, "dt")
-        substeps = positive_int(substeps, "substeps")
+        substeps = positive_int(substeps, "substeps", np.iinfo(np.int64).max)
         batch = np.broadcast_shapes(state.shape[:-1], torque.shape[:-1])
         flat = _flat(state, batch, (STATE_DIM,))
         out = np.empty_like(flat)

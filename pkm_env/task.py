@@ -27,6 +27,12 @@ __all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "observation_bounds", "
 TERMINATIONS = ("workspace", "singularity", "tracking_error")
 _REASONS = np.array(("",) + TERMINATIONS, dtype=object)
 
+#: Longest built-in reference the task will allocate (a tiny Ts would exhaust memory).
+MAX_REFERENCE_SAMPLES = 10_000_000
+
+#: Most RK4 steps per period (beyond this a step takes seconds: surely a mistake).
+MAX_SUBSTEPS = 10_000
+
 #: ``reset(options=...)`` keys.
 RESET_OPTIONS = ("reference", "initial_offset")
 
@@ -55,7 +61,7 @@ class TaskConfig:
             )
         self.Ts = validation.period(self.Ts)
         self.preview = validation.positive_int(self.preview, "preview")
-        self.substeps = validation.positive_int(self.substeps, "substeps")
+        self.substeps = validation.positive_int(self.substeps, "substeps", MAX_SUBSTEPS)
         self.rho = _frozen(validation.bound(self.rho, STATE_DIM, "rho"))
         self.r = _frozen(validation.bound(self.r, POSE_DIM, "r"))
         self.initial_offset = _frozen(
@@ -75,6 +81,16 @@ class TaskConfig:
             if self.reference not in ("paper", "random"):
                 raise ValueError(
                     f"reference must be 'paper', 'random' or an array, got {self.reference!r}"
+                )
+            # Both built-in references last 7 s (PaperReference, RandomReference).
+            samples = round(7.0 / self.Ts) + 1
+            if samples > MAX_REFERENCE_SAMPLES:
+                raise ValueError(f"Ts = {self.Ts} s gives {samples} reference samples, more "
+                                 f"than {MAX_REFERENCE_SAMPLES}")
+            if samples < self.preview + 2:
+                raise ValueError(
+                    f"preview = {self.preview} needs preview + 2 reference samples; the "
+                    f"{self.reference!r} reference at Ts = {self.Ts} s has {samples}"
                 )
         else:
             self.reference = validate_reference(

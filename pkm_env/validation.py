@@ -7,6 +7,7 @@ NaN, a silent clip, or an exception from deep inside numpy.
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import numpy as np
@@ -94,16 +95,18 @@ def non_negative(value, name: str) -> float:
     return out
 
 
-def positive_int(value, name: str) -> int:
-    """An integer >= 1 (an integral float such as 2.0 is accepted)."""
+def positive_int(value, name: str, maximum: int | None = None) -> int:
+    """An integer >= 1 (an integral float such as 2.0 is accepted), at most ``maximum``."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    try:
-        ok = np.isfinite(value) and int(value) == value and value >= 1
-    except (OverflowError, ValueError):
-        ok = False
+    if isinstance(value, (int, np.integer)):
+        ok = value >= 1
+    else:
+        ok = math.isfinite(value) and value == int(value) and value >= 1
     if not ok:
         raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be at most {maximum}, got {value!r}")
     return int(value)
 
 
