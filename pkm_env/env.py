@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from pkm_env import validation
+from pkm_env import kernels, validation
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.render import render_machine
@@ -145,23 +145,24 @@ class PKMTrackEnv(gym.Env):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         task = self._task
-        act = task.check_action(action, (N_DRIVES,))
-        terminated, truncated = task.step(act[None], (self.np_random,), _ONE)
-        out = task.outputs(_ONE)
-        term = bool(terminated[0])
+        obs = task.step(task.check_action(action, (N_DRIVES,))[None], (self.np_random,), _ONE)
+        out = task.last[0]
+        state = task.state[0]
+        t = int(task.t[0])
+        code = int(out[kernels.O_CODE])
         info = {
-            "true_pose": out["true_pose"][0],
-            "true_velocity": out["true_velocity"][0],
-            "tracking_error": out["tracking_error"][0],
-            "reference": out["reference"][0],
-            "torque": out["torque"][0],
-            "clipped": bool(out["clipped"][0]),
-            "clip_count": int(out["clip_count"][0]),
-            "step": int(out["step"][0]),
+            "true_pose": state[:POSE_DIM].copy(),
+            "true_velocity": state[POSE_DIM:].copy(),
+            "tracking_error": out[kernels.O_ERROR : kernels.O_ERROR + POSE_DIM].copy(),
+            "reference": task.refs[0, t].copy(),
+            "torque": out[kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES].copy(),
+            "clipped": bool(out[kernels.O_CLIPPED]),
+            "clip_count": int(task.clip_count[0]),
+            "step": t,
         }
-        if term:
-            info["termination"] = TERMINATIONS[int(out["code"][0]) - 1]
-        return task.observe(_ONE)[0], float(out["reward"][0]), term, bool(truncated[0]), info
+        if code:
+            info["termination"] = TERMINATIONS[code - 1]
+        return obs[0], float(out[kernels.O_REWARD]), code > 0, bool(out[kernels.O_TRUNCATED]), info
 
     def _observation(self) -> np.ndarray:
         """The observation of the current state (used by tests of what it contains)."""

@@ -679,30 +679,81 @@ LEFT_WORKSPACE = 1
 SINGULAR = 2
 TRACKING_ERROR = 3
 
+#: Return values of :func:`task_step` that refuse the step (nothing is changed).
+STEP_DONE = 0
+EPISODE_ENDED = 1
+REFERENCE_OVER = 2
+
+# Layout of the packed task arrays (see pkm_env.task.TrackingTask).
+F_STATE = 0  # fstate[:, 0:6]: true state [y, y_dot]
+F_NOISE = 6  # fstate[:, 6:9]: measurement noise of the current observation
+F_ACTION = 9  # fstate[:, 9:13]: previous (clipped) action
+F_COLUMNS = 13
+I_T = 0  # istate[:, 0]: step index t
+I_LENGTH = 1  # reference length
+I_CLIPS = 2  # clipped steps this episode
+I_ENDED = 3  # 1 once terminated or the reference is over, until reset
+I_COLUMNS = 4
+P_TS = 0  # params[0]: sample period [s]
+P_ACTION_COST = 1
+P_RHO = 2  # params[2:8]
+P_R = 8  # params[8:11]
+P_MAX_ERROR = 11  # params[11:14]
+P_ERROR_SCALE = 14  # params[14:17]
+P_COLUMNS = 17
+O_REWARD = 0  # out[:, 0]
+O_CODE = 1
+O_CLIPPED = 2
+O_TRUNCATED = 3
+O_TORQUE = 4  # out[:, 4:8]
+O_ERROR = 8  # out[:, 8:11]
+O_COLUMNS = 11
+
 
 @njit(cache=True)
-def task_step(consts, idx, rngs, actions, Ts, substeps, rho, r, max_error, error_scale,
-              action_cost, states, meas_noise, prev_action, t, clip_count, refs,
-              reward, code, clipped, torque, error):
+def task_observe(idx, fstate, istate, refs, preview, obs):
+    """Observations (k, 3 (1 + H) + 4) float32 of the copies ``idx``: measured pose
+    ``y + n``, the reference preview ``refs[n, t+1 .. t+H]`` and the previous action."""
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        t = istate[n, I_T]
+        for i in range(3):
+            obs[j, i] = fstate[n, F_STATE + i] + fstate[n, F_NOISE + i]
+        for h in range(preview):
+            for i in range(3):
+                obs[j, 3 + 3 * h + i] = refs[n, t + 1 + h, i]
+        base = 3 + 3 * preview
+        for i in range(4):
+            obs[j, base + i] = fstate[n, F_ACTION + i]
+
+
+@njit(cache=True)
+def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
     """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).
 
-    Per copy ``n = idx[j]``: clip ``actions[j]`` (4,) to [-1, 1], hold the torque over ``Ts``
-    (RK4 with ``substeps``), draw 9 uniforms in [-1, 1) from ``rngs[n]`` (6 process-noise
-    factors of ``rho``, then 3 measurement-noise factors of ``r``: the draw order of
-    ``rng.uniform(-1, 1, 9)``), advance ``t[n]``, and score the true pose against
-    ``refs[n, t[n]]``.  Writes the task state (``states``, ``meas_noise``, ``prev_action``,
-    ``t``, ``clip_count``: indexed by copy) and the per-step outputs over ``j``: ``reward``,
-    termination ``code``, ``clipped``, applied ``torque`` (k, 4) and tracking ``error`` (k, 3).
-
-    A period whose motion reaches an unassemblable pose keeps the state before the step
-    (no process noise) and ends the episode as ``LEFT_WORKSPACE``.
+    Refuses (returns ``EPISODE_ENDED`` or ``REFERENCE_OVER``, changing nothing) if a copy's
+    episode has ended.  Otherwise, per copy ``n = idx[j]``: clip ``actions[j]`` (4,) to
+    [-1, 1], hold the torque over ``Ts`` (RK4 with ``substeps``), draw 9 uniforms in [-1, 1)
+    from ``rngs[n]`` (6 process-noise factors of ``rho``, then 3 measurement-noise factors of
+    ``r``: the draw order of ``rng.uniform(-1, 1, 9)``), advance ``t``, score the true pose
+    against ``refs[n, t]``, write the per-step outputs ``out[j]`` and the observation
+    ``obs[j]``.  A period whose motion reaches an unassemblable pose keeps the state before
+    the step (no process noise) and ends the episode as ``LEFT_WORKSPACE``.  Returns
+    ``STEP_DONE``.
     """
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        if istate[n, I_ENDED] != 0:
+            return EPISODE_ENDED
+        if istate[n, I_T] >= istate[n, I_LENGTH] - 1:
+            return REFERENCE_OVER
     limit = consts[TORQUE_LIMIT]
     new = np.empty(6)
     u = np.empty(4)
-    cost_per_drive = action_cost / 4
+    cost_per_drive = params[P_ACTION_COST] / 4
     for j in range(idx.shape[0]):
         n = idx[j]
+        state = fstate[n, F_STATE : F_STATE + 6]
         was_clipped = False
         effort = 0.0
         for i in range(4):
@@ -710,34 +761,35 @@ def task_step(consts, idx, rngs, actions, Ts, substeps, rho, r, max_error, error
             ca = min(max(a, -1.0), 1.0)
             if ca != a:
                 was_clipped = True
-            prev_action[n, i] = ca
+            fstate[n, F_ACTION + i] = ca
             effort += ca * ca
             u[i] = ca * limit
-            torque[j, i] = u[i]
-        failed = rk4_into(consts, states[n], u, Ts, substeps, new) != OK
+            out[j, O_TORQUE + i] = u[i]
+        failed = rk4_into(consts, state, u, params[P_TS], substeps, new) != OK
         rng = rngs[n]
         for i in range(6):
             v = rng.uniform(-1.0, 1.0)
             if not failed:
-                states[n, i] = new[i] + v * rho[i]
+                state[i] = new[i] + v * params[P_RHO + i]
         for i in range(3):
-            meas_noise[n, i] = rng.uniform(-1.0, 1.0) * r[i]
-        t[n] += 1
-        clipped[j] = was_clipped
+            fstate[n, F_NOISE + i] = rng.uniform(-1.0, 1.0) * params[P_R + i]
+        t = istate[n, I_T] + 1
+        istate[n, I_T] = t
+        out[j, O_CLIPPED] = 1.0 if was_clipped else 0.0
         if was_clipped:
-            clip_count[n] += 1
-        x = states[n, 0]
-        y = states[n, 1]
-        phi = states[n, 2]
+            istate[n, I_CLIPS] += 1
         far = False
         score = 0.0
         for i in range(3):
-            e = states[n, i] - refs[n, t[n], i]
-            error[j, i] = e
-            if abs(e) > max_error[i]:
+            e = state[i] - refs[n, t, i]
+            out[j, O_ERROR + i] = e
+            if abs(e) > params[P_MAX_ERROR + i]:
                 far = True
-            q = e / error_scale[i]
+            q = e / params[P_ERROR_SCALE + i]
             score += q * q
+        x = state[0]
+        y = state[1]
+        phi = state[2]
         c = RUNNING
         if not in_workspace_one(consts, x, y, phi):
             c = SINGULAR
@@ -750,27 +802,17 @@ def task_step(consts, idx, rngs, actions, Ts, substeps, rho, r, max_error, error
             c = LEFT_WORKSPACE
         if c == RUNNING and far:
             c = TRACKING_ERROR
-        code[j] = c
+        out[j, O_CODE] = c
+        over = c == RUNNING and t >= istate[n, I_LENGTH] - 1
+        out[j, O_TRUNCATED] = 1.0 if over else 0.0
+        if c != RUNNING or over:
+            istate[n, I_ENDED] = 1
         if c == RUNNING:
-            reward[j] = 1.0 / (1.0 + (score + cost_per_drive * effort))
+            out[j, O_REWARD] = 1.0 / (1.0 + (score + cost_per_drive * effort))
         else:
-            reward[j] = 0.0
-
-
-@njit(cache=True)
-def task_observe(idx, states, meas_noise, refs, t, prev_action, preview, out):
-    """Observations (k, 3 (1 + H) + 4) float32 of the copies ``idx``: measured pose, the
-    reference preview ``refs[n, t+1 .. t+H]`` and the previous action."""
-    for j in range(idx.shape[0]):
-        n = idx[j]
-        for i in range(3):
-            out[j, i] = states[n, i] + meas_noise[n, i]
-        for h in range(preview):
-            for i in range(3):
-                out[j, 3 + 3 * h + i] = refs[n, t[n] + 1 + h, i]
-        base = 3 + 3 * preview
-        for i in range(4):
-            out[j, base + i] = prev_action[n, i]
+            out[j, O_REWARD] = 0.0
+    task_observe(idx, fstate, istate, refs, obs.shape[1] // 3 - 2, obs)
+    return STEP_DONE
 
 
 # ---------------------------------------------------------------- JIT hygiene
@@ -799,3 +841,10 @@ def warmup() -> None:
     terms_batch(consts, state[:, :3], np.zeros((1, 1, 3)), 0.0, np.empty((1, 6)),
                 np.empty((1, 4, 3)), np.empty((1, 1, 3)))
     acceleration_batch(consts, state, torque, np.empty((1, 3)))
+    from pkm_env.task import TaskConfig, TrackingTask
+
+    task = TrackingTask(TaskConfig(), 1)
+    rng = np.random.default_rng(0)
+    task.reset(0, rng, None)
+    task.step(np.zeros((1, 4)), [rng], np.zeros(1, dtype=np.int64))
+    task.observe()

@@ -158,27 +158,38 @@ class TrackingTask:
         self.plant = PKMRobot(config.robot_params.scaled_masses(config.mass_mismatch))
         self._consts = self.plant.kernel_constants
         self._paper = paper_reference(config.Ts) if isinstance(config.reference, str) else None
-        self.state = np.zeros((n, STATE_DIM))
-        self.meas_noise = np.zeros((n, POSE_DIM))
-        self.prev_action = np.zeros((n, N_DRIVES))
-        self.t = np.zeros(n, dtype=np.int64)
-        self.length = np.zeros(n, dtype=np.int64)
-        self.clip_count = np.zeros(n, dtype=np.int64)
+        # The kernel takes packed arrays (few arguments: each costs dispatch time); the named
+        # attributes are views into them.
+        self._fstate = np.zeros((n, kernels.F_COLUMNS))
+        self._istate = np.zeros((n, kernels.I_COLUMNS), dtype=np.int64)
+        self.state = self._fstate[:, kernels.F_STATE : kernels.F_STATE + STATE_DIM]
+        self.meas_noise = self._fstate[:, kernels.F_NOISE : kernels.F_NOISE + POSE_DIM]
+        self.prev_action = self._fstate[:, kernels.F_ACTION : kernels.F_ACTION + N_DRIVES]
+        self.t = self._istate[:, kernels.I_T]
+        self.length = self._istate[:, kernels.I_LENGTH]
+        self.clip_count = self._istate[:, kernels.I_CLIPS]
         self.refs = np.zeros((n, 0, POSE_DIM))
-        #: Copies whose episode has ended (terminated or reference over) since their reset.
-        self.ended = np.zeros(n, dtype=bool)
+        params = np.zeros(kernels.P_COLUMNS)
+        params[kernels.P_TS] = config.Ts
+        params[kernels.P_ACTION_COST] = config.action_cost
+        params[kernels.P_RHO : kernels.P_RHO + STATE_DIM] = config.rho
+        params[kernels.P_R : kernels.P_R + POSE_DIM] = config.r
+        params[kernels.P_MAX_ERROR : kernels.P_MAX_ERROR + POSE_DIM] = config.max_tracking_error
+        params[kernels.P_ERROR_SCALE : kernels.P_ERROR_SCALE + POSE_DIM] = config.error_scale
+        params.setflags(write=False)
+        self._params = params
         high = observation_bounds(config)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (N_DRIVES,), dtype=np.float32)
         self._all = np.arange(n, dtype=np.int64)
-        # Per-step outputs, reused (callers copy what they keep).
-        self._reward = np.zeros(n)
-        self._code = np.zeros(n, dtype=np.int64)
-        self._clipped = np.zeros(n, dtype=bool)
-        self._torque = np.zeros((n, N_DRIVES))
-        self._error = np.zeros((n, POSE_DIM))
+        self._out = np.zeros((n, kernels.O_COLUMNS))  # per-step outputs, reused
         self._rngs = None
         self._rng_ids: list[int] = []
+
+    @property
+    def ended(self) -> np.ndarray:
+        """Copies whose episode has ended (terminated or reference over) since their reset."""
+        return self._istate[:, kernels.I_ENDED] != 0
 
     # -------------------------------------------------------------- episodes
     def _reference(self, rng: np.random.Generator, choice) -> np.ndarray:
@@ -229,7 +240,7 @@ class TrackingTask:
         self.prev_action[i] = 0.0
         self.t[i] = 0
         self.clip_count[i] = 0
-        self.ended[i] = False
+        self._istate[i, kernels.I_ENDED] = 0
 
     def _store_reference(self, i: int, ref: np.ndarray) -> None:
         # Pad with the final pose so the preview past the end shows the machine at rest.
@@ -249,8 +260,8 @@ class TrackingTask:
         """Observations (k, obs_dim) float32 of the copies ``idx`` (default: all)."""
         idx = self._all if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
         out = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
-        kernels.task_observe(idx, self.state, self.meas_noise, self.refs, self.t,
-                             self.prev_action, self.config.preview, out)
+        kernels.task_observe(idx, self._fstate, self._istate, self.refs, self.config.preview,
+                             out)
         return out
 
     # -------------------------------------------------------------- dynamics
@@ -277,49 +288,28 @@ class TrackingTask:
             self._rng_refs = list(rngs)  # keep them alive while their ids are cached
         return self._rngs
 
-    def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> None:
+    def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> np.ndarray:
         """Advance the copies ``idx`` (int64 array, k) by one period under ``action`` (k, 4).
 
-        ``rngs`` is the list of generators of *all* copies.  The outputs are left in
-        :attr:`last` (see :meth:`outputs`).
+        ``rngs`` is the list of generators of *all* copies.  Returns their observations
+        (k, obs_dim) float32; :attr:`last` holds the per-step outputs (k, ...) until the next
+        step (columns ``kernels.O_*``: reward, termination code, clipped, truncated, torque,
+        tracking error).  Raises ``RuntimeError``, changing nothing, if an episode has ended.
         """
-        if np.any(self.ended[idx]):
+        obs = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
+        status = kernels.task_step(
+            self._consts, self._params, self.config.substeps, idx, self.generators(rngs),
+            action, self._fstate, self._istate, self.refs, self._out, obs,
+        )
+        if status == kernels.EPISODE_ENDED:
             raise RuntimeError(
                 "the episode has ended (terminated or reference over): call reset() before "
                 "step()"
             )
-        if np.any(self.t[idx] >= self.length[idx] - 1):
+        if status == kernels.REFERENCE_OVER:
             raise RuntimeError("the reference has ended: call reset() before step()")
-        cfg = self.config
-        k = len(idx)
-        kernels.task_step(
-            self._consts, idx, self.generators(rngs), action, cfg.Ts, cfg.substeps, cfg.rho,
-            cfg.r, cfg.max_tracking_error, cfg.error_scale, cfg.action_cost, self.state,
-            self.meas_noise, self.prev_action, self.t, self.clip_count, self.refs,
-            self._reward[:k], self._code[:k], self._clipped[:k], self._torque[:k],
-            self._error[:k],
-        )
-        terminated = self._code[:k] > 0
-        truncated = ~terminated & (self.t[idx] >= self.length[idx] - 1)
-        self.ended[idx] = terminated | truncated
-        return terminated, truncated
-
-    def outputs(self, idx: np.ndarray) -> dict:
-        """The per-step arrays of the last :meth:`step` over ``idx`` (fresh copies)."""
-        k = len(idx)
-        t = self.t[idx]
-        return {
-            "reward": self._reward[:k].copy(),
-            "code": self._code[:k].copy(),
-            "true_pose": self.state[idx, :POSE_DIM],
-            "true_velocity": self.state[idx, POSE_DIM:],
-            "tracking_error": self._error[:k].copy(),
-            "reference": self.refs[idx, t],
-            "torque": self._torque[:k].copy(),
-            "clipped": self._clipped[:k].copy(),
-            "clip_count": self.clip_count[idx],
-            "step": t,
-        }
+        self.last = self._out[: len(idx)]
+        return obs
 
     @staticmethod
     def reasons(code: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from pkm_env import validation
+from pkm_env import kernels, validation
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.render import render_machine
 from pkm_env.task import RESET_OPTIONS, TaskConfig, TrackingTask
@@ -146,26 +146,40 @@ class PKMTrackVectorEnv(VectorEnv):
             active = self._all[~self._autoreset]
         else:
             active = self._all
+        if len(active) == n:
+            obs = task.step(act, self._rngs, active)
+        else:
+            obs = task.observe()
+            if len(active):
+                obs[active] = task.step(np.ascontiguousarray(act[active]), self._rngs, active)
         if len(active):
-            term, trunc = task.step(
-                act if len(active) == n else np.ascontiguousarray(act[active]), self._rngs,
-                active,
-            )
-            out = task.outputs(active)
-            rewards[active] = out.pop("reward")
-            code = out.pop("code")
+            out = task.last
+            code = out[:, kernels.O_CODE].astype(np.int64)
+            term = code > 0
+            rewards[active] = out[:, kernels.O_REWARD]
             terminated[active] = term
-            truncated[active] = trunc
+            truncated[active] = out[:, kernels.O_TRUNCATED] != 0
             if self.max_episode_steps is not None:
                 truncated[active] |= ~term & (task.t[active] >= self.max_episode_steps)
-            for key, value in out.items():
+            t = task.t[active]
+            values = {
+                "true_pose": task.state[active, :POSE_DIM],
+                "true_velocity": task.state[active, POSE_DIM:],
+                "tracking_error": out[:, kernels.O_ERROR : kernels.O_ERROR + POSE_DIM],
+                "reference": task.refs[active, t],
+                "torque": out[:, kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES],
+                "clipped": out[:, kernels.O_CLIPPED] != 0,
+                "clip_count": task.clip_count[active],
+                "step": t,
+            }
+            for key, value in values.items():
                 infos[key][active] = value
                 infos["_" + key][active] = True
             ended = active[term]
             infos["termination"][ended] = task.reasons(code[term])
             infos["_termination"][ended] = True
         self._autoreset = terminated | truncated
-        return task.observe(), rewards, terminated, truncated, infos
+        return obs, rewards, terminated, truncated, infos
 
     def render(self):
         if self.render_mode != "rgb_array":
