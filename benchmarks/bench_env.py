@@ -7,7 +7,8 @@ prints each as a ratio to ``Pendulum-v1``::
 
     python benchmarks/bench_env.py --steps 20000
 
-Targets: single >= 0.15x Pendulum (aim 0.3x); vector at 256 copies >= 5x (aim 10x).
+Targets (issue 9): single >= 0.3x Pendulum (aim 0.6x); vector at 256 copies >= 4x (aim 10x).
+The compiled kernels are loaded (``pkm_env.kernels.warmup()``) before any timing.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env  # noqa: F401  (registers the environments)
+from pkm_env import kernels
 
-TARGETS = {"single": (0.15, 0.3), "vector-256": (5.0, 10.0)}
+TARGETS = {"single": (0.3, 0.6), "vector-256": (4.0, 10.0)}
 
 
 def single_rate(env_id: str, steps: int, seed: int = 0) -> float:
@@ -70,6 +72,8 @@ def main(argv=None) -> None:
     if args.steps < 1 or args.repeats < 1 or any(n < 1 for n in args.sizes):
         parser.error("--steps, --repeats and --sizes must be positive")
 
+    kernels.warmup()
+
     def best(fn, *a) -> float:
         return max(fn(*a) for _ in range(args.repeats))
 
@@ -81,7 +85,8 @@ def main(argv=None) -> None:
         rate = best(vector_rate, args.env_id, n, args.steps)
         rows.append((f"{args.env_id} (make_vec, {n})", rate, TARGETS.get(f"vector-{n}")))
 
-    print(f"steps per measurement: {args.steps}, best of {args.repeats}, numpy {np.__version__}")
+    print(f"steps per measurement: {args.steps}, best of {args.repeats}, numpy {np.__version__}, "
+          f"pkm_env from {pkm_env.__file__}")
     print(f"{'environment':<32} {'env-steps/s':>12} {'x Pendulum':>11}  target (min / aim)")
     for name, rate, target in rows:
         ratio = rate / pendulum

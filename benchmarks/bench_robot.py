@@ -1,14 +1,19 @@
-"""Timing of the simulator and of the LSU model build.
+"""Timing of the simulator, of the LSU model build, and of the JIT.
 
 Prints microseconds per RK4 control period (``PKMRobot.step`` at the default substeps) and per
-``discretize`` call (``A_t, B_t`` at one state), for one state and per state of a batch::
+``discretize`` call (``A_t, B_t`` at one state), for one state and per state of a batch, through
+the validated Python wrappers and as direct calls of the compiled kernels
+(``pkm_env.kernels.rk4_into``, ``discretize_one``: what compiled callers pay); then the JIT
+costs, each in a fresh interpreter: ``import pkm_env``, the cold compile of every kernel
+(``pkm_env.kernels.warmup()`` with an empty numba cache) and the warm-cache load (the same
+with the cache just written)::
 
-    python benchmarks/bench_robot.py --repeat 7 [--blas-threads 1]
+    python benchmarks/bench_robot.py --repeat 7 [--blas-threads 1] [--no-jit]
     python benchmarks/bench_robot.py --integration-error   # RK4 against DOP853 (docs/model.md)
 
-``scipy.linalg.expm`` (inside ``discretize``) runs OpenBLAS kernels; with more than one BLAS
-thread on a busy two-core machine it was measured ~25-500x slower than with one, so the
-thread count in force is printed and can be set with ``--blas-threads``.
+The kernels are single-threaded; OpenBLAS (used by the numpy parts) should run with one thread
+on a shared machine, so the thread count in force is printed and can be set with
+``--blas-threads``.
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 
 _BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
@@ -53,6 +61,31 @@ def _time(fun, repeat: int, min_time: float) -> float:
             fun()
         rounds.append((time.perf_counter() - start) / calls)
     return statistics.median(rounds)
+
+
+_JIT_SCRIPT = """
+import time
+start = time.perf_counter()
+import pkm_env
+imported = time.perf_counter()
+from pkm_env import kernels
+kernels.warmup()
+print(imported - start, time.perf_counter() - imported)
+"""
+
+
+def jit_costs(runs: int = 2) -> tuple[float, list[float], list[float]]:
+    """(import time, cold compile times, warm-cache load times) [s], each in a new process."""
+    cold, warm, imports = [], [], []
+    for _ in range(runs):
+        with tempfile.TemporaryDirectory() as cache:
+            env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+            for into in (cold, warm):
+                out = subprocess.run([sys.executable, "-c", _JIT_SCRIPT], env=env, check=True,
+                                     capture_output=True, text=True).stdout.split()
+                imports.append(float(out[0]))
+                into.append(float(out[1]))
+    return min(imports), cold, warm
 
 
 def integration_error(samples: int = 40, seed: int = 0) -> None:
@@ -102,6 +135,8 @@ def main(argv=None) -> None:
         "--blas-threads", type=int, default=None,
         help="set OPENBLAS/OMP/MKL_NUM_THREADS before numpy loads (default: inherit)",
     )
+    parser.add_argument("--no-jit", action="store_true",
+                        help="skip the import / compile / cache-load measurements")
     parser.add_argument("--integration-error", action="store_true",
                         help="print the RK4 integration error table instead of timings")
     args = parser.parse_args(argv)
@@ -116,10 +151,14 @@ def main(argv=None) -> None:
     # Imported here so that --blas-threads takes effect before BLAS starts its threads.
     import numpy as np
 
+    from pkm_env import kernels
     from pkm_env.lsu import discretize
     from pkm_env.robot import PKMRobot
 
+    kernels.warmup()
     robot = PKMRobot()
+    consts = robot.kernel_constants
+    out = np.empty(6)
     batch = _states(robot, args.batch)
     one = batch[0]
     torque = np.full((args.batch, 4), 0.5 * robot.params.torque_limit)
@@ -134,12 +173,23 @@ def main(argv=None) -> None:
         ("discretize (A_t, B_t)", f"batch {args.batch}",
          _time(lambda: discretize(robot, batch, args.ts), args.repeat, args.min_time),
          args.batch),
+        ("kernels.rk4_into", "1 state",
+         _time(lambda: kernels.rk4_into(consts, one, torque[0], args.ts, 1, out), args.repeat,
+               args.min_time), 1),
+        ("kernels.discretize_one", "1 state",
+         _time(lambda: kernels.discretize_one(consts, one, args.ts), args.repeat,
+               args.min_time), 1),
     ]
     blas = ", ".join(f"{name}={os.environ.get(name, 'unset')}" for name in _BLAS_VARS)
     print(f"Ts = {args.ts * 1e3:g} ms, median of {args.repeat} rounds, {blas}")
     print(f"{'operation':<26}{'input':<12}{'us / call':>12}{'us / state':>12}")
     for name, what, seconds, n in rows:
         print(f"{name:<26}{what:<12}{seconds * 1e6:>12.1f}{seconds * 1e6 / n:>12.2f}")
+    if not args.no_jit:
+        imported, cold, warm = jit_costs()
+        print(f"import pkm_env: {imported:.2f} s; compile every kernel, cold cache: "
+              f"{min(cold):.1f}-{max(cold):.1f} s; load them, warm cache: "
+              f"{min(warm):.2f}-{max(warm):.2f} s")
 
 
 if __name__ == "__main__":
