@@ -401,11 +401,9 @@ def acceleration_batch(consts, states, torques, out):
 
 
 @njit(cache=True)
-def rk4_into(consts, state, torque, dt, substeps, out):
-    """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4,) held, from ``state``
-    (6,) into ``out`` (6,) (may be the same array).  Returns a status, ``UNASSEMBLABLE`` if a
-    stage or the final pose cannot be assembled; on failure ``out`` is left unchanged."""
-    work = np.empty((11, 6))
+def _rk4(consts, state, torque, dt, substeps, work, jac):
+    """RK4 core: integrates ``state`` (6,) into ``work[0]`` (scratch ``work`` (11, 6), ``jac``
+    (4, 3)); returns ``UNASSEMBLABLE`` if a stage pose cannot be assembled."""
     x = work[0]
     x2 = work[1]
     x3 = work[2]
@@ -417,7 +415,6 @@ def rk4_into(consts, state, torque, dt, substeps, out):
     vel = work[8:9, :3]
     force = work[9:10, :3]
     mass = work[10]
-    jac = np.empty((4, 3))
     for i in range(6):
         x[i] = state[i]
     h = dt / substeps
@@ -443,6 +440,19 @@ def rk4_into(consts, state, torque, dt, substeps, out):
             pos = x[i] + h / 6.0 * (x[i + 3] + 2.0 * x2[i + 3] + 2.0 * x3[i + 3] + x4[i + 3])
             x[i + 3] = x[i + 3] + h / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
             x[i] = pos
+    return OK
+
+
+@njit(cache=True)
+def rk4_into(consts, state, torque, dt, substeps, out):
+    """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4,) held, from ``state``
+    (6,) into ``out`` (6,) (may be the same array).  Returns a status, ``UNASSEMBLABLE`` if a
+    stage or the final pose cannot be assembled; on failure ``out`` is left unchanged."""
+    work = np.empty((11, 6))
+    jac = np.empty((4, 3))
+    if _rk4(consts, state, torque, dt, substeps, work, jac) != OK:
+        return UNASSEMBLABLE
+    x = work[0]
     # The end of the period must be a pose of the machine too (a fast motion can jump out
     # of the assemblable set between the stages).
     if min_singularity(consts, x[0], x[1], x[2]) == -math.inf:
@@ -737,8 +747,9 @@ def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs
     from ``rngs[n]`` (6 process-noise factors of ``rho``, then 3 measurement-noise factors of
     ``r``: the draw order of ``rng.uniform(-1, 1, 9)``), advance ``t``, score the true pose
     against ``refs[n, t]``, write the per-step outputs ``out[j]`` and the observation
-    ``obs[j]``.  A period whose motion reaches an unassemblable pose keeps the state before
-    the step (no process noise) and ends the episode as ``LEFT_WORKSPACE``.  Returns
+    ``obs[j]``.  A period whose motion reaches an unassemblable pose (at a stage of RK4 or
+    at its end, noise included) keeps the state before the step and ends the episode as
+    ``LEFT_WORKSPACE``.  Returns
     ``STEP_DONE``.
     """
     for j in range(idx.shape[0]):
@@ -748,8 +759,11 @@ def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs
         if istate[n, I_T] >= istate[n, I_LENGTH] - 1:
             return REFERENCE_OVER
     limit = consts[TORQUE_LIMIT]
-    new = np.empty(6)
+    work = np.empty((11, 6))
+    jac = np.empty((4, 3))
+    new = work[0]
     u = np.empty(4)
+    noisy = np.empty(6)
     cost_per_drive = params[P_ACTION_COST] / 4
     for j in range(idx.shape[0]):
         n = idx[j]
@@ -765,14 +779,19 @@ def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs
             effort += ca * ca
             u[i] = ca * limit
             out[j, O_TORQUE + i] = u[i]
-        failed = rk4_into(consts, state, u, params[P_TS], substeps, new) != OK
+        failed = _rk4(consts, state, u, params[P_TS], substeps, work, jac) != OK
         rng = rngs[n]
         for i in range(6):
-            v = rng.uniform(-1.0, 1.0)
-            if not failed:
-                state[i] = new[i] + v * params[P_RHO + i]
+            noisy[i] = new[i] + rng.uniform(-1.0, 1.0) * params[P_RHO + i]
         for i in range(3):
             fstate[n, F_NOISE + i] = rng.uniform(-1.0, 1.0) * params[P_R + i]
+        # The new pose must be one the machine can take; if not, the state stays put.
+        sine = -math.inf if failed else min_singularity(consts, noisy[0], noisy[1], noisy[2])
+        if sine == -math.inf:
+            failed = True
+        else:
+            for i in range(6):
+                state[i] = noisy[i]
         t = istate[n, I_T] + 1
         istate[n, I_T] = t
         out[j, O_CLIPPED] = 1.0 if was_clipped else 0.0
@@ -790,17 +809,17 @@ def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs
         x = state[0]
         y = state[1]
         phi = state[2]
-        c = RUNNING
-        if not in_workspace_one(consts, x, y, phi):
-            c = SINGULAR
-        if (
-            failed
-            or abs(x) > consts[HALF_WIDTH]
+        outside = (
+            abs(x) > consts[HALF_WIDTH]
             or abs(y) > consts[HALF_WIDTH]
             or abs(phi) > consts[MAX_ROTATION]
-        ):
+        )
+        c = RUNNING
+        if failed or outside:
             c = LEFT_WORKSPACE
-        if c == RUNNING and far:
+        elif sine < consts[SINGULARITY]:
+            c = SINGULAR
+        elif far:
             c = TRACKING_ERROR
         out[j, O_CODE] = c
         over = c == RUNNING and t >= istate[n, I_LENGTH] - 1

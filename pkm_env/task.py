@@ -158,6 +158,9 @@ class TrackingTask:
         self.plant = PKMRobot(config.robot_params.scaled_masses(config.mass_mismatch))
         self._consts = self.plant.kernel_constants
         self._paper = paper_reference(config.Ts) if isinstance(config.reference, str) else None
+        if self._paper is not None:
+            self._paper.setflags(write=False)
+        self._stored: list = [None] * n  # the read-only reference each copy holds in refs
         # The kernel takes packed arrays (few arguments: each costs dispatch time); the named
         # attributes are views into them.
         self._fstate = np.zeros((n, kernels.F_COLUMNS))
@@ -184,7 +187,7 @@ class TrackingTask:
         self._all = np.arange(n, dtype=np.int64)
         self._out = np.zeros((n, kernels.O_COLUMNS))  # per-step outputs, reused
         self._rngs = None
-        self._rng_ids: list[int] = []
+        self._rng_refs: list = []
 
     @property
     def ended(self) -> np.ndarray:
@@ -221,7 +224,7 @@ class TrackingTask:
         if offset is None:
             offset = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.initial_offset
         pose = ref[0] + offset
-        if not self.plant.in_workspace(pose):
+        if not kernels.in_workspace_one(self._consts, pose[0], pose[1], pose[2]):
             raise ValueError(
                 f"initial_offset: the initial pose {pose} lies outside the usable workspace"
             )
@@ -243,6 +246,8 @@ class TrackingTask:
         self._istate[i, kernels.I_ENDED] = 0
 
     def _store_reference(self, i: int, ref: np.ndarray) -> None:
+        if self._stored[i] is ref:
+            return  # the same read-only array (the paper reference, a configured array)
         # Pad with the final pose so the preview past the end shows the machine at rest.
         need = ref.shape[0] + self.config.preview + 1
         if self.refs.shape[1] < need:
@@ -254,6 +259,7 @@ class TrackingTask:
         self.refs[i, : ref.shape[0]] = ref
         self.refs[i, ref.shape[0] :] = ref[-1]
         self.length[i] = ref.shape[0]
+        self._stored[i] = ref if not ref.flags.writeable else None
 
     # -------------------------------------------------------------- observation
     def observe(self, idx=None) -> np.ndarray:
@@ -275,23 +281,26 @@ class TrackingTask:
         return validation.fixed_array(action, "action", shape)
 
     def generators(self, rngs) -> typed.List:
-        """The copies' generators as a cached ``numba.typed.List`` (rebuilt when one changes).
+        """The copies' generators as a ``numba.typed.List`` (a typed list is used as is).
 
         Passing one ``Generator`` to compiled code costs ~8 µs of unboxing per call; a typed
         list is unboxed once.  The kernel draws from the same generator objects, so the
-        numbers are those ``rng.uniform`` would give.
+        numbers are those ``rng.uniform`` would give.  For a plain sequence the list is cached
+        and rebuilt when a generator is replaced.
         """
-        ids = [id(g) for g in rngs]
-        if self._rngs is None or ids != self._rng_ids:
+        if isinstance(rngs, typed.List):
+            return rngs
+        if self._rngs is None or len(rngs) != len(self._rng_refs) or any(
+            a is not b for a, b in zip(rngs, self._rng_refs, strict=True)
+        ):
             self._rngs = typed.List(rngs)
-            self._rng_ids = ids
-            self._rng_refs = list(rngs)  # keep them alive while their ids are cached
+            self._rng_refs = list(rngs)
         return self._rngs
 
     def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> np.ndarray:
         """Advance the copies ``idx`` (int64 array, k) by one period under ``action`` (k, 4).
 
-        ``rngs`` is the list of generators of *all* copies.  Returns their observations
+        ``rngs`` is the list (or ``numba.typed.List``) of the generators of *all* copies.  Returns their observations
         (k, obs_dim) float32; :attr:`last` holds the per-step outputs (k, ...) until the next
         step (columns ``kernels.O_*``: reward, termination code, clipped, truncated, torque,
         tracking error).  Raises ``RuntimeError``, changing nothing, if an episode has ended.

@@ -6,6 +6,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from numba import typed
 
 from pkm_env import kernels, validation
 from pkm_env.params import N_DRIVES, POSE_DIM
@@ -72,6 +73,7 @@ class PKMTrackVectorEnv(VectorEnv):
         self.metadata = {**self.metadata, "render_fps": round(1 / self._task.config.Ts)}
         self.spec = None
         self._rngs = [seeding.np_random()[0] for _ in range(self.num_envs)]
+        self._typed_rngs = typed.List(self._rngs)  # what the step kernel draws from
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._all = np.arange(self.num_envs, dtype=np.int64)
         self._started = False
@@ -120,6 +122,7 @@ class PKMTrackVectorEnv(VectorEnv):
             trials.append(rng)
         for i, (rng, (ref, pose)) in enumerate(zip(trials, plans, strict=True)):
             self._rngs[i] = rng
+            self._typed_rngs[i] = rng
             self._task.apply_reset(i, rng, ref, pose)
         self._autoreset[:] = False
         self._started = True
@@ -147,11 +150,12 @@ class PKMTrackVectorEnv(VectorEnv):
         else:
             active = self._all
         if len(active) == n:
-            obs = task.step(act, self._rngs, active)
+            obs = task.step(act, self._typed_rngs, active)
         else:
             obs = task.observe()
             if len(active):
-                obs[active] = task.step(np.ascontiguousarray(act[active]), self._rngs, active)
+                obs[active] = task.step(np.ascontiguousarray(act[active]), self._typed_rngs,
+                                        active)
         if len(active):
             out = task.last
             code = out[:, kernels.O_CODE].astype(np.int64)
