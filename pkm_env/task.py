@@ -300,8 +300,8 @@ class TrackingTask:
     def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> np.ndarray:
         """Advance the copies ``idx`` (int64 array, k) by one period under ``action`` (k, 4).
 
-        ``rngs`` is the list (or ``numba.typed.List``) of the generators of *all* copies.  Returns their observations
-        (k, obs_dim) float32; :attr:`last` holds the per-step outputs (k, ...) until the next
+        ``rngs`` is the list (or ``numba.typed.List``) of the generators of *all* copies.
+        Returns their observations (k, obs_dim) float32; :attr:`last` holds the per-step outputs (k, ...) until the next
         step (columns ``kernels.O_*``: reward, termination code, clipped, truncated, torque,
         tracking error).  Raises ``RuntimeError``, changing nothing, if an episode has ended.
         """
