@@ -302,8 +302,8 @@ class TrackingTask:
 
         ``rngs`` is the list (or ``numba.typed.List``) of the generators of *all* copies.
         Returns their observations (k, obs_dim) float32; :attr:`last` holds the per-step
-        outputs (k, ...) until the next step (columns ``kernels.O_*``: reward, termination code, clipped, truncated, torque,
-        tracking error).  Raises ``RuntimeError``, changing nothing, if an episode has ended.
+        outputs (k, ...) until the next step (columns ``kernels.O_*``: reward, termination
+        code, clipped, truncated, torque, tracking error).  Raises ``RuntimeError``, changing nothing, if an episode has ended.
         """
         obs = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
         status = kernels.task_step(
