@@ -300,10 +300,11 @@ class TrackingTask:
     def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> np.ndarray:
         """Advance the copies ``idx`` (int64 array, k) by one period under ``action`` (k, 4).
 
-        ``rngs`` is the list (or ``numba.typed.List``) of the generators of *all* copies.
-        Returns their observations (k, obs_dim) float32; :attr:`last` holds the per-step
-        outputs (k, ...) until the next step (columns ``kernels.O_*``: reward, termination
-        code, clipped, truncated, torque, tracking error).  Raises ``RuntimeError``, changing nothing, if an episode has ended.
+        ``rngs`` holds the generators of *all* copies (a list or a ``numba.typed.List``).
+        Returns the observations (k, obs_dim) float32.  :attr:`last` holds the per-step
+        outputs (k, ...) until the next step, columns ``kernels.O_*``: reward, termination
+        code, clipped, truncated, torque, tracking error.  Raises ``RuntimeError``, changing
+        nothing, if an episode has ended.
         """
         obs = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
         status = kernels.task_step(
