@@ -738,6 +738,42 @@ def task_observe(idx, fstate, istate, refs, preview, obs):
 
 
 @njit(cache=True)
+def task_reset(consts, params, offset_bound, idx, rngs, start, fstate, istate):
+    """Reset the copies ``idx`` to rest at ``start`` (3,) plus a random offset.
+
+    Per copy ``n = idx[j]``, drawing from ``rngs[n]`` in the order of
+    ``pkm_env.task.TrackingTask.reset``: the offset ``U(-1, 1)^3 * offset_bound``, then the
+    measurement noise ``U(-1, 1)^3 * r``.  Returns -1, or the index ``j`` of the first copy
+    whose initial pose lies outside the usable workspace (that copy and the following ones
+    are left as they were, the generator of ``idx[j]`` advanced by its offset draw).
+    """
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        rng = rngs[n]
+        o0 = rng.uniform(-1.0, 1.0) * offset_bound[0]
+        o1 = rng.uniform(-1.0, 1.0) * offset_bound[1]
+        o2 = rng.uniform(-1.0, 1.0) * offset_bound[2]
+        x = start[0] + o0
+        y = start[1] + o1
+        phi = start[2] + o2
+        if not in_workspace_one(consts, x, y, phi):
+            return j
+        fstate[n, F_STATE] = x
+        fstate[n, F_STATE + 1] = y
+        fstate[n, F_STATE + 2] = phi
+        for i in range(3):
+            fstate[n, F_STATE + 3 + i] = 0.0
+        for i in range(3):
+            fstate[n, F_NOISE + i] = rng.uniform(-1.0, 1.0) * params[P_R + i]
+        for i in range(4):
+            fstate[n, F_ACTION + i] = 0.0
+        istate[n, I_T] = 0
+        istate[n, I_CLIPS] = 0
+        istate[n, I_ENDED] = 0
+    return -1
+
+
+@njit(cache=True)
 def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
     """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).
 
@@ -866,4 +902,5 @@ def warmup() -> None:
     rng = np.random.default_rng(0)
     task.reset(0, rng, None)
     task.step(np.zeros((1, 4)), [rng], np.zeros(1, dtype=np.int64))
+    task.autoreset(np.zeros(1, dtype=np.int64), [rng])
     task.observe()

@@ -245,6 +245,31 @@ class TrackingTask:
         self.clip_count[i] = 0
         self._istate[i, kernels.I_ENDED] = 0
 
+    def autoreset(self, idx: np.ndarray, rngs, typed_rngs=None) -> None:
+        """Reset the copies ``idx`` (int64 array) without options, as :meth:`reset` does.
+
+        ``rngs`` is the list of all copies' generators, ``typed_rngs`` optionally the same as a
+        ``numba.typed.List``.
+
+        With a fixed reference (``"paper"`` or an array, already stored in every copy since
+        its first reset) the whole batch is reset in one compiled call
+        (:func:`pkm_env.kernels.task_reset`, the same draws in the same order); a random
+        reference is drawn in Python per copy.
+        """
+        ref = self._paper if self._paper is not None else self.config.reference
+        if isinstance(ref, str) or any(self._stored[i] is not ref for i in idx):
+            for i in idx:
+                self.reset(int(i), rngs[int(i)], None)
+            return
+        bad = kernels.task_reset(self._consts, self._params, self.config.initial_offset, idx,
+                                 self.generators(rngs if typed_rngs is None else typed_rngs),
+                                 ref[0], self._fstate, self._istate)
+        if bad >= 0:
+            raise ValueError(
+                f"initial_offset: the initial pose of copy {idx[bad]} lies outside the usable "
+                "workspace"
+            )
+
     def _store_reference(self, i: int, ref: np.ndarray) -> None:
         if self._stored[i] is ref:
             return  # the same read-only array (the paper reference, a configured array)

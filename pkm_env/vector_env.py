@@ -144,8 +144,7 @@ class PKMTrackVectorEnv(VectorEnv):
                 np.zeros((n,) + shape, dtype=dtype))
             infos["_" + key] = np.zeros(n, dtype=bool)
         if self._autoreset.any():
-            for i in self._all[self._autoreset]:
-                task.reset(int(i), self._rngs[i], None)
+            task.autoreset(self._all[self._autoreset], self._rngs, self._typed_rngs)
             active = self._all[~self._autoreset]
         else:
             active = self._all
