@@ -774,26 +774,54 @@ def task_reset(consts, params, offset_bound, idx, rngs, start, fstate, istate):
 
 
 @njit(cache=True)
-def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
-    """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).
-
-    Refuses (returns ``EPISODE_ENDED`` or ``REFERENCE_OVER``, changing nothing) if a copy's
-    episode has ended.  Otherwise, per copy ``n = idx[j]``: clip ``actions[j]`` (4,) to
-    [-1, 1], hold the torque over ``Ts`` (RK4 with ``substeps``), draw 9 uniforms in [-1, 1)
-    from ``rngs[n]`` (6 process-noise factors of ``rho``, then 3 measurement-noise factors of
-    ``r``: the draw order of ``rng.uniform(-1, 1, 9)``), advance ``t``, score the true pose
-    against ``refs[n, t]``, write the per-step outputs ``out[j]`` and the observation
-    ``obs[j]``.  A period whose motion reaches an unassemblable pose (at a stage of RK4 or
-    at its end, noise included) keeps the state before the step and ends the episode as
-    ``LEFT_WORKSPACE``.  Returns
-    ``STEP_DONE``.
-    """
+def _refusal(idx, istate):
+    """``EPISODE_ENDED`` / ``REFERENCE_OVER`` if a copy of ``idx`` cannot step, else
+    ``STEP_DONE``."""
     for j in range(idx.shape[0]):
         n = idx[j]
         if istate[n, I_ENDED] != 0:
             return EPISODE_ENDED
         if istate[n, I_T] >= istate[n, I_LENGTH] - 1:
             return REFERENCE_OVER
+    return STEP_DONE
+
+
+@njit(cache=True)
+def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
+    """:func:`task_step_drawn` with the noise drawn from the copies' generators ``rngs`` (a
+    ``numba.typed.List``): 9 uniforms in [-1, 1) from ``rngs[idx[j]]`` per copy, the draw
+    order of ``rng.uniform(-1, 1, 9)``.  Refuses (returns ``EPISODE_ENDED`` or
+    ``REFERENCE_OVER``, drawing and changing nothing) if a copy's episode has ended."""
+    status = _refusal(idx, istate)
+    if status != STEP_DONE:
+        return status
+    noise = np.empty((idx.shape[0], 9))
+    for j in range(idx.shape[0]):
+        rng = rngs[idx[j]]
+        for i in range(9):
+            noise[j, i] = rng.uniform(-1.0, 1.0)
+    return task_step_drawn(consts, params, substeps, idx, noise, actions, fstate, istate, refs,
+                           out, obs)
+
+
+@njit(cache=True)
+def task_step_drawn(consts, params, substeps, idx, noise, actions, fstate, istate, refs, out,
+                    obs):
+    """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).
+
+    Refuses (returns ``EPISODE_ENDED`` or ``REFERENCE_OVER``, changing nothing) if a copy's
+    episode has ended.  Otherwise, per copy ``n = idx[j]``: clip ``actions[j]`` (4,) to
+    [-1, 1], hold the torque over ``Ts`` (RK4 with ``substeps``), add the process noise
+    ``noise[j, :6] * rho`` (``noise`` (k, 9): uniforms in [-1, 1)), set the measurement
+    noise ``noise[j, 6:] * r``, advance ``t``, score the true pose against ``refs[n, t]``,
+    write the per-step outputs ``out[j]`` and the observation ``obs[j]``.  A period whose
+    motion reaches an unassemblable pose (at a stage of RK4 or at its end, noise included)
+    keeps the state before the step and ends the episode as ``LEFT_WORKSPACE``.  Returns
+    ``STEP_DONE``.
+    """
+    status = _refusal(idx, istate)
+    if status != STEP_DONE:
+        return status
     limit = consts[TORQUE_LIMIT]
     work = np.empty((11, 6))
     jac = np.empty((4, 3))
@@ -816,11 +844,10 @@ def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs
             u[i] = ca * limit
             out[j, O_TORQUE + i] = u[i]
         failed = _rk4(consts, state, u, params[P_TS], substeps, work, jac) != OK
-        rng = rngs[n]
         for i in range(6):
-            noisy[i] = new[i] + rng.uniform(-1.0, 1.0) * params[P_RHO + i]
+            noisy[i] = new[i] + noise[j, i] * params[P_RHO + i]
         for i in range(3):
-            fstate[n, F_NOISE + i] = rng.uniform(-1.0, 1.0) * params[P_R + i]
+            fstate[n, F_NOISE + i] = noise[j, 6 + i] * params[P_R + i]
         # The new pose must be one the machine can take; if not, the state stays put.
         sine = -math.inf if failed else min_singularity(consts, noisy[0], noisy[1], noisy[2])
         if sine == -math.inf:
@@ -873,10 +900,12 @@ def task_step(consts, params, substeps, idx, rngs, actions, fstate, istate, refs
 # ---------------------------------------------------------------- JIT hygiene
 
 
-def warmup() -> None:
+def warmup(with_vector: bool = True) -> None:
     """Compile (or load from the on-disk cache) every kernel with the package's signatures.
 
-    Call once in a parent process before forking workers, so that they do not each compile.
+    Call once in a parent process before forking workers, so that they do not each compile
+    or load.  ``with_vector=False`` skips what only the vector environment uses (its
+    ``numba.typed.List`` of generators compiles numba's list code, ~1.4 s, uncached).
     """
     from pkm_env.params import RobotParams
 
@@ -902,5 +931,10 @@ def warmup() -> None:
     rng = np.random.default_rng(0)
     task.reset(0, rng, None)
     task.step(np.zeros((1, 4)), [rng], np.zeros(1, dtype=np.int64))
-    task.autoreset(np.zeros(1, dtype=np.int64), [rng])
+    if with_vector:
+        from numba import typed
+
+        rngs = typed.List([rng])
+        task.step(np.zeros((1, 4)), rngs, np.zeros(1, dtype=np.int64))
+        task.autoreset(np.zeros(1, dtype=np.int64), [rng], rngs)
     task.observe()

@@ -33,6 +33,8 @@ MAX_REFERENCE_SAMPLES = 10_000_000
 #: Most RK4 steps per period (beyond this a step takes seconds: surely a mistake).
 MAX_SUBSTEPS = 10_000
 
+_NO_NOISE = np.zeros((1, STATE_DIM + POSE_DIM))
+
 #: ``reset(options=...)`` keys.
 RESET_OPTIONS = ("reference", "initial_offset")
 
@@ -332,10 +334,26 @@ class TrackingTask:
         nothing, if an episode has ended.
         """
         obs = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
-        status = kernels.task_step(
-            self._consts, self._params, self.config.substeps, idx, self.generators(rngs),
-            action, self._fstate, self._istate, self.refs, self._out, obs,
-        )
+        if len(idx) == 1 and not isinstance(rngs, typed.List):
+            # One copy (the single env): drawing in Python (the same numbers) avoids a typed
+            # list, whose numba code compiles at first use in every process.
+            n = idx[0]
+            istate = self._istate
+            if istate[n, kernels.I_ENDED] or istate[n, kernels.I_T] >= istate[
+                    n, kernels.I_LENGTH] - 1:
+                status = kernels.task_step_drawn(  # refuses, naming why
+                    self._consts, self._params, self.config.substeps, idx, _NO_NOISE, action,
+                    self._fstate, istate, self.refs, self._out, obs)
+            else:
+                noise = rngs[n].uniform(-1.0, 1.0, (1, STATE_DIM + POSE_DIM))
+                status = kernels.task_step_drawn(
+                    self._consts, self._params, self.config.substeps, idx, noise, action,
+                    self._fstate, istate, self.refs, self._out, obs)
+        else:
+            status = kernels.task_step(
+                self._consts, self._params, self.config.substeps, idx, self.generators(rngs),
+                action, self._fstate, self._istate, self.refs, self._out, obs,
+            )
         if status == kernels.EPISODE_ENDED:
             raise RuntimeError(
                 "the episode has ended (terminated or reference over): call reset() before "
