@@ -57,6 +57,14 @@ def _flat(arr: np.ndarray, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.
     return np.ascontiguousarray(np.broadcast_to(arr, batch + tail).reshape((n,) + tail))
 
 
+def _is_vector(value, size: int) -> bool:
+    """True for a C-contiguous float64 numpy vector of length ``size``."""
+    return (
+        type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,)
+        and value.flags.c_contiguous
+    )
+
+
 def _mass3(mass: np.ndarray) -> np.ndarray:
     """(n, 6) packed (m00, m11, m22, m01, m02, m12) -> (n, 3, 3)."""
     out = np.empty(mass.shape[:-1] + (3, 3))
@@ -283,10 +291,22 @@ class PKMRobot:
         Classical fixed-step RK4 with ``substeps`` steps over ``dt``.  Raises
         ``UnassemblableError`` if an intermediate or the final pose cannot be assembled.
         """
-        state = _as_array(state, "state", STATE_DIM)
-        torque = _as_array(torque, "torque", N_DRIVES)
         dt = period(dt, "dt")
         substeps = positive_int(substeps, "substeps", np.iinfo(np.int64).max)
+        if _is_vector(state, STATE_DIM) and _is_vector(torque, N_DRIVES):
+            # One machine, already float64: skip the batch machinery (~10x the kernel's cost).
+            for name, value in (("state", state), ("torque", torque)):
+                if not np.isfinite(value).all():
+                    raise ValueError(f"{name} must be finite, got {value}")
+            out = np.empty(STATE_DIM)
+            if kernels.rk4_into(self._consts, state, torque, dt, substeps, out) != kernels.OK:
+                raise UnassemblableError(
+                    "the motion within the step reached a pose that cannot be assembled "
+                    f"(state {state})"
+                )
+            return out
+        state = _as_array(state, "state", STATE_DIM)
+        torque = _as_array(torque, "torque", N_DRIVES)
         batch = np.broadcast_shapes(state.shape[:-1], torque.shape[:-1])
         flat = _flat(state, batch, (STATE_DIM,))
         out = np.empty_like(flat)
