@@ -106,9 +106,7 @@ class PKMTrackEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.render_mode = render_mode
+        self.render_mode = validation.render_mode(render_mode, self.metadata["render_modes"])
         self._task = TrackingTask(TaskConfig(**kwargs), 1)
         self.observation_space = self._task.observation_space
         self.action_space = self._task.action_space
@@ -121,11 +119,7 @@ class PKMTrackEnv(gym.Env):
         return self._task.nominal
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is not None and (
-            isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
-            or seed < 0
-        ):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}")
+        seed = validation.seed(seed)
         options = validation.options(options, ("reference", "initial_offset"))
         # Validate on a copy of the generator: a rejected reset leaves everything untouched.
         previous = self._np_random, self._np_random_seed

@@ -50,6 +50,15 @@ class NominalModel:
         return self.robot_params.torque_limit
 
     @property
+    def workspace_box(self) -> np.ndarray:
+        """``(|x|, |y|, |phi|)`` limits of the usable workspace [m, m, rad], shape (3,); the
+        elbow sines must also stay above ``robot_params.singularity_threshold``
+        (:meth:`in_workspace` checks both)."""
+        p = self.robot_params
+        return np.array([p.workspace_half_width, p.workspace_half_width,
+                         p.workspace_max_rotation])
+
+    @property
     def obs_dim(self) -> int:
         return POSE_DIM * (1 + self.preview) + N_DRIVES
 

@@ -22,6 +22,8 @@ __all__ = [
     "positive_int",
     "period",
     "options",
+    "seed",
+    "render_mode",
 ]
 
 
@@ -125,3 +127,22 @@ def options(value, allowed: tuple[str, ...], name: str = "options") -> dict:
     if unknown:
         raise ValueError(f"{name}: unknown reset options {unknown}; allowed: {list(allowed)}")
     return dict(value)
+
+
+def seed(value, name: str = "seed") -> int | None:
+    """``None`` or a non-negative integer (numpy integers accepted, bools not)."""
+    if value is None:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f"{name} must be None or a non-negative integer, got {value!r}")
+    if value < 0:
+        raise ValueError(f"{name} must be None or a non-negative integer, got {value!r}")
+    return int(value)
+
+
+def render_mode(value, modes: list[str], name: str = "render_mode") -> str | None:
+    """``None`` or one of ``modes``."""
+    if value is not None and (not isinstance(value, str) or value not in modes):
+        choices = " or ".join(repr(m) for m in modes)
+        raise ValueError(f"{name} must be None or {choices}, got {value!r}")
+    return value

@@ -58,8 +58,7 @@ class PKMTrackVectorEnv(VectorEnv):
         **kwargs,
     ) -> None:
         num_envs = validation.positive_int(num_envs, "num_envs")
-        if render_mode is not None and render_mode != "rgb_array":
-            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        render_mode = validation.render_mode(render_mode, self.metadata["render_modes"])
         if max_episode_steps is not None:
             max_episode_steps = validation.positive_int(max_episode_steps, "max_episode_steps")
         self.max_episode_steps = max_episode_steps
@@ -92,21 +91,15 @@ class PKMTrackVectorEnv(VectorEnv):
         if seed is None:
             return [None] * n
         if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
-            if seed < 0:
-                raise ValueError(f"seed must be non-negative, got {seed}")
-            return [int(seed) + i for i in range(n)]
+            first = validation.seed(seed)
+            return [first + i for i in range(n)]
         if not isinstance(seed, (list, tuple)):
             raise ValueError(
                 f"seed must be None, an integer or a list of {n} integers or None, got {seed!r}"
             )
         if len(seed) != n:
             raise ValueError(f"seed list must have {n} entries, got {len(seed)}")
-        for s in seed:
-            if s is not None and (
-                isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 0
-            ):
-                raise ValueError(f"seed entries must be None or non-negative integers, got {s!r}")
-        return [None if s is None else int(s) for s in seed]
+        return [validation.seed(s, "seed entry") for s in seed]
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         seeds = self._seeds(seed)
