@@ -394,7 +394,12 @@ robot = PKMRobot()
 state = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2])
 nxt = robot.step(np.stack([state, state]), np.array([0.3, -0.2, 0.1, 0.5]), 0.01, 2)
 A, B = discretize(robot, state, 0.01)
-print(json.dumps([nxt.tolist(), A.tolist(), B.tolist(), bool(robot.in_workspace(state[:3]))]))
+from pkm_env.env import PKMTrackEnv
+env = PKMTrackEnv()
+env.reset(seed=3)
+obs = [env.step(np.full(4, 0.2))[0].tolist() for _ in range(3)]
+print(json.dumps([nxt.tolist(), A.tolist(), B.tolist(), bool(robot.in_workspace(state[:3])),
+                  obs]))
 """
 
 
@@ -405,9 +410,14 @@ def test_the_same_source_runs_without_jit():
     import sys
 
     env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+    from pathlib import Path
+
+    from pkm_env.env import PKMTrackEnv
+
+    root = Path(__file__).resolve().parents[1]  # this checkout's pkm_env, not an installed one
     out = subprocess.run([sys.executable, "-c", _NO_JIT_SCRIPT], env=env, capture_output=True,
-                         text=True, check=True, timeout=300)
-    nxt, A, B, inside = json.loads(out.stdout)
+                         text=True, check=True, timeout=300, cwd=root)
+    nxt, A, B, inside, obs = json.loads(out.stdout)
     state = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2])
     want = ROBOT.step(np.stack([state, state]), np.array([0.3, -0.2, 0.1, 0.5]), 0.01, 2)
     np.testing.assert_allclose(nxt, want, rtol=1e-14, atol=1e-16)
@@ -415,3 +425,7 @@ def test_the_same_source_runs_without_jit():
     np.testing.assert_allclose(A, a_t, rtol=1e-14, atol=1e-16)
     np.testing.assert_allclose(B, b_t, rtol=1e-14, atol=1e-18)
     assert inside
+    env = PKMTrackEnv()
+    env.reset(seed=3)
+    want = [env.step(np.full(4, 0.2))[0] for _ in range(3)]
+    np.testing.assert_allclose(obs, want, rtol=1e-6, atol=1e-9)  # float32 observations
