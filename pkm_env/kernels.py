@@ -114,29 +114,38 @@ def _platform_offset(consts, k, c, s):
 
 @njit(cache=True)
 def _arm(consts, k, x, y, c, s):
-    """Inverse kinematics of arm ``k``: (ok, |cos| of the shoulder angle, theta, rx, ry, ux,
-    uy, dx, dy, cross) with r = TCP->joint, u = proximal, d = distal vector and
-    cross = u x d = l1 l2 sin(elbow angle).  ``ok`` is False when the joint is out of reach."""
+    """Inverse kinematics of arm ``k``: (ok, cos of the shoulder angle, qx, qy, rx, ry, ux,
+    uy, dx, dy, cross) with q = drive axis -> platform joint, r = TCP -> joint, u =
+    proximal, d = distal vector and cross = u x d = l1 l2 sin(elbow angle).  ``ok`` is False
+    when the joint is out of reach.
+
+    The proximal vector is ``q`` turned by the shoulder angle ``branch * beta`` and scaled to
+    ``l1``: ``u = l1 / |q| (q cos(beta) + branch sin(beta) E q)`` with ``E`` the quarter turn,
+    ``cos(beta)`` from the law of cosines: no trigonometric function per arm.
+    """
     l1 = consts[L1]
     l2 = consts[L2]
     rx, ry = _platform_offset(consts, k, c, s)
-    qx = x + rx - consts[AX + k]  # drive axis -> platform joint
+    qx = x + rx - consts[AX + k]
     qy = y + ry - consts[AY + k]
     dist2 = qx * qx + qy * qy
     # A joint on its drive axis (dist2 == 0) cannot be assembled either.
     if dist2 > 0.0:
-        cos_beta = (l1 * l1 + dist2 - l2 * l2) / (2.0 * l1 * math.sqrt(dist2))
+        dist = math.sqrt(dist2)
+        cos_beta = (l1 * l1 + dist2 - l2 * l2) / (2.0 * l1 * dist)
     else:
+        dist = 0.0
         cos_beta = math.inf
     if not abs(cos_beta) < 1.0:
-        return False, abs(cos_beta), 0.0, rx, ry, 0.0, 0.0, 0.0, 0.0, 0.0
-    theta = math.atan2(qy, qx) + consts[BRANCH + k] * math.acos(cos_beta)
-    ux = l1 * math.cos(theta)
-    uy = l1 * math.sin(theta)
+        return False, cos_beta, qx, qy, rx, ry, 0.0, 0.0, 0.0, 0.0, 0.0
+    sin_beta = consts[BRANCH + k] * math.sqrt(1.0 - cos_beta * cos_beta)
+    scale = l1 / dist
+    ux = scale * (qx * cos_beta - qy * sin_beta)
+    uy = scale * (qy * cos_beta + qx * sin_beta)
     dx = qx - ux
     dy = qy - uy
     cross = ux * dy - uy * dx
-    return True, abs(cos_beta), theta, rx, ry, ux, uy, dx, dy, cross
+    return True, cos_beta, qx, qy, rx, ry, ux, uy, dx, dy, cross
 
 
 @njit(cache=True)
@@ -153,15 +162,15 @@ def kinematics_batch(consts, poses, theta, elbows, joints, jac, sine, reach):
         s = math.sin(poses[n, 2])
         worst = 0.0
         for k in range(4):
-            ok, cb, th, rx, ry, ux, uy, dx, dy, cross = _arm(consts, k, x, y, c, s)
+            ok, cb, qx, qy, rx, ry, ux, uy, dx, dy, cross = _arm(consts, k, x, y, c, s)
             joints[n, k, 0] = x + rx
             joints[n, k, 1] = y + ry
-            worst = max(worst, cb)
+            worst = max(worst, abs(cb))
             if not ok:
                 if first < 0:
                     first = n
                 continue
-            theta[n, k] = th
+            theta[n, k] = math.atan2(qy, qx) + consts[BRANCH + k] * math.acos(cb)
             elbows[n, k, 0] = consts[AX + k] + ux
             elbows[n, k, 1] = consts[AY + k] + uy
             jac[n, k, 0] = dx / cross
@@ -179,7 +188,7 @@ def min_singularity(consts, x, y, phi):
     s = math.sin(phi)
     smallest = math.inf
     for k in range(4):
-        ok, _, _, _, _, _, _, _, _, cross = _arm(consts, k, x, y, c, s)
+        ok, _, _, _, _, _, _, _, _, _, cross = _arm(consts, k, x, y, c, s)
         if not ok:
             return -math.inf
         smallest = min(smallest, -consts[BRANCH + k] * cross / (consts[L1] * consts[L2]))
@@ -239,7 +248,7 @@ def _dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
         forces[v, 1] = 0.0
         forces[v, 2] = 0.0
     for k in range(4):
-        ok, _, _, rx, ry, ux, uy, dx, dy, cross = _arm(consts, k, x, y, c, s)
+        ok, _, _, _, rx, ry, ux, uy, dx, dy, cross = _arm(consts, k, x, y, c, s)
         if not ok:
             return UNASSEMBLABLE
         j0 = dx / cross
