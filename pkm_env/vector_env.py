@@ -128,49 +128,61 @@ class PKMTrackVectorEnv(VectorEnv):
         task = self._task
         n = self.num_envs
         act = task.check_action(actions, (n, N_DRIVES))
-        rewards = np.zeros(n)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        infos: dict = {}
-        for key, (shape, dtype) in _INFO_FIELDS.items():
-            infos[key] = np.full((n,) + shape, None, dtype=object) if dtype is object else (
-                np.zeros((n,) + shape, dtype=dtype))
-            infos["_" + key] = np.zeros(n, dtype=bool)
         if self._autoreset.any():
             task.autoreset(self._all[self._autoreset], self._rngs, self._typed_rngs)
             active = self._all[~self._autoreset]
         else:
             active = self._all
-        if len(active) == n:
+        everyone = len(active) == n
+        if everyone:
             obs = task.step(act, self._typed_rngs, active)
         else:
             obs = task.observe()
             if len(active):
                 obs[active] = task.step(np.ascontiguousarray(act[active]), self._typed_rngs,
                                         active)
-        if len(active):
-            out = task.last
-            code = out[:, kernels.O_CODE].astype(np.int64)
-            term = code > 0
+        out = task.last if len(active) else np.zeros((0, kernels.O_COLUMNS))
+        code = out[:, kernels.O_CODE].astype(np.int64)
+        term = code > 0
+        trunc = out[:, kernels.O_TRUNCATED] != 0
+        t = task.t[active]
+        if self.max_episode_steps is not None:
+            trunc |= ~term & (t >= self.max_episode_steps)
+        values = {
+            "true_pose": task.state[active, :POSE_DIM],
+            "true_velocity": task.state[active, POSE_DIM:],
+            "tracking_error": out[:, kernels.O_ERROR : kernels.O_ERROR + POSE_DIM],
+            "reference": task.refs[active, t],
+            "torque": out[:, kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES],
+            "clipped": out[:, kernels.O_CLIPPED] != 0,
+            "clip_count": task.clip_count[active],
+            "step": t,
+        }
+        if everyone:  # the common case: the arrays themselves, no scatter
+            rewards = out[:, kernels.O_REWARD].copy()
+            terminated, truncated = term, trunc
+            infos = {}
+            for key, value in values.items():
+                infos[key] = np.array(value, dtype=_INFO_FIELDS[key][1])
+                infos["_" + key] = np.ones(n, dtype=bool)
+        else:
+            rewards = np.zeros(n)
+            terminated = np.zeros(n, dtype=bool)
+            truncated = np.zeros(n, dtype=bool)
             rewards[active] = out[:, kernels.O_REWARD]
             terminated[active] = term
-            truncated[active] = out[:, kernels.O_TRUNCATED] != 0
-            if self.max_episode_steps is not None:
-                truncated[active] |= ~term & (task.t[active] >= self.max_episode_steps)
-            t = task.t[active]
-            values = {
-                "true_pose": task.state[active, :POSE_DIM],
-                "true_velocity": task.state[active, POSE_DIM:],
-                "tracking_error": out[:, kernels.O_ERROR : kernels.O_ERROR + POSE_DIM],
-                "reference": task.refs[active, t],
-                "torque": out[:, kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES],
-                "clipped": out[:, kernels.O_CLIPPED] != 0,
-                "clip_count": task.clip_count[active],
-                "step": t,
-            }
+            truncated[active] = trunc
+            infos = {}
             for key, value in values.items():
+                shape, dtype = _INFO_FIELDS[key]
+                infos[key] = np.zeros((n,) + shape, dtype=dtype)
                 infos[key][active] = value
-                infos["_" + key][active] = True
+                mask = np.zeros(n, dtype=bool)
+                mask[active] = True
+                infos["_" + key] = mask
+        infos["termination"] = np.full(n, None, dtype=object)
+        infos["_termination"] = np.zeros(n, dtype=bool)
+        if term.any():
             ended = active[term]
             infos["termination"][ended] = task.reasons(code[term])
             infos["_termination"][ended] = True
