@@ -701,6 +701,27 @@ def test_nominal_model_contents():
     assert env.metadata["render_fps"] == 200
 
 
+def test_nominal_model_discretizes_and_checks_the_workspace():
+    from pkm_env.lsu import discretize
+
+    nm = make(Ts=0.005).nominal_model
+    state = np.array([0.02, -0.01, 0.1, 0.05, -0.02, 0.3])
+    a_t, b_t = nm.discretize(state)
+    a_ref, b_ref = discretize(PKMRobot(nm.robot_params), state, 0.005)
+    np.testing.assert_array_equal(a_t, a_ref)  # the same kernel, the fast path
+    np.testing.assert_array_equal(b_t, b_ref)
+    np.testing.assert_array_equal(nm.discretize(list(state))[0], a_ref)
+    for bad in (np.zeros(5), np.full(6, np.nan), "state"):
+        with pytest.raises(ValueError, match="state"):
+            nm.discretize(bad)
+    with pytest.raises(ValueError, match="assembled"):
+        nm.discretize(np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    assert nm.in_workspace(np.zeros(3)) and not nm.in_workspace(np.array([0.2, 0.0, 0.0]))
+    np.testing.assert_array_equal(nm.workspace_box, [0.15, 0.15, 0.5])
+    assert nm.robot() is nm.robot()
+    assert not nm.rho.flags.writeable and not nm.r.flags.writeable
+
+
 def test_mass_mismatch_changes_dynamics_not_nominal_model():
     nominal, heavy = make(), make(mass_mismatch=1.2)
     assert heavy.nominal_model.robot_params == nominal.nominal_model.robot_params

@@ -429,3 +429,30 @@ def test_the_same_source_runs_without_jit():
     env.reset(seed=3)
     want = [env.step(np.full(4, 0.2))[0] for _ in range(3)]
     np.testing.assert_allclose(obs, want, rtol=1e-6, atol=1e-9)  # float32 observations
+
+
+def test_discretize_one_is_callable_from_compiled_code():
+    # The controllers call it inside their own @njit functions.
+    from numba import njit
+
+    from pkm_env.kernels import discretize_one
+
+    @njit
+    def predicted(consts, state, u, ts):
+        A, B = discretize_one(consts, state, ts)
+        return A @ state + B @ u
+
+    state, u = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2]), np.array([0.3, -0.1, 0.2, 0.0])
+    a_t, b_t = discretize(ROBOT, state, 0.01)
+    np.testing.assert_allclose(predicted(ROBOT.kernel_constants, state, u, 0.01),
+                               a_t @ state + b_t @ u, rtol=1e-14, atol=1e-16)
+
+
+def test_warmup_compiles_what_the_package_calls():
+    from pkm_env import kernels
+
+    kernels.warmup()
+    for kernel in (kernels.rk4_batch, kernels.discretize_batch, kernels.discretize_one,
+                   kernels.task_step, kernels.task_step_drawn, kernels.task_reset,
+                   kernels.in_workspace_batch, kernels.kinematics_batch):
+        assert kernel.signatures, kernel
