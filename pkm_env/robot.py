@@ -151,6 +151,10 @@ class PKMRobot:
         ``|phi| <= workspace_max_rotation`` and every elbow sine at least
         ``singularity_threshold``.  Never raises for finite poses.
         """
+        if _is_vector(pose, POSE_DIM):
+            if not np.isfinite(pose).all():
+                raise ValueError(f"pose must be finite, got {pose}")
+            return np.bool_(kernels.in_workspace_one(self._consts, pose[0], pose[1], pose[2]))
         pose = _as_array(pose, "pose", POSE_DIM)
         flat = _flat(pose, pose.shape[:-1], (POSE_DIM,))
         out = np.empty(flat.shape[0], dtype=bool)
