@@ -191,6 +191,12 @@ class TrackingTask:
         self._rngs = None
         self._rng_refs: list = []
 
+    def __getstate__(self) -> dict:
+        # A numba typed list cannot be pickled; it is a cache, rebuilt on the next step.
+        state = self.__dict__.copy()
+        state["_rngs"], state["_rng_refs"] = None, []
+        return state
+
     @property
     def ended(self) -> np.ndarray:
         """Copies whose episode has ended (terminated or reference over) since their reset."""

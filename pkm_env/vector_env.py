@@ -77,6 +77,15 @@ class PKMTrackVectorEnv(VectorEnv):
         self._all = np.arange(self.num_envs, dtype=np.int64)
         self._started = False
 
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_typed_rngs"]  # a numba typed list cannot be pickled; rebuilt below
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._typed_rngs = typed.List(self._rngs)
+
     @property
     def nominal_model(self):
         """The nominal model shared by every copy (see ``PKMTrackEnv.nominal_model``)."""

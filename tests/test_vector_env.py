@@ -303,3 +303,20 @@ def test_vector_info_keys_match_single_env():
     _, _, _, _, v_info = vec.step(np.zeros((2, 4)))
     _, _, _, _, s_info = single.step(np.zeros(4))
     assert set(s_info) - {"termination"} <= set(v_info)
+
+
+def test_vector_env_pickles_and_continues_identically():
+    # The typed list of generators the step kernel uses is rebuilt, on the same generators.
+    import copy
+    import pickle
+
+    vec = PKMTrackVectorEnv(num_envs=3)
+    vec.reset(seed=2)
+    vec.step(np.full((3, 4), 0.1))
+    for duplicate in (lambda v: pickle.loads(pickle.dumps(v)), copy.deepcopy):
+        twin = duplicate(vec)
+        for _ in range(3):
+            a, b = vec.step(np.full((3, 4), -0.1)), twin.step(np.full((3, 4), -0.1))
+            np.testing.assert_array_equal(a[0], b[0])
+            np.testing.assert_array_equal(a[1], b[1])
+        vec = twin
