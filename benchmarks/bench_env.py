@@ -25,24 +25,26 @@ from pkm_env import kernels
 TARGETS = {"single": (0.3, 0.6), "vector-256": (4.0, 10.0)}
 
 
-def single_rate(env_id: str, steps: int, seed: int = 0) -> float:
-    """Steps per second of one environment under random actions (resets included)."""
+def single_rate(env_id: str, steps: int, seed: int = 0) -> tuple[float, float]:
+    """Steps per second of one environment under random actions (resets included), by the
+    wall clock and by this process's CPU time."""
     env = gym.make(env_id)
     env.reset(seed=seed)
     env.action_space.seed(seed)
     actions = [env.action_space.sample() for _ in range(steps)]
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for action in actions:
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
-    return steps / elapsed
+    return steps / elapsed, steps / cpu
 
 
-def vector_rate(env_id: str, num_envs: int, steps: int, seed: int = 0) -> float:
-    """Environment-steps per second of the native vector environment (autoresets included).
+def vector_rate(env_id: str, num_envs: int, steps: int, seed: int = 0) -> tuple[float, float]:
+    """Environment-steps per second of the native vector environment (autoresets included),
+    by the wall clock and by CPU time.
 
     ``steps`` is the total number of environment-steps; at least 20 batched calls are made.
     """
@@ -51,12 +53,12 @@ def vector_rate(env_id: str, num_envs: int, steps: int, seed: int = 0) -> float:
     env.action_space.seed(seed)
     calls = max(20, steps // num_envs)
     actions = [env.action_space.sample() for _ in range(calls)]
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for action in actions:
         env.step(action)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
-    return calls * num_envs / elapsed
+    return calls * num_envs / elapsed, calls * num_envs / cpu
 
 
 def main(argv=None) -> None:
@@ -74,8 +76,9 @@ def main(argv=None) -> None:
 
     kernels.warmup()
 
-    def best(fn, *a) -> float:
-        return max(fn(*a) for _ in range(args.repeats))
+    def best(fn, *a) -> tuple[float, float]:
+        runs = [fn(*a) for _ in range(args.repeats)]
+        return max(r[0] for r in runs), max(r[1] for r in runs)
 
     pendulum = best(single_rate, "Pendulum-v1", args.steps)
     rows = [("Pendulum-v1 (make)", pendulum, None)]
@@ -87,16 +90,18 @@ def main(argv=None) -> None:
 
     print(f"steps per measurement: {args.steps}, best of {args.repeats}, numpy {np.__version__}, "
           f"pkm_env from {pkm_env.__file__}")
-    print(f"{'environment':<32} {'env-steps/s':>12} {'x Pendulum':>11}  target (min / aim)")
-    for name, rate, target in rows:
-        ratio = rate / pendulum
+    print("wall: by the clock; cpu: by this process's CPU time (steadier on a shared machine)")
+    print(f"{'environment':<32} {'env-steps/s':>12} {'x Pendulum':>11} {'cpu x Pend.':>12}  "
+          "target (min / aim)")
+    for name, (rate, cpu_rate), target in rows:
+        ratio = rate / pendulum[0]
+        cpu_ratio = cpu_rate / pendulum[1]
         goal = ""
         if target is not None:
             verdict = "ok" if ratio >= target[0] else "BELOW MIN"
             verdict += ", aim met" if ratio >= target[1] else ""
             goal = f"{target[0]:g}x / {target[1]:g}x  ({verdict})"
-        print(f"{name:<32} {rate:>12,.0f} {ratio:>10.2f}x  {goal}")
-
+        print(f"{name:<32} {rate:>12,.0f} {ratio:>10.2f}x {cpu_ratio:>11.2f}x  {goal}")
 
 if __name__ == "__main__":
     main()
