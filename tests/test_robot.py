@@ -395,7 +395,7 @@ def _reference(robot, state, torque, dt):
 def test_rk4_period_matches_adaptive_reference(pose, vel, torque):
     state = np.concatenate([pose, vel])
     ref = _reference(ROBOT, state, torque, 0.01)
-    pair = np.stack([state, state])  # a batch takes the vectorised path, one state may not
+    pair = np.stack([state, state])  # the batched wrapper as well as the one-state fast path
     for out in (
         ROBOT.step(state, torque, 0.01),
         ROBOT.step(state, torque, 0.01, substeps=2),
