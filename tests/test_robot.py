@@ -479,6 +479,21 @@ def test_kernel_agrees_with_the_numpy_oracle(pose, vel, torque):
                                ORACLE.step(state, torque, 0.01, 2), rtol=1e-12, atol=1e-13)
 
 
+@FEW
+@given(poses(), velocities(), torques)
+def test_the_oracle_itself_obeys_the_energy_balance(pose, vel, torque):
+    # The oracle is a second derivation, not a copy: it passes the physics checks on its own,
+    # so agreement with it is evidence for the kernel.
+    acc = ORACLE.acceleration(pose, vel, torque)
+    mass = ORACLE.mass_matrix(pose)
+    rate = vel @ mass @ acc + 0.5 * vel @ _fd_along(ORACLE.mass_matrix, pose, vel, h=1e-5) @ vel
+    jac = ORACLE.geometry(pose).jac
+    theta_d = jac @ vel
+    power = torque @ theta_d - P.drive_friction * theta_d @ theta_d
+    scale = abs(torque) @ abs(theta_d) + abs(vel @ mass @ acc) + 1e-12
+    assert abs(rate - power) < 1e-8 * scale
+
+
 def test_a_wrong_singularity_measure_is_caught():
     # The elbow sine is checked against the geometry, not against itself: a 10 % error in the
     # measure moves the workspace boundary, which the oracle's geometry sees.
