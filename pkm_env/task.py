@@ -1,0 +1,376 @@
+"""The tracking task: the noisy machine, its reference and its score, for ``n`` copies.
+
+:class:`TaskConfig` validates the constructor arguments shared by the single and the vector
+environment; :class:`TrackingTask` holds the state of ``n`` independent copies and advances
+them with the one compiled step kernel (:func:`pkm_env.kernels.task_step`), so a copy of the
+vector environment computes bit for bit what a single environment computes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from gymnasium import spaces
+from numba import typed
+
+from pkm_env import kernels, validation
+from pkm_env.nominal import NominalModel
+from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
+from pkm_env.robot import PKMRobot
+from pkm_env.trajectories import paper_reference, random_reference, validate_reference
+
+__all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "observation_bounds", "copy_generator"]
+
+#: Reasons an episode can end early, as reported in ``info["termination"]``.
+TERMINATIONS = ("workspace", "singularity", "tracking_error")
+_REASONS = np.array(("",) + TERMINATIONS, dtype=object)
+
+#: Longest built-in reference the task will allocate (a tiny Ts would exhaust memory).
+MAX_REFERENCE_SAMPLES = 10_000_000
+
+#: Most RK4 steps per period (beyond this a step takes seconds: surely a mistake).
+MAX_SUBSTEPS = 10_000
+
+_NO_NOISE = np.zeros((1, STATE_DIM + POSE_DIM))
+
+#: ``reset(options=...)`` keys.
+RESET_OPTIONS = ("reference", "initial_offset")
+
+
+@dataclass
+class TaskConfig:
+    """Validated constructor arguments shared by the single and the vector environment."""
+
+    reference: str | np.ndarray = "paper"
+    preview: int = 10
+    Ts: float = 0.01
+    rho: float | np.ndarray = 1e-6
+    r: float | np.ndarray = 1e-3
+    robot_params: RobotParams = field(default_factory=RobotParams)
+    mass_mismatch: float = 1.0
+    initial_offset: float | np.ndarray = (2e-3, 2e-3, 5e-3)
+    max_tracking_error: float | np.ndarray = (0.03, 0.03, 0.15)
+    error_scale: float | np.ndarray = (5e-3, 5e-3, 1e-2)
+    action_cost: float = 0.1
+    substeps: int = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.robot_params, RobotParams):
+            raise ValueError(
+                f"robot_params must be a RobotParams, got {type(self.robot_params).__name__}"
+            )
+        self.Ts = validation.period(self.Ts)
+        self.preview = validation.positive_int(self.preview, "preview")
+        self.substeps = validation.positive_int(self.substeps, "substeps", MAX_SUBSTEPS)
+        self.rho = _frozen(validation.bound(self.rho, STATE_DIM, "rho"))
+        self.r = _frozen(validation.bound(self.r, POSE_DIM, "r"))
+        self.initial_offset = _frozen(
+            validation.bound(self.initial_offset, POSE_DIM, "initial_offset")
+        )
+        self.max_tracking_error = _frozen(
+            validation.bound(self.max_tracking_error, POSE_DIM, "max_tracking_error")
+        )
+        self.error_scale = _frozen(validation.bound(self.error_scale, POSE_DIM, "error_scale"))
+        if np.any(self.max_tracking_error <= 0):
+            raise ValueError(f"max_tracking_error must be positive, got {self.max_tracking_error}")
+        if np.any(self.error_scale <= 0):
+            raise ValueError(f"error_scale must be positive, got {self.error_scale}")
+        self.action_cost = validation.non_negative(self.action_cost, "action_cost")
+        self.mass_mismatch = validation.positive(self.mass_mismatch, "mass_mismatch")
+        if isinstance(self.reference, str):
+            if self.reference not in ("paper", "random"):
+                raise ValueError(
+                    f"reference must be 'paper', 'random' or an array, got {self.reference!r}"
+                )
+            # Both built-in references last 7 s (PaperReference, RandomReference).
+            samples = round(7.0 / self.Ts) + 1
+            if samples > MAX_REFERENCE_SAMPLES:
+                raise ValueError(f"Ts = {self.Ts} s gives {samples} reference samples, more "
+                                 f"than {MAX_REFERENCE_SAMPLES}")
+            if samples < self.preview + 2:
+                raise ValueError(
+                    f"preview = {self.preview} needs preview + 2 reference samples; the "
+                    f"{self.reference!r} reference at Ts = {self.Ts} s has {samples}"
+                )
+        else:
+            self.reference = validate_reference(
+                PKMRobot(self.robot_params), self.reference, self.preview
+            )
+
+
+def copy_generator(rng: np.random.Generator) -> np.random.Generator:
+    """An independent generator in the same state as ``rng`` (to validate a reset on)."""
+    bit = type(rng.bit_generator)()
+    bit.state = rng.bit_generator.state
+    return np.random.Generator(bit)
+
+
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
+
+
+def observation_bounds(config: TaskConfig) -> np.ndarray:
+    """Upper bounds of the observation (lower = minus this), float32 (3 (1 + H) + 4,).
+
+    * Measured pose: an assemblable pose has every platform joint within ``l1 + l2`` of its
+      drive at ``(±a, ±a)`` and the TCP within ``sqrt(2) b`` of each joint, so
+      ``|x|, |y| <= l1 + l2 + sqrt(2) b - a``; ``|phi|`` is at most ``workspace_max_rotation``
+      before the step that ends an episode, and one period adds less than ``pi / 2``; plus
+      the process noise of that step and the measurement noise.  Never below the frame
+      half-size ``a`` (x, y) and ``pi`` (phi), the bounds of version 0.
+    * Reference preview: every reference lies in the usable workspace, inside ``(a, a, pi)``.
+    * Previous action: [-1, 1].
+    """
+    p = config.robot_params
+    reach = p.proximal_length + p.distal_length + math.sqrt(2.0) * p.platform_half_size
+    noise = config.rho[:POSE_DIM] + config.r
+    pose = np.array([
+        max(p.frame_half_size, reach - p.frame_half_size + noise[0]),
+        max(p.frame_half_size, reach - p.frame_half_size + noise[1]),
+        max(math.pi, p.workspace_max_rotation + math.pi / 2 + noise[2]),
+    ])
+    preview = np.array([p.frame_half_size, p.frame_half_size, math.pi])
+    high = np.concatenate([pose, np.tile(preview, config.preview), np.ones(N_DRIVES)])
+    # Round up to float32, so that a float32 observation below the float64 bound stays inside.
+    high32 = high.astype(np.float32)
+    low_side = high32.astype(np.float64) < high
+    high32[low_side] = np.nextafter(high32[low_side], np.float32(np.inf))
+    return high32
+
+
+class TrackingTask:
+    """The noisy machine and the tracking task for ``n`` independent copies (batched).
+
+    The single environment is ``n = 1``; the native vector environment steps all copies in
+    one kernel call.  Randomness is never drawn here from a private generator: ``reset``
+    takes the generator of the copy, ``step`` the list of all copies' generators, so the
+    owner decides seeding.
+    """
+
+    def __init__(self, config: TaskConfig, n: int) -> None:
+        self.config = config
+        self.n = n
+        self.nominal = NominalModel(
+            config.robot_params, float(config.Ts), config.rho.copy(), config.r.copy(),
+            config.preview,
+        )
+        self.plant = PKMRobot(config.robot_params.scaled_masses(config.mass_mismatch))
+        self._consts = self.plant.kernel_constants
+        self._paper = paper_reference(config.Ts) if isinstance(config.reference, str) else None
+        if self._paper is not None:
+            self._paper.setflags(write=False)
+        self._stored: list = [None] * n  # the read-only reference each copy holds in refs
+        # The kernel takes packed arrays (few arguments: each costs dispatch time); the named
+        # attributes are views into them.
+        self._fstate = np.zeros((n, kernels.F_COLUMNS))
+        self._istate = np.zeros((n, kernels.I_COLUMNS), dtype=np.int64)
+        self.state = self._fstate[:, kernels.F_STATE : kernels.F_STATE + STATE_DIM]
+        self.meas_noise = self._fstate[:, kernels.F_NOISE : kernels.F_NOISE + POSE_DIM]
+        self.prev_action = self._fstate[:, kernels.F_ACTION : kernels.F_ACTION + N_DRIVES]
+        self.t = self._istate[:, kernels.I_T]
+        self.length = self._istate[:, kernels.I_LENGTH]
+        self.clip_count = self._istate[:, kernels.I_CLIPS]
+        self.refs = np.zeros((n, 0, POSE_DIM))
+        params = np.zeros(kernels.P_COLUMNS)
+        params[kernels.P_TS] = config.Ts
+        params[kernels.P_ACTION_COST] = config.action_cost
+        params[kernels.P_RHO : kernels.P_RHO + STATE_DIM] = config.rho
+        params[kernels.P_R : kernels.P_R + POSE_DIM] = config.r
+        params[kernels.P_MAX_ERROR : kernels.P_MAX_ERROR + POSE_DIM] = config.max_tracking_error
+        params[kernels.P_ERROR_SCALE : kernels.P_ERROR_SCALE + POSE_DIM] = config.error_scale
+        params.setflags(write=False)
+        self._params = params
+        high = observation_bounds(config)
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (N_DRIVES,), dtype=np.float32)
+        self._all = np.arange(n, dtype=np.int64)
+        self._out = np.zeros((n, kernels.O_COLUMNS))  # per-step outputs, reused
+        self._rngs = None
+        self._rng_refs: list = []
+
+    def __getstate__(self) -> dict:
+        # A numba typed list cannot be pickled; it is a cache, rebuilt on the next step.
+        state = self.__dict__.copy()
+        state["_rngs"], state["_rng_refs"] = None, []
+        return state
+
+    @property
+    def ended(self) -> np.ndarray:
+        """Copies whose episode has ended (terminated or reference over) since their reset."""
+        return self._istate[:, kernels.I_ENDED] != 0
+
+    # -------------------------------------------------------------- episodes
+    def _reference(self, rng: np.random.Generator, choice) -> np.ndarray:
+        if choice is self.config.reference and not isinstance(choice, str):
+            return choice  # validated (and frozen) once, by TaskConfig
+        if isinstance(choice, str):
+            if choice == "paper":
+                return self._paper if self._paper is not None else paper_reference(
+                    self.config.Ts
+                )
+            if choice == "random":
+                return random_reference(rng, self.config.Ts)
+            raise ValueError(f"reference must be 'paper', 'random' or an array, got {choice!r}")
+        return validate_reference(self.plant, choice, self.config.preview)
+
+    def check_reset(self, rng: np.random.Generator, options) -> tuple:
+        """Validate reset ``options``; returns what :meth:`apply_reset` needs.
+
+        Draws the random reference and offset from ``rng`` (as a reset does), so call it on
+        the generator of the copy, once per reset, and apply the result.
+        """
+        options = validation.options(options, RESET_OPTIONS)
+        if "initial_offset" in options:
+            offset = validation.fixed_array(options["initial_offset"], "initial_offset",
+                                            (POSE_DIM,))
+        else:
+            offset = None
+        ref = self._reference(rng, options.get("reference", self.config.reference))
+        if offset is None:
+            offset = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.initial_offset
+        pose = ref[0] + offset
+        if not kernels.in_workspace_one(self._consts, pose[0], pose[1], pose[2]):
+            raise ValueError(
+                f"initial_offset: the initial pose {pose} lies outside the usable workspace"
+            )
+        return ref, pose
+
+    def reset(self, i: int, rng: np.random.Generator, options: dict | None) -> None:
+        """Start a new episode in copy ``i``."""
+        ref, pose = self.check_reset(rng, options)
+        self.apply_reset(i, rng, ref, pose)
+
+    def apply_reset(self, i: int, rng: np.random.Generator, ref: np.ndarray, pose) -> None:
+        self._store_reference(i, ref)
+        self.state[i, :POSE_DIM] = pose
+        self.state[i, POSE_DIM:] = 0.0
+        self.meas_noise[i] = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.r
+        self.prev_action[i] = 0.0
+        self.t[i] = 0
+        self.clip_count[i] = 0
+        self._istate[i, kernels.I_ENDED] = 0
+
+    def autoreset(self, idx: np.ndarray, rngs, typed_rngs=None) -> None:
+        """Reset the copies ``idx`` (int64 array) without options, as :meth:`reset` does.
+
+        ``rngs`` is the list of all copies' generators, ``typed_rngs`` optionally the same as a
+        ``numba.typed.List``.
+
+        With a fixed reference (``"paper"`` or an array, already stored in every copy since
+        its first reset) the whole batch is reset in one compiled call
+        (:func:`pkm_env.kernels.task_reset`, the same draws in the same order); a random
+        reference is drawn in Python per copy.
+        """
+        ref = self._paper if self._paper is not None else self.config.reference
+        if isinstance(ref, str) or any(self._stored[i] is not ref for i in idx):
+            for i in idx:
+                self.reset(int(i), rngs[int(i)], None)
+            return
+        bad = kernels.task_reset(self._consts, self._params, self.config.initial_offset, idx,
+                                 self.generators(rngs if typed_rngs is None else typed_rngs),
+                                 ref[0], self._fstate, self._istate)
+        if bad >= 0:
+            raise ValueError(
+                f"initial_offset: the initial pose of copy {idx[bad]} lies outside the usable "
+                "workspace"
+            )
+
+    def _store_reference(self, i: int, ref: np.ndarray) -> None:
+        if self._stored[i] is ref:
+            return  # the same read-only array (the paper reference, a configured array)
+        # Pad with the final pose so the preview past the end shows the machine at rest.
+        need = ref.shape[0] + self.config.preview + 1
+        if self.refs.shape[1] < need:
+            grown = np.zeros((self.n, need, POSE_DIM))
+            grown[:, : self.refs.shape[1]] = self.refs
+            if self.refs.shape[1]:
+                grown[:, self.refs.shape[1] :] = self.refs[:, -1:]
+            self.refs = grown
+        self.refs[i, : ref.shape[0]] = ref
+        self.refs[i, ref.shape[0] :] = ref[-1]
+        self.length[i] = ref.shape[0]
+        self._stored[i] = ref if not ref.flags.writeable else None
+
+    # -------------------------------------------------------------- observation
+    def observe(self, idx=None) -> np.ndarray:
+        """Observations (k, obs_dim) float32 of the copies ``idx`` (default: all)."""
+        idx = self._all if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
+        out = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
+        kernels.task_observe(idx, self._fstate, self._istate, self.refs, self.config.preview,
+                             out)
+        return out
+
+    # -------------------------------------------------------------- dynamics
+    def check_action(self, action, shape) -> np.ndarray:
+        """``action`` as a finite float64 array of ``shape`` (a ``ValueError`` otherwise)."""
+        if type(action) is np.ndarray and action.shape == shape and action.dtype.kind == "f":
+            act = action.astype(np.float64)  # the fast path of every policy
+            if not np.isfinite(act).all():
+                raise ValueError(f"action must be finite, got {action}")
+            return act
+        return validation.fixed_array(action, "action", shape)
+
+    def generators(self, rngs) -> typed.List:
+        """The copies' generators as a ``numba.typed.List`` (a typed list is used as is).
+
+        Passing one ``Generator`` to compiled code costs ~8 µs of unboxing per call; a typed
+        list is unboxed once.  The kernel draws from the same generator objects, so the
+        numbers are those ``rng.uniform`` would give.  For a plain sequence the list is cached
+        and rebuilt when a generator is replaced.
+        """
+        if isinstance(rngs, typed.List):
+            return rngs
+        if self._rngs is None or len(rngs) != len(self._rng_refs) or any(
+            a is not b for a, b in zip(rngs, self._rng_refs, strict=True)
+        ):
+            self._rngs = typed.List(rngs)
+            self._rng_refs = list(rngs)
+        return self._rngs
+
+    def step(self, action: np.ndarray, rngs, idx: np.ndarray) -> np.ndarray:
+        """Advance the copies ``idx`` (int64 array, k) by one period under ``action`` (k, 4).
+
+        ``rngs`` holds the generators of *all* copies (a list or a ``numba.typed.List``).
+        Returns the observations (k, obs_dim) float32.  :attr:`last` holds the per-step
+        outputs (k, ...) until the next step, columns ``kernels.O_*``: reward, termination
+        code, clipped, truncated, torque, tracking error.  Raises ``RuntimeError``, changing
+        nothing, if an episode has ended.
+        """
+        obs = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
+        if len(idx) == 1 and not isinstance(rngs, typed.List):
+            # One copy (the single env): drawing in Python (the same numbers) avoids a typed
+            # list, whose numba code compiles at first use in every process.
+            n = idx[0]
+            istate = self._istate
+            if istate[n, kernels.I_ENDED] or istate[n, kernels.I_T] >= istate[
+                    n, kernels.I_LENGTH] - 1:
+                status = kernels.task_step_drawn(  # refuses, naming why
+                    self._consts, self._params, self.config.substeps, idx, _NO_NOISE, action,
+                    self._fstate, istate, self.refs, self._out, obs)
+            else:
+                noise = rngs[n].uniform(-1.0, 1.0, (1, STATE_DIM + POSE_DIM))
+                status = kernels.task_step_drawn(
+                    self._consts, self._params, self.config.substeps, idx, noise, action,
+                    self._fstate, istate, self.refs, self._out, obs)
+        else:
+            status = kernels.task_step(
+                self._consts, self._params, self.config.substeps, idx, self.generators(rngs),
+                action, self._fstate, self._istate, self.refs, self._out, obs,
+            )
+        if status == kernels.EPISODE_ENDED:
+            raise RuntimeError(
+                "the episode has ended (terminated or reference over): call reset() before "
+                "step()"
+            )
+        if status == kernels.REFERENCE_OVER:
+            raise RuntimeError("the reference has ended: call reset() before step()")
+        self.last = self._out[: len(idx)]
+        return obs
+
+    @staticmethod
+    def reasons(code: np.ndarray) -> np.ndarray:
+        """``info["termination"]`` strings ("" while running) for termination codes."""
+        return _REASONS[code]
