@@ -1,19 +1,18 @@
-"""Run one policy for one episode and measure it: shared by Table 1 and the leaderboard."""
+"""Run one policy for one episode and measure it: the one rollout of Table 1, the figures,
+training evaluations and the leaderboard."""
 
 from __future__ import annotations
 
-import json
-import os
 import sys
-import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-__all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "write_json_atomic",
-           "progress_bar"]
+from experiments.io import write_json_atomic  # noqa: F401  (old import path, kept for callers)
+
+__all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "progress_bar"]
 
 
 @dataclass
@@ -31,8 +30,15 @@ class EpisodeRecord:
     inconsistencies: int  # set-filter empty intersections (0 for other policies)
 
 
-def run_episode(env, policy, seed: int, options: dict | None = None) -> EpisodeRecord:
-    """Roll out ``policy`` (anything with stable-baselines3's ``predict``) on ``env``."""
+def run_episode(env, policy, seed: int, options: dict | None = None,
+                callback: Callable[[int, object], None] | None = None) -> EpisodeRecord:
+    """Roll out ``policy`` (anything with stable-baselines3's ``predict``) on ``env``.
+
+    ``callback(step, diagnostics)``, if given, is called after each ``predict`` and before
+    the ``env.step`` that applies it (``step`` = 0, 1, …; ``diagnostics`` is the policy's
+    ``diagnostics()`` — e.g. :class:`controllers.mpc.MPCStep` — or None for policies without
+    one).  The figures use it to look at the MPC's cost over the set estimate.
+    """
     obs, _ = env.reset(seed=seed, options=options)
     rows: dict[str, list] = {k: [] for k in ("meas", "true", "torque", "action", "reward",
                                              "compute", "cost")}
@@ -47,6 +53,8 @@ def run_episode(env, policy, seed: int, options: dict | None = None) -> EpisodeR
         start = False
         diag = diagnostics() if callable(diagnostics) else None
         rows["cost"].append(np.nan if diag is None else diag.cost)
+        if callback is not None:
+            callback(len(rows["reward"]), diag)
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
         rows["meas"].append(np.asarray(obs[:3], dtype=float) - info["reference"])
         rows["true"].append(info["tracking_error"])
@@ -88,21 +96,6 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
         "median_compute": float(np.median(rec.compute)),
         "inconsistencies": rec.inconsistencies,
     }
-
-
-def write_json_atomic(path: str | Path, data) -> None:
-    """Write ``data`` as JSON so that a reader never sees a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=1, sort_keys=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
 
 
 def progress_bar(total: int, desc: str, enabled: bool = True):

@@ -26,10 +26,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import multiprocessing
 import os
-import platform
-import subprocess
+import re
 import sys
 import tempfile
 import time
@@ -41,13 +41,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-import pkm_env
-from experiments.evaluation import (
-    episode_metrics,
-    progress_bar,
-    run_episode,
-    write_json_atomic,
-)
+import pkm_env  # noqa: F401  (registers the environments)
+from experiments.evaluation import episode_metrics, progress_bar, run_episode
+from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
+from experiments.provenance import metadata
+from experiments.stats import iqm, stratified_bootstrap
 
 #: Tracks: environment id, keyword arguments, first evaluation seed.  Training uses seeds
 #: 0-2 (plus their sub-environment offsets) and evaluates at 900 000+: disjoint from these.
@@ -57,10 +55,12 @@ TRACKS = {
     "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}, 30_000),
 }
 EPISODES = 20
-BOOTSTRAP_SAMPLES = 2000
 #: Metrics that do not depend on timing; ``--check`` compares these.
 DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
                  "length", "failed")
+#: Per-episode fields kept in the JSON's ``episodes`` section: enough to recompute every
+#: summary number from the JSON alone (``--check`` does).
+EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
 
 
 def _mpc(**kwargs) -> Callable:
@@ -166,14 +166,119 @@ def _make_policy(job: Job, env, agent_dir: Path):
     return load_agent(agent_dir / job.entry / job.variant, env)
 
 
+# ----------------------------------------------------------------------------- records
+#: Fields of a record file ``<runs>/<job.key>.json`` (one episode), exactly these.
+RECORD_FIELDS = frozenset({"job", "entry", "track", "variant", "seed", "rmse_measured",
+                           "rmse_true", "max_abs_u", "tv_u", "saturation", "return", "length",
+                           "failed", "termination", "mean_cost", "median_compute",
+                           "inconsistencies"})
+
+
+def episode_steps(track: str) -> int:
+    """Steps of a complete episode on ``track`` (the env's ``max_episode_steps``)."""
+    return int(gym.spec(TRACKS[track][0]).max_episode_steps)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_record(record, job: Job) -> dict:
+    """Check that ``record`` is a complete, plausible episode record of ``job``.
+
+    Returns the record; raises ``ValueError`` naming the first offending field otherwise.
+    Checked: a dict with exactly :data:`RECORD_FIELDS`; its own job key, entry, track,
+    variant and seed; per-axis RMSEs of length 3, finite, ≥ 0; finite non-negative torques,
+    TV and compute time; saturation in [0, 1]; ``1 ≤ length ≤`` the track's episode steps,
+    and a full episode unless ``failed`` (which must agree with ``termination``);
+    ``0 ≤ return ≤ length`` (every reward is in [0, 1]).  The job runner calls this on every
+    record before writing it, and on every record file before counting it.
+    """
+    if not isinstance(record, dict):
+        raise ValueError(f"record must be a JSON object, got {type(record).__name__}")
+    missing = sorted(RECORD_FIELDS - set(record))
+    if missing:
+        raise ValueError(f"record lacks field(s) {', '.join(missing)}")
+    extra = sorted(set(record) - RECORD_FIELDS)
+    if extra:
+        raise ValueError(f"record has unknown field(s) {', '.join(extra)}")
+    for field, want in (("job", job.key), ("entry", job.entry), ("track", job.track),
+                        ("variant", job.variant)):
+        if record[field] != want:
+            raise ValueError(f"record {field} is {record[field]!r}, expected {want!r}")
+    if not _is_int(record["seed"]) or record["seed"] != job.seed:
+        raise ValueError(f"record seed is {record['seed']!r}, expected {job.seed}")
+    for field in ("rmse_true", "rmse_measured"):
+        v = record[field]
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(_is_real(x) and x >= 0 for x in v)):
+            raise ValueError(f"record {field} must be 3 finite values >= 0, got {v!r}")
+    for field in ("max_abs_u", "tv_u", "median_compute"):
+        if not _is_real(record[field]) or record[field] < 0:
+            raise ValueError(f"record {field} must be finite and >= 0, got {record[field]!r}")
+    if not _is_real(record["saturation"]) or not 0 <= record["saturation"] <= 1:
+        raise ValueError(f"record saturation must be in [0, 1], got {record['saturation']!r}")
+    steps = episode_steps(job.track)
+    length = record["length"]
+    if not _is_int(length) or not 1 <= length <= steps:
+        raise ValueError(f"record length must be an integer in [1, {steps}], got {length!r}")
+    if not isinstance(record["failed"], bool):
+        raise ValueError(f"record failed must be true or false, got {record['failed']!r}")
+    if not isinstance(record["termination"], str) or record["failed"] != bool(
+            record["termination"]):
+        raise ValueError(f"record termination {record['termination']!r} contradicts "
+                         f"failed={record['failed']}")
+    if not record["failed"] and length != steps:
+        raise ValueError(f"record length {length} < {steps} steps, yet the episode did not fail")
+    ret = record["return"]
+    if not _is_real(ret) or not 0 <= ret <= length:
+        raise ValueError(f"record return must be in [0, length={length}], got {ret!r}")
+    cost = record["mean_cost"]
+    if cost is not None and (not _is_real(cost) or cost < 0):
+        raise ValueError(f"record mean_cost must be null or finite and >= 0, got {cost!r}")
+    if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
+        raise ValueError(f"record inconsistencies must be an integer >= 0, "
+                         f"got {record['inconsistencies']!r}")
+    return record
+
+
+def read_record(path: Path, job: Job) -> dict | None:
+    """The valid record of ``job`` at ``path``, or None (the job must run).
+
+    An invalid record — unreadable, not JSON, failing :func:`validate_record`, or a directory
+    in its place — is reported on stderr by path and moved aside to ``<path>.invalid[-k]``
+    (nothing is deleted), so that the re-run can write its record there.
+    """
+    if not path.exists():
+        return None
+    try:
+        if path.is_dir():
+            raise ValueError("a directory is in its place")
+        return validate_record(json.loads(path.read_text()), job)
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        aside = path.with_name(path.name + ".invalid")
+        k = 1
+        while aside.exists():
+            aside, k = path.with_name(f"{path.name}.invalid-{k}"), k + 1
+        os.replace(path, aside)
+        print(f"invalid record {path}: {exc}; moved to {aside.name}, re-running",
+              file=sys.stderr)
+        return None
+
+
 def run_job(job: Job, runs_dir: str, agent_dir: str) -> dict:
-    """Run one episode (in a worker) and write its record; returns the record."""
+    """Run one episode (in a worker) and write its validated record; returns the record."""
     env_id, kwargs, _ = TRACKS[job.track]
     env = gym.make(env_id, **kwargs)
     policy = _make_policy(job, env, Path(agent_dir))
-    record = {"job": job.key, "seed": job.seed, "variant": job.variant,
-              **episode_metrics(run_episode(env, policy, seed=job.seed))}
+    record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
+              "variant": job.variant, **episode_metrics(run_episode(env, policy, seed=job.seed))}
     env.close()
+    validate_record(record, job)
     write_json_atomic(Path(runs_dir) / f"{job.key}.json", record)
     return record
 
@@ -198,13 +303,10 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
     records: dict[str, dict] = {}
     todo = []
     for job in jobs:
-        path = runs_dir / f"{job.key}.json"
-        if path.is_file():
-            try:
-                records[job.key] = json.loads(path.read_text())
-                continue
-            except ValueError:  # a torn file cannot exist (atomic writes); be safe anyway
-                pass
+        record = read_record(runs_dir / f"{job.key}.json", job)
+        if record is not None:
+            records[job.key] = record
+            continue
         todo.append(job)
     bar = progress_bar(len(todo), "episodes", progress)
     if workers > 1 and len(todo) > 1:
@@ -225,57 +327,63 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
 
 
 # ----------------------------------------------------------------------------- statistics
-def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50 % (rliable's recommended aggregate)."""
-    v = np.sort(np.asarray(values, dtype=float))
-    n = len(v)
-    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
-    return float(np.mean(v[lo:hi])) if hi > lo else float(np.mean(v))
+def score_matrix(episodes: list[dict], values) -> np.ndarray:
+    """Scores in rliable's (runs, tasks) layout for :func:`experiments.stats.
+    stratified_bootstrap`.
 
-
-def stratified_bootstrap(strata: list[np.ndarray], statistic, samples: int = BOOTSTRAP_SAMPLES,
-                         seed: int = 0) -> tuple[float, float]:
-    """95 % percentile interval of ``statistic`` over runs resampled within each stratum.
-
-    Strata are an entry's training seeds (one stratum for a policy that is not learned), as
-    rliable's stratified bootstrap resamples runs within each task.
+    ``values[i]`` belongs to ``episodes[i]``.  An entry with one variant (a controller: its
+    randomness is the measurement noise) gives ``(episodes, 1)`` — runs are the noise seeds.
+    An entry with several variants (an agent's training seeds) gives ``(variants, seeds)`` —
+    runs are training seeds, the evaluation episodes (shared seeds) are the tasks; every
+    variant must have been evaluated on the same seeds.
     """
-    rng = np.random.default_rng(seed)
-    stats = np.empty(samples)
-    for b in range(samples):
-        resampled = [s[rng.integers(0, len(s), len(s))] for s in strata]
-        stats[b] = statistic(np.concatenate(resampled))
-    lo, hi = np.percentile(stats, [2.5, 97.5])
-    return float(lo), float(hi)
+    by_variant: dict[str, dict[int, float]] = {}
+    for ep, v in zip(episodes, values, strict=True):
+        by_variant.setdefault(ep["variant"], {})[ep["seed"]] = v
+    if len(by_variant) == 1:
+        (cells,) = by_variant.values()
+        return np.array([cells[k] for k in sorted(cells)])[:, None]
+    seeds = sorted(next(iter(by_variant.values())))
+    for variant, cells in by_variant.items():
+        if sorted(cells) != seeds:
+            raise ValueError(f"variant {variant!r} was evaluated on seeds {sorted(cells)}, "
+                             f"the others on {seeds}: no (runs, tasks) matrix")
+    return np.array([[by_variant[v][k] for k in seeds] for v in sorted(by_variant)])
 
 
-def summarize(records: list[dict]) -> dict:
-    """Aggregate one entry on one track."""
-    by_variant: dict[str, list[dict]] = {}
-    for rec in records:
-        by_variant.setdefault(rec["variant"], []).append(rec)
-    strata_returns = [np.array([r["return"] for r in rs]) for rs in by_variant.values()]
-    true = np.array([r["rmse_true"] for r in records])  # (runs, 3) [m, m, rad]
+def summarize(episodes: list[dict]) -> dict:
+    """Aggregate one entry on one track from its episodes (``EPISODE_FIELDS`` suffice).
+
+    Intervals are 95 % stratified-bootstrap intervals over the right unit (see
+    :func:`score_matrix`): training seeds for agents, noise seeds for controllers.
+    """
+    if not episodes:
+        raise ValueError("summarize: no episodes")
+    true = np.array([r["rmse_true"] for r in episodes])  # (episodes, 3) [m, m, rad]
     mean_true_mm = 1e3 * true.mean(axis=1)
-    strata_rmse = [1e3 * np.array([r["rmse_true"] for r in rs]).mean(axis=1)
-                   for rs in by_variant.values()]
-    returns = np.concatenate(strata_returns)
+    returns = np.array([r["return"] for r in episodes], dtype=float)
+    per_variant: dict[str, list[float]] = {}
+    for r, m in zip(episodes, mean_true_mm, strict=True):
+        per_variant.setdefault(r["variant"], []).append(float(m))
     return {
-        "runs": len(records),
-        "variants": sorted(by_variant),
+        "runs": len(episodes),
+        "variants": sorted(per_variant),
         "rmse_true_mm": (1e3 * true.mean(axis=0)).tolist(),
         "rmse_true_mean_mm": float(mean_true_mm.mean()),
-        "rmse_true_mean_ci": stratified_bootstrap(strata_rmse, np.mean),
-        "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in records]).mean(axis=0)
-                             ).tolist(),
+        "rmse_true_mean_ci": list(stratified_bootstrap(score_matrix(episodes, mean_true_mm),
+                                                       np.mean)),
+        "rmse_true_mean_per_variant_mm": {v: float(np.mean(ms))
+                                          for v, ms in sorted(per_variant.items())},
+        "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in episodes])
+                             .mean(axis=0)).tolist(),
         "return_iqm": iqm(returns),
-        "return_iqm_ci": stratified_bootstrap(strata_returns, iqm),
+        "return_iqm_ci": list(stratified_bootstrap(score_matrix(episodes, returns), iqm)),
         "return_mean": float(returns.mean()),
-        "max_abs_u": float(max(r["max_abs_u"] for r in records)),
-        "tv_u": float(np.mean([r["tv_u"] for r in records])),
-        "saturation": float(np.mean([r["saturation"] for r in records])),
-        "failure_rate": float(np.mean([r["failed"] for r in records])),
-        "median_compute_us": 1e6 * float(np.median([r["median_compute"] for r in records])),
+        "max_abs_u": float(max(r["max_abs_u"] for r in episodes)),
+        "tv_u": float(np.mean([r["tv_u"] for r in episodes])),
+        "saturation": float(np.mean([r["saturation"] for r in episodes])),
+        "failure_rate": float(np.mean([r["failed"] for r in episodes])),
+        "median_compute_us": 1e6 * float(np.median([r["median_compute"] for r in episodes])),
     }
 
 
@@ -283,7 +391,9 @@ def summarize(records: list[dict]) -> dict:
 def format_markdown(board: dict) -> str:
     lines = ["# PKMTrack leaderboard", "",
              "Produced by `python -m experiments.leaderboard`.  True-output RMSE per axis "
-             "(mm, mm, mrad) and their mean with a 95 % stratified-bootstrap interval; "
+             "(mm, mm, mrad) and their mean with a 95 % stratified-bootstrap interval "
+             "(rliable's convention: resampling training seeds for agents, noise seeds for "
+             "controllers); per seed = the mean for each training seed of an agent; "
              "measured RMSE is paper eq. (40); return IQM with its 95 % interval; max |u| and "
              "TV(u) in N·m; saturation = share of steps with a drive at its limit.", ""]
     for track, entries in board["tracks"].items():
@@ -291,18 +401,22 @@ def format_markdown(board: dict) -> str:
         settings = "".join(f", {k}={v}" for k, v in kwargs.items())
         lines += [f"## Track `{track}`", "",
                   f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
-                  "| # | entry | true RMSE x, y, φ | mean [95 % CI] | measured RMSE x, y, φ "
+                  "| # | entry | true RMSE x, y, φ | mean [95 % CI] | per seed "
+                  "| measured RMSE x, y, φ "
                   "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | failures "
                   "| compute [µs] | runs |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         order = sorted(entries, key=lambda e: entries[e]["rmse_true_mean_mm"])
         for rank, name in enumerate(order, 1):
             s = entries[name]
             lo, hi = s["rmse_true_mean_ci"]
             rlo, rhi = s["return_iqm_ci"]
+            per_seed = s["rmse_true_mean_per_variant_mm"]
+            seeds = " / ".join(f"{v:.3f}" for v in per_seed.values()) if len(per_seed) > 1 \
+                else "–"
             lines.append(
                 f"| {rank} | {name} | {_fmt3(s['rmse_true_mm'])} | "
-                f"{s['rmse_true_mean_mm']:.3f} [{lo:.3f}, {hi:.3f}] | "
+                f"{s['rmse_true_mean_mm']:.3f} [{lo:.3f}, {hi:.3f}] | {seeds} | "
                 f"{_fmt3(s['rmse_measured_mm'])} | {s['return_iqm']:.1f} [{rlo:.1f}, {rhi:.1f}] | "
                 f"{s['max_abs_u']:.3g} | {s['tv_u']:.3g} | {100 * s['saturation']:.0f} % | "
                 f"{100 * s['failure_rate']:.0f} % | {s['median_compute_us']:.0f} | {s['runs']} |"
@@ -315,14 +429,16 @@ def _fmt3(v) -> str:
     return ", ".join(f"{x:.3f}" for x in v)
 
 
-def plot(board: dict, path: Path) -> None:
+def plot(board: dict):
+    """The board as a matplotlib figure (one panel per track); the caller saves it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tracks = list(board["tracks"])
-    fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * 16 + 1.5),
+    rows = max(len(entries) for entries in board["tracks"].values())
+    fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * rows + 1.5),
                              squeeze=False)
     for ax, track in zip(axes[0], tracks, strict=True):
         entries = board["tracks"][track]
@@ -337,28 +453,7 @@ def plot(board: dict, path: Path) -> None:
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def _meta() -> dict:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    versions = {"python": platform.python_version(), "numpy": np.__version__,
-                "gymnasium": gym.__version__, "pkm_track": pkm_env.__version__}
-    try:
-        import stable_baselines3
-        import torch
-
-        versions.update(stable_baselines3=stable_baselines3.__version__, torch=torch.__version__)
-    except ImportError:
-        pass
-    return {"versions": versions, "git_commit": commit or "unknown",
-            "machine": {"platform": platform.platform(), "processor": platform.machine(),
-                        "cpus": os.cpu_count()}}
+    return fig
 
 
 # ----------------------------------------------------------------------------- main
@@ -379,23 +474,139 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int, agents: dic
 
 
 def assemble(jobs: list[Job], records: dict[str, dict]) -> dict:
+    """The board (``tracks`` summaries and the ``episodes`` section) of the jobs' records."""
     episodes: dict = {}
     for job in jobs:
-        episodes.setdefault(job.track, {}).setdefault(job.entry, []).append(records[job.key])
-    board: dict = {"tracks": {t: {e: summarize(rs) for e, rs in es.items()}
-                              for t, es in episodes.items()}}
-    board["episodes"] = {
-        t: {e: [{k: r[k] for k in ("job", *DETERMINISTIC)} for r in rs] for e, rs in es.items()}
-        for t, es in episodes.items()
-    }
-    return board
+        rec = records[job.key]
+        episodes.setdefault(job.track, {}).setdefault(job.entry, []).append(
+            {k: rec[k] for k in EPISODE_FIELDS})
+    return {"tracks": {t: {e: summarize(rs) for e, rs in es.items()}
+                       for t, es in episodes.items()},
+            "episodes": episodes}
 
 
-def check(committed: dict, jobs: list[Job], records: dict[str, dict], rtol: float) -> list[str]:
-    """Differences between recomputed episodes and the committed JSON (empty if equal)."""
-    stored = {r["job"]: r for es in committed.get("episodes", {}).values()
-              for rs in es.values() for r in rs}
+# ----------------------------------------------------------------------------- --check
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def _compare(path: str, old, new, rtol: float, diffs: list[str]) -> None:
+    """Append to ``diffs`` every place where the JSON values ``old`` and ``new`` differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            if key not in new:
+                diffs.append(f"{path}.{key}: in the committed file, not recomputed")
+            elif key not in old:
+                diffs.append(f"{path}.{key}: recomputed, missing from the committed file")
+            else:
+                _compare(f"{path}.{key}", old[key], new[key], rtol, diffs)
+    elif isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for k, (a, b) in enumerate(zip(old, new, strict=True)):
+            _compare(f"{path}[{k}]", a, b, rtol, diffs)
+    elif _is_number(old) and _is_number(new) and bool not in (type(old), type(new)):
+        if not math.isclose(old, new, rel_tol=rtol, abs_tol=1e-12):
+            diffs.append(f"{path}: committed {old} recomputed {new}")
+    elif old != new or type(old) is not type(new):
+        diffs.append(f"{path}: committed {old!r} recomputed {new!r}")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float)
+
+
+def compare_markdown(old: str, new: str) -> list[str]:
+    """Lines of ``old`` that differ from ``new`` beyond the rounding of their printed numbers
+    (a number may differ by one unit in its last printed digit)."""
+    old_lines, new_lines = old.rstrip("\n").splitlines(), new.rstrip("\n").splitlines()
     diffs = []
+    if len(old_lines) != len(new_lines):
+        diffs.append(f"leaderboard.md: {len(old_lines)} lines committed, {len(new_lines)} "
+                     "recomputed")
+    for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1):
+        if a == b:
+            continue
+        na, nb = _NUMBER.findall(a), _NUMBER.findall(b)
+        same = _NUMBER.sub("#", a) == _NUMBER.sub("#", b) and len(na) == len(nb) and all(
+            math.isclose(float(x), float(y), rel_tol=1e-9, abs_tol=_last_digit(x) * 1.0001)
+            for x, y in zip(na, nb, strict=True))
+        if not same:
+            diffs.append(f"leaderboard.md line {k}: committed {a!r} recomputed {b!r}")
+    return diffs
+
+
+def _last_digit(text: str) -> float:
+    """One unit in the last printed digit of a number such as ``0.123`` or ``1.5e+03``."""
+    mantissa, _, exponent = text.lower().partition("e")
+    decimals = len(mantissa.partition(".")[2])
+    return 10.0 ** (int(exponent or 0) - decimals)
+
+
+def committed_jobs(committed: dict) -> tuple[list[Job], list[str]]:
+    """Every episode a committed board must hold (from its summaries' variants and its
+    ``episodes_per_seed``), and the structural problems found on the way."""
+    problems = []
+    tracks, episodes = committed.get("tracks"), committed.get("episodes")
+    n = committed.get("meta", {}).get("episodes_per_seed") if isinstance(
+        committed.get("meta"), dict) else None
+    if not isinstance(tracks, dict) or not isinstance(episodes, dict) or not tracks:
+        return [], ["the committed file has no 'tracks' and 'episodes' sections"]
+    if not _is_int(n) or n < 1:
+        return [], [f"the committed meta.episodes_per_seed is {n!r}, not a positive integer"]
+    jobs = []
+    for track in sorted(set(tracks) | set(episodes)):
+        if track not in TRACKS:
+            problems.append(f"track {track!r}: not a track of this leaderboard")
+            continue
+        summaries, eps = tracks.get(track, {}), episodes.get(track, {})
+        for entry in sorted(set(summaries) | set(eps)):
+            if entry not in eps:
+                problems.append(f"{entry}/{track}: summarised, but its episodes are missing")
+            if entry not in summaries:
+                problems.append(f"{entry}/{track}: episodes without a summary")
+                continue
+            variants = summaries[entry].get("variants") if isinstance(
+                summaries[entry], dict) else None
+            if not isinstance(variants, list) or not variants:
+                problems.append(f"{entry}/{track}: summary without variants")
+                continue
+            seed0 = TRACKS[track][2]
+            jobs += [Job(entry, v, track, s) for v in variants for s in range(seed0, seed0 + n)]
+    return jobs, problems
+
+
+def check(committed: dict, committed_md: str | None, jobs: list[Job],
+          records: dict[str, dict], rtol: float) -> list[str]:
+    """Differences between a committed board and its recomputation (empty if they agree).
+
+    ``jobs``/``records`` are the recomputed episodes (a subset of the board).  Fails on:
+    a recomputed episode that differs from (or is absent in) the committed ``episodes``;
+    any episode, entry or track the committed summaries imply but the file lacks; any
+    number of the summaries that differs from the summary recomputed from the episodes (with
+    the recomputed ones in place); any line of ``leaderboard.md`` that differs from the
+    Markdown of the recomputed board; no episode recomputed.
+    """
+    if not jobs:
+        return ["no episode was recomputed: nothing checked"]
+    expected, diffs = committed_jobs(committed)
+    if not expected:
+        return diffs
+    stored: dict[str, dict] = {}
+    for es in committed["episodes"].values():
+        for rs in es.values() if isinstance(es, dict) else ():
+            for r in rs if isinstance(rs, list) else ():
+                if isinstance(r, dict) and isinstance(r.get("job"), str):
+                    stored[r["job"]] = r
+    merged: dict[str, dict] = {}
+    for job in expected:
+        old = stored.get(job.key)
+        if old is None:
+            diffs.append(f"{job.key}: missing from the committed episodes")
+        elif set(old) != set(EPISODE_FIELDS):
+            diffs.append(f"{job.key}: committed episode has fields {sorted(old)}, "
+                         f"expected {sorted(EPISODE_FIELDS)}")
+        else:
+            merged[job.key] = old
+    extra = set(stored) - {j.key for j in expected}
+    diffs += [f"{key}: a committed episode no summary accounts for" for key in sorted(extra)]
     for job in jobs:
         old = stored.get(job.key)
         if old is None:
@@ -403,10 +614,92 @@ def check(committed: dict, jobs: list[Job], records: dict[str, dict], rtol: floa
             continue
         new = records[job.key]
         for key in DETERMINISTIC:
-            a, b = np.asarray(old[key], dtype=float), np.asarray(new[key], dtype=float)
-            if a.shape != b.shape or not np.allclose(a, b, rtol=rtol, atol=1e-12):
-                diffs.append(f"{job.key}: {key} committed {old[key]} recomputed {new[key]}")
+            try:
+                a, b = np.asarray(old.get(key), dtype=float), np.asarray(new[key], dtype=float)
+                same = a.shape == b.shape and np.allclose(a, b, rtol=rtol, atol=1e-12)
+            except (TypeError, ValueError):
+                same = False
+            if not same:
+                diffs.append(f"{job.key}: {key} committed {old.get(key)} recomputed {new[key]}")
+        if job.key in merged:
+            merged[job.key] = {**merged[job.key], **{k: new[k] for k in DETERMINISTIC}}
+    if diffs:
+        return diffs
+    try:
+        board = assemble(expected, merged)
+    except (KeyError, TypeError, ValueError) as exc:
+        return [f"the committed episodes cannot be summarised: {exc!r}"]
+    _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
+    _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
+    if committed_md is None:
+        diffs.append("leaderboard.md: missing")
+    else:
+        diffs += compare_markdown(committed_md, format_markdown(board))
     return diffs
+
+
+# ----------------------------------------------------------------------------- main
+def _positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {value}")
+        return value
+
+    return parse
+
+
+def _tolerance(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rtol must be a number, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"--rtol must be finite and >= 0, got {text}")
+    return value
+
+
+def _validate_policy_spec(parser, spec: str) -> None:
+    """``--policy`` must be an existing model path or an importable ``module:callable``."""
+    if Path(spec).exists():
+        return
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not module_name or not attr:
+        parser.error(f"--policy {spec!r}: expected package.module:factory or a model path")
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        parser.error(f"--policy {spec!r}: cannot import it ({exc})")
+    if not callable(factory):
+        parser.error(f"--policy {spec!r}: {attr} is not callable")
+
+
+def _write_board(board: dict, out: Path) -> str:
+    """Write leaderboard.json, .md and .png into ``out`` as one atomic output."""
+    import importlib.util
+
+    md = format_markdown(board)
+    names = ["leaderboard.json", "leaderboard.md"]
+    with_png = importlib.util.find_spec("matplotlib") is not None
+    if with_png:
+        names.append("leaderboard.png")
+    else:
+        print("matplotlib not installed: no leaderboard.png", file=sys.stderr)
+    with atomic_outputs(*(out / n for n in names)) as temps:
+        write_json_atomic(temps[0], board)
+        temps[1].write_text(md + "\n")
+        if with_png:
+            import matplotlib.pyplot as plt
+
+            fig = plot(board)
+            try:
+                save_figure_atomic(fig, temps[2], format="png", dpi=100)
+            finally:
+                plt.close(fig)
+    return md
 
 
 def main(argv=None) -> int:
@@ -416,71 +709,104 @@ def main(argv=None) -> int:
     parser.add_argument("--tracks", default=",".join(TRACKS), help="comma-separated")
     parser.add_argument("--entries", default=None,
                         help="comma-separated built-in or agent names (default: all)")
-    parser.add_argument("--episodes", type=int, default=EPISODES, help="per track and seed")
+    parser.add_argument("--episodes", type=_positive_int("--episodes"), default=EPISODES,
+                        help="per track and seed")
     parser.add_argument("--policy", action="append", default=[],
                         help="package.module:factory (called with the env) or a path to an "
                              "SB3 model file or training run; may be repeated")
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--workers", type=_positive_int("--workers"), default=1)
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
-    parser.add_argument("--check-episodes", type=int, default=1)
-    parser.add_argument("--rtol", type=float, default=1e-7)
+    parser.add_argument("--check-episodes", type=_positive_int("--check-episodes"), default=1)
+    parser.add_argument("--rtol", type=_tolerance, default=1e-7)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
+    # Every argument is validated here, before any work or any file is touched.
     tracks = [t for t in args.tracks.split(",") if t]
+    if not tracks:
+        parser.error("--tracks is empty")
     for t in tracks:
         if t not in TRACKS:
             parser.error(f"unknown track {t!r}; choose from {', '.join(TRACKS)}")
+    if len(set(tracks)) != len(tracks):
+        parser.error(f"--tracks names a track twice: {args.tracks!r}")
+    for name in ("out", "agents"):
+        path = getattr(args, name)
+        if path.exists() and not path.is_dir():
+            parser.error(f"--{name} {path} exists and is not a directory")
     agents = discover_agents(args.agents)
     known = list(BUILTIN) + list(agents)
     entries = known if args.entries is None else [e for e in args.entries.split(",") if e]
+    if not entries and not args.policy:
+        parser.error("--entries is empty")
     for e in entries:
         if e not in known:
             parser.error(f"unknown entry {e!r}; known: {', '.join(known)}")
+    if len(set(entries)) != len(entries):
+        parser.error(f"--entries names an entry twice: {args.entries!r}")
+    for spec in args.policy:
+        _validate_policy_spec(parser, spec)
     json_path = args.out / "leaderboard.json"
 
     if args.check:
-        if not json_path.is_file():
-            print(f"--check: {json_path} does not exist", file=sys.stderr)
-            return 1
-        committed = json.loads(json_path.read_text())
-        present = {t: set(es) for t, es in committed.get("episodes", {}).items()}
-        tracks = [t for t in tracks if t in present]
-        entries = [e for e in entries if any(e in present[t] for t in tracks)]
-        # One episode per entry, track and agent seed: every policy is exercised.
-        jobs = [j for j in build_jobs(entries, tracks, args.check_episodes, agents, [])
-                if j.entry in present[j.track]]
-        with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
-            records = run_jobs(jobs, Path(scratch), args.agents, args.workers,
-                               not args.no_progress)
-        diffs = check(committed, jobs, records, args.rtol)
-        if diffs:
-            print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
-            print("\n".join(f"  {d}" for d in diffs))
-            return 1
-        print(f"--check passed: {len(jobs)} episodes agree with {json_path}")
-        return 0
+        return _run_check(args, json_path, tracks, entries, agents)
 
     jobs = build_jobs(entries, tracks, args.episodes, agents, args.policy)
     tic = time.perf_counter()
     runs_dir = args.out / "leaderboard_runs"
     records = run_jobs(jobs, runs_dir, args.agents, args.workers, not args.no_progress)
     board = assemble(jobs, records)
-    board["meta"] = {**_meta(), "episodes_per_seed": args.episodes,
+    board["meta"] = {**metadata(), "episodes_per_seed": args.episodes,
                      "wall_time_s": time.perf_counter() - tic,
                      "descriptions": {e: BUILTIN[e][0] if e in BUILTIN else
                                       AGENT_NAMES.get(e, e) for e in entries}}
-    write_json_atomic(json_path, board)
-    md = format_markdown(board)
-    tmp = args.out / "leaderboard.md.tmp"
-    tmp.write_text(md + "\n")
-    os.replace(tmp, args.out / "leaderboard.md")
+    print(_write_board(board, args.out))
+    return 0
+
+
+def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
+               agents: dict) -> int:
+    if not json_path.is_file():
+        print(f"--check: {json_path} does not exist", file=sys.stderr)
+        return 1
     try:
-        plot(board, args.out / "leaderboard.png")
-    except ImportError:
-        print("matplotlib not installed: no leaderboard.png", file=sys.stderr)
-    print(md)
+        committed = json.loads(json_path.read_text())
+        if not isinstance(committed, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as exc:
+        print(f"--check FAILED: {json_path} cannot be read: {exc}")
+        return 1
+    md_path = json_path.with_suffix(".md")
+    committed_md = md_path.read_text() if md_path.is_file() else None
+    expected, problems = committed_jobs(committed)
+    # The first --check-episodes seeds of every entry, track and variant on the board (all
+    # committed ones when no --tracks/--entries narrow it): every policy is exercised.
+    first = {}
+    for job in expected:
+        first.setdefault((job.entry, job.track, job.variant), []).append(job)
+    jobs = []
+    for (entry, track, _), group in first.items():
+        if track not in tracks or (args.entries is not None and entry not in entries):
+            continue
+        if entry not in BUILTIN and entry not in agents and not entry.startswith("user:"):
+            problems.append(f"{entry}/{track}: cannot be recomputed (not a built-in entry, "
+                            f"no agent under {args.agents})")
+            continue
+        jobs += group[:args.check_episodes]
+    records = {}
+    if jobs and not problems:
+        with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
+            records = run_jobs(jobs, Path(scratch), args.agents, args.workers,
+                               not args.no_progress)
+    diffs = problems + (check(committed, committed_md, jobs, records, args.rtol)
+                        if not problems else [])
+    if diffs:
+        print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
+        print("\n".join(f"  {d}" for d in diffs))
+        return 1
+    print(f"--check passed: {len(jobs)} episodes agree with {json_path}, and every summary "
+          f"number of {json_path.name} and {md_path.name} agrees with its episodes")
     return 0
 
 

@@ -1,6 +1,6 @@
 """Tests of experiments.leaderboard: the board files, ``--check``, user policies, resuming from
-the per-episode records, worker-count independence, and the statistics helpers (IQM and the
-stratified bootstrap of rliable)."""
+the per-episode records and worker-count independence (statistics: tests/test_stats.py; bad
+input and damaged records: tests/test_bad_input_cli.py)."""
 
 from __future__ import annotations
 
@@ -9,14 +9,13 @@ import shutil
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from scipy.stats import trim_mean
 
 from experiments import leaderboard
-from experiments.leaderboard import TRACKS, iqm, stratified_bootstrap
+from experiments.leaderboard import TRACKS
 
 REPO = Path(__file__).resolve().parents[1]
 ENTRIES = ("zero", "random", "mpc-positional-point")
@@ -25,9 +24,9 @@ USER_SPEC = "tests.test_leaderboard:make_policy"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: Per-entry summary fields that do not depend on timing.
 DETERMINISTIC_SUMMARY = ("runs", "variants", "rmse_true_mm", "rmse_true_mean_mm",
-                         "rmse_true_mean_ci", "rmse_measured_mm", "return_iqm",
-                         "return_iqm_ci", "return_mean", "max_abs_u", "tv_u", "saturation",
-                         "failure_rate")
+                         "rmse_true_mean_ci", "rmse_true_mean_per_variant_mm",
+                         "rmse_measured_mm", "return_iqm", "return_iqm_ci", "return_mean",
+                         "max_abs_u", "tv_u", "saturation", "failure_rate")
 
 
 class ZeroTorque:
@@ -72,8 +71,46 @@ def deterministic_view(board: dict) -> dict:
     return {
         "tracks": {t: {e: {k: s[k] for k in DETERMINISTIC_SUMMARY} for e, s in es.items()}
                    for t, es in board["tracks"].items()},
-        "episodes": board["episodes"],
+        "episodes": {t: {e: [{k: v for k, v in r.items() if k != "median_compute"}
+                             for r in rs] for e, rs in es.items()}
+                     for t, es in board["episodes"].items()},
     }
+
+
+class CountingRunJob:
+    """Stands in for ``leaderboard.run_job`` (``--workers 1`` runs it in-process) and keeps
+    the keys of the jobs that actually ran."""
+
+    def __init__(self):
+        self.ran: list[str] = []
+        self._real = leaderboard.run_job
+
+    def __call__(self, job, runs_dir, agent_dir):
+        self.ran.append(job.key)
+        return self._real(job, runs_dir, agent_dir)
+
+
+@pytest.fixture
+def counting(monkeypatch):
+    counter = CountingRunJob()
+    monkeypatch.setattr(leaderboard, "run_job", counter)
+    return counter
+
+
+def zero_torque_oracle(seed: int) -> dict:
+    """The ``zero`` entry's episode computed without ``experiments``: a bare Gymnasium loop."""
+    env = gym.make("PKMTrack-v0")
+    env.reset(seed=seed)
+    errors, rewards = [], []
+    while True:
+        _, reward, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
+        errors.append(info["tracking_error"])
+        rewards.append(reward)
+        if terminated or truncated:
+            break
+    e = np.array(errors)
+    return {"rmse_true": np.sqrt((e**2).mean(axis=0)), "return": float(np.sum(rewards)),
+            "length": len(rewards), "failed": bool(terminated)}
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -90,24 +127,32 @@ def test_json_structure(board):
     assert list(board["tracks"]) == ["paper"]
     paper = board["tracks"]["paper"]
     assert set(paper) == set(ENTRIES)
+    seed0 = TRACKS["paper"][2]
+    # The zero entry against a bare env loop (a different code path from run_episode).
+    oracle = [zero_torque_oracle(seed0 + k) for k in range(EPISODES)]
+    zero = paper["zero"]
+    assert zero["runs"] == EPISODES
+    np.testing.assert_allclose(zero["rmse_true_mm"],
+                               1e3 * np.mean([o["rmse_true"] for o in oracle], axis=0),
+                               rtol=1e-12)
+    assert zero["return_mean"] == pytest.approx(np.mean([o["return"] for o in oracle]),
+                                                rel=1e-12)
+    assert zero["failure_rate"] == np.mean([o["failed"] for o in oracle]) == 1.0
+    assert [r["length"] for r in board["episodes"]["paper"]["zero"]] == \
+        [o["length"] for o in oracle]
+    assert zero["max_abs_u"] == 0.0 and zero["tv_u"] == 0.0
     for name, s in paper.items():
-        assert s["runs"] == EPISODES, name
+        assert s["runs"] == EPISODES and s["variants"] == [""], name
         assert len(s["rmse_true_mm"]) == 3 and len(s["rmse_measured_mm"]) == 3
-        assert s["rmse_true_mean_mm"] == pytest.approx(np.mean(s["rmse_true_mm"]))
-        lo, hi = s["return_iqm_ci"]
-        assert lo <= s["return_iqm"] <= hi
-        lo, hi = s["rmse_true_mean_ci"]
-        assert lo <= s["rmse_true_mean_mm"] <= hi
         assert 0.0 <= s["failure_rate"] <= 1.0 and 0.0 <= s["saturation"] <= 1.0
         assert s["median_compute_us"] > 0
-        assert s["max_abs_u"] >= 0 and s["tv_u"] >= 0
-    assert paper["zero"]["failure_rate"] == 1.0 and paper["random"]["failure_rate"] == 1.0
+    assert paper["random"]["failure_rate"] == 1.0
     assert paper["mpc-positional-point"]["failure_rate"] == 0.0
     assert max(paper["mpc-positional-point"]["rmse_true_mm"]) < 1.0
-    assert paper["zero"]["max_abs_u"] == 0.0
     meta = board["meta"]
     assert {"python", "numpy", "gymnasium", "pkm_track"} <= set(meta["versions"])
-    assert isinstance(meta["git_commit"], str) and meta["git_commit"]
+    assert meta["git_commit"] == "unknown" or len(meta["git_commit"]) == 40
+    assert meta["git_dirty"] in (True, False, None)
     assert {"platform", "processor", "cpus"} <= set(meta["machine"])
     assert meta["episodes_per_seed"] == EPISODES
     assert set(meta["descriptions"]) == set(ENTRIES)
@@ -125,12 +170,22 @@ def test_episodes_section_matches_the_records(board, board_dir):
                                  .read_text())
             for key in leaderboard.DETERMINISTIC:
                 assert r[key] == on_disk[key], (r["job"], key)
-        # The summary is computed from these episodes.
+        # The summary against independent oracles computed from the record files.
         s = board["tracks"]["paper"][entry]
-        assert s["return_iqm"] == pytest.approx(iqm([r["return"] for r in recs]))
+        disk = [json.loads((board_dir / "leaderboard_runs" / f"{r['job']}.json").read_text())
+                for r in recs]
+        returns = [d["return"] for d in disk]
+        assert s["return_iqm"] == pytest.approx(trim_mean(returns, 0.25), rel=1e-12)
         assert s["rmse_true_mm"] == pytest.approx(
-            1e3 * np.mean([r["rmse_true"] for r in recs], axis=0))
-        assert s["failure_rate"] == pytest.approx(np.mean([r["failed"] for r in recs]))
+            [1e3 * np.mean([d["rmse_true"][i] for d in disk]) for i in range(3)], rel=1e-12)
+        assert s["failure_rate"] == sum(d["failed"] for d in disk) / len(disk)
+        # With two noise seeds a and b the bootstrap distribution of the mean (and of the
+        # IQM, which is the mean of two values) is {a, (a+b)/2, b} with probabilities
+        # 1/4, 1/2, 1/4: its 2.5 and 97.5 percentiles are min and max (P(miss) ~ 2000 * 2^-2000).
+        per_episode = [1e3 * np.mean(d["rmse_true"]) for d in disk]
+        assert s["rmse_true_mean_ci"] == pytest.approx([min(per_episode), max(per_episode)],
+                                                       rel=1e-12)
+        assert s["return_iqm_ci"] == pytest.approx([min(returns), max(returns)], rel=1e-12)
 
 
 def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
@@ -218,21 +273,24 @@ def make_no_policy(env):
 
 
 # ----------------------------------------------------------------------------- resume
-def test_resume_from_records(board_dir, board, agents_dir, tmp_path):
+def test_resume_from_records(board_dir, board, agents_dir, tmp_path, counting):
     out = tmp_path / "board"
     shutil.copytree(board_dir, out)
-    records = sorted((out / "leaderboard_runs").rglob("*.json"))
+    runs = out / "leaderboard_runs"
+    records = sorted(runs.rglob("*.json"))
     removed, kept = records[::2], records[1::2]
-    stamps = {p: p.stat().st_mtime_ns for p in kept}
+    kept_contents = {p: p.read_text() for p in kept}
     for p in removed:
         p.unlink()
     (out / "leaderboard.json").unlink()
-    time.sleep(0.01)
     assert run_main(out, agents_dir) == 0
     again = json.loads((out / "leaderboard.json").read_text())
     assert deterministic_view(again) == deterministic_view(board)
+    # Exactly the removed episodes ran again; the kept records were read back as they are.
+    assert sorted(counting.ran) == sorted(str(p.relative_to(runs).with_suffix(""))
+                                          for p in removed)
     assert all(p.is_file() for p in removed)
-    assert {p: p.stat().st_mtime_ns for p in kept} == stamps  # read back, not recomputed
+    assert {p: p.read_text() for p in kept} == kept_contents
 
 
 def test_resume_reads_the_records_on_disk(board_dir, agents_dir, tmp_path):
@@ -242,11 +300,11 @@ def test_resume_reads_the_records_on_disk(board_dir, agents_dir, tmp_path):
     seed0 = TRACKS["paper"][2]
     path = out / "leaderboard_runs" / "zero" / "paper" / f"run-{seed0}.json"
     record = json.loads(path.read_text())
-    record["return"] = 1234.5
+    record["return"] = 1.5  # a valid value (0 <= return <= length), not the true one
     path.write_text(json.dumps(record))
     assert run_main(out, agents_dir) == 0
     again = json.loads((out / "leaderboard.json").read_text())
-    assert again["episodes"]["paper"]["zero"][0]["return"] == 1234.5
+    assert again["episodes"]["paper"]["zero"][0]["return"] == 1.5
 
 
 def test_two_workers_give_the_same_numbers(board, agents_dir, tmp_path):
@@ -258,40 +316,3 @@ def test_two_workers_give_the_same_numbers(board, agents_dir, tmp_path):
     assert code == 0
     parallel = json.loads((tmp_path / "leaderboard.json").read_text())
     assert deterministic_view(parallel) == deterministic_view(board)
-
-
-# ----------------------------------------------------------------------------- statistics
-def test_iqm_known_values():
-    assert iqm(np.arange(1, 9)) == 4.5  # middle half of 1..8: 3, 4, 5, 6
-    assert iqm(np.arange(1, 11)) == 5.5  # floor(2.5) = 2 .. ceil(7.5) = 8: 3..8
-    assert iqm([7.0]) == 7.0
-    assert iqm([1.0, 3.0]) == 2.0
-    assert iqm([5.0, 1.0, 100.0, 2.0, 3.0, 4.0, -50.0, 6.0]) == 3.5  # outliers ignored
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False), min_size=1, max_size=60))
-def test_iqm_is_the_25_percent_trimmed_mean(values):
-    v = np.array(values)
-    assert iqm(v) == pytest.approx(trim_mean(v, 0.25), rel=1e-9, abs=1e-6)
-    assert iqm(v[::-1]) == pytest.approx(iqm(v), rel=1e-12, abs=1e-9)
-    slack = 1e-12 * np.abs(v).max()  # the mean of equal values may round by an ulp
-    assert v.min() - slack <= iqm(v) <= v.max() + slack
-
-
-def test_stratified_bootstrap():
-    rng = np.random.default_rng(0)
-    data = rng.normal(10.0, 2.0, 40)
-    lo, hi = stratified_bootstrap([data], np.mean, samples=500)
-    assert lo < data.mean() < hi
-    assert hi - lo < 4 * 2.0 / np.sqrt(40) * 1.5  # about 2 x 1.96 standard errors
-    # Reproducible for a seed.
-    assert stratified_bootstrap([data], np.mean, samples=500) == (lo, hi)
-    # Constant data: zero width.
-    assert stratified_bootstrap([np.full(7, 3.25)], iqm, samples=200) == (3.25, 3.25)
-    # Resampling is within strata: each stratum keeps its size, so the pooled mean of a
-    # constant-per-stratum pair never moves (an unstratified bootstrap would spread it).
-    strata = [np.zeros(5), np.ones(5)]
-    assert stratified_bootstrap(strata, np.mean, samples=300) == (0.5, 0.5)
-    lo, hi = stratified_bootstrap([np.r_[np.zeros(5), np.ones(5)]], np.mean, samples=300)
-    assert lo < 0.5 < hi

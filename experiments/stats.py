@@ -1,0 +1,80 @@
+"""Aggregate statistics of the studies: the interquartile mean and rliable's stratified
+bootstrap confidence intervals (Agarwal et al., "Deep RL at the edge of the statistical
+precipice", NeurIPS 2021).
+
+Scores are a matrix ``(runs, tasks)``.  rliable's convention, used by the leaderboard:
+
+* a learned agent — runs are its independent **training seeds**, tasks are the evaluation
+  episodes (one column per evaluation seed, the same seeds for every run);
+* a controller without training randomness — runs are the **noise seeds** of its episodes,
+  one task: ``scores[:, None]``.
+
+The bootstrap resamples runs with replacement *independently within each task* (the
+stratified bootstrap), applies ``statistic`` to the resampled matrix and reports the
+percentile interval.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.stats import trim_mean
+
+__all__ = ["iqm", "stratified_bootstrap", "BOOTSTRAP_SAMPLES"]
+
+#: Bootstrap replicates of the leaderboard's intervals.
+BOOTSTRAP_SAMPLES = 2000
+
+
+def _finite(values, name: str) -> np.ndarray:
+    try:
+        x = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numbers, got {values!r}") from exc
+    if x.size == 0:
+        raise ValueError(f"{name} is empty")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+def iqm(values) -> float:
+    """Interquartile mean of all values: ``scipy.stats.trim_mean(x, 0.25)``, the mean of the
+    middle 50 % (rliable's recommended aggregate).  ``ValueError`` on empty or non-finite."""
+    return float(trim_mean(_finite(values, "values").ravel(), 0.25))
+
+
+def stratified_bootstrap(scores, statistic: Callable[[np.ndarray], float] = np.mean,
+                         samples: int = BOOTSTRAP_SAMPLES, seed: int = 0,
+                         confidence: float = 0.95) -> tuple[float, float]:
+    """Percentile confidence interval of ``statistic`` by rliable's stratified bootstrap.
+
+    Parameters
+    ----------
+    scores : array (runs, tasks) — or (runs,), read as one task.  Finite.
+    statistic : maps a resampled (runs, tasks) matrix to a number (``np.mean`` and
+        :func:`iqm` aggregate over all entries).
+    samples : bootstrap replicates (≥ 1).
+    seed : seed of the ``numpy.random.Generator`` that draws the replicates.
+    confidence : in (0, 1); the interval is [(1-c)/2, (1+c)/2] percentiles.
+    """
+    x = _finite(scores, "scores")
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2:
+        raise ValueError(f"scores must be (runs, tasks), got shape {x.shape}")
+    if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    runs, tasks = x.shape
+    rng = np.random.default_rng(seed)
+    cols = np.arange(tasks)
+    stats = np.empty(samples)
+    for b in range(samples):
+        rows = rng.integers(0, runs, size=(runs, tasks))  # runs resampled per task
+        stats[b] = statistic(x[rows, cols])
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    lo, hi = np.percentile(stats, [alpha, 100.0 - alpha])
+    return float(lo), float(hi)
