@@ -79,11 +79,32 @@ class AgentPolicy:
         ``VecFrameStack`` (a single observation holds no velocity); the normalisation
         statistics are those of the stacked observation.
     name : label used by the leaderboard.
+
+    ``predict`` takes one observation ``(obs_dim,)`` or a batch ``(n, obs_dim)`` of finite
+    values, where ``obs_dim`` = the model's observation size / ``frame_stack`` (minus the 4
+    MPC actions of a residual agent); anything else raises ``ValueError`` naming
+    ``observation`` and leaves the frame stack (and the residual agent's MPC) untouched.
     """
 
     def __init__(self, model, obs_mean=None, obs_var=None, clip_obs: float = 10.0,
                  epsilon: float = 1e-8, residual=None, frame_stack: int = 1,
                  name: str = "agent") -> None:
+        if isinstance(frame_stack, bool) or not isinstance(frame_stack, int | np.integer) \
+                or frame_stack < 1:
+            raise ValueError(f"frame_stack must be a positive integer, got {frame_stack!r}")
+        space = getattr(model, "observation_space", None)
+        shape = getattr(space, "shape", None)
+        if shape is None or len(shape) != 1:
+            raise ValueError(f"model must observe a flat vector, its observation space is "
+                             f"{space!r}")
+        if shape[0] % frame_stack:
+            raise ValueError(f"frame_stack {frame_stack} does not divide the model's "
+                             f"observation size {shape[0]}")
+        #: Size of one raw observation this agent accepts.
+        self.obs_dim = shape[0] // int(frame_stack) - (4 if residual is not None else 0)
+        if self.obs_dim < 1:
+            raise ValueError(f"frame_stack {frame_stack} leaves no room for an observation in "
+                             f"the model's {shape[0]} inputs")
         self.model = model
         self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64)
         self.obs_var = None if obs_var is None else np.asarray(obs_var, dtype=np.float64)
@@ -99,8 +120,20 @@ class AgentPolicy:
         z = (obs - self.obs_mean) / np.sqrt(self.obs_var + self.epsilon)
         return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
 
+    def _check_observation(self, observation) -> np.ndarray:
+        try:
+            obs = np.asarray(observation, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"observation must be an array of numbers: {exc}") from None
+        if obs.ndim not in (1, 2) or obs.shape[-1] != self.obs_dim:
+            raise ValueError(f"observation must have shape ({self.obs_dim},) or "
+                             f"(n, {self.obs_dim}), got {obs.shape}")
+        if not np.all(np.isfinite(obs)):
+            raise ValueError("observation contains NaN or inf")
+        return obs
+
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        obs = np.asarray(observation, dtype=np.float64)
+        obs = self._check_observation(observation)  # before any state changes
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         if self.residual is not None:
@@ -138,7 +171,11 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     ``metadata.json``).  ``env`` (a ``PKMTrack`` environment) is needed for residual agents,
     whose MPC is rebuilt from its nominal model.
 
-    Raises ``ValueError`` naming the file if one is missing or cannot be read.
+    Raises ``ValueError`` naming the file if one is missing or cannot be read, and naming
+    the file and the field for every bad metadata field: ``algo`` not one of ppo/sac/td3/
+    residual, ``frame_stack`` not a positive integer or not matching the model's input size,
+    ``normalize`` not a boolean, and for a residual agent ``residual_scale`` missing or
+    outside (0, 1] and ``mpc`` not an object of valid ``MPCPolicy`` arguments.
     """
     run_dir = Path(run_dir)
     meta_path = run_dir / "metadata.json"
@@ -148,18 +185,48 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
             raise ValueError(f"agent checkpoint incomplete: {path} is missing")
     try:
         meta = json.loads(meta_path.read_text())
-        algo = meta["algo"]
-    except (ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError) as exc:
         raise ValueError(f"agent metadata {meta_path} is corrupt: {exc!r}") from exc
+    if not isinstance(meta, dict):
+        raise ValueError(f"agent metadata {meta_path} is corrupt: not a JSON object")
+
+    def bad(field: str, why: str) -> ValueError:
+        return ValueError(f"agent metadata {meta_path}: field {field!r} {why}, "
+                          f"got {meta.get(field, '<missing>')!r}")
+
     import stable_baselines3 as sb3
 
     classes = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}
-    if algo not in classes:
-        raise ValueError(f"{meta_path}: unknown algo {algo!r}")
+    algo = meta.get("algo")
+    if not isinstance(algo, str) or algo not in classes:
+        raise bad("algo", f"must be one of {sorted(classes)}")
+    frame_stack = meta.get("frame_stack", 1)
+    if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
+        raise bad("frame_stack", "must be a positive integer")
+    if not isinstance(meta.get("normalize", False), bool):
+        raise bad("normalize", "must be true or false")
+    residual_scale = mpc_kwargs = None
+    if algo == "residual":
+        residual_scale = meta.get("residual_scale")
+        if (isinstance(residual_scale, bool) or not isinstance(residual_scale, int | float)
+                or not 0 < residual_scale <= 1):
+            raise bad("residual_scale", "must be a number in (0, 1] for a residual agent")
+        mpc_kwargs = meta.get("mpc", RESIDUAL_MPC)
+        if not isinstance(mpc_kwargs, dict):
+            raise bad("mpc", "must be an object of MPCPolicy arguments")
+        if env is None:
+            raise ValueError("a residual agent needs env= to rebuild its MPC")
     try:
         model = classes[algo].load(model_path, device="cpu")
     except Exception as exc:  # noqa: BLE001 - zip, pickle, torch and SB3 errors all mean corrupt
         raise ValueError(f"agent model {model_path} is corrupt: {exc!r}") from exc
+    size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))
+    raw = _raw_observation_size(meta, env, meta_path)
+    expected = (raw + (4 if algo == "residual" else 0)) * frame_stack
+    if size != expected:
+        raise bad("frame_stack", f"does not match the model: it observes {size} values, "
+                  f"{frame_stack} frames of {raw + (4 if algo == 'residual' else 0)} "
+                  f"would be {expected}")
     mean = var = None
     clip_obs, epsilon = 10.0, 1e-8
     norm_path = run_dir / "normalization.json"
@@ -172,16 +239,33 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
             clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"agent normalisation {norm_path} is corrupt: {exc!r}") from exc
-        size = model.observation_space.shape[0]
         if mean.shape != (size,) or var.shape != (size,):
             raise ValueError(f"agent normalisation {norm_path} has statistics of shape "
                              f"{mean.shape}, the model observes {size} values")
     residual = None
     if algo == "residual":
-        if env is None:
-            raise ValueError("a residual agent needs env= to rebuild its MPC")
-        residual = (MPCPolicy.from_env(env, **meta.get("mpc", RESIDUAL_MPC)),
-                    float(meta["residual_scale"]))
+        try:
+            mpc = MPCPolicy.from_env(env, **mpc_kwargs)
+        except (TypeError, ValueError) as exc:
+            raise bad("mpc", f"is not a valid set of MPCPolicy arguments ({exc})") from exc
+        residual = (mpc, float(residual_scale))
     name = f"{algo}-seed{meta.get('seed', '?')}"
     return AgentPolicy(model, mean, var, clip_obs, epsilon, residual,
-                       frame_stack=int(meta.get("frame_stack", 1)), name=name)
+                       frame_stack=frame_stack, name=name)
+
+
+def _raw_observation_size(meta: dict, env, meta_path: Path) -> int:
+    """Size of one observation of ``env``, else of the env the metadata names."""
+    if env is None:
+        env_id, kwargs = meta.get("env_id", "PKMTrack-v0"), meta.get("env_kwargs") or {}
+        try:
+            probe = gym.make(env_id, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - any failure means the fields are bad
+            raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
+                             f"({env_id!r}, {kwargs!r}) do not make an environment: "
+                             f"{exc}") from exc
+        space = probe.observation_space
+        probe.close()
+    else:
+        space = env.observation_space
+    return int(np.prod(space.shape))

@@ -29,7 +29,6 @@ import json
 import math
 import multiprocessing
 import os
-import re
 import sys
 import tempfile
 import time
@@ -486,9 +485,6 @@ def assemble(jobs: list[Job], records: dict[str, dict]) -> dict:
 
 
 # ----------------------------------------------------------------------------- --check
-_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-
-
 def _compare(path: str, old, new, rtol: float, diffs: list[str]) -> None:
     """Append to ``diffs`` every place where the JSON values ``old`` and ``new`` differ."""
     if isinstance(old, dict) and isinstance(new, dict):
@@ -514,30 +510,14 @@ def _is_number(v) -> bool:
 
 
 def compare_markdown(old: str, new: str) -> list[str]:
-    """Lines of ``old`` that differ from ``new`` beyond the rounding of their printed numbers
-    (a number may differ by one unit in its last printed digit)."""
+    """Lines of the committed Markdown ``old`` that differ from the recomputed ``new``."""
     old_lines, new_lines = old.rstrip("\n").splitlines(), new.rstrip("\n").splitlines()
-    diffs = []
+    diffs = [f"leaderboard.md line {k}: committed {a!r} recomputed {b!r}"
+             for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1) if a != b]
     if len(old_lines) != len(new_lines):
         diffs.append(f"leaderboard.md: {len(old_lines)} lines committed, {len(new_lines)} "
                      "recomputed")
-    for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1):
-        if a == b:
-            continue
-        na, nb = _NUMBER.findall(a), _NUMBER.findall(b)
-        same = _NUMBER.sub("#", a) == _NUMBER.sub("#", b) and len(na) == len(nb) and all(
-            math.isclose(float(x), float(y), rel_tol=1e-9, abs_tol=_last_digit(x) * 1.0001)
-            for x, y in zip(na, nb, strict=True))
-        if not same:
-            diffs.append(f"leaderboard.md line {k}: committed {a!r} recomputed {b!r}")
     return diffs
-
-
-def _last_digit(text: str) -> float:
-    """One unit in the last printed digit of a number such as ``0.123`` or ``1.5e+03``."""
-    mantissa, _, exponent = text.lower().partition("e")
-    decimals = len(mantissa.partition(".")[2])
-    return 10.0 ** (int(exponent or 0) - decimals)
 
 
 def committed_jobs(committed: dict) -> tuple[list[Job], list[str]]:
@@ -580,9 +560,11 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
     ``jobs``/``records`` are the recomputed episodes (a subset of the board).  Fails on:
     a recomputed episode that differs from (or is absent in) the committed ``episodes``;
     any episode, entry or track the committed summaries imply but the file lacks; any
-    number of the summaries that differs from the summary recomputed from the episodes (with
-    the recomputed ones in place); any line of ``leaderboard.md`` that differs from the
-    Markdown of the recomputed board; no episode recomputed.
+    number of the summaries that differs from the summary recomputed from the episodes; any
+    line of ``leaderboard.md`` that differs from the Markdown of the recomputed board; no
+    episode recomputed.  (Once the recomputed episodes agree with the committed ones within
+    ``rtol``, the summaries are recomputed from the committed episodes, so that the
+    Markdown, which rounds, must agree character for character.)
     """
     if not jobs:
         return ["no episode was recomputed: nothing checked"]
@@ -621,8 +603,6 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
                 same = False
             if not same:
                 diffs.append(f"{job.key}: {key} committed {old.get(key)} recomputed {new[key]}")
-        if job.key in merged:
-            merged[job.key] = {**merged[job.key], **{k: new[k] for k in DETERMINISTIC}}
     if diffs:
         return diffs
     try:

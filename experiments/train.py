@@ -5,7 +5,9 @@
 Algorithms: ``ppo``, ``sac``, ``td3`` and ``residual`` (SAC learning a bounded correction on
 top of ``MPCPolicy``'s torque).  Hyperparameters come from ``experiments/hyperparams/<algo>.yml``
 in RL Zoo's format (the entry of the environment id, else ``default``).  The run directory
-(``--out``/``<algo>/seed<k>``) receives
+``<out>/<algo>/seed<k>`` — by default ``--out`` is a fresh ``results/runs/<UTC time>``, so a
+run never lands on a committed agent; an existing run directory is replaced only with
+``--overwrite`` — receives
 
 * ``model.zip`` — the SB3 model (no replay buffer),
 * ``normalization.json`` — the observation-normalisation statistics (when ``normalize``),
@@ -13,7 +15,9 @@ in RL Zoo's format (the entry of the environment id, else ``default``).  The run
   the ``paper`` reference (PKMTrack-v0),
 * ``metadata.json`` — versions, git commit, hyperparameters, seed, timesteps, wall time.
 
-Files are written atomically; an interrupted run leaves the previous complete run intact.
+Every argument is validated before training starts.  The run is assembled in a staging
+directory and renamed into place only when complete: an interrupted run leaves the previous
+complete run intact.
 """
 
 from __future__ import annotations
@@ -22,11 +26,10 @@ import argparse
 import csv
 import json
 import os
-import platform
 import shutil
-import subprocess
 import tempfile
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 import gymnasium as gym
@@ -36,7 +39,9 @@ import yaml
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import RESIDUAL_MPC, AgentPolicy, ResidualMPCEnv
 from controllers.policies import MPCPolicy
-from experiments.evaluation import episode_metrics, run_episode, write_json_atomic
+from experiments.evaluation import episode_metrics, run_episode
+from experiments.io import write_json_atomic
+from experiments.provenance import metadata as provenance
 
 HYPERPARAMS = Path(__file__).parent / "hyperparams"
 ALGOS = ("ppo", "sac", "td3", "residual")
@@ -133,30 +138,6 @@ class _CurveCallback:
         })
 
 
-def _git_commit() -> str:
-    """HEAD of the repository, with ``+dirty`` if tracked files had uncommitted changes."""
-    def git(*args) -> str:
-        return subprocess.run(["git", *args], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, timeout=10).stdout.strip()
-
-    try:
-        commit = git("rev-parse", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return (commit or "unknown") + ("+dirty" if commit and dirty else "")
-
-
-def _versions() -> dict:
-    import stable_baselines3
-    import torch
-
-    return {"python": platform.python_version(), "numpy": np.__version__,
-            "gymnasium": gym.__version__, "stable_baselines3": stable_baselines3.__version__,
-            "torch": torch.__version__, "pkm_track": pkm_env.__version__,
-            "machine": platform.machine()}
-
-
 def _plot(rows: list[dict], path: Path, title: str) -> None:
     import matplotlib
 
@@ -178,19 +159,68 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def default_out() -> Path:
+    """A fresh folder for a new run: ``results/runs/<UTC time>`` (never a committed agent)."""
+    return Path("results/runs") / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+
+
+def _positive_int(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def run_directory(out: Path, algo: str, seed: int) -> Path:
+    """Where :func:`train` writes: ``<out>/<algo>/seed<seed>``."""
+    return Path(out) / algo / f"seed{seed}"
+
+
+def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes,
+                    overwrite) -> tuple[int | None, int, int]:
+    """Validate :func:`train`'s arguments (``ValueError`` naming the argument); returns
+    ``(timesteps, eval_freq, eval_episodes)`` as ints."""
+    if algo not in ALGOS:
+        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if env_id not in gym.registry:
+        raise ValueError(f"env_id {env_id!r} is not a registered Gymnasium environment")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if timesteps is not None:
+        timesteps = _positive_int(timesteps, "timesteps")
+    eval_freq = _positive_int(eval_freq, "eval_freq")
+    eval_episodes = _positive_int(eval_episodes, "eval_episodes")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out {out} exists and is not a directory")
+    run_dir = run_directory(out, algo, seed)
+    if run_dir.exists() and not overwrite:
+        raise ValueError(f"run directory {run_dir} exists; pass overwrite=True (--overwrite) "
+                         "to replace it, or choose another out")
+    return timesteps, eval_freq, eval_episodes
+
+
 def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
           eval_freq: int = 10_000, eval_episodes: int = 2, progress: bool = True,
-          env_kwargs: dict | None = None) -> Path:
-    """Train one agent and write its run directory; returns the directory."""
+          env_kwargs: dict | None = None, overwrite: bool = False) -> Path:
+    """Train one agent and write its run directory ``<out>/<algo>/seed<seed>``; returns it.
+
+    Raises ``ValueError`` naming the argument — before any training — for an unknown
+    ``algo`` or ``env_id``, a negative or non-integer ``seed``, ``timesteps``, ``eval_freq``
+    or ``eval_episodes`` below 1, ``out`` that is a file, or an existing run directory
+    without ``overwrite=True``.
+    """
+    timesteps, eval_freq, eval_episodes = check_arguments(
+        algo, env_id, seed, timesteps, out, eval_freq, eval_episodes, overwrite)
+    out = Path(out)
+    run_dir = run_directory(out, algo, seed)
+    hp = load_hyperparams(algo, env_id)
+    if timesteps is None:  # RL Zoo writes it as a float (!!float 3e5)
+        timesteps = _positive_int(int(float(hp["n_timesteps"])), "n_timesteps of the yml")
+    hp.pop("n_timesteps", None)
     import stable_baselines3 as sb3
     import torch
 
-    if algo not in ALGOS:
-        raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
     torch.set_num_threads(1)  # small networks: one thread is faster and reproducible
-    hp = load_hyperparams(algo, env_id)
-    timesteps = int(hp.pop("n_timesteps")) if timesteps is None else int(timesteps)
-    hp.pop("n_timesteps", None)
     config = dict(hp)
     n_envs = int(hp.pop("n_envs", 1))
     normalize = _zoo_value(hp.pop("normalize", False))
@@ -220,7 +250,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
         curve.evaluate(model, model.num_timesteps)
     wall = time.perf_counter() - tic
 
-    run_dir = out / algo / f"seed{seed}"
+    out.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out, prefix=f".{algo}-seed{seed}-"))
     staging.chmod(0o755)
     try:
@@ -242,14 +272,10 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
             "residual_scale": residual_scale if algo == "residual" else None,
             "frame_stack": frame_stack,
             "mpc": RESIDUAL_MPC if algo == "residual" else None,
-            "env_kwargs": env_kwargs or {}, "git_commit": _git_commit(),
-            "versions": _versions(), "final_eval": curve.rows[-1],
+            "env_kwargs": env_kwargs or {}, **provenance(), "final_eval": curve.rows[-1],
         }
         write_json_atomic(staging / "metadata.json", meta)
-        if run_dir.exists():
-            shutil.rmtree(run_dir)
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(staging, run_dir)
+        _replace_directory(staging, run_dir, overwrite)
     finally:
         if staging.exists():
             shutil.rmtree(staging)
@@ -257,21 +283,63 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     return run_dir
 
 
+def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
+    """Move the complete ``staging`` onto ``run_dir``.  An old run (only with ``overwrite``)
+    is first renamed aside and deleted only after the new one is in place."""
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    old = None
+    if run_dir.exists():
+        if not overwrite:  # it appeared while we trained
+            raise ValueError(f"run directory {run_dir} exists; pass --overwrite to replace it")
+        old = Path(tempfile.mkdtemp(dir=run_dir.parent, prefix=f".{run_dir.name}-old-"))
+        os.replace(run_dir, old / run_dir.name)
+    try:
+        os.replace(staging, run_dir)
+    except BaseException:
+        if old is not None:
+            os.replace(old / run_dir.name, run_dir)
+        raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _cli_int(name: str, minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{name} must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
     parser.add_argument("--env", default="PKMTrack-v0")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--timesteps", type=int, default=None,
+    parser.add_argument("--seed", type=_cli_int("--seed", 0), default=0)
+    parser.add_argument("--timesteps", type=_cli_int("--timesteps", 1), default=None,
                         help="default: n_timesteps of the hyperparameter file")
-    parser.add_argument("--out", type=Path, default=Path("results/agents"))
-    parser.add_argument("--eval-freq", type=int, default=10_000)
-    parser.add_argument("--eval-episodes", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="root of <algo>/seed<k> (default: a fresh results/runs/<time>)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing <out>/<algo>/seed<k>")
+    parser.add_argument("--eval-freq", type=_cli_int("--eval-freq", 1), default=10_000)
+    parser.add_argument("--eval-episodes", type=_cli_int("--eval-episodes", 1), default=2)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    run_dir = train(args.algo, args.env, args.seed, args.timesteps, args.out,
-                    args.eval_freq, args.eval_episodes, not args.no_progress)
+    out = default_out() if args.out is None else args.out
+    try:
+        check_arguments(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
+                        args.eval_episodes, args.overwrite)
+    except ValueError as exc:
+        parser.error(str(exc))
+    run_dir = train(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
+                    args.eval_episodes, not args.no_progress, overwrite=args.overwrite)
     meta = json.loads((run_dir / "metadata.json").read_text())
     print(f"{run_dir}: {meta['timesteps']} steps in {meta['wall_time_s']:.0f} s, "
           f"final return {meta['final_eval']['mean_return']:.1f}")
