@@ -24,11 +24,14 @@ it with the committed JSON, exiting 1 with a readable diff when they disagree.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
+import inspect
 import json
 import math
 import multiprocessing
 import os
+import re
 import sys
 import tempfile
 import time
@@ -107,12 +110,19 @@ AGENT_NAMES = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "residual": "residual S
 
 @dataclass(frozen=True)
 class Job:
-    """One episode: entry, variant (agent seed or user spec), track, evaluation seed."""
+    """One episode: entry, variant, track, evaluation seed.
+
+    ``variant`` is an agent's run folder (``seed<k>``), ``""`` for a built-in entry, and for
+    a user's ``--policy`` the digest of its source and keyword arguments (:func:`user_digest`),
+    so that editing the policy invalidates its cached records.  ``options`` holds a user
+    policy's keyword arguments as canonical JSON.
+    """
 
     entry: str
     variant: str
     track: str
     seed: int
+    options: str = ""
 
     @property
     def key(self) -> str:
@@ -129,8 +139,40 @@ def discover_agents(agent_dir: Path) -> dict[str, list[Path]]:
     return found
 
 
-def _load_user_policy(spec: str, env):
-    """``package.module:factory`` (called with the env) or a path to an SB3 model or run."""
+def _user_source_files(spec: str) -> list[Path]:
+    """The files a user policy's cache depends on: the factory's source file, or the model
+    file / the files of a run directory."""
+    path = Path(spec)
+    if path.is_dir():
+        return sorted(p for p in path.iterdir() if p.is_file())
+    if path.exists():
+        return [path]
+    module_name, _, attr = spec.partition(":")
+    factory = getattr(importlib.import_module(module_name), attr)
+    try:
+        source = inspect.getsourcefile(inspect.unwrap(factory))
+    except TypeError:  # not a function or class (e.g. a functools.partial)
+        source = None
+    source = source or getattr(sys.modules[module_name], "__file__", None)
+    if source is None:
+        raise ValueError(f"--policy {spec!r}: cannot find the source file of {attr}")
+    return [Path(source)]
+
+
+def user_digest(spec: str, options: str = "") -> str:
+    """12 hex digits of SHA-256 over the user policy's source file(s), the spec and its
+    keyword arguments: the cache key of its records."""
+    h = hashlib.sha256()
+    h.update(spec.encode())
+    h.update(b"\0" + options.encode())
+    for path in _user_source_files(spec):
+        h.update(b"\0" + path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _load_user_policy(spec: str, env, kwargs: dict | None = None):
+    """``package.module:factory`` (called as ``factory(env, **kwargs)``) or a path to an SB3
+    model or run."""
     path = Path(spec)
     if path.exists():
         from controllers.agents import AgentPolicy, load_agent
@@ -149,7 +191,7 @@ def _load_user_policy(spec: str, env):
     if not sep:
         raise ValueError(f"--policy {spec!r}: expected package.module:factory or a model path")
     factory = getattr(importlib.import_module(module_name), attr)
-    policy = factory(env)
+    policy = factory(env, **(kwargs or {}))
     if not callable(getattr(policy, "predict", None)):
         raise ValueError(f"--policy {spec!r}: the factory returned an object without predict")
     return policy
@@ -159,7 +201,8 @@ def _make_policy(job: Job, env, agent_dir: Path):
     if job.entry in BUILTIN:
         return BUILTIN[job.entry][1](env, job.seed)
     if job.entry.startswith("user:"):
-        return _load_user_policy(job.variant, env)
+        return _load_user_policy(job.entry.removeprefix("user:"), env,
+                                 json.loads(job.options) if job.options else None)
     from controllers.agents import load_agent
 
     return load_agent(agent_dir / job.entry / job.variant, env)
@@ -395,7 +438,11 @@ def format_markdown(board: dict) -> str:
              "controllers); per seed = the mean for each training seed of an agent; "
              "measured RMSE is paper eq. (40); return IQM with its 95 % interval; max |u| and "
              "TV(u) in N·m; saturation = share of steps with a drive at its limit.", ""]
-    for track, entries in board["tracks"].items():
+    if board.get("reference"):
+        lines += [f"Rows marked *{COMMITTED}* are copied from the committed board, not "
+                  "recomputed.", ""]
+    for track in board["tracks"]:
+        entries = _rows(board, track)
         env_id, kwargs, seed0 = TRACKS[track]
         settings = "".join(f", {k}={v}" for k, v in kwargs.items())
         lines += [f"## Track `{track}`", "",
@@ -410,7 +457,7 @@ def format_markdown(board: dict) -> str:
             s = entries[name]
             lo, hi = s["rmse_true_mean_ci"]
             rlo, rhi = s["return_iqm_ci"]
-            per_seed = s["rmse_true_mean_per_variant_mm"]
+            per_seed = s.get("rmse_true_mean_per_variant_mm", {})
             seeds = " / ".join(f"{v:.3f}" for v in per_seed.values()) if len(per_seed) > 1 \
                 else "–"
             lines.append(
@@ -422,6 +469,20 @@ def format_markdown(board: dict) -> str:
             )
         lines.append("")
     return "\n".join(lines)
+
+
+#: Suffix of the reference rows a ``--policy`` board copies from the committed board.
+COMMITTED = "(committed)"
+#: The reference entry shown beside a user's policy.
+REFERENCE = "mpc-positional-point"
+
+
+def _rows(board: dict, track: str) -> dict:
+    """The summaries of one track, with the reference copied from the committed board."""
+    rows = dict(board["tracks"][track])
+    for name, summary in board.get("reference", {}).get(track, {}).items():
+        rows[f"{name} {COMMITTED}"] = summary
+    return rows
 
 
 def _fmt3(v) -> str:
@@ -436,11 +497,11 @@ def plot(board: dict):
     import matplotlib.pyplot as plt
 
     tracks = list(board["tracks"])
-    rows = max(len(entries) for entries in board["tracks"].values())
+    rows = max(len(_rows(board, t)) for t in tracks)
     fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * rows + 1.5),
                              squeeze=False)
     for ax, track in zip(axes[0], tracks, strict=True):
-        entries = board["tracks"][track]
+        entries = _rows(board, track)
         order = sorted(entries, key=lambda e: entries[e]["rmse_true_mean_mm"])[::-1]
         means = np.array([entries[e]["rmse_true_mean_mm"] for e in order])
         ci = np.array([entries[e]["rmse_true_mean_ci"] for e in order])
@@ -457,8 +518,10 @@ def plot(board: dict):
 
 # ----------------------------------------------------------------------------- main
 def build_jobs(entries: list[str], tracks: list[str], episodes: int, agents: dict,
-               users: list[str]) -> list[Job]:
+               users: list[tuple[str, str]] = ()) -> list[Job]:
+    """Every episode to run.  ``users`` are ``(spec, kwargs as canonical JSON)`` pairs."""
     jobs = []
+    users = [(spec, options, user_digest(spec, options)) for spec, options in users]
     for track in tracks:
         seed0 = TRACKS[track][2]
         seeds = range(seed0, seed0 + episodes)
@@ -467,8 +530,8 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int, agents: dic
                 jobs += [Job(entry, "", track, s) for s in seeds]
             elif entry in agents:
                 jobs += [Job(entry, run.name, track, s) for run in agents[entry] for s in seeds]
-        for spec in users:
-            jobs += [Job(f"user:{spec}", spec, track, s) for s in seeds]
+        for spec, options, digest in users:
+            jobs += [Job(f"user:{spec}", digest, track, s, options) for s in seeds]
     return jobs
 
 
@@ -549,7 +612,12 @@ def committed_jobs(committed: dict) -> tuple[list[Job], list[str]]:
                 problems.append(f"{entry}/{track}: summary without variants")
                 continue
             seed0 = TRACKS[track][2]
-            jobs += [Job(entry, v, track, s) for v in variants for s in range(seed0, seed0 + n)]
+            options = ""
+            if entry.startswith("user:"):
+                users = committed["meta"].get("user_policies") or {}
+                options = (users.get(entry) or {}).get("options", "")
+            jobs += [Job(entry, v, track, s, options) for v in variants
+                     for s in range(seed0, seed0 + n)]
     return jobs, problems
 
 
@@ -609,6 +677,8 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
         board = assemble(expected, merged)
     except (KeyError, TypeError, ValueError) as exc:
         return [f"the committed episodes cannot be summarised: {exc!r}"]
+    if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
+        board["reference"] = committed["reference"]
     _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
     _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
     if committed_md is None:
@@ -682,18 +752,34 @@ def _write_board(board: dict, out: Path) -> str:
     return md
 
 
+def _user_name(specs: list[str]) -> str:
+    """A folder name for a user's board: the specs with path separators replaced."""
+    name = "+".join(re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(s).name if Path(s).exists() else s)
+                    .strip("-") for s in specs)
+    return name[:120] or "policy"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default: results; with --policy: "
+                             "results/user/<name>)")
     parser.add_argument("--agents", type=Path, default=Path("results/agents"))
     parser.add_argument("--tracks", default=",".join(TRACKS), help="comma-separated")
     parser.add_argument("--entries", default=None,
-                        help="comma-separated built-in or agent names (default: all)")
+                        help="comma-separated built-in or agent names (default: all; with "
+                             "--policy: none)")
     parser.add_argument("--episodes", type=_positive_int("--episodes"), default=EPISODES,
                         help="per track and seed")
     parser.add_argument("--policy", action="append", default=[],
-                        help="package.module:factory (called with the env) or a path to an "
-                             "SB3 model file or training run; may be repeated")
+                        help="package.module:factory (called as factory(env, **kwargs)) or a "
+                             "path to an SB3 model file or training run; may be repeated")
+    parser.add_argument("--policy-kwargs", default="{}",
+                        help="JSON object of keyword arguments for the --policy factories")
+    parser.add_argument("--fresh", action="store_true",
+                        help="re-run the --policy episodes even if cached records exist")
+    parser.add_argument("--committed", type=Path, default=Path("results/leaderboard.json"),
+                        help=f"committed board whose {REFERENCE} row a --policy board shows")
     parser.add_argument("--workers", type=_positive_int("--workers"), default=1)
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
@@ -711,13 +797,19 @@ def main(argv=None) -> int:
             parser.error(f"unknown track {t!r}; choose from {', '.join(TRACKS)}")
     if len(set(tracks)) != len(tracks):
         parser.error(f"--tracks names a track twice: {args.tracks!r}")
+    if args.out is None:
+        args.out = (Path("results/user") / _user_name(args.policy) if args.policy and
+                    not args.check else Path("results"))
     for name in ("out", "agents"):
         path = getattr(args, name)
         if path.exists() and not path.is_dir():
             parser.error(f"--{name} {path} exists and is not a directory")
     agents = discover_agents(args.agents)
     known = list(BUILTIN) + list(agents)
-    entries = known if args.entries is None else [e for e in args.entries.split(",") if e]
+    if args.entries is not None:
+        entries = [e for e in args.entries.split(",") if e]
+    else:
+        entries = [] if args.policy else known
     if not entries and not args.policy:
         parser.error("--entries is empty")
     for e in entries:
@@ -727,22 +819,64 @@ def main(argv=None) -> int:
         parser.error(f"--entries names an entry twice: {args.entries!r}")
     for spec in args.policy:
         _validate_policy_spec(parser, spec)
+    try:
+        kwargs = json.loads(args.policy_kwargs)
+    except ValueError as exc:
+        parser.error(f"--policy-kwargs is not JSON: {exc}")
+    if not isinstance(kwargs, dict):
+        parser.error(f"--policy-kwargs must be a JSON object, got {args.policy_kwargs!r}")
+    options = json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
+    if args.policy and not args.check and (
+            args.out.resolve() == args.committed.resolve().parent):
+        parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
+                     "--policy board is written elsewhere (default results/user/<name>)")
     json_path = args.out / "leaderboard.json"
 
     if args.check:
         return _run_check(args, json_path, tracks, entries, agents)
 
-    jobs = build_jobs(entries, tracks, args.episodes, agents, args.policy)
+    jobs = build_jobs(entries, tracks, args.episodes, agents,
+                      [(spec, options) for spec in args.policy])
     tic = time.perf_counter()
     runs_dir = args.out / "leaderboard_runs"
+    if args.fresh:
+        for job in jobs:
+            if job.entry.startswith("user:"):
+                path = runs_dir / f"{job.key}.json"
+                if path.is_file():
+                    path.unlink()
     records = run_jobs(jobs, runs_dir, args.agents, args.workers, not args.no_progress)
     board = assemble(jobs, records)
+    users = {j.entry: {"spec": j.entry.removeprefix("user:"), "options": j.options,
+                       "digest": j.variant} for j in jobs if j.entry.startswith("user:")}
     board["meta"] = {**metadata(), "episodes_per_seed": args.episodes,
                      "wall_time_s": time.perf_counter() - tic,
                      "descriptions": {e: BUILTIN[e][0] if e in BUILTIN else
                                       AGENT_NAMES.get(e, e) for e in entries}}
+    if users:
+        board["meta"]["user_policies"] = users
+        reference = _committed_reference(args.committed, tracks, entries)
+        if reference:
+            board["reference"] = reference
+            board["meta"]["reference_from"] = str(args.committed)
     print(_write_board(board, args.out))
     return 0
+
+
+def _committed_reference(path: Path, tracks: list[str], entries: list[str]) -> dict:
+    """The committed board's reference row per track (unless it is being recomputed)."""
+    if REFERENCE in entries:
+        return {}
+    try:
+        committed = json.loads(path.read_text())
+        rows = {t: {REFERENCE: committed["tracks"][t][REFERENCE]} for t in tracks
+                if REFERENCE in committed.get("tracks", {}).get(t, {})}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        print(f"no reference row: {path} cannot be read ({exc})", file=sys.stderr)
+        return {}
+    required = {"rmse_true_mean_mm", "rmse_true_mean_ci", "rmse_true_mm", "return_iqm"}
+    return {t: r for t, r in rows.items() if isinstance(r[REFERENCE], dict)
+            and required <= set(r[REFERENCE])}
 
 
 def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],

@@ -253,7 +253,7 @@ def test_user_policy_is_ranked(tmp_path, agents_dir, board, monkeypatch):
     user = f"user:{USER_SPEC}"
     assert set(paper) == {"zero", user}
     assert paper[user]["runs"] == EPISODES
-    assert paper[user]["variants"] == [USER_SPEC]
+    assert paper[user]["variants"] == [leaderboard.user_digest(USER_SPEC)]
     # Zero torque is zero torque: the user's policy scores exactly like the built-in floor.
     for key in ("rmse_true_mm", "return_iqm", "failure_rate", "tv_u"):
         assert paper[user][key] == board["tracks"]["paper"]["zero"][key], key
@@ -270,6 +270,100 @@ def test_user_policy_without_predict_is_rejected(tmp_path, agents_dir, monkeypat
 
 def make_no_policy(env):
     return object()
+
+
+USER_MODULE = """
+import numpy as np
+
+
+class Constant:
+    def __init__(self, level):
+        self.level = level
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.full(4, self.level, dtype=np.float32), state
+
+
+def make(env, level=0.0):
+    return Constant(level)
+"""
+
+
+@pytest.fixture
+def user_module(tmp_path, monkeypatch):
+    """A user's policy module on the import path, in a file the test can edit."""
+    name = f"userpolicy_{tmp_path.name.replace('-', '_')}"
+    path = tmp_path / f"{name}.py"
+    path.write_text(USER_MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return name, path
+
+
+def test_policy_board_holds_the_user_and_the_committed_reference(
+        user_module, board_dir, agents_dir, tmp_path, monkeypatch, counting):
+    """Issue 10 §5: only the user's entry runs, beside the committed reference row; the
+    default output is results/user/<name>/ (relative to the working directory); the
+    committed board is not touched."""
+    name, _ = user_module
+    committed = {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()}
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    spec = f"{name}:make"
+    assert leaderboard.main(["--policy", spec, "--agents", str(agents_dir), "--tracks", "paper",
+                             "--episodes", "1", "--no-progress",
+                             "--committed", str(board_dir / "leaderboard.json")]) == 0
+    out = work / "results" / "user" / f"{name}-make"
+    board = json.loads((out / "leaderboard.json").read_text())
+    assert list(board["tracks"]["paper"]) == [f"user:{spec}"]
+    assert {k.split("/")[0] for k in counting.ran} == {f"user:{spec}"}
+    reference = json.loads((board_dir / "leaderboard.json").read_text())["tracks"]["paper"][
+        "mpc-positional-point"]
+    assert board["reference"] == {"paper": {"mpc-positional-point": reference}}
+    md = (out / "leaderboard.md").read_text()
+    assert "mpc-positional-point (committed)" in md and f"user:{spec}" in md
+    assert {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()} == committed
+    # The user board checks like any other (the reference row is shown, not recomputed).
+    assert leaderboard.main(["--out", str(out), "--agents", str(agents_dir), "--check",
+                             "--no-progress"]) == 0
+
+
+def test_policy_board_never_goes_onto_the_committed_board(user_module, board_dir, agents_dir):
+    before = (board_dir / "leaderboard.json").read_bytes()
+    with pytest.raises(SystemExit):
+        leaderboard.main(["--policy", f"{user_module[0]}:make", "--out", str(board_dir),
+                          "--committed", str(board_dir / "leaderboard.json"),
+                          "--agents", str(agents_dir), "--no-progress"])
+    assert (board_dir / "leaderboard.json").read_bytes() == before
+
+
+def test_policy_cache_follows_the_source_and_the_kwargs(user_module, agents_dir, tmp_path,
+                                                        counting):
+    name, path = user_module
+    out = tmp_path / "user"
+
+    def run(*extra):
+        counting.ran.clear()
+        assert leaderboard.main(["--policy", f"{name}:make", "--out", str(out), "--agents",
+                                 str(agents_dir), "--tracks", "paper", "--episodes", "2",
+                                 "--no-progress", *extra]) == 0
+        return len(counting.ran)
+
+    assert run() == 2
+    assert run() == 0  # cached
+    assert run("--fresh") == 2  # cache ignored
+    assert run("--policy-kwargs", '{"level": 0.1}') == 2  # other kwargs, other records
+    assert run("--policy-kwargs", '{"level": 0.1}') == 0
+    path.write_text(USER_MODULE + "\n# edited\n")
+    assert run() == 2  # the source changed: its old records are not reused
+
+
+@pytest.mark.parametrize("kwargs", ["[1]", "{oops", "3"])
+def test_policy_kwargs_must_be_a_json_object(kwargs, user_module, agents_dir, tmp_path):
+    with pytest.raises(SystemExit):
+        leaderboard.main(["--policy", f"{user_module[0]}:make", "--policy-kwargs", kwargs,
+                          "--out", str(tmp_path / "o"), "--agents", str(agents_dir)])
+    assert not (tmp_path / "o").exists()
 
 
 # ----------------------------------------------------------------------------- resume
