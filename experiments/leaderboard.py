@@ -2,22 +2,29 @@
 
 Ranks every policy — the MPC variants of Table 1, MPC with ``optimal`` selection, MPC with a
 Kalman filter, computed-torque control, the zero and random floors, every committed agent
-under ``results/agents`` (aggregated over its training seeds), and any ``--policy`` of the
-user's — on three tracks with fixed evaluation seeds that no training run uses:
+under ``results/agents`` (aggregated over its training seeds) — on three tracks with fixed
+evaluation seeds that no training run uses:
 
 * ``paper``    — the paper reference, 20 noise seeds;
 * ``heldout``  — 20 random references (``PKMTrackRandom-v0`` seeds);
 * ``mismatch`` — the paper reference with every mass of the simulated machine +20 % while
   the model-based policies keep the nominal model.
 
-Every episode is one record, written atomically under ``<out>/leaderboard_runs/``; a run that
-is interrupted resumes from the records on disk.  The summary goes to
-``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the
-mean true RMSE) and ``<out>/leaderboard.png``.  ``--check`` recomputes a subset and compares
-it with the committed JSON, exiting 1 with a readable diff when they disagree.
+Every episode is one record, written atomically under ``<out>/leaderboard_runs/`` after
+:func:`validate_record` accepted it; a run that is interrupted resumes from the valid records
+on disk (an invalid one is reported, moved aside and re-run).  The summary goes to
+``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the mean
+true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
+complete.  ``--check`` recomputes a subset of the episodes, every summary and the Markdown,
+and exits 1 with a readable diff when anything disagrees.
+
+``--policy package.module:factory`` evaluates only the user's policy (``factory(env,
+**kwargs)`` with ``--policy-kwargs``), beside the reference row copied from the committed
+board, into ``results/user/<name>/`` (never onto the committed board); its records are
+cached under a digest of the factory's source file and the kwargs (``--fresh`` re-runs).
 
     python -m experiments.leaderboard --workers 2
-    python -m experiments.leaderboard --policy mypkg.mymodule:make_policy
+    python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
     python -m experiments.leaderboard --check
 """
 
@@ -646,15 +653,20 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
                 if isinstance(r, dict) and isinstance(r.get("job"), str):
                     stored[r["job"]] = r
     merged: dict[str, dict] = {}
+    malformed = []
     for job in expected:
         old = stored.get(job.key)
         if old is None:
             diffs.append(f"{job.key}: missing from the committed episodes")
         elif set(old) != set(EPISODE_FIELDS):
-            diffs.append(f"{job.key}: committed episode has fields {sorted(old)}, "
-                         f"expected {sorted(EPISODE_FIELDS)}")
+            malformed.append(job.key)
         else:
             merged[job.key] = old
+    if malformed:
+        fields = sorted(set(EPISODE_FIELDS) ^ set(stored[malformed[0]]))
+        diffs.append(f"{len(malformed)} committed episode(s), e.g. {malformed[0]}, differ from "
+                     f"the episode format in field(s) {', '.join(fields)} (a board from an "
+                     "older version? regenerate it)")
     extra = set(stored) - {j.key for j in expected}
     diffs += [f"{key}: a committed episode no summary accounts for" for key in sorted(extra)]
     for job in jobs:
@@ -879,6 +891,10 @@ def _committed_reference(path: Path, tracks: list[str], entries: list[str]) -> d
             and required <= set(r[REFERENCE])}
 
 
+#: Differences ``--check`` prints (it counts all of them).
+MAX_DIFFS = 40
+
+
 def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
                agents: dict) -> int:
     if not json_path.is_file():
@@ -917,7 +933,9 @@ def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
                         if not problems else [])
     if diffs:
         print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
-        print("\n".join(f"  {d}" for d in diffs))
+        print("\n".join(f"  {d}" for d in diffs[:MAX_DIFFS]))
+        if len(diffs) > MAX_DIFFS:
+            print(f"  ... and {len(diffs) - MAX_DIFFS} more")
         return 1
     print(f"--check passed: {len(jobs)} episodes agree with {json_path}, and every summary "
           f"number of {json_path.name} and {md_path.name} agrees with its episodes")

@@ -410,3 +410,21 @@ def test_two_workers_give_the_same_numbers(board, agents_dir, tmp_path):
     assert code == 0
     parallel = json.loads((tmp_path / "leaderboard.json").read_text())
     assert deterministic_view(parallel) == deterministic_view(board)
+
+
+def test_run_episode_callback_sees_every_step_before_it_is_applied():
+    """The hook the figures use: one call per predict, with that step's MPC diagnostics."""
+    from controllers.policies import MPCPolicy
+    from experiments.evaluation import run_episode
+
+    env = gym.make("PKMTrack-v0")
+    policy = MPCPolicy.from_env(env)
+    seen = []
+    rec = run_episode(env, policy, seed=1, callback=lambda step, diag: seen.append(
+        (step, diag.cost, diag.torque.copy())))
+    assert [k for k, _, _ in seen] == list(range(len(rec.reward)))
+    np.testing.assert_array_equal([c for _, c, _ in seen], rec.cost)
+    # The torque the MPC chose at step k is the torque the env applied at step k (up to the
+    # float32 action the env takes).
+    np.testing.assert_allclose(np.array([u for _, _, u in seen]), rec.torque, rtol=1e-6,
+                               atol=0)
