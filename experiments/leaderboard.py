@@ -64,6 +64,10 @@ TRACKS = {
     "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}, 30_000),
 }
 EPISODES = 20
+#: Per-axis scale of the headline metric: the env's default ``error_scale`` (x, y [m], φ [rad]),
+#: the same scale its reward uses.  The mean over axes of RMSE_i / ERROR_SCALE_i is
+#: dimensionless: no metric here averages metres with radians.
+ERROR_SCALE = (5e-3, 5e-3, 1e-2)
 #: Metrics that do not depend on timing; ``--check`` compares these.
 DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
                  "length", "failed")
@@ -409,20 +413,20 @@ def summarize(episodes: list[dict]) -> dict:
     if not episodes:
         raise ValueError("summarize: no episodes")
     true = np.array([r["rmse_true"] for r in episodes])  # (episodes, 3) [m, m, rad]
-    mean_true_mm = 1e3 * true.mean(axis=1)
+    scaled = (true / np.asarray(ERROR_SCALE)).mean(axis=1)  # dimensionless, per episode
     returns = np.array([r["return"] for r in episodes], dtype=float)
     per_variant: dict[str, list[float]] = {}
-    for r, m in zip(episodes, mean_true_mm, strict=True):
+    for r, m in zip(episodes, scaled, strict=True):
         per_variant.setdefault(r["variant"], []).append(float(m))
     return {
         "runs": len(episodes),
         "variants": sorted(per_variant),
         "rmse_true_mm": (1e3 * true.mean(axis=0)).tolist(),
-        "rmse_true_mean_mm": float(mean_true_mm.mean()),
-        "rmse_true_mean_ci": list(stratified_bootstrap(score_matrix(episodes, mean_true_mm),
-                                                       np.mean)),
-        "rmse_true_mean_per_variant_mm": {v: float(np.mean(ms))
-                                          for v, ms in sorted(per_variant.items())},
+        "rmse_true_scaled": float(scaled.mean()),
+        "rmse_true_scaled_ci": list(stratified_bootstrap(score_matrix(episodes, scaled),
+                                                         np.mean)),
+        "rmse_true_scaled_per_variant": {v: float(np.mean(ms))
+                                         for v, ms in sorted(per_variant.items())},
         "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in episodes])
                              .mean(axis=0)).tolist(),
         "return_iqm": iqm(returns),
@@ -436,13 +440,46 @@ def summarize(episodes: list[dict]) -> dict:
     }
 
 
+#: The anchors of the normalised score (D4RL's convention): 0 = this entry's mean return ...
+SCORE_ZERO = "zero"
+# ... and 100 = the reference MPC's (REFERENCE, below).
+
+
+def add_scores(board: dict, anchors: dict | None = None) -> None:
+    """Give every summary a ``score`` = 100 (R - R_zero) / (R_ref - R_zero), R the mean
+    return on that track, R_zero of the zero-torque policy, R_ref of the reference MPC.
+
+    The anchors come from the board's own rows when both are on it, else from ``anchors``
+    (``{track: {"zero": R_zero, "reference": R_ref}}``, e.g. of the committed board); they
+    are stored in ``board["score_anchors"]``.  Without anchors the score is None.
+    """
+    board["score_anchors"] = {}
+    for track, entries in board["tracks"].items():
+        rows = _rows(board, track)
+        if SCORE_ZERO in rows and REFERENCE in rows:
+            anchor = {"zero": rows[SCORE_ZERO]["return_mean"],
+                      "reference": rows[REFERENCE]["return_mean"]}
+        else:
+            anchor = (anchors or {}).get(track)
+        if anchor is not None:
+            board["score_anchors"][track] = anchor
+        span = None if anchor is None else anchor["reference"] - anchor["zero"]
+        for summary in entries.values():
+            summary["score"] = None if not span else float(
+                100.0 * (summary["return_mean"] - anchor["zero"]) / span)
+
+
 # ----------------------------------------------------------------------------- output
 def format_markdown(board: dict) -> str:
     lines = ["# PKMTrack leaderboard", "",
              "Produced by `python -m experiments.leaderboard`.  True-output RMSE per axis "
-             "(mm, mm, mrad) and their mean with a 95 % stratified-bootstrap interval "
-             "(rliable's convention: resampling training seeds for agents, noise seeds for "
-             "controllers); per seed = the mean for each training seed of an agent; "
+             "(mm, mm, mrad); *scaled* = the mean over the axes of RMSE / error_scale "
+             f"(error_scale = {', '.join(f'{1e3 * s:g}' for s in ERROR_SCALE)} mm, mm, mrad, "
+             "the env's reward scale), with a 95 % stratified-bootstrap interval (rliable's "
+             "convention: resampling training seeds for agents, noise seeds for "
+             "controllers); per seed = the scaled RMSE of each training seed of an agent; "
+             f"score = 100 (R - R_zero) / (R_ref - R_zero) of the mean return R (D4RL's "
+             f"normalisation: 0 = `{SCORE_ZERO}`, 100 = `{REFERENCE}`); "
              "measured RMSE is paper eq. (40); return IQM with its 95 % interval; max |u| and "
              "TV(u) in N·m; saturation = share of steps with a drive at its limit.", ""]
     if board.get("reference"):
@@ -454,22 +491,23 @@ def format_markdown(board: dict) -> str:
         settings = "".join(f", {k}={v}" for k, v in kwargs.items())
         lines += [f"## Track `{track}`", "",
                   f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
-                  "| # | entry | true RMSE x, y, φ | mean [95 % CI] | per seed "
+                  "| # | entry | true RMSE x, y, φ | scaled [95 % CI] | per seed | score "
                   "| measured RMSE x, y, φ "
                   "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | failures "
                   "| compute [µs] | runs |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-        order = sorted(entries, key=lambda e: entries[e]["rmse_true_mean_mm"])
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        order = sorted(entries, key=lambda e: entries[e]["rmse_true_scaled"])
         for rank, name in enumerate(order, 1):
             s = entries[name]
-            lo, hi = s["rmse_true_mean_ci"]
+            lo, hi = s["rmse_true_scaled_ci"]
             rlo, rhi = s["return_iqm_ci"]
-            per_seed = s.get("rmse_true_mean_per_variant_mm", {})
-            seeds = " / ".join(f"{v:.3f}" for v in per_seed.values()) if len(per_seed) > 1 \
+            per_seed = s.get("rmse_true_scaled_per_variant", {})
+            seeds = " / ".join(f"{v:.4f}" for v in per_seed.values()) if len(per_seed) > 1 \
                 else "–"
+            score = "–" if s.get("score") is None else f"{s['score']:.1f}"
             lines.append(
                 f"| {rank} | {name} | {_fmt3(s['rmse_true_mm'])} | "
-                f"{s['rmse_true_mean_mm']:.3f} [{lo:.3f}, {hi:.3f}] | {seeds} | "
+                f"{s['rmse_true_scaled']:.4f} [{lo:.4f}, {hi:.4f}] | {seeds} | {score} | "
                 f"{_fmt3(s['rmse_measured_mm'])} | {s['return_iqm']:.1f} [{rlo:.1f}, {rhi:.1f}] | "
                 f"{s['max_abs_u']:.3g} | {s['tv_u']:.3g} | {100 * s['saturation']:.0f} % | "
                 f"{100 * s['failure_rate']:.0f} % | {s['median_compute_us']:.0f} | {s['runs']} |"
@@ -496,8 +534,28 @@ def _fmt3(v) -> str:
     return ", ".join(f"{x:.3f}" for x in v)
 
 
+#: Colours of the figure, one per family of entries.
+FAMILIES = {"set-filter MPC": "C0", "Kalman MPC": "C1", "classical": "C2", "learned": "C3",
+            "trivial": "0.5", "user": "C4"}
+
+
+def family(entry: str) -> str:
+    """The family of an entry (a key of :data:`FAMILIES`)."""
+    entry = entry.removesuffix(f" {COMMITTED}")
+    if entry.startswith("user:"):
+        return "user"
+    if entry in ("zero", "random"):
+        return "trivial"
+    if entry in AGENT_NAMES:
+        return "learned"
+    if entry.startswith("mpc-"):
+        return "Kalman MPC" if "kalman" in entry else "set-filter MPC"
+    return "classical"
+
+
 def plot(board: dict):
-    """The board as a matplotlib figure (one panel per track); the caller saves it."""
+    """The board as a matplotlib figure (one panel per track, one colour per family, the
+    95 % intervals as bars); the caller saves it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -509,16 +567,23 @@ def plot(board: dict):
                              squeeze=False)
     for ax, track in zip(axes[0], tracks, strict=True):
         entries = _rows(board, track)
-        order = sorted(entries, key=lambda e: entries[e]["rmse_true_mean_mm"])[::-1]
-        means = np.array([entries[e]["rmse_true_mean_mm"] for e in order])
-        ci = np.array([entries[e]["rmse_true_mean_ci"] for e in order])
+        order = sorted(entries, key=lambda e: entries[e]["rmse_true_scaled"])[::-1]
+        means = np.array([entries[e]["rmse_true_scaled"] for e in order])
+        ci = np.array([entries[e]["rmse_true_scaled_ci"] for e in order])
         y = np.arange(len(order))
-        ax.errorbar(means, y, xerr=[means - ci[:, 0], ci[:, 1] - means], fmt="o", capsize=3)
+        shown = set()
+        for k, name in enumerate(order):
+            fam = family(name)
+            ax.errorbar(means[k], y[k], xerr=[[means[k] - ci[k, 0]], [ci[k, 1] - means[k]]],
+                        fmt="o", capsize=3, color=FAMILIES[fam],
+                        label=None if fam in shown else fam)
+            shown.add(fam)
         ax.set_yticks(y, order, fontsize=8)
         ax.set_xscale("log")
-        ax.set_xlabel("mean true RMSE [mm / mrad] (log)")
+        ax.set_xlabel("mean over axes of true RMSE / error_scale (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
+    axes[0, -1].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     return fig
 
@@ -552,6 +617,19 @@ def assemble(jobs: list[Job], records: dict[str, dict]) -> dict:
     return {"tracks": {t: {e: summarize(rs) for e, rs in es.items()}
                        for t, es in episodes.items()},
             "episodes": episodes}
+
+
+def score_anchors_of(board: dict, tracks) -> dict:
+    """``{track: {"zero", "reference"}}`` mean returns of a (committed) board, where known."""
+    anchors = {}
+    for track in tracks:
+        rows = board.get("tracks", {}).get(track, {})
+        if SCORE_ZERO in rows and REFERENCE in rows:
+            anchors[track] = {"zero": rows[SCORE_ZERO]["return_mean"],
+                              "reference": rows[REFERENCE]["return_mean"]}
+        elif track in board.get("score_anchors", {}):
+            anchors[track] = board["score_anchors"][track]
+    return anchors
 
 
 # ----------------------------------------------------------------------------- --check
@@ -691,8 +769,11 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
         return [f"the committed episodes cannot be summarised: {exc!r}"]
     if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
         board["reference"] = committed["reference"]
+    add_scores(board, committed.get("score_anchors"))
     _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
     _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
+    _compare("score_anchors", committed.get("score_anchors"), board["score_anchors"], rtol,
+             diffs)
     if committed_md is None:
         diffs.append("leaderboard.md: missing")
     else:
@@ -859,6 +940,10 @@ def main(argv=None) -> int:
                     path.unlink()
     records = run_jobs(jobs, runs_dir, args.agents, args.workers, not args.no_progress)
     board = assemble(jobs, records)
+    # The committed board gives a --policy board its reference row, and any board without
+    # both score anchors on it the anchors of its scores.
+    committed = {} if {SCORE_ZERO, REFERENCE} <= set(entries) else _read_committed(
+        args.committed)
     users = {j.entry: {"spec": j.entry.removeprefix("user:"), "options": j.options,
                        "digest": j.variant} for j in jobs if j.entry.startswith("user:")}
     board["meta"] = {**metadata(), "episodes_per_seed": args.episodes,
@@ -867,28 +952,41 @@ def main(argv=None) -> int:
                                       AGENT_NAMES.get(e, e) for e in entries}}
     if users:
         board["meta"]["user_policies"] = users
-        reference = _committed_reference(args.committed, tracks, entries)
+        reference = _committed_reference(committed, tracks, entries)
         if reference:
             board["reference"] = reference
             board["meta"]["reference_from"] = str(args.committed)
+    add_scores(board, score_anchors_of(committed, tracks))
     print(_write_board(board, args.out))
     return 0
 
 
-def _committed_reference(path: Path, tracks: list[str], entries: list[str]) -> dict:
+def _read_committed(path: Path) -> dict:
+    """The committed board (for the reference row and the score anchors), or {}."""
+    try:
+        committed = json.loads(path.read_text())
+        if not isinstance(committed, dict):
+            raise ValueError("not a JSON object")
+        return committed
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        print(f"ignoring the committed board {path}: {exc}", file=sys.stderr)
+        return {}
+
+
+def _committed_reference(committed: dict, tracks: list[str], entries: list[str]) -> dict:
     """The committed board's reference row per track (unless it is being recomputed)."""
     if REFERENCE in entries:
         return {}
-    try:
-        committed = json.loads(path.read_text())
-        rows = {t: {REFERENCE: committed["tracks"][t][REFERENCE]} for t in tracks
-                if REFERENCE in committed.get("tracks", {}).get(t, {})}
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
-        print(f"no reference row: {path} cannot be read ({exc})", file=sys.stderr)
-        return {}
-    required = {"rmse_true_mean_mm", "rmse_true_mean_ci", "rmse_true_mm", "return_iqm"}
-    return {t: r for t, r in rows.items() if isinstance(r[REFERENCE], dict)
-            and required <= set(r[REFERENCE])}
+    required = {"rmse_true_scaled", "rmse_true_scaled_ci", "rmse_true_mm", "return_iqm",
+                "return_mean"}
+    rows = {}
+    for t in tracks:
+        row = committed.get("tracks", {}).get(t, {}).get(REFERENCE)
+        if isinstance(row, dict) and required <= set(row):
+            rows[t] = {REFERENCE: row}
+    return rows
 
 
 #: Differences ``--check`` prints (it counts all of them).

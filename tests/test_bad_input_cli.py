@@ -38,7 +38,7 @@ FUZZ = settings(max_examples=25, deadline=None,
 def board_args(out: Path, agents: Path, *extra) -> list[str]:
     return ["--out", str(out), "--agents", str(agents), "--tracks", "paper", "--episodes",
             str(EPISODES), "--workers", "1", "--no-progress", "--entries", ",".join(ENTRIES),
-            *extra]
+            "--committed", str(agents / "no-committed-board.json"), *extra]
 
 
 def check_args(out: Path, agents: Path, *extra) -> list[str]:
@@ -114,10 +114,11 @@ def test_check_passes_on_the_untouched_board(board_copy, agents_dir, capsys):
 
 
 SUMMARY_EDITS = {
-    "rmse_true_mean_mm": lambda s: s.__setitem__("rmse_true_mean_mm",
-                                                 s["rmse_true_mean_mm"] * 1.001),
+    "rmse_true_scaled": lambda s: s.__setitem__("rmse_true_scaled",
+                                                s["rmse_true_scaled"] * 1.001),
     "rmse_true_mm": lambda s: s["rmse_true_mm"].__setitem__(2, 0.0),
-    "rmse_true_mean_ci": lambda s: s["rmse_true_mean_ci"].__setitem__(0, -1.0),
+    "rmse_true_scaled_ci": lambda s: s["rmse_true_scaled_ci"].__setitem__(0, -1.0),
+    "score": lambda s: s.__setitem__("score", 50.0),
     "return_iqm": lambda s: s.__setitem__("return_iqm", s["return_iqm"] + 0.5),
     "failure_rate": lambda s: s.__setitem__("failure_rate", 0.0),
     "median_compute_us": lambda s: s.__setitem__("median_compute_us", 1.0),
@@ -149,7 +150,7 @@ def test_check_fails_on_an_edited_markdown(edit, board_copy, agents_dir, capsys)
     k = next(i for i, line in enumerate(lines) if line.startswith("| 1 |"))
     if edit == "number":  # one digit of the mean RMSE
         cells = lines[k].split(" | ")
-        cells[3] = re.sub(r"\d(?=\.\d{3} \[)", lambda m: str((int(m[0]) + 1) % 10), cells[3])
+        cells[3] = re.sub(r"\d(?=\.\d+ \[)", lambda m: str((int(m[0]) + 1) % 10), cells[3])
         lines[k] = " | ".join(cells)
     elif edit == "row":
         del lines[k]

@@ -23,8 +23,8 @@ EPISODES = 2
 USER_SPEC = "tests.test_leaderboard:make_policy"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: Per-entry summary fields that do not depend on timing.
-DETERMINISTIC_SUMMARY = ("runs", "variants", "rmse_true_mm", "rmse_true_mean_mm",
-                         "rmse_true_mean_ci", "rmse_true_mean_per_variant_mm",
+DETERMINISTIC_SUMMARY = ("runs", "variants", "rmse_true_mm", "rmse_true_scaled",
+                         "rmse_true_scaled_ci", "rmse_true_scaled_per_variant", "score",
                          "rmse_measured_mm", "return_iqm", "return_iqm_ci", "return_mean",
                          "max_abs_u", "tv_u", "saturation", "failure_rate")
 
@@ -148,6 +148,14 @@ def test_json_structure(board):
         assert s["median_compute_us"] > 0
     assert paper["random"]["failure_rate"] == 1.0
     assert paper["mpc-positional-point"]["failure_rate"] == 0.0
+    # D4RL-normalised score of the mean return: 0 = zero torque, 100 = the reference MPC.
+    returns = {e: np.mean([r["return"] for r in board["episodes"]["paper"][e]]) for e in paper}
+    assert paper["zero"]["score"] == 0.0 and paper["mpc-positional-point"]["score"] == 100.0
+    assert paper["random"]["score"] == pytest.approx(
+        100 * (returns["random"] - returns["zero"])
+        / (returns["mpc-positional-point"] - returns["zero"]), rel=1e-12)
+    assert board["score_anchors"] == {"paper": {"zero": returns["zero"],
+                                                "reference": returns["mpc-positional-point"]}}
     assert max(paper["mpc-positional-point"]["rmse_true_mm"]) < 1.0
     meta = board["meta"]
     assert {"python", "numpy", "gymnasium", "pkm_track"} <= set(meta["versions"])
@@ -182,8 +190,10 @@ def test_episodes_section_matches_the_records(board, board_dir):
         # With two noise seeds a and b the bootstrap distribution of the mean (and of the
         # IQM, which is the mean of two values) is {a, (a+b)/2, b} with probabilities
         # 1/4, 1/2, 1/4: its 2.5 and 97.5 percentiles are min and max (P(miss) ~ 2000 * 2^-2000).
-        per_episode = [1e3 * np.mean(d["rmse_true"]) for d in disk]
-        assert s["rmse_true_mean_ci"] == pytest.approx([min(per_episode), max(per_episode)],
+        scale = np.array([5e-3, 5e-3, 1e-2])  # the env's documented default error_scale
+        per_episode = [np.mean(np.array(d["rmse_true"]) / scale) for d in disk]
+        assert s["rmse_true_scaled"] == pytest.approx(np.mean(per_episode), rel=1e-12)
+        assert s["rmse_true_scaled_ci"] == pytest.approx([min(per_episode), max(per_episode)],
                                                        rel=1e-12)
         assert s["return_iqm_ci"] == pytest.approx([min(returns), max(returns)], rel=1e-12)
 
@@ -197,7 +207,7 @@ def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
     paper = board["tracks"]["paper"]
     assert sorted(names) == sorted(ENTRIES)
     assert ranks == list(range(1, len(ENTRIES) + 1))
-    means = [paper[n]["rmse_true_mean_mm"] for n in names]
+    means = [paper[n]["rmse_true_scaled"] for n in names]
     assert means == sorted(means)
     assert names[0] == "mpc-positional-point"
     assert "## Track `paper`" in md
@@ -428,3 +438,15 @@ def test_run_episode_callback_sees_every_step_before_it_is_applied():
     # float32 action the env takes).
     np.testing.assert_allclose(np.array([u for _, _, u in seen]), rec.torque, rtol=1e-6,
                                atol=0)
+
+
+def test_error_scale_is_the_envs_default():
+    """The scaled RMSE divides by the env's default error_scale: an env given ERROR_SCALE
+    explicitly pays exactly the default env's rewards, and one given another scale does not."""
+    def rewards(**kwargs):
+        env = gym.make("PKMTrack-v0", **kwargs)
+        env.reset(seed=4)
+        return [env.step(np.full(4, 0.2, dtype=np.float32))[1] for _ in range(30)]
+
+    assert rewards(error_scale=leaderboard.ERROR_SCALE) == rewards()
+    assert rewards(error_scale=(5e-3, 5e-3, 2e-2)) != rewards()
