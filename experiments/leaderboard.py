@@ -485,7 +485,7 @@ def format_markdown(board: dict) -> str:
     if board.get("reference"):
         lines += [f"Rows marked *{COMMITTED}* are copied from the committed board, not "
                   "recomputed.", ""]
-    for track in board["tracks"]:
+    for track in _tracks_of(board):
         entries = _rows(board, track)
         env_id, kwargs, seed0 = TRACKS[track]
         settings = "".join(f", {k}={v}" for k, v in kwargs.items())
@@ -496,7 +496,7 @@ def format_markdown(board: dict) -> str:
                   "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | failures "
                   "| compute [µs] | runs |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-        order = sorted(entries, key=lambda e: entries[e]["rmse_true_scaled"])
+        order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))
         for rank, name in enumerate(order, 1):
             s = entries[name]
             lo, hi = s["rmse_true_scaled_ci"]
@@ -520,6 +520,11 @@ def format_markdown(board: dict) -> str:
 COMMITTED = "(committed)"
 #: The reference entry shown beside a user's policy.
 REFERENCE = "mpc-positional-point"
+
+
+def _tracks_of(board: dict) -> list[str]:
+    """The board's tracks in :data:`TRACKS` order (a JSON file returns its keys sorted)."""
+    return [t for t in TRACKS if t in board["tracks"]]
 
 
 def _rows(board: dict, track: str) -> dict:
@@ -561,30 +566,31 @@ def plot(board: dict):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tracks = list(board["tracks"])
+    tracks = _tracks_of(board)
     rows = max(len(_rows(board, t)) for t in tracks)
     fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * rows + 1.5),
                              squeeze=False)
+    handles: dict = {}
     for ax, track in zip(axes[0], tracks, strict=True):
         entries = _rows(board, track)
-        order = sorted(entries, key=lambda e: entries[e]["rmse_true_scaled"])[::-1]
+        order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))[::-1]
         means = np.array([entries[e]["rmse_true_scaled"] for e in order])
         ci = np.array([entries[e]["rmse_true_scaled_ci"] for e in order])
         y = np.arange(len(order))
-        shown = set()
         for k, name in enumerate(order):
             fam = family(name)
-            ax.errorbar(means[k], y[k], xerr=[[means[k] - ci[k, 0]], [ci[k, 1] - means[k]]],
-                        fmt="o", capsize=3, color=FAMILIES[fam],
-                        label=None if fam in shown else fam)
-            shown.add(fam)
+            handles[fam] = ax.errorbar(
+                means[k], y[k], xerr=[[means[k] - ci[k, 0]], [ci[k, 1] - means[k]]], fmt="o",
+                capsize=3, color=FAMILIES[fam])
         ax.set_yticks(y, order, fontsize=8)
         ax.set_xscale("log")
         ax.set_xlabel("mean over axes of true RMSE / error_scale (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
-    axes[0, -1].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    names = [f for f in FAMILIES if f in handles]
+    fig.legend([handles[f] for f in names], names, loc="lower center", ncol=len(names),
+               fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.3 / fig.get_figheight(), 1, 1))
     return fig
 
 
@@ -680,7 +686,8 @@ def committed_jobs(committed: dict) -> tuple[list[Job], list[str]]:
     if not _is_int(n) or n < 1:
         return [], [f"the committed meta.episodes_per_seed is {n!r}, not a positive integer"]
     jobs = []
-    for track in sorted(set(tracks) | set(episodes)):
+    present = set(tracks) | set(episodes)  # in TRACKS order: JSON keys come back sorted
+    for track in [t for t in TRACKS if t in present] + sorted(present - set(TRACKS)):
         if track not in TRACKS:
             problems.append(f"track {track!r}: not a track of this leaderboard")
             continue

@@ -36,7 +36,9 @@ FUZZ = settings(max_examples=25, deadline=None,
 
 
 def board_args(out: Path, agents: Path, *extra) -> list[str]:
-    return ["--out", str(out), "--agents", str(agents), "--tracks", "paper", "--episodes",
+    # Two tracks, not in alphabetical order: the JSON's keys come back sorted.
+    return ["--out", str(out), "--agents", str(agents), "--tracks", "paper,heldout",
+            "--episodes",
             str(EPISODES), "--workers", "1", "--no-progress", "--entries", ",".join(ENTRIES),
             "--committed", str(agents / "no-committed-board.json"), *extra]
 
@@ -110,7 +112,7 @@ def edit_json(out: Path, edit) -> None:
 def test_check_passes_on_the_untouched_board(board_copy, agents_dir, capsys):
     code, out = run_check(board_copy, agents_dir, capsys, "--check-episodes", "2")
     assert code == 0, out
-    assert f"--check passed: {len(ENTRIES) * EPISODES} episodes" in out
+    assert f"--check passed: {len(ENTRIES) * EPISODES * 2} episodes" in out
 
 
 SUMMARY_EDITS = {
