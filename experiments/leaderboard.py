@@ -240,7 +240,7 @@ def _is_real(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def validate_record(record, job: Job) -> dict:
+def validate_record(job: Job, record) -> dict:
     """Check that ``record`` is a complete, plausible episode record of ``job``.
 
     Returns the record; raises ``ValueError`` naming the first offending field otherwise.
@@ -249,7 +249,8 @@ def validate_record(record, job: Job) -> dict:
     TV and compute time; saturation in [0, 1]; ``1 ≤ length ≤`` the track's episode steps,
     and a full episode unless ``failed`` (which must agree with ``termination``);
     ``0 ≤ return ≤ length`` (every reward is in [0, 1]).  The job runner calls this on every
-    record before writing it, and on every record file before counting it.
+    record before writing it, and on every record file before counting it; the argument
+    order is that of ``experiments.campaign``'s ``validate(job, record)``.
     """
     if not isinstance(record, dict):
         raise ValueError(f"record must be a JSON object, got {type(record).__name__}")
@@ -311,7 +312,7 @@ def read_record(path: Path, job: Job) -> dict | None:
     try:
         if path.is_dir():
             raise ValueError("a directory is in its place")
-        return validate_record(json.loads(path.read_text()), job)
+        return validate_record(job, json.loads(path.read_text()))
     except (OSError, ValueError, UnicodeDecodeError) as exc:
         aside = path.with_name(path.name + ".invalid")
         k = 1
@@ -331,7 +332,7 @@ def run_job(job: Job, runs_dir: str, agent_dir: str) -> dict:
     record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
               "variant": job.variant, **episode_metrics(run_episode(env, policy, seed=job.seed))}
     env.close()
-    validate_record(record, job)
+    validate_record(job, record)
     write_json_atomic(Path(runs_dir) / f"{job.key}.json", record)
     return record
 

@@ -57,9 +57,9 @@ class CountingRunJob:
         self.ran: list[str] = []
         self._real = leaderboard.run_job
 
-    def __call__(self, job, runs_dir, agent_dir):
+    def __call__(self, job, *args, **kwargs):
         self.ran.append(job.key)
-        return self._real(job, runs_dir, agent_dir)
+        return self._real(job, *args, **kwargs)
 
 
 @pytest.fixture
@@ -374,11 +374,26 @@ def test_invalid_record_is_reported_and_rerun(case, board_copy, board_dir, agent
     again = json.loads((board_copy / "leaderboard.json").read_text())
     original = json.loads((board_dir / "leaderboard.json").read_text())
     assert deterministic(again) == deterministic(original)  # the bad record never counted
-    assert validate_record(json.loads(path.read_text()), Job("zero", "", "paper", SEED0))
+    assert validate_record(Job("zero", "", "paper", SEED0), json.loads(path.read_text()))
+
+
+@pytest.mark.parametrize("case", ["not json", "directory"])
+def test_read_record_moves_an_invalid_record_aside(case, tmp_path, capsys):
+    path = tmp_path / "run-1.json"
+    if case == "directory":
+        path.mkdir()
+        (path / "inside.txt").write_text("kept")
+    else:
+        path.write_text("{oops")
+    assert leaderboard.read_record(path, Job("zero", "", "paper", 1)) is None
+    assert f"invalid record {path}" in capsys.readouterr().err
     aside = path.with_name(path.name + ".invalid")
-    assert aside.exists()  # moved aside for inspection, not deleted
+    assert not path.exists() and aside.exists()  # kept for inspection, out of the way
     if case == "directory":
         assert (aside / "inside.txt").read_text() == "kept"
+    path.write_text("{oops")
+    assert leaderboard.read_record(path, Job("zero", "", "paper", 1)) is None
+    assert path.with_name(path.name + ".invalid-1").exists()  # never overwrites evidence
 
 
 @FUZZ
@@ -388,10 +403,10 @@ def test_invalid_record_is_reported_and_rerun(case, board_copy, board_dir, agent
 def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, value):
     _, good = _record(board_dir)
     job = Job("zero", "", "paper", SEED0)
-    validate_record(good, job)
+    validate_record(job, good)
     bad = {**good, field: value}
     try:
-        validate_record(bad, job)
+        validate_record(job, bad)
     except ValueError as exc:
         assert field in str(exc) or "termination" in str(exc) or "length" in str(exc)
         return
@@ -417,15 +432,19 @@ def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, v
         assert field != "return" or value <= good["length"]
 
 
-def test_validate_record_is_the_gate_before_writing(tmp_path, monkeypatch):
-    """run_job validates what the episode produced before writing it (the driver's check)."""
-    job = Job("zero", "", "paper", SEED0)
+def test_an_invalid_new_record_is_never_written(tmp_path, agents_dir, monkeypatch):
+    """The records a run produces pass the same schema before they are written."""
     real = leaderboard.episode_metrics
     monkeypatch.setattr(leaderboard, "episode_metrics",
                         lambda rec: {**real(rec), "rmse_true": [math.nan, 0.0, 0.0]})
-    with pytest.raises(ValueError, match="rmse_true"):
-        leaderboard.run_job(job, str(tmp_path), str(tmp_path))
-    assert not list(tmp_path.rglob("*.json"))
+    out = tmp_path / "o"
+    try:
+        code = leaderboard.main(board_args(out, agents_dir))
+    except ValueError as exc:
+        assert "rmse_true" in str(exc)
+        code = 1
+    assert code != 0
+    assert not list(out.rglob("*.json")) and not (out / "leaderboard.md").exists()
 
 
 # ============================================================================ item 6: predict

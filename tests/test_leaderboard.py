@@ -85,9 +85,9 @@ class CountingRunJob:
         self.ran: list[str] = []
         self._real = leaderboard.run_job
 
-    def __call__(self, job, runs_dir, agent_dir):
+    def __call__(self, job, *args, **kwargs):
         self.ran.append(job.key)
-        return self._real(job, runs_dir, agent_dir)
+        return self._real(job, *args, **kwargs)
 
 
 @pytest.fixture
