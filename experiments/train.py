@@ -201,8 +201,11 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
 
 def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
           eval_freq: int = 10_000, eval_episodes: int = 2, progress: bool = True,
-          env_kwargs: dict | None = None, overwrite: bool = False) -> Path:
+          env_kwargs: dict | None = None, hyperparams: dict | None = None,
+          overwrite: bool = False) -> Path:
     """Train one agent and write its run directory ``<out>/<algo>/seed<seed>``; returns it.
+
+    ``hyperparams`` override entries of the hyperparameter file (RL Zoo names and formats).
 
     Raises ``ValueError`` naming the argument — before any training — for an unknown
     ``algo`` or ``env_id``, a negative or non-integer ``seed``, ``timesteps``, ``eval_freq``
@@ -213,7 +216,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
         algo, env_id, seed, timesteps, out, eval_freq, eval_episodes, overwrite)
     out = Path(out)
     run_dir = run_directory(out, algo, seed)
-    hp = load_hyperparams(algo, env_id)
+    hp = {**load_hyperparams(algo, env_id), **(hyperparams or {})}
     if timesteps is None:  # RL Zoo writes it as a float (!!float 3e5)
         timesteps = _positive_int(int(float(hp["n_timesteps"])), "n_timesteps of the yml")
     hp.pop("n_timesteps", None)
