@@ -116,6 +116,10 @@ BUILTIN = {
     "zero": ("zero torque (floor)", _baseline("ZeroPolicy")),
     "random": ("uniform random actions (floor)", _baseline("RandomPolicy")),
 }
+if hasattr(importlib.import_module("controllers.baselines"), "TaskSpacePDPolicy"):
+    # The newcomer's classical PD of issue 10 (controllers.baselines, on the rivals branch).
+    BUILTIN["task-space-pd"] = ("task-space PD on filtered measurements, minimum-norm torques",
+                                _baseline("TaskSpacePDPolicy"))
 AGENT_NAMES = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "residual": "residual SAC on MPC"}
 
 
