@@ -256,51 +256,53 @@ def validate_record(job: Job, record) -> dict:
     record before writing it, and on every record file before counting it; the argument
     order is that of ``experiments.campaign``'s ``validate(job, record)``.
     """
+    def bad(why: str) -> ValueError:
+        return ValueError(f"record of {job.key}: {why}")
+
     if not isinstance(record, dict):
-        raise ValueError(f"record must be a JSON object, got {type(record).__name__}")
+        raise bad(f"must be a JSON object, got {type(record).__name__}")
     missing = sorted(RECORD_FIELDS - set(record))
     if missing:
-        raise ValueError(f"record lacks field(s) {', '.join(missing)}")
+        raise bad(f"lacks field(s) {', '.join(missing)}")
     extra = sorted(set(record) - RECORD_FIELDS)
     if extra:
-        raise ValueError(f"record has unknown field(s) {', '.join(extra)}")
+        raise bad(f"has unknown field(s) {', '.join(extra)}")
     for field, want in (("job", job.key), ("entry", job.entry), ("track", job.track),
                         ("variant", job.variant)):
         if record[field] != want:
-            raise ValueError(f"record {field} is {record[field]!r}, expected {want!r}")
+            raise bad(f"{field} is {record[field]!r}, expected {want!r}")
     if not _is_int(record["seed"]) or record["seed"] != job.seed:
-        raise ValueError(f"record seed is {record['seed']!r}, expected {job.seed}")
+        raise bad(f"seed is {record['seed']!r}, expected {job.seed}")
     for field in ("rmse_true", "rmse_measured"):
         v = record[field]
         if (not isinstance(v, list) or len(v) != 3
                 or not all(_is_real(x) and x >= 0 for x in v)):
-            raise ValueError(f"record {field} must be 3 finite values >= 0, got {v!r}")
+            raise bad(f"{field} must be 3 finite values >= 0, got {v!r}")
     for field in ("max_abs_u", "tv_u", "median_compute"):
         if not _is_real(record[field]) or record[field] < 0:
-            raise ValueError(f"record {field} must be finite and >= 0, got {record[field]!r}")
+            raise bad(f"{field} must be finite and >= 0, got {record[field]!r}")
     if not _is_real(record["saturation"]) or not 0 <= record["saturation"] <= 1:
-        raise ValueError(f"record saturation must be in [0, 1], got {record['saturation']!r}")
+        raise bad(f"saturation must be in [0, 1], got {record['saturation']!r}")
     steps = episode_steps(job.track)
     length = record["length"]
     if not _is_int(length) or not 1 <= length <= steps:
-        raise ValueError(f"record length must be an integer in [1, {steps}], got {length!r}")
+        raise bad(f"length must be an integer in [1, {steps}], got {length!r}")
     if not isinstance(record["failed"], bool):
-        raise ValueError(f"record failed must be true or false, got {record['failed']!r}")
+        raise bad(f"failed must be true or false, got {record['failed']!r}")
     if not isinstance(record["termination"], str) or record["failed"] != bool(
             record["termination"]):
-        raise ValueError(f"record termination {record['termination']!r} contradicts "
-                         f"failed={record['failed']}")
+        raise bad(f"termination {record['termination']!r} contradicts "
+                  f"failed={record['failed']}")
     if not record["failed"] and length != steps:
-        raise ValueError(f"record length {length} < {steps} steps, yet the episode did not fail")
+        raise bad(f"length {length} < {steps} steps, yet the episode did not fail")
     ret = record["return"]
     if not _is_real(ret) or not 0 <= ret <= length:
-        raise ValueError(f"record return must be in [0, length={length}], got {ret!r}")
+        raise bad(f"return must be in [0, length={length}], got {ret!r}")
     cost = record["mean_cost"]
     if cost is not None and (not _is_real(cost) or cost < 0):
-        raise ValueError(f"record mean_cost must be null or finite and >= 0, got {cost!r}")
+        raise bad(f"mean_cost must be null or finite and >= 0, got {cost!r}")
     if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
-        raise ValueError(f"record inconsistencies must be an integer >= 0, "
-                         f"got {record['inconsistencies']!r}")
+        raise bad(f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}")
     return record
 
 

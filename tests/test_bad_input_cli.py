@@ -476,8 +476,13 @@ def untrained(algo: str, obs_dim: int):
 
 
 @pytest.fixture(scope="module")
-def td3_model():
-    return untrained("td3", OBS_DIM * FRAMES)
+def models():
+    return {algo: untrained(algo, OBS_DIM * FRAMES) for algo in ("td3", "sac", "ppo")}
+
+
+@pytest.fixture(scope="module")
+def td3_model(models):
+    return models["td3"]
 
 
 def _observations(steps: int, seed: int = 0) -> list[np.ndarray]:
@@ -503,12 +508,13 @@ BAD_OBSERVATIONS = {
 }
 
 
+@pytest.mark.parametrize("algo", ["td3", "sac", "ppo"])
 @pytest.mark.parametrize("case", list(BAD_OBSERVATIONS))
-def test_agent_rejects_bad_observations_and_forgets_them(case, td3_model):
+def test_agent_rejects_bad_observations_and_forgets_them(case, algo, models):
     obs = _observations(5)
-    clean = AgentPolicy(td3_model, frame_stack=FRAMES)
+    clean = AgentPolicy(models[algo], frame_stack=FRAMES)
     expected = [clean.predict(o, episode_start=np.array([k == 0]))[0] for k, o in enumerate(obs)]
-    agent = AgentPolicy(td3_model, frame_stack=FRAMES)
+    agent = AgentPolicy(models[algo], frame_stack=FRAMES)
     actions = []
     for k, o in enumerate(obs):
         if k == 2:
