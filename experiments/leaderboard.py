@@ -1035,6 +1035,10 @@ def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
             problems.append(f"{entry}/{track}: cannot be recomputed (not a built-in entry, "
                             f"no agent under {args.agents})")
             continue
+        if entry in agents and group[0].variant not in {p.name for p in agents[entry]}:
+            problems.append(f"{entry}/{track}: cannot be recomputed (no run "
+                            f"{args.agents / entry / group[0].variant})")
+            continue
         jobs += group[:args.check_episodes]
     records = {}
     if jobs and not problems:

@@ -213,6 +213,11 @@ def test_check_fails_on_an_entry_it_cannot_recompute(board_copy, agents_dir, cap
     edit_json(board_copy, rename)
     code, out = run_check(board_copy, agents_dir, capsys)
     assert code == 1 and "sac/paper: cannot be recomputed" in out, out
+    # An agent of that name, but not the training run the board holds.
+    other = board_copy.parent / "agents"
+    (other / "sac" / "seed9").mkdir(parents=True)
+    code, out = run_check(board_copy, other, capsys)
+    assert code == 1 and "sac/paper: cannot be recomputed (no run" in out, out
 
 
 # ============================================================================ item 3: the CLI
