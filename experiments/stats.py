@@ -11,7 +11,13 @@ Scores are a matrix ``(runs, tasks)``.  rliable's convention, used by the leader
 
 The bootstrap resamples runs with replacement *independently within each task* (the
 stratified bootstrap), applies ``statistic`` to the resampled matrix and reports the
-percentile interval.
+percentile interval.  This is the resampling of rliable's ``StratifiedBootstrap``
+(``task_bootstrap=False``: one run index drawn per (run, task) cell, the task kept) and of
+its ``get_interval_estimates(..., method="percentile")``.  rliable itself is not used: it
+builds on ``arch``, which fails to import with pandas 3 (arch 7.2.0 + pandas 3.1.2:
+``TypeError: deprecate_kwarg() missing 1 required positional argument``); the tests check
+this implementation against the exact bootstrap distribution (enumerated) and against
+``scipy.stats.bootstrap``.
 """
 
 from __future__ import annotations
