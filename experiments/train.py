@@ -292,8 +292,11 @@ def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     old = None
     if run_dir.exists():
-        if not overwrite:  # it appeared while we trained
-            raise ValueError(f"run directory {run_dir} exists; pass --overwrite to replace it")
+        if not overwrite:  # it appeared while we trained: keep both, lose nothing
+            kept = Path(tempfile.mkdtemp(dir=run_dir.parent, prefix=f"{run_dir.name}.new-"))
+            os.replace(staging, kept)
+            raise ValueError(f"run directory {run_dir} appeared during training; the new run "
+                             f"is in {kept} (pass --overwrite to replace)")
         old = Path(tempfile.mkdtemp(dir=run_dir.parent, prefix=f".{run_dir.name}-old-"))
         os.replace(run_dir, old / run_dir.name)
     try:

@@ -679,3 +679,21 @@ def test_default_out_is_a_fresh_folder_outside_the_committed_agents():
     first, second = train_mod.default_out(), train_mod.default_out()
     assert first.parts[:2] == ("results", "runs") and first != second
     assert "agents" not in first.parts
+
+
+def test_a_run_that_appears_during_training_is_kept_and_so_is_the_new_one(tmp_path):
+    staging = tmp_path / ".staging"
+    staging.mkdir()
+    (staging / "model.zip").write_bytes(b"new")
+    run_dir = tmp_path / "sac" / "seed0"
+    run_dir.mkdir(parents=True)
+    (run_dir / "model.zip").write_bytes(b"old")
+    with pytest.raises(ValueError, match="appeared during training") as err:
+        train_mod._replace_directory(staging, run_dir, overwrite=False)
+    assert (run_dir / "model.zip").read_bytes() == b"old"
+    kept = Path(re.search(r"is in (\S+) \(", str(err.value))[1])
+    assert (kept / "model.zip").read_bytes() == b"new" and kept.parent == run_dir.parent
+    # With overwrite: the new run replaces the old one, and nothing else is left over.
+    train_mod._replace_directory(kept, run_dir, overwrite=True)
+    assert (run_dir / "model.zip").read_bytes() == b"new"
+    assert sorted(p.name for p in run_dir.parent.iterdir()) == ["seed0"]

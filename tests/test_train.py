@@ -305,3 +305,19 @@ def test_rl_zoo_accepts_our_hyperparameter_file(tmp_path):
     assert "Normalization activated" in text
     assert "Using 4 environments" in text
     assert list(model.parent.rglob("vecnormalize.pkl"))
+
+
+def test_overwrite_replaces_a_run_only_when_asked(tmp_path):
+    """Issue 12 item 13: a second run into the same folder is refused (nothing trained, the
+    first run intact) unless overwrite=True, which replaces it completely."""
+    first = _train("sac", tmp_path, 50)
+    meta = (first / "metadata.json").read_text()
+    with pytest.raises(ValueError, match="overwrite"):
+        _train("sac", tmp_path, 50)
+    assert (first / "metadata.json").read_text() == meta
+    again = train("sac", ENV_ID, seed=0, timesteps=60, out=tmp_path, eval_freq=BIG,
+                  eval_episodes=1, progress=False, overwrite=True)
+    assert again == first
+    assert json.loads((again / "metadata.json").read_text())["timesteps"] == 60
+    assert sorted(p.name for p in (tmp_path / "sac").iterdir()) == ["seed0"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
