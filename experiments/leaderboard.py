@@ -1040,6 +1040,16 @@ def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
                             f"{args.agents / entry / group[0].variant})")
             continue
         jobs += group[:args.check_episodes]
+    section = committed.get("tracks") if isinstance(committed.get("tracks"), dict) else {}
+    for entry, runs in agents.items():  # an agent's board row covers all its training runs
+        for track in tracks:
+            rows = section.get(track)
+            summary = rows.get(entry) if isinstance(rows, dict) else None
+            if isinstance(summary, dict) and sorted(summary.get("variants") or []) != sorted(
+                    p.name for p in runs):
+                problems.append(f"{entry}/{track}: the board aggregates runs "
+                                f"{summary.get('variants')}, {args.agents / entry} holds "
+                                f"{[p.name for p in runs]}")
     records = {}
     if jobs and not problems:
         with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:

@@ -218,6 +218,7 @@ def test_check_fails_on_an_entry_it_cannot_recompute(board_copy, agents_dir, cap
     (other / "sac" / "seed9").mkdir(parents=True)
     code, out = run_check(board_copy, other, capsys)
     assert code == 1 and "sac/paper: cannot be recomputed (no run" in out, out
+    assert "sac/paper: the board aggregates runs ['']" in out, out
 
 
 # ============================================================================ item 3: the CLI
