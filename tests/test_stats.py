@@ -114,3 +114,19 @@ def test_runs_are_the_unit_of_resampling():
 def test_stratified_bootstrap_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         stratified_bootstrap(statistic=np.mean, **kwargs)
+
+
+def test_issue_10_fixture_interval():
+    """SAC's committed per-episode RMSEs (3 training seeds x 20 episodes): resampling seeds
+    within episodes gives the interval issue 10 reports for rliable's convention,
+    [2.42, 3.19]; the transposed (old) unit gave the committed [2.796, 2.809]."""
+    import json
+    from pathlib import Path
+
+    data = json.loads((Path(__file__).parent / "data" / "sac_paper_rmse_mm.json").read_text())
+    scores = np.array(data["scores"])
+    assert scores.shape == (3, 20)
+    lo, hi = stratified_bootstrap(scores, np.mean, samples=20_000)
+    assert lo == pytest.approx(2.42, abs=0.03) and hi == pytest.approx(3.19, abs=0.03)
+    lo_t, hi_t = stratified_bootstrap(scores.T, np.mean, samples=20_000)
+    assert lo_t == pytest.approx(2.796, abs=0.003) and hi_t == pytest.approx(2.809, abs=0.003)
