@@ -752,8 +752,8 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
             diffs.append(f"{job.key}: missing from the committed episodes")
         elif set(old) != set(EPISODE_FIELDS):
             malformed.append(job.key)
-        else:
-            merged[job.key] = old
+        else:  # which episode it is comes from the job, never from the file
+            merged[job.key] = {**old, "job": job.key, "variant": job.variant, "seed": job.seed}
     if malformed:
         fields = sorted(set(EPISODE_FIELDS) ^ set(stored[malformed[0]]))
         diffs.append(f"{len(malformed)} committed episode(s), e.g. {malformed[0]}, differ from "

@@ -45,10 +45,18 @@ def _finite(values, name: str) -> np.ndarray:
     return x
 
 
-def iqm(values) -> float:
-    """Interquartile mean of all values: ``scipy.stats.trim_mean(x, 0.25)``, the mean of the
-    middle 50 % (rliable's recommended aggregate).  ``ValueError`` on empty or non-finite."""
-    return float(trim_mean(_finite(values, "values").ravel(), 0.25))
+def iqm(values, axis: int | None = None):
+    """Interquartile mean: ``scipy.stats.trim_mean(x, 0.25)``, the mean of the middle 50 %
+    (rliable's recommended aggregate) — of all values (a float), or along ``axis`` (an
+    array).  ``ValueError`` on empty or non-finite values."""
+    x = _finite(values, "values")
+    if axis is None:
+        return float(trim_mean(x.ravel(), 0.25))
+    return trim_mean(x, 0.25, axis=axis)
+
+
+#: Statistics with a form that reduces each row of a (replicates, values) stack at once.
+_VECTORISED: dict = {np.mean: lambda a: a.mean(axis=1), iqm: lambda a: iqm(a, axis=1)}
 
 
 def stratified_bootstrap(scores, statistic: Callable[[np.ndarray], float] = np.mean,
@@ -76,11 +84,12 @@ def stratified_bootstrap(scores, statistic: Callable[[np.ndarray], float] = np.m
         raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
     runs, tasks = x.shape
     rng = np.random.default_rng(seed)
-    cols = np.arange(tasks)
-    stats = np.empty(samples)
-    for b in range(samples):
-        rows = rng.integers(0, runs, size=(runs, tasks))  # runs resampled per task
-        stats[b] = statistic(x[rows, cols])
+    rows = rng.integers(0, runs, size=(samples, runs, tasks))  # runs resampled per task
+    resampled = x[rows, np.arange(tasks)]  # (samples, runs, tasks)
+    if statistic in _VECTORISED:  # one call over all replicates instead of `samples` calls
+        stats = _VECTORISED[statistic](resampled.reshape(samples, -1))
+    else:
+        stats = np.array([statistic(r) for r in resampled], dtype=float)
     alpha = 100.0 * (1.0 - confidence) / 2.0
     lo, hi = np.percentile(stats, [alpha, 100.0 - alpha])
     return float(lo), float(hi)

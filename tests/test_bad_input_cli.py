@@ -698,3 +698,55 @@ def test_a_run_that_appears_during_training_is_kept_and_so_is_the_new_one(tmp_pa
     train_mod._replace_directory(kept, run_dir, overwrite=True)
     assert (run_dir / "model.zip").read_bytes() == b"new"
     assert sorted(p.name for p in run_dir.parent.iterdir()) == ["seed0"]
+
+
+def _numeric_leaves(node, path=()):
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _numeric_leaves(v, (*path, k))
+    elif isinstance(node, list):
+        for k, v in enumerate(node):
+            yield from _numeric_leaves(v, (*path, k))
+    elif isinstance(node, int | float) and node is not None:
+        yield path
+
+
+@pytest.fixture(scope="module")
+def board_leaves(board_dir):
+    board = json.loads((board_dir / "leaderboard.json").read_text())
+    return sorted((p for section in ("tracks", "episodes", "score_anchors")
+                   for p in _numeric_leaves(board.get(section), (section,))), key=str)
+
+
+def test_check_catches_a_change_of_any_number(board_dir, board_leaves, agents_dir, tmp_path,
+                                              monkeypatch):
+    """Item 2, exhaustively: change any one number of the JSON's summaries or episodes (a
+    bool flipped, an integer +1, a float by 1e-6 relative), and --check fails.
+
+    The recomputed episodes are the board's own records here (their recomputation is tested
+    above), and every episode is "recomputed" (--check-episodes 2): a field no summary uses
+    (``length``) can only be verified by recomputing its episode."""
+    runs = board_dir / "leaderboard_runs"
+
+    def stored(jobs, *_args, **_kwargs):
+        return {j.key: leaderboard.read_record(runs / f"{j.key}.json", j) for j in jobs}
+
+    monkeypatch.setattr(leaderboard, "run_jobs", stored)
+    args = ("--check-episodes", str(EPISODES))
+    assert leaderboard.main(check_args(board_dir, agents_dir, *args)) == 0  # unedited
+    shutil.copy(board_dir / "leaderboard.md", tmp_path)
+    original = json.loads((board_dir / "leaderboard.json").read_text())
+    missed = []
+    for path in board_leaves:
+        board = json.loads(json.dumps(original))
+        node = board
+        for key in path[:-1]:
+            node = node[key]
+        old = node[path[-1]]
+        node[path[-1]] = (not old if isinstance(old, bool) else old + 1 if isinstance(old, int)
+                          else old * (1 + 1e-6) + 1e-9)
+        (tmp_path / "leaderboard.json").write_text(json.dumps(board))
+        if leaderboard.main(check_args(tmp_path, agents_dir, *args)) != 1:
+            missed.append(path)
+    assert not missed
+    assert len(board_leaves) > 100

@@ -130,3 +130,13 @@ def test_issue_10_fixture_interval():
     assert lo == pytest.approx(2.42, abs=0.03) and hi == pytest.approx(3.19, abs=0.03)
     lo_t, hi_t = stratified_bootstrap(scores.T, np.mean, samples=20_000)
     assert lo_t == pytest.approx(2.796, abs=0.003) and hi_t == pytest.approx(2.809, abs=0.003)
+
+
+@pytest.mark.parametrize("shape", [(20, 1), (3, 7), (1, 5)])
+def test_vectorised_statistics_equal_the_generic_path(shape):
+    """np.mean and iqm reduce all replicates in one call; a wrapper takes the generic
+    per-replicate path: the intervals are identical."""
+    x = np.random.default_rng(5).normal(size=shape)
+    assert stratified_bootstrap(x, np.mean) == stratified_bootstrap(x, lambda m: np.mean(m))
+    assert stratified_bootstrap(x, iqm) == stratified_bootstrap(x, lambda m: iqm(m))
+    np.testing.assert_array_equal(iqm(x, axis=0), trim_mean(x, 0.25, axis=0))
