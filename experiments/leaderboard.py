@@ -731,7 +731,9 @@ def check(committed: dict, committed_md: str | None, jobs: list[Job],
     line of ``leaderboard.md`` that differs from the Markdown of the recomputed board; no
     episode recomputed.  (Once the recomputed episodes agree with the committed ones within
     ``rtol``, the summaries are recomputed from the committed episodes, so that the
-    Markdown, which rounds, must agree character for character.)
+    Markdown, which rounds, must agree character for character.)  A field of an episode
+    that is not recomputed and that no summary uses (``length``) is verified only by
+    recomputing it: ``--check-episodes`` up to ``episodes_per_seed`` recomputes everything.
     """
     if not jobs:
         return ["no episode was recomputed: nothing checked"]
