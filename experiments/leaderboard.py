@@ -2,34 +2,43 @@
 
 Ranks every policy — the MPC variants of Table 1, MPC with ``optimal`` selection, MPC with a
 Kalman filter, computed-torque control, the zero and random floors, every committed agent
-under ``results/agents`` (aggregated over its training seeds), and any ``--policy`` of the
-user's — on three tracks with fixed evaluation seeds that no training run uses:
+under ``results/agents`` (aggregated over its training seeds) — on three tracks with fixed
+evaluation seeds that no training run uses:
 
 * ``paper``    — the paper reference, 20 noise seeds;
 * ``heldout``  — 20 random references (``PKMTrackRandom-v0`` seeds);
 * ``mismatch`` — the paper reference with every mass of the simulated machine +20 % while
   the model-based policies keep the nominal model.
 
-Every episode is one record, written atomically under ``<out>/leaderboard_runs/``; a run that
-is interrupted resumes from the records on disk.  The summary goes to
-``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the
-mean true RMSE) and ``<out>/leaderboard.png``.  ``--check`` recomputes a subset and compares
-it with the committed JSON, exiting 1 with a readable diff when they disagree.
+Every episode is one record, written atomically under ``<out>/leaderboard_runs/`` after
+:func:`validate_record` accepted it; a run that is interrupted resumes from the valid records
+on disk (an invalid one is reported, moved aside and re-run).  The summary goes to
+``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the mean
+true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
+complete.  ``--check`` recomputes a subset of the episodes, every summary and the Markdown,
+and exits 1 with a readable diff when anything disagrees.
+
+``--policy package.module:factory`` evaluates only the user's policy (``factory(env,
+**kwargs)`` with ``--policy-kwargs``), beside the reference row copied from the committed
+board, into ``results/user/<name>/`` (never onto the committed board); its records are
+cached under a digest of the factory's source file and the kwargs (``--fresh`` re-runs).
 
     python -m experiments.leaderboard --workers 2
-    python -m experiments.leaderboard --policy mypkg.mymodule:make_policy
+    python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
     python -m experiments.leaderboard --check
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
+import inspect
 import json
+import math
 import multiprocessing
 import os
-import platform
-import subprocess
+import re
 import sys
 import tempfile
 import time
@@ -41,13 +50,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-import pkm_env
-from experiments.evaluation import (
-    episode_metrics,
-    progress_bar,
-    run_episode,
-    write_json_atomic,
-)
+import pkm_env  # noqa: F401  (registers the environments)
+from experiments.evaluation import episode_metrics, progress_bar, run_episode
+from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
+from experiments.provenance import metadata
+from experiments.stats import iqm, stratified_bootstrap
 
 #: Tracks: environment id, keyword arguments, first evaluation seed.  Training uses seeds
 #: 0-2 (plus their sub-environment offsets) and evaluates at 900 000+: disjoint from these.
@@ -57,10 +64,16 @@ TRACKS = {
     "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}, 30_000),
 }
 EPISODES = 20
-BOOTSTRAP_SAMPLES = 2000
+#: Per-axis scale of the headline metric: the env's default ``error_scale`` (x, y [m], φ [rad]),
+#: the same scale its reward uses.  The mean over axes of RMSE_i / ERROR_SCALE_i is
+#: dimensionless: no metric here averages metres with radians.
+ERROR_SCALE = (5e-3, 5e-3, 1e-2)
 #: Metrics that do not depend on timing; ``--check`` compares these.
 DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
                  "length", "failed")
+#: Per-episode fields kept in the JSON's ``episodes`` section: enough to recompute every
+#: summary number from the JSON alone (``--check`` does).
+EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
 
 
 def _mpc(**kwargs) -> Callable:
@@ -103,17 +116,28 @@ BUILTIN = {
     "zero": ("zero torque (floor)", _baseline("ZeroPolicy")),
     "random": ("uniform random actions (floor)", _baseline("RandomPolicy")),
 }
+if hasattr(importlib.import_module("controllers.baselines"), "TaskSpacePDPolicy"):
+    # The newcomer's classical PD of issue 10 (controllers.baselines, on the rivals branch).
+    BUILTIN["task-space-pd"] = ("task-space PD on filtered measurements, minimum-norm torques",
+                                _baseline("TaskSpacePDPolicy"))
 AGENT_NAMES = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "residual": "residual SAC on MPC"}
 
 
 @dataclass(frozen=True)
 class Job:
-    """One episode: entry, variant (agent seed or user spec), track, evaluation seed."""
+    """One episode: entry, variant, track, evaluation seed.
+
+    ``variant`` is an agent's run folder (``seed<k>``), ``""`` for a built-in entry, and for
+    a user's ``--policy`` the digest of its source and keyword arguments (:func:`user_digest`),
+    so that editing the policy invalidates its cached records.  ``options`` holds a user
+    policy's keyword arguments as canonical JSON.
+    """
 
     entry: str
     variant: str
     track: str
     seed: int
+    options: str = ""
 
     @property
     def key(self) -> str:
@@ -130,8 +154,40 @@ def discover_agents(agent_dir: Path) -> dict[str, list[Path]]:
     return found
 
 
-def _load_user_policy(spec: str, env):
-    """``package.module:factory`` (called with the env) or a path to an SB3 model or run."""
+def _user_source_files(spec: str) -> list[Path]:
+    """The files a user policy's cache depends on: the factory's source file, or the model
+    file / the files of a run directory."""
+    path = Path(spec)
+    if path.is_dir():
+        return sorted(p for p in path.iterdir() if p.is_file())
+    if path.exists():
+        return [path]
+    module_name, _, attr = spec.partition(":")
+    factory = getattr(importlib.import_module(module_name), attr)
+    try:
+        source = inspect.getsourcefile(inspect.unwrap(factory))
+    except TypeError:  # not a function or class (e.g. a functools.partial)
+        source = None
+    source = source or getattr(sys.modules[module_name], "__file__", None)
+    if source is None:
+        raise ValueError(f"--policy {spec!r}: cannot find the source file of {attr}")
+    return [Path(source)]
+
+
+def user_digest(spec: str, options: str = "") -> str:
+    """12 hex digits of SHA-256 over the user policy's source file(s), the spec and its
+    keyword arguments: the cache key of its records."""
+    h = hashlib.sha256()
+    h.update(spec.encode())
+    h.update(b"\0" + options.encode())
+    for path in _user_source_files(spec):
+        h.update(b"\0" + path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _load_user_policy(spec: str, env, kwargs: dict | None = None):
+    """``package.module:factory`` (called as ``factory(env, **kwargs)``) or a path to an SB3
+    model or run."""
     path = Path(spec)
     if path.exists():
         from controllers.agents import AgentPolicy, load_agent
@@ -150,7 +206,7 @@ def _load_user_policy(spec: str, env):
     if not sep:
         raise ValueError(f"--policy {spec!r}: expected package.module:factory or a model path")
     factory = getattr(importlib.import_module(module_name), attr)
-    policy = factory(env)
+    policy = factory(env, **(kwargs or {}))
     if not callable(getattr(policy, "predict", None)):
         raise ValueError(f"--policy {spec!r}: the factory returned an object without predict")
     return policy
@@ -160,20 +216,129 @@ def _make_policy(job: Job, env, agent_dir: Path):
     if job.entry in BUILTIN:
         return BUILTIN[job.entry][1](env, job.seed)
     if job.entry.startswith("user:"):
-        return _load_user_policy(job.variant, env)
+        return _load_user_policy(job.entry.removeprefix("user:"), env,
+                                 json.loads(job.options) if job.options else None)
     from controllers.agents import load_agent
 
     return load_agent(agent_dir / job.entry / job.variant, env)
 
 
+# ----------------------------------------------------------------------------- records
+#: Fields of a record file ``<runs>/<job.key>.json`` (one episode), exactly these.
+RECORD_FIELDS = frozenset({"job", "entry", "track", "variant", "seed", "rmse_measured",
+                           "rmse_true", "max_abs_u", "tv_u", "saturation", "return", "length",
+                           "failed", "termination", "mean_cost", "median_compute",
+                           "inconsistencies"})
+
+
+def episode_steps(track: str) -> int:
+    """Steps of a complete episode on ``track`` (the env's ``max_episode_steps``)."""
+    return int(gym.spec(TRACKS[track][0]).max_episode_steps)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_record(job: Job, record) -> dict:
+    """Check that ``record`` is a complete, plausible episode record of ``job``.
+
+    Returns the record; raises ``ValueError`` naming the first offending field otherwise.
+    Checked: a dict with exactly :data:`RECORD_FIELDS`; its own job key, entry, track,
+    variant and seed; per-axis RMSEs of length 3, finite, ≥ 0; finite non-negative torques,
+    TV and compute time; saturation in [0, 1]; ``1 ≤ length ≤`` the track's episode steps,
+    and a full episode unless ``failed`` (which must agree with ``termination``);
+    ``0 ≤ return ≤ length`` (every reward is in [0, 1]).  The job runner calls this on every
+    record before writing it, and on every record file before counting it; the argument
+    order is that of ``experiments.campaign``'s ``validate(job, record)``.
+    """
+    def bad(why: str) -> ValueError:
+        return ValueError(f"record of {job.key}: {why}")
+
+    if not isinstance(record, dict):
+        raise bad(f"must be a JSON object, got {type(record).__name__}")
+    missing = sorted(RECORD_FIELDS - set(record))
+    if missing:
+        raise bad(f"lacks field(s) {', '.join(missing)}")
+    extra = sorted(set(record) - RECORD_FIELDS)
+    if extra:
+        raise bad(f"has unknown field(s) {', '.join(extra)}")
+    for field, want in (("job", job.key), ("entry", job.entry), ("track", job.track),
+                        ("variant", job.variant)):
+        if record[field] != want:
+            raise bad(f"{field} is {record[field]!r}, expected {want!r}")
+    if not _is_int(record["seed"]) or record["seed"] != job.seed:
+        raise bad(f"seed is {record['seed']!r}, expected {job.seed}")
+    for field in ("rmse_true", "rmse_measured"):
+        v = record[field]
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(_is_real(x) and x >= 0 for x in v)):
+            raise bad(f"{field} must be 3 finite values >= 0, got {v!r}")
+    for field in ("max_abs_u", "tv_u", "median_compute"):
+        if not _is_real(record[field]) or record[field] < 0:
+            raise bad(f"{field} must be finite and >= 0, got {record[field]!r}")
+    if not _is_real(record["saturation"]) or not 0 <= record["saturation"] <= 1:
+        raise bad(f"saturation must be in [0, 1], got {record['saturation']!r}")
+    steps = episode_steps(job.track)
+    length = record["length"]
+    if not _is_int(length) or not 1 <= length <= steps:
+        raise bad(f"length must be an integer in [1, {steps}], got {length!r}")
+    if not isinstance(record["failed"], bool):
+        raise bad(f"failed must be true or false, got {record['failed']!r}")
+    if not isinstance(record["termination"], str) or record["failed"] != bool(
+            record["termination"]):
+        raise bad(f"termination {record['termination']!r} contradicts "
+                  f"failed={record['failed']}")
+    if not record["failed"] and length != steps:
+        raise bad(f"length {length} < {steps} steps, yet the episode did not fail")
+    ret = record["return"]
+    if not _is_real(ret) or not 0 <= ret <= length:
+        raise bad(f"return must be in [0, length={length}], got {ret!r}")
+    cost = record["mean_cost"]
+    if cost is not None and (not _is_real(cost) or cost < 0):
+        raise bad(f"mean_cost must be null or finite and >= 0, got {cost!r}")
+    if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
+        raise bad(f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}")
+    return record
+
+
+def read_record(path: Path, job: Job) -> dict | None:
+    """The valid record of ``job`` at ``path``, or None (the job must run).
+
+    An invalid record — unreadable, not JSON, failing :func:`validate_record`, or a directory
+    in its place — is reported on stderr by path and moved aside to ``<path>.invalid[-k]``
+    (nothing is deleted), so that the re-run can write its record there.
+    """
+    if not path.exists():
+        return None
+    try:
+        if path.is_dir():
+            raise ValueError("a directory is in its place")
+        return validate_record(job, json.loads(path.read_text()))
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        aside = path.with_name(path.name + ".invalid")
+        k = 1
+        while aside.exists():
+            aside, k = path.with_name(f"{path.name}.invalid-{k}"), k + 1
+        os.replace(path, aside)
+        print(f"invalid record {path}: {exc}; moved to {aside.name}, re-running",
+              file=sys.stderr)
+        return None
+
+
 def run_job(job: Job, runs_dir: str, agent_dir: str) -> dict:
-    """Run one episode (in a worker) and write its record; returns the record."""
+    """Run one episode (in a worker) and write its validated record; returns the record."""
     env_id, kwargs, _ = TRACKS[job.track]
     env = gym.make(env_id, **kwargs)
     policy = _make_policy(job, env, Path(agent_dir))
-    record = {"job": job.key, "seed": job.seed, "variant": job.variant,
-              **episode_metrics(run_episode(env, policy, seed=job.seed))}
+    record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
+              "variant": job.variant, **episode_metrics(run_episode(env, policy, seed=job.seed))}
     env.close()
+    validate_record(job, record)
     write_json_atomic(Path(runs_dir) / f"{job.key}.json", record)
     return record
 
@@ -198,13 +363,10 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
     records: dict[str, dict] = {}
     todo = []
     for job in jobs:
-        path = runs_dir / f"{job.key}.json"
-        if path.is_file():
-            try:
-                records[job.key] = json.loads(path.read_text())
-                continue
-            except ValueError:  # a torn file cannot exist (atomic writes); be safe anyway
-                pass
+        record = read_record(runs_dir / f"{job.key}.json", job)
+        if record is not None:
+            records[job.key] = record
+            continue
         todo.append(job)
     bar = progress_bar(len(todo), "episodes", progress)
     if workers > 1 and len(todo) > 1:
@@ -225,84 +387,134 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
 
 
 # ----------------------------------------------------------------------------- statistics
-def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50 % (rliable's recommended aggregate)."""
-    v = np.sort(np.asarray(values, dtype=float))
-    n = len(v)
-    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
-    return float(np.mean(v[lo:hi])) if hi > lo else float(np.mean(v))
+def score_matrix(episodes: list[dict], values) -> np.ndarray:
+    """Scores in rliable's (runs, tasks) layout for :func:`experiments.stats.
+    stratified_bootstrap`.
 
-
-def stratified_bootstrap(strata: list[np.ndarray], statistic, samples: int = BOOTSTRAP_SAMPLES,
-                         seed: int = 0) -> tuple[float, float]:
-    """95 % percentile interval of ``statistic`` over runs resampled within each stratum.
-
-    Strata are an entry's training seeds (one stratum for a policy that is not learned), as
-    rliable's stratified bootstrap resamples runs within each task.
+    ``values[i]`` belongs to ``episodes[i]``.  An entry with one variant (a controller: its
+    randomness is the measurement noise) gives ``(episodes, 1)`` — runs are the noise seeds.
+    An entry with several variants (an agent's training seeds) gives ``(variants, seeds)`` —
+    runs are training seeds, the evaluation episodes (shared seeds) are the tasks; every
+    variant must have been evaluated on the same seeds.
     """
-    rng = np.random.default_rng(seed)
-    stats = np.empty(samples)
-    for b in range(samples):
-        resampled = [s[rng.integers(0, len(s), len(s))] for s in strata]
-        stats[b] = statistic(np.concatenate(resampled))
-    lo, hi = np.percentile(stats, [2.5, 97.5])
-    return float(lo), float(hi)
+    by_variant: dict[str, dict[int, float]] = {}
+    for ep, v in zip(episodes, values, strict=True):
+        by_variant.setdefault(ep["variant"], {})[ep["seed"]] = v
+    if len(by_variant) == 1:
+        (cells,) = by_variant.values()
+        return np.array([cells[k] for k in sorted(cells)])[:, None]
+    seeds = sorted(next(iter(by_variant.values())))
+    for variant, cells in by_variant.items():
+        if sorted(cells) != seeds:
+            raise ValueError(f"variant {variant!r} was evaluated on seeds {sorted(cells)}, "
+                             f"the others on {seeds}: no (runs, tasks) matrix")
+    return np.array([[by_variant[v][k] for k in seeds] for v in sorted(by_variant)])
 
 
-def summarize(records: list[dict]) -> dict:
-    """Aggregate one entry on one track."""
-    by_variant: dict[str, list[dict]] = {}
-    for rec in records:
-        by_variant.setdefault(rec["variant"], []).append(rec)
-    strata_returns = [np.array([r["return"] for r in rs]) for rs in by_variant.values()]
-    true = np.array([r["rmse_true"] for r in records])  # (runs, 3) [m, m, rad]
-    mean_true_mm = 1e3 * true.mean(axis=1)
-    strata_rmse = [1e3 * np.array([r["rmse_true"] for r in rs]).mean(axis=1)
-                   for rs in by_variant.values()]
-    returns = np.concatenate(strata_returns)
+def summarize(episodes: list[dict]) -> dict:
+    """Aggregate one entry on one track from its episodes (``EPISODE_FIELDS`` suffice).
+
+    Intervals are 95 % stratified-bootstrap intervals over the right unit (see
+    :func:`score_matrix`): training seeds for agents, noise seeds for controllers.
+    """
+    if not episodes:
+        raise ValueError("summarize: no episodes")
+    true = np.array([r["rmse_true"] for r in episodes])  # (episodes, 3) [m, m, rad]
+    scaled = (true / np.asarray(ERROR_SCALE)).mean(axis=1)  # dimensionless, per episode
+    returns = np.array([r["return"] for r in episodes], dtype=float)
+    per_variant: dict[str, list[float]] = {}
+    for r, m in zip(episodes, scaled, strict=True):
+        per_variant.setdefault(r["variant"], []).append(float(m))
     return {
-        "runs": len(records),
-        "variants": sorted(by_variant),
+        "runs": len(episodes),
+        "variants": sorted(per_variant),
         "rmse_true_mm": (1e3 * true.mean(axis=0)).tolist(),
-        "rmse_true_mean_mm": float(mean_true_mm.mean()),
-        "rmse_true_mean_ci": stratified_bootstrap(strata_rmse, np.mean),
-        "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in records]).mean(axis=0)
-                             ).tolist(),
+        "rmse_true_scaled": float(scaled.mean()),
+        "rmse_true_scaled_ci": list(stratified_bootstrap(score_matrix(episodes, scaled),
+                                                         np.mean)),
+        "rmse_true_scaled_per_variant": {v: float(np.mean(ms))
+                                         for v, ms in sorted(per_variant.items())},
+        "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in episodes])
+                             .mean(axis=0)).tolist(),
         "return_iqm": iqm(returns),
-        "return_iqm_ci": stratified_bootstrap(strata_returns, iqm),
+        "return_iqm_ci": list(stratified_bootstrap(score_matrix(episodes, returns), iqm)),
         "return_mean": float(returns.mean()),
-        "max_abs_u": float(max(r["max_abs_u"] for r in records)),
-        "tv_u": float(np.mean([r["tv_u"] for r in records])),
-        "saturation": float(np.mean([r["saturation"] for r in records])),
-        "failure_rate": float(np.mean([r["failed"] for r in records])),
-        "median_compute_us": 1e6 * float(np.median([r["median_compute"] for r in records])),
+        "max_abs_u": float(max(r["max_abs_u"] for r in episodes)),
+        "tv_u": float(np.mean([r["tv_u"] for r in episodes])),
+        "saturation": float(np.mean([r["saturation"] for r in episodes])),
+        "failure_rate": float(np.mean([r["failed"] for r in episodes])),
+        "median_compute_us": 1e6 * float(np.median([r["median_compute"] for r in episodes])),
     }
+
+
+#: The anchors of the normalised score (D4RL's convention): 0 = this entry's mean return ...
+SCORE_ZERO = "zero"
+# ... and 100 = the reference MPC's (REFERENCE, below).
+
+
+def add_scores(board: dict, anchors: dict | None = None) -> None:
+    """Give every summary a ``score`` = 100 (R - R_zero) / (R_ref - R_zero), R the mean
+    return on that track, R_zero of the zero-torque policy, R_ref of the reference MPC.
+
+    The anchors come from the board's own rows when both are on it, else from ``anchors``
+    (``{track: {"zero": R_zero, "reference": R_ref}}``, e.g. of the committed board); they
+    are stored in ``board["score_anchors"]``.  Without anchors the score is None.
+    """
+    board["score_anchors"] = {}
+    for track, entries in board["tracks"].items():
+        rows = _rows(board, track)
+        if SCORE_ZERO in rows and REFERENCE in rows:
+            anchor = {"zero": rows[SCORE_ZERO]["return_mean"],
+                      "reference": rows[REFERENCE]["return_mean"]}
+        else:
+            anchor = (anchors or {}).get(track)
+        if anchor is not None:
+            board["score_anchors"][track] = anchor
+        span = None if anchor is None else anchor["reference"] - anchor["zero"]
+        for summary in entries.values():
+            summary["score"] = None if not span else float(
+                100.0 * (summary["return_mean"] - anchor["zero"]) / span)
 
 
 # ----------------------------------------------------------------------------- output
 def format_markdown(board: dict) -> str:
     lines = ["# PKMTrack leaderboard", "",
              "Produced by `python -m experiments.leaderboard`.  True-output RMSE per axis "
-             "(mm, mm, mrad) and their mean with a 95 % stratified-bootstrap interval; "
+             "(mm, mm, mrad); *scaled* = the mean over the axes of RMSE / error_scale "
+             f"(error_scale = {', '.join(f'{1e3 * s:g}' for s in ERROR_SCALE)} mm, mm, mrad, "
+             "the env's reward scale), with a 95 % stratified-bootstrap interval (rliable's "
+             "convention: resampling training seeds for agents, noise seeds for "
+             "controllers); per seed = the scaled RMSE of each training seed of an agent; "
+             f"score = 100 (R - R_zero) / (R_ref - R_zero) of the mean return R (D4RL's "
+             f"normalisation: 0 = `{SCORE_ZERO}`, 100 = `{REFERENCE}`); "
              "measured RMSE is paper eq. (40); return IQM with its 95 % interval; max |u| and "
              "TV(u) in N·m; saturation = share of steps with a drive at its limit.", ""]
-    for track, entries in board["tracks"].items():
+    if board.get("reference"):
+        lines += [f"Rows marked *{COMMITTED}* are copied from the committed board, not "
+                  "recomputed.", ""]
+    for track in _tracks_of(board):
+        entries = _rows(board, track)
         env_id, kwargs, seed0 = TRACKS[track]
         settings = "".join(f", {k}={v}" for k, v in kwargs.items())
         lines += [f"## Track `{track}`", "",
                   f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
-                  "| # | entry | true RMSE x, y, φ | mean [95 % CI] | measured RMSE x, y, φ "
+                  "| # | entry | true RMSE x, y, φ | scaled [95 % CI] | per seed | score "
+                  "| measured RMSE x, y, φ "
                   "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | failures "
                   "| compute [µs] | runs |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-        order = sorted(entries, key=lambda e: entries[e]["rmse_true_mean_mm"])
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))
         for rank, name in enumerate(order, 1):
             s = entries[name]
-            lo, hi = s["rmse_true_mean_ci"]
+            lo, hi = s["rmse_true_scaled_ci"]
             rlo, rhi = s["return_iqm_ci"]
+            per_seed = s.get("rmse_true_scaled_per_variant", {})
+            seeds = " / ".join(f"{v:.4f}" for v in per_seed.values()) if len(per_seed) > 1 \
+                else "–"
+            score = "–" if s.get("score") is None else f"{s['score']:.1f}"
             lines.append(
                 f"| {rank} | {name} | {_fmt3(s['rmse_true_mm'])} | "
-                f"{s['rmse_true_mean_mm']:.3f} [{lo:.3f}, {hi:.3f}] | "
+                f"{s['rmse_true_scaled']:.4f} [{lo:.4f}, {hi:.4f}] | {seeds} | {score} | "
                 f"{_fmt3(s['rmse_measured_mm'])} | {s['return_iqm']:.1f} [{rlo:.1f}, {rhi:.1f}] | "
                 f"{s['max_abs_u']:.3g} | {s['tv_u']:.3g} | {100 * s['saturation']:.0f} % | "
                 f"{100 * s['failure_rate']:.0f} % | {s['median_compute_us']:.0f} | {s['runs']} |"
@@ -311,60 +523,90 @@ def format_markdown(board: dict) -> str:
     return "\n".join(lines)
 
 
+#: Suffix of the reference rows a ``--policy`` board copies from the committed board.
+COMMITTED = "(committed)"
+#: The reference entry shown beside a user's policy.
+REFERENCE = "mpc-positional-point"
+
+
+def _tracks_of(board: dict) -> list[str]:
+    """The board's tracks in :data:`TRACKS` order (a JSON file returns its keys sorted)."""
+    return [t for t in TRACKS if t in board["tracks"]]
+
+
+def _rows(board: dict, track: str) -> dict:
+    """The summaries of one track, with the reference copied from the committed board."""
+    rows = dict(board["tracks"][track])
+    for name, summary in board.get("reference", {}).get(track, {}).items():
+        rows[f"{name} {COMMITTED}"] = summary
+    return rows
+
+
 def _fmt3(v) -> str:
     return ", ".join(f"{x:.3f}" for x in v)
 
 
-def plot(board: dict, path: Path) -> None:
+#: Colours of the figure, one per family of entries.
+FAMILIES = {"set-filter MPC": "C0", "Kalman MPC": "C1", "classical": "C2", "learned": "C3",
+            "trivial": "0.5", "user": "C4"}
+
+
+def family(entry: str) -> str:
+    """The family of an entry (a key of :data:`FAMILIES`)."""
+    entry = entry.removesuffix(f" {COMMITTED}")
+    if entry.startswith("user:"):
+        return "user"
+    if entry in ("zero", "random"):
+        return "trivial"
+    if entry in AGENT_NAMES:
+        return "learned"
+    if entry.startswith("mpc-"):
+        return "Kalman MPC" if "kalman" in entry else "set-filter MPC"
+    return "classical"
+
+
+def plot(board: dict):
+    """The board as a matplotlib figure (one panel per track, one colour per family, the
+    95 % intervals as bars); the caller saves it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tracks = list(board["tracks"])
-    fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * 16 + 1.5),
+    tracks = _tracks_of(board)
+    rows = max(len(_rows(board, t)) for t in tracks)
+    fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * rows + 1.5),
                              squeeze=False)
+    handles: dict = {}
     for ax, track in zip(axes[0], tracks, strict=True):
-        entries = board["tracks"][track]
-        order = sorted(entries, key=lambda e: entries[e]["rmse_true_mean_mm"])[::-1]
-        means = np.array([entries[e]["rmse_true_mean_mm"] for e in order])
-        ci = np.array([entries[e]["rmse_true_mean_ci"] for e in order])
+        entries = _rows(board, track)
+        order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))[::-1]
+        means = np.array([entries[e]["rmse_true_scaled"] for e in order])
+        ci = np.array([entries[e]["rmse_true_scaled_ci"] for e in order])
         y = np.arange(len(order))
-        ax.errorbar(means, y, xerr=[means - ci[:, 0], ci[:, 1] - means], fmt="o", capsize=3)
+        for k, name in enumerate(order):
+            fam = family(name)
+            handles[fam] = ax.errorbar(
+                means[k], y[k], xerr=[[means[k] - ci[k, 0]], [ci[k, 1] - means[k]]], fmt="o",
+                capsize=3, color=FAMILIES[fam])
         ax.set_yticks(y, order, fontsize=8)
         ax.set_xscale("log")
-        ax.set_xlabel("mean true RMSE [mm / mrad] (log)")
+        ax.set_xlabel("mean over axes of true RMSE / error_scale (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def _meta() -> dict:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = ""
-    versions = {"python": platform.python_version(), "numpy": np.__version__,
-                "gymnasium": gym.__version__, "pkm_track": pkm_env.__version__}
-    try:
-        import stable_baselines3
-        import torch
-
-        versions.update(stable_baselines3=stable_baselines3.__version__, torch=torch.__version__)
-    except ImportError:
-        pass
-    return {"versions": versions, "git_commit": commit or "unknown",
-            "machine": {"platform": platform.platform(), "processor": platform.machine(),
-                        "cpus": os.cpu_count()}}
+    names = [f for f in FAMILIES if f in handles]
+    fig.legend([handles[f] for f in names], names, loc="lower center", ncol=len(names),
+               fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.3 / fig.get_figheight(), 1, 1))
+    return fig
 
 
 # ----------------------------------------------------------------------------- main
 def build_jobs(entries: list[str], tracks: list[str], episodes: int, agents: dict,
-               users: list[str]) -> list[Job]:
+               users: list[tuple[str, str]] = ()) -> list[Job]:
+    """Every episode to run.  ``users`` are ``(spec, kwargs as canonical JSON)`` pairs."""
     jobs = []
+    users = [(spec, options, user_digest(spec, options)) for spec, options in users]
     for track in tracks:
         seed0 = TRACKS[track][2]
         seeds = range(seed0, seed0 + episodes)
@@ -373,29 +615,154 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int, agents: dic
                 jobs += [Job(entry, "", track, s) for s in seeds]
             elif entry in agents:
                 jobs += [Job(entry, run.name, track, s) for run in agents[entry] for s in seeds]
-        for spec in users:
-            jobs += [Job(f"user:{spec}", spec, track, s) for s in seeds]
+        for spec, options, digest in users:
+            jobs += [Job(f"user:{spec}", digest, track, s, options) for s in seeds]
     return jobs
 
 
 def assemble(jobs: list[Job], records: dict[str, dict]) -> dict:
+    """The board (``tracks`` summaries and the ``episodes`` section) of the jobs' records."""
     episodes: dict = {}
     for job in jobs:
-        episodes.setdefault(job.track, {}).setdefault(job.entry, []).append(records[job.key])
-    board: dict = {"tracks": {t: {e: summarize(rs) for e, rs in es.items()}
-                              for t, es in episodes.items()}}
-    board["episodes"] = {
-        t: {e: [{k: r[k] for k in ("job", *DETERMINISTIC)} for r in rs] for e, rs in es.items()}
-        for t, es in episodes.items()
-    }
-    return board
+        rec = records[job.key]
+        episodes.setdefault(job.track, {}).setdefault(job.entry, []).append(
+            {k: rec[k] for k in EPISODE_FIELDS})
+    return {"tracks": {t: {e: summarize(rs) for e, rs in es.items()}
+                       for t, es in episodes.items()},
+            "episodes": episodes}
 
 
-def check(committed: dict, jobs: list[Job], records: dict[str, dict], rtol: float) -> list[str]:
-    """Differences between recomputed episodes and the committed JSON (empty if equal)."""
-    stored = {r["job"]: r for es in committed.get("episodes", {}).values()
-              for rs in es.values() for r in rs}
-    diffs = []
+def score_anchors_of(board: dict, tracks) -> dict:
+    """``{track: {"zero", "reference"}}`` mean returns of a (committed) board, where known."""
+    anchors = {}
+    for track in tracks:
+        rows = board.get("tracks", {}).get(track, {})
+        if SCORE_ZERO in rows and REFERENCE in rows:
+            anchors[track] = {"zero": rows[SCORE_ZERO]["return_mean"],
+                              "reference": rows[REFERENCE]["return_mean"]}
+        elif track in board.get("score_anchors", {}):
+            anchors[track] = board["score_anchors"][track]
+    return anchors
+
+
+# ----------------------------------------------------------------------------- --check
+def _compare(path: str, old, new, rtol: float, diffs: list[str]) -> None:
+    """Append to ``diffs`` every place where the JSON values ``old`` and ``new`` differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            if key not in new:
+                diffs.append(f"{path}.{key}: in the committed file, not recomputed")
+            elif key not in old:
+                diffs.append(f"{path}.{key}: recomputed, missing from the committed file")
+            else:
+                _compare(f"{path}.{key}", old[key], new[key], rtol, diffs)
+    elif isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for k, (a, b) in enumerate(zip(old, new, strict=True)):
+            _compare(f"{path}[{k}]", a, b, rtol, diffs)
+    elif _is_number(old) and _is_number(new) and bool not in (type(old), type(new)):
+        if not math.isclose(old, new, rel_tol=rtol, abs_tol=1e-12):
+            diffs.append(f"{path}: committed {old} recomputed {new}")
+    elif old != new or type(old) is not type(new):
+        diffs.append(f"{path}: committed {old!r} recomputed {new!r}")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float)
+
+
+def compare_markdown(old: str, new: str) -> list[str]:
+    """Lines of the committed Markdown ``old`` that differ from the recomputed ``new``."""
+    old_lines, new_lines = old.rstrip("\n").splitlines(), new.rstrip("\n").splitlines()
+    diffs = [f"leaderboard.md line {k}: committed {a!r} recomputed {b!r}"
+             for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1) if a != b]
+    if len(old_lines) != len(new_lines):
+        diffs.append(f"leaderboard.md: {len(old_lines)} lines committed, {len(new_lines)} "
+                     "recomputed")
+    return diffs
+
+
+def committed_jobs(committed: dict) -> tuple[list[Job], list[str]]:
+    """Every episode a committed board must hold (from its summaries' variants and its
+    ``episodes_per_seed``), and the structural problems found on the way."""
+    problems = []
+    tracks, episodes = committed.get("tracks"), committed.get("episodes")
+    n = committed.get("meta", {}).get("episodes_per_seed") if isinstance(
+        committed.get("meta"), dict) else None
+    if not isinstance(tracks, dict) or not isinstance(episodes, dict) or not tracks:
+        return [], ["the committed file has no 'tracks' and 'episodes' sections"]
+    if not _is_int(n) or n < 1:
+        return [], [f"the committed meta.episodes_per_seed is {n!r}, not a positive integer"]
+    jobs = []
+    present = set(tracks) | set(episodes)  # in TRACKS order: JSON keys come back sorted
+    for track in [t for t in TRACKS if t in present] + sorted(present - set(TRACKS)):
+        if track not in TRACKS:
+            problems.append(f"track {track!r}: not a track of this leaderboard")
+            continue
+        summaries, eps = tracks.get(track, {}), episodes.get(track, {})
+        for entry in sorted(set(summaries) | set(eps)):
+            if entry not in eps:
+                problems.append(f"{entry}/{track}: summarised, but its episodes are missing")
+            if entry not in summaries:
+                problems.append(f"{entry}/{track}: episodes without a summary")
+                continue
+            variants = summaries[entry].get("variants") if isinstance(
+                summaries[entry], dict) else None
+            if not isinstance(variants, list) or not variants:
+                problems.append(f"{entry}/{track}: summary without variants")
+                continue
+            seed0 = TRACKS[track][2]
+            options = ""
+            if entry.startswith("user:"):
+                users = committed["meta"].get("user_policies") or {}
+                options = (users.get(entry) or {}).get("options", "")
+            jobs += [Job(entry, v, track, s, options) for v in variants
+                     for s in range(seed0, seed0 + n)]
+    return jobs, problems
+
+
+def check(committed: dict, committed_md: str | None, jobs: list[Job],
+          records: dict[str, dict], rtol: float) -> list[str]:
+    """Differences between a committed board and its recomputation (empty if they agree).
+
+    ``jobs``/``records`` are the recomputed episodes (a subset of the board).  Fails on:
+    a recomputed episode that differs from (or is absent in) the committed ``episodes``;
+    any episode, entry or track the committed summaries imply but the file lacks; any
+    number of the summaries that differs from the summary recomputed from the episodes; any
+    line of ``leaderboard.md`` that differs from the Markdown of the recomputed board; no
+    episode recomputed.  (Once the recomputed episodes agree with the committed ones within
+    ``rtol``, the summaries are recomputed from the committed episodes, so that the
+    Markdown, which rounds, must agree character for character.)  A field of an episode
+    that is not recomputed and that no summary uses (``length``) is verified only by
+    recomputing it: ``--check-episodes`` up to ``episodes_per_seed`` recomputes everything.
+    """
+    if not jobs:
+        return ["no episode was recomputed: nothing checked"]
+    expected, diffs = committed_jobs(committed)
+    if not expected:
+        return diffs
+    stored: dict[str, dict] = {}
+    for es in committed["episodes"].values():
+        for rs in es.values() if isinstance(es, dict) else ():
+            for r in rs if isinstance(rs, list) else ():
+                if isinstance(r, dict) and isinstance(r.get("job"), str):
+                    stored[r["job"]] = r
+    merged: dict[str, dict] = {}
+    malformed = []
+    for job in expected:
+        old = stored.get(job.key)
+        if old is None:
+            diffs.append(f"{job.key}: missing from the committed episodes")
+        elif set(old) != set(EPISODE_FIELDS):
+            malformed.append(job.key)
+        else:  # which episode it is comes from the job, never from the file
+            merged[job.key] = {**old, "job": job.key, "variant": job.variant, "seed": job.seed}
+    if malformed:
+        fields = sorted(set(EPISODE_FIELDS) ^ set(stored[malformed[0]]))
+        diffs.append(f"{len(malformed)} committed episode(s), e.g. {malformed[0]}, differ from "
+                     f"the episode format in field(s) {', '.join(fields)} (a board from an "
+                     "older version? regenerate it)")
+    extra = set(stored) - {j.key for j in expected}
+    diffs += [f"{key}: a committed episode no summary accounts for" for key in sorted(extra)]
     for job in jobs:
         old = stored.get(job.key)
         if old is None:
@@ -403,84 +770,303 @@ def check(committed: dict, jobs: list[Job], records: dict[str, dict], rtol: floa
             continue
         new = records[job.key]
         for key in DETERMINISTIC:
-            a, b = np.asarray(old[key], dtype=float), np.asarray(new[key], dtype=float)
-            if a.shape != b.shape or not np.allclose(a, b, rtol=rtol, atol=1e-12):
-                diffs.append(f"{job.key}: {key} committed {old[key]} recomputed {new[key]}")
+            try:
+                a, b = np.asarray(old.get(key), dtype=float), np.asarray(new[key], dtype=float)
+                same = a.shape == b.shape and np.allclose(a, b, rtol=rtol, atol=1e-12)
+            except (TypeError, ValueError):
+                same = False
+            if not same:
+                diffs.append(f"{job.key}: {key} committed {old.get(key)} recomputed {new[key]}")
+    if diffs:
+        return diffs
+    try:
+        board = assemble(expected, merged)
+    except (KeyError, TypeError, ValueError) as exc:
+        return [f"the committed episodes cannot be summarised: {exc!r}"]
+    if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
+        board["reference"] = committed["reference"]
+    add_scores(board, committed.get("score_anchors"))
+    _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
+    _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
+    _compare("score_anchors", committed.get("score_anchors"), board["score_anchors"], rtol,
+             diffs)
+    if committed_md is None:
+        diffs.append("leaderboard.md: missing")
+    else:
+        diffs += compare_markdown(committed_md, format_markdown(board))
     return diffs
+
+
+# ----------------------------------------------------------------------------- main
+def _positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {value}")
+        return value
+
+    return parse
+
+
+def _tolerance(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rtol must be a number, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"--rtol must be finite and >= 0, got {text}")
+    return value
+
+
+def _validate_policy_spec(parser, spec: str) -> None:
+    """``--policy`` must be an existing model path or an importable ``module:callable``."""
+    if Path(spec).exists():
+        return
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not module_name or not attr:
+        parser.error(f"--policy {spec!r}: expected package.module:factory or a model path")
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        parser.error(f"--policy {spec!r}: cannot import it ({exc})")
+    if not callable(factory):
+        parser.error(f"--policy {spec!r}: {attr} is not callable")
+
+
+def _write_board(board: dict, out: Path) -> str:
+    """Write leaderboard.json, .md and .png into ``out`` as one atomic output."""
+    import importlib.util
+
+    md = format_markdown(board)
+    names = ["leaderboard.json", "leaderboard.md"]
+    with_png = importlib.util.find_spec("matplotlib") is not None
+    if with_png:
+        names.append("leaderboard.png")
+    else:
+        print("matplotlib not installed: no leaderboard.png", file=sys.stderr)
+    with atomic_outputs(*(out / n for n in names)) as temps:
+        write_json_atomic(temps[0], board)
+        temps[1].write_text(md + "\n")
+        if with_png:
+            import matplotlib.pyplot as plt
+
+            fig = plot(board)
+            try:
+                save_figure_atomic(fig, temps[2], format="png", dpi=100)
+            finally:
+                plt.close(fig)
+    return md
+
+
+def _user_name(specs: list[str]) -> str:
+    """A folder name for a user's board: the specs with path separators replaced."""
+    name = "+".join(re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(s).name if Path(s).exists() else s)
+                    .strip("-") for s in specs)
+    return name[:120] or "policy"
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default: results; with --policy: "
+                             "results/user/<name>)")
     parser.add_argument("--agents", type=Path, default=Path("results/agents"))
     parser.add_argument("--tracks", default=",".join(TRACKS), help="comma-separated")
     parser.add_argument("--entries", default=None,
-                        help="comma-separated built-in or agent names (default: all)")
-    parser.add_argument("--episodes", type=int, default=EPISODES, help="per track and seed")
+                        help="comma-separated built-in or agent names (default: all; with "
+                             "--policy: none)")
+    parser.add_argument("--episodes", type=_positive_int("--episodes"), default=EPISODES,
+                        help="per track and seed")
     parser.add_argument("--policy", action="append", default=[],
-                        help="package.module:factory (called with the env) or a path to an "
-                             "SB3 model file or training run; may be repeated")
-    parser.add_argument("--workers", type=int, default=1)
+                        help="package.module:factory (called as factory(env, **kwargs)) or a "
+                             "path to an SB3 model file or training run; may be repeated")
+    parser.add_argument("--policy-kwargs", default="{}",
+                        help="JSON object of keyword arguments for the --policy factories")
+    parser.add_argument("--fresh", action="store_true",
+                        help="re-run the --policy episodes even if cached records exist")
+    parser.add_argument("--committed", type=Path, default=Path("results/leaderboard.json"),
+                        help=f"committed board whose {REFERENCE} row a --policy board shows")
+    parser.add_argument("--workers", type=_positive_int("--workers"), default=1)
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
-    parser.add_argument("--check-episodes", type=int, default=1)
-    parser.add_argument("--rtol", type=float, default=1e-7)
+    parser.add_argument("--check-episodes", type=_positive_int("--check-episodes"), default=1)
+    parser.add_argument("--rtol", type=_tolerance, default=1e-7)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
+    # Every argument is validated here, before any work or any file is touched.
     tracks = [t for t in args.tracks.split(",") if t]
+    if not tracks:
+        parser.error("--tracks is empty")
     for t in tracks:
         if t not in TRACKS:
             parser.error(f"unknown track {t!r}; choose from {', '.join(TRACKS)}")
+    if len(set(tracks)) != len(tracks):
+        parser.error(f"--tracks names a track twice: {args.tracks!r}")
+    if args.out is None:
+        args.out = (Path("results/user") / _user_name(args.policy) if args.policy and
+                    not args.check else Path("results"))
+    for name in ("out", "agents"):
+        path = getattr(args, name)
+        if path.exists() and not path.is_dir():
+            parser.error(f"--{name} {path} exists and is not a directory")
     agents = discover_agents(args.agents)
     known = list(BUILTIN) + list(agents)
-    entries = known if args.entries is None else [e for e in args.entries.split(",") if e]
+    if args.entries is not None:
+        entries = [e for e in args.entries.split(",") if e]
+    else:
+        entries = [] if args.policy else known
+    if not entries and not args.policy:
+        parser.error("--entries is empty")
     for e in entries:
         if e not in known:
             parser.error(f"unknown entry {e!r}; known: {', '.join(known)}")
+    if len(set(entries)) != len(entries):
+        parser.error(f"--entries names an entry twice: {args.entries!r}")
+    for spec in args.policy:
+        _validate_policy_spec(parser, spec)
+    try:
+        kwargs = json.loads(args.policy_kwargs)
+    except ValueError as exc:
+        parser.error(f"--policy-kwargs is not JSON: {exc}")
+    if not isinstance(kwargs, dict):
+        parser.error(f"--policy-kwargs must be a JSON object, got {args.policy_kwargs!r}")
+    options = json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
+    if args.policy and not args.check and (
+            args.out.resolve() == args.committed.resolve().parent):
+        parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
+                     "--policy board is written elsewhere (default results/user/<name>)")
     json_path = args.out / "leaderboard.json"
 
     if args.check:
-        if not json_path.is_file():
-            print(f"--check: {json_path} does not exist", file=sys.stderr)
-            return 1
-        committed = json.loads(json_path.read_text())
-        present = {t: set(es) for t, es in committed.get("episodes", {}).items()}
-        tracks = [t for t in tracks if t in present]
-        entries = [e for e in entries if any(e in present[t] for t in tracks)]
-        # One episode per entry, track and agent seed: every policy is exercised.
-        jobs = [j for j in build_jobs(entries, tracks, args.check_episodes, agents, [])
-                if j.entry in present[j.track]]
-        with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
-            records = run_jobs(jobs, Path(scratch), args.agents, args.workers,
-                               not args.no_progress)
-        diffs = check(committed, jobs, records, args.rtol)
-        if diffs:
-            print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
-            print("\n".join(f"  {d}" for d in diffs))
-            return 1
-        print(f"--check passed: {len(jobs)} episodes agree with {json_path}")
-        return 0
+        return _run_check(args, json_path, tracks, entries, agents)
 
-    jobs = build_jobs(entries, tracks, args.episodes, agents, args.policy)
+    jobs = build_jobs(entries, tracks, args.episodes, agents,
+                      [(spec, options) for spec in args.policy])
     tic = time.perf_counter()
     runs_dir = args.out / "leaderboard_runs"
+    if args.fresh:
+        for job in jobs:
+            if job.entry.startswith("user:"):
+                path = runs_dir / f"{job.key}.json"
+                if path.is_file():
+                    path.unlink()
     records = run_jobs(jobs, runs_dir, args.agents, args.workers, not args.no_progress)
     board = assemble(jobs, records)
-    board["meta"] = {**_meta(), "episodes_per_seed": args.episodes,
+    # The committed board gives a --policy board its reference row, and any board without
+    # both score anchors on it the anchors of its scores.
+    committed = {} if {SCORE_ZERO, REFERENCE} <= set(entries) else _read_committed(
+        args.committed)
+    users = {j.entry: {"spec": j.entry.removeprefix("user:"), "options": j.options,
+                       "digest": j.variant} for j in jobs if j.entry.startswith("user:")}
+    board["meta"] = {**metadata(), "episodes_per_seed": args.episodes,
                      "wall_time_s": time.perf_counter() - tic,
                      "descriptions": {e: BUILTIN[e][0] if e in BUILTIN else
                                       AGENT_NAMES.get(e, e) for e in entries}}
-    write_json_atomic(json_path, board)
-    md = format_markdown(board)
-    tmp = args.out / "leaderboard.md.tmp"
-    tmp.write_text(md + "\n")
-    os.replace(tmp, args.out / "leaderboard.md")
+    if users:
+        board["meta"]["user_policies"] = users
+        reference = _committed_reference(committed, tracks, entries)
+        if reference:
+            board["reference"] = reference
+            board["meta"]["reference_from"] = str(args.committed)
+    add_scores(board, score_anchors_of(committed, tracks))
+    print(_write_board(board, args.out))
+    return 0
+
+
+def _read_committed(path: Path) -> dict:
+    """The committed board (for the reference row and the score anchors), or {}."""
     try:
-        plot(board, args.out / "leaderboard.png")
-    except ImportError:
-        print("matplotlib not installed: no leaderboard.png", file=sys.stderr)
-    print(md)
+        committed = json.loads(path.read_text())
+        if not isinstance(committed, dict):
+            raise ValueError("not a JSON object")
+        return committed
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        print(f"ignoring the committed board {path}: {exc}", file=sys.stderr)
+        return {}
+
+
+def _committed_reference(committed: dict, tracks: list[str], entries: list[str]) -> dict:
+    """The committed board's reference row per track (unless it is being recomputed)."""
+    if REFERENCE in entries:
+        return {}
+    required = {"rmse_true_scaled", "rmse_true_scaled_ci", "rmse_true_mm", "return_iqm",
+                "return_mean"}
+    rows = {}
+    for t in tracks:
+        row = committed.get("tracks", {}).get(t, {}).get(REFERENCE)
+        if isinstance(row, dict) and required <= set(row):
+            rows[t] = {REFERENCE: row}
+    return rows
+
+
+#: Differences ``--check`` prints (it counts all of them).
+MAX_DIFFS = 40
+
+
+def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
+               agents: dict) -> int:
+    if not json_path.is_file():
+        print(f"--check: {json_path} does not exist", file=sys.stderr)
+        return 1
+    try:
+        committed = json.loads(json_path.read_text())
+        if not isinstance(committed, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as exc:
+        print(f"--check FAILED: {json_path} cannot be read: {exc}")
+        return 1
+    md_path = json_path.with_suffix(".md")
+    committed_md = md_path.read_text() if md_path.is_file() else None
+    expected, problems = committed_jobs(committed)
+    # The first --check-episodes seeds of every entry, track and variant on the board (all
+    # committed ones when no --tracks/--entries narrow it): every policy is exercised.
+    first = {}
+    for job in expected:
+        first.setdefault((job.entry, job.track, job.variant), []).append(job)
+    jobs = []
+    for (entry, track, _), group in first.items():
+        if track not in tracks or (args.entries is not None and entry not in entries):
+            continue
+        if entry not in BUILTIN and entry not in agents and not entry.startswith("user:"):
+            problems.append(f"{entry}/{track}: cannot be recomputed (not a built-in entry, "
+                            f"no agent under {args.agents})")
+            continue
+        if entry in agents and group[0].variant not in {p.name for p in agents[entry]}:
+            problems.append(f"{entry}/{track}: cannot be recomputed (no run "
+                            f"{args.agents / entry / group[0].variant})")
+            continue
+        jobs += group[:args.check_episodes]
+    section = committed.get("tracks") if isinstance(committed.get("tracks"), dict) else {}
+    for entry, runs in agents.items():  # an agent's board row covers all its training runs
+        for track in tracks:
+            rows = section.get(track)
+            summary = rows.get(entry) if isinstance(rows, dict) else None
+            if isinstance(summary, dict) and sorted(summary.get("variants") or []) != sorted(
+                    p.name for p in runs):
+                problems.append(f"{entry}/{track}: the board aggregates runs "
+                                f"{summary.get('variants')}, {args.agents / entry} holds "
+                                f"{[p.name for p in runs]}")
+    records = {}
+    if jobs and not problems:
+        with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
+            records = run_jobs(jobs, Path(scratch), args.agents, args.workers,
+                               not args.no_progress)
+    diffs = problems + (check(committed, committed_md, jobs, records, args.rtol)
+                        if not problems else [])
+    if diffs:
+        print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
+        print("\n".join(f"  {d}" for d in diffs[:MAX_DIFFS]))
+        if len(diffs) > MAX_DIFFS:
+            print(f"  ... and {len(diffs) - MAX_DIFFS} more")
+        return 1
+    print(f"--check passed: {len(jobs)} episodes agree with {json_path}, and every summary "
+          f"number of {json_path.name} and {md_path.name} agrees with its episodes")
     return 0
 
 
