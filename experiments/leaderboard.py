@@ -17,6 +17,7 @@ mean true RMSE) and ``<out>/leaderboard.png``.  ``--check`` recomputes a subset 
 it with the committed JSON, exiting 1 with a readable diff when they disagree.
 
     python -m experiments.leaderboard --workers 2
+    python -m experiments.leaderboard --backend ray --address auto   # on a Ray cluster
     python -m experiments.leaderboard --policy mypkg.mymodule:make_policy
     python -m experiments.leaderboard --check
 """
@@ -24,9 +25,9 @@ it with the committed JSON, exiting 1 with a readable diff when they disagree.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import json
-import multiprocessing
 import os
 import platform
 import subprocess
@@ -34,7 +35,6 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,9 +42,9 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env
+from experiments import campaign
 from experiments.evaluation import (
     episode_metrics,
-    progress_bar,
     run_episode,
     write_json_atomic,
 )
@@ -166,62 +166,87 @@ def _make_policy(job: Job, env, agent_dir: Path):
     return load_agent(agent_dir / job.entry / job.variant, env)
 
 
-def run_job(job: Job, runs_dir: str, agent_dir: str) -> dict:
-    """Run one episode (in a worker) and write its record; returns the record."""
+def run_job(job: Job, agent_dir: str) -> dict:
+    """Run one episode (in a worker) and return its record; the driver validates and writes
+    it (no filesystem is shared with the workers)."""
     env_id, kwargs, _ = TRACKS[job.track]
     env = gym.make(env_id, **kwargs)
     policy = _make_policy(job, env, Path(agent_dir))
     record = {"job": job.key, "seed": job.seed, "variant": job.variant,
               **episode_metrics(run_episode(env, policy, seed=job.seed))}
     env.close()
-    write_json_atomic(Path(runs_dir) / f"{job.key}.json", record)
     return record
 
 
 def _init_worker(paths: list[str]) -> None:
-    """Set up a spawned worker: one BLAS and one torch thread (see experiments/__init__.py;
-    a torch reduction split over other thread counts could change an agent's last digits)
-    and the user's import path for --policy modules."""
+    """Set up a worker (called before each chunk of jobs, so idempotent): one BLAS and one
+    torch thread (see experiments/__init__.py; a torch reduction split over other thread
+    counts could change an agent's last digits) and the user's import path for --policy
+    modules."""
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     sys.path[:0] = [p for p in paths if p not in sys.path]
-    try:
-        import torch
-    except ImportError:  # the rl extra is optional
-        return
-    torch.set_num_threads(1)
+    # torch reads OMP_NUM_THREADS when it is imported; one already imported is set here.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
 
 
-def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
-             progress: bool = True) -> dict[str, dict]:
-    """Run the jobs whose records are not on disk yet; return every record by key."""
-    records: dict[str, dict] = {}
-    todo = []
-    for job in jobs:
-        path = runs_dir / f"{job.key}.json"
-        if path.is_file():
-            try:
-                records[job.key] = json.loads(path.read_text())
-                continue
-            except ValueError:  # a torn file cannot exist (atomic writes); be safe anyway
-                pass
-        todo.append(job)
-    bar = progress_bar(len(todo), "episodes", progress)
-    if workers > 1 and len(todo) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(list(sys.path),)) as pool:
-            futures = [pool.submit(run_job, job, str(runs_dir), str(agent_dir)) for job in todo]
-            for job, future in zip(todo, futures, strict=True):
-                records[job.key] = future.result()
-                bar.update(1)
-    else:
-        _init_worker([])
-        for job in todo:
-            records[job.key] = run_job(job, str(runs_dir), str(agent_dir))
-            bar.update(1)
-    bar.close()
-    return records
+def _check_record(job: Job, record) -> None:
+    """Validate one episode record at the driver (``ValueError`` naming what is wrong).
+
+    The minimal check of the execution layer: its own key and seed, the metrics
+    ``--check`` compares with their shapes, finite values.
+    """
+    if not isinstance(record, dict):
+        raise ValueError(f"record of {job.key} is a {type(record).__name__}, not an object")
+    missing = [k for k in ("job", "seed", "variant", *DETERMINISTIC, "median_compute")
+               if k not in record]
+    if missing:
+        raise ValueError(f"record of {job.key} lacks {', '.join(missing)}")
+    if record["job"] != job.key or record["seed"] != job.seed:
+        raise ValueError(f"record of {job.key} names job {record['job']!r} seed "
+                         f"{record['seed']!r}")
+    for key in ("rmse_true", "rmse_measured"):
+        value = record[key]
+        if not (isinstance(value, list) and len(value) == 3
+                and all(isinstance(v, int | float) and np.isfinite(v) and v >= 0
+                        for v in value)):
+            raise ValueError(f"record of {job.key}: {key} must be 3 finite values >= 0, "
+                             f"got {value!r}")
+    for key in ("return", "max_abs_u", "tv_u", "saturation", "median_compute"):
+        value = record[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) \
+                or not np.isfinite(value):
+            raise ValueError(f"record of {job.key}: {key} must be a finite number, "
+                             f"got {value!r}")
+    if isinstance(record["length"], bool) or not isinstance(record["length"], int) \
+            or record["length"] < 1:
+        raise ValueError(f"record of {job.key}: length must be a positive integer, "
+                         f"got {record['length']!r}")
+    if not isinstance(record["failed"], bool):
+        raise ValueError(f"record of {job.key}: failed must be true or false")
+
+
+def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int | None = 1,
+             progress: bool = True, *, validate: Callable | None = None,
+             **options) -> dict[str, dict]:
+    """Run the jobs without a valid record under ``runs_dir``; return every record by key.
+
+    Records are validated at the driver (``validate(job, record)``, default
+    :func:`_check_record`) and written atomically there; an invalid stored record is re-run.
+    ``options`` go to :func:`experiments.campaign.run` (``backend``, ``address``,
+    ``chunk_size``, ``num_cpus_per_job``, ...).  Raises
+    :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after every
+    other job was written.
+    """
+    result = campaign.run_campaign(
+        jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
+        campaign.JsonStore(runs_dir), validate or _check_record, workers=workers,
+        setup=functools.partial(_init_worker, list(sys.path)), progress=progress,
+        progress_label="episodes", **options)
+    result.raise_on_failure()
+    return result.records
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -420,13 +445,14 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", action="append", default=[],
                         help="package.module:factory (called with the env) or a path to an "
                              "SB3 model file or training run; may be repeated")
-    parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
     parser.add_argument("--check-episodes", type=int, default=1)
     parser.add_argument("--rtol", type=float, default=1e-7)
     parser.add_argument("--no-progress", action="store_true")
+    campaign.add_backend_arguments(parser, workers=1)
     args = parser.parse_args(argv)
+    execution = campaign.backend_options(parser, args)
 
     tracks = [t for t in args.tracks.split(",") if t]
     for t in tracks:
@@ -452,8 +478,12 @@ def main(argv=None) -> int:
         jobs = [j for j in build_jobs(entries, tracks, args.check_episodes, agents, [])
                 if j.entry in present[j.track]]
         with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
-            records = run_jobs(jobs, Path(scratch), args.agents, args.workers,
-                               not args.no_progress)
+            try:
+                records = run_jobs(jobs, Path(scratch), args.agents,
+                                   progress=not args.no_progress, **execution)
+            except campaign.CampaignFailed as exc:
+                print(f"--check FAILED: {exc}", file=sys.stderr)
+                return 1
         diffs = check(committed, jobs, records, args.rtol)
         if diffs:
             print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
@@ -462,10 +492,20 @@ def main(argv=None) -> int:
         print(f"--check passed: {len(jobs)} episodes agree with {json_path}")
         return 0
 
+    # A --policy that cannot be loaded fails here (ValueError), not once per job in workers.
+    for spec in args.policy:
+        env_id, kwargs, _ = TRACKS[tracks[0]]
+        with gym.make(env_id, **kwargs) as env:
+            _load_user_policy(spec, env)
     jobs = build_jobs(entries, tracks, args.episodes, agents, args.policy)
     tic = time.perf_counter()
     runs_dir = args.out / "leaderboard_runs"
-    records = run_jobs(jobs, runs_dir, args.agents, args.workers, not args.no_progress)
+    try:
+        records = run_jobs(jobs, runs_dir, args.agents, progress=not args.no_progress,
+                           **execution)
+    except campaign.CampaignFailed as exc:
+        print(exc, file=sys.stderr)
+        return 1
     board = assemble(jobs, records)
     board["meta"] = {**_meta(), "episodes_per_seed": args.episodes,
                      "wall_time_s": time.perf_counter() - tic,
@@ -485,4 +525,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run the importable module's main, so that jobs and functions sent to workers refer to
+    # ``experiments.leaderboard`` (which a Ray worker imports) rather than to ``__main__``.
+    from experiments.leaderboard import main as _main
+
+    raise SystemExit(_main())

@@ -1,0 +1,577 @@
+"""Campaigns: many independent jobs on a local process pool or a Ray cluster.
+
+A *campaign* is a list of jobs — small picklable values (frozen dataclasses) with a stable
+string ``key`` that names the job's record — and a function ``fn(job) -> record`` that runs
+one job.  :func:`run` executes the jobs on a backend, in chunks of a few jobs per task, and
+yields every ``(job, result)`` to the driver as it finishes; records travel back as values,
+so no filesystem is shared between the driver and the workers.  :func:`run_campaign` adds
+the driver's side: it reads the records already written (a rerun resumes), validates every
+returned record with the caller's callback, writes valid ones atomically through a store and
+reports failed jobs by key without aborting the others.
+
+Backends:
+
+* ``"local"`` (default): ``workers`` spawned processes on this machine (in-process when
+  ``workers == 1``).  Workers exit when the driver dies, even by ``kill -9``: Linux's parent
+  death signal, a thread that watches the parent pid, and end-of-file on their pipe.  A worker
+  that dies is replaced and its chunk re-run up to ``max_retries`` times.  Ray is not imported.
+* ``"ray"``: ``ray.init(address=address)``; ``address="auto"`` joins a cluster started with
+  ``ray start --head``; ``address=None`` starts a local instance with ``workers`` CPUs and
+  stops it at the end.  ``max_retries`` re-runs a chunk whose worker process or node died.
+
+A job that raises is reported as a :class:`JobError` (deterministic failures are not retried);
+the other jobs go on.
+
+    from experiments.campaign import JsonStore, run_campaign
+    result = run_campaign(jobs, fn, JsonStore("out/runs"), validate=check, backend="ray",
+                          address="auto")
+    result.records   # {key: record} of every valid record, read back or new
+    result.failures  # {key: reason} of the jobs without a valid record
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any, Protocol
+
+__all__ = ["BACKENDS", "CampaignResult", "JobError", "JsonStore", "MemoryStore", "Store",
+           "add_backend_arguments", "backend_options", "chunk_size_for", "run", "run_campaign"]
+
+BACKENDS = ("local", "ray")
+#: Environment variables that keep numerical libraries at one thread per job (see
+#: ``experiments/__init__.py``); passed to Ray workers, whose numpy is imported before any
+#: job runs.
+THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+#: Largest automatic chunk: bounds the work a killed driver loses to ``workers × 8`` jobs
+#: while keeping Ray's ~1–2 ms per task below 1 % of a 0.3 s episode (benchmarks/bench_campaign.py).
+MAX_AUTO_CHUNK = 8
+#: Chunks per worker the automatic chunk size aims at, for load balancing at the end.
+CHUNKS_PER_WORKER = 4
+#: Seconds between two checks of the parent pid in a local worker.
+PARENT_POLL_S = 0.2
+
+
+class Job(Protocol):
+    """What a job must offer: a stable key, a relative POSIX path naming its record."""
+
+    @property
+    def key(self) -> str: ...
+
+
+@dataclass(frozen=True)
+class JobError:
+    """A job without a result: it raised, or its worker died more than ``max_retries`` times."""
+
+    key: str
+    error: str  # "ExceptionType: message"
+    traceback: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.key}: {self.error}"
+
+
+# ----------------------------------------------------------------------------- workers
+def _run_chunk(fn: Callable, chunk: list, setup: Callable | None) -> list:
+    """Run a chunk of jobs in a worker: one result or :class:`JobError` per job, in order."""
+    if setup is not None:
+        setup()
+    out = []
+    for job in chunk:
+        try:
+            out.append(fn(job))
+        except Exception as exc:  # noqa: BLE001 - reported by key at the driver
+            out.append(JobError(job.key, f"{type(exc).__name__}: {exc}",
+                                traceback.format_exc()))
+    return out
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this process exit when ``parent_pid`` (the driver) dies, however it dies."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            pr_set_pdeathsig = 1
+            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL))
+        except (OSError, AttributeError):  # no prctl: the watcher thread below suffices
+            pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _worker_main(conn, parent_pid: int, fn: Callable, setup: Callable | None) -> None:
+    """A local worker: receive ``(index, chunk)``, send ``(index, results)``; stop on ``None``
+    or when the driver's end of the pipe closes."""
+    _die_with_parent(parent_pid)
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        index, chunk = message
+        results = _run_chunk(fn, chunk, setup)
+        try:
+            conn.send((index, results))
+        except (EOFError, OSError, BrokenPipeError):
+            return
+        except Exception as exc:  # noqa: BLE001 - an unpicklable result
+            conn.send((index, [JobError(job.key, f"result cannot be sent to the driver: {exc}")
+                               for job in chunk]))
+
+
+# ----------------------------------------------------------------------------- backends
+def chunk_size_for(jobs: int, workers: int, chunk_size: int | None = None) -> int:
+    """Jobs per task: ``chunk_size`` if given, else about ``CHUNKS_PER_WORKER`` chunks per
+    worker, between 1 and ``MAX_AUTO_CHUNK``."""
+    if chunk_size is not None:
+        return chunk_size
+    return max(1, min(MAX_AUTO_CHUNK, math.ceil(jobs / (CHUNKS_PER_WORKER * max(workers, 1)))))
+
+
+def _chunks(jobs: list, size: int) -> list[list]:
+    return [jobs[i:i + size] for i in range(0, len(jobs), size)]
+
+
+def _lost(chunk: list, reason: str) -> list[JobError]:
+    return [JobError(job.key, reason) for job in chunk]
+
+
+def _run_inline(chunks, fn, setup) -> Iterator[tuple[list, list]]:
+    for chunk in chunks:
+        yield chunk, _run_chunk(fn, chunk, setup)
+
+
+def _run_local(chunks, fn, setup, workers: int, max_retries: int
+               ) -> Iterator[tuple[list, list]]:
+    import multiprocessing
+    from multiprocessing.connection import wait
+
+    ctx = multiprocessing.get_context("spawn")  # fork is unsafe beside threads (torch, BLAS)
+    queue = deque(range(len(chunks)))
+    attempts = [0] * len(chunks)
+    pool: dict = {}  # connection -> [process, index of the chunk it runs or None]
+
+    def start() -> None:
+        ours, theirs = ctx.Pipe()
+        proc = ctx.Process(target=_worker_main, args=(theirs, os.getpid(), fn, setup),
+                           daemon=True, name="campaign-worker")
+        proc.start()
+        theirs.close()
+        pool[ours] = [proc, None]
+
+    try:
+        for _ in range(min(workers, len(chunks))):
+            start()
+        while queue or any(i is not None for _, i in pool.values()):
+            for conn, slot in pool.items():
+                if slot[1] is None and queue:
+                    slot[1] = queue.popleft()
+                    try:
+                        conn.send((slot[1], chunks[slot[1]]))
+                    except OSError:  # died meanwhile: its sentinel reports it below
+                        pass
+            sentinels = {slot[0].sentinel: conn for conn, slot in pool.items()}
+            for ready in wait([*pool, *sentinels]):
+                conn = sentinels.get(ready, ready)
+                if conn not in pool:
+                    continue  # already handled through its other handle
+                message = None
+                try:
+                    if conn.poll():
+                        message = conn.recv()
+                except (EOFError, OSError):  # end of file: the worker is gone
+                    pass
+                if message is not None:
+                    pool[conn][1] = None
+                    yield chunks[message[0]], message[1]
+                    if ready is conn:
+                        continue
+                # The worker died (its sentinel fired, or its pipe closed): replace it and
+                # re-run the chunk it was running, or give up on that chunk.
+                proc, index = pool.pop(conn)
+                proc.join(timeout=5.0)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join()
+                conn.close()
+                if index is not None:
+                    attempts[index] += 1
+                    if attempts[index] > max_retries:
+                        yield chunks[index], _lost(
+                            chunks[index], f"worker died {attempts[index]} times "
+                            f"(exit code {proc.exitcode}); max_retries={max_retries}")
+                    else:
+                        queue.appendleft(index)
+                if queue and len(pool) < workers:
+                    start()
+    finally:
+        for conn in pool:
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+        for conn, (proc, _) in pool.items():
+            proc.join(timeout=2.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            conn.close()
+
+
+def _run_ray(chunks, fn, setup, workers: int | None, address: str | None,
+             num_cpus_per_job: float, memory_per_job: int | None, max_retries: int,
+             runtime_env: dict | None) -> Iterator[tuple[list, list]]:
+    import ray
+
+    started = False
+    if not ray.is_initialized():
+        if address is None:
+            # A local instance inherits this environment: one BLAS thread per job.
+            for var in THREAD_VARS:
+                os.environ.setdefault(var, "1")
+            cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
+            ray.init(num_cpus=int(math.ceil(cpus)), include_dashboard=False,
+                     runtime_env=runtime_env)
+        else:
+            # Workers of `ray start` inherit that shell's environment, not ours.
+            env = dict(runtime_env or {})
+            env["env_vars"] = {**{v: os.environ.get(v, "1") for v in THREAD_VARS},
+                               **env.get("env_vars", {})}
+            ray.init(address=address, runtime_env=env)
+        started = True
+    try:
+        if workers is None:
+            cpus = ray.cluster_resources().get("CPU", 1.0)
+            workers = max(1, int(cpus // num_cpus_per_job))
+        options: dict[str, Any] = {"num_cpus": num_cpus_per_job, "max_retries": max_retries}
+        if memory_per_job is not None:
+            options["memory"] = memory_per_job
+        task = ray.remote(_run_chunk).options(**options)
+        shared = (ray.put(fn), None if setup is None else ray.put(setup))
+        queue = deque(range(len(chunks)))
+        inflight: dict = {}
+        try:
+            while queue or inflight:
+                # Two chunks per worker in flight: none idles while the driver writes records.
+                while queue and len(inflight) < 2 * workers:
+                    index = queue.popleft()
+                    inflight[task.remote(shared[0], chunks[index], shared[1])] = index
+                done, _ = ray.wait(list(inflight), num_returns=1)
+                for ref in done:
+                    index = inflight.pop(ref)
+                    try:
+                        results = ray.get(ref)
+                    except ray.exceptions.RayError as exc:
+                        results = _lost(chunks[index], f"{type(exc).__name__} after "
+                                        f"max_retries={max_retries}: {str(exc)[:500]}")
+                    yield chunks[index], results
+        finally:
+            for ref in inflight:
+                ray.cancel(ref, force=True)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | None = 1,
+        address: str | None = None, *, chunk_size: int | None = None,
+        num_cpus_per_job: float = 1.0, memory_per_job: int | None = None,
+        max_retries: int = 3, setup: Callable | None = None,
+        runtime_env: dict | None = None) -> Iterator[tuple[Any, Any]]:
+    """Run ``fn(job)`` for every job; yield ``(job, result)`` in order of completion.
+
+    ``result`` is what ``fn`` returned, or a :class:`JobError` when the job raised or its
+    worker died more than ``max_retries`` times.  ``fn``, the jobs, ``setup`` and the results
+    must be picklable (module-level functions, ``functools.partial`` of them, dataclasses).
+
+    Arguments:
+        backend: ``"local"`` or ``"ray"`` (module docstring).
+        workers: local processes (1: in this process); for Ray the CPUs of a local instance
+            and the tasks kept busy (``None``: every CPU of the cluster / ``num_cpus_per_job``).
+        address: Ray only: ``"auto"``, ``"ray://host:10001"`` or ``"host:6379"``; ``None``
+            starts a local instance.
+        chunk_size: jobs per task (default :func:`chunk_size_for`).
+        num_cpus_per_job, memory_per_job: Ray resources of one task (CPUs; bytes).
+        max_retries: re-runs of a chunk whose worker process died.
+        setup: called in the worker before each chunk (must be idempotent), e.g. to set the
+            import path or thread counts.
+        runtime_env: Ray only, passed to ``ray.init`` (e.g. ``{"working_dir": "."}`` to ship
+            the code to a cluster whose nodes do not have it).
+    """
+    jobs = list(jobs)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    if not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+    if not num_cpus_per_job > 0:
+        raise ValueError(f"num_cpus_per_job must be > 0, got {num_cpus_per_job!r}")
+    if backend == "local" and (address is not None or num_cpus_per_job != 1.0
+                               or memory_per_job is not None or runtime_env is not None):
+        raise ValueError("address, num_cpus_per_job, memory_per_job and runtime_env apply to "
+                         "the 'ray' backend only")
+    if backend == "local" and workers is None:
+        workers = os.cpu_count() or 1
+    if not jobs:
+        return
+    size = chunk_size_for(len(jobs), workers or 1, chunk_size)
+    chunks = _chunks(jobs, size)
+    if backend == "ray":
+        stream = _run_ray(chunks, fn, setup, workers, address, num_cpus_per_job,
+                          memory_per_job, max_retries, runtime_env)
+    elif workers == 1 or len(chunks) == 1:
+        stream = _run_inline(chunks, fn, setup)
+    else:
+        stream = _run_local(chunks, fn, setup, workers, max_retries)
+    with _closing(stream):
+        for chunk, results in stream:
+            yield from zip(chunk, results, strict=True)
+
+
+class _closing:
+    """Close a generator (stopping its workers) when the consumer stops early."""
+
+    def __init__(self, gen):
+        self.gen = gen
+
+    def __enter__(self):
+        return self.gen
+
+    def __exit__(self, *exc):
+        self.gen.close()
+
+
+# ----------------------------------------------------------------------------- driver
+class Store(Protocol):
+    """Where the driver keeps records: ``load`` returns ``None`` for a missing record and
+    raises ``ValueError`` for an unreadable one; ``save`` must be atomic."""
+
+    def load(self, job) -> Any | None: ...
+
+    def save(self, job, record) -> None: ...
+
+    def where(self, job) -> str: ...
+
+
+def _relative_key(key: str) -> PurePosixPath:
+    path = PurePosixPath(key)
+    if not key or path.is_absolute() or ".." in path.parts or "" in key.split("/"):
+        raise ValueError(f"job key {key!r} is not a relative path without '..'")
+    return path
+
+
+class JsonStore:
+    """One JSON file per job, ``<root>/<key>.json``, written atomically."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def path(self, job) -> Path:
+        return self.root / f"{_relative_key(job.key)}.json"
+
+    def where(self, job) -> str:
+        return str(self.path(job))
+
+    def load(self, job):
+        path = self.path(job)
+        if not path.exists():
+            return None
+        if not path.is_file():
+            raise ValueError(f"{path} is not a file")
+        try:
+            return json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ValueError(f"{path} is not readable JSON: {exc}") from exc
+
+    def save(self, job, record) -> None:
+        from experiments.evaluation import write_json_atomic
+
+        path = self.path(job)
+        if path.is_dir():  # an invalid record in the way: replace it
+            shutil.rmtree(path)
+        write_json_atomic(path, record)
+
+
+class MemoryStore:
+    """Records in a dict (nothing survives the process): for studies that print only."""
+
+    def __init__(self):
+        self.records: dict[str, Any] = {}
+
+    def where(self, job) -> str:
+        return f"memory:{job.key}"
+
+    def load(self, job):
+        return self.records.get(job.key)
+
+    def save(self, job, record) -> None:
+        self.records[job.key] = record
+
+
+@dataclass
+class CampaignResult:
+    """What a campaign produced: every valid record by key, and the jobs without one."""
+
+    records: dict[str, Any] = field(default_factory=dict)
+    failures: dict[str, str] = field(default_factory=dict)
+    resumed: int = 0  # records read back from the store
+    ran: int = 0  # jobs executed by this call
+    invalid_on_disk: list[str] = field(default_factory=list)  # stored records re-run
+
+    def raise_on_failure(self) -> None:
+        if self.failures:
+            raise CampaignFailed(self.failures)
+
+
+class CampaignFailed(RuntimeError):
+    """Some jobs have no valid record; the others were written."""
+
+    def __init__(self, failures: dict[str, str]):
+        self.failures = dict(failures)
+        lines = "\n".join(f"  {k}: {v.splitlines()[0] if v else ''}"
+                          for k, v in sorted(failures.items()))
+        super().__init__(f"{len(failures)} job(s) failed (the others were written; a rerun "
+                         f"runs only these):\n{lines}")
+
+
+def run_campaign(jobs: Iterable, fn: Callable, store: Store,
+                 validate: Callable[[Any, Any], None] | None = None, *,
+                 progress: bool = False, progress_label: str = "jobs",
+                 log: Callable[[str], None] | None = None, **run_options) -> CampaignResult:
+    """Run the jobs without a valid record in ``store``; validate and save each result.
+
+    ``validate(job, record)`` raises ``ValueError`` for a record that must not be written (a
+    record read back from the store that fails it is reported through ``log`` and re-run).
+    Failures — exceptions, dead workers, invalid records — are collected by key in the result;
+    the campaign never stops for one.  ``run_options`` go to :func:`run`.
+    """
+    from experiments.evaluation import progress_bar
+
+    jobs = list(jobs)
+    log = log or (lambda message: print(message, file=sys.stderr))
+    keys = [job.key for job in jobs]
+    if len(set(keys)) != len(keys):
+        dupes = sorted({k for k in keys if keys.count(k) > 1})
+        raise ValueError(f"job keys must be unique; repeated: {', '.join(dupes[:5])}")
+    check = validate or (lambda job, record: None)
+    result = CampaignResult()
+    todo = []
+    for job in jobs:
+        try:
+            record = store.load(job)
+            if record is not None:
+                check(job, record)
+        except ValueError as exc:
+            result.invalid_on_disk.append(job.key)
+            log(f"invalid record {store.where(job)} ({exc}): running {job.key} again")
+            record = None
+        if record is None:
+            todo.append(job)
+        else:
+            result.records[job.key] = record
+            result.resumed += 1
+    bar = progress_bar(len(todo), progress_label, progress)
+    try:
+        for job, outcome in run(todo, fn, **run_options):
+            result.ran += 1
+            bar.update(1)
+            if isinstance(outcome, JobError):
+                result.failures[job.key] = outcome.error + (
+                    "\n" + outcome.traceback if outcome.traceback else "")
+                log(f"job {job.key} failed: {outcome.error}")
+                continue
+            try:
+                check(job, outcome)
+            except ValueError as exc:
+                result.failures[job.key] = f"invalid record: {exc}"
+                log(f"job {job.key} returned an invalid record, not written: {exc}")
+                continue
+            store.save(job, outcome)
+            result.records[job.key] = outcome
+    finally:
+        bar.close()
+    return result
+
+
+# ----------------------------------------------------------------------------- CLI
+def add_backend_arguments(parser: argparse.ArgumentParser, workers: int = 1) -> None:
+    """``--backend``, ``--address``, ``--workers``, ``--num-cpus-per-job``,
+    ``--memory-per-job``, ``--chunk-size``, ``--max-retries`` (see :func:`run`)."""
+    group = parser.add_argument_group("execution (experiments.campaign)")
+    group.add_argument("--backend", choices=BACKENDS, default="local",
+                       help="local process pool (default) or Ray")
+    group.add_argument("--address", default=None,
+                       help="Ray cluster to join ('auto' for one started with `ray start "
+                            "--head`); default: start a local Ray instance")
+    group.add_argument("--workers", type=int, default=None,
+                       help=f"local: processes (default {workers}; 1 = in this process); "
+                            "ray: CPUs of a local instance, or tasks kept running on a "
+                            "cluster (default: all CPUs)")
+    parser.set_defaults(local_workers_default=workers)
+    group.add_argument("--num-cpus-per-job", type=float, default=None,
+                       help="ray: CPUs reserved per task (default 1)")
+    group.add_argument("--memory-per-job", type=float, default=None,
+                       help="ray: memory reserved per task [MiB]")
+    group.add_argument("--chunk-size", type=int, default=None,
+                       help=f"jobs per task (default: ~{CHUNKS_PER_WORKER} per worker, "
+                            f"at most {MAX_AUTO_CHUNK})")
+    group.add_argument("--max-retries", type=int, default=3,
+                       help="re-runs of a task whose worker process died")
+
+
+def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict:
+    """Check the execution arguments (``parser.error`` names a bad one) and return the
+    keyword arguments of :func:`run`."""
+    ray_only = {"--address": args.address, "--num-cpus-per-job": args.num_cpus_per_job,
+                "--memory-per-job": args.memory_per_job}
+    if args.backend == "local":
+        given = [flag for flag, value in ray_only.items() if value is not None]
+        if given:
+            parser.error(f"{', '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to "
+                         "--backend ray only")
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+    workers = args.workers
+    if workers is None and args.backend == "local":
+        workers = getattr(args, "local_workers_default", 1)
+    if args.num_cpus_per_job is not None and not args.num_cpus_per_job > 0:
+        parser.error(f"--num-cpus-per-job must be > 0, got {args.num_cpus_per_job}")
+    if args.memory_per_job is not None and not args.memory_per_job > 0:
+        parser.error(f"--memory-per-job must be > 0 MiB, got {args.memory_per_job}")
+    if args.chunk_size is not None and args.chunk_size < 1:
+        parser.error(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    if args.max_retries < 0:
+        parser.error(f"--max-retries must be >= 0, got {args.max_retries}")
+    options: dict[str, Any] = {"backend": args.backend, "workers": workers,
+                               "chunk_size": args.chunk_size, "max_retries": args.max_retries}
+    if args.backend == "ray":
+        options["address"] = args.address
+        options["num_cpus_per_job"] = args.num_cpus_per_job or 1.0
+        if args.memory_per_job is not None:
+            options["memory_per_job"] = int(args.memory_per_job * 2**20)
+    return options
