@@ -180,15 +180,18 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
 
 def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
           eval_freq: int = 10_000, eval_episodes: int = 2, progress: bool = True,
-          env_kwargs: dict | None = None) -> Path:
-    """Train one agent and write its run directory; returns the directory."""
+          env_kwargs: dict | None = None, hyperparams: dict | None = None) -> Path:
+    """Train one agent and write its run directory; returns the directory.
+
+    ``hyperparams`` override entries of the hyperparameter file (RL Zoo names and formats).
+    """
     import stable_baselines3 as sb3
     import torch
 
     if algo not in ALGOS:
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
     torch.set_num_threads(1)  # small networks: one thread is faster and reproducible
-    hp = load_hyperparams(algo, env_id)
+    hp = {**load_hyperparams(algo, env_id), **(hyperparams or {})}
     timesteps = int(hp.pop("n_timesteps")) if timesteps is None else int(timesteps)
     hp.pop("n_timesteps", None)
     config = dict(hp)

@@ -1,0 +1,320 @@
+"""Training sweeps over seeds and hyperparameters: ``python -m experiments.sweep``.
+
+    python -m experiments.sweep --algo sac --seeds 0-9 --out sweeps/sac
+    python -m experiments.sweep --algo td3 --seeds 0-4 --grid grid.yml --timesteps 60000 \\
+        --backend ray --address auto --out sweeps/td3
+
+Each run is :func:`experiments.train.train` in a worker, inside a scratch directory of the
+worker's node.  The finished run directory (``model.zip``, ``normalization.json``,
+``learning_curve.csv``/``.png``, ``metadata.json``; about 1 MB) travels back to the driver as
+bytes, is validated there (files present, a readable model archive, metadata naming this
+algorithm, seed, timesteps and hyperparameters, a finite final evaluation) and written
+atomically:
+
+* without ``--grid``: ``<out>/<algo>/seed<k>/`` — the layout of ``results/agents``, so
+  ``python -m experiments.leaderboard --agents <out>`` ranks the runs;
+* with ``--grid``: ``<out>/<point>/<algo>/seed<k>/`` for every grid point, ``<point>`` naming
+  its values (``batch_size=64,learning_rate=0.0003``).
+
+``<out>/sweep.json`` lists every run's hyperparameter overrides and final evaluation.  A rerun
+of the same command skips complete runs; an existing run made with other settings is an
+error unless ``--overwrite`` is given.
+
+The grid file (YAML) maps hyperparameter names of ``experiments/hyperparams/<algo>.yml`` (RL
+Zoo names and formats) to lists of values; the sweep runs their Cartesian product::
+
+    learning_rate: [1.0e-3, 3.0e-4]
+    batch_size: [64, 256]
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import io
+import itertools
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from experiments import campaign
+
+#: Files every run directory must contain (``normalization.json`` only when normalising).
+REQUIRED_FILES = ("model.zip", "metadata.json", "learning_curve.csv")
+#: Keys of the hyperparameter files that experiments.train consumes itself rather than
+#: passing to the stable-baselines3 constructor.
+TRAIN_KEYS = {"n_timesteps", "n_envs", "normalize", "frame_stack", "residual_scale",
+              "noise_type", "noise_std", "policy_kwargs", "policy"}
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One training run: algorithm, environment, seed, budget and hyperparameter overrides."""
+
+    algo: str
+    env_id: str
+    seed: int
+    timesteps: int | None
+    eval_freq: int
+    eval_episodes: int
+    point: str = ""  # grid point name, "" without a grid
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def key(self) -> str:
+        return f"{self.point + '/' if self.point else ''}{self.algo}/seed{self.seed}"
+
+
+def run_training(job: TrainJob) -> dict:
+    """Train in a scratch directory of this worker and return the run directory as bytes."""
+    from experiments.train import train
+
+    with tempfile.TemporaryDirectory(prefix="pkm-sweep-") as scratch:
+        run_dir = train(job.algo, job.env_id, job.seed, job.timesteps, Path(scratch),
+                        job.eval_freq, job.eval_episodes, progress=False,
+                        hyperparams=dict(job.overrides))
+        files = {p.relative_to(run_dir).as_posix(): p.read_bytes()
+                 for p in sorted(run_dir.rglob("*")) if p.is_file()}
+    return {"key": job.key, "files": files}
+
+
+def _json_value(value):
+    return json.loads(json.dumps(value))
+
+
+def check_run(job: TrainJob, record) -> None:
+    """Validate a returned (or stored) run at the driver; ``ValueError`` says what is wrong."""
+    if not isinstance(record, dict) or record.get("key") != job.key:
+        raise ValueError(f"run {job.key}: the record is not this job's")
+    files = record.get("files")
+    if not isinstance(files, dict) or not all(
+            isinstance(k, str) and isinstance(v, bytes) for k, v in files.items()):
+        raise ValueError(f"run {job.key}: files must map names to bytes")
+    for name in files:
+        path = PurePosixPath(name)
+        if path.is_absolute() or ".." in path.parts:
+            raise ValueError(f"run {job.key}: file name {name!r} leaves the run directory")
+    missing = [name for name in REQUIRED_FILES if name not in files]
+    if missing:
+        raise ValueError(f"run {job.key}: missing {', '.join(missing)}")
+    if not zipfile.is_zipfile(io.BytesIO(files["model.zip"])):
+        raise ValueError(f"run {job.key}: model.zip is not a zip archive")
+    try:
+        meta = json.loads(files["metadata.json"])
+    except ValueError as exc:
+        raise ValueError(f"run {job.key}: metadata.json is not JSON: {exc}") from exc
+    expected = {"algo": job.algo, "env_id": job.env_id, "seed": job.seed}
+    for name, value in expected.items():
+        if meta.get(name) != value:
+            raise ValueError(f"run {job.key}: metadata {name} is {meta.get(name)!r}, "
+                             f"expected {value!r}")
+    steps = meta.get("timesteps")
+    if not isinstance(steps, int) or (job.timesteps is not None and steps < job.timesteps):
+        raise ValueError(f"run {job.key}: metadata timesteps {steps!r}, expected at least "
+                         f"{job.timesteps}")
+    hp = meta.get("hyperparameters") or {}
+    for name, value in job.overrides:
+        if name in hp and hp[name] != _json_value(value):
+            raise ValueError(f"run {job.key}: hyperparameter {name} is {hp[name]!r}, "
+                             f"expected {value!r}")
+    final = meta.get("final_eval") or {}
+    value = final.get("mean_return")
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"run {job.key}: final_eval mean_return {value!r} is not finite")
+
+
+class RunDirStore:
+    """Run directories under ``root``: ``<root>/<key>/``, written atomically (staged, then
+    renamed into place)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def path(self, job) -> Path:
+        return self.root / job.key
+
+    def where(self, job) -> str:
+        return str(self.path(job))
+
+    def load(self, job):
+        path = self.path(job)
+        if not path.exists():
+            return None
+        if not path.is_dir():
+            raise ValueError(f"{path} is not a directory")
+        return {"key": job.key, "files": {p.relative_to(path).as_posix(): p.read_bytes()
+                                          for p in sorted(path.rglob("*")) if p.is_file()}}
+
+    def save(self, job, record) -> None:
+        target = self.path(job)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}-"))
+        try:
+            staging.chmod(0o755)
+            for name, data in record["files"].items():
+                (staging / name).parent.mkdir(parents=True, exist_ok=True)
+                (staging / name).write_bytes(data)
+            if target.exists():  # incomplete, or --overwrite: checked before any work
+                shutil.rmtree(target)
+            os.replace(staging, target)
+        finally:
+            if staging.exists():
+                shutil.rmtree(staging)
+
+
+# ----------------------------------------------------------------------------- arguments
+def parse_seeds(text: str) -> list[int]:
+    """``"0-9"``, ``"0,3,5"`` or ``"0-2,7"`` -> the seeds in order (``ValueError`` if bad)."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if match is None:
+            raise ValueError(f"--seeds {text!r}: expected e.g. 0-9 or 0,3,5 (non-negative "
+                             f"integers), got {part!r}")
+        lo = int(match.group(1))
+        hi = int(match.group(2)) if match.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"--seeds {text!r}: range {part!r} runs backwards")
+        seeds += range(lo, hi + 1)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"--seeds {text!r}: a seed is repeated")
+    return seeds
+
+
+def _point_name(overrides: tuple[tuple[str, Any], ...]) -> str:
+    text = ",".join(f"{k}={v}" for k, v in overrides)
+    return re.sub(r"[^A-Za-z0-9._=,+-]", "_", text)
+
+
+def load_grid(path: Path, algo: str) -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
+    """The grid points of a YAML grid file: ``[(name, ((key, value), ...)), ...]``."""
+    import yaml
+
+    try:
+        table = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"--grid {path}: cannot read it: {exc}") from exc
+    if not isinstance(table, dict) or not table:
+        raise ValueError(f"--grid {path}: expected a mapping of hyperparameter names to lists")
+    allowed = _hyperparameter_names(algo)
+    for name, values in table.items():
+        if not isinstance(name, str) or name not in allowed:
+            raise ValueError(f"--grid {path}: {name!r} is not a hyperparameter of {algo} "
+                             f"(known: {', '.join(sorted(allowed))})")
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"--grid {path}: {name} must be a non-empty list of values")
+    names = sorted(table)
+    points = [tuple(zip(names, combo, strict=True))
+              for combo in itertools.product(*(table[n] for n in names))]
+    named = [(_point_name(p), p) for p in points]
+    if len({n for n, _ in named}) != len(named):
+        raise ValueError(f"--grid {path}: two grid points have the same name (repeated value?)")
+    return named
+
+
+def _hyperparameter_names(algo: str) -> set[str]:
+    import stable_baselines3 as sb3
+
+    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}[algo]
+    return (set(inspect.signature(cls.__init__).parameters) - {"self", "env"}) | TRAIN_KEYS
+
+
+def build_jobs(algo: str, env_id: str, seeds: list[int], timesteps: int | None,
+               eval_freq: int, eval_episodes: int, grid=None) -> list[TrainJob]:
+    points = grid or [("", ())]
+    return [TrainJob(algo, env_id, seed, timesteps, eval_freq, eval_episodes, name, overrides)
+            for name, overrides in points for seed in seeds]
+
+
+def summary(jobs: list[TrainJob], records: dict[str, dict]) -> dict:
+    runs = []
+    for job in jobs:
+        meta = json.loads(records[job.key]["files"]["metadata.json"])
+        runs.append({"key": job.key, "point": job.point, "seed": job.seed,
+                     "overrides": {k: _json_value(v) for k, v in job.overrides},
+                     "timesteps": meta["timesteps"], "wall_time_s": meta["wall_time_s"],
+                     "final_eval": meta["final_eval"]})
+    return {"runs": runs}
+
+
+def main(argv=None) -> int:
+    from experiments.evaluation import write_json_atomic
+    from experiments.train import ALGOS
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algo", choices=ALGOS, required=True)
+    parser.add_argument("--env", default="PKMTrack-v0")
+    parser.add_argument("--seeds", default="0-2", help="e.g. 0-9 or 0,3,5 (default 0-2)")
+    parser.add_argument("--timesteps", type=int, default=None,
+                        help="default: n_timesteps of the hyperparameter file")
+    parser.add_argument("--grid", type=Path, default=None,
+                        help="YAML: hyperparameter name -> list of values (Cartesian product)")
+    parser.add_argument("--eval-freq", type=int, default=10_000)
+    parser.add_argument("--eval-episodes", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("sweeps"))
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace existing runs made with other settings")
+    parser.add_argument("--no-progress", action="store_true")
+    campaign.add_backend_arguments(parser, workers=1)
+    args = parser.parse_args(argv)
+    execution = campaign.backend_options(parser, args)
+    if args.timesteps is not None and args.timesteps < 1:
+        parser.error(f"--timesteps must be >= 1, got {args.timesteps}")
+    if args.eval_freq < 1:
+        parser.error(f"--eval-freq must be >= 1, got {args.eval_freq}")
+    if args.eval_episodes < 1:
+        parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    try:
+        seeds = parse_seeds(args.seeds)
+        grid = load_grid(args.grid, args.algo) if args.grid is not None else None
+    except ValueError as exc:
+        parser.error(str(exc))
+    import gymnasium as gym
+
+    import pkm_env  # noqa: F401  (registers the environments)
+
+    if args.env not in gym.registry:
+        parser.error(f"--env {args.env!r} is not a registered environment")
+
+    jobs = build_jobs(args.algo, args.env, seeds, args.timesteps, args.eval_freq,
+                      args.eval_episodes, grid)
+    store = RunDirStore(args.out)
+    conflicts = []
+    for job in jobs:
+        path = store.path(job)
+        if (path / "metadata.json").is_file():
+            try:
+                check_run(job, store.load(job))
+            except ValueError as exc:
+                conflicts.append(f"  {path}: {exc}")
+    if conflicts and not args.overwrite:
+        parser.error("existing runs were made with other settings (use another --out or "
+                     "--overwrite):\n" + "\n".join(conflicts))
+    result = campaign.run_campaign(jobs, run_training, store, check_run,
+                                   progress=not args.no_progress, progress_label="runs",
+                                   **execution)
+    done = [job for job in jobs if job.key in result.records]
+    write_json_atomic(args.out / "sweep.json", summary(done, result.records))
+    for row in summary(done, result.records)["runs"]:
+        final = row["final_eval"]
+        print(f"{row['key']}: {row['timesteps']} steps, final return "
+              f"{final['mean_return']:.1f}, true RMSE {final['mean_rmse_true_mm']:.3f} mm")
+    if result.failures:
+        print(campaign.CampaignFailed(result.failures), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    # The importable module's main: workers then unpickle ``experiments.sweep`` references.
+    from experiments.sweep import main as _main
+
+    raise SystemExit(_main())
