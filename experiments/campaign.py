@@ -344,7 +344,7 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
     if backend == "ray":
         stream = _run_ray(chunks, fn, setup, workers, address, num_cpus_per_job,
                           memory_per_job, max_retries, runtime_env)
-    elif workers == 1 or len(chunks) == 1:
+    elif workers == 1:
         stream = _run_inline(chunks, fn, setup)
     else:
         stream = _run_local(chunks, fn, setup, workers, max_retries)

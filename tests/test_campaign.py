@@ -1,0 +1,362 @@
+"""Tests of experiments.campaign and the CLIs that run on it (leaderboard, sweep).
+
+The guarantees of issue 11: the same records on any backend and worker count (local at 1 and
+2 workers, Ray on a local instance with 2 CPUs that these tests start and stop); a worker that
+dies is replaced and its job re-run; a job that fails deterministically is reported by key
+while the others complete; a driver killed mid-campaign leaves no worker running or writing
+and a rerun resumes from the records; every record is validated at the driver.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from experiments import campaign, leaderboard, sweep
+from tests import campaign_jobs
+from tests.campaign_jobs import FaultyEpisode
+
+ray = pytest.importorskip("ray")
+
+REPO = Path(__file__).resolve().parents[1]
+SEED0 = leaderboard.TRACKS["paper"][2]
+#: The small leaderboard of the guarantees: 2 entries x 1 track x 4 seeds.
+BOARD_ARGS = ["--tracks", "paper", "--entries", "zero,mpc-positional-point", "--episodes", "4",
+              "--no-progress"]
+#: A tiny SAC sweep, 2 runs; learning_starts below the budget so that the networks train.
+SWEEP_ARGS = ["--algo", "sac", "--seeds", "0-1", "--timesteps", "200", "--eval-freq",
+              "1000000000", "--eval-episodes", "1", "--no-progress"]
+GRID = "learning_starts: [100]\nbatch_size: [32]\n"
+TIMING = ("median_compute", "median_compute_us", "wall_time_s")
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """A local Ray instance with 2 CPUs for this module; the campaign layer reuses it."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def agents(tmp_path_factory):
+    return tmp_path_factory.mktemp("no-agents")
+
+
+def board_main(out: Path, agents: Path, *extra) -> int:
+    return leaderboard.main(["--out", str(out), "--agents", str(agents), *BOARD_ARGS, *extra])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, agents):
+    """The small leaderboard on the local backend in one process: the reference run."""
+    out = tmp_path_factory.mktemp("board-local1")
+    assert board_main(out, agents, "--workers", "1") == 0
+    return out
+
+
+def without_timing(value):
+    if isinstance(value, dict):
+        return {k: without_timing(v) for k, v in value.items() if k not in TIMING}
+    if isinstance(value, list):
+        return [without_timing(v) for v in value]
+    return value
+
+
+def board_view(out: Path) -> dict:
+    """The leaderboard's JSON without timings and metadata, and every record file."""
+    board = json.loads((out / "leaderboard.json").read_text())
+    runs = out / "leaderboard_runs"
+    records = {p.relative_to(runs).as_posix(): without_timing(json.loads(p.read_text()))
+               for p in sorted(runs.rglob("*.json"))}
+    return {"tracks": without_timing(board["tracks"]), "episodes": board["episodes"],
+            "records": records}
+
+
+def episodes(n: int, entry: str = "zero") -> list[leaderboard.Job]:
+    return [leaderboard.Job(entry, "", "paper", SEED0 + k) for k in range(n)]
+
+
+def undisturbed(jobs) -> dict[str, dict]:
+    return {j.key: without_timing(leaderboard.run_job(j, "")) for j in jobs}
+
+
+# ----------------------------------------------------------------------------- same numbers
+def test_small_leaderboard_is_the_same_on_every_backend(reference, agents, tmp_path,
+                                                        ray_instance):
+    view = board_view(reference)
+    assert len(view["records"]) == 8
+    for name, extra in (("local2", ["--workers", "2"]),
+                        ("ray", ["--backend", "ray", "--workers", "2", "--chunk-size", "3"])):
+        assert board_main(tmp_path / name, agents, *extra) == 0, name
+        assert board_view(tmp_path / name) == view, name
+
+
+def run_files(root: Path) -> dict:
+    """What a training run must reproduce: network and optimiser states, normalisation,
+    learning curve and final evaluation (not timings or the pickled class objects)."""
+    out = {}
+    for meta_path in sorted(root.rglob("metadata.json")):
+        run = meta_path.parent
+        model = zipfile.ZipFile(run / "model.zip")
+        states = {n: model.read(n) for n in model.namelist() if n.endswith(".pth")}
+        curve = [without_timing(row) for row in
+                 csv.DictReader(io.StringIO((run / "learning_curve.csv").read_text()))]
+        meta = json.loads(meta_path.read_text())
+        out[run.relative_to(root).as_posix()] = {
+            "states": states, "normalization": (run / "normalization.json").read_text(),
+            "curve": curve, "final_eval": without_timing(meta["final_eval"]),
+            "hyperparameters": meta["hyperparameters"], "timesteps": meta["timesteps"]}
+    return out
+
+
+def test_training_sweep_is_the_same_on_every_backend(tmp_path, ray_instance):
+    grid = tmp_path / "grid.yml"
+    grid.write_text(GRID)
+    views = {}
+    for name, extra in (("local1", ["--workers", "1"]), ("local2", ["--workers", "2"]),
+                        ("ray", ["--backend", "ray", "--workers", "2"])):
+        out = tmp_path / name
+        assert sweep.main([*SWEEP_ARGS, "--grid", str(grid), "--out", str(out), *extra]) == 0
+        views[name] = run_files(out)
+        summary = json.loads((out / "sweep.json").read_text())
+        assert [r["seed"] for r in summary["runs"]] == [0, 1]
+    point = "batch_size=32,learning_starts=100"
+    assert sorted(views["local1"]) == [f"{point}/sac/seed0", f"{point}/sac/seed1"]
+    run = views["local1"][f"{point}/sac/seed0"]
+    assert run["hyperparameters"]["learning_starts"] == 100 and run["timesteps"] == 200
+    assert views["local2"] == views["local1"]
+    assert views["ray"] == views["local1"]
+    # Different seeds train different networks: the comparison can fail.
+    assert run["states"] != views["local1"][f"{point}/sac/seed1"]["states"]
+
+
+# ----------------------------------------------------------------------------- worker failure
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_dead_worker_is_retried_and_a_failing_job_is_reported(backend, tmp_path, request):
+    if backend == "ray":
+        request.getfixturevalue("ray_instance")
+    marker = tmp_path / "crashed"
+    plain = episodes(4)
+    jobs = [FaultyEpisode(plain[0], "crash-once", str(marker)), FaultyEpisode(plain[1], "raise"),
+            FaultyEpisode(plain[2]), FaultyEpisode(plain[3])]
+    store = campaign.JsonStore(tmp_path / "runs")
+    result = campaign.run_campaign(jobs, campaign_jobs.faulty_episode, store,
+                                   campaign_jobs.check, backend=backend, workers=2,
+                                   chunk_size=1, max_retries=2)
+    assert marker.is_file(), "the job did not kill its worker"
+    assert list(result.failures) == [plain[1].key]
+    assert "RuntimeError: deterministic failure" in result.failures[plain[1].key]
+    assert sorted(result.records) == sorted(j.key for j in plain if j != plain[1])
+    retried = result.records[plain[0].key]
+    assert retried["pid"] != int(marker.read_text())  # re-run in another process
+    expected = undisturbed([plain[0], plain[2], plain[3]])
+    assert {k: without_timing({**r, "pid": 0}) for k, r in result.records.items()} == \
+        {k: {**r, "pid": 0} for k, r in expected.items()}
+    on_disk = {j.key: store.load(j) for j in jobs}
+    assert on_disk[plain[1].key] is None
+    assert all(on_disk[k] == r for k, r in result.records.items())
+
+
+def test_a_job_that_always_kills_its_worker_is_given_up_after_max_retries(tmp_path):
+    plain = episodes(3)
+    jobs = [FaultyEpisode(plain[0]), FaultyEpisode(plain[1], "crash-always"),
+            FaultyEpisode(plain[2])]
+    results = dict(campaign.run(jobs, campaign_jobs.faulty_episode, workers=2, chunk_size=1,
+                                max_retries=1))
+    lost = results[jobs[1]]
+    assert isinstance(lost, campaign.JobError) and lost.key == plain[1].key
+    assert "worker died 2 times" in lost.error
+    assert without_timing({**results[jobs[0]], "pid": 0}) == \
+        {**undisturbed([plain[0]])[plain[0].key], "pid": 0}
+    assert not isinstance(results[jobs[2]], campaign.JobError)
+
+
+# ----------------------------------------------------------------------------- driver failure
+def _process_table() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, state) of every process, from /proc."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat[stat.rindex(")") + 2:].split()
+            table[int(entry.name)] = (int(fields[1]), fields[0])
+    return table
+
+
+def _descendants(pid: int) -> set[int]:
+    table = _process_table()
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, (ppid, _) in table.items() if ppid in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pids: set[int]) -> set[int]:
+    table = _process_table()
+    return {p for p in pids if p in table and table[p][1] not in ("Z", "X")}
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, tmp_path):
+    out = tmp_path / "board"
+    argv = ["--out", str(out), "--agents", str(agents), *BOARD_ARGS, "--workers", "2",
+            "--chunk-size", "1"]
+    driver = subprocess.Popen([sys.executable, "-m", "experiments.leaderboard", *argv],
+                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    runs = out / "leaderboard_runs"
+    children: set[int] = set()
+    deadline = time.monotonic() + 120
+    while not list(runs.rglob("*.json")):
+        assert driver.poll() is None, "the driver ended before writing a record"
+        assert time.monotonic() < deadline, "no record within 120 s"
+        children |= _descendants(driver.pid)
+        time.sleep(0.01)
+    children |= _descendants(driver.pid)
+    driver.kill()
+    driver.wait()
+    assert len(children) >= 3, children  # two workers and multiprocessing's resource tracker
+    deadline = time.monotonic() + 10
+    while _alive(children) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(children), "workers outlived the driver"
+    written = {p: p.read_bytes() for p in runs.rglob("*.json")}
+    assert 1 <= len(written) < 8, "the driver was not killed mid-campaign"
+    time.sleep(0.5)
+    assert {p: p.read_bytes() for p in runs.rglob("*.json")} == written  # nobody writes
+    assert not list(runs.rglob("*.tmp"))
+
+    assert leaderboard.main(argv) == 0  # the same command again
+    assert board_view(out) == board_view(reference)
+    # The records written before the kill were read back, not recomputed (their timings
+    # would differ).
+    assert all(p.read_bytes() == data for p, data in written.items())
+
+
+# ----------------------------------------------------------------------------- validation
+def test_records_are_validated_at_the_driver(tmp_path):
+    plain = episodes(3)
+    jobs = [FaultyEpisode(plain[0]), FaultyEpisode(plain[1], "nan"), FaultyEpisode(plain[2])]
+    store = campaign.JsonStore(tmp_path / "runs")
+    messages = []
+    result = campaign.run_campaign(jobs, campaign_jobs.faulty_episode, store,
+                                   campaign_jobs.check, log=messages.append)
+    assert list(result.failures) == [plain[1].key]
+    assert "rmse_true must be 3 finite values" in result.failures[plain[1].key]
+    assert store.load(jobs[1]) is None  # never written
+    assert any(plain[1].key in m for m in messages)
+
+    # Stored records that are not valid are reported by path and run again.
+    bad = {0: "{}", 2: json.dumps({**store.load(jobs[2]), "job": plain[0].key})}
+    for index, text in bad.items():
+        store.path(jobs[index]).write_text(text)
+    store.path(jobs[1]).mkdir(parents=True)  # a directory where a record belongs
+    messages.clear()
+    fixed = [FaultyEpisode(j) for j in plain]
+    again = campaign.run_campaign(fixed, campaign_jobs.faulty_episode, store,
+                                  campaign_jobs.check, log=messages.append)
+    assert not again.failures and again.resumed == 0 and again.ran == 3
+    assert sorted(again.invalid_on_disk) == sorted(j.key for j in plain)
+    assert all(str(store.path(j)) in "\n".join(messages) for j in fixed)
+    for job in fixed:
+        campaign_jobs.check(job, store.load(job))
+    third = campaign.run_campaign(fixed, campaign_jobs.faulty_episode, store,
+                                  campaign_jobs.check)
+    assert third.ran == 0 and third.resumed == 3
+
+
+def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
+    job = sweep.TrainJob("sac", "PKMTrack-v0", 0, 200, 10**9, 1)
+    meta = {"algo": "sac", "env_id": "PKMTrack-v0", "seed": 0, "timesteps": 200,
+            "hyperparameters": {}, "final_eval": {"mean_return": 1.0}}
+    zipped = io.BytesIO()
+    with zipfile.ZipFile(zipped, "w") as z:
+        z.writestr("policy.pth", b"weights")
+    files = {"model.zip": zipped.getvalue(), "metadata.json": json.dumps(meta).encode(),
+             "learning_curve.csv": b"timesteps\n200\n"}
+    sweep.check_run(job, {"key": job.key, "files": files})
+    for change, message in (({"seed": 1}, "seed"), ({"timesteps": 100}, "timesteps"),
+                            ({"final_eval": {"mean_return": math.nan}}, "finite")):
+        bad = {**files, "metadata.json": json.dumps({**meta, **change}).encode()}
+        with pytest.raises(ValueError, match=message):
+            sweep.check_run(job, {"key": job.key, "files": bad})
+    with pytest.raises(ValueError, match="zip"):
+        sweep.check_run(job, {"key": job.key, "files": {**files, "model.zip": b"PK?"}})
+    with pytest.raises(ValueError, match="leaves the run directory"):
+        sweep.check_run(job, {"key": job.key, "files": {**files, "../x": b""}})
+    # On disk: a run with other settings stops the sweep before any work.
+    store = sweep.RunDirStore(tmp_path)
+    store.save(job, {"key": job.key, "files": files})
+    with pytest.raises(SystemExit):
+        sweep.main([*SWEEP_ARGS, "--seeds", "0", "--timesteps", "300", "--out", str(tmp_path)])
+    assert json.loads((tmp_path / "sac/seed0/metadata.json").read_text()) == meta
+
+
+# ----------------------------------------------------------------------------- arguments
+def test_bad_arguments_are_rejected(tmp_path, agents, capsys):
+    for extra, message in ((["--address", "auto"], "--backend ray only"),
+                           (["--num-cpus-per-job", "2"], "--backend ray only"),
+                           (["--workers", "0"], "--workers must be >= 1"),
+                           (["--backend", "ray", "--num-cpus-per-job", "0"], "must be > 0"),
+                           (["--chunk-size", "0"], "--chunk-size must be >= 1"),
+                           (["--backend", "dask"], "invalid choice")):
+        with pytest.raises(SystemExit):
+            board_main(tmp_path, agents, *extra)
+        assert message in capsys.readouterr().err, extra
+    assert not tmp_path.joinpath("leaderboard.json").exists()
+    for text in ("0-", "3-1", "a", "1,1", "-2"):
+        with pytest.raises(ValueError, match="--seeds"):
+            sweep.parse_seeds(text)
+    assert sweep.parse_seeds("0-2,7") == [0, 1, 2, 7]
+    grid = tmp_path / "grid.yml"
+    for text, message in (("learning_rat: [1]\n", "not a hyperparameter"),
+                          ("learning_rate: 0.1\n", "non-empty list"), ("[1, 2]\n", "mapping")):
+        grid.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            sweep.load_grid(grid, "sac")
+    grid.write_text("gamma: [0.9, 0.99]\nbatch_size: [64]\n")
+    assert sweep.load_grid(grid, "sac") == [
+        ("batch_size=64,gamma=0.9", (("batch_size", 64), ("gamma", 0.9))),
+        ("batch_size=64,gamma=0.99", (("batch_size", 64), ("gamma", 0.99)))]
+    with pytest.raises(ValueError, match="backend"):
+        list(campaign.run(episodes(1), leaderboard.run_job, backend="dask"))
+    with pytest.raises(ValueError, match="unique"):
+        campaign.run_campaign(episodes(1) * 2, leaderboard.run_job, campaign.MemoryStore())
+    with pytest.raises(ValueError, match="relative path"):
+        campaign.JsonStore(tmp_path).path(leaderboard.Job("../x", "", "paper", 1))
+
+
+def test_chunk_size():
+    assert campaign.chunk_size_for(1380, 2) == campaign.MAX_AUTO_CHUNK
+    assert campaign.chunk_size_for(8, 2) == 1
+    assert campaign.chunk_size_for(40, 2) == 5  # 4 chunks per worker
+    assert campaign.chunk_size_for(40, 2, chunk_size=3) == 3
+
+
+def test_local_backend_does_not_import_ray():
+    code = ("import functools, sys; "
+            "from experiments import campaign, leaderboard, machine_study, sweep; "
+            "jobs = [leaderboard.Job('random', '', 'paper', s) for s in (20000, 20001)]; "
+            "fn = functools.partial(leaderboard.run_job, agent_dir=''); "
+            "out = list(campaign.run(jobs, fn, workers=2)); "
+            "assert len(out) == 2 and not any(isinstance(r, campaign.JobError) "
+            "for _, r in out), out; "
+            "assert 'ray' not in sys.modules, 'ray was imported'")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
