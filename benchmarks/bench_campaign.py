@@ -22,6 +22,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import functools  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 from experiments import campaign, leaderboard  # noqa: E402
 
@@ -35,6 +36,23 @@ def _noop(job) -> str:
 def episode_jobs(episodes: int, entries=tuple(leaderboard.BUILTIN)) -> list[leaderboard.Job]:
     seed0 = leaderboard.TRACKS["paper"][2]
     return [leaderboard.Job(e, "", "paper", seed0 + k) for e in entries for k in range(episodes)]
+
+
+def episode_costs(agent_dir: Path) -> dict[str, float]:
+    """Seconds of one episode of every built-in entry and committed agent (first seed), in
+    this process: the per-job cost behind docs/campaigns.md's estimates."""
+    seed = leaderboard.TRACKS["paper"][2]
+    agents = leaderboard.discover_agents(agent_dir)
+    jobs = [leaderboard.Job(e, "", "paper", seed) for e in leaderboard.BUILTIN]
+    jobs += [leaderboard.Job(algo, runs[0].name, "paper", seed) for algo, runs in agents.items()]
+    if agents:
+        import stable_baselines3  # noqa: F401  (imported once per worker, not per episode)
+    costs = {}
+    for job in jobs:
+        tic = time.perf_counter()
+        leaderboard.run_job(job, str(agent_dir))
+        costs[job.entry] = time.perf_counter() - tic
+    return costs
 
 
 def timed(jobs, fn, **options) -> float:
@@ -52,6 +70,8 @@ def main(argv=None) -> int:
     parser.add_argument("--noop-tasks", type=int, default=400)
     parser.add_argument("--repeat", type=int, default=2, help="runs of each configuration")
     parser.add_argument("--no-ray", action="store_true")
+    parser.add_argument("--agents", type=Path, default=Path("results/agents"),
+                        help="committed agents to time one episode of (read only)")
     args = parser.parse_args(argv)
     if min(args.episodes, args.noop_tasks, args.repeat) < 1:
         parser.error("--episodes, --noop-tasks and --repeat must be >= 1")
@@ -105,6 +125,9 @@ def main(argv=None) -> int:
     full = sum(1 for _ in leaderboard.BUILTIN) * 3 * leaderboard.EPISODES
     print(f"chunk size chosen for a full built-in leaderboard ({full} episodes) at 2 workers: "
           f"{campaign.chunk_size_for(full, 2)}; at 64 workers: {campaign.chunk_size_for(full, 64)}")
+    costs = episode_costs(args.agents)
+    print("\nseconds per episode (one each, in-process): "
+          + ", ".join(f"{e} {t:.2f}" for e, t in costs.items()))
     if ray_rows:
         ratio = local[2] / dict((w, wall) for _, w, wall, _ in ray_rows)[2]
         print(f"ray at 2 workers: {ratio:.0%} of local at 2 workers (target >= {TARGET:.0%}): "
