@@ -123,6 +123,8 @@ def _worker_main(conn, parent_pid: int, fn: Callable, setup: Callable | None) ->
     """A local worker: receive ``(index, chunk)``, send ``(index, results)``; stop on ``None``
     or when the driver's end of the pipe closes."""
     _die_with_parent(parent_pid)
+    # Ctrl-C reaches the whole process group: the driver handles it and stops the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     while True:
         try:
             message = conn.recv()
