@@ -39,8 +39,9 @@ def episode_jobs(episodes: int, entries=tuple(leaderboard.BUILTIN)) -> list[lead
 
 
 def episode_costs(agent_dir: Path) -> dict[str, float]:
-    """Seconds of one episode of every built-in entry and committed agent (first seed), in
-    this process: the per-job cost behind docs/campaigns.md's estimates."""
+    """CPU seconds of one episode of every built-in entry and committed agent (first seed),
+    in this process: the per-job cost behind docs/campaigns.md's estimates.  CPU time, not
+    wall time, so that other load on the machine does not inflate it."""
     seed = leaderboard.TRACKS["paper"][2]
     agents = leaderboard.discover_agents(agent_dir)
     jobs = [leaderboard.Job(e, "", "paper", seed) for e in leaderboard.BUILTIN]
@@ -49,9 +50,9 @@ def episode_costs(agent_dir: Path) -> dict[str, float]:
         import stable_baselines3  # noqa: F401  (imported once per worker, not per episode)
     costs = {}
     for job in jobs:
-        tic = time.perf_counter()
+        tic = time.process_time()
         leaderboard.run_job(job, str(agent_dir))
-        costs[job.entry] = time.perf_counter() - tic
+        costs[job.entry] = time.process_time() - tic
     return costs
 
 
@@ -126,8 +127,16 @@ def main(argv=None) -> int:
     print(f"chunk size chosen for a full built-in leaderboard ({full} episodes) at 2 workers: "
           f"{campaign.chunk_size_for(full, 2)}; at 64 workers: {campaign.chunk_size_for(full, 64)}")
     costs = episode_costs(args.agents)
-    print("\nseconds per episode (one each, in-process): "
+    print("\nCPU seconds per episode (one each, in-process): "
           + ", ".join(f"{e} {t:.2f}" for e, t in costs.items()))
+    builtin = sum(t for e, t in costs.items() if e in leaderboard.BUILTIN)
+    learned = sum(t for e, t in costs.items() if e not in leaderboard.BUILTIN)
+    seeds = {e: len(r) for e, r in leaderboard.discover_agents(args.agents).items()}
+    total = len(leaderboard.TRACKS) * leaderboard.EPISODES * (
+        builtin + sum(costs[e] * seeds[e] for e in seeds))
+    print(f"full leaderboard ({len(leaderboard.TRACKS)} tracks x {leaderboard.EPISODES} seeds; "
+          f"built-ins {builtin:.2f} CPU s per seed, agents {learned:.2f} per seed and training "
+          f"seed): {total:.0f} CPU s")
     if ray_rows:
         ratio = local[2] / dict((w, wall) for _, w, wall, _ in ray_rows)[2]
         print(f"ray at 2 workers: {ratio:.0%} of local at 2 workers (target >= {TARGET:.0%}): "
