@@ -47,8 +47,9 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Protocol
 
-__all__ = ["BACKENDS", "CampaignResult", "JobError", "JsonStore", "MemoryStore", "Store",
-           "add_backend_arguments", "backend_options", "chunk_size_for", "run", "run_campaign"]
+__all__ = ["BACKENDS", "CampaignFailed", "CampaignResult", "JobError", "JsonStore",
+           "MemoryStore", "Store", "add_backend_arguments", "backend_options", "chunk_size_for",
+           "key_path", "run", "run_campaign"]
 
 BACKENDS = ("local", "ray")
 #: Environment variables that keep numerical libraries at one thread per job (see
@@ -380,11 +381,16 @@ class Store(Protocol):
     def where(self, job) -> str: ...
 
 
-def _relative_key(key: str) -> PurePosixPath:
-    path = PurePosixPath(key)
-    if not key or path.is_absolute() or ".." in path.parts or "" in key.split("/"):
-        raise ValueError(f"job key {key!r} is not a relative path without '..'")
-    return path
+def key_path(key: str) -> PurePosixPath:
+    """The relative path of a job's record: the key's ``/``-separated segments, escaped so
+    that every key stays inside the store and two keys never share a path (``%`` -> ``%25``;
+    an empty segment -> ``%``; ``.`` and ``..`` -> ``%2E``, ``%2E%2E``).  Plain keys such as
+    ``mpc-positional-point/paper/run-20000`` map to themselves."""
+    if not isinstance(key, str) or not key:
+        raise ValueError(f"a job key must be a non-empty string, got {key!r}")
+    special = {"": "%", ".": "%2E", "..": "%2E%2E"}
+    parts = [segment.replace("%", "%25") for segment in key.split("/")]
+    return PurePosixPath(*(special.get(part, part) for part in parts))
 
 
 class JsonStore:
@@ -394,7 +400,7 @@ class JsonStore:
         self.root = Path(root)
 
     def path(self, job) -> Path:
-        return self.root / f"{_relative_key(job.key)}.json"
+        return self.root / f"{key_path(job.key)}.json"
 
     def where(self, job) -> str:
         return str(self.path(job))

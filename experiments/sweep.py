@@ -139,7 +139,7 @@ class RunDirStore:
         self.root = Path(root)
 
     def path(self, job) -> Path:
-        return self.root / job.key
+        return self.root / campaign.key_path(job.key)
 
     def where(self, job) -> str:
         return str(self.path(job))

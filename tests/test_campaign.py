@@ -336,8 +336,12 @@ def test_bad_arguments_are_rejected(tmp_path, agents, capsys):
         list(campaign.run(episodes(1), leaderboard.run_job, backend="dask"))
     with pytest.raises(ValueError, match="unique"):
         campaign.run_campaign(episodes(1) * 2, leaderboard.run_job, campaign.MemoryStore())
-    with pytest.raises(ValueError, match="relative path"):
-        campaign.JsonStore(tmp_path).path(leaderboard.Job("../x", "", "paper", 1))
+    store = campaign.JsonStore(tmp_path / "runs")
+    keys = ["a/b", "a//b", "/a/b", "../a", "a/./b", "a/%/b", "a/%25/b", "a/%2E/b"]
+    paths = [store.path(FaultyEpisode(leaderboard.Job(k, "", "paper", 1))) for k in keys]
+    assert len(set(paths)) == len(keys)  # one record per key
+    assert all(p.resolve().is_relative_to((tmp_path / "runs").resolve()) for p in paths)
+    assert paths[0] == tmp_path / "runs" / "a" / "b" / "paper" / "run-1.json"
 
 
 def test_chunk_size():
