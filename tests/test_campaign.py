@@ -364,3 +364,24 @@ def test_local_backend_does_not_import_ray():
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+def test_machine_study_resumes_from_its_records(tmp_path, monkeypatch, capsys):
+    from experiments import machine_study
+
+    monkeypatch.setattr(machine_study, "VARIANTS", ((1.0, None, 0.01),))
+    argv = ["--out", str(tmp_path), "--no-progress"]
+    assert machine_study.main(argv) == 0
+    table = capsys.readouterr().out
+    records = sorted((tmp_path / "machine_study_runs").rglob("*.json"))
+    assert [p.relative_to(tmp_path / "machine_study_runs").as_posix() for p in records] == [
+        "scale1-inertiadefault-Ts10ms/Exp.1/seed0.json",
+        "scale1-inertiadefault-Ts10ms/Exp.3/seed0.json"]
+    stored = {p: p.read_bytes() for p in records}
+    record = json.loads(records[0].read_text())
+    ratio = [v / p for v, p in zip(record["rmse_measured"], machine_study.PAPER_RMSE["Exp.1"],
+                                   strict=True)]
+    assert "| 1.00 | 0.90 | 0.01 | 10 | " + ", ".join(f"{v:.2f}" for v in ratio) in table
+    assert machine_study.main([*argv, "--workers", "2"]) == 0  # read back, nothing re-run
+    assert capsys.readouterr().out == table
+    assert {p: p.read_bytes() for p in records} == stored
