@@ -243,7 +243,7 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int
             conn.close()
 
 
-def _run_ray(chunks, fn, setup, workers: int | None, address: str | None,
+def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | None,
              num_cpus_per_job: float, memory_per_job: int | None, max_retries: int,
              runtime_env: dict | None) -> Iterator[tuple[list, list]]:
     import ray
@@ -268,6 +268,7 @@ def _run_ray(chunks, fn, setup, workers: int | None, address: str | None,
         if workers is None:
             cpus = ray.cluster_resources().get("CPU", 1.0)
             workers = max(1, int(cpus // num_cpus_per_job))
+        chunks = _chunks(jobs, chunk_size_for(len(jobs), workers, chunk_size))
         options: dict[str, Any] = {"num_cpus": num_cpus_per_job, "max_retries": max_retries}
         if memory_per_job is not None:
             options["memory"] = memory_per_job
@@ -334,6 +335,8 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
         raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
     if not num_cpus_per_job > 0:
         raise ValueError(f"num_cpus_per_job must be > 0, got {num_cpus_per_job!r}")
+    if memory_per_job is not None and not memory_per_job > 0:
+        raise ValueError(f"memory_per_job must be > 0 bytes, got {memory_per_job!r}")
     if backend == "local" and (address is not None or num_cpus_per_job != 1.0
                                or memory_per_job is not None or runtime_env is not None):
         raise ValueError("address, num_cpus_per_job, memory_per_job and runtime_env apply to "
@@ -342,15 +345,13 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
         workers = os.cpu_count() or 1
     if not jobs:
         return
-    size = chunk_size_for(len(jobs), workers or 1, chunk_size)
-    chunks = _chunks(jobs, size)
     if backend == "ray":
-        stream = _run_ray(chunks, fn, setup, workers, address, num_cpus_per_job,
+        stream = _run_ray(jobs, chunk_size, fn, setup, workers, address, num_cpus_per_job,
                           memory_per_job, max_retries, runtime_env)
-    elif workers == 1:
-        stream = _run_inline(chunks, fn, setup)
     else:
-        stream = _run_local(chunks, fn, setup, workers, max_retries)
+        chunks = _chunks(jobs, chunk_size_for(len(jobs), workers, chunk_size))
+        stream = (_run_inline(chunks, fn, setup) if workers == 1
+                  else _run_local(chunks, fn, setup, workers, max_retries))
     with _closing(stream):
         for chunk, results in stream:
             yield from zip(chunk, results, strict=True)
