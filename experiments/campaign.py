@@ -35,7 +35,6 @@ import argparse
 import json
 import math
 import os
-import shutil
 import signal
 import sys
 import threading
@@ -373,13 +372,26 @@ class _closing:
 # ----------------------------------------------------------------------------- driver
 class Store(Protocol):
     """Where the driver keeps records: ``load`` returns ``None`` for a missing record and
-    raises ``ValueError`` for an unreadable one; ``save`` must be atomic."""
+    raises ``ValueError`` for an unreadable one; ``save`` must be atomic; ``set_aside`` moves
+    an invalid record out of the way (nothing is deleted) and returns where it went."""
 
     def load(self, job) -> Any | None: ...
 
     def save(self, job, record) -> None: ...
 
+    def set_aside(self, job) -> str: ...
+
     def where(self, job) -> str: ...
+
+
+def set_aside(path: Path) -> Path:
+    """Rename ``path`` (file or directory) to ``<name>.invalid`` (``.invalid-1``, ... if
+    taken) beside it; returns the new path."""
+    aside, k = path.with_name(path.name + ".invalid"), 1
+    while aside.exists():
+        aside, k = path.with_name(f"{path.name}.invalid-{k}"), k + 1
+    os.replace(path, aside)
+    return aside
 
 
 def key_path(key: str) -> PurePosixPath:
@@ -420,10 +432,10 @@ class JsonStore:
     def save(self, job, record) -> None:
         from experiments.evaluation import write_json_atomic
 
-        path = self.path(job)
-        if path.is_dir():  # an invalid record in the way: replace it
-            shutil.rmtree(path)
-        write_json_atomic(path, record)
+        write_json_atomic(self.path(job), record)
+
+    def set_aside(self, job) -> str:
+        return str(set_aside(self.path(job)))
 
 
 class MemoryStore:
@@ -440,6 +452,10 @@ class MemoryStore:
 
     def save(self, job, record) -> None:
         self.records[job.key] = record
+
+    def set_aside(self, job) -> str:
+        self.records.pop(job.key, None)
+        return "nowhere (memory)"
 
 
 @dataclass
@@ -475,7 +491,8 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
     """Run the jobs without a valid record in ``store``; validate and save each result.
 
     ``validate(job, record)`` raises ``ValueError`` for a record that must not be written (a
-    record read back from the store that fails it is reported through ``log`` and re-run).
+    record read back from the store that fails it is reported through ``log``, set aside by
+    ``store.set_aside`` — nothing is deleted — and re-run).
     Failures — exceptions, dead workers, invalid records — are collected by key in the result;
     the campaign never stops for one.  ``run_options`` go to :func:`run`.
     """
@@ -497,7 +514,9 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
                 check(job, record)
         except ValueError as exc:
             result.invalid_on_disk.append(job.key)
-            log(f"invalid record {store.where(job)} ({exc}): running {job.key} again")
+            aside = store.set_aside(job)
+            log(f"invalid record {store.where(job)} ({exc}): moved to {aside}, running "
+                f"{job.key} again")
             record = None
         if record is None:
             todo.append(job)

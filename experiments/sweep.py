@@ -18,7 +18,8 @@ atomically:
 
 ``<out>/sweep.json`` lists every run's hyperparameter overrides and final evaluation.  A rerun
 of the same command skips complete runs; an existing run made with other settings is an
-error unless ``--overwrite`` is given.
+error unless ``--overwrite`` is given, which moves it aside to ``<run>.invalid`` (an
+incomplete run is moved aside and re-run without it; nothing is deleted).
 
 The grid file (YAML) maps hyperparameter names of ``experiments/hyperparams/<algo>.yml`` (RL
 Zoo names and formats) to lists of values; the sweep runs their Cartesian product::
@@ -153,6 +154,9 @@ class RunDirStore:
         return {"key": job.key, "files": {p.relative_to(path).as_posix(): p.read_bytes()
                                           for p in sorted(path.rglob("*")) if p.is_file()}}
 
+    def set_aside(self, job) -> str:
+        return str(campaign.set_aside(self.path(job)))
+
     def save(self, job, record) -> None:
         target = self.path(job)
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -162,9 +166,7 @@ class RunDirStore:
             for name, data in record["files"].items():
                 (staging / name).parent.mkdir(parents=True, exist_ok=True)
                 (staging / name).write_bytes(data)
-            if target.exists():  # incomplete, or --overwrite: checked before any work
-                shutil.rmtree(target)
-            os.replace(staging, target)
+            os.replace(staging, target)  # an invalid run was set aside before
         finally:
             if staging.exists():
                 shutil.rmtree(staging)
@@ -261,7 +263,8 @@ def main(argv=None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("sweeps"))
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace existing runs made with other settings")
+                        help="re-run existing runs made with other settings (moved aside to "
+                             "<run>.invalid)")
     parser.add_argument("--no-progress", action="store_true")
     campaign.add_backend_arguments(parser, workers=1)
     args = parser.parse_args(argv)

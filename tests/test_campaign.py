@@ -272,6 +272,10 @@ def test_records_are_validated_at_the_driver(tmp_path):
     assert not again.failures and again.resumed == 0 and again.ran == 3
     assert sorted(again.invalid_on_disk) == sorted(j.key for j in plain)
     assert all(str(store.path(j)) in "\n".join(messages) for j in fixed)
+    # ... and moved aside, not deleted.
+    for index, text in bad.items():
+        assert store.path(jobs[index]).with_suffix(".json.invalid").read_text() == text
+    assert store.path(jobs[1]).with_suffix(".json.invalid").is_dir()
     for job in fixed:
         campaign_jobs.check(job, store.load(job))
     third = campaign.run_campaign(fixed, campaign_jobs.faulty_episode, store,
