@@ -192,11 +192,12 @@ def _init_worker(paths: list[str]) -> None:
         torch.set_num_threads(1)
 
 
-def _check_record(job: Job, record) -> None:
-    """Validate one episode record at the driver (``ValueError`` naming what is wrong).
+def validate_record(job: Job, record) -> dict:
+    """Validate one episode record at the driver; returns it, or raises ``ValueError`` naming
+    what is wrong.
 
-    The minimal check of the execution layer: its own key and seed, the metrics
-    ``--check`` compares with their shapes, finite values.
+    The minimal check of the execution layer (its own key and seed, the metrics ``--check``
+    compares with their shapes, finite values); the record schema of issue 12 replaces it.
     """
     if not isinstance(record, dict):
         raise ValueError(f"record of {job.key} is a {type(record).__name__}, not an object")
@@ -226,6 +227,7 @@ def _check_record(job: Job, record) -> None:
                          f"got {record['length']!r}")
     if not isinstance(record["failed"], bool):
         raise ValueError(f"record of {job.key}: failed must be true or false")
+    return record
 
 
 def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int | None = 1,
@@ -234,7 +236,7 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int | No
     """Run the jobs without a valid record under ``runs_dir``; return every record by key.
 
     Records are validated at the driver (``validate(job, record)``, default
-    :func:`_check_record`) and written atomically there; an invalid stored record is re-run.
+    :func:`validate_record`) and written atomically there; an invalid stored record is re-run.
     ``options`` go to :func:`experiments.campaign.run` (``backend``, ``address``,
     ``chunk_size``, ``num_cpus_per_job``, ...).  Raises
     :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after every
@@ -242,7 +244,7 @@ def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int | No
     """
     result = campaign.run_campaign(
         jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
-        campaign.JsonStore(runs_dir), validate or _check_record, workers=workers,
+        campaign.JsonStore(runs_dir), validate or validate_record, workers=workers,
         setup=functools.partial(_init_worker, list(sys.path)), progress=progress,
         progress_label="episodes", **options)
     result.raise_on_failure()

@@ -43,4 +43,4 @@ def faulty_episode(job: FaultyEpisode) -> dict:
 
 
 def check(job: FaultyEpisode, record) -> None:
-    leaderboard._check_record(job.episode, record)
+    leaderboard.validate_record(job.episode, record)
