@@ -425,9 +425,12 @@ class JsonStore:
         if not path.is_file():
             raise ValueError(f"{path} is not a file")
         try:
-            return json.loads(path.read_text())
+            record = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, ValueError) as exc:
             raise ValueError(f"{path} is not readable JSON: {exc}") from exc
+        if record is None:
+            raise ValueError(f"{path} holds null")
+        return record
 
     def save(self, job, record) -> None:
         from experiments.evaluation import write_json_atomic

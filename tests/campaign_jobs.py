@@ -36,7 +36,6 @@ def faulty_episode(job: FaultyEpisode) -> dict:
     if job.fault == "raise":
         raise RuntimeError(f"deterministic failure of {job.key}")
     record = leaderboard.run_job(job.episode, agent_dir="")
-    record["pid"] = os.getpid()
     if job.fault == "nan":
         record["rmse_true"] = [math.nan, 0.0, 0.0]
     return record

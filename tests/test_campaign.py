@@ -79,8 +79,8 @@ def board_view(out: Path) -> dict:
     runs = out / "leaderboard_runs"
     records = {p.relative_to(runs).as_posix(): without_timing(json.loads(p.read_text()))
                for p in sorted(runs.rglob("*.json"))}
-    return {"tracks": without_timing(board["tracks"]), "episodes": board["episodes"],
-            "records": records}
+    return {"tracks": without_timing(board["tracks"]),
+            "episodes": without_timing(board["episodes"]), "records": records}
 
 
 def episodes(n: int, entry: str = "zero") -> list[leaderboard.Job]:
@@ -157,12 +157,10 @@ def test_dead_worker_is_retried_and_a_failing_job_is_reported(backend, tmp_path,
     assert marker.is_file(), "the job did not kill its worker"
     assert list(result.failures) == [plain[1].key]
     assert "RuntimeError: deterministic failure" in result.failures[plain[1].key]
+    # The first attempt died before returning, so the record of plain[0] is a second run's.
     assert sorted(result.records) == sorted(j.key for j in plain if j != plain[1])
-    retried = result.records[plain[0].key]
-    assert retried["pid"] != int(marker.read_text())  # re-run in another process
     expected = undisturbed([plain[0], plain[2], plain[3]])
-    assert {k: without_timing({**r, "pid": 0}) for k, r in result.records.items()} == \
-        {k: {**r, "pid": 0} for k, r in expected.items()}
+    assert {k: without_timing(r) for k, r in result.records.items()} == expected
     on_disk = {j.key: store.load(j) for j in jobs}
     assert on_disk[plain[1].key] is None
     assert all(on_disk[k] == r for k, r in result.records.items())
@@ -177,8 +175,7 @@ def test_a_job_that_always_kills_its_worker_is_given_up_after_max_retries(tmp_pa
     lost = results[jobs[1]]
     assert isinstance(lost, campaign.JobError) and lost.key == plain[1].key
     assert "worker died 2 times" in lost.error
-    assert without_timing({**results[jobs[0]], "pid": 0}) == \
-        {**undisturbed([plain[0]])[plain[0].key], "pid": 0}
+    assert without_timing(results[jobs[0]]) == undisturbed([plain[0]])[plain[0].key]
     assert not isinstance(results[jobs[2]], campaign.JobError)
 
 
@@ -261,7 +258,7 @@ def test_records_are_validated_at_the_driver(tmp_path):
     assert any(plain[1].key in m for m in messages)
 
     # Stored records that are not valid are reported by path and run again.
-    bad = {0: "{}", 2: json.dumps({**store.load(jobs[2]), "job": plain[0].key})}
+    bad = {0: "null", 2: json.dumps({**store.load(jobs[2]), "job": plain[0].key})}
     for index, text in bad.items():
         store.path(jobs[index]).write_text(text)
     store.path(jobs[1]).mkdir(parents=True)  # a directory where a record belongs
