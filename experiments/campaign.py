@@ -16,8 +16,9 @@ Backends:
   death signal, a thread that watches the parent pid, and end-of-file on their pipe.  A worker
   that dies is replaced and its chunk re-run up to ``max_retries`` times.  Ray is not imported.
 * ``"ray"``: ``ray.init(address=address)``; ``address="auto"`` joins a cluster started with
-  ``ray start --head``; ``address=None`` starts a local instance with ``workers`` CPUs and
-  stops it at the end.  ``max_retries`` re-runs a chunk whose worker process or node died.
+  ``ray start --head``; ``address=None`` uses ``RAY_ADDRESS`` if set (``ray job submit``
+  sets it), else starts a new local instance with ``workers`` CPUs and stops it at the end.
+  ``max_retries`` re-runs a chunk whose worker process or node died.
 
 A job that raises is reported as a :class:`JobError` (deterministic failures are not retried);
 the other jobs go on.
@@ -248,13 +249,17 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
     import ray
 
     started = False
+    if address is None and os.environ.get("RAY_ADDRESS"):
+        address = os.environ["RAY_ADDRESS"]  # set by `ray job submit`, or by the user
     if not ray.is_initialized():
         if address is None:
-            # A local instance inherits this environment: one BLAS thread per job.
+            # A new local instance ("local": not a cluster that `ray start` left running on
+            # this machine, which ray.init() would join), inheriting this environment: one
+            # BLAS thread per job.
             for var in THREAD_VARS:
                 os.environ.setdefault(var, "1")
             cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
-            ray.init(num_cpus=int(math.ceil(cpus)), include_dashboard=False,
+            ray.init(address="local", num_cpus=int(math.ceil(cpus)), include_dashboard=False,
                      runtime_env=runtime_env)
         else:
             # Workers of `ray start` inherit that shell's environment, not ours.
@@ -313,8 +318,8 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
         backend: ``"local"`` or ``"ray"`` (module docstring).
         workers: local processes (1: in this process); for Ray the CPUs of a local instance
             and the tasks kept busy (``None``: every CPU of the cluster / ``num_cpus_per_job``).
-        address: Ray only: ``"auto"``, ``"ray://host:10001"`` or ``"host:6379"``; ``None``
-            starts a local instance.
+        address: Ray only: ``"auto"``, ``"ray://host:10001"`` or ``"host:6379"``; ``None``:
+            ``RAY_ADDRESS`` if set, else a new local instance.
         chunk_size: jobs per task (default :func:`chunk_size_for`).
         num_cpus_per_job, memory_per_job: Ray resources of one task (CPUs; bytes).
         max_retries: re-runs of a chunk whose worker process died.
