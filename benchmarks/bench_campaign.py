@@ -88,7 +88,7 @@ def main(argv=None) -> int:
         import ray
 
         tic = time.perf_counter()
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
         init_s = time.perf_counter() - tic
         timed(warm, fn, backend="ray", workers=2, chunk_size=1)  # start both Ray workers
         configs += [("ray", 1), ("ray", 2)]

@@ -43,7 +43,7 @@ TIMING = ("median_compute", "median_compute_us", "wall_time_s")
 @pytest.fixture(scope="module")
 def ray_instance():
     """A local Ray instance with 2 CPUs for this module; the campaign layer reuses it."""
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 
