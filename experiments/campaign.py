@@ -563,7 +563,8 @@ def add_backend_arguments(parser: argparse.ArgumentParser, workers: int = 1) -> 
                        help="local process pool (default) or Ray")
     group.add_argument("--address", default=None,
                        help="Ray cluster to join ('auto' for one started with `ray start "
-                            "--head`); default: start a local Ray instance")
+                            "--head`); default: RAY_ADDRESS if set, else a new local Ray "
+                            "instance")
     group.add_argument("--workers", type=int, default=None,
                        help=f"local: processes (default {workers}; 1 = in this process); "
                             "ray: CPUs of a local instance, or tasks kept running on a "

@@ -275,6 +275,8 @@ def main(argv=None) -> int:
         parser.error(f"--eval-freq must be >= 1, got {args.eval_freq}")
     if args.eval_episodes < 1:
         parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    if args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
     try:
         seeds = parse_seeds(args.seeds)
         grid = load_grid(args.grid, args.algo) if args.grid is not None else None
