@@ -146,6 +146,8 @@ def main(argv=None) -> int:
     execution = campaign.backend_options(parser, args)
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        parser.error(f"--out {args.out} exists and is not a directory")
     jobs = build_jobs(args.seed)
     store = (campaign.MemoryStore() if args.out is None
              else campaign.JsonStore(args.out / "machine_study_runs"))
