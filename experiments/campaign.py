@@ -495,14 +495,18 @@ class CampaignFailed(RuntimeError):
 def run_campaign(jobs: Iterable, fn: Callable, store: Store,
                  validate: Callable[[Any, Any], None] | None = None, *,
                  progress: bool = False, progress_label: str = "jobs",
-                 log: Callable[[str], None] | None = None, **run_options) -> CampaignResult:
+                 log: Callable[[str], None] | None = None,
+                 keep: Callable[[Any, Any], Any] | None = None,
+                 **run_options) -> CampaignResult:
     """Run the jobs without a valid record in ``store``; validate and save each result.
 
     ``validate(job, record)`` raises ``ValueError`` for a record that must not be written (a
     record read back from the store that fails it is reported through ``log``, set aside by
     ``store.set_aside`` — nothing is deleted — and re-run).
     Failures — exceptions, dead workers, invalid records — are collected by key in the result;
-    the campaign never stops for one.  ``run_options`` go to :func:`run`.
+    the campaign never stops for one.  ``keep(job, record)`` (default: the record) is what
+    ``result.records`` holds of each valid record, e.g. its metadata rather than megabytes of
+    artifacts.  ``run_options`` go to :func:`run`.
     """
     from experiments.evaluation import progress_bar
 
@@ -513,6 +517,7 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
         dupes = sorted({k for k in keys if keys.count(k) > 1})
         raise ValueError(f"job keys must be unique; repeated: {', '.join(dupes[:5])}")
     check = validate or (lambda job, record: None)
+    keep = keep or (lambda job, record: record)
     result = CampaignResult()
     todo = []
     for job in jobs:
@@ -529,7 +534,7 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
         if record is None:
             todo.append(job)
         else:
-            result.records[job.key] = record
+            result.records[job.key] = keep(job, record)
             result.resumed += 1
     bar = progress_bar(len(todo), progress_label, progress)
     try:
@@ -548,7 +553,7 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
                 log(f"job {job.key} returned an invalid record, not written: {exc}")
                 continue
             store.save(job, outcome)
-            result.records[job.key] = outcome
+            result.records[job.key] = keep(job, outcome)
     finally:
         bar.close()
     return result

@@ -236,10 +236,15 @@ def build_jobs(algo: str, env_id: str, seeds: list[int], timesteps: int | None,
             for name, overrides in points for seed in seeds]
 
 
-def summary(jobs: list[TrainJob], records: dict[str, dict]) -> dict:
+def run_metadata(job: TrainJob, record: dict) -> dict:
+    """What the driver keeps of a written run: its metadata (not the model's bytes)."""
+    return json.loads(record["files"]["metadata.json"])
+
+
+def summary(jobs: list[TrainJob], metadata: dict[str, dict]) -> dict:
     runs = []
     for job in jobs:
-        meta = json.loads(records[job.key]["files"]["metadata.json"])
+        meta = metadata[job.key]
         runs.append({"key": job.key, "point": job.point, "seed": job.seed,
                      "overrides": {k: _json_value(v) for k, v in job.overrides},
                      "timesteps": meta["timesteps"], "wall_time_s": meta["wall_time_s"],
@@ -305,7 +310,7 @@ def main(argv=None) -> int:
                      "--overwrite):\n" + "\n".join(conflicts))
     result = campaign.run_campaign(jobs, run_training, store, check_run,
                                    progress=not args.no_progress, progress_label="runs",
-                                   **execution)
+                                   keep=run_metadata, **execution)
     done = [job for job in jobs if job.key in result.records]
     write_json_atomic(args.out / "sweep.json", summary(done, result.records))
     for row in summary(done, result.records)["runs"]:
