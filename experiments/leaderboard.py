@@ -24,6 +24,7 @@ board, into ``results/user/<name>/`` (never onto the committed board); its recor
 cached under a digest of the factory's source file and the kwargs (``--fresh`` re-runs).
 
     python -m experiments.leaderboard --workers 2
+    python -m experiments.leaderboard --backend ray --address auto   # on a Ray cluster
     python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
     python -m experiments.leaderboard --check
 """
@@ -31,19 +32,18 @@ cached under a digest of the factory's source file and the kwargs (``--fresh`` r
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import importlib
 import inspect
 import json
 import math
-import multiprocessing
 import os
 import re
 import sys
 import tempfile
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,7 +51,8 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env  # noqa: F401  (registers the environments)
-from experiments.evaluation import episode_metrics, progress_bar, run_episode
+from experiments import campaign
+from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.provenance import metadata
 from experiments.stats import iqm, stratified_bootstrap
@@ -330,60 +331,51 @@ def read_record(path: Path, job: Job) -> dict | None:
         return None
 
 
-def run_job(job: Job, runs_dir: str, agent_dir: str) -> dict:
-    """Run one episode (in a worker) and write its validated record; returns the record."""
+def run_job(job: Job, agent_dir: str) -> dict:
+    """Run one episode (in a worker) and return its record; the driver validates and writes
+    it (no filesystem is shared with the workers)."""
     env_id, kwargs, _ = TRACKS[job.track]
     env = gym.make(env_id, **kwargs)
     policy = _make_policy(job, env, Path(agent_dir))
     record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
               "variant": job.variant, **episode_metrics(run_episode(env, policy, seed=job.seed))}
     env.close()
-    validate_record(job, record)
-    write_json_atomic(Path(runs_dir) / f"{job.key}.json", record)
     return record
 
 
 def _init_worker(paths: list[str]) -> None:
-    """Set up a spawned worker: one BLAS and one torch thread (see experiments/__init__.py;
-    a torch reduction split over other thread counts could change an agent's last digits)
-    and the user's import path for --policy modules."""
+    """Set up a worker (called before each chunk of jobs, so idempotent): one BLAS and one
+    torch thread (see experiments/__init__.py; a torch reduction split over other thread
+    counts could change an agent's last digits) and the user's import path for --policy
+    modules."""
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     sys.path[:0] = [p for p in paths if p not in sys.path]
-    try:
-        import torch
-    except ImportError:  # the rl extra is optional
-        return
-    torch.set_num_threads(1)
+    # torch reads OMP_NUM_THREADS when it is imported; one already imported is set here.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
 
 
-def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int,
-             progress: bool = True) -> dict[str, dict]:
-    """Run the jobs whose records are not on disk yet; return every record by key."""
-    records: dict[str, dict] = {}
-    todo = []
-    for job in jobs:
-        record = read_record(runs_dir / f"{job.key}.json", job)
-        if record is not None:
-            records[job.key] = record
-            continue
-        todo.append(job)
-    bar = progress_bar(len(todo), "episodes", progress)
-    if workers > 1 and len(todo) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(list(sys.path),)) as pool:
-            futures = [pool.submit(run_job, job, str(runs_dir), str(agent_dir)) for job in todo]
-            for job, future in zip(todo, futures, strict=True):
-                records[job.key] = future.result()
-                bar.update(1)
-    else:
-        _init_worker([])
-        for job in todo:
-            records[job.key] = run_job(job, str(runs_dir), str(agent_dir))
-            bar.update(1)
-    bar.close()
-    return records
+def run_jobs(jobs: list[Job], runs_dir: Path, agent_dir: Path, workers: int | None = 1,
+             progress: bool = True, *, validate: Callable | None = None,
+             **options) -> dict[str, dict]:
+    """Run the jobs without a valid record under ``runs_dir``; return every record by key.
+
+    Records are validated at the driver (``validate(job, record)``, default
+    :func:`validate_record`) and written atomically there; an invalid stored record is re-run.
+    ``options`` go to :func:`experiments.campaign.run` (``backend``, ``address``,
+    ``chunk_size``, ``num_cpus_per_job``, ...).  Raises
+    :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after every
+    other job was written.
+    """
+    result = campaign.run_campaign(
+        jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
+        campaign.JsonStore(runs_dir), validate or validate_record, workers=workers,
+        setup=functools.partial(_init_worker, list(sys.path)), progress=progress,
+        progress_label="episodes", **options)
+    result.raise_on_failure()
+    return result.records
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -889,13 +881,14 @@ def main(argv=None) -> int:
                         help="re-run the --policy episodes even if cached records exist")
     parser.add_argument("--committed", type=Path, default=Path("results/leaderboard.json"),
                         help=f"committed board whose {REFERENCE} row a --policy board shows")
-    parser.add_argument("--workers", type=_positive_int("--workers"), default=1)
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
     parser.add_argument("--check-episodes", type=_positive_int("--check-episodes"), default=1)
     parser.add_argument("--rtol", type=_tolerance, default=1e-7)
     parser.add_argument("--no-progress", action="store_true")
+    campaign.add_backend_arguments(parser, workers=1)
     args = parser.parse_args(argv)
+    execution = campaign.backend_options(parser, args)
 
     # Every argument is validated here, before any work or any file is touched.
     tracks = [t for t in args.tracks.split(",") if t]
@@ -940,9 +933,14 @@ def main(argv=None) -> int:
         parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
                      "--policy board is written elsewhere (default results/user/<name>)")
     json_path = args.out / "leaderboard.json"
+    # A --policy that cannot be loaded fails here (ValueError), not once per job in workers.
+    for spec in args.policy:
+        env_id, env_kwargs, _ = TRACKS[tracks[0]]
+        with gym.make(env_id, **env_kwargs) as env:
+            _load_user_policy(spec, env, kwargs or None)
 
     if args.check:
-        return _run_check(args, json_path, tracks, entries, agents)
+        return _run_check(args, json_path, tracks, entries, agents, execution)
 
     jobs = build_jobs(entries, tracks, args.episodes, agents,
                       [(spec, options) for spec in args.policy])
@@ -954,7 +952,12 @@ def main(argv=None) -> int:
                 path = runs_dir / f"{job.key}.json"
                 if path.is_file():
                     path.unlink()
-    records = run_jobs(jobs, runs_dir, args.agents, args.workers, not args.no_progress)
+    try:
+        records = run_jobs(jobs, runs_dir, args.agents, progress=not args.no_progress,
+                           **execution)
+    except campaign.CampaignFailed as exc:
+        print(exc, file=sys.stderr)
+        return 1
     board = assemble(jobs, records)
     # The committed board gives a --policy board its reference row, and any board without
     # both score anchors on it the anchors of its scores.
@@ -1010,7 +1013,7 @@ MAX_DIFFS = 40
 
 
 def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
-               agents: dict) -> int:
+               agents: dict, execution: dict) -> int:
     if not json_path.is_file():
         print(f"--check: {json_path} does not exist", file=sys.stderr)
         return 1
@@ -1055,8 +1058,12 @@ def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
     records = {}
     if jobs and not problems:
         with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
-            records = run_jobs(jobs, Path(scratch), args.agents, args.workers,
-                               not args.no_progress)
+            try:
+                records = run_jobs(jobs, Path(scratch), args.agents,
+                                   progress=not args.no_progress, **execution)
+            except campaign.CampaignFailed as exc:
+                print(f"--check FAILED: {exc}", file=sys.stderr)
+                return 1
     diffs = problems + (check(committed, committed_md, jobs, records, args.rtol)
                         if not problems else [])
     if diffs:
@@ -1071,4 +1078,8 @@ def _run_check(args, json_path: Path, tracks: list[str], entries: list[str],
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run the importable module's main, so that jobs and functions sent to workers refer to
+    # ``experiments.leaderboard`` (which a Ray worker imports) rather than to ``__main__``.
+    from experiments.leaderboard import main as _main
+
+    raise SystemExit(_main())
