@@ -33,6 +33,7 @@ the other jobs go on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -386,6 +387,8 @@ class Store(Protocol):
 
     def set_aside(self, job) -> str: ...
 
+    def discard_partial(self, job) -> None: ...
+
     def where(self, job) -> str: ...
 
 
@@ -445,6 +448,15 @@ class JsonStore:
     def set_aside(self, job) -> str:
         return str(set_aside(self.path(job)))
 
+    def discard_partial(self, job) -> None:
+        """Delete the temporaries a killed writer left for this job's record (the
+        ``.<name>.*.tmp`` files of :func:`experiments.io.write_json_atomic`): never a record."""
+        path = self.path(job)
+        if path.parent.is_dir():
+            for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+
 
 class MemoryStore:
     """Records in a dict (nothing survives the process): for studies that print only."""
@@ -464,6 +476,9 @@ class MemoryStore:
     def set_aside(self, job) -> str:
         self.records.pop(job.key, None)
         return "nowhere (memory)"
+
+    def discard_partial(self, job) -> None:
+        """Nothing is half-written in memory."""
 
 
 @dataclass
@@ -532,6 +547,7 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
                 f"{job.key} again")
             record = None
         if record is None:
+            store.discard_partial(job)
             todo.append(job)
         else:
             result.records[job.key] = keep(job, record)

@@ -157,6 +157,13 @@ class RunDirStore:
     def set_aside(self, job) -> str:
         return str(campaign.set_aside(self.path(job)))
 
+    def discard_partial(self, job) -> None:
+        """Delete staging directories a killed driver left for this run (never a run)."""
+        target = self.path(job)
+        if target.parent.is_dir():
+            for staging in target.parent.glob(f".{target.name}-*"):
+                shutil.rmtree(staging, ignore_errors=True)
+
     def save(self, job, record) -> None:
         target = self.path(job)
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -235,13 +235,28 @@ def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, 
     assert 1 <= len(written) < 8, "the driver was not killed mid-campaign"
     time.sleep(0.5)
     assert {p: p.read_bytes() for p in runs.rglob("*.json")} == written  # nobody writes
-    assert not list(runs.rglob("*.tmp"))
 
     assert leaderboard.main(argv) == 0  # the same command again
+    assert not list(runs.rglob("*.tmp")), "a record half-written at the kill was left behind"
     assert board_view(out) == board_view(reference)
     # The records written before the kill were read back, not recomputed (their timings
     # would differ).
     assert all(p.read_bytes() == data for p, data in written.items())
+
+
+def test_a_half_written_record_is_discarded_and_the_job_run_again(tmp_path):
+    """What a driver killed inside ``write_json_atomic`` leaves (a hidden temporary beside the
+    record) is never read as a record and is deleted when the job runs again."""
+    job = FaultyEpisode(episodes(1)[0])
+    store = campaign.JsonStore(tmp_path / "runs")
+    path = store.path(job)
+    path.parent.mkdir(parents=True)
+    stale = path.parent / f".{path.name}.x1y2z3.tmp"
+    stale.write_text('{"half": ')
+    result = campaign.run_campaign([job], campaign_jobs.faulty_episode, store, campaign_jobs.check)
+    assert result.ran == 1 and result.resumed == 0 and not result.failures
+    assert not stale.exists()
+    assert store.load(job) == result.records[job.key]
 
 
 # ----------------------------------------------------------------------------- validation

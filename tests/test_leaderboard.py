@@ -446,7 +446,13 @@ def test_error_scale_is_the_envs_default():
     def rewards(**kwargs):
         env = gym.make("PKMTrack-v0", **kwargs)
         env.reset(seed=4)
-        return [env.step(np.full(4, 0.2, dtype=np.float32))[1] for _ in range(30)]
+        out = []
+        for _ in range(30):
+            _, reward, terminated, truncated, _ = env.step(np.full(4, 0.2, dtype=np.float32))
+            out.append(reward)
+            if terminated or truncated:
+                break
+        return out
 
     assert rewards(error_scale=leaderboard.ERROR_SCALE) == rewards()
     assert rewards(error_scale=(5e-3, 5e-3, 2e-2)) != rewards()
