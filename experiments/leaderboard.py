@@ -71,7 +71,7 @@ EPISODES = 20
 ERROR_SCALE = (5e-3, 5e-3, 1e-2)
 #: Metrics that do not depend on timing; ``--check`` compares these.
 DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
-                 "length", "failed")
+                 "length", "failed", "containment")
 #: Per-episode fields kept in the JSON's ``episodes`` section: enough to recompute every
 #: summary number from the JSON alone (``--check`` does).
 EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
@@ -110,17 +110,31 @@ BUILTIN = {
     "mpc-incremental-optimal": ("incremental MPC, set estimate, optimal (BVLS) selection",
                                 _mpc(algorithm="incremental", estimate="set",
                                      selection="optimal")),
-    "mpc-kalman": ("positional MPC with a Kalman filter (Gaussian noise model)",
+    "mpc-incremental-printed-point": (
+        "Exp. 3 as printed: incremental MPC, point estimate, y_t and the estimate difference in "
+        "eq. (25)", _mpc(algorithm="incremental", incremental_form="printed")),
+    "mpc-positional-sound": ("positional MPC, sound set filter (rho + model-error bound)",
+                             _mpc(filter="sound")),
+    "mpc-incremental-sound": ("incremental MPC, sound set filter (rho + model-error bound)",
+                              _mpc(algorithm="incremental", filter="sound")),
+    "mpc-kalman": ("positional MPC with a Kalman filter, Q = diag(rho²/3)",
                    _mpc(filter="kalman")),
-    "computed-torque": ("computed-torque control + Kalman filter",
+    "mpc-kalman-tuned": ("positional MPC with a Kalman filter, Q tuned (docs/tuning.md)",
+                         _mpc(filter="kalman-tuned")),
+    "mpc-incremental-kalman": ("incremental MPC with a Kalman filter, Q = diag(rho²/3)",
+                               _mpc(algorithm="incremental", filter="kalman")),
+    "mpc-incremental-kalman-tuned": (
+        "incremental MPC with a Kalman filter, Q tuned (docs/tuning.md)",
+        _mpc(algorithm="incremental", filter="kalman-tuned")),
+    "computed-torque": ("computed-torque control + Kalman filter, Q = diag(rho²/3)",
                         _baseline("ComputedTorquePolicy")),
+    "computed-torque-tuned": ("computed-torque control + Kalman filter, Q tuned",
+                              _baseline("ComputedTorquePolicy", process_scale="tuned")),
+    "task-space-pd": ("task-space PD on filtered measurements, minimum-norm torques",
+                      _baseline("TaskSpacePDPolicy")),
     "zero": ("zero torque (floor)", _baseline("ZeroPolicy")),
     "random": ("uniform random actions (floor)", _baseline("RandomPolicy")),
 }
-if hasattr(importlib.import_module("controllers.baselines"), "TaskSpacePDPolicy"):
-    # The newcomer's classical PD of issue 10 (controllers.baselines, on the rivals branch).
-    BUILTIN["task-space-pd"] = ("task-space PD on filtered measurements, minimum-norm torques",
-                                _baseline("TaskSpacePDPolicy"))
 AGENT_NAMES = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "residual": "residual SAC on MPC"}
 
 
@@ -229,7 +243,12 @@ def _make_policy(job: Job, env, agent_dir: Path):
 RECORD_FIELDS = frozenset({"job", "entry", "track", "variant", "seed", "rmse_measured",
                            "rmse_true", "max_abs_u", "tv_u", "saturation", "return", "length",
                            "failed", "termination", "mean_cost", "median_compute",
-                           "inconsistencies"})
+                           "inconsistencies", "containment"})
+
+#: ``containment`` of a record: the share of steps with each state component (x, y, φ, ẋ, ẏ,
+#: φ̇) inside the box the policy's filter reports, then the share with the whole state inside
+#: (privileged evaluation, ``experiments.containment``); empty for a policy without a box.
+CONTAINMENT_LENGTH = 7
 
 
 def episode_steps(track: str) -> int:
@@ -304,6 +323,11 @@ def validate_record(job: Job, record) -> dict:
         raise bad(f"mean_cost must be null or finite and >= 0, got {cost!r}")
     if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
         raise bad(f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}")
+    share = record["containment"]
+    if (not isinstance(share, list) or len(share) not in (0, CONTAINMENT_LENGTH)
+            or not all(_is_real(v) and 0 <= v <= 1 for v in share)):
+        raise bad(f"containment must be [] or {CONTAINMENT_LENGTH} shares in [0, 1], got "
+                  f"{share!r:.80}")
     return record
 
 
@@ -335,10 +359,22 @@ def run_job(job: Job, agent_dir: str) -> dict:
     """Run one episode (in a worker) and return its record; the driver validates and writes
     it (no filesystem is shared with the workers)."""
     env_id, kwargs, _ = TRACKS[job.track]
+    from controllers.policies import MPCPolicy
+    from experiments.containment import containment_episode, containment_fractions
+
     env = gym.make(env_id, **kwargs)
     policy = _make_policy(job, env, Path(agent_dir))
+    share: list[float] = []
+    if isinstance(policy, MPCPolicy):  # a filter box to hold against the true state
+        episode = containment_episode(env, policy, seed=job.seed)
+        metrics = episode_metrics(episode["record"])
+        if len(episode["inside"]):
+            fractions = containment_fractions(episode["inside"])
+            share = [*fractions["state_per_axis"], fractions["state"]]
+    else:
+        metrics = episode_metrics(run_episode(env, policy, seed=job.seed))
     record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
-              "variant": job.variant, **episode_metrics(run_episode(env, policy, seed=job.seed))}
+              "variant": job.variant, **metrics, "containment": share}
     env.close()
     return record
 
@@ -434,6 +470,9 @@ def summarize(episodes: list[dict]) -> dict:
         "max_abs_u": float(max(r["max_abs_u"] for r in episodes)),
         "tv_u": float(np.mean([r["tv_u"] for r in episodes])),
         "saturation": float(np.mean([r["saturation"] for r in episodes])),
+        # Mean over episodes of the per-episode shares (None: the policy reports no box).
+        "containment": (np.mean([r["containment"] for r in episodes], axis=0).tolist()
+                        if all(r["containment"] for r in episodes) else None),
         "failure_rate": float(np.mean([r["failed"] for r in episodes])),
         "median_compute_us": 1e6 * float(np.median([r["median_compute"] for r in episodes])),
     }
@@ -480,7 +519,10 @@ def format_markdown(board: dict) -> str:
              f"score = 100 (R - R_zero) / (R_ref - R_zero) of the mean return R (D4RL's "
              f"normalisation: 0 = `{SCORE_ZERO}`, 100 = `{REFERENCE}`); "
              "measured RMSE is paper eq. (40); return IQM with its 95 % interval; max |u| and "
-             "TV(u) in N·m; saturation = share of steps with a drive at its limit.", ""]
+             "TV(u) in N·m; saturation = share of steps with a drive at its limit; in box = share "
+             "of steps with the whole true state inside the filter's box (MPC entries; "
+             "privileged evaluation, `experiments.containment`; for a Kalman filter the box of "
+             "the uniform density with its variances).", ""]
     if board.get("reference"):
         lines += [f"Rows marked *{COMMITTED}* are copied from the committed board, not "
                   "recomputed.", ""]
@@ -492,9 +534,9 @@ def format_markdown(board: dict) -> str:
                   f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
                   "| # | entry | true RMSE x, y, φ | scaled [95 % CI] | per seed | score "
                   "| measured RMSE x, y, φ "
-                  "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | failures "
+                  "| return IQM [95 % CI] | max abs(u) | TV(u) | saturation | in box | failures "
                   "| compute [µs] | runs |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))
         for rank, name in enumerate(order, 1):
             s = entries[name]
@@ -504,11 +546,14 @@ def format_markdown(board: dict) -> str:
             seeds = " / ".join(f"{v:.4f}" for v in per_seed.values()) if len(per_seed) > 1 \
                 else "–"
             score = "–" if s.get("score") is None else f"{s['score']:.1f}"
+            box = s.get("containment")
+            in_box = "–" if box is None else f"{100 * box[-1]:.1f} %"
             lines.append(
                 f"| {rank} | {name} | {_fmt3(s['rmse_true_mm'])} | "
                 f"{s['rmse_true_scaled']:.4f} [{lo:.4f}, {hi:.4f}] | {seeds} | {score} | "
                 f"{_fmt3(s['rmse_measured_mm'])} | {s['return_iqm']:.1f} [{rlo:.1f}, {rhi:.1f}] | "
                 f"{s['max_abs_u']:.3g} | {s['tv_u']:.3g} | {100 * s['saturation']:.0f} % | "
+                f"{in_box} | "
                 f"{100 * s['failure_rate']:.0f} % | {s['median_compute_us']:.0f} | {s['runs']} |"
             )
         lines.append("")

@@ -421,7 +421,7 @@ def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, v
         return
     assert field in ("max_abs_u", "tv_u", "median_compute", "saturation", "return",
                      "mean_cost", "rmse_true", "rmse_measured", "inconsistencies",
-                     "termination", "length")
+                     "termination", "length", "containment")
     if field == "length":
         assert type(value) is int and good["return"] <= value <= 700
     elif field == "termination":
@@ -432,6 +432,9 @@ def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, v
         assert value is None or (math.isfinite(value) and value >= 0)
     elif field == "inconsistencies":
         assert isinstance(value, int) and not isinstance(value, bool) and value >= 0
+    elif field == "containment":
+        assert value == [] or (len(value) == leaderboard.CONTAINMENT_LENGTH
+                               and all(0 <= v <= 1 for v in value))
     else:
         assert not isinstance(value, bool) and math.isfinite(value) and value >= 0
         assert field != "saturation" or value <= 1

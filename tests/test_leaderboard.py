@@ -113,6 +113,39 @@ def zero_torque_oracle(seed: int) -> dict:
             "length": len(rewards), "failed": bool(terminated)}
 
 
+def containment_oracle(seed: int) -> list[float]:
+    """The MPC entry's containment computed without ``experiments``: a bare loop holding the
+    true state of ``info`` against the box the policy reports for the next observation."""
+    from controllers.policies import MPCPolicy
+
+    env = gym.make("PKMTrack-v0")
+    policy = MPCPolicy.from_env(env, seed=seed)
+    obs, _ = env.reset(seed=seed)
+    inside, state = [], None
+    while True:
+        action, _ = policy.predict(obs, episode_start=np.array([state is None]))
+        if state is not None:
+            diag = policy.diagnostics(0)
+            inside.append((diag.lower <= state) & (state <= diag.upper))
+        obs, _, terminated, truncated, info = env.step(action)
+        state = np.concatenate([info["true_pose"], info["true_velocity"]])
+        if terminated or truncated:
+            break
+    inside = np.array(inside)
+    return [*inside.mean(axis=0), float(inside.all(axis=1).mean())]
+
+
+def test_containment_of_the_mpc_entry_is_the_independent_figure(board):
+    paper = board["tracks"]["paper"]
+    assert paper["zero"]["containment"] is None and paper["random"]["containment"] is None
+    seed0 = TRACKS["paper"][2]
+    oracle = np.mean([containment_oracle(seed0 + k) for k in range(EPISODES)], axis=0)
+    np.testing.assert_allclose(paper["mpc-positional-point"]["containment"], oracle,
+                               rtol=0, atol=1e-12)
+    for record in board["episodes"]["paper"]["zero"]:
+        assert record["containment"] == []
+
+
 # ----------------------------------------------------------------------------- outputs
 def test_files_exist(board_dir):
     for name in ("leaderboard.json", "leaderboard.md", "leaderboard.png"):
