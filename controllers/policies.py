@@ -286,7 +286,10 @@ class MPCPolicy(BasePolicy):
     Parameters
     ----------
     model : the environment's nominal model (``MPCPolicy.from_env``).
-    algorithm : ``"positional"`` (eq. 20, 26) or ``"incremental"`` (eq. 21–25, 27).
+    algorithm : ``"incremental"`` (eq. 21–25, 27; the default) or ``"positional"`` (eq. 20,
+        26).  The defaults — incremental in model form, point estimate, the paper's set filter
+        and weights (Table 1's Exp. 3) — are the reference policy: the best of the paper's
+        four configurations on the leaderboard's ``paper`` track (README, "Leaderboard").
     estimate : ``"point"`` or ``"set"``.
     selection : point-selection strategy for ``estimate="set"`` (default ``"vertices"``, the
         paper's "properly selected points"; ``"optimal"`` is the exact BVLS minimiser).
@@ -316,7 +319,7 @@ class MPCPolicy(BasePolicy):
     def __init__(
         self,
         model: NominalModel,
-        algorithm: str = "positional",
+        algorithm: str = "incremental",
         estimate: str = "point",
         selection: str | None = None,
         N: int = 10,

@@ -98,15 +98,17 @@ def _baseline(name: str, **kwargs) -> Callable:
 
 #: Built-in entries: name -> (description, factory(env, episode_seed)).
 BUILTIN = {
-    "mpc-positional-point": ("Exp. 1: positional MPC, point estimate", _mpc()),
+    "mpc-positional-point": ("Exp. 1: positional MPC, point estimate",
+                             _mpc(algorithm="positional")),
     "mpc-positional-set": ("Exp. 2: positional MPC, set estimate (vertices)",
-                           _mpc(estimate="set", selection="vertices")),
-    "mpc-incremental-point": ("Exp. 3: incremental MPC, point estimate",
-                              _mpc(algorithm="incremental")),
+                           _mpc(algorithm="positional", estimate="set", selection="vertices")),
+    "mpc-incremental-point": ("Exp. 3: incremental MPC, point estimate — the reference policy "
+                              "(MPCPolicy's defaults)", _mpc(algorithm="incremental")),
     "mpc-incremental-set": ("Exp. 4: incremental MPC, set estimate (vertices)",
                             _mpc(algorithm="incremental", estimate="set", selection="vertices")),
     "mpc-positional-optimal": ("positional MPC, set estimate, optimal (BVLS) selection",
-                               _mpc(estimate="set", selection="optimal")),
+                               _mpc(algorithm="positional", estimate="set",
+                                    selection="optimal")),
     "mpc-incremental-optimal": ("incremental MPC, set estimate, optimal (BVLS) selection",
                                 _mpc(algorithm="incremental", estimate="set",
                                      selection="optimal")),
@@ -114,13 +116,13 @@ BUILTIN = {
         "Exp. 3 as printed: incremental MPC, point estimate, y_t and the estimate difference in "
         "eq. (25)", _mpc(algorithm="incremental", incremental_form="printed")),
     "mpc-positional-sound": ("positional MPC, sound set filter (rho + model-error bound)",
-                             _mpc(filter="sound")),
+                             _mpc(algorithm="positional", filter="sound")),
     "mpc-incremental-sound": ("incremental MPC, sound set filter (rho + model-error bound)",
                               _mpc(algorithm="incremental", filter="sound")),
     "mpc-kalman": ("positional MPC with a Kalman filter, Q = diag(rho²/3)",
-                   _mpc(filter="kalman")),
+                   _mpc(algorithm="positional", filter="kalman")),
     "mpc-kalman-tuned": ("positional MPC with a Kalman filter, Q tuned (docs/tuning.md)",
-                         _mpc(filter="kalman-tuned")),
+                         _mpc(algorithm="positional", filter="kalman-tuned")),
     "mpc-incremental-kalman": ("incremental MPC with a Kalman filter, Q = diag(rho²/3)",
                                _mpc(algorithm="incremental", filter="kalman")),
     "mpc-incremental-kalman-tuned": (
@@ -562,8 +564,9 @@ def format_markdown(board: dict) -> str:
 
 #: Suffix of the reference rows a ``--policy`` board copies from the committed board.
 COMMITTED = "(committed)"
-#: The reference entry shown beside a user's policy.
-REFERENCE = "mpc-positional-point"
+#: The reference policy (``MPCPolicy``'s defaults): shown beside a user's policy and the
+#: 100 of the normalised score.
+REFERENCE = "mpc-incremental-point"
 
 
 def _tracks_of(board: dict) -> list[str]:

@@ -27,8 +27,9 @@ from pkm_env.robot import PKMRobot
 
 FACTORIES = {
     "computed-torque": lambda env: ComputedTorquePolicy.from_env(env),
-    "mpc-kalman": lambda env: MPCPolicy.from_env(env, filter="kalman"),
-    "mpc-kalman-tuned": lambda env: MPCPolicy.from_env(env, filter="kalman-tuned"),
+    "mpc-kalman": lambda env: MPCPolicy.from_env(env, algorithm="positional", filter="kalman"),
+    "mpc-kalman-tuned": lambda env: MPCPolicy.from_env(env, algorithm="positional",
+                                                    filter="kalman-tuned"),
     "computed-torque-tuned": lambda env: ComputedTorquePolicy.from_env(env,
                                                                        process_scale="tuned"),
     "task-space-pd": lambda env: TaskSpacePDPolicy.from_env(env),
@@ -212,7 +213,7 @@ def test_process_scale_is_validated(bad):
 def test_tuned_filters_use_the_tuned_constants():
     env = make_env()
     obs, _ = env.reset(seed=0)
-    mpc = MPCPolicy.from_env(env, filter="kalman-tuned")
+    mpc = MPCPolicy.from_env(env, algorithm="positional", filter="kalman-tuned")
     mpc.predict(obs)
     assert mpc._rows[0].estimator.process_scale == tuple(map(float, TUNED_PROCESS_SCALE))
     assert mpc.name == "mpc-positional-kalman-tuned"

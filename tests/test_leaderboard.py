@@ -18,7 +18,7 @@ from experiments import leaderboard
 from experiments.leaderboard import TRACKS
 
 REPO = Path(__file__).resolve().parents[1]
-ENTRIES = ("zero", "random", "mpc-positional-point")
+ENTRIES = ("zero", "random", "mpc-incremental-point")
 EPISODES = 2
 USER_SPEC = "tests.test_leaderboard:make_policy"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -140,7 +140,7 @@ def test_containment_of_the_mpc_entry_is_the_independent_figure(board):
     assert paper["zero"]["containment"] is None and paper["random"]["containment"] is None
     seed0 = TRACKS["paper"][2]
     oracle = np.mean([containment_oracle(seed0 + k) for k in range(EPISODES)], axis=0)
-    np.testing.assert_allclose(paper["mpc-positional-point"]["containment"], oracle,
+    np.testing.assert_allclose(paper["mpc-incremental-point"]["containment"], oracle,
                                rtol=0, atol=1e-12)
     for record in board["episodes"]["paper"]["zero"]:
         assert record["containment"] == []
@@ -180,16 +180,16 @@ def test_json_structure(board):
         assert 0.0 <= s["failure_rate"] <= 1.0 and 0.0 <= s["saturation"] <= 1.0
         assert s["median_compute_us"] > 0
     assert paper["random"]["failure_rate"] == 1.0
-    assert paper["mpc-positional-point"]["failure_rate"] == 0.0
+    assert paper["mpc-incremental-point"]["failure_rate"] == 0.0
     # D4RL-normalised score of the mean return: 0 = zero torque, 100 = the reference MPC.
     returns = {e: np.mean([r["return"] for r in board["episodes"]["paper"][e]]) for e in paper}
-    assert paper["zero"]["score"] == 0.0 and paper["mpc-positional-point"]["score"] == 100.0
+    assert paper["zero"]["score"] == 0.0 and paper["mpc-incremental-point"]["score"] == 100.0
     assert paper["random"]["score"] == pytest.approx(
         100 * (returns["random"] - returns["zero"])
-        / (returns["mpc-positional-point"] - returns["zero"]), rel=1e-12)
+        / (returns["mpc-incremental-point"] - returns["zero"]), rel=1e-12)
     assert board["score_anchors"] == {"paper": {"zero": returns["zero"],
-                                                "reference": returns["mpc-positional-point"]}}
-    assert max(paper["mpc-positional-point"]["rmse_true_mm"]) < 1.0
+                                                "reference": returns["mpc-incremental-point"]}}
+    assert max(paper["mpc-incremental-point"]["rmse_true_mm"]) < 1.0
     meta = board["meta"]
     assert {"python", "numpy", "gymnasium", "pkm_track"} <= set(meta["versions"])
     assert meta["git_commit"] == "unknown" or len(meta["git_commit"]) == 40
@@ -242,7 +242,7 @@ def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
     assert ranks == list(range(1, len(ENTRIES) + 1))
     means = [paper[n]["rmse_true_scaled"] for n in names]
     assert means == sorted(means)
-    assert names[0] == "mpc-positional-point"
+    assert names[0] == "mpc-incremental-point"
     assert "## Track `paper`" in md
 
 
@@ -258,7 +258,7 @@ def test_check_passes_on_an_untouched_board(board_dir, agents_dir, capsys):
 
 def test_check_fails_on_a_tampered_number(board_dir, agents_dir, tmp_path, capsys):
     board = json.loads((board_dir / "leaderboard.json").read_text())
-    first = board["episodes"]["paper"]["mpc-positional-point"][0]
+    first = board["episodes"]["paper"]["mpc-incremental-point"][0]
     first["return"] += 1.0
     (tmp_path / "leaderboard.json").write_text(json.dumps(board))
     code = leaderboard.main(["--out", str(tmp_path), "--agents", str(agents_dir),
@@ -361,10 +361,10 @@ def test_policy_board_holds_the_user_and_the_committed_reference(
     assert list(board["tracks"]["paper"]) == [f"user:{spec}"]
     assert {k.split("/")[0] for k in counting.ran} == {f"user:{spec}"}
     reference = json.loads((board_dir / "leaderboard.json").read_text())["tracks"]["paper"][
-        "mpc-positional-point"]
-    assert board["reference"] == {"paper": {"mpc-positional-point": reference}}
+        "mpc-incremental-point"]
+    assert board["reference"] == {"paper": {"mpc-incremental-point": reference}}
     md = (out / "leaderboard.md").read_text()
-    assert "mpc-positional-point (committed)" in md and f"user:{spec}" in md
+    assert "mpc-incremental-point (committed)" in md and f"user:{spec}" in md
     assert {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()} == committed
     # The user board checks like any other (the reference row is shown, not recomputed).
     assert leaderboard.main(["--out", str(out), "--agents", str(agents_dir), "--check",
@@ -461,7 +461,7 @@ def test_run_episode_callback_sees_every_step_before_it_is_applied():
     from experiments.evaluation import run_episode
 
     env = gym.make("PKMTrack-v0")
-    policy = MPCPolicy.from_env(env)
+    policy = MPCPolicy.from_env(env, algorithm="positional")  # never saturates: u = torque
     seen = []
     rec = run_episode(env, policy, seed=1, callback=lambda step, diag: seen.append(
         (step, diag.cost, diag.torque.copy())))

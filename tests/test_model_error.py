@@ -254,7 +254,8 @@ def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
     """With the point estimate, filter="sound" linearises at and controls from the paper
     filter's centre whenever it lies in the sound box (always, on this run): same actions."""
     env = gym.make("PKMTrack-v0")
-    paper, sound = MPCPolicy.from_env(env), MPCPolicy.from_env(env, filter="sound")
+    paper = MPCPolicy.from_env(env, algorithm="positional")
+    sound = MPCPolicy.from_env(env, algorithm="positional", filter="sound")
     obs, _ = env.reset(seed=5)
     for k in range(200):
         a, _ = paper.predict(obs, episode_start=k == 0)
@@ -267,7 +268,8 @@ def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
 
 def test_sound_policy_name_and_validation():
     env = gym.make("PKMTrack-v0")
-    assert MPCPolicy.from_env(env, filter="sound").name == "mpc-positional-sound-point"
+    assert MPCPolicy.from_env(env, filter="sound").name == "mpc-incremental-sound-point"
+    assert MPCPolicy.from_env(env).name == "mpc-incremental-point"  # the reference policy
     with pytest.raises(ValueError, match="sound"):
         MPCPolicy.from_env(env, filter="sound", estimate="set")
     with pytest.raises(ValueError, match="filter"):

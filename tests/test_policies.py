@@ -425,7 +425,7 @@ def test_tiny_torque_limit_saturates():
 
 def test_default_machine_does_not_saturate_the_positional_mpc():
     env = make_env()
-    policy = MPCPolicy.from_env(env)
+    policy = MPCPolicy.from_env(env, algorithm="positional")
     obs, _ = env.reset(seed=0)
     for k in range(30):
         action, _ = policy.predict(obs, episode_start=k == 0)
@@ -441,7 +441,7 @@ def test_incremental_mpc_uses_the_previous_applied_action():
     altered = obs.copy()
     sl = env.unwrapped.nominal_model.slices["previous_action"]
     altered[sl] = [0.02, -0.01, 0.03, 0.04]
-    pos = [MPCPolicy.from_env(env).predict(o)[0] for o in (obs, altered)]
+    pos = [MPCPolicy.from_env(env, algorithm="positional").predict(o)[0] for o in (obs, altered)]
     np.testing.assert_array_equal(pos[0], pos[1])  # first positional step: u_{t-1} unused
     inc = [MPCPolicy.from_env(env, algorithm="incremental").predict(o)[0]
            for o in (obs, altered)]
@@ -528,7 +528,7 @@ def test_diagnostics_are_consistent(algorithm, estimate, selection):
 def test_positional_cost_is_the_paper_cost_of_the_plan():
     """J_t = ||c_z||^2 (eq. 37) equals cost (26) of the planned inputs, simulated directly."""
     env = make_env()
-    policy = MPCPolicy.from_env(env)
+    policy = MPCPolicy.from_env(env, algorithm="positional")
     w = MPCWeights.paper()
     obs, _ = env.reset(seed=1)
     for k in range(5):
