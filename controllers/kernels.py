@@ -1,9 +1,9 @@
 """Compiled (numba) control step: set-filter update, prediction matrices, stacked least squares
 and point selection of the paper's MPC (eq. 15-17, 20-25, 33-39), in scalar loops.
 
-The numpy/scipy implementation in :mod:`controllers.set_filter`, :mod:`controllers.mpc`,
-:mod:`controllers.bvls` and :mod:`controllers.selection` is the reference and the fallback; the
-kernels here cover the configuration the paper uses and are tested equal to it to ~1e-12:
+The numpy/scipy implementation in :mod:`controllers.set_filter`, :mod:`controllers.mpc` and
+:mod:`controllers.selection` is the reference and the fallback; the kernels here cover the
+configuration the paper uses and are tested equal to it to ~1e-12:
 
 - filter: closed-form data update for ``C = [I 0]`` (with the velocity recovery);
 - weights: diagonal ``Q_yw`` and diagonal, nonsingular ``Q_u`` / ``Q_du``;
@@ -24,9 +24,11 @@ of ``M`` would square the condition: with ``Q_du = 2.5e-5``, ``cond(M) ~ 1e8`` b
 triangular: column ``c`` is nonzero only in rows ``[c, top(c))`` of ``H^T`` and the first
 ``c + 1`` rows of ``I``, so the QR costs ~30k flops instead of ~110k.
 
-*BVLS.*  The Lawson-Hanson active set of :mod:`controllers.bvls` on the problem compressed to
-``nx + 1`` rows, with Householder QR sub-solves.  A rank-deficient sub-problem or the
-iteration cap returns a status and the caller falls back to :func:`controllers.bvls.bvls`.
+*BVLS.*  :func:`bvls_box`, the one implementation of the exact selection (the public
+:func:`controllers.bvls.bvls` validates and calls it): the Lawson-Hanson active set on the
+problem compressed to ``nx + 1`` rows, with Householder QR sub-solves.  In :func:`mpc_step` a
+rank-deficient sub-problem or the iteration cap returns status 1 and the caller falls back to
+:func:`controllers.bvls.bvls` (minimum-norm sub-solves, then ``scipy.optimize.lsq_linear``).
 
 Status codes returned by :func:`mpc_step`: 0 ok, 1 BVLS needs the fallback (the rest of the
 outputs are valid), 2 a result is not finite (use the numpy path, which reports the cause).
@@ -147,16 +149,9 @@ def _householder_r(M):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _lstsq_free(M, rhs, free):  # pragma: no cover - compiled
-    """Least squares ``min ||rhs - M[:, free] d||``; returns (d (k,) zero off ``free``, ok)."""
+def _gather(M, rhs, free, nf):  # pragma: no cover - compiled
+    """``[M[:, free] rhs]`` (p, nf + 1)."""
     p, k = M.shape
-    nf = 0
-    for j in range(k):
-        if free[j]:
-            nf += 1
-    d = np.zeros(k)
-    if nf == 0:
-        return d, True
     W = np.empty((p, nf + 1))
     c = 0
     for j in range(k):
@@ -166,15 +161,51 @@ def _lstsq_free(M, rhs, free):  # pragma: no cover - compiled
             c += 1
     for i in range(p):
         W[i, nf] = rhs[i]
+    return W
+
+
+@njit(cache=True)
+def _min_norm(W, d, free):  # pragma: no cover - compiled
+    """Minimum-norm solution of ``W[:, :-1] s = W[:, -1]`` scattered into ``d`` on ``free``."""
+    nf = W.shape[1] - 1
+    sol = np.linalg.lstsq(np.ascontiguousarray(W[:, :nf]), np.ascontiguousarray(W[:, nf]),
+                          rcond=1e-13)[0]
+    c = 0
+    for j in range(d.shape[0]):
+        if free[j]:
+            d[j] = sol[c]
+            c += 1
+    return d, True
+
+
+@njit(cache=True)
+def _lstsq_free(M, rhs, free, min_norm):  # pragma: no cover - compiled
+    """Least squares ``min ||rhs - M[:, free] d||``; returns (d (k,) zero off ``free``, ok).
+
+    Householder QR; a rank-deficient ``M[:, free]`` (a diagonal of R below 1e-12 of the
+    largest) gives ``ok = False``, or with ``min_norm`` the minimum-norm solution (SVD, relative
+    threshold 1e-13), which is what makes degenerate problems safe (eq. 19).
+    """
+    p, k = M.shape
+    nf = 0
+    for j in range(k):
+        if free[j]:
+            nf += 1
+    d = np.zeros(k)
+    if nf == 0:
+        return d, True
+    W = _gather(M, rhs, free, nf)
     if p < nf:
-        return d, False
+        return _min_norm(W, d, free) if min_norm else (d, False)
     _householder_r(W)
     rmax = 0.0
     for j in range(nf):
         rmax = max(rmax, abs(W[j, j]))
     for j in range(nf):
         if not abs(W[j, j]) > 1e-12 * rmax:
-            return d, False
+            if not min_norm:
+                return d, False
+            return _min_norm(_gather(M, rhs, free, nf), d, free)
     sol = np.empty(nf)
     for j in range(nf - 1, -1, -1):
         s = W[j, nf]
@@ -191,12 +222,17 @@ def _lstsq_free(M, rhs, free):  # pragma: no cover - compiled
 
 # ---------------------------------------------------------------------------- BVLS
 @njit(cache=True)
-def bvls_box(Z, z0, lo, hi):  # pragma: no cover - compiled
+def bvls_box(Z, z0, lo, hi, min_norm=False):  # pragma: no cover - compiled
     """``argmin ||z0 - Z x||`` on ``lo <= x <= hi``; returns ``(x, ok)``.
 
-    The algorithm of :func:`controllers.bvls._bvls_core` / ``_active_set``.  ``ok`` is False
-    if a sub-problem is rank deficient or the iteration cap is hit (then ``x`` is the centre
-    and the caller must fall back).
+    Lawson-Hanson BVLS (active set, Lawson & Hanson 1995, ch. 23) on the problem compressed to
+    ``n + 1`` rows by a QR of ``[Z z0]``.  Axes that are fixed (``lo == hi``) or do not enter
+    the cost (zero column) are eliminated first, the latter put at the box centre; the
+    unconstrained step is taken from the centre, so that for a rank-deficient ``Z`` a minimiser
+    close to the centre is picked (eq. 19).  ``ok`` is False if the iteration cap is hit, or,
+    without ``min_norm``, if a sub-problem is rank deficient (then ``x`` is the centre and the
+    caller must fall back); with ``min_norm`` rank-deficient sub-problems are solved in
+    minimum norm.  :func:`controllers.bvls.bvls` is the validated entry point.
     """
     m, n = Z.shape
     x_full = 0.5 * (lo + hi)
@@ -249,14 +285,14 @@ def bvls_box(Z, z0, lo, hi):  # pragma: no cover - compiled
     # Unconstrained step from the centre.
     res = _residual(M, v, x)
     allfree = np.ones(nv, dtype=np.bool_)
-    d, ok = _lstsq_free(M, res, allfree)
+    d, ok = _lstsq_free(M, res, allfree, min_norm)
     if not ok:
         return x_full, False
     s = x + d
     at_lo = s < lo_v
     at_hi = s > hi_v
     if at_lo.any() or at_hi.any():
-        s, ok = _active_set(M, v, lo_v, hi_v, colnorm, s, at_lo, at_hi)
+        s, ok = _active_set(M, v, lo_v, hi_v, colnorm, s, at_lo, at_hi, min_norm)
         if not ok:
             return x_full, False
     for c in range(nv):
@@ -277,11 +313,14 @@ def _residual(M, v, s):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - compiled
+def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi,
+                min_norm):  # pragma: no cover - compiled
+    """Lawson-Hanson iterations from the unconstrained solution ``s`` (clipped here)."""
     k = M.shape[1]
-    for j in range(k):
+    for j in range(k):  # bound variables sit exactly on their bounds
         s[j] = min(max(s[j], lo[j]), hi[j])
     free = ~(at_lo | at_hi)
+    # Optimality tolerance of gradient entry j: the round-off level of M_j^T (v - M s).
     vnorm = 0.0
     for i in range(v.shape[0]):
         vnorm += v[i] * v[i]
@@ -295,11 +334,12 @@ def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - c
     solves = 0
     max_solves = 10 * k + 20
     while True:
+        # ---- inner loop: optimise the free variables, the bound ones held fixed
         while free.any():
             solves += 1
             if solves > max_solves:
                 return s, False
-            d, ok = _lstsq_free(M, _residual(M, v, s), free)
+            d, ok = _lstsq_free(M, _residual(M, v, s), free, min_norm)
             if not ok:
                 return s, False
             trial = s + d
@@ -310,6 +350,7 @@ def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - c
                     stuck[:] = False
                     any_stuck = False
                 break
+            # Only coordinates that end outside can block a step of length <= 1.
             i = 0
             best = np.inf
             for j in range(k):
@@ -320,6 +361,8 @@ def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - c
                         i = j
             alpha = min(max(best, 0.0), 1.0)
             if alpha == 0.0 and i == just_freed:
+                # The variable just released leaves through its own bound at once: its
+                # multiplier was round-off.  Pin it back and skip it until progress.
                 free[i] = False
                 at_lo[i] = d[i] < 0
                 at_hi[i] = d[i] > 0
@@ -333,11 +376,13 @@ def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi):  # pragma: no cover - c
             s[i] = hi[i] if d[i] > 0 else lo[i]
             for j in range(k):
                 s[j] = min(max(s[j], lo[j]), hi[j])
+            # Whatever now sits on a bound (the blocking variable, ties) becomes bound.
             at_lo = s <= lo
             at_hi = s >= hi
             free = ~(at_lo | at_hi)
             just_freed = -1
         just_freed = -1
+        # ---- optimality (KKT) test of the bound variables
         r = _residual(M, v, s)
         j_best = -1
         g_best = -np.inf
@@ -565,7 +610,7 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
     status = 0
     point = 0.5 * (lo + hi)
     if strategy == OPTIMAL:
-        x, ok = bvls_box(Zs, z0, lo, hi)
+        x, ok = bvls_box(Zs, z0, lo, hi, False)
         if ok:
             point = x
         else:
@@ -638,4 +683,5 @@ def warmup() -> None:
     decision(out[6], out[7], out[8], out[4], out[5], np.ones(nu))
     filter_update(lo.copy(), hi.copy(), A, B, np.zeros(nu), np.zeros(ny), np.ones(ny),
                   np.zeros(nx), 1e-15, -1.0)
-    bvls_box(np.eye(nx), np.ones(nx), lo, hi)
+    bvls_box(np.eye(nx), np.ones(nx), lo, hi, False)
+    bvls_box(np.eye(nx), np.ones(nx), lo, hi, True)

@@ -484,7 +484,7 @@ class MPCPolicy(BasePolicy):
         # The MPCStep (the whole plan) is only built if diagnostics() or the fallback ask.
         step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, z0, Z, KT, beta,
                                  top, lam, u_prev if incremental else None)
-        if status == 1:  # BVLS sub-problem rank deficient: the numpy BVLS decides
+        if status == 1:  # BVLS sub-problem rank deficient: the minimum-norm BVLS decides
             step = step()
             point = _bvls(Z, z0, lo, hi)
             cost = step.cost(point)
