@@ -405,29 +405,42 @@ def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi,
 
 
 # ---------------------------------------------------------------------------- MPC
+# Reflector c of the factor of K = [H^T; I] in mpc_step is nonzero only in rows [c, top(c)) and
+# [nU, nU + c] of a column: dot products and updates run over those two ranges only.
+@njit(cache=True, inline="always")
+def _dot(v, x, c, t, nU):  # pragma: no cover - compiled
+    """``v . x`` over the rows of reflector ``c``."""
+    s = 0.0
+    for i in range(c, t):
+        s += v[i] * x[i]
+    for i in range(nU, nU + c + 1):
+        s += v[i] * x[i]
+    return s
+
+
+@njit(cache=True, inline="always")
+def _reflect(v, beta, x, c, t, nU):  # pragma: no cover - compiled
+    """``x <- (I - beta v v^T) x`` in place, for reflector ``c`` stored in ``v``."""
+    s = _dot(v, x, c, t, nU) * beta
+    for i in range(c, t):
+        x[i] -= s * v[i]
+    for i in range(nU, nU + c + 1):
+        x[i] -= s * v[i]
+
+
 @njit(cache=True)
 def _apply_q(KT, beta, top, nU, Y):  # pragma: no cover - compiled
     """First ``nU`` rows of ``Q [Y; 0]`` for the Householder factor of :func:`mpc_step`."""
     nrow, nK = KT.shape
     ncol = Y.shape[1]
-    X = np.zeros((nK, ncol))
+    XT = np.zeros((ncol, nK))  # transposed: a column of Q [Y; 0] is contiguous
     for i in range(nrow):
         for c in range(ncol):
-            X[i, c] = Y[i, c]
+            XT[c, i] = Y[i, c]
     for c in range(nrow - 1, -1, -1):  # Q = H_0 ... H_{n-1}: the last reflector acts first
-        t = top[c]
         for c2 in range(ncol):
-            s = 0.0
-            for i in range(c, t):
-                s += KT[c, i] * X[i, c2]
-            for i in range(nU, nU + c + 1):
-                s += KT[c, i] * X[i, c2]
-            s *= beta[c]
-            for i in range(c, t):
-                X[i, c2] -= s * KT[c, i]
-            for i in range(nU, nU + c + 1):
-                X[i, c2] -= s * KT[c, i]
-    return X[:nU]
+            _reflect(KT[c], beta[c], XT[c2], c, top[c], nU)
+    return XT[:, :nU].T
 
 
 @njit(cache=True)
@@ -569,32 +582,14 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
         top[c] = max(t, c + 1)
     for c in range(nrow):
         t = top[c]
-        norm = 0.0
-        for i in range(c, t):
-            norm += KT[c, i] * KT[c, i]
-        for i in range(nU, nU + c + 1):
-            norm += KT[c, i] * KT[c, i]
-        norm = math.sqrt(norm)  # >= 1: the identity block keeps M = I + H H^T >= I
-        alpha = -norm if KT[c, c] >= 0.0 else norm
-        KT[c, c] -= alpha
-        vtv = 0.0
-        for i in range(c, t):
-            vtv += KT[c, i] * KT[c, i]
-        for i in range(nU, nU + c + 1):
-            vtv += KT[c, i] * KT[c, i]
-        beta[c] = 2.0 / vtv
+        v = KT[c]
+        norm = math.sqrt(_dot(v, v, c, t, nU))  # >= 1: the identity block keeps M >= I
+        alpha = -norm if v[c] >= 0.0 else norm
+        v[c] -= alpha
+        beta[c] = 2.0 / _dot(v, v, c, t, nU)
         rdiag[c] = alpha
         for c2 in range(c + 1, nrow):
-            s = 0.0
-            for i in range(c, t):
-                s += KT[c, i] * KT[c2, i]
-            for i in range(nU, nU + c + 1):
-                s += KT[c, i] * KT[c2, i]
-            s *= beta[c]
-            for i in range(c, t):
-                KT[c2, i] -= s * KT[c, i]
-            for i in range(nU, nU + c + 1):
-                KT[c2, i] -= s * KT[c, i]
+            _reflect(v, beta[c], KT[c2], c, t, nU)
     # [z0 Z] = R^-T [b0 Bx] (R[k, i] = KT[i, k] for k < i): c_z(x) = z0 - Z x, J = ||c_z||^2
     ncol = 1 + nx
     Y = rhs
