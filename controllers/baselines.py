@@ -22,6 +22,7 @@ from controllers.policies import BasePolicy, prior_box
 from pkm_env.env import NominalModel
 from pkm_env.lsu import discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
+from pkm_env.validation import non_negative, positive
 
 __all__ = ["ComputedTorquePolicy", "TaskSpacePDPolicy", "ZeroPolicy", "RandomPolicy",
            "TUNED_CT_PROCESS_SCALE"]
@@ -59,8 +60,8 @@ class ComputedTorquePolicy(BasePolicy):
                  damping: float = 1.0, initial_velocity_bound: float = 1e-3,
                  process_scale=(1.0, 1.0)) -> None:
         super().__init__(model)
-        if not natural_frequency > 0 or not damping > 0:
-            raise ValueError("natural_frequency and damping must be positive")
+        natural_frequency = positive(natural_frequency, "natural_frequency")
+        damping = positive(damping, "damping")
         if isinstance(process_scale, str):
             if process_scale != "tuned":
                 raise ValueError(f"process_scale must be 'tuned' or a pair of positive "
@@ -149,14 +150,10 @@ class TaskSpacePDPolicy(BasePolicy):
     def __init__(self, model: NominalModel, natural_frequency: float = 10.0,
                  damping: float = 1.0, velocity_time_constant: float = 0.03) -> None:
         super().__init__(model)
-        for label, value in (("natural_frequency", natural_frequency), ("damping", damping)):
-            if not (isinstance(value, (int, float, np.floating, np.integer))
-                    and np.isfinite(value) and value > 0):
-                raise ValueError(f"{label} must be a positive finite number, got {value!r}")
-        if not (isinstance(velocity_time_constant, (int, float, np.floating, np.integer))
-                and np.isfinite(velocity_time_constant) and velocity_time_constant >= 0):
-            raise ValueError("velocity_time_constant must be a non-negative finite number [s], "
-                             f"got {velocity_time_constant!r}")
+        natural_frequency = positive(natural_frequency, "natural_frequency")
+        damping = positive(damping, "damping")
+        velocity_time_constant = non_negative(velocity_time_constant,
+                                              "velocity_time_constant")  # [s]
         self.kp = float(natural_frequency) ** 2
         self.kd = 2.0 * float(damping) * float(natural_frequency)
         self.filter_gain = model.Ts / (float(velocity_time_constant) + model.Ts)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from controllers import kernels
-from controllers._checks import as_array, box, real_array
+from pkm_env.validation import box, finite_array
 
 __all__ = ["bvls"]
 
@@ -62,11 +62,8 @@ def bvls(Z, z0, lower, upper):
     -------
     x : ndarray, shape (n,)
     """
-    Z = real_array("Z", Z)
-    if Z.ndim != 2:
-        raise ValueError(f"Z must be 2-D (m, n), got shape {Z.shape}")
-    Z = as_array("Z", Z, Z.shape)
+    Z = finite_array(Z, "Z", (None, None))
     m, n = Z.shape
-    z0 = as_array("z0", z0, (m,))
+    z0 = finite_array(z0, "z0", (m,))
     lo, hi = box(lower, upper, n)
     return _bvls(Z, z0, lo, hi)

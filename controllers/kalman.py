@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from pkm_env.lsu import OUTPUT_MATRIX
+from pkm_env.validation import box, finite_array
 
 __all__ = ["KalmanFilter", "TUNED_PROCESS_SCALE", "process_scale_pair"]
 
@@ -35,21 +36,18 @@ class KalmanFilter:
     """
 
     def __init__(self, rho, r, mean, cov, C=None) -> None:
-        C = OUTPUT_MATRIX if C is None else _array("C", C, ndim=2)
+        C = OUTPUT_MATRIX if C is None else finite_array(C, "C", (None, None))
         ny, nx = C.shape
-        rho = _array("rho", rho, shape=(nx,))
-        r = _array("r", r, shape=(ny,))
-        for name, value in (("rho", rho), ("r", r)):
-            if np.any(value < 0):
-                raise ValueError(f"{name} must be non-negative, got {value}")
+        rho = finite_array(rho, "rho", (nx,), non_negative=True)
+        r = finite_array(r, "r", (ny,), non_negative=True)
         self.C = C
         self.Q = np.diag(rho**2 / 3.0)
         self.R = np.diag(r**2 / 3.0)
         if not np.all(np.diag(self.R) > 0):
             raise ValueError(f"r must be positive (a zero measurement noise has no Kalman "
                              f"gain), got {r}")
-        self.mean = _array("mean", mean, shape=(nx,)).copy()
-        self.cov = _array("cov", cov, shape=(nx, nx)).copy()
+        self.mean = finite_array(mean, "mean", (nx,)).copy()
+        self.cov = finite_array(cov, "cov", (nx, nx)).copy()
         if not np.allclose(self.cov, self.cov.T) or np.any(np.linalg.eigvalsh(
                 0.5 * (self.cov + self.cov.T)) < -1e-12 * max(1.0, np.abs(self.cov).max())):
             raise ValueError("cov must be symmetric positive semi-definite")
@@ -65,10 +63,7 @@ class KalmanFilter:
         the model to ``rho``; larger values tell it the model is worse (tuning, see
         ``experiments/kalman_tuning.py``).
         """
-        lower = _array("lower", lower, ndim=1)
-        upper = _array("upper", upper, shape=lower.shape)
-        if np.any(lower > upper):
-            raise ValueError("lower must be <= upper elementwise")
+        lower, upper = box(lower, upper)
         scale = process_scale_pair(process_scale)
         kf = cls(rho, r, 0.5 * (lower + upper), np.diag((upper - lower) ** 2 / 12.0), C)
         nx = kf.Q.shape[0]
@@ -92,17 +87,15 @@ class KalmanFilter:
         """Predict through ``x_t = A x_{t-1} + B u_{t-1}``: ``A (nx, nx)``, ``B (nx, nu)``,
         ``u (nu,)``."""
         nx = self.mean.shape[0]
-        A = _array("A", A, shape=(nx, nx))
-        B = _array("B", B, ndim=2)
-        if B.shape[0] != nx:
-            raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
-        u = _array("u", u, shape=(B.shape[1],))
+        A = finite_array(A, "A", (nx, nx))
+        B = finite_array(B, "B", (nx, None))
+        u = finite_array(u, "u", (B.shape[1],))
         self.mean = A @ self.mean + B @ u
         self.cov = A @ self.cov @ A.T + self.Q
 
     def data_update(self, y) -> None:
         """Condition on the measurement ``y (ny,)``."""
-        y = _array("y", y, shape=(self.C.shape[0],))
+        y = finite_array(y, "y", (self.C.shape[0],))
         C = self.C
         innovation_cov = C @ self.cov @ C.T + self.R
         gain = np.linalg.solve(innovation_cov, C @ self.cov).T
@@ -110,21 +103,6 @@ class KalmanFilter:
         # Joseph form keeps the covariance symmetric positive semi-definite.
         ikc = np.eye(len(self.mean)) - gain @ C
         self.cov = ikc @ self.cov @ ikc.T + gain @ self.R @ gain.T
-
-
-def _array(name, value, *, shape=None, ndim=None) -> np.ndarray:
-    """``value`` as a finite float array of the given shape (or dimension), else ValueError."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric array, got {value!r}") from None
-    if shape is not None and arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if ndim is not None and arr.ndim != ndim:
-        raise ValueError(f"{name} must be {ndim}-D, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite")
-    return arr
 
 
 def process_scale_pair(value) -> tuple[float, float]:

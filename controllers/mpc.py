@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import blas, lapack
 
-from controllers._checks import as_array, box, choice, horizon, model_matrices, real_array
 from controllers.bvls import _bvls, bvls
 from controllers.selection import STRATEGIES, costs, parse_strategy, select_point
+from pkm_env.validation import box, choice, finite_array, positive_int, real_array, square_matrix
 
 __all__ = [
     "positional_predictions",
@@ -48,6 +48,22 @@ __all__ = [
 _EPS = np.finfo(float).eps
 _dgeqrf, _dormqr = lapack.get_lapack_funcs(("geqrf", "ormqr"), dtype=np.float64)
 (_dtrsm,) = blas.get_blas_funcs(("trsm",), dtype=np.float64)
+
+
+#: Largest prediction horizon accepted: the stacked system (33)/(35) has N^2 (ny + nu) nu
+#: entries, 28 million at N = 1000 for the machine.
+MAX_HORIZON = 1000
+
+
+def horizon(N) -> int:
+    """The prediction horizon ``N`` as an int in ``[1, MAX_HORIZON]``, else ValueError."""
+    return positive_int(N, "N", MAX_HORIZON)
+
+
+def _model_matrices(A, B, C):
+    A = square_matrix(A, "A")
+    nx = A.shape[0]
+    return A, finite_array(B, "B", (nx, None)), finite_array(C, "C", (None, nx))
 
 
 # ---------------------------------------------------------------------------- predictions
@@ -127,7 +143,7 @@ def positional_predictions(A, B, C, N):
     G : ndarray, shape (N ny, N nu)
         Lower block-Toeplitz, block ``(j, k) = C A^{j-k} B`` for ``j >= k``.
     """
-    A, B, C = model_matrices(A, B, C)
+    A, B, C = _model_matrices(A, B, C)
     return _positional(A, B, C, horizon(N))
 
 
@@ -153,7 +169,7 @@ def incremental_predictions(A, B, C, N):
     G2 : ndarray, shape (N ny, N nu)
         Block ``(j, k) = sum_{i=1}^{j-k+1} C A^{i-1} B`` for ``j >= k``.
     """
-    A, B, C = model_matrices(A, B, C)
+    A, B, C = _model_matrices(A, B, C)
     return _incremental(A, B, C, horizon(N))
 
 
@@ -172,10 +188,7 @@ def block_penalty(Q, N):
     ndarray, shape (N k, N k)
         ``Q_diamond`` with ``Q_diamond^T Q_diamond = blkdiag(Q^T Q, ...)``.
     """
-    Q = real_array("Q", Q)
-    if Q.ndim != 2 or Q.shape[0] != Q.shape[1]:
-        raise ValueError(f"Q must be square, got shape {Q.shape}")
-    Q = as_array("Q", Q, Q.shape)
+    Q = square_matrix(Q, "Q")
     return np.kron(np.eye(horizon(N)), Q)
 
 
@@ -204,11 +217,7 @@ class MPCWeights:
 
     def __post_init__(self):
         for name in ("q_yw", "q_u", "q_du"):
-            arr = real_array(name, getattr(self, name)).copy()
-            if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
-                raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
-            if not np.isfinite(arr).all():
-                raise ValueError(f"{name} must be finite")
+            arr = square_matrix(getattr(self, name), name).copy()
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
         if self.q_u.shape != self.q_du.shape:
@@ -278,7 +287,7 @@ class MPCStep:
         self._u_prev = u_prev
 
     def _point(self, point):
-        p = real_array("point", point)
+        p = real_array(point, "point")
         if p.shape != (self.nx,):
             raise ValueError(f"point must have shape ({self.nx},), got {p.shape}")
         return p
@@ -294,7 +303,7 @@ class MPCStep:
         -------
         ndarray, shape (k,), or float for a single point.
         """
-        p = real_array("points", points)
+        p = real_array(points, "points")
         if p.ndim == 1:
             r = self.z0 - np.dot(self.Z, self._point(p))
             return float(np.dot(r, r))
@@ -407,8 +416,8 @@ class SquareRootMPC:
         self.N = horizon(N)
         if not isinstance(weights, MPCWeights):
             raise ValueError("weights must be an MPCWeights instance")
-        choice("algorithm", algorithm, ("positional", "incremental"))
-        choice("incremental_form", incremental_form, INCREMENTAL_FORMS)
+        choice(algorithm, ("positional", "incremental"), "algorithm")
+        choice(incremental_form, INCREMENTAL_FORMS, "incremental_form")
         self.weights = weights
         self.algorithm = algorithm
         self.incremental_form = incremental_form
@@ -468,10 +477,10 @@ class SquareRootMPC:
         ``u_{t-1}`` (None for the positional algorithm).
         """
         # Shapes are checked here; finiteness once, on the factorised result (factor).
-        A = real_array("A", A)
-        B = real_array("B", B)
-        C = real_array("C", C)
-        W = real_array("W", W)
+        A = real_array(A, "A")
+        B = real_array(B, "B")
+        C = real_array(C, "C")
+        W = real_array(W, "W")
         N, ny, nu = self.N, self._ny, self._nu
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square (nx, nx), got {A.shape}")
@@ -493,10 +502,10 @@ class SquareRootMPC:
                     f"the incremental algorithm ({self.incremental_form} form) needs "
                     + ", ".join(self.needs) + "; missing " + ", ".join(missing)
                 )
-            u_prev = as_array("u_prev", u_prev, (nu,))
+            u_prev = finite_array(u_prev, "u_prev", (nu,))
             if printed:
-                y = as_array("y", y, (ny,))
-                x_prev = as_array("x_prev", x_prev, (nx,))
+                y = finite_array(y, "y", (ny,))
+                x_prev = finite_array(x_prev, "x_prev", (nx,))
         else:
             u_prev = None
         H = _output_powers(A, C, N)

@@ -24,15 +24,15 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from controllers import kernels as _kernels
-from controllers._checks import horizon, real_array
 from controllers.bvls import _bvls
 from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
 from controllers.model_error import SoundSetFilter, model_error_bound
-from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, parse_strategy
+from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
 from controllers.set_filter import UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
+from pkm_env.validation import choice, real_array
 
 _C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
 
@@ -204,7 +204,7 @@ class BasePolicy:
         deterministic: bool = True,
     ) -> tuple[np.ndarray, tuple | None]:
         """The :class:`Policy` protocol; each observation row keeps its own estimator."""
-        obs = real_array("observation", observation)
+        obs = real_array(observation, "observation")
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         if batch.ndim != 2 or batch.shape[1] != self.model.obs_dim:
@@ -330,12 +330,9 @@ class MPCPolicy(BasePolicy):
         _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
                          incremental_form, backend, seed)
         super().__init__(model)
-        if algorithm not in ("positional", "incremental"):
-            raise ValueError(f"algorithm must be 'positional' or 'incremental', got {algorithm!r}")
-        if estimate not in ("point", "set"):
-            raise ValueError(f"estimate must be 'point' or 'set', got {estimate!r}")
-        if filter not in FILTERS:
-            raise ValueError(f"filter must be one of {FILTERS}, got {filter!r}")
+        choice(algorithm, ("positional", "incremental"), "algorithm")
+        choice(estimate, ("point", "set"), "estimate")
+        choice(filter, FILTERS, "filter")
         if int(N) != N or not 1 <= N <= model.preview:
             raise ValueError(f"N must be an integer in [1, preview={model.preview}], got {N}")
         if estimate == "point":
@@ -362,15 +359,13 @@ class MPCPolicy(BasePolicy):
                              f"{self.weights.ny} and {self.weights.nu}")
         self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
         self.incremental_form = incremental_form
-        if backend not in ("auto", "numpy"):
-            raise ValueError(f"backend must be 'auto' or 'numpy', got {backend!r}")
-        self.backend = backend
+        self.backend = choice(backend, ("auto", "numpy"), "backend")
         self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
         # Model update (eq. 3-8): the nominal model's compiled one-state path where it exists
         # (pkm_env.nominal.NominalModel.discretize), else pkm_env.lsu.discretize.
         self._model_discretizes = callable(getattr(model, "discretize", None))
-        bound = real_array("initial_velocity_bound", initial_velocity_bound)
+        bound = real_array(initial_velocity_bound, "initial_velocity_bound")
         if bound.shape not in ((), (1,), (3,)):
             raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
                              f"{bound.shape}")

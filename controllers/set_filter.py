@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from controllers import kernels as _kernels
-from controllers._checks import real_array
+from pkm_env.validation import box, finite_array, non_negative, real_array
 
 __all__ = ["UniformSetFilter", "polytope_bounding_box"]
 
@@ -31,35 +31,6 @@ _GUARD = 32.0 * _EPS
 # normalised to the box and to the noise bound, so 1e-10 is a relative accuracy.
 _HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 _MAX_ENLARGE = 30
-
-
-def _vector(name, value, n=None, *, nonnegative=False):
-    arr = real_array(name, value)
-    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-        want = f"({n},)" if n is not None else "1-D"
-        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite")
-    if nonnegative and (arr < 0).any():
-        raise ValueError(f"{name} must be non-negative")
-    return arr
-
-
-def _matrix(name, value, shape):
-    arr = real_array(name, value)
-    if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite")
-    return arr
-
-
-def _box(lower, upper, n=None):
-    lo = _vector("lower", lower, n)
-    hi = _vector("upper", upper, lo.shape[0] if n is None else n)
-    if (lo > hi).any():
-        raise ValueError("lower must be <= upper elementwise")
-    return lo.copy(), hi.copy()
 
 
 def polytope_bounding_box(lower, upper, C, y, r):
@@ -93,16 +64,11 @@ def polytope_bounding_box(lower, upper, C, y, r):
     act as relative ones whatever the units of the state.  The result is clipped to the prior
     box so that round-off can never enlarge it beyond the prior.
     """
-    lo, hi = _box(lower, upper)
-    nx = lo.shape[0]
-    C = real_array("C", C)
-    if C.ndim != 2 or C.shape[1] != nx:
-        raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
-    if not np.isfinite(C).all():
-        raise ValueError("C must be finite")
+    lo, hi = box(lower, upper)
+    C = finite_array(C, "C", (None, lo.shape[0]))
     ny = C.shape[0]
-    y = _vector("y", y, ny)
-    r = _vector("r", r, ny, nonnegative=True)
+    y = finite_array(y, "y", (ny,))
+    r = finite_array(r, "r", (ny,), non_negative=True)
     return _lp_box(lo, hi, C, y, r)
 
 
@@ -208,11 +174,11 @@ class UniformSetFilter:
 
     def __init__(self, rho, r, lower, upper, C=None, *, velocity_recovery=None,
                  model_error=None):
-        self._rho = _vector("rho", rho, nonnegative=True).copy()
+        self._rho = finite_array(rho, "rho", (None,), non_negative=True).copy()
         if model_error is not None:
-            self._rho += _vector("model_error", model_error, self._rho.shape[0],
-                                 nonnegative=True)
-        self._r = _vector("r", r, nonnegative=True).copy()
+            self._rho += finite_array(model_error, "model_error", self._rho.shape,
+                                      non_negative=True)
+        self._r = finite_array(r, "r", (None,), non_negative=True).copy()
         nx = self._rho.shape[0]
         ny = self._r.shape[0]
         if nx == 0 or ny == 0:
@@ -222,7 +188,7 @@ class UniformSetFilter:
                 raise ValueError(f"C=None means [I 0], which needs len(r)={ny} <= len(rho)={nx}")
             Cm = np.hstack([np.eye(ny), np.zeros((ny, nx - ny))])
         else:
-            Cm = _matrix("C", C, (ny, nx)).copy()
+            Cm = finite_array(C, "C", (ny, nx)).copy()
         # Structural test: only an exact [I 0] may take the interval-intersection shortcut.
         self._closed_form = ny <= nx and bool(
             np.array_equal(Cm[:, :ny], np.eye(ny)) and not Cm[:, ny:].any()
@@ -230,13 +196,7 @@ class UniformSetFilter:
         self._C = Cm
         self._C.setflags(write=False)
         if velocity_recovery is not None:
-            rate = real_array("velocity_recovery", velocity_recovery)
-            if rate.ndim != 0:
-                raise ValueError(f"velocity_recovery must be a scalar rate (1/s), got shape "
-                                 f"{rate.shape}")
-            velocity_recovery = float(rate)
-            if not np.isfinite(velocity_recovery) or velocity_recovery < 0:
-                raise ValueError("velocity_recovery must be a finite non-negative rate (1/s)")
+            velocity_recovery = non_negative(velocity_recovery, "velocity_recovery")  # [1/s]
             if not self._closed_form:
                 raise ValueError("velocity_recovery is only defined for C = [I 0]")
             if nx // 2 < ny:
@@ -245,7 +205,7 @@ class UniformSetFilter:
         self._nx = nx
         self._ny = ny
         self._vel_idx = nx // 2 + np.arange(ny)
-        self._lo, self._hi = _box(lower, upper, nx)
+        self._lo, self._hi = box(lower, upper, nx)
         self._rho_g = self._rho * (1.0 + _GUARD)
         self.inconsistencies = 0
 
@@ -288,15 +248,11 @@ class UniformSetFilter:
     # ------------------------------------------------------------------ operations
     def reset(self, lower, upper) -> None:
         """Restart from the prior box ``U(lower, upper)`` (eq. 14); keeps the counter."""
-        self._lo, self._hi = _box(lower, upper, self._nx)
+        self._lo, self._hi = box(lower, upper, self._nx)
 
     def contains(self, x) -> bool:
         """True if the state ``x`` (shape (nx,)) lies in the closed posterior box."""
-        x = real_array("x", x)
-        if x.shape != (self._nx,):
-            raise ValueError(f"x must have shape ({self._nx},), got {x.shape}")
-        if not np.isfinite(x).all():
-            raise ValueError("x must be finite")
+        x = finite_array(x, "x", (self._nx,))
         return bool(((x >= self._lo) & (x <= self._hi)).all())
 
     def time_update(self, A, B, u) -> None:
@@ -317,9 +273,9 @@ class UniformSetFilter:
         ``rad' = |A| rad``, then widened by ``rho`` (eq. 15).  Eq. (16) prints ``B_i u``
         inside the sum over ``j``; it is a shift of the whole row and is added once.
         """
-        A = real_array("A", A)
-        B = real_array("B", B)
-        u = real_array("u", u)
+        A = real_array(A, "A")
+        B = real_array(B, "B")
+        u = real_array(u, "u")
         nx = self._nx
         if A.shape != (nx, nx):
             raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
@@ -365,10 +321,10 @@ class UniformSetFilter:
             self.data_update(y)
             return
         nx, ny = self._nx, self._ny
-        A = np.ascontiguousarray(real_array("A", A))
-        B = np.ascontiguousarray(real_array("B", B))
-        u = np.ascontiguousarray(real_array("u", u))
-        y = np.ascontiguousarray(real_array("y", y))
+        A = np.ascontiguousarray(real_array(A, "A"))
+        B = np.ascontiguousarray(real_array(B, "B"))
+        u = np.ascontiguousarray(real_array(u, "u"))
+        y = np.ascontiguousarray(real_array(y, "y"))
         if A.shape != (nx, nx) or B.ndim != 2 or B.shape[0] != nx or u.shape != (B.shape[1],):
             self.time_update(A, B, u)  # raises the shape error
         if y.shape != (ny,):
@@ -400,12 +356,7 @@ class UniformSetFilter:
         :func:`polytope_bounding_box`.  Empty intersections are handled as described in the
         class notes.
         """
-        y = real_array("y", y)
-        ny = self._ny
-        if y.shape != (ny,):
-            raise ValueError(f"y must have shape ({ny},), got {y.shape}")
-        if not np.isfinite(y).all():
-            raise ValueError("y must be finite")
+        y = finite_array(y, "y", (self._ny,))
         if self._closed_form:
             self._data_update_closed(y)
         else:

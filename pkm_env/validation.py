@@ -1,8 +1,12 @@
-"""Argument validation for every public entry point of ``pkm_env``.
+"""Argument validation for every public entry point of ``pkm_env`` and ``controllers``.
 
 Each function returns the validated value in canonical form or raises ``ValueError`` whose
 message starts with the argument's name, so a user sees what is wrong and where — never a
 NaN, a silent clip, or an exception from deep inside numpy.
+
+:func:`array`, :func:`fixed_array` and :func:`bound` return new arrays;
+:func:`real_array` and :func:`finite_array` return the caller's own array when it already is
+float64, for the per-step paths of the controllers that only read their arguments.
 """
 
 from __future__ import annotations
@@ -16,6 +20,11 @@ __all__ = [
     "array",
     "fixed_array",
     "bound",
+    "real_array",
+    "finite_array",
+    "square_matrix",
+    "box",
+    "choice",
     "real",
     "positive",
     "non_negative",
@@ -28,12 +37,7 @@ __all__ = [
 
 
 def _float_array(value, name: str) -> np.ndarray:
-    if isinstance(value, (str, bytes, dict)) or value is None:
-        raise ValueError(f"{name} must be an array of numbers, got {value!r}")
-    try:
-        return np.array(value, dtype=np.float64)
-    except (TypeError, ValueError, OverflowError) as err:
-        raise ValueError(f"{name} must be an array of finite numbers, got {value!r}") from err
+    return np.array(real_array(value, name))  # a copy
 
 
 def array(value, name: str, last: int) -> np.ndarray:
@@ -145,4 +149,72 @@ def render_mode(value, modes: list[str], name: str = "render_mode") -> str | Non
     if value is not None and (not isinstance(value, str) or value not in modes):
         choices = " or ".join(repr(m) for m in modes)
         raise ValueError(f"{name} must be None or {choices}, got {value!r}")
+    return value
+
+
+def real_array(value, name: str) -> np.ndarray:
+    """``value`` as a float64 array of any shape (not checked finite); no copy if it is one.
+
+    Rejects what ``np.asarray(value, dtype=float)`` would turn into a crash deep inside numpy
+    or silently change: strings, ``None``, objects, ragged nesting, integers beyond float
+    range and complex numbers (whose imaginary part numpy would drop).
+    """
+    if type(value) is np.ndarray and value.dtype == np.float64:
+        return value
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):  # ragged nesting
+        raise ValueError(f"{name} must be an array of real numbers, got {value!r:.80}") from None
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(
+            f"{name} must be an array of real numbers, got {value!r:.80} (dtype {arr.dtype})"
+        )
+    return arr.astype(np.float64, copy=False)
+
+
+def _check_shape(arr: np.ndarray, name: str, shape: tuple) -> None:
+    if arr.ndim != len(shape) or any(
+        s is not None and a != s for a, s in zip(arr.shape, shape, strict=True)
+    ):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + \
+            ("," if len(shape) == 1 else "") + ")"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+
+
+def finite_array(value, name: str, shape: tuple | None = None, *,
+                 non_negative: bool = False) -> np.ndarray:
+    """:func:`real_array`, finite, of ``shape`` (``None`` entries match any length; no
+    ``shape``: any), and ``>= 0`` everywhere if ``non_negative``."""
+    arr = real_array(value, name)
+    if shape is not None:
+        _check_shape(arr, name, shape)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be finite")
+    if non_negative and (arr < 0).any():
+        raise ValueError(f"{name} must be non-negative, got {arr}")
+    return arr
+
+
+def square_matrix(value, name: str) -> np.ndarray:
+    """A finite square matrix, as :func:`finite_array`."""
+    arr = real_array(value, name)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
+    return finite_array(arr, name)
+
+
+def box(lower, upper, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``lower <= upper`` of a box: new finite (n,) arrays (any length if no ``n``)."""
+    lo = finite_array(lower, "lower", (n,))
+    hi = finite_array(upper, "upper", lo.shape)
+    if (lo > hi).any():
+        raise ValueError("lower must be <= upper elementwise")
+    return lo.copy(), hi.copy()
+
+
+def choice(value, allowed: tuple[str, ...], name: str) -> str:
+    """``value`` if it is one of the strings ``allowed``."""
+    if not isinstance(value, str) or value not in allowed:
+        valid = ", ".join(repr(o) for o in allowed)
+        raise ValueError(f"{name} must be one of {valid}, got {value!r:.80}")
     return value
