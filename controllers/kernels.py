@@ -165,20 +165,6 @@ def _gather(M, rhs, free, nf):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _min_norm(W, d, free):  # pragma: no cover - compiled
-    """Minimum-norm solution of ``W[:, :-1] s = W[:, -1]`` scattered into ``d`` on ``free``."""
-    nf = W.shape[1] - 1
-    sol = np.linalg.lstsq(np.ascontiguousarray(W[:, :nf]), np.ascontiguousarray(W[:, nf]),
-                          rcond=1e-13)[0]
-    c = 0
-    for j in range(d.shape[0]):
-        if free[j]:
-            d[j] = sol[c]
-            c += 1
-    return d, True
-
-
-@njit(cache=True)
 def _lstsq_free(M, rhs, free, min_norm):  # pragma: no cover - compiled
     """Least squares ``min ||rhs - M[:, free] d||``; returns (d (k,) zero off ``free``, ok).
 
@@ -195,23 +181,27 @@ def _lstsq_free(M, rhs, free, min_norm):  # pragma: no cover - compiled
     if nf == 0:
         return d, True
     W = _gather(M, rhs, free, nf)
-    if p < nf:
-        return _min_norm(W, d, free) if min_norm else (d, False)
-    _householder_r(W)
-    rmax = 0.0
-    for j in range(nf):
-        rmax = max(rmax, abs(W[j, j]))
-    for j in range(nf):
-        if not abs(W[j, j]) > 1e-12 * rmax:
-            if not min_norm:
-                return d, False
-            return _min_norm(_gather(M, rhs, free, nf), d, free)
-    sol = np.empty(nf)
-    for j in range(nf - 1, -1, -1):
-        s = W[j, nf]
-        for c2 in range(j + 1, nf):
-            s -= W[j, c2] * sol[c2]
-        sol[j] = s / W[j, j]
+    full_rank = p >= nf
+    if full_rank:
+        _householder_r(W)
+        rmax = 0.0
+        for j in range(nf):
+            rmax = max(rmax, abs(W[j, j]))
+        for j in range(nf):
+            if not abs(W[j, j]) > 1e-12 * rmax:
+                full_rank = False
+    if full_rank:
+        sol = np.empty(nf)
+        for j in range(nf - 1, -1, -1):
+            s = W[j, nf]
+            for c2 in range(j + 1, nf):
+                s -= W[j, c2] * sol[c2]
+            sol[j] = s / W[j, j]
+    elif min_norm:
+        W = _gather(M, rhs, free, nf)  # the QR above overwrote it
+        sol = np.linalg.lstsq(W[:, :nf].copy(), W[:, nf].copy(), rcond=1e-13)[0]
+    else:
+        return d, False
     c = 0
     for j in range(k):
         if free[j]:
