@@ -184,7 +184,8 @@ def main(argv=None) -> int:
         parser.error(f"--out {args.out} is a directory; give a file name")
     from controllers.model_error import model_error_bound
     from controllers.policies import nominal_model_of
-    from experiments.evaluation import write_json_atomic
+    from experiments.io import write_json_atomic
+    from experiments.provenance import metadata
 
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     bound = model_error_bound(nominal_model_of(gym.make("PKMTrack-v0")))
@@ -204,7 +205,7 @@ def main(argv=None) -> int:
           f"in {time.perf_counter() - tic:.0f} s")
     if args.out is not None:
         write_json_atomic(args.out, {"seeds": seeds, "model_error_bound": bound.tolist(),
-                                     "rows": rows})
+                                     "rows": rows, "meta": metadata()})
     return 0
 
 

@@ -14,15 +14,14 @@ them renamed into place only once every figure is complete.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
-import os
-import tempfile
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 
+from experiments.evaluation import run_episode
+from experiments.io import atomic_outputs
 from experiments.table1 import EXPERIMENTS, env_kwargs, make_policy
 
 HISTORY_FIGURES = {"Exp.1": 3, "Exp.2": 4, "Exp.3": 6, "Exp.4": 7}
@@ -32,16 +31,15 @@ _AXES = ("x [mm]", "y [mm]", "φ [mrad]")
 
 
 def _rollout(name: str, seed: int):
+    """One episode of experiment ``name`` by :func:`experiments.evaluation.run_episode`, with
+    the cost over the candidate points recorded at :data:`COST_TIMES`."""
     env = gym.make("PKMTrack-v0", **env_kwargs())
     policy = make_policy(env, name)
     Ts = policy.model.Ts
     snapshot_steps = {int(round(t / Ts)) for t in COST_TIMES}
-    obs, _ = env.reset(seed=seed)
-    true_err, meas_err, torque, snapshots = [], [], [], {}
-    step = 0
-    while True:
-        action, _ = policy.predict(obs, episode_start=np.array([step == 0]))
-        diag = policy.diagnostics()
+    snapshots = {}
+
+    def snapshot(step, diag):
         if step in snapshot_steps:
             corners = np.array(list(itertools.product(*zip(diag.lower, diag.upper,
                                                             strict=True))))
@@ -52,18 +50,33 @@ def _rollout(name: str, seed: int):
                 np.sqrt(diag.cost),
                 np.sqrt(diag.problem.cost(best)),
             )
-        obs, _, terminated, truncated, info = env.step(action)
-        true_err.append(-info["tracking_error"])
-        meas_err.append(info["reference"] - obs[:3])
-        torque.append(info["torque"])
-        step += 1
-        if terminated or truncated:
-            break
-    t = np.arange(1, step + 1) * Ts
-    return t, np.array(true_err), np.array(meas_err), np.array(torque), snapshots
+
+    record = run_episode(env, policy, seed, callback=snapshot)
+    env.close()
+    t = np.arange(1, len(record.reward) + 1) * Ts
+    # The figures plot w - y: the record holds y - w.
+    return t, -record.true_error, -record.measured_error, record.torque, snapshots
+
+
+def _path(out: Path, name: str, number: int, kind: str = "") -> Path:
+    return out / f"figure{number}_{name.replace('.', '').lower()}{kind}.png"
 
 
 def history_figure(name: str, number: int, data, out: Path) -> Path:
+    """Figure 3, 4, 6 or 7 of experiment ``name`` as a PNG in the directory ``out``."""
+    path = _path(out, name, number)
+    _save(_history(name, number, data), path)
+    return path
+
+
+def cost_figure(name: str, number: int, data, out: Path) -> Path:
+    """Figure 5 or 8 of experiment ``name`` as a PNG in the directory ``out``."""
+    path = _path(out, name, number, "_cost")
+    _save(_cost(name, number, data), path)
+    return path
+
+
+def _history(name: str, number: int, data):
     import matplotlib.pyplot as plt
 
     t, true_err, meas_err, torque, _ = data
@@ -85,12 +98,10 @@ def history_figure(name: str, number: int, data, out: Path) -> Path:
     fig.suptitle(f"Figure {number}: control errors and actions ({name}: {algorithm}{form}, "
                  f"{estimate}{'' if selection is None else ' / ' + selection})")
     fig.tight_layout()
-    path = out / f"figure{number}_{name.replace('.', '').lower()}.png"
-    _save(fig, path)
-    return path
+    return fig
 
 
-def cost_figure(name: str, number: int, data, out: Path) -> Path:
+def _cost(name: str, number: int, data):
     import matplotlib.pyplot as plt
 
     snapshots = data[4]
@@ -109,9 +120,7 @@ def cost_figure(name: str, number: int, data, out: Path) -> Path:
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"Figure {number}: cost over the set estimate ({name})")
     fig.tight_layout()
-    path = out / f"figure{number}_{name.replace('.', '').lower()}_cost.png"
-    _save(fig, path)
-    return path
+    return fig
 
 
 def _save(fig, path: Path) -> None:
@@ -135,26 +144,21 @@ def main(argv=None) -> int:
         parser.error("--seed must be non-negative")
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out {args.out} exists and is not a directory")
-    args.out.mkdir(parents=True, exist_ok=True)
-    # Draw everything into a scratch directory beside the target, then move the PNGs into
-    # place: a failure half-way leaves the previous figures untouched.
-    scratch = Path(tempfile.mkdtemp(dir=args.out, prefix=".figures-"))
-    try:
-        paths = []
-        for name, number in HISTORY_FIGURES.items():
-            data = _rollout(name, args.seed)
-            paths.append(history_figure(name, number, data, scratch))
-            if name in COST_FIGURES:
-                paths.append(cost_figure(name, COST_FIGURES[name], data, scratch))
-        for path in paths:
-            os.chmod(path, 0o644)
-            os.replace(path, args.out / path.name)
-            print(args.out / path.name)
-    finally:
-        for leftover in scratch.glob("*"):
-            with contextlib.suppress(FileNotFoundError):
-                leftover.unlink()
-        scratch.rmdir()
+    figures = []  # (experiment, figure number, drawing, file name suffix)
+    for name, number in HISTORY_FIGURES.items():
+        figures.append((name, number, _history, ""))
+        if name in COST_FIGURES:
+            figures.append((name, COST_FIGURES[name], _cost, "_cost"))
+    paths = [_path(args.out, name, number, kind) for name, number, _, kind in figures]
+    # A failure half-way leaves the previous figures untouched.
+    with atomic_outputs(*paths) as temps:
+        data = {}
+        for (name, number, draw, _), tmp in zip(figures, temps, strict=True):
+            if name not in data:
+                data[name] = _rollout(name, args.seed)
+            _save(draw(name, number, data[name]), tmp)
+    for path in paths:
+        print(path)
     return 0
 
 

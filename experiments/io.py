@@ -62,7 +62,8 @@ def atomic_outputs(*paths: str | Path, allow_empty: bool = False) -> Iterator[li
             raise ValueError(f"cannot write {target}: a directory is in its place")
     temps: list[Path] = []
     try:
-        temps = [_temporary(p) for p in targets]
+        for target in targets:  # one by one: a failure leaves no earlier temporary behind
+            temps.append(_temporary(target))
         yield list(temps)
         missing = [str(t) for t, tmp in zip(targets, temps, strict=True)
                    if not tmp.is_file() or (tmp.stat().st_size == 0 and not allow_empty)]

@@ -37,7 +37,9 @@ import pkm_env  # noqa: F401  (registers the environments)
 from controllers.baselines import ComputedTorquePolicy
 from controllers.kalman import KalmanFilter
 from controllers.policies import MPCPolicy, prior_box
-from experiments.evaluation import episode_metrics, run_episode, write_json_atomic
+from experiments.evaluation import episode_metrics, run_episode
+from experiments.io import atomic_outputs, write_json_atomic
+from experiments.provenance import metadata
 
 __all__ = ["POLICIES", "score", "search", "main"]
 
@@ -199,11 +201,11 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     md = (f"# Kalman process-covariance search\n\nProduced by `python -m "
           f"experiments.kalman_tuning` (paper track, seeds {args.seeds}).\n\n{text}\n")
-    tmp_md = args.out / "kalman_tuning.md.tmp"
-    tmp_md.write_text(md)
-    write_json_atomic(args.out / "kalman_tuning.json",
-                      {"seeds": args.seeds, "wall_time_s": wall, "results": results})
-    tmp_md.replace(args.out / "kalman_tuning.md")
+    with atomic_outputs(args.out / "kalman_tuning.json", args.out / "kalman_tuning.md") as (
+            tmp_json, tmp_md):
+        write_json_atomic(tmp_json, {"seeds": args.seeds, "wall_time_s": wall,
+                                     "results": results, "meta": metadata()})
+        tmp_md.write_text(md)
     return 0
 
 

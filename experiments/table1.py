@@ -18,12 +18,8 @@ form of ``docs/model.md``); Exp. 3p and 4p the incremental MPC as printed
 from __future__ import annotations
 
 import argparse
-import contextlib
 import inspect
 import json
-import os
-import platform
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -37,6 +33,8 @@ from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
 from experiments.containment import containment_episode, containment_fractions
 from experiments.evaluation import episode_metrics, progress_bar
+from experiments.io import atomic_outputs
+from experiments.provenance import metadata
 from pkm_env.robot import RobotParams
 
 
@@ -311,27 +309,6 @@ def format_table(table: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_all(files: dict[Path, str]) -> None:
-    """Write every file to a temporary beside it, then rename all into place: all or none."""
-    temps: dict[Path, Path] = {}
-    try:
-        for path, text in files.items():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-            temps[path] = Path(tmp)
-            with os.fdopen(fd, "w") as fh:
-                fh.write(text)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.chmod(tmp, 0o644)
-        for path, tmp in temps.items():
-            os.replace(tmp, path)
-    finally:
-        for tmp in temps.values():
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-
-
 def _parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20, help="noise seeds per experiment")
@@ -383,9 +360,7 @@ def main(argv=None) -> int:
                      "torque_limit": UNCONSTRAINED_TORQUE, "reference": "paper"},
         "seeds": args.seeds,
         "wall_time_s": wall,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "machine": platform.machine(),
+        **metadata(),
     }
     data = {
         **table,
@@ -396,8 +371,9 @@ def main(argv=None) -> int:
     md = ("# Table 1 reproduced\n\nProduced by `python -m experiments.table1` "
           f"({args.seeds} noise seeds per experiment).\n\n{text}\n\n## The paper's claims\n\n"
           + "\n".join(f"- {line}" for line in claim_lines + bands) + "\n")
-    _write_all({args.out / "table1.json": json.dumps(data, indent=1, sort_keys=True) + "\n",
-                args.out / "table1.md": md})
+    with atomic_outputs(args.out / "table1.json", args.out / "table1.md") as (tmp_json, tmp_md):
+        tmp_json.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+        tmp_md.write_text(md)
     return 0
 
 

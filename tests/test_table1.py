@@ -20,6 +20,7 @@ import pkm_env  # noqa: F401  (registers the environments)
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
 from experiments import table1
+from experiments.io import atomic_outputs
 from experiments.table1 import (
     EXPERIMENTS,
     PAPER_RMSE,
@@ -274,16 +275,23 @@ def test_main_rejects_a_file_as_out_and_unavailable_rows(tmp_path, monkeypatch):
     assert not (tmp_path / "o").exists()
 
 
+def _write_all(files: dict) -> None:
+    """How table1.main writes its two files (experiments.io.atomic_outputs)."""
+    with atomic_outputs(*files) as temps:
+        for tmp, text in zip(temps, files.values(), strict=True):
+            tmp.write_text(text)
+
+
 def test_outputs_are_all_or_nothing(tmp_path):
     good = tmp_path / "table1.json"
     good.write_text("old")
     blocker = tmp_path / "sub"
     blocker.write_text("a file where a directory is needed")
     with pytest.raises(OSError):
-        table1._write_all({good: "new", blocker / "table1.md": "new"})
+        _write_all({good: "new", blocker / "table1.md": "new"})
     assert good.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sub", "table1.json"]
-    table1._write_all({good: "new", tmp_path / "table1.md": "md"})
+    _write_all({good: "new", tmp_path / "table1.md": "md"})
     assert good.read_text() == "new" and (tmp_path / "table1.md").read_text() == "md"
 
 
