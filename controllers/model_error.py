@@ -10,10 +10,10 @@ machine that difference is the process noise *plus* the linearisation error of o
 orders of magnitude above the paper's ``rho = 1e-6``.  :func:`model_error_bound` estimates
 ``sup |e|`` per state component over a documented operating envelope
 (:class:`ModelErrorEnvelope`) by dense seeded sampling, times a written-down safety factor;
-``UniformSetFilter(..., model_error=bound)`` adds it to ``rho``; :class:`SoundSetFilter`
-(``MPCPolicy(filter="sound")``) reports that sound box and takes its point estimate from the
-paper's filter, kept inside the sound box.  The derivation and the measured containment are
-in ``docs/model.md`` (section 10).
+``UniformSetFilter(..., model_error=bound)`` adds it to ``rho``;
+:class:`controllers.set_filter.SoundSetFilter` (``MPCPolicy(filter="sound")``) reports that
+sound box and takes its point estimate from the paper's filter, kept inside the sound box.
+The derivation and the measured containment are in ``docs/model.md`` (section 10).
 """
 
 from __future__ import annotations
@@ -25,13 +25,12 @@ from dataclasses import astuple, dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from controllers.set_filter import UniformSetFilter
+from controllers.set_filter import SoundSetFilter  # noqa: F401  (it lived here before)
 from pkm_env.env import NominalModel
 from pkm_env.lsu import discretize
 from pkm_env.robot import N_DRIVES, POSE_DIM, STATE_DIM, PKMRobot, RobotParams
 
-__all__ = ["ModelErrorEnvelope", "SoundSetFilter", "model_error_bound", "one_step_error",
-           "sample_envelope"]
+__all__ = ["ModelErrorEnvelope", "model_error_bound", "one_step_error", "sample_envelope"]
 
 
 @dataclass(frozen=True)
@@ -183,65 +182,3 @@ def _cached_bound(params: RobotParams, Ts: float, envelope: tuple) -> np.ndarray
     bound = env.safety_factor * worst
     bound.setflags(write=False)
     return bound
-
-
-class SoundSetFilter:
-    """The set filter with a guaranteed box and the paper's point estimate.
-
-    Two :class:`~controllers.set_filter.UniformSetFilter` run on the same data: the *sound*
-    one with ``rho + model_error`` and the *nominal* one with the paper's ``rho``.
-    ``lower``/``upper`` are the sound box (it holds the true state while the motion stays in
-    the bound's envelope); ``center`` — the point estimate and the linearisation point of
-    the MPC — is the nominal filter's centre clipped into the sound box.  Any point of the box
-    is a valid estimate (eq. 18); this one keeps the paper's filtering of the velocity, which
-    the sound box alone loses (``docs/model.md``, section 10: with ``C = [I 0]`` its velocity
-    intervals never shrink, so its own centre is the raw measurement and an open-loop
-    velocity).
-
-    Parameters are those of ``UniformSetFilter`` (``C = [I 0]``) plus ``model_error`` (nx,)
-    (e.g. :func:`model_error_bound`).  ``inconsistencies`` counts the sound filter's empty
-    intersections (the box the policy reports); ``nominal_inconsistencies`` the paper's.
-    """
-
-    def __init__(self, rho, r, lower, upper, model_error, *, velocity_recovery=None) -> None:
-        self.sound = UniformSetFilter(rho, r, lower, upper, velocity_recovery=velocity_recovery,
-                                      model_error=model_error)
-        self.nominal = UniformSetFilter(rho, r, lower, upper,
-                                        velocity_recovery=velocity_recovery)
-
-    @property
-    def lower(self) -> np.ndarray:
-        """Lower corner of the sound box, (nx,)."""
-        return self.sound.lower
-
-    @property
-    def upper(self) -> np.ndarray:
-        """Upper corner of the sound box, (nx,)."""
-        return self.sound.upper
-
-    @property
-    def center(self) -> np.ndarray:
-        """The nominal filter's centre clipped into the sound box, (nx,)."""
-        return np.clip(self.nominal.center, self.sound.lower, self.sound.upper)
-
-    @property
-    def inconsistencies(self) -> int:
-        return self.sound.inconsistencies
-
-    @property
-    def nominal_inconsistencies(self) -> int:
-        return self.nominal.inconsistencies
-
-    def contains(self, x) -> bool:
-        """True if ``x`` lies in the sound box."""
-        return self.sound.contains(x)
-
-    def time_update(self, A, B, u) -> None:
-        """Both filters through ``x_t = A x_{t-1} + B u_{t-1}`` (eq. 15–16)."""
-        self.sound.time_update(A, B, u)
-        self.nominal.time_update(A, B, u)
-
-    def data_update(self, y) -> None:
-        """Both filters conditioned on ``y_t`` (eq. 17)."""
-        self.sound.data_update(y)
-        self.nominal.data_update(y)

@@ -26,9 +26,9 @@ import numpy as np
 from controllers import kernels as _kernels
 from controllers.bvls import _bvls
 from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
-from controllers.model_error import SoundSetFilter, model_error_bound
+from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
-from controllers.set_filter import UniformSetFilter
+from controllers.set_filter import SoundSetFilter, UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot

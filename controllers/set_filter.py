@@ -7,6 +7,8 @@ The state-space model of one step is (paper eq. 7-8)
 
 and the filter propagates an orthotope (axis-aligned box) ``[lower, upper]`` that is the
 support of the uniform approximation of the posterior ``f(x_t | d(t))`` (eq. 17-18).
+:class:`SoundSetFilter` runs two of them, one with ``rho`` widened by the model-error bound of
+:mod:`controllers.model_error`, for a box that holds the state of the nonlinear machine.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from scipy.optimize import linprog
 from controllers import kernels as _kernels
 from pkm_env.validation import box, finite_array, non_negative, real_array
 
-__all__ = ["UniformSetFilter", "polytope_bounding_box"]
+__all__ = ["UniformSetFilter", "SoundSetFilter", "polytope_bounding_box"]
 
 _EPS = np.finfo(float).eps
 # Outward-rounding guard of the time update.  The interval image is exact in real arithmetic;
@@ -406,3 +408,66 @@ class UniformSetFilter:
             if box is None:
                 return
         self._lo, self._hi = box
+
+
+class SoundSetFilter:
+    """The set filter with a guaranteed box and the paper's point estimate.
+
+    Two :class:`UniformSetFilter` run on the same data: the *sound*
+    one with ``rho + model_error`` and the *nominal* one with the paper's ``rho``.
+    ``lower``/``upper`` are the sound box (it holds the true state while the motion stays in
+    the bound's envelope); ``center`` — the point estimate and the linearisation point of
+    the MPC — is the nominal filter's centre clipped into the sound box.  Any point of the box
+    is a valid estimate (eq. 18); this one keeps the paper's filtering of the velocity, which
+    the sound box alone loses (``docs/model.md``, section 10: with ``C = [I 0]`` its velocity
+    intervals never shrink, so its own centre is the raw measurement and an open-loop
+    velocity).
+
+    Parameters are those of ``UniformSetFilter`` (``C = [I 0]``) plus ``model_error`` (nx,)
+    (e.g. :func:`controllers.model_error.model_error_bound`).  ``inconsistencies`` counts the
+    sound filter's empty intersections (the box the policy reports);
+    ``nominal_inconsistencies`` the paper's.
+    """
+
+    def __init__(self, rho, r, lower, upper, model_error, *, velocity_recovery=None) -> None:
+        self.sound = UniformSetFilter(rho, r, lower, upper, velocity_recovery=velocity_recovery,
+                                      model_error=model_error)
+        self.nominal = UniformSetFilter(rho, r, lower, upper,
+                                        velocity_recovery=velocity_recovery)
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower corner of the sound box, (nx,)."""
+        return self.sound.lower
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Upper corner of the sound box, (nx,)."""
+        return self.sound.upper
+
+    @property
+    def center(self) -> np.ndarray:
+        """The nominal filter's centre clipped into the sound box, (nx,)."""
+        return np.clip(self.nominal.center, self.sound.lower, self.sound.upper)
+
+    @property
+    def inconsistencies(self) -> int:
+        return self.sound.inconsistencies
+
+    @property
+    def nominal_inconsistencies(self) -> int:
+        return self.nominal.inconsistencies
+
+    def contains(self, x) -> bool:
+        """True if ``x`` lies in the sound box."""
+        return self.sound.contains(x)
+
+    def time_update(self, A, B, u) -> None:
+        """Both filters through ``x_t = A x_{t-1} + B u_{t-1}`` (eq. 15–16)."""
+        self.sound.time_update(A, B, u)
+        self.nominal.time_update(A, B, u)
+
+    def data_update(self, y) -> None:
+        """Both filters conditioned on ``y_t`` (eq. 17)."""
+        self.sound.data_update(y)
+        self.nominal.data_update(y)
