@@ -27,7 +27,7 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from pkm_env.robot import POSE_DIM
 
-__all__ = ["BoxRecorder", "TrueStateRecorder", "containment_episode", "containment_fractions",
+__all__ = ["TrueStateRecorder", "containment_episode", "containment_fractions",
            "summarize_containment", "TRACKS", "main"]
 
 #: The three tracks of the study: (env id, env kwargs).
@@ -58,26 +58,6 @@ class TrueStateRecorder(gym.Wrapper):
         return out
 
 
-class BoxRecorder:
-    """A policy proxy that records ``diagnostics(0).lower/upper`` after every ``predict``."""
-
-    def __init__(self, policy) -> None:
-        self.policy = policy
-        self.boxes: list[tuple[np.ndarray, np.ndarray]] = []
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        out = self.policy.predict(observation, state=state, episode_start=episode_start,
-                                  deterministic=deterministic)
-        if episode_start is not None and np.any(episode_start):
-            self.boxes = []
-        diag = self.policy.diagnostics(0)
-        self.boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
-        return out
-
-    def diagnostics(self, row: int = 0):
-        return self.policy.diagnostics(row)
-
-
 def containment_episode(env, policy, seed: int, options: dict | None = None) -> dict:
     """Run one episode (``experiments.evaluation.run_episode``) and compare the policy's box
     with the true state at every step.
@@ -93,11 +73,15 @@ def containment_episode(env, policy, seed: int, options: dict | None = None) -> 
     from experiments.evaluation import run_episode
 
     recorder = TrueStateRecorder(env)
-    boxes = BoxRecorder(policy)
-    record = run_episode(recorder, boxes, seed=seed, options=options)
+    boxes = []  # the box reported after each predict (copies: the filter updates in place)
+
+    def record_box(step, diag):
+        boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
+
+    record = run_episode(recorder, policy, seed=seed, options=options, callback=record_box)
     states = np.array(recorder.states[:-1])
-    lower = np.array([b[0] for b in boxes.boxes[1:]])
-    upper = np.array([b[1] for b in boxes.boxes[1:]])
+    lower = np.array([b[0] for b in boxes[1:]])
+    upper = np.array([b[1] for b in boxes[1:]])
     return {
         "record": record,
         "inside": (states >= lower) & (states <= upper),
