@@ -460,14 +460,10 @@ def decision(KT, beta, top, z0, Z, lam):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _cost(Z, z0, x):  # pragma: no cover - compiled
-    m, n = Z.shape
+def _sumsq(r):  # pragma: no cover - compiled
     J = 0.0
-    for i in range(m):
-        e = -z0[i]
-        for j in range(n):
-            e += Z[i, j] * x[j]
-        J += e * e
+    for i in range(r.shape[0]):
+        J += r[i] * r[i]
     return J
 
 
@@ -604,14 +600,9 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
         # The centre, then the 2^nx corners in Gray-code order: consecutive corners differ on
         # one axis, so each loss vector is the previous one plus one column (nrow flops, not
         # nrow nx).  Equal costs keep the lowest corner index, as the numpy selection does.
-        best = _cost(Zs, z0, point)
+        best = _sumsq(_residual(Zs, z0, point))
         best_i = -1
-        e = np.empty(nrow)
-        for r in range(nrow):
-            acc = z0[r]
-            for b in range(nx):
-                acc -= Zs[r, b] * lo[b]
-            e[r] = acc
+        e = _residual(Zs, z0, lo)
         corner = 0
         for k in range(1 << nx):
             if k > 0:
@@ -622,9 +613,7 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
                 step = hi[b] - lo[b] if (corner >> b) & 1 else lo[b] - hi[b]
                 for r in range(nrow):
                     e[r] -= Zs[r, b] * step
-            J = 0.0
-            for r in range(nrow):
-                J += e[r] * e[r]
+            J = _sumsq(e)
             if J < best or (J == best and 0 <= best_i and corner < best_i):
                 best = J
                 best_i = corner
@@ -632,15 +621,9 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
             for b in range(nx):
                 point[b] = hi[b] if (best_i >> b) & 1 else lo[b]
     # The control needs Lam U at the chosen point only: one column through Q.
-    cz = np.empty((nrow, 1))
-    cost = 0.0
-    for i in range(nrow):
-        e = z0[i]
-        for c in range(nx):
-            e -= Zs[i, c] * point[c]
-        cz[i, 0] = e
-        cost += e * e
-    X = _apply_q(KT, beta, top, nU, cz)
+    cz = _residual(Zs, z0, point)
+    cost = _sumsq(cz)
+    X = _apply_q(KT, beta, top, nU, cz.reshape((nrow, 1)))
     torque = np.empty(nu)
     for b in range(nu):
         torque[b] = X[b, 0] / lam[b] + (u_prev[b] if mode != POSITIONAL else 0.0)
