@@ -23,6 +23,7 @@ import numpy as np
 from gymnasium import spaces
 
 from controllers.policies import MPCPolicy, nominal_model_of
+from pkm_env.validation import rows
 
 __all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC"]
 
@@ -121,16 +122,7 @@ class AgentPolicy:
         return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
 
     def _check_observation(self, observation) -> np.ndarray:
-        try:
-            obs = np.asarray(observation, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"observation must be an array of numbers: {exc}") from None
-        if obs.ndim not in (1, 2) or obs.shape[-1] != self.obs_dim:
-            raise ValueError(f"observation must have shape ({self.obs_dim},) or "
-                             f"(n, {self.obs_dim}), got {obs.shape}")
-        if not np.all(np.isfinite(obs)):
-            raise ValueError("observation contains NaN or inf")
-        return obs
+        return rows(observation, "observation", self.obs_dim)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = self._check_observation(observation)  # before any state changes

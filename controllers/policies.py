@@ -32,7 +32,7 @@ from controllers.set_filter import SoundSetFilter, UniformSetFilter
 from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.robot import N_DRIVES, PKMRobot
-from pkm_env.validation import choice, real_array
+from pkm_env.validation import choice, real_array, rows
 
 _C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
 
@@ -204,16 +204,9 @@ class BasePolicy:
         deterministic: bool = True,
     ) -> tuple[np.ndarray, tuple | None]:
         """The :class:`Policy` protocol; each observation row keeps its own estimator."""
-        obs = real_array(observation, "observation")
+        obs = rows(observation, "observation", self.model.obs_dim)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
-        if batch.ndim != 2 or batch.shape[1] != self.model.obs_dim:
-            raise ValueError(
-                f"observation must have shape ({self.model.obs_dim},) or (n, "
-                f"{self.model.obs_dim}), got {obs.shape}"
-            )
-        if not np.all(np.isfinite(batch)):
-            raise ValueError("observation must be finite")
         starts = _episode_starts(episode_start, len(batch))
         actions = np.empty((len(batch), N_DRIVES), dtype=np.float32)
         for i, row_obs in enumerate(batch):

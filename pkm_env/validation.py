@@ -23,6 +23,7 @@ __all__ = [
     "real_array",
     "finite_array",
     "square_matrix",
+    "rows",
     "box",
     "choice",
     "real",
@@ -200,6 +201,15 @@ def square_matrix(value, name: str) -> np.ndarray:
     arr = real_array(value, name)
     if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
         raise ValueError(f"{name} must be a square matrix, got shape {arr.shape}")
+    return finite_array(arr, name)
+
+
+def rows(value, name: str, dim: int) -> np.ndarray:
+    """One vector ``(dim,)`` or a batch ``(n, dim)`` of finite numbers, as :func:`finite_array`
+    (a policy's observation: one env or a vector env)."""
+    arr = real_array(value, name)
+    if arr.ndim not in (1, 2) or arr.shape[-1] != dim:
+        raise ValueError(f"{name} must have shape ({dim},) or (n, {dim}), got {arr.shape}")
     return finite_array(arr, name)
 
 
