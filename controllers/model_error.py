@@ -29,6 +29,7 @@ from controllers.set_filter import SoundSetFilter  # noqa: F401  (it lived here 
 from pkm_env.env import NominalModel
 from pkm_env.lsu import discretize
 from pkm_env.robot import N_DRIVES, POSE_DIM, STATE_DIM, PKMRobot, RobotParams
+from pkm_env.validation import finite_array, non_negative, positive_int, real
 
 __all__ = ["ModelErrorEnvelope", "model_error_bound", "one_step_error", "sample_envelope"]
 
@@ -68,22 +69,19 @@ class ModelErrorEnvelope:
     """Seed of the sampling generator: same envelope, same bound."""
 
     def __post_init__(self) -> None:
+        # Checked, not converted: the fields as given key the cache of model_error_bound.
         for name in ("pose_extent", "max_speed"):
-            value = np.asarray(getattr(self, name), dtype=float)
-            if value.shape != (POSE_DIM,) or not np.all(np.isfinite(value)) or np.any(
-                value <= 0
-            ):
+            value = finite_array(getattr(self, name), name, (POSE_DIM,))
+            if np.any(value <= 0):
                 raise ValueError(f"{name} must be three positive finite numbers, got {value}")
-        if not (np.isfinite(self.torque_fraction) and self.torque_fraction >= 0):
-            raise ValueError(f"torque_fraction must be non-negative, got {self.torque_fraction}")
-        if int(self.samples) != self.samples or self.samples < 1:
-            raise ValueError(f"samples must be a positive integer, got {self.samples}")
-        if not 0.0 <= self.vertex_fraction <= 1.0:
+        non_negative(self.torque_fraction, "torque_fraction")
+        positive_int(self.samples, "samples")
+        if not 0.0 <= real(self.vertex_fraction, "vertex_fraction") <= 1.0:
             raise ValueError(f"vertex_fraction must lie in [0, 1], got {self.vertex_fraction}")
         if int(self.refine_starts) != self.refine_starts or self.refine_starts < 0:
             raise ValueError(f"refine_starts must be a non-negative integer, got "
                              f"{self.refine_starts}")
-        if not (np.isfinite(self.safety_factor) and self.safety_factor >= 1.0):
+        if real(self.safety_factor, "safety_factor") < 1.0:
             raise ValueError(f"safety_factor must be at least 1, got {self.safety_factor}")
 
 
