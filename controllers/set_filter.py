@@ -7,6 +7,8 @@ The state-space model of one step is (paper eq. 7-8)
 
 and the filter propagates an orthotope (axis-aligned box) ``[lower, upper]`` that is the
 support of the uniform approximation of the posterior ``f(x_t | d(t))`` (eq. 17-18).
+:class:`SoundSetFilter` runs two of them, one with ``rho`` widened by the model-error bound of
+:mod:`controllers.model_error`, for a box that holds the state of the nonlinear machine.
 """
 
 from __future__ import annotations
@@ -17,9 +19,9 @@ import numpy as np
 from scipy.optimize import linprog
 
 from controllers import kernels as _kernels
-from controllers._checks import real_array
+from pkm_env.validation import box, finite_array, non_negative, real_array
 
-__all__ = ["UniformSetFilter", "polytope_bounding_box"]
+__all__ = ["UniformSetFilter", "SoundSetFilter", "polytope_bounding_box"]
 
 _EPS = np.finfo(float).eps
 # Outward-rounding guard of the time update.  The interval image is exact in real arithmetic;
@@ -31,35 +33,6 @@ _GUARD = 32.0 * _EPS
 # normalised to the box and to the noise bound, so 1e-10 is a relative accuracy.
 _HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 _MAX_ENLARGE = 30
-
-
-def _vector(name, value, n=None, *, nonnegative=False):
-    arr = real_array(name, value)
-    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
-        want = f"({n},)" if n is not None else "1-D"
-        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite")
-    if nonnegative and (arr < 0).any():
-        raise ValueError(f"{name} must be non-negative")
-    return arr
-
-
-def _matrix(name, value, shape):
-    arr = real_array(name, value)
-    if arr.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name} must be finite")
-    return arr
-
-
-def _box(lower, upper, n=None):
-    lo = _vector("lower", lower, n)
-    hi = _vector("upper", upper, lo.shape[0] if n is None else n)
-    if (lo > hi).any():
-        raise ValueError("lower must be <= upper elementwise")
-    return lo.copy(), hi.copy()
 
 
 def polytope_bounding_box(lower, upper, C, y, r):
@@ -93,16 +66,11 @@ def polytope_bounding_box(lower, upper, C, y, r):
     act as relative ones whatever the units of the state.  The result is clipped to the prior
     box so that round-off can never enlarge it beyond the prior.
     """
-    lo, hi = _box(lower, upper)
-    nx = lo.shape[0]
-    C = real_array("C", C)
-    if C.ndim != 2 or C.shape[1] != nx:
-        raise ValueError(f"C must have shape (ny, {nx}), got {C.shape}")
-    if not np.isfinite(C).all():
-        raise ValueError("C must be finite")
+    lo, hi = box(lower, upper)
+    C = finite_array(C, "C", (None, lo.shape[0]))
     ny = C.shape[0]
-    y = _vector("y", y, ny)
-    r = _vector("r", r, ny, nonnegative=True)
+    y = finite_array(y, "y", (ny,))
+    r = finite_array(r, "r", (ny,), non_negative=True)
     return _lp_box(lo, hi, C, y, r)
 
 
@@ -208,11 +176,11 @@ class UniformSetFilter:
 
     def __init__(self, rho, r, lower, upper, C=None, *, velocity_recovery=None,
                  model_error=None):
-        self._rho = _vector("rho", rho, nonnegative=True).copy()
+        self._rho = finite_array(rho, "rho", (None,), non_negative=True).copy()
         if model_error is not None:
-            self._rho += _vector("model_error", model_error, self._rho.shape[0],
-                                 nonnegative=True)
-        self._r = _vector("r", r, nonnegative=True).copy()
+            self._rho += finite_array(model_error, "model_error", self._rho.shape,
+                                      non_negative=True)
+        self._r = finite_array(r, "r", (None,), non_negative=True).copy()
         nx = self._rho.shape[0]
         ny = self._r.shape[0]
         if nx == 0 or ny == 0:
@@ -222,7 +190,7 @@ class UniformSetFilter:
                 raise ValueError(f"C=None means [I 0], which needs len(r)={ny} <= len(rho)={nx}")
             Cm = np.hstack([np.eye(ny), np.zeros((ny, nx - ny))])
         else:
-            Cm = _matrix("C", C, (ny, nx)).copy()
+            Cm = finite_array(C, "C", (ny, nx)).copy()
         # Structural test: only an exact [I 0] may take the interval-intersection shortcut.
         self._closed_form = ny <= nx and bool(
             np.array_equal(Cm[:, :ny], np.eye(ny)) and not Cm[:, ny:].any()
@@ -230,13 +198,7 @@ class UniformSetFilter:
         self._C = Cm
         self._C.setflags(write=False)
         if velocity_recovery is not None:
-            rate = real_array("velocity_recovery", velocity_recovery)
-            if rate.ndim != 0:
-                raise ValueError(f"velocity_recovery must be a scalar rate (1/s), got shape "
-                                 f"{rate.shape}")
-            velocity_recovery = float(rate)
-            if not np.isfinite(velocity_recovery) or velocity_recovery < 0:
-                raise ValueError("velocity_recovery must be a finite non-negative rate (1/s)")
+            velocity_recovery = non_negative(velocity_recovery, "velocity_recovery")  # [1/s]
             if not self._closed_form:
                 raise ValueError("velocity_recovery is only defined for C = [I 0]")
             if nx // 2 < ny:
@@ -245,7 +207,7 @@ class UniformSetFilter:
         self._nx = nx
         self._ny = ny
         self._vel_idx = nx // 2 + np.arange(ny)
-        self._lo, self._hi = _box(lower, upper, nx)
+        self._lo, self._hi = box(lower, upper, nx)
         self._rho_g = self._rho * (1.0 + _GUARD)
         self.inconsistencies = 0
 
@@ -288,15 +250,11 @@ class UniformSetFilter:
     # ------------------------------------------------------------------ operations
     def reset(self, lower, upper) -> None:
         """Restart from the prior box ``U(lower, upper)`` (eq. 14); keeps the counter."""
-        self._lo, self._hi = _box(lower, upper, self._nx)
+        self._lo, self._hi = box(lower, upper, self._nx)
 
     def contains(self, x) -> bool:
         """True if the state ``x`` (shape (nx,)) lies in the closed posterior box."""
-        x = real_array("x", x)
-        if x.shape != (self._nx,):
-            raise ValueError(f"x must have shape ({self._nx},), got {x.shape}")
-        if not np.isfinite(x).all():
-            raise ValueError("x must be finite")
+        x = finite_array(x, "x", (self._nx,))
         return bool(((x >= self._lo) & (x <= self._hi)).all())
 
     def time_update(self, A, B, u) -> None:
@@ -317,9 +275,9 @@ class UniformSetFilter:
         ``rad' = |A| rad``, then widened by ``rho`` (eq. 15).  Eq. (16) prints ``B_i u``
         inside the sum over ``j``; it is a shift of the whole row and is added once.
         """
-        A = real_array("A", A)
-        B = real_array("B", B)
-        u = real_array("u", u)
+        A = real_array(A, "A")
+        B = real_array(B, "B")
+        u = real_array(u, "u")
         nx = self._nx
         if A.shape != (nx, nx):
             raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
@@ -365,10 +323,10 @@ class UniformSetFilter:
             self.data_update(y)
             return
         nx, ny = self._nx, self._ny
-        A = np.ascontiguousarray(real_array("A", A))
-        B = np.ascontiguousarray(real_array("B", B))
-        u = np.ascontiguousarray(real_array("u", u))
-        y = np.ascontiguousarray(real_array("y", y))
+        A = np.ascontiguousarray(real_array(A, "A"))
+        B = np.ascontiguousarray(real_array(B, "B"))
+        u = np.ascontiguousarray(real_array(u, "u"))
+        y = np.ascontiguousarray(real_array(y, "y"))
         if A.shape != (nx, nx) or B.ndim != 2 or B.shape[0] != nx or u.shape != (B.shape[1],):
             self.time_update(A, B, u)  # raises the shape error
         if y.shape != (ny,):
@@ -400,12 +358,7 @@ class UniformSetFilter:
         :func:`polytope_bounding_box`.  Empty intersections are handled as described in the
         class notes.
         """
-        y = real_array("y", y)
-        ny = self._ny
-        if y.shape != (ny,):
-            raise ValueError(f"y must have shape ({ny},), got {y.shape}")
-        if not np.isfinite(y).all():
-            raise ValueError("y must be finite")
+        y = finite_array(y, "y", (self._ny,))
         if self._closed_form:
             self._data_update_closed(y)
         else:
@@ -455,3 +408,66 @@ class UniformSetFilter:
             if box is None:
                 return
         self._lo, self._hi = box
+
+
+class SoundSetFilter:
+    """The set filter with a guaranteed box and the paper's point estimate.
+
+    Two :class:`UniformSetFilter` run on the same data: the *sound*
+    one with ``rho + model_error`` and the *nominal* one with the paper's ``rho``.
+    ``lower``/``upper`` are the sound box (it holds the true state while the motion stays in
+    the bound's envelope); ``center`` — the point estimate and the linearisation point of
+    the MPC — is the nominal filter's centre clipped into the sound box.  Any point of the box
+    is a valid estimate (eq. 18); this one keeps the paper's filtering of the velocity, which
+    the sound box alone loses (``docs/model.md``, section 10: with ``C = [I 0]`` its velocity
+    intervals never shrink, so its own centre is the raw measurement and an open-loop
+    velocity).
+
+    Parameters are those of ``UniformSetFilter`` (``C = [I 0]``) plus ``model_error`` (nx,)
+    (e.g. :func:`controllers.model_error.model_error_bound`).  ``inconsistencies`` counts the
+    sound filter's empty intersections (the box the policy reports);
+    ``nominal_inconsistencies`` the paper's.
+    """
+
+    def __init__(self, rho, r, lower, upper, model_error, *, velocity_recovery=None) -> None:
+        self.sound = UniformSetFilter(rho, r, lower, upper, velocity_recovery=velocity_recovery,
+                                      model_error=model_error)
+        self.nominal = UniformSetFilter(rho, r, lower, upper,
+                                        velocity_recovery=velocity_recovery)
+
+    @property
+    def lower(self) -> np.ndarray:
+        """Lower corner of the sound box, (nx,)."""
+        return self.sound.lower
+
+    @property
+    def upper(self) -> np.ndarray:
+        """Upper corner of the sound box, (nx,)."""
+        return self.sound.upper
+
+    @property
+    def center(self) -> np.ndarray:
+        """The nominal filter's centre clipped into the sound box, (nx,)."""
+        return np.clip(self.nominal.center, self.sound.lower, self.sound.upper)
+
+    @property
+    def inconsistencies(self) -> int:
+        return self.sound.inconsistencies
+
+    @property
+    def nominal_inconsistencies(self) -> int:
+        return self.nominal.inconsistencies
+
+    def contains(self, x) -> bool:
+        """True if ``x`` lies in the sound box."""
+        return self.sound.contains(x)
+
+    def time_update(self, A, B, u) -> None:
+        """Both filters through ``x_t = A x_{t-1} + B u_{t-1}`` (eq. 15–16)."""
+        self.sound.time_update(A, B, u)
+        self.nominal.time_update(A, B, u)
+
+    def data_update(self, y) -> None:
+        """Both filters conditioned on ``y_t`` (eq. 17)."""
+        self.sound.data_update(y)
+        self.nominal.data_update(y)

@@ -27,7 +27,7 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from pkm_env.robot import POSE_DIM
 
-__all__ = ["BoxRecorder", "TrueStateRecorder", "containment_episode", "containment_fractions",
+__all__ = ["TrueStateRecorder", "containment_episode", "containment_fractions",
            "summarize_containment", "TRACKS", "main"]
 
 #: The three tracks of the study: (env id, env kwargs).
@@ -58,26 +58,6 @@ class TrueStateRecorder(gym.Wrapper):
         return out
 
 
-class BoxRecorder:
-    """A policy proxy that records ``diagnostics(0).lower/upper`` after every ``predict``."""
-
-    def __init__(self, policy) -> None:
-        self.policy = policy
-        self.boxes: list[tuple[np.ndarray, np.ndarray]] = []
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        out = self.policy.predict(observation, state=state, episode_start=episode_start,
-                                  deterministic=deterministic)
-        if episode_start is not None and np.any(episode_start):
-            self.boxes = []
-        diag = self.policy.diagnostics(0)
-        self.boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
-        return out
-
-    def diagnostics(self, row: int = 0):
-        return self.policy.diagnostics(row)
-
-
 def containment_episode(env, policy, seed: int, options: dict | None = None) -> dict:
     """Run one episode (``experiments.evaluation.run_episode``) and compare the policy's box
     with the true state at every step.
@@ -93,11 +73,15 @@ def containment_episode(env, policy, seed: int, options: dict | None = None) -> 
     from experiments.evaluation import run_episode
 
     recorder = TrueStateRecorder(env)
-    boxes = BoxRecorder(policy)
-    record = run_episode(recorder, boxes, seed=seed, options=options)
+    boxes = []  # the box reported after each predict (copies: the filter updates in place)
+
+    def record_box(step, diag):
+        boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
+
+    record = run_episode(recorder, policy, seed=seed, options=options, callback=record_box)
     states = np.array(recorder.states[:-1])
-    lower = np.array([b[0] for b in boxes.boxes[1:]])
-    upper = np.array([b[1] for b in boxes.boxes[1:]])
+    lower = np.array([b[0] for b in boxes[1:]])
+    upper = np.array([b[1] for b in boxes[1:]])
     return {
         "record": record,
         "inside": (states >= lower) & (states <= upper),
@@ -184,7 +168,8 @@ def main(argv=None) -> int:
         parser.error(f"--out {args.out} is a directory; give a file name")
     from controllers.model_error import model_error_bound
     from controllers.policies import nominal_model_of
-    from experiments.evaluation import write_json_atomic
+    from experiments.io import write_json_atomic
+    from experiments.provenance import metadata
 
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     bound = model_error_bound(nominal_model_of(gym.make("PKMTrack-v0")))
@@ -204,7 +189,7 @@ def main(argv=None) -> int:
           f"in {time.perf_counter() - tic:.0f} s")
     if args.out is not None:
         write_json_atomic(args.out, {"seeds": seeds, "model_error_bound": bound.tolist(),
-                                     "rows": rows})
+                                     "rows": rows, "meta": metadata()})
     return 0
 
 
