@@ -21,7 +21,7 @@ import argparse
 import inspect
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -31,8 +31,9 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
+from experiments import campaign
 from experiments.containment import containment_episode, containment_fractions
-from experiments.evaluation import episode_metrics, progress_bar
+from experiments.evaluation import episode_metrics
 from experiments.io import atomic_outputs
 from experiments.provenance import metadata
 from pkm_env.robot import RobotParams
@@ -126,8 +127,21 @@ def unavailable(names) -> list[str]:
             if EXPERIMENTS[n].incremental_form is not None and "incremental_form" not in accepted]
 
 
-def _run(job: tuple[str, int]) -> tuple[str, int, dict]:
-    name, seed = job
+@dataclass(frozen=True)
+class Table1Job:
+    """One episode of Table 1: experiment ``name`` with noise seed ``seed`` (a campaign job,
+    ``experiments.campaign``)."""
+
+    name: str
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.name}/seed{self.seed}"
+
+
+def _run(job: Table1Job) -> dict:
+    name, seed = job.name, job.seed
     env = gym.make("PKMTrack-v0", **env_kwargs())
     policy = make_policy(env, name, seed)
     episode = containment_episode(env, policy, seed=seed)
@@ -136,26 +150,33 @@ def _run(job: tuple[str, int]) -> tuple[str, int, dict]:
     metrics["incremental_form"] = (getattr(policy, "incremental_form", None)
                                    if policy.algorithm == "incremental" else None)
     env.close()
-    return name, seed, metrics
+    return metrics
 
 
-def run_table(seeds: int, workers: int, names=tuple(EXPERIMENTS), progress: bool = True) -> dict:
-    """Run the experiments and return the per-experiment summary (the JSON's content)."""
-    jobs = [(name, seed) for name in names for seed in range(seeds)]
-    results: dict[str, list[dict]] = {name: [None] * seeds for name in names}
-    bar = progress_bar(len(jobs), "Table 1", progress)
-    if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            for name, seed, metrics in pool.map(_run, jobs, chunksize=2):
-                results[name][seed] = metrics
-                bar.update(1)
-    else:
-        for job in jobs:
-            name, seed, metrics = _run(job)
-            results[name][seed] = metrics
-            bar.update(1)
-    bar.close()
-    return {name: summarize(name, runs) for name, runs in results.items()}
+def _check(job: Table1Job, metrics) -> None:
+    """The driver's check of a returned episode (finite RMSE of three axes, a full episode)."""
+    if not isinstance(metrics, dict):
+        raise ValueError(f"{job.key}: not a metrics dict")
+    for key in ("rmse_measured", "rmse_true"):
+        values = np.asarray(metrics.get(key), dtype=float)
+        if values.shape != (3,) or not np.all(np.isfinite(values)):
+            raise ValueError(f"{job.key}: {key} must be 3 finite values, got {metrics.get(key)}")
+
+
+def run_table(seeds: int, workers: int = 1, names=tuple(EXPERIMENTS), progress: bool = True,
+              **execution) -> dict:
+    """Run the experiments and return the per-experiment summary (the JSON's content).
+
+    The episodes are jobs of :mod:`experiments.campaign` (``execution``: its ``backend``,
+    ``address``, ``chunk_size`` … of :func:`experiments.campaign.run`); the numbers do not
+    depend on the backend or the worker count.
+    """
+    jobs = [Table1Job(name, seed) for name in names for seed in range(seeds)]
+    result = campaign.run_campaign(jobs, _run, campaign.MemoryStore(), _check, workers=workers,
+                                   progress=progress, progress_label="Table 1", **execution)
+    result.raise_on_failure()
+    return {name: summarize(name, [result.records[Table1Job(name, s).key]
+                                   for s in range(seeds)]) for name in names}
 
 
 def summarize(name: str, runs: list[dict]) -> dict:
@@ -312,7 +333,7 @@ def format_table(table: dict) -> str:
 def _parse(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20, help="noise seeds per experiment")
-    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    campaign.add_backend_arguments(parser, workers=1)
     parser.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS),
                         choices=list(EXPERIMENTS), metavar="NAME",
                         help=f"rows to run (default all: {' '.join(EXPERIMENTS)})")
@@ -322,8 +343,7 @@ def _parse(argv):
     args = parser.parse_args(argv)
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (a standard deviation needs two runs)")
-    if args.workers < 1:
-        parser.error("--workers must be at least 1")
+    args.execution = campaign.backend_options(parser, args)
     if len(set(args.experiments)) != len(args.experiments):
         parser.error("--experiments must not repeat a name")
     if args.out is not None:
@@ -342,7 +362,7 @@ def main(argv=None) -> int:
     args = _parse(argv)
     names = [n for n in EXPERIMENTS if n in args.experiments]  # the table's own order
     tic = time.perf_counter()
-    table = run_table(args.seeds, args.workers, names=names, progress=not args.no_progress)
+    table = run_table(args.seeds, names=names, progress=not args.no_progress, **args.execution)
     wall = time.perf_counter() - tic
     text = format_table(table)
     needed = {"Exp.1", "Exp.2", "Exp.3", "Exp.4"}
@@ -378,4 +398,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # The importable module's main, so that jobs reach Ray workers as ``experiments.table1``.
+    from experiments.table1 import main as _main
+
+    raise SystemExit(_main())
