@@ -15,15 +15,18 @@ Every episode is one record, written atomically under ``<out>/leaderboard_runs/`
 on disk (an invalid one is reported, moved aside and re-run).  The summary goes to
 ``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the mean
 true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
-complete.  ``--check`` recomputes a subset of the episodes, every summary and the Markdown,
-and exits 1 with a readable diff when anything disagrees.
+complete.  ``<out>`` is ``results/user/leaderboard`` unless given: a default run never
+replaces the committed board; ``--out results`` regenerates it.  ``--check`` recomputes a
+subset of the episodes, every summary and the Markdown of the committed board (``results``
+unless ``--out``), and exits 1 with a readable diff when anything disagrees.
 
 ``--policy package.module:factory`` evaluates only the user's policy (``factory(env,
 **kwargs)`` with ``--policy-kwargs``), beside the reference row copied from the committed
 board, into ``results/user/<name>/`` (never onto the committed board); its records are
 cached under a digest of the factory's source file and the kwargs (``--fresh`` re-runs).
 
-    python -m experiments.leaderboard --workers 2
+    python -m experiments.leaderboard --workers 2                # -> results/user/leaderboard
+    python -m experiments.leaderboard --workers 2 --out results  # the committed board
     python -m experiments.leaderboard --backend ray --address auto   # on a Ray cluster
     python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
     python -m experiments.leaderboard --check
@@ -911,8 +914,9 @@ def _user_name(specs: list[str]) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None,
-                        help="output folder (default: results; with --policy: "
-                             "results/user/<name>)")
+                        help="output folder (default: results/user/leaderboard; with --policy: "
+                             "results/user/<name>; with --check: results, the committed "
+                             "board; --out results regenerates the committed board)")
     parser.add_argument("--agents", type=Path, default=Path("results/agents"))
     parser.add_argument("--tracks", default=",".join(TRACKS), help="comma-separated")
     parser.add_argument("--entries", default=None,
@@ -947,9 +951,13 @@ def main(argv=None) -> int:
             parser.error(f"unknown track {t!r}; choose from {', '.join(TRACKS)}")
     if len(set(tracks)) != len(tracks):
         parser.error(f"--tracks names a track twice: {args.tracks!r}")
-    if args.out is None:
-        args.out = (Path("results/user") / _user_name(args.policy) if args.policy and
-                    not args.check else Path("results"))
+    if args.out is None:  # a default run never replaces the committed board in results/
+        if args.check:
+            args.out = Path("results")
+        elif args.policy:
+            args.out = Path("results/user") / _user_name(args.policy)
+        else:
+            args.out = Path("results/user/leaderboard")
     for name in ("out", "agents"):
         path = getattr(args, name)
         if path.exists() and not path.is_dir():
