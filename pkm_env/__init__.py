@@ -1,7 +1,10 @@
 """pkm-track: a redundantly actuated planar parallel robot under bounded noise.
 
 Importing the package registers the Gymnasium environments ``PKMTrack-v0`` (the paper's
-reference trajectory) and ``PKMTrackRandom-v0`` (a new random reference at every reset).
+reference trajectory) and ``PKMTrackRandom-v0`` (a new random reference at every reset),
+and for learners ``PKMTrackError-v0`` / ``PKMTrackRandomError-v0``: the same environments
+with the tracking-error observation and a frame stack (:mod:`pkm_env.wrappers`;
+``gymnasium.make("PKMTrackError-v0", frame_stack=8)`` changes the stack).
 """
 
 __version__ = "0.1.0"
@@ -25,3 +28,11 @@ register(
     max_episode_steps=EPISODE_STEPS,
     kwargs={"reference": "random"},
 )
+for _id, _reference in (("PKMTrackError-v0", "paper"), ("PKMTrackRandomError-v0", "random")):
+    register(
+        id=_id,
+        entry_point="pkm_env.wrappers:make_tracking_error_env",
+        vector_entry_point="pkm_env.wrappers:make_tracking_error_vector_env",
+        max_episode_steps=EPISODE_STEPS,
+        kwargs={"reference": _reference},
+    )

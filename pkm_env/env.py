@@ -118,6 +118,11 @@ class PKMTrackEnv(gym.Env):
         """The nominal model (parameters, Ts, rho, r, preview) — never the state."""
         return self._task.nominal
 
+    @property
+    def error_scale(self) -> np.ndarray:
+        """Per-axis scale of the reward's tracking error, (3,) [m, m, rad] (read-only)."""
+        return self._task.config.error_scale
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = validation.seed(seed)
         options = validation.options(options, ("reference", "initial_offset"))

@@ -42,7 +42,9 @@ class PKMTrackVectorEnv(VectorEnv):
     mask.  Constructor arguments are those of ``PKMTrackEnv`` plus ``max_episode_steps``
     (what ``gymnasium.make_vec`` passes from the registration; the single environment gets
     a ``TimeLimit`` wrapper instead).  ``reset`` validates every argument before it resets
-    any copy.
+    any copy.  ``reset(options={"reset_mask": mask})`` (a boolean array, Gymnasium's
+    convention) resets only the copies where ``mask`` is true; the others keep their state
+    (and a pending autoreset).
     """
 
     metadata = {
@@ -92,6 +94,11 @@ class PKMTrackVectorEnv(VectorEnv):
         return self._task.nominal
 
     @property
+    def error_scale(self) -> np.ndarray:
+        """Per-axis scale of the reward's tracking error, (3,) [m, m, rad] (read-only)."""
+        return self._task.config.error_scale
+
+    @property
     def np_random_generators(self) -> list[np.random.Generator]:
         return list(self._rngs)
 
@@ -112,24 +119,44 @@ class PKMTrackVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         seeds = self._seeds(seed)
+        options = dict(options) if isinstance(options, dict) else options
+        mask = self._reset_mask(options.pop("reset_mask") if isinstance(options, dict)
+                                and "reset_mask" in options else None)
         options = validation.options(options, RESET_OPTIONS)
         # All-or-nothing: draw and validate every copy's episode on trial generators first.
         trials, plans = [], []
-        for i, s in enumerate(seeds):
+        chosen = np.flatnonzero(mask).tolist()
+        for i in chosen:
+            s = seeds[i]
             if s is not None or not self._started:
                 rng = seeding.np_random(s)[0]
             else:
                 rng = _copy_generator(self._rngs[i])
             plans.append(self._task.check_reset(rng, options))
             trials.append(rng)
-        for i, (rng, (ref, pose)) in enumerate(zip(trials, plans, strict=True)):
+        for i, rng, (ref, pose) in zip(chosen, trials, plans, strict=True):
             self._rngs[i] = rng
             self._typed_rngs[i] = rng
             self._task.apply_reset(i, rng, ref, pose)
-        self._autoreset[:] = False
+        self._autoreset[mask] = False
         self._started = True
-        return self._task.observe(), {"step": np.zeros(self.num_envs, dtype=np.int64),
-                                      "_step": np.ones(self.num_envs, dtype=bool)}
+        return self._task.observe(), {"step": np.where(mask, 0, self._task.t),
+                                      "_step": mask.copy()}
+
+    def _reset_mask(self, mask) -> np.ndarray:
+        """``options["reset_mask"]`` (Gymnasium's convention: reset only these copies), or
+        all copies."""
+        n = self.num_envs
+        if mask is None:
+            return np.ones(n, dtype=bool)
+        if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (n,):
+            raise ValueError(f"options['reset_mask'] must be a boolean array of shape ({n},), "
+                             f"got {mask!r}")
+        if not mask.any():
+            raise ValueError("options['reset_mask'] must select at least one copy")
+        if not self._started and not mask.all():
+            raise ValueError("options['reset_mask']: the first reset must reset every copy")
+        return mask.copy()
 
     def step(self, actions):
         if not self._started:
