@@ -7,8 +7,8 @@
 * :class:`AgentPolicy` — a trained agent (SB3 model + observation normalisation) behind the
   common ``predict`` signature, taking raw ``PKMTrack`` observations; for a residual agent it
   runs its MPC itself.
-* :func:`load_agent` — load a run directory written by ``experiments.train``
-  (``model.zip``, ``normalization.json``, ``metadata.json``).
+* :func:`load_agent` — load a run directory written by ``experiments.train`` (RL Zoo's
+  format; and the earlier ``model.zip`` + ``normalization.json`` one).
 
 stable-baselines3 and torch are imported lazily: they are the ``rl`` extra.
 """
@@ -34,25 +34,31 @@ RESIDUAL_MPC = {"algorithm": "positional", "estimate": "point"}
 class ResidualMPCEnv(gym.Wrapper):
     """Training wrapper: action = clip(MPC action + ``residual_scale`` × agent action).
 
-    Observation: the wrapped observation followed by the MPC's (clipped, normalised) action,
-    so the agent sees what it corrects.  ``info["mpc_action"]`` records it too.
+    Observation: the wrapped observation — or ``features(observation)``, e.g. a
+    :class:`pkm_env.wrappers.TrackingErrorFeatures` — followed by the MPC's (clipped,
+    normalised) action, so the agent sees what it corrects.  The MPC always consumes the raw
+    observation.  ``info["mpc_action"]`` records the MPC action too.
     """
 
-    def __init__(self, env: gym.Env, residual_scale: float = 0.05, mpc_kwargs=None) -> None:
+    def __init__(self, env: gym.Env, residual_scale: float = 0.05, mpc_kwargs=None,
+                 features=None) -> None:
         super().__init__(env)
         if not 0 < residual_scale <= 1:
             raise ValueError(f"residual_scale must be in (0, 1], got {residual_scale}")
         self.residual_scale = float(residual_scale)
         self.mpc = MPCPolicy(nominal_model_of(env), **(mpc_kwargs or RESIDUAL_MPC))
-        low = np.concatenate([env.observation_space.low, -np.ones(4, np.float32)])
-        high = np.concatenate([env.observation_space.high, np.ones(4, np.float32)])
+        self.features = features
+        inner = env.observation_space if features is None else features.space
+        low = np.concatenate([inner.low, -np.ones(4, np.float32)])
+        high = np.concatenate([inner.high, np.ones(4, np.float32)])
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
         self._mpc_action = np.zeros(4, np.float32)
 
     def _augment(self, obs, start: bool) -> np.ndarray:
         self._mpc_action, _ = self.mpc.predict(obs, episode_start=np.array([start]))
-        return np.concatenate([obs, self._mpc_action]).astype(np.float32)
+        seen = obs if self.features is None else self.features(obs)
+        return np.concatenate([seen, self._mpc_action]).astype(np.float32)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -75,23 +81,28 @@ class AgentPolicy:
     obs_mean, obs_var : observation-normalisation statistics (``VecNormalize``), or None.
     clip_obs, epsilon : ``VecNormalize``'s clipping and epsilon.
     residual : for a residual agent, ``(MPCPolicy, residual_scale)``.
-    frame_stack : number of consecutive observations the agent sees, as stable-baselines3's
-        ``VecFrameStack`` (a single observation holds no velocity); the normalisation
-        statistics are those of the stacked observation.
+    frame_stack : number of consecutive observations the agent sees (a single observation
+        holds no velocity); the normalisation statistics are those of the stacked observation.
+    features : the transform from the raw observation to what the agent sees (e.g.
+        :class:`pkm_env.wrappers.TrackingErrorFeatures`), or None for the raw observation.
+    padding : how a new episode's stack starts: ``"zero"`` (SB3's ``VecFrameStack``, the
+        agents trained before the learners' observation) or ``"reset"`` (Gymnasium's
+        ``FrameStackObservation``: the first observation repeated).
     name : label used by the leaderboard.
 
-    ``predict`` takes one observation ``(obs_dim,)`` or a batch ``(n, obs_dim)`` of finite
-    values, where ``obs_dim`` = the model's observation size / ``frame_stack`` (minus the 4
-    MPC actions of a residual agent); anything else raises ``ValueError`` naming
-    ``observation`` and leaves the frame stack (and the residual agent's MPC) untouched.
+    ``predict`` takes one raw observation ``(obs_dim,)`` or a batch ``(n, obs_dim)`` of
+    finite values; anything else raises ``ValueError`` naming ``observation`` and leaves the
+    frame stack (and the residual agent's MPC) untouched.
     """
 
     def __init__(self, model, obs_mean=None, obs_var=None, clip_obs: float = 10.0,
                  epsilon: float = 1e-8, residual=None, frame_stack: int = 1,
-                 name: str = "agent") -> None:
+                 name: str = "agent", features=None, padding: str = "zero") -> None:
         if isinstance(frame_stack, bool) or not isinstance(frame_stack, int | np.integer) \
                 or frame_stack < 1:
             raise ValueError(f"frame_stack must be a positive integer, got {frame_stack!r}")
+        if padding not in ("zero", "reset"):
+            raise ValueError(f"padding must be 'zero' or 'reset', got {padding!r}")
         space = getattr(model, "observation_space", None)
         shape = getattr(space, "shape", None)
         if shape is None or len(shape) != 1:
@@ -100,11 +111,18 @@ class AgentPolicy:
         if shape[0] % frame_stack:
             raise ValueError(f"frame_stack {frame_stack} does not divide the model's "
                              f"observation size {shape[0]}")
+        extra = 4 if residual is not None else 0
+        frame = shape[0] // int(frame_stack) - extra  # what one frame holds of the env's
+        if features is not None and frame != features.dim:
+            raise ValueError(f"the model observes {frame_stack} frames of {frame + extra} "
+                             f"values; the features give {features.dim + extra}")
         #: Size of one raw observation this agent accepts.
-        self.obs_dim = shape[0] // int(frame_stack) - (4 if residual is not None else 0)
+        self.obs_dim = frame if features is None else features.source_dim
         if self.obs_dim < 1:
             raise ValueError(f"frame_stack {frame_stack} leaves no room for an observation in "
                              f"the model's {shape[0]} inputs")
+        self.features = features
+        self.padding = padding
         self.model = model
         self.obs_mean = None if obs_mean is None else np.asarray(obs_mean, dtype=np.float64)
         self.obs_var = None if obs_var is None else np.asarray(obs_var, dtype=np.float64)
@@ -139,9 +157,8 @@ class AgentPolicy:
         if self.residual is not None:
             mpc, scale = self.residual
             base, _ = mpc.predict(batch, episode_start=episode_start)
-            agent_obs = np.concatenate([batch, base], axis=1)
-        else:
-            agent_obs = batch
+        seen = batch if self.features is None else self.features(batch)
+        agent_obs = seen if self.residual is None else np.concatenate([seen, base], axis=1)
         stacked = self._stacked(agent_obs.astype(np.float32), episode_start)
         action, _ = self.model.predict(self._normalize(stacked), deterministic=deterministic)
         action = np.clip(action, -1.0, 1.0)
@@ -152,24 +169,44 @@ class AgentPolicy:
 
 
     def _stacked(self, obs: np.ndarray, episode_start) -> np.ndarray:
-        """Append ``obs`` (n, d) to each row's history; a new episode starts from zeros, as
-        SB3's ``VecFrameStack``.  Rows are new episodes when the batch size changes."""
+        """Append ``obs`` (n, d) to each row's history; a new episode starts from zeros
+        (``padding="zero"``, SB3's ``VecFrameStack``) or from its first observation repeated
+        (``"reset"``, Gymnasium's ``FrameStackObservation``).  Rows are new episodes when
+        the batch size changes."""
         if self.frame_stack == 1:
             return obs
         n, d = obs.shape
         if self._stack is None or self._stack.shape[0] != n:
             self._stack = np.zeros((n, d * self.frame_stack), dtype=np.float32)
+            restart = np.ones(n, dtype=bool)
         elif episode_start is not None:
-            self._stack[np.broadcast_to(np.asarray(episode_start, dtype=bool), (n,))] = 0.0
+            restart = np.broadcast_to(np.asarray(episode_start, dtype=bool), (n,)).copy()
+        else:
+            restart = np.zeros(n, dtype=bool)
+        if self.padding == "zero":
+            self._stack[restart] = 0.0
         self._stack = np.roll(self._stack, -d, axis=1)
         self._stack[:, -d:] = obs
+        if self.padding == "reset" and restart.any():
+            self._stack[restart] = np.tile(obs[restart], self.frame_stack)
         return self._stack.copy()
 
 
 def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
-    """Load a run written by ``experiments.train`` (``model.zip``, ``normalization.json``,
-    ``metadata.json``).  ``env`` (a ``PKMTrack`` environment) is needed for residual agents,
-    whose MPC is rebuilt from its nominal model.
+    """Load a run written by ``experiments.train`` as a policy on the raw observation.
+
+    Two formats:
+
+    * RL Zoo's (``metadata.json`` says ``"format": "rl-zoo"``): ``<env_id>.zip``,
+      ``<env_id>/vecnormalize.pkl`` (SB3's ``VecNormalize``), ``<env_id>/config.yml``; a
+      ``*Error-v0`` env id means the agent sees :class:`pkm_env.wrappers.TrackingErrorFeatures`
+      of the raw observation, ``frame_stack`` frames as Gymnasium's ``FrameStackObservation``.
+      The features are those of the training environment (``env_id``, ``env_kwargs``).
+    * the earlier one (the agents committed before it): ``model.zip``,
+      ``normalization.json``, raw observations stacked as SB3's ``VecFrameStack``.
+
+    ``env`` (a ``PKMTrack`` environment) is needed for residual agents, whose MPC is rebuilt
+    from its nominal model.
 
     Raises ``ValueError`` naming the file if one is missing or cannot be read, and naming
     the file and the field for every bad metadata field: ``algo`` not one of ppo/sac/td3/
@@ -179,10 +216,8 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     """
     run_dir = Path(run_dir)
     meta_path = run_dir / "metadata.json"
-    model_path = run_dir / "model.zip"
-    for path in (meta_path, model_path):
-        if not path.is_file():
-            raise ValueError(f"agent checkpoint incomplete: {path} is missing")
+    if not meta_path.is_file():
+        raise ValueError(f"agent checkpoint incomplete: {meta_path} is missing")
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, ValueError) as exc:
@@ -193,6 +228,17 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     def bad(field: str, why: str) -> ValueError:
         return ValueError(f"agent metadata {meta_path}: field {field!r} {why}, "
                           f"got {meta.get(field, '<missing>')!r}")
+
+    zoo = meta.get("format") == "rl-zoo"
+    env_id = meta.get("env_id", "PKMTrack-v0")
+    if zoo:
+        if not isinstance(env_id, str) or meta.get("model") != f"{env_id}.zip":
+            raise bad("model", "must be '<env_id>.zip' in the rl-zoo format")
+        model_path = run_dir / meta["model"]
+    else:
+        model_path = run_dir / "model.zip"
+    if not model_path.is_file():
+        raise ValueError(f"agent checkpoint incomplete: {model_path} is missing")
 
     import stable_baselines3 as sb3
 
@@ -221,27 +267,25 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     except Exception as exc:  # noqa: BLE001 - zip, pickle, torch and SB3 errors all mean corrupt
         raise ValueError(f"agent model {model_path} is corrupt: {exc!r}") from exc
     size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))
-    raw = _raw_observation_size(meta, env, meta_path)
-    expected = (raw + (4 if algo == "residual" else 0)) * frame_stack
+    features = _features(meta, meta_path) if zoo else None
+    raw = features.dim if features is not None else _raw_observation_size(meta, env, meta_path)
+    extra = 4 if algo == "residual" else 0
+    expected = (raw + extra) * frame_stack
     if size != expected:
         raise bad("frame_stack", f"does not match the model: it observes {size} values, "
-                  f"{frame_stack} frames of {raw + (4 if algo == 'residual' else 0)} "
-                  f"would be {expected}")
+                  f"{frame_stack} frames of {raw + extra} would be {expected}")
+    if features is not None and env is not None and \
+            int(np.prod(env.observation_space.shape)) != features.source_dim:
+        raise ValueError(f"agent {run_dir}: env observes {env.observation_space.shape}, the "
+                         f"agent was trained on observations of length {features.source_dim}")
     mean = var = None
     clip_obs, epsilon = 10.0, 1e-8
-    norm_path = run_dir / "normalization.json"
     if meta.get("normalize"):
-        if not norm_path.is_file():
-            raise ValueError(f"agent checkpoint incomplete: {norm_path} is missing")
-        try:
-            stats = json.loads(norm_path.read_text())
-            mean, var = np.asarray(stats["obs_mean"]), np.asarray(stats["obs_var"])
-            clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"agent normalisation {norm_path} is corrupt: {exc!r}") from exc
-        if mean.shape != (size,) or var.shape != (size,):
-            raise ValueError(f"agent normalisation {norm_path} has statistics of shape "
-                             f"{mean.shape}, the model observes {size} values")
+        if zoo:
+            mean, var, clip_obs, epsilon = _vecnormalize_stats(
+                run_dir / env_id / "vecnormalize.pkl", size)
+        else:
+            mean, var, clip_obs, epsilon = _json_stats(run_dir / "normalization.json", size)
     residual = None
     if algo == "residual":
         try:
@@ -251,7 +295,64 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
         residual = (mpc, float(residual_scale))
     name = f"{algo}-seed{meta.get('seed', '?')}"
     return AgentPolicy(model, mean, var, clip_obs, epsilon, residual,
-                       frame_stack=frame_stack, name=name)
+                       frame_stack=frame_stack, name=name, features=features,
+                       padding="reset" if zoo else "zero")
+
+
+def _features(meta: dict, meta_path: Path):
+    """The training env's :class:`TrackingErrorFeatures` (None for a raw-observation id)."""
+    from pkm_env.wrappers import ERROR_IDS, TrackingErrorFeatures
+
+    env_id = meta.get("env_id")
+    if env_id not in ERROR_IDS:
+        return None
+    kwargs = {k: v for k, v in (meta.get("env_kwargs") or {}).items() if k != "frame_stack"}
+    try:
+        probe = gym.make(ERROR_IDS[env_id], **kwargs)
+    except Exception as exc:  # noqa: BLE001 - any failure means the fields are bad
+        raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
+                         f"({env_id!r}, {kwargs!r}) do not make an environment: {exc}") from exc
+    features = TrackingErrorFeatures.from_env(probe)
+    probe.close()
+    return features
+
+
+def _vecnormalize_stats(path: Path, size: int):
+    """``(mean, var, clip_obs, epsilon)`` of an SB3 ``vecnormalize.pkl``."""
+    import pickle
+
+    if not path.is_file():
+        raise ValueError(f"agent checkpoint incomplete: {path} is missing")
+    try:
+        with path.open("rb") as fh:
+            norm = pickle.load(fh)  # noqa: S301 - SB3's own format, a file of this run
+        mean = np.asarray(norm.obs_rms.mean, dtype=np.float64)
+        var = np.asarray(norm.obs_rms.var, dtype=np.float64)
+        clip_obs, epsilon = float(norm.clip_obs), float(norm.epsilon)
+        if not norm.norm_obs:
+            raise ValueError("it does not normalise observations")
+    except Exception as exc:  # noqa: BLE001 - unpickling errors of every kind mean corrupt
+        raise ValueError(f"agent normalisation {path} is corrupt: {exc!r}") from exc
+    if mean.shape != (size,) or var.shape != (size,):
+        raise ValueError(f"agent normalisation {path} has statistics of shape {mean.shape}, "
+                         f"the model observes {size} values")
+    return mean, var, clip_obs, epsilon
+
+
+def _json_stats(path: Path, size: int):
+    """``(mean, var, clip_obs, epsilon)`` of the earlier format's ``normalization.json``."""
+    if not path.is_file():
+        raise ValueError(f"agent checkpoint incomplete: {path} is missing")
+    try:
+        stats = json.loads(path.read_text())
+        mean, var = np.asarray(stats["obs_mean"]), np.asarray(stats["obs_var"])
+        clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"agent normalisation {path} is corrupt: {exc!r}") from exc
+    if mean.shape != (size,) or var.shape != (size,):
+        raise ValueError(f"agent normalisation {path} has statistics of shape {mean.shape}, "
+                         f"the model observes {size} values")
+    return mean, var, clip_obs, epsilon
 
 
 def _raw_observation_size(meta: dict, env, meta_path: Path) -> int:

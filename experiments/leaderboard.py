@@ -146,10 +146,12 @@ class Job:
 
 
 def discover_agents(agent_dir: Path) -> dict[str, list[Path]]:
-    """Committed agents: ``<agent_dir>/<algo>/seed<k>/`` run directories by algorithm."""
+    """Committed agents by algorithm: run directories ``<agent_dir>/<algo>/<env>_<n>/`` (RL
+    Zoo's layout, ``experiments.train``) or ``<agent_dir>/<algo>/seed<k>/`` (earlier runs)."""
     found: dict[str, list[Path]] = {}
     for algo in AGENT_NAMES:
-        runs = sorted(p for p in (agent_dir / algo).glob("seed*") if p.is_dir())
+        runs = sorted(p for p in (agent_dir / algo).glob("*") if p.is_dir() and (
+            re.fullmatch(r"seed\d+", p.name) or re.fullmatch(r".+_\d+", p.name)))
         if runs:
             found[algo] = runs
     return found

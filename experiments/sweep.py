@@ -5,16 +5,17 @@
         --backend ray --address auto --out sweeps/td3
 
 Each run is :func:`experiments.train.train` in a worker, inside a scratch directory of the
-worker's node.  The finished run directory (``model.zip``, ``normalization.json``,
-``learning_curve.csv``/``.png``, ``metadata.json``; about 1 MB) travels back to the driver as
-bytes, is validated there (files present, a readable model archive, metadata naming this
-algorithm, seed, timesteps and hyperparameters, a finite final evaluation) and written
-atomically:
+worker's node.  The finished run directory (RL Zoo's: ``<env>.zip``, ``<env>/vecnormalize.pkl``,
+``<env>/config.yml``, ``<env>/args.yml``, ``learning_curve.csv``/``.png``, ``metadata.json``;
+about 1 MB) travels back to the driver as bytes, is validated there (files present, a
+readable model archive, metadata naming this algorithm, seed, timesteps and hyperparameters,
+a finite final evaluation) and written atomically:
 
-* without ``--grid``: ``<out>/<algo>/seed<k>/`` — the layout of ``results/agents``, so
-  ``python -m experiments.leaderboard --agents <out>`` ranks the runs;
-* with ``--grid``: ``<out>/<point>/<algo>/seed<k>/`` for every grid point, ``<point>`` naming
-  its values (``batch_size=64,learning_rate=0.0003``).
+* without ``--grid``: ``<out>/<algo>/<env>_<seed + 1>/`` — RL Zoo's layout, which
+  ``python -m experiments.leaderboard --agents <out>`` ranks and ``rl_zoo3.enjoy --folder
+  <out>`` replays;
+* with ``--grid``: ``<out>/<point>/<algo>/<env>_<seed + 1>/`` for every grid point,
+  ``<point>`` naming its values (``batch_size=64,learning_rate=0.0003``).
 
 ``<out>/sweep.json`` lists every run's hyperparameter overrides and final evaluation.  A rerun
 of the same command skips complete runs; an existing run made with other settings is an
@@ -48,11 +49,12 @@ from typing import Any
 
 from experiments import campaign
 
-#: Files every run directory must contain (``normalization.json`` only when normalising).
-REQUIRED_FILES = ("model.zip", "metadata.json", "learning_curve.csv")
+#: Files every run directory must contain besides the model ``<env>.zip`` (and
+#: ``<env>/vecnormalize.pkl`` when normalising).
+REQUIRED_FILES = ("metadata.json", "learning_curve.csv")
 #: Keys of the hyperparameter files that experiments.train consumes itself rather than
 #: passing to the stable-baselines3 constructor.
-TRAIN_KEYS = {"n_timesteps", "n_envs", "normalize", "frame_stack", "residual_scale",
+TRAIN_KEYS = {"n_timesteps", "n_envs", "normalize", "residual_scale",
               "noise_type", "noise_std", "policy_kwargs", "policy"}
 
 
@@ -71,7 +73,12 @@ class TrainJob:
 
     @property
     def key(self) -> str:
-        return f"{self.point + '/' if self.point else ''}{self.algo}/seed{self.seed}"
+        run = f"{self.env_id}_{self.seed + 1}"  # experiments.train.run_name
+        return f"{self.point + '/' if self.point else ''}{self.algo}/{run}"
+
+    @property
+    def model_file(self) -> str:
+        return f"{self.env_id}.zip"
 
 
 def run_training(job: TrainJob) -> dict:
@@ -103,11 +110,11 @@ def check_run(job: TrainJob, record) -> None:
         path = PurePosixPath(name)
         if path.is_absolute() or ".." in path.parts:
             raise ValueError(f"run {job.key}: file name {name!r} leaves the run directory")
-    missing = [name for name in REQUIRED_FILES if name not in files]
+    missing = [name for name in (job.model_file, *REQUIRED_FILES) if name not in files]
     if missing:
         raise ValueError(f"run {job.key}: missing {', '.join(missing)}")
-    if not zipfile.is_zipfile(io.BytesIO(files["model.zip"])):
-        raise ValueError(f"run {job.key}: model.zip is not a zip archive")
+    if not zipfile.is_zipfile(io.BytesIO(files[job.model_file])):
+        raise ValueError(f"run {job.key}: {job.model_file} is not a zip archive")
     try:
         meta = json.loads(files["metadata.json"])
     except ValueError as exc:
@@ -258,7 +265,7 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
-    parser.add_argument("--env", default="PKMTrack-v0")
+    parser.add_argument("--env", default="PKMTrackRandomError-v0")
     parser.add_argument("--seeds", default="0-2", help="e.g. 0-9 or 0,3,5 (default 0-2)")
     parser.add_argument("--timesteps", type=int, default=None,
                         help="default: n_timesteps of the hyperparameter file")

@@ -1,19 +1,35 @@
 """Train a stable-baselines3 agent on PKMTrack: ``python -m experiments.train``.
 
-    python -m experiments.train --algo sac --env PKMTrack-v0 --seed 0 --timesteps 60000
+    OMP_NUM_THREADS=1 python -m experiments.train --algo sac --env PKMTrackRandomError-v0 \
+        --seed 0 --timesteps 300000
 
 Algorithms: ``ppo``, ``sac``, ``td3`` and ``residual`` (SAC learning a bounded correction on
 top of ``MPCPolicy``'s torque).  Hyperparameters come from ``experiments/hyperparams/<algo>.yml``
-in RL Zoo's format (the entry of the environment id, else ``default``).  The run directory
-``<out>/<algo>/seed<k>`` — by default ``--out`` is a fresh ``results/runs/<UTC time>``, so a
-run never lands on a committed agent; an existing run directory is replaced only with
-``--overwrite`` — receives
+in RL Zoo's format (the entry of the environment id, else ``default``); the same files train
+under RL Zoo unmodified.  The learners' ids ``PKMTrackError-v0`` / ``PKMTrackRandomError-v0``
+(:mod:`pkm_env.wrappers`) stack frames *inside* the environment and ``VecNormalize`` wraps
+the vector environment outside: the order SB3's off-policy replay buffer needs.  PPO, SAC and
+TD3 run on the native vector environment (:mod:`pkm_env.sb3`); the residual agent on SB3's
+``DummyVecEnv`` (its MPC runs per copy).
 
-* ``model.zip`` — the SB3 model (no replay buffer),
-* ``normalization.json`` — the observation-normalisation statistics (when ``normalize``),
+The run directory is RL Zoo's: ``<out>/<algo>/<env_id>_<seed + 1>/`` (RL Zoo numbers its
+experiments from 1) — by default ``--out`` is a fresh ``results/runs/<UTC time>``, so a run
+never lands on a committed agent; an existing run directory is replaced only with
+``--overwrite`` — holding
+
+* ``<env_id>.zip`` — the SB3 model (no replay buffer), as ``rl_zoo3.train`` saves it,
+* ``<env_id>/vecnormalize.pkl`` — SB3's ``VecNormalize`` (when ``normalize``),
+* ``<env_id>/config.yml``, ``<env_id>/args.yml`` — the hyperparameters and arguments in RL
+  Zoo's files, so that ``python -m rl_zoo3.enjoy --folder <out> --algo <algo> --env <env_id>
+  --exp-id <seed + 1> --gym-packages pkm_env`` replays the agent (not the residual agent,
+  whose MPC RL Zoo does not know),
 * ``learning_curve.csv`` and ``learning_curve.png`` — periodic deterministic evaluation on
   the ``paper`` reference (PKMTrack-v0),
 * ``metadata.json`` — versions, git commit, hyperparameters, seed, timesteps, wall time.
+
+``SAC.load(run / f"{env_id}.zip")`` + ``VecNormalize.load(run / env_id / "vecnormalize.pkl",
+venv)`` + ``evaluate_policy`` work on it; :func:`controllers.agents.load_agent` turns it into a
+policy on the raw observation (what the leaderboard feeds).
 
 Every argument is validated before training starts.  The run is assembled in a staging
 directory and renamed into place only when complete: an interrupted run leaves the previous
@@ -29,6 +45,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections import OrderedDict
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -42,11 +59,17 @@ from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
 from experiments.provenance import metadata as provenance
+from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS, TrackingErrorFeatures
 
 HYPERPARAMS = Path(__file__).parent / "hyperparams"
 ALGOS = ("ppo", "sac", "td3", "residual")
+#: The training environment of the committed agents: random references (the evaluation's
+#: ``heldout`` family, other seeds), the learners' observation.
+DEFAULT_ENV = "PKMTrackRandomError-v0"
 #: Episodes of the periodic evaluation (deterministic, paper reference, fixed seeds).
 EVAL_SEED = 900_000
+#: Keys of a hyperparameter entry that configure the run, not the SB3 constructor.
+RUN_KEYS = ("n_timesteps", "n_envs", "normalize", "residual_scale")
 
 
 def load_hyperparams(algo: str, env_id: str, directory: Path = HYPERPARAMS) -> dict:
@@ -70,20 +93,78 @@ def _zoo_value(text):
     return eval(text, {"__builtins__": {}}, {"dict": dict, "nn": nn})  # noqa: S307
 
 
+def normalize_kwargs(hp: dict) -> dict | None:
+    """``VecNormalize`` arguments of an entry's ``normalize`` (None: no normalisation)."""
+    value = _zoo_value(hp.get("normalize", False))
+    if value is True:
+        return {}
+    if value is False or value is None:
+        return None
+    if not isinstance(value, dict):
+        raise ValueError(f"normalize must be a boolean or a dict expression, got {value!r}")
+    return dict(value)
+
+
+def sb3_kwargs(hp: dict) -> dict:
+    """The SB3 constructor arguments of a hyperparameter entry (RL Zoo's conversions:
+    ``policy_kwargs`` evaluated, ``noise_type``/``noise_std`` as action noise).  A
+    ``frame_stack`` entry is refused: RL Zoo applies it as ``VecFrameStack`` *outside*
+    ``VecNormalize``, which breaks the off-policy replay buffer; stack inside the env
+    (``PKMTrackError-v0``'s ``frame_stack`` argument) instead."""
+    if "frame_stack" in hp:
+        raise ValueError("hyperparameter frame_stack is not supported: the *Error-v0 ids stack "
+                         "frames inside the environment (env_kwargs frame_stack)")
+    kwargs = {k: v for k, v in hp.items() if k not in RUN_KEYS}
+    if "policy_kwargs" in kwargs:
+        kwargs["policy_kwargs"] = _zoo_value(kwargs["policy_kwargs"])
+    noise_type, noise_std = kwargs.pop("noise_type", None), kwargs.pop("noise_std", None)
+    if noise_type is not None:
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        if noise_type != "normal":
+            raise ValueError(f"noise_type {noise_type!r} not supported (use 'normal')")
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(4), float(noise_std) * np.ones(4))
+    return kwargs
+
+
+def base_id(env_id: str) -> str:
+    """The raw-observation id of ``env_id`` (``PKMTrackRandomError-v0``: ``PKMTrackRandom-v0``)."""
+    return ERROR_IDS.get(env_id, env_id)
+
+
+def frame_stack_of(env_id: str, env_kwargs: dict | None) -> int:
+    """Frames the agent sees: the ``frame_stack`` argument of a *Error-v0 id, else 1."""
+    if env_id not in ERROR_IDS:
+        return 1
+    return int((env_kwargs or {}).get("frame_stack", DEFAULT_FRAME_STACK))
+
+
 def make_env(env_id: str, algo: str, n_envs: int, seed: int, residual_scale: float,
-             normalize: dict | None, frame_stack: int, env_kwargs: dict | None = None):
+             normalize: dict | None, env_kwargs: dict | None = None):
+    """The training ``VecEnv``: native vector env (or ``DummyVecEnv`` for the residual agent),
+    ``VecMonitor``, then ``VecNormalize`` outside."""
     from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import VecFrameStack, VecNormalize
+    from stable_baselines3.common.vec_env import VecNormalize
 
-    def wrapper(env):
-        return ResidualMPCEnv(env, residual_scale) if algo == "residual" else env
+    from pkm_env.sb3 import make_sb3_vec_env
 
-    venv = make_vec_env(env_id, n_envs=n_envs, seed=seed, wrapper_class=wrapper,
-                        env_kwargs=env_kwargs)
-    # Stack, then normalise the stacked observation: off-policy algorithms store the
-    # un-normalised observation of the outermost VecNormalize in their replay buffer.
-    if frame_stack > 1:
-        venv = VecFrameStack(venv, frame_stack)
+    if algo == "residual":
+        kwargs = dict(env_kwargs or {})
+        stack = frame_stack_of(env_id, kwargs)
+        kwargs.pop("frame_stack", None)
+
+        def wrapper(env):
+            features = TrackingErrorFeatures.from_env(env) if env_id in ERROR_IDS else None
+            env = ResidualMPCEnv(env, residual_scale, features=features)
+            if stack > 1:
+                env = gym.wrappers.FlattenObservation(
+                    gym.wrappers.FrameStackObservation(env, stack))
+            return env
+
+        venv = make_vec_env(base_id(env_id), n_envs=n_envs, seed=seed, wrapper_class=wrapper,
+                            env_kwargs=kwargs)
+    else:
+        venv = make_sb3_vec_env(env_id, n_envs, seed=seed, env_kwargs=env_kwargs)
     if normalize is not None:
         venv = VecNormalize(venv, **normalize)
     return venv
@@ -92,7 +173,7 @@ def make_env(env_id: str, algo: str, n_envs: int, seed: int, residual_scale: flo
 class _CurveCallback:
     """Evaluate every ``freq`` steps on the paper reference; keep the learning curve."""
 
-    def __init__(self, env_id, algo, residual_scale, frame_stack, freq, episodes, env_kwargs):
+    def __init__(self, env_id, algo, residual_scale, freq, episodes, env_kwargs):
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = self
@@ -106,8 +187,12 @@ class _CurveCallback:
                 return True
 
         self.callback = Callback()
-        self.eval_env = gym.make(env_id.replace("Random", ""), **(env_kwargs or {}))
-        self.algo, self.residual_scale, self.frame_stack = algo, residual_scale, frame_stack
+        kwargs = {k: v for k, v in (env_kwargs or {}).items() if k != "frame_stack"}
+        self.eval_env = gym.make("PKMTrack-v0", **kwargs)
+        self.algo, self.residual_scale = algo, residual_scale
+        self.frame_stack = frame_stack_of(env_id, env_kwargs)
+        self.features = (TrackingErrorFeatures.from_env(gym.make(base_id(env_id), **kwargs))
+                         if env_id in ERROR_IDS else None)
         self.episodes = episodes
 
     def policy(self, model) -> AgentPolicy:
@@ -121,7 +206,8 @@ class _CurveCallback:
         residual = None
         if self.algo == "residual":
             residual = (MPCPolicy.from_env(self.eval_env, **RESIDUAL_MPC), self.residual_scale)
-        return AgentPolicy(model, residual=residual, frame_stack=self.frame_stack, **stats)
+        return AgentPolicy(model, residual=residual, frame_stack=self.frame_stack,
+                           features=self.features, padding="reset", **stats)
 
     def evaluate(self, model, timesteps: int) -> None:
         policy = self.policy(model)
@@ -170,13 +256,18 @@ def _positive_int(value, name: str) -> int:
     return int(value)
 
 
-def run_directory(out: Path, algo: str, seed: int) -> Path:
-    """Where :func:`train` writes: ``<out>/<algo>/seed<seed>``."""
-    return Path(out) / algo / f"seed{seed}"
+def run_name(env_id: str, seed: int) -> str:
+    """RL Zoo's experiment folder name: ``<env_id>_<seed + 1>`` (its ids start at 1)."""
+    return f"{env_id}_{int(seed) + 1}"
+
+
+def run_directory(out: Path, algo: str, seed: int, env_id: str = DEFAULT_ENV) -> Path:
+    """Where :func:`train` writes: ``<out>/<algo>/<env_id>_<seed + 1>``."""
+    return Path(out) / algo / run_name(env_id, seed)
 
 
 def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes,
-                    overwrite) -> tuple[int | None, int, int]:
+                    overwrite, env_kwargs=None) -> tuple[int | None, int, int]:
     """Validate :func:`train`'s arguments (``ValueError`` naming the argument); returns
     ``(timesteps, eval_freq, eval_episodes)`` as ints."""
     if algo not in ALGOS:
@@ -189,64 +280,60 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
         timesteps = _positive_int(timesteps, "timesteps")
     eval_freq = _positive_int(eval_freq, "eval_freq")
     eval_episodes = _positive_int(eval_episodes, "eval_episodes")
+    if env_kwargs is not None and not isinstance(env_kwargs, dict):
+        raise ValueError(f"env_kwargs must be a dict, got {env_kwargs!r}")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out {out} exists and is not a directory")
-    run_dir = run_directory(out, algo, seed)
+    run_dir = run_directory(out, algo, seed, env_id)
     if run_dir.exists() and not overwrite:
         raise ValueError(f"run directory {run_dir} exists; pass overwrite=True (--overwrite) "
                          "to replace it, or choose another out")
     return timesteps, eval_freq, eval_episodes
 
 
+def _yaml_dump(path: Path, data: dict) -> None:
+    """RL Zoo's files: an ``OrderedDict`` with sorted keys, dumped by ``yaml.dump``."""
+    path.write_text(yaml.dump(OrderedDict(sorted(data.items()))))
+
+
 def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
           eval_freq: int = 10_000, eval_episodes: int = 2, progress: bool = True,
           env_kwargs: dict | None = None, hyperparams: dict | None = None,
           overwrite: bool = False) -> Path:
-    """Train one agent and write its run directory ``<out>/<algo>/seed<seed>``; returns it.
+    """Train one agent and write its run directory ``<out>/<algo>/<env_id>_<seed + 1>``;
+    returns it.
 
-    ``hyperparams`` override entries of the hyperparameter file (RL Zoo names and formats).
+    ``hyperparams`` override entries of the hyperparameter file (RL Zoo names and formats);
+    ``env_kwargs`` go to the environment (e.g. ``{"frame_stack": 8}`` for a *Error-v0 id).
 
     Raises ``ValueError`` naming the argument — before any training — for an unknown
     ``algo`` or ``env_id``, a negative or non-integer ``seed``, ``timesteps``, ``eval_freq``
-    or ``eval_episodes`` below 1, ``out`` that is a file, or an existing run directory
-    without ``overwrite=True``.
+    or ``eval_episodes`` below 1, ``out`` that is a file, an existing run directory
+    without ``overwrite=True``, or a ``frame_stack`` hyperparameter (see :func:`sb3_kwargs`).
     """
     timesteps, eval_freq, eval_episodes = check_arguments(
-        algo, env_id, seed, timesteps, out, eval_freq, eval_episodes, overwrite)
+        algo, env_id, seed, timesteps, out, eval_freq, eval_episodes, overwrite, env_kwargs)
     out = Path(out)
-    run_dir = run_directory(out, algo, seed)
+    run_dir = run_directory(out, algo, seed, env_id)
     hp = {**load_hyperparams(algo, env_id), **(hyperparams or {})}
     if timesteps is None:  # RL Zoo writes it as a float (!!float 3e5)
         timesteps = _positive_int(int(float(hp["n_timesteps"])), "n_timesteps of the yml")
-    hp.pop("n_timesteps", None)
+    kwargs = sb3_kwargs(hp)  # validates before anything is built
     import stable_baselines3 as sb3
     import torch
 
     torch.set_num_threads(1)  # small networks: one thread is faster and reproducible
-    config = dict(hp)
-    n_envs = int(hp.pop("n_envs", 1))
-    normalize = _zoo_value(hp.pop("normalize", False))
-    if normalize is True:
-        normalize = {}
-    normalize = normalize or None
-    residual_scale = float(hp.pop("residual_scale", 0.05))
-    frame_stack = int(hp.pop("frame_stack", 1))
-    if "policy_kwargs" in hp:
-        hp["policy_kwargs"] = _zoo_value(hp["policy_kwargs"])
-    noise_type, noise_std = hp.pop("noise_type", None), hp.pop("noise_std", None)
-    venv = make_env(env_id, algo, n_envs, seed, residual_scale, normalize, frame_stack,
-                    env_kwargs)
-    if noise_type is not None:
-        from stable_baselines3.common.noise import NormalActionNoise
-
-        if noise_type != "normal":
-            raise ValueError(f"noise_type {noise_type!r} not supported (use 'normal')")
-        hp["action_noise"] = NormalActionNoise(np.zeros(4), noise_std * np.ones(4))
+    config = {k: v for k, v in hp.items() if k != "n_timesteps"}
+    n_envs = int(hp.get("n_envs", 1))
+    normalize = normalize_kwargs(hp)
+    residual_scale = float(hp.get("residual_scale", 0.05))
+    env_kwargs = dict(env_kwargs or {})
+    frame_stack = frame_stack_of(env_id, env_kwargs)
+    venv = make_env(env_id, algo, n_envs, seed, residual_scale, normalize, env_kwargs)
     cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}[algo]
-    model = cls(env=venv, seed=seed, device="cpu", verbose=0, **hp)
-    curve = _CurveCallback(env_id, algo, residual_scale, frame_stack, eval_freq, eval_episodes,
-                           env_kwargs)
+    model = cls(env=venv, seed=seed, device="cpu", verbose=0, **kwargs)
+    curve = _CurveCallback(env_id, algo, residual_scale, eval_freq, eval_episodes, env_kwargs)
     tic = time.perf_counter()
     model.learn(total_timesteps=timesteps, callback=curve.callback, progress_bar=progress)
     if not curve.rows or curve.rows[-1]["timesteps"] != model.num_timesteps:
@@ -254,28 +341,38 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     wall = time.perf_counter() - tic
 
     out.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(dir=out, prefix=f".{algo}-seed{seed}-"))
+    staging = Path(tempfile.mkdtemp(dir=out, prefix=f".{algo}-{run_dir.name}-"))
     staging.chmod(0o755)
     try:
-        model.save(staging / "model.zip")
+        model.save(staging / f"{env_id}.zip")
+        stats = staging / env_id
+        stats.mkdir()
         if normalize is not None:
-            final = curve.policy(model)
-            write_json_atomic(staging / "normalization.json", {
-                "obs_mean": final.obs_mean.tolist(), "obs_var": final.obs_var.tolist(),
-                "clip_obs": float(final.clip_obs), "epsilon": float(final.epsilon),
-            })
+            model.get_vec_normalize_env().save(str(stats / "vecnormalize.pkl"))
+        # RL Zoo's config.yml: the entry as read (n_timesteps included), strings unevaluated.
+        _yaml_dump(stats / "config.yml", {**hp, "n_timesteps": timesteps})
+        _yaml_dump(stats / "args.yml", {
+            "algo": algo, "env": env_id, "env_kwargs": env_kwargs or None, "seed": seed,
+            "n_timesteps": timesteps, "gym_packages": ["pkm_env"],
+            "conf_file": str(HYPERPARAMS / f"{algo}.yml"),
+            "hyperparams": dict(hyperparams) if hyperparams else None, "device": "cpu",
+            "vec_env": "dummy" if algo == "residual" else "pkm_env.sb3.NativeVecEnv",
+            "trained_with": "experiments.train",
+        })
         with (staging / "learning_curve.csv").open("w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=list(curve.rows[0]))
             writer.writeheader()
             writer.writerows(curve.rows)
         _plot(curve.rows, staging / "learning_curve.png", f"{algo} seed {seed} on {env_id}")
         meta = {
+            "format": "rl-zoo", "model": f"{env_id}.zip",
             "algo": algo, "env_id": env_id, "seed": seed, "timesteps": int(model.num_timesteps),
             "wall_time_s": wall, "hyperparameters": config, "normalize": normalize is not None,
             "residual_scale": residual_scale if algo == "residual" else None,
             "frame_stack": frame_stack,
+            "observation": "tracking_error" if env_id in ERROR_IDS else "raw",
             "mpc": RESIDUAL_MPC if algo == "residual" else None,
-            "env_kwargs": env_kwargs or {}, **provenance(), "final_eval": curve.rows[-1],
+            "env_kwargs": env_kwargs, **provenance(), "final_eval": curve.rows[-1],
         }
         write_json_atomic(staging / "metadata.json", meta)
         _replace_directory(staging, run_dir, overwrite)
@@ -326,26 +423,35 @@ def _cli_int(name: str, minimum: int):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
-    parser.add_argument("--env", default="PKMTrack-v0")
+    parser.add_argument("--env", default=DEFAULT_ENV)
     parser.add_argument("--seed", type=_cli_int("--seed", 0), default=0)
     parser.add_argument("--timesteps", type=_cli_int("--timesteps", 1), default=None,
                         help="default: n_timesteps of the hyperparameter file")
     parser.add_argument("--out", type=Path, default=None,
-                        help="root of <algo>/seed<k> (default: a fresh results/runs/<time>)")
+                        help="root of <algo>/<env>_<seed+1> (default: a fresh "
+                             "results/runs/<time>)")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace an existing <out>/<algo>/seed<k>")
+                        help="replace an existing <out>/<algo>/<env>_<seed+1>")
+    parser.add_argument("--frame-stack", type=_cli_int("--frame-stack", 1), default=None,
+                        help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
     parser.add_argument("--eval-freq", type=_cli_int("--eval-freq", 1), default=10_000)
     parser.add_argument("--eval-episodes", type=_cli_int("--eval-episodes", 1), default=2)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     out = default_out() if args.out is None else args.out
+    env_kwargs = None
+    if args.frame_stack is not None:
+        if args.env not in ERROR_IDS:
+            parser.error(f"--frame-stack needs one of {sorted(ERROR_IDS)}, got --env {args.env}")
+        env_kwargs = {"frame_stack": args.frame_stack}
     try:
         check_arguments(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
-                        args.eval_episodes, args.overwrite)
+                        args.eval_episodes, args.overwrite, env_kwargs)
     except ValueError as exc:
         parser.error(str(exc))
     run_dir = train(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
-                    args.eval_episodes, not args.no_progress, overwrite=args.overwrite)
+                    args.eval_episodes, not args.no_progress, env_kwargs=env_kwargs,
+                    overwrite=args.overwrite)
     meta = json.loads((run_dir / "metadata.json").read_text())
     print(f"{run_dir}: {meta['timesteps']} steps in {meta['wall_time_s']:.0f} s, "
           f"final return {meta['final_eval']['mean_return']:.1f}")

@@ -29,11 +29,14 @@ from pkm_env.params import N_DRIVES, POSE_DIM
 
 __all__ = ["TrackingErrorFeatures", "TrackingErrorObservation",
            "TrackingErrorObservationVector", "FrameStackVector", "make_tracking_error_env",
-           "make_tracking_error_vector_env", "DEFAULT_FRAME_STACK"]
+           "make_tracking_error_vector_env", "DEFAULT_FRAME_STACK", "ERROR_IDS"]
 
 #: Frames the registered ``*Error-v0`` environments stack (40 ms at Ts = 10 ms): enough for
 #: a learner to difference the noisy poses into a velocity.
 DEFAULT_FRAME_STACK = 4
+
+#: The registered learners' ids and the raw-observation id each wraps.
+ERROR_IDS = {"PKMTrackError-v0": "PKMTrack-v0", "PKMTrackRandomError-v0": "PKMTrackRandom-v0"}
 
 
 def _round_up32(high: np.ndarray) -> np.ndarray:

@@ -664,16 +664,16 @@ def test_train_function_names_the_bad_argument(kwargs, name, tmp_path, monkeypat
 
 def test_an_existing_run_is_never_replaced_without_overwrite(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(train_mod, "make_env", _no_work)
-    existing = tmp_path / "sac" / "seed0"
+    existing = tmp_path / "sac" / "PKMTrackRandomError-v0_1"  # the CLI's default env, seed 0
     existing.mkdir(parents=True)
-    (existing / "model.zip").write_bytes(b"committed agent")
+    (existing / "PKMTrackRandomError-v0.zip").write_bytes(b"committed agent")
     with pytest.raises(SystemExit):
         train_mod.main(["--algo", "sac", "--out", str(tmp_path), "--timesteps", "10",
                         "--no-progress"])
     assert "--overwrite" in capsys.readouterr().err
     with pytest.raises(ValueError, match="overwrite"):
-        train_mod.train("sac", "PKMTrack-v0", 0, 10, tmp_path, progress=False)
-    assert (existing / "model.zip").read_bytes() == b"committed agent"
+        train_mod.train("sac", "PKMTrackRandomError-v0", 0, 10, tmp_path, progress=False)
+    assert (existing / "PKMTrackRandomError-v0.zip").read_bytes() == b"committed agent"
 
 
 def test_default_out_is_a_fresh_folder_outside_the_committed_agents():

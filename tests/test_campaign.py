@@ -14,6 +14,7 @@ import io
 import json
 import math
 import os
+import pickle
 import subprocess
 import sys
 import time
@@ -108,13 +109,17 @@ def run_files(root: Path) -> dict:
     out = {}
     for meta_path in sorted(root.rglob("metadata.json")):
         run = meta_path.parent
-        model = zipfile.ZipFile(run / "model.zip")
+        env_id = json.loads(meta_path.read_text())["env_id"]
+        model = zipfile.ZipFile(run / f"{env_id}.zip")
+        with (run / env_id / "vecnormalize.pkl").open("rb") as fh:
+            norm = pickle.load(fh)
         states = {n: model.read(n) for n in model.namelist() if n.endswith(".pth")}
         curve = [without_timing(row) for row in
                  csv.DictReader(io.StringIO((run / "learning_curve.csv").read_text()))]
         meta = json.loads(meta_path.read_text())
         out[run.relative_to(root).as_posix()] = {
-            "states": states, "normalization": (run / "normalization.json").read_text(),
+            "states": states,
+            "normalization": (norm.obs_rms.mean.tolist(), norm.obs_rms.var.tolist()),
             "curve": curve, "final_eval": without_timing(meta["final_eval"]),
             "hyperparameters": meta["hyperparameters"], "timesteps": meta["timesteps"]}
     return out
@@ -132,13 +137,14 @@ def test_training_sweep_is_the_same_on_every_backend(tmp_path, ray_instance):
         summary = json.loads((out / "sweep.json").read_text())
         assert [r["seed"] for r in summary["runs"]] == [0, 1]
     point = "batch_size=32,learning_starts=100"
-    assert sorted(views["local1"]) == [f"{point}/sac/seed0", f"{point}/sac/seed1"]
-    run = views["local1"][f"{point}/sac/seed0"]
+    runs = [f"{point}/sac/PKMTrackRandomError-v0_1", f"{point}/sac/PKMTrackRandomError-v0_2"]
+    assert sorted(views["local1"]) == runs
+    run = views["local1"][runs[0]]
     assert run["hyperparameters"]["learning_starts"] == 100 and run["timesteps"] == 200
     assert views["local2"] == views["local1"]
     assert views["ray"] == views["local1"]
     # Different seeds train different networks: the comparison can fail.
-    assert run["states"] != views["local1"][f"{point}/sac/seed1"]["states"]
+    assert run["states"] != views["local1"][runs[1]]["states"]
 
 
 # ----------------------------------------------------------------------------- worker failure
@@ -287,7 +293,7 @@ def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
     zipped = io.BytesIO()
     with zipfile.ZipFile(zipped, "w") as z:
         z.writestr("policy.pth", b"weights")
-    files = {"model.zip": zipped.getvalue(), "metadata.json": json.dumps(meta).encode(),
+    files = {"PKMTrack-v0.zip": zipped.getvalue(), "metadata.json": json.dumps(meta).encode(),
              "learning_curve.csv": b"timesteps\n200\n"}
     sweep.check_run(job, {"key": job.key, "files": files})
     for change, message in (({"seed": 1}, "seed"), ({"timesteps": 100}, "timesteps"),
@@ -296,15 +302,16 @@ def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
         with pytest.raises(ValueError, match=message):
             sweep.check_run(job, {"key": job.key, "files": bad})
     with pytest.raises(ValueError, match="zip"):
-        sweep.check_run(job, {"key": job.key, "files": {**files, "model.zip": b"PK?"}})
+        sweep.check_run(job, {"key": job.key, "files": {**files, "PKMTrack-v0.zip": b"PK?"}})
     with pytest.raises(ValueError, match="leaves the run directory"):
         sweep.check_run(job, {"key": job.key, "files": {**files, "../x": b""}})
     # On disk: a run with other settings stops the sweep before any work.
     store = sweep.RunDirStore(tmp_path)
     store.save(job, {"key": job.key, "files": files})
     with pytest.raises(SystemExit):
-        sweep.main([*SWEEP_ARGS, "--seeds", "0", "--timesteps", "300", "--out", str(tmp_path)])
-    assert json.loads((tmp_path / "sac/seed0/metadata.json").read_text()) == meta
+        sweep.main([*SWEEP_ARGS, "--seeds", "0", "--timesteps", "300", "--out", str(tmp_path),
+                    "--env", "PKMTrack-v0"])
+    assert json.loads((tmp_path / "sac/PKMTrack-v0_1/metadata.json").read_text()) == meta
 
 
 # ----------------------------------------------------------------------------- arguments

@@ -1,15 +1,17 @@
-"""Tests of experiments.train (SB3 agents on PKMTrack) and controllers.agents (loading them).
+"""Tests of experiments.train (SB3 agents on PKMTrack, RL Zoo's format) and
+controllers.agents (loading them).
 
-Budgets are tiny: PPO runs one rollout (4 envs x 1024 steps); SAC and the residual agent stay
-below ``learning_starts`` (SB3 only collects), so the tests check the pipeline -- run
-directory, metadata, checkpoint round trip, determinism, error handling, RL Zoo
-compatibility -- not learning.
+Budgets are tiny: PPO runs one rollout (8 envs x 512 steps); SAC, TD3 and the residual agent
+stay below ``learning_starts`` (SB3 only collects) except where a test overrides it, so the
+tests check the pipeline -- run directory, metadata, checkpoint round trip in SB3, RL Zoo and
+``load_agent``, determinism, error handling -- not learning.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import pickle
 import re
 import shutil
 import subprocess
@@ -20,8 +22,8 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 
-import experiments.train as train_mod
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import RESIDUAL_MPC, AgentPolicy, load_agent
 from controllers.policies import MPCPolicy
@@ -29,50 +31,48 @@ from experiments.evaluation import episode_metrics, run_episode
 from experiments.train import EVAL_SEED, load_hyperparams, train
 
 REPO = Path(__file__).resolve().parents[1]
-ENV_ID = "PKMTrack-v0"
+ENV_ID = "PKMTrackRandomError-v0"  # the training env of the campaign
+EVAL_ID = "PKMTrack-v0"  # what the leaderboard feeds a loaded agent: the raw observation
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-RUN_FILES = {"model.zip", "normalization.json", "learning_curve.csv", "learning_curve.png",
-             "metadata.json"}
+RUN_FILES = {f"{ENV_ID}.zip", f"{ENV_ID}/vecnormalize.pkl", f"{ENV_ID}/config.yml",
+             f"{ENV_ID}/args.yml", "learning_curve.csv", "learning_curve.png", "metadata.json"}
 BIG = 10**9  # eval_freq: only the final evaluation runs
+ZOO_ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
 
-def _train(algo, out, timesteps):
+
+def _train(algo, out, timesteps, **kwargs):
     return train(algo, ENV_ID, seed=0, timesteps=timesteps, out=out, eval_freq=BIG,
-                 eval_episodes=1, progress=False)
-
-
-def _without_frame_stack(algo, env_id, directory=train_mod.HYPERPARAMS):
-    hp = _original_load_hyperparams(algo, env_id, directory)
-    hp["frame_stack"] = 1
-    return hp
-
-
-_original_load_hyperparams = train_mod.load_hyperparams
+                 eval_episodes=1, progress=False, **kwargs)
 
 
 @pytest.fixture(scope="module")
 def ppo_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("agents")
-    return _train("ppo", out, 4096)
+    return _train("ppo", tmp_path_factory.mktemp("agents"), 4096)
 
 
 @pytest.fixture(scope="module")
 def sac_run(tmp_path_factory):
-    """SAC with the committed hyperparameters (frame_stack 8, normalised observations).
+    """SAC with gradient steps (learning_starts lowered): the replay buffer receives the
+    stacked observation (the frame stack is inside the env, VecNormalize outside).
 
     Regression: VecFrameStack outside VecNormalize made SB3's off-policy replay buffer
-    receive the unstacked 37-dim original observation for a 296-dim space (ValueError
-    'could not broadcast input array from shape (1,37) into shape (1,296)').
-    """
-    return _train("sac", tmp_path_factory.mktemp("agents_sac"), 300)
+    receive the unstacked original observation ('could not broadcast input array from shape
+    (1,37) into shape (1,296)')."""
+    return _train("sac", tmp_path_factory.mktemp("agents_sac"), 300,
+                  hyperparams={"learning_starts": 100})
 
 
 @pytest.fixture(scope="module")
 def sac_unstacked_run(tmp_path_factory):
     """SAC with frame_stack 1: the unstacked code path of AgentPolicy."""
-    out = tmp_path_factory.mktemp("agents_sac1")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train_mod, "load_hyperparams", _without_frame_stack)
-        return _train("sac", out, 300)
+    return _train("sac", tmp_path_factory.mktemp("agents_sac1"), 300,
+                  env_kwargs={"frame_stack": 1})
+
+
+@pytest.fixture(scope="module")
+def td3_run(tmp_path_factory):
+    return _train("td3", tmp_path_factory.mktemp("agents_td3"), 300,
+                  hyperparams={"learning_starts": 100})
 
 
 @pytest.fixture(scope="module")
@@ -81,55 +81,67 @@ def residual_run(tmp_path_factory):
 
 
 # ----------------------------------------------------------------------------- run directory
-def check_run_dir(run_dir: Path, algo: str, min_steps: int, frame_stack: int):
-    assert run_dir.name == "seed0" and run_dir.parent.name == algo
-    assert RUN_FILES <= {p.name for p in run_dir.iterdir()}
+def check_run_dir(run_dir: Path, algo: str, min_steps: int, frame_stack: int,
+                  overrides: dict | None = None):
+    assert run_dir.name == f"{ENV_ID}_1" and run_dir.parent.name == algo
+    assert RUN_FILES <= {p.relative_to(run_dir).as_posix() for p in run_dir.rglob("*")}
     assert not [p for p in run_dir.parent.parent.iterdir() if p.name.startswith(".")], \
         "staging directory left behind"
     meta = json.loads((run_dir / "metadata.json").read_text())
+    assert meta["format"] == "rl-zoo" and meta["model"] == f"{ENV_ID}.zip"
     assert meta["algo"] == algo and meta["env_id"] == ENV_ID and meta["seed"] == 0
     assert meta["timesteps"] >= min_steps
     assert meta["wall_time_s"] > 0
     assert meta["normalize"] is True and meta["frame_stack"] == frame_stack
+    assert meta["observation"] == "tracking_error"
     versions = meta["versions"]
     for key in ("python", "numpy", "gymnasium", "stable_baselines3", "torch", "pkm_track"):
         assert isinstance(versions[key], str) and versions[key], key
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", meta["git_commit"])
-    hp = meta["hyperparameters"]
-    expected = load_hyperparams(algo, ENV_ID)
+    expected = {**load_hyperparams(algo, ENV_ID), **(overrides or {})}
+    config = yaml.load((run_dir / ENV_ID / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert dict(config) == {**expected, "n_timesteps": min_steps}  # RL Zoo's config.yml
     expected.pop("n_timesteps")
-    if frame_stack == 1:
-        expected["frame_stack"] = 1
-    assert hp == expected
+    assert meta["hyperparameters"] == expected
+    args = yaml.load((run_dir / ENV_ID / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
+    assert args["env"] == ENV_ID and args["algo"] == algo and args["seed"] == 0
     with (run_dir / "learning_curve.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert rows and {"timesteps", "mean_return", "mean_rmse_true_mm"} <= set(rows[0])
     assert int(rows[-1]["timesteps"]) == meta["timesteps"]
     assert float(rows[-1]["mean_return"]) == pytest.approx(meta["final_eval"]["mean_return"])
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == PNG_MAGIC
-    norm = json.loads((run_dir / "normalization.json").read_text())
-    assert set(norm) == {"obs_mean", "obs_var", "clip_obs", "epsilon"}
-    # Statistics of what the agent sees: the (MPC-augmented) observation, stacked.
+    with (run_dir / ENV_ID / "vecnormalize.pkl").open("rb") as fh:
+        norm = pickle.load(fh)
+    # Statistics of what the agent sees: the (MPC-augmented) features, stacked.
     obs_dim = (37 + (4 if algo == "residual" else 0)) * frame_stack
-    assert len(norm["obs_mean"]) == len(norm["obs_var"]) == obs_dim
-    assert all(v >= 0 for v in norm["obs_var"])
+    assert norm.obs_rms.mean.shape == norm.obs_rms.var.shape == (obs_dim,)
+    assert norm.norm_obs and not norm.norm_reward
+    assert np.all(norm.obs_rms.var >= 0) and norm.obs_rms.count > 1
     return meta
 
 
 def test_ppo_run_directory(ppo_run):
-    meta = check_run_dir(ppo_run, "ppo", 4096, frame_stack=8)
-    assert meta["hyperparameters"]["n_steps"] == 1024 and meta["hyperparameters"]["n_envs"] == 4
+    meta = check_run_dir(ppo_run, "ppo", 4096, frame_stack=4)
+    assert meta["hyperparameters"]["n_steps"] == 512 and meta["hyperparameters"]["n_envs"] == 8
     assert meta["residual_scale"] is None and meta["mpc"] is None
 
 
-def test_sac_run_directory(sac_run, sac_unstacked_run):
-    check_run_dir(sac_run, "sac", 300, frame_stack=8)
+def test_off_policy_run_directories(sac_run, sac_unstacked_run, td3_run):
+    check_run_dir(sac_run, "sac", 300, frame_stack=4, overrides={"learning_starts": 100})
     check_run_dir(sac_unstacked_run, "sac", 300, frame_stack=1)
+    check_run_dir(td3_run, "td3", 300, frame_stack=4, overrides={"learning_starts": 100})
 
 
 def test_residual_run_directory(residual_run):
-    meta = check_run_dir(residual_run, "residual", 200, frame_stack=8)
+    meta = check_run_dir(residual_run, "residual", 200, frame_stack=4)
     assert meta["residual_scale"] == 0.05 and meta["mpc"] == RESIDUAL_MPC
+
+
+def test_frame_stack_hyperparameter_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="frame_stack"):
+        _train("sac", tmp_path, 10, hyperparams={"frame_stack": 4})
+    assert not list(tmp_path.iterdir())
 
 
 def test_unknown_algorithm(tmp_path):
@@ -155,13 +167,13 @@ def rollout(policy, env, seed, steps):
     return observations, np.array(actions)
 
 
-ALL_RUNS = ["ppo_run", "sac_run", "sac_unstacked_run", "residual_run"]
+ALL_RUNS = ["ppo_run", "sac_run", "sac_unstacked_run", "td3_run", "residual_run"]
 
 
 @pytest.mark.parametrize("fixture", ALL_RUNS)
 def test_load_agent_predicts_deterministically(fixture, request):
     run_dir = request.getfixturevalue(fixture)
-    env = gym.make(ENV_ID)
+    env = gym.make(EVAL_ID)
     first = load_agent(run_dir, env)
     assert isinstance(first, AgentPolicy)
     observations, actions = rollout(first, env, seed=3, steps=60)
@@ -178,14 +190,14 @@ def test_loaded_agent_reproduces_the_final_evaluation(fixture, request):
     """The checkpoint + normalisation on disk are the policy that was evaluated in training."""
     run_dir = request.getfixturevalue(fixture)
     meta = json.loads((run_dir / "metadata.json").read_text())
-    env = gym.make(ENV_ID)
+    env = gym.make(EVAL_ID)
     m = episode_metrics(run_episode(env, load_agent(run_dir, env), EVAL_SEED))
     assert m["return"] == pytest.approx(meta["final_eval"]["mean_return"], rel=1e-9)
     assert m["length"] == meta["final_eval"]["mean_length"]
 
 
 def test_residual_agent_stays_near_its_mpc(residual_run):
-    env = gym.make(ENV_ID)
+    env = gym.make(EVAL_ID)
     agent = load_agent(residual_run, env)
     mpc = MPCPolicy.from_env(env, **RESIDUAL_MPC)
     obs, _ = env.reset(seed=5)
@@ -221,36 +233,49 @@ def _foreign_zip(path: Path):
         z.writestr("readme.txt", "not a stable-baselines3 model")
 
 
+MODEL = f"{ENV_ID}.zip"
+NORM = f"{ENV_ID}/vecnormalize.pkl"
+
+
+def _foreign_pickle(path: Path):
+    path.write_bytes(pickle.dumps({"not": "a VecNormalize"}))
+
+
+def _wrong_length_pickle(path: Path):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    norm = VecNormalize.load(str(path), DummyVecEnv([lambda: gym.make(ENV_ID)]))
+    norm.obs_rms.mean = norm.obs_rms.mean[:5]
+    norm.save(str(path))
+
+
 CORRUPTIONS = {
-    "model-missing": ("model.zip", lambda d: (d / "model.zip").unlink()),
-    "model-truncated": ("model.zip", lambda d: _truncate(d / "model.zip")),
-    "model-garbage": ("model.zip", lambda d: (d / "model.zip").write_bytes(b"garbage" * 99)),
-    "model-empty": ("model.zip", lambda d: (d / "model.zip").write_bytes(b"")),
-    "model-bad-data-json": ("model.zip", lambda d: _zip_with(d / "model.zip",
-                                                             {"data": b"{not json"})),
-    "norm-missing": ("normalization.json", lambda d: (d / "normalization.json").unlink()),
-    "norm-garbage": ("normalization.json",
-                     lambda d: (d / "normalization.json").write_text("{not json")),
-    "norm-truncated": ("normalization.json", lambda d: _truncate(d / "normalization.json")),
-    "norm-not-a-dict": ("normalization.json",
-                        lambda d: (d / "normalization.json").write_text("[1, 2]")),
+    "model-missing": (MODEL, lambda d: (d / MODEL).unlink()),
+    "model-truncated": (MODEL, lambda d: _truncate(d / MODEL)),
+    "model-garbage": (MODEL, lambda d: (d / MODEL).write_bytes(b"garbage" * 99)),
+    "model-empty": (MODEL, lambda d: (d / MODEL).write_bytes(b"")),
+    "model-bad-data-json": (MODEL, lambda d: _zip_with(d / MODEL, {"data": b"{not json"})),
+    "model-bad-weights": (MODEL, lambda d: _zip_with(d / MODEL, {".pth": b"garbage"})),
+    "model-zip-without-data": (MODEL, lambda d: _foreign_zip(d / MODEL)),
+    "norm-missing": ("vecnormalize.pkl", lambda d: (d / NORM).unlink()),
+    "norm-garbage": ("vecnormalize.pkl", lambda d: (d / NORM).write_bytes(b"garbage")),
+    "norm-truncated": ("vecnormalize.pkl", lambda d: _truncate(d / NORM)),
+    "norm-not-vecnormalize": ("vecnormalize.pkl", lambda d: _foreign_pickle(d / NORM)),
+    "norm-wrong-length": ("vecnormalize.pkl", lambda d: _wrong_length_pickle(d / NORM)),
     "meta-missing": ("metadata.json", lambda d: (d / "metadata.json").unlink()),
     "meta-garbage": ("metadata.json", lambda d: (d / "metadata.json").write_text("{oops")),
     "meta-truncated": ("metadata.json", lambda d: _truncate(d / "metadata.json")),
-    "meta-no-algo": ("metadata.json", lambda d: (d / "metadata.json").write_text("{}")),
-    "meta-unknown-algo": ("metadata.json",
-                          lambda d: (d / "metadata.json").write_text('{"algo": "dqn"}')),
-}
-CORRUPTIONS.update({
     "meta-not-a-dict": ("metadata.json", lambda d: (d / "metadata.json").write_text("[]")),
-    "model-bad-weights": (
-        "model.zip", lambda d: _zip_with(d / "model.zip", {".pth": b"garbage"})),
-    "model-zip-without-data": ("model.zip", lambda d: _foreign_zip(d / "model.zip")),
-    "norm-wrong-length": (
-        "normalization.json",
-        lambda d: (d / "normalization.json").write_text(json.dumps(
-            {"obs_mean": [0.0] * 5, "obs_var": [1.0] * 5, "clip_obs": 10.0, "epsilon": 1e-8}))),
-})
+    "meta-no-algo": ("metadata.json", lambda d: _edit_meta(d, algo=None)),
+    "meta-unknown-algo": ("metadata.json", lambda d: _edit_meta(d, algo="dqn")),
+    "meta-wrong-model": ("metadata.json", lambda d: _edit_meta(d, model="model.zip")),
+    "meta-wrong-frames": ("metadata.json", lambda d: _edit_meta(d, frame_stack=3)),
+}
+
+
+def _edit_meta(run_dir: Path, **changes):
+    path = run_dir / "metadata.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
 
 
 def _corrupt_copy(src: Path, dst: Path, mutate) -> Path:
@@ -260,7 +285,7 @@ def _corrupt_copy(src: Path, dst: Path, mutate) -> Path:
 
 
 def _load_and_predict(run_dir):
-    env = gym.make(ENV_ID)
+    env = gym.make(EVAL_ID)
     policy = load_agent(run_dir, env)
     obs, _ = env.reset(seed=0)
     policy.predict(obs)
@@ -274,50 +299,119 @@ def test_bad_checkpoint_gives_value_error_naming_the_file(case, ppo_run, tmp_pat
         _load_and_predict(run_dir)
 
 
-# ----------------------------------------------------------------------------- RL Zoo
-def _zoo(tmp_path, *extra):
-    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env", ENV_ID,
-           "--gym-packages", "pkm_env", "-n", "2000", "-f", str(tmp_path / "logs"),
-           "--seed", "0", *extra]
-    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+# ----------------------------------------------------------------------------- SB3, RL Zoo
+def _run(module, *args, cwd):
+    proc = subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300, env=ZOO_ENV)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    models = list((tmp_path / "logs").rglob(f"{ENV_ID}.zip"))
-    assert models, proc.stdout[-2000:]
-    return proc, models[0]
+    return proc.stdout + proc.stderr
+
+
+def _zoo_train(tmp_path, algo, env_id, n, *extra):
+    logs = tmp_path / "logs"
+    text = _run("rl_zoo3.train", "--algo", algo, "--env", env_id, "--gym-packages", "pkm_env",
+                "-n", str(n), "-f", str(logs), "--seed", "0", "--eval-freq", "-1", *extra,
+                cwd=REPO)
+    run = logs / algo / f"{env_id}_1"
+    assert (run / f"{env_id}.zip").is_file(), text[-2000:]
+    return text, run
 
 
 def test_rl_zoo_trains_on_the_environment(tmp_path):
-    _, model = _zoo(tmp_path)
-    assert model.stat().st_size > 0
+    _, run = _zoo_train(tmp_path, "ppo", EVAL_ID, 2000)
     # A plain (unstacked, unnormalised) SB3 model: the leaderboard's --policy path loader.
     from experiments.leaderboard import _load_user_policy
 
-    env = gym.make(ENV_ID)
-    policy = _load_user_policy(str(model), env)
+    env = gym.make(EVAL_ID)
+    policy = _load_user_policy(str(run / f"{EVAL_ID}.zip"), env)
     _, actions = rollout(policy, env, seed=0, steps=5)
     assert actions.shape[1] == 4
 
 
-def test_rl_zoo_accepts_our_hyperparameter_file(tmp_path):
-    proc, model = _zoo(tmp_path, "--conf-file", str(REPO / "experiments/hyperparams/ppo.yml"))
-    text = proc.stdout + proc.stderr
-    assert "Stacking 8 frames" in text
+@pytest.mark.parametrize("algo, n", [("ppo", 4096), ("sac", 300), ("td3", 300)])
+def test_rl_zoo_trains_with_our_hyperparameter_files_unmodified(algo, n, tmp_path):
+    extra = [] if algo == "ppo" else ["--hyperparams", "learning_starts:100"]  # updates too
+    text, run = _zoo_train(tmp_path, algo, ENV_ID, n, "--conf-file",
+                           str(REPO / f"experiments/hyperparams/{algo}.yml"), *extra)
     assert "Normalization activated" in text
-    assert "Using 4 environments" in text
-    assert list(model.parent.rglob("vecnormalize.pkl"))
+    assert "Stacking" not in text  # the stack is inside the env, not a VecFrameStack
+    if algo == "ppo":
+        assert "Using 8 environments" in text
+    assert (run / ENV_ID / "vecnormalize.pkl").is_file()
+    # What RL Zoo trained replays under RL Zoo.
+    out = _run("rl_zoo3.enjoy", "--algo", algo, "--env", ENV_ID, "--gym-packages", "pkm_env",
+               "-f", str(tmp_path / "logs"), "--exp-id", "1", "--no-render", "-n", "50",
+               "--deterministic", cwd=REPO)
+    assert "Loading" in out
+
+
+def _episode_returns_sb3(run_dir: Path, algo: str, env_id: str, seeds) -> list[float]:
+    """The run loaded with SB3's own API only: SAC.load + VecNormalize.load + evaluate_policy."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+    model = cls.load(run_dir / f"{env_id}.zip", device="cpu")
+    returns = []
+    for seed in seeds:
+        venv = DummyVecEnv([lambda: Monitor(gym.make(env_id.replace("Random", "")))])
+        venv = VecNormalize.load(str(run_dir / env_id / "vecnormalize.pkl"), venv)
+        venv.training, venv.norm_reward = False, False
+        venv.seed(seed)
+        rewards, _ = evaluate_policy(model, venv, n_eval_episodes=1, deterministic=True,
+                                     return_episode_rewards=True)
+        returns += rewards
+    return returns
+
+
+@pytest.mark.parametrize("fixture, algo", [("sac_run", "sac"), ("ppo_run", "ppo"),
+                                           ("td3_run", "td3")])
+def test_sb3_alone_loads_and_evaluates_our_run(fixture, algo, request):
+    """SB3's API on the run directory gives the returns load_agent gives on the raw env."""
+    run_dir = request.getfixturevalue(fixture)
+    seeds = [EVAL_SEED, EVAL_SEED + 1]
+    sb3_returns = _episode_returns_sb3(run_dir, algo, ENV_ID, seeds)
+    env = gym.make(EVAL_ID)
+    ours = [episode_metrics(run_episode(env, load_agent(run_dir, env), s))["return"]
+            for s in seeds]
+    np.testing.assert_allclose(sb3_returns, ours, atol=1e-5)  # Monitor rounds to 1e-6
+
+
+def test_rl_zoo_enjoy_replays_our_run(sac_run):
+    out = _run("rl_zoo3.enjoy", "--algo", "sac", "--env", ENV_ID, "--gym-packages", "pkm_env",
+               "-f", str(sac_run.parent.parent), "--exp-id", "1", "--no-render", "-n", "800",
+               "--deterministic", cwd=REPO)
+    assert f"Loading {sac_run / ENV_ID}.zip" in out
+    assert re.search(r"Mean reward: [0-9.]+", out), out[-1000:]
+
+
+def test_committed_agents_in_the_earlier_format_still_load():
+    """The 12 agents in results/agents (model.zip + normalization.json, VecFrameStack
+    padding) load and act until they are retrained."""
+    env = gym.make(EVAL_ID)
+    runs = sorted((REPO / "results" / "agents").glob("*/seed*"))
+    assert len(runs) == 12
+    obs, _ = env.reset(seed=0)
+    for run in runs:
+        agent = load_agent(run, env)
+        assert agent.padding == "zero" and agent.features is None
+        action, _ = agent.predict(obs, episode_start=np.array([True]))
+        assert action.shape == (4,) and np.all(np.abs(action) <= 1), run
 
 
 def test_overwrite_replaces_a_run_only_when_asked(tmp_path):
     """Issue 12 item 13: a second run into the same folder is refused (nothing trained, the
     first run intact) unless overwrite=True, which replaces it completely."""
-    first = _train("sac", tmp_path, 50)
+    first = _train("sac", tmp_path, 48)  # multiples of train_freq 8
     meta = (first / "metadata.json").read_text()
     with pytest.raises(ValueError, match="overwrite"):
-        _train("sac", tmp_path, 50)
+        _train("sac", tmp_path, 48)
     assert (first / "metadata.json").read_text() == meta
-    again = train("sac", ENV_ID, seed=0, timesteps=60, out=tmp_path, eval_freq=BIG,
+    again = train("sac", ENV_ID, seed=0, timesteps=64, out=tmp_path, eval_freq=BIG,
                   eval_episodes=1, progress=False, overwrite=True)
     assert again == first
-    assert json.loads((again / "metadata.json").read_text())["timesteps"] == 60
-    assert sorted(p.name for p in (tmp_path / "sac").iterdir()) == ["seed0"]
+    assert json.loads((again / "metadata.json").read_text())["timesteps"] == 64
+    assert sorted(p.name for p in (tmp_path / "sac").iterdir()) == [f"{ENV_ID}_1"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]

@@ -1,23 +1,26 @@
-# PPO on PKMTrack-v0, RL Zoo format (`python -m rl_zoo3.train --conf-file` accepts this file).
-# Start: the Zoo's Pendulum-v1 settings (n_envs 4, n_steps 1024, gae_lambda 0.95, n_epochs 10,
-# lr 1e-3, clip 0.2, gSDE).  Tuned here:
-# - gamma 0.95 (Zoo: 0.9): the preview covers 10 steps and errors persist a few tens of
-#   steps, so a horizon of ~20 steps sees the consequence of a torque; 0.9 learned slower.
-# - normalize observations (not rewards, which are already in [0, 1]): poses are in
-#   centimetres and actions of a few per cent matter.
-# - log_std_init -2: the useful torques are a few per cent of the limit; the default unit
-#   exploration noise throws the platform out of the workspace within a few steps.
-# - net_arch 64x64 keeps the checkpoint small and the CPU update fast.
-# - frame_stack 8: one observation holds no velocity (only measured poses); eight frames
-#   (80 ms) let the network difference the noisy poses.  (After 6e4 steps PPO reached a
-#   return of 65 without and 69 with it; the MPC gets about 697.)
+# PPO on the learners' observation (PKMTrackError-v0 / PKMTrackRandomError-v0: tracking error
+# in error_scale units, 4 frames stacked inside the env), RL Zoo format: train it unmodified with
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo ppo --env PKMTrackRandomError-v0 \
+#       --gym-packages pkm_env --conf-file experiments/hyperparams/ppo.yml
+# Start: RL Zoo's tuned ReacherBulletEnv-v0 (a two-link arm reaching a target, the Zoo's
+# closest task: n_envs 8, n_steps 512, normalize, gSDE with sde_sample_freq 4, log_std_init
+# below 0) and Pendulum-v1 (n_epochs 10, gae_lambda 0.95, lr 1e-3, clip 0.2).  Changed:
+# - gamma 0.95 (Zoo: 0.99 / 0.9): the preview covers 10 steps and an error persists a few
+#   tens of steps, so a ~20-step horizon sees the consequence of a torque.
+# - normalize observations only: rewards are already in [0, 1].
+# - log_std_init -2: useful torques are a few per cent of the limit.
+# - net_arch 64x64 (Zoo Reacher: 256x256) keeps the CPU update fast.
+# - no frame_stack key: RL Zoo would apply it as VecFrameStack outside VecNormalize; the
+#   *Error-v0 ids stack inside the env (`--env-kwargs frame_stack:8` to change it).
+# Evidence (issue 10, this observation, these settings, PKMTrackRandom evaluated on paper):
+# 0.48-0.52 mm mean true RMSE after 2e5 steps, 0.39-0.44 mm after 1e6, no terminations.
+# Not searched further yet: the campaign budget is 2e6 steps per seed.
 default: &default
-  n_timesteps: !!float 3e5
+  n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
-  frame_stack: 8
   normalize: "dict(norm_obs=True, norm_reward=False)"
-  n_envs: 4
-  n_steps: 1024
+  n_envs: 8
+  n_steps: 512
   batch_size: 128
   gae_lambda: 0.95
   gamma: 0.95
@@ -28,5 +31,5 @@ default: &default
   use_sde: True
   sde_sample_freq: 4
   policy_kwargs: "dict(log_std_init=-2, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
-PKMTrack-v0: *default
-PKMTrackRandom-v0: *default
+PKMTrackError-v0: *default
+PKMTrackRandomError-v0: *default

@@ -1,27 +1,30 @@
-# SAC on PKMTrack-v0, RL Zoo format.  Start: the Zoo's Pendulum-v1 settings (lr 1e-3,
-# otherwise the SB3 defaults).  Tuned here:
-# - gamma 0.95 (SB3: 0.99), as for PPO: short-horizon tracking.
-# - learning_starts 2000, buffer 2e5: the 2-core budget allows ~1e5 steps in total.
-# - normalize observations only (see ppo.yml); use_sde with log_std_init -3 so that the initial
-#   exploration is a few per cent of the torque limit rather than all of it.
-# - net_arch 64x64 (SB3: 256x256) keeps updates fast on the CPU and checkpoints < 1 MB.
-# - frame_stack 8, as in ppo.yml.
-# For experiments.train (stack, then normalise).  RL Zoo normalises before it stacks, which
-# breaks its off-policy replay buffer with frame_stack + normalize: use ppo.yml with RL Zoo.
+# SAC on the learners' observation (PKMTrackError-v0 / PKMTrackRandomError-v0), RL Zoo format:
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo sac --env PKMTrackRandomError-v0 \
+#       --gym-packages pkm_env --conf-file experiments/hyperparams/sac.yml
+# Start: RL Zoo's tuned ReacherBulletEnv-v0 (its pybullet defaults: lr 7.3e-4, batch 256,
+# ent_coef auto, tau 0.02, train_freq 8 / gradient_steps 8, learning_starts 1e4, gSDE with
+# log_std_init -3).  Changed:
+# - gamma 0.95 (Zoo: 0.98), as for PPO: short-horizon tracking.
+# - buffer_size 3e5 = the whole campaign budget (Zoo: 3e5 too).
+# - normalize observations only (VecNormalize outside; the frame stack is inside the env, so
+#   the replay buffer stores the stacked, un-normalised observation: RL Zoo's own order).
+# - net_arch 256x256 (Zoo: 400x300): half the update cost on the 2-core CPU.
+# - no frame_stack key (see ppo.yml).
+# Evidence (issue 10): 1.86 mm after 3e4 steps with this observation.  Not searched yet.
 default: &default
-  n_timesteps: !!float 6e4
+  n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
-  frame_stack: 8
   normalize: "dict(norm_obs=True, norm_reward=False)"
-  learning_rate: !!float 1e-3
-  buffer_size: 200000
+  learning_rate: !!float 7.3e-4
+  buffer_size: 300000
   batch_size: 256
-  learning_starts: 2000
+  ent_coef: 'auto'
+  learning_starts: 10000
   gamma: 0.95
-  tau: 0.01
-  train_freq: 1
-  gradient_steps: 1
+  tau: 0.02
+  train_freq: 8
+  gradient_steps: 8
   use_sde: True
-  policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64])"
-PKMTrack-v0: *default
-PKMTrackRandom-v0: *default
+  policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
+PKMTrackError-v0: *default
+PKMTrackRandomError-v0: *default

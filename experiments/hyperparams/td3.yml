@@ -1,26 +1,28 @@
-# TD3 on PKMTrack-v0, RL Zoo format.  Start: the Zoo's Pendulum-v1 settings (normal action
-# noise 0.1, lr 1e-3, buffer 2e5, gamma 0.98).  Tuned here:
-# - gamma 0.95 and learning_starts 2000 (Zoo: 10000), as for SAC.
-# - noise_std 0.02: exploration noise of 10 % of the torque limit already drives the platform
-#   out of the workspace; the useful torques are a few per cent.
-# - normalize observations only; net_arch 64x64.
-# - frame_stack 8, as in ppo.yml.
-# For experiments.train (stack, then normalise).  RL Zoo normalises before it stacks, which
-# breaks its off-policy replay buffer with frame_stack + normalize: use ppo.yml with RL Zoo.
+# TD3 on the learners' observation (PKMTrackError-v0 / PKMTrackRandomError-v0), RL Zoo format:
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo td3 --env PKMTrackRandomError-v0 \
+#       --gym-packages pkm_env --conf-file experiments/hyperparams/td3.yml
+# Start: RL Zoo's tuned ReacherBulletEnv-v0 (its pybullet defaults: lr 7e-4, batch 256,
+# buffer 2e5, learning_starts 1e4, normal action noise, train_freq 1 / gradient_steps 1).
+# Changed:
+# - gamma 0.95 (Zoo: 0.98), as for PPO and SAC.
+# - noise_std 0.05 (Zoo: 0.1): 10 % of the torque limit is several times the useful torque
+#   and throws the platform out of the workspace; the old raw-observation runs used 0.02.
+# - buffer_size 3e5 = the campaign budget; net_arch 256x256 (Zoo: 400x300), as for SAC.
+# - normalize observations only; no frame_stack key (see ppo.yml).
+# Not searched yet.
 default: &default
-  n_timesteps: !!float 6e4
+  n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
-  frame_stack: 8
   normalize: "dict(norm_obs=True, norm_reward=False)"
   noise_type: 'normal'
-  noise_std: 0.02
-  learning_rate: !!float 1e-3
-  buffer_size: 200000
+  noise_std: 0.05
+  learning_rate: !!float 7e-4
+  buffer_size: 300000
   batch_size: 256
-  learning_starts: 2000
+  learning_starts: 10000
   gamma: 0.95
   train_freq: 1
   gradient_steps: 1
-  policy_kwargs: "dict(net_arch=[64, 64])"
-PKMTrack-v0: *default
-PKMTrackRandom-v0: *default
+  policy_kwargs: "dict(net_arch=[256, 256])"
+PKMTrackError-v0: *default
+PKMTrackRandomError-v0: *default
