@@ -5,10 +5,10 @@ Measures, on the learners' environment (``PKMTrackRandomError-v0`` by default):
 1. raw ``VecEnv`` stepping (random actions, no learning), ``NativeVecEnv`` vs ``DummyVecEnv``;
 2. SB3 PPO ``learn`` with each (steps/s, ``n_envs`` copies, PPO settings of
    ``experiments/hyperparams/ppo.yml``);
-3. SB3 SAC and TD3 ``learn`` on one environment past ``learning_starts`` (steps/s), the
-   settings of ``sac.yml`` / ``td3.yml``.
+3. SB3 SAC, TD3 and the residual SAC ``learn`` on one environment past ``learning_starts``
+   (steps/s), the settings of ``sac.yml`` / ``td3.yml`` / ``residual.yml``.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_sb3.py --ppo-steps 20000
+    OMP_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_sb3.py --ppo-steps 20000
 
 Wall-clock on a shared machine: run it alone.  One torch thread (as ``experiments.train``).
 """
@@ -69,17 +69,18 @@ def bench_ppo(env_id: str, n: int, steps: int) -> dict:
 
 
 def bench_off_policy(algo: str, env_id: str, steps: int) -> float:
+    """Steps/s of ``learn`` past ``learning_starts``, on the training env of
+    ``experiments.train`` (native vector env; ``DummyVecEnv`` + MPC for ``residual``)."""
     import stable_baselines3 as sb3
-    from stable_baselines3.common.vec_env import VecNormalize
 
-    from experiments.train import load_hyperparams, normalize_kwargs, sb3_kwargs
-    from pkm_env.sb3 import make_sb3_vec_env
+    from experiments.train import load_hyperparams, make_env, normalize_kwargs, sb3_kwargs
 
     hp = load_hyperparams(algo, env_id)
     kwargs = sb3_kwargs(hp)
     start = int(kwargs.get("learning_starts", 100))
-    cls = {"sac": sb3.SAC, "td3": sb3.TD3}[algo]
-    venv = VecNormalize(make_sb3_vec_env(env_id, 1, seed=0), **normalize_kwargs(hp))
+    venv = make_env(env_id, algo, 1, 0, float(hp.get("residual_scale", 0.05)),
+                    normalize_kwargs(hp))
+    cls = {"sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}[algo]
     model = cls(env=venv, seed=0, device="cpu", verbose=0, **kwargs)
     model.learn(total_timesteps=start)  # collection only
     tic = time.perf_counter()
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
     print(f"PPO learn, {args.n_envs} envs, {args.ppo_steps} steps: native "
           f"{ppo['native']:.0f} steps/s, DummyVecEnv {ppo['dummy']:.0f} steps/s "
           f"({ppo['native'] / ppo['dummy']:.2f}x)")
-    for algo in ("sac", "td3"):
+    for algo in ("sac", "td3", "residual"):
         rate = bench_off_policy(algo, args.env, args.off_policy_steps)
         print(f"{algo.upper()} learn, 1 env, {args.off_policy_steps} steps after "
               f"learning_starts: {rate:.0f} steps/s")

@@ -150,7 +150,7 @@ def discover_agents(agent_dir: Path) -> dict[str, list[Path]]:
     Zoo's layout, ``experiments.train``) or ``<agent_dir>/<algo>/seed<k>/`` (earlier runs)."""
     found: dict[str, list[Path]] = {}
     for algo in AGENT_NAMES:
-        runs = sorted(p for p in (agent_dir / algo).glob("*") if p.is_dir() and (
+        runs = sorted(p for p in (agent_dir / algo).glob("[!.]*") if p.is_dir() and (
             re.fullmatch(r"seed\d+", p.name) or re.fullmatch(r".+_\d+", p.name)))
         if runs:
             found[algo] = runs

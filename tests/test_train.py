@@ -415,3 +415,13 @@ def test_overwrite_replaces_a_run_only_when_asked(tmp_path):
     assert json.loads((again / "metadata.json").read_text())["timesteps"] == 64
     assert sorted(p.name for p in (tmp_path / "sac").iterdir()) == [f"{ENV_ID}_1"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_leaderboard_discovers_both_layouts(tmp_path):
+    from experiments.leaderboard import discover_agents
+
+    for name in ("seed0", f"{ENV_ID}_1", f"{ENV_ID}_2", f".{ENV_ID}_1-k_3", "notes"):
+        (tmp_path / "ppo" / name).mkdir(parents=True)
+    (tmp_path / "ppo" / "README_1").write_text("a file, not a run")
+    found = discover_agents(tmp_path)
+    assert [p.name for p in found["ppo"]] == [f"{ENV_ID}_1", f"{ENV_ID}_2", "seed0"]

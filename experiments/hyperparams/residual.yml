@@ -21,7 +21,7 @@ default: &default
   train_freq: 8
   gradient_steps: 8
   use_sde: True
-  policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
+  policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64])"
   residual_scale: 0.05
 PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default

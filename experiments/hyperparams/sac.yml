@@ -8,7 +8,9 @@
 # - buffer_size 3e5 = the whole campaign budget (Zoo: 3e5 too).
 # - normalize observations only (VecNormalize outside; the frame stack is inside the env, so
 #   the replay buffer stores the stacked, un-normalised observation: RL Zoo's own order).
-# - net_arch 256x256 (Zoo: 400x300): half the update cost on the 2-core CPU.
+# - net_arch 64x64 (Zoo: 400x300): measured here (benchmarks/bench_sb3.py, one thread) SAC
+#   learns at 156 steps/s with 64x64 and 68 steps/s with 256x256; 3e5 steps x 3 seeds must
+#   fit a session.  PPO reached 0.4 mm with 64x64 (ppo.yml).
 # - no frame_stack key (see ppo.yml).
 # Evidence (issue 10): 1.86 mm after 3e4 steps with this observation.  Not searched yet.
 default: &default
@@ -25,6 +27,6 @@ default: &default
   train_freq: 8
   gradient_steps: 8
   use_sde: True
-  policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
+  policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64])"
 PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default

@@ -7,7 +7,8 @@
 # - gamma 0.95 (Zoo: 0.98), as for PPO and SAC.
 # - noise_std 0.05 (Zoo: 0.1): 10 % of the torque limit is several times the useful torque
 #   and throws the platform out of the workspace; the old raw-observation runs used 0.02.
-# - buffer_size 3e5 = the campaign budget; net_arch 256x256 (Zoo: 400x300), as for SAC.
+# - buffer_size 3e5 = the campaign budget; net_arch 64x64 (Zoo: 400x300), as for SAC: TD3
+#   learns at 229 steps/s here with 64x64, 115 steps/s with 256x256.
 # - normalize observations only; no frame_stack key (see ppo.yml).
 # Not searched yet.
 default: &default
@@ -23,6 +24,6 @@ default: &default
   gamma: 0.95
   train_freq: 1
   gradient_steps: 1
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  policy_kwargs: "dict(net_arch=[64, 64])"
 PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default
