@@ -202,6 +202,9 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
       ``*Error-v0`` env id means the agent sees :class:`pkm_env.wrappers.TrackingErrorFeatures`
       of the raw observation, ``frame_stack`` frames as Gymnasium's ``FrameStackObservation``.
       The features are those of the training environment (``env_id``, ``env_kwargs``).
+      A run of ``rl_zoo3.train`` itself (no ``metadata.json``) is read from its
+      ``args.yml`` / ``config.yml``; one with a ``frame_stack`` entry (Zoo's
+      ``VecFrameStack``) is refused with a ``ValueError``.
     * the earlier one (the agents committed before it): ``model.zip``,
       ``normalization.json``, raw observations stacked as SB3's ``VecFrameStack``.
 
@@ -217,11 +220,15 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     run_dir = Path(run_dir)
     meta_path = run_dir / "metadata.json"
     if not meta_path.is_file():
-        raise ValueError(f"agent checkpoint incomplete: {meta_path} is missing")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"agent metadata {meta_path} is corrupt: {exc!r}") from exc
+        zoo_run = _zoo_metadata(run_dir)  # a run of rl_zoo3.train itself
+        if zoo_run is None:
+            raise ValueError(f"agent checkpoint incomplete: {meta_path} is missing")
+        meta_path, meta = zoo_run
+    else:
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"agent metadata {meta_path} is corrupt: {exc!r}") from exc
     if not isinstance(meta, dict):
         raise ValueError(f"agent metadata {meta_path} is corrupt: not a JSON object")
 
@@ -297,6 +304,59 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     return AgentPolicy(model, mean, var, clip_obs, epsilon, residual,
                        frame_stack=frame_stack, name=name, features=features,
                        padding="reset" if zoo else "zero")
+
+
+def _zoo_loader():
+    """A YAML loader for RL Zoo's files, which hold ``OrderedDict``s
+    (``!!python/object/apply``): it builds those and nothing else (``yaml.UnsafeLoader``, what
+    RL Zoo uses, would run arbitrary code).  pyyaml is imported lazily (the ``rl`` extra)."""
+    import yaml
+
+    class ZooLoader(yaml.SafeLoader):
+        pass
+
+    def ordered_dict(loader, node):
+        (pairs,) = loader.construct_sequence(node, deep=True)
+        return {k: v for k, v in pairs}
+
+    ZooLoader.add_constructor(
+        "tag:yaml.org,2002:python/object/apply:collections.OrderedDict", ordered_dict)
+    return ZooLoader
+
+
+def _zoo_metadata(run_dir: Path):
+    """``(args.yml path, metadata)`` of a run directory written by ``rl_zoo3.train``
+    (``<env>.zip``, ``<env>/args.yml``, ``<env>/config.yml``), or None if it is not one."""
+    import yaml
+
+    candidates = [p for p in run_dir.glob("*/args.yml")
+                  if (run_dir / f"{p.parent.name}.zip").is_file()]
+    if len(candidates) != 1:
+        return None
+    args_path = candidates[0]
+    env_id = args_path.parent.name
+    loader = _zoo_loader()
+    try:
+        args = yaml.load(args_path.read_text(), Loader=loader)  # noqa: S506 - safe subclass
+        config = yaml.load((args_path.parent / "config.yml").read_text(), Loader=loader)  # noqa: S506
+    except (OSError, ValueError, TypeError, yaml.YAMLError) as exc:
+        raise ValueError(f"RL Zoo run {args_path.parent}: cannot read args.yml/config.yml: "
+                         f"{exc}") from exc
+    if not isinstance(args, dict) or not isinstance(config, dict):
+        raise ValueError(f"RL Zoo run {args_path.parent}: args.yml/config.yml are not mappings")
+    if "frame_stack" in config:
+        raise ValueError(f"RL Zoo run {args_path.parent}: config.yml has frame_stack "
+                         "(VecFrameStack outside VecNormalize), which load_agent does not "
+                         "rebuild; train on a *Error-v0 id, which stacks inside the env")
+    from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS
+
+    env_kwargs = args.get("env_kwargs") or {}
+    stack = int(env_kwargs.get("frame_stack", DEFAULT_FRAME_STACK)) if env_id in ERROR_IDS \
+        else 1
+    return args_path, {
+        "format": "rl-zoo", "model": f"{env_id}.zip", "algo": args.get("algo"),
+        "env_id": env_id, "env_kwargs": env_kwargs, "seed": args.get("seed"),
+        "normalize": bool(config.get("normalize", False)), "frame_stack": stack}
 
 
 def _features(meta: dict, meta_path: Path):

@@ -326,6 +326,16 @@ def test_rl_zoo_trains_on_the_environment(tmp_path):
     policy = _load_user_policy(str(run / f"{EVAL_ID}.zip"), env)
     _, actions = rollout(policy, env, seed=0, steps=5)
     assert actions.shape[1] == 4
+    # The whole Zoo run directory too (raw observation, no normalisation, no stack).
+    agent = load_agent(run, env)
+    assert agent.features is None and agent.obs_mean is None and agent.frame_stack == 1
+    np.testing.assert_array_equal(rollout(agent, env, seed=0, steps=5)[1], actions)
+    # A Zoo run with VecFrameStack (frame_stack in config.yml) is refused, not misread.
+    config = run / EVAL_ID / "config.yml"
+    assert config.read_text().startswith("!!python/object/apply:collections.OrderedDict")
+    config.write_text(config.read_text() + "  - - frame_stack\n    - 4\n")
+    with pytest.raises(ValueError, match="frame_stack"):
+        load_agent(run, env)
 
 
 @pytest.mark.parametrize("algo, n", [("ppo", 4096), ("sac", 300), ("td3", 300)])
@@ -343,6 +353,14 @@ def test_rl_zoo_trains_with_our_hyperparameter_files_unmodified(algo, n, tmp_pat
                "-f", str(tmp_path / "logs"), "--exp-id", "1", "--no-render", "-n", "50",
                "--deterministic", cwd=REPO)
     assert "Loading" in out
+    # load_agent reads RL Zoo's own run (no metadata.json) as SB3 alone does.
+    assert not (run / "metadata.json").exists()
+    env = gym.make(EVAL_ID)
+    agent = load_agent(run, env)
+    assert agent.frame_stack == 4 and agent.padding == "reset"
+    ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
+    np.testing.assert_allclose(_episode_returns_sb3(run, algo, ENV_ID, [EVAL_SEED]), [ours],
+                               atol=1e-5)
 
 
 def _episode_returns_sb3(run_dir: Path, algo: str, env_id: str, seeds) -> list[float]:
