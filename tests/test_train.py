@@ -262,7 +262,8 @@ CORRUPTIONS = {
     "norm-truncated": ("vecnormalize.pkl", lambda d: _truncate(d / NORM)),
     "norm-not-vecnormalize": ("vecnormalize.pkl", lambda d: _foreign_pickle(d / NORM)),
     "norm-wrong-length": ("vecnormalize.pkl", lambda d: _wrong_length_pickle(d / NORM)),
-    "meta-missing": ("metadata.json", lambda d: (d / "metadata.json").unlink()),
+    "meta-missing": ("metadata.json", lambda d: [(d / "metadata.json").unlink(),
+                                                 (d / ENV_ID / "args.yml").unlink()]),
     "meta-garbage": ("metadata.json", lambda d: (d / "metadata.json").write_text("{oops")),
     "meta-truncated": ("metadata.json", lambda d: _truncate(d / "metadata.json")),
     "meta-not-a-dict": ("metadata.json", lambda d: (d / "metadata.json").write_text("[]")),
@@ -289,6 +290,14 @@ def _load_and_predict(run_dir):
     policy = load_agent(run_dir, env)
     obs, _ = env.reset(seed=0)
     policy.predict(obs)
+
+
+def test_without_metadata_a_run_is_read_as_rl_zoo_writes_it(ppo_run, tmp_path):
+    run_dir = _corrupt_copy(ppo_run, tmp_path / "run", lambda d: (d / "metadata.json").unlink())
+    env = gym.make(EVAL_ID)
+    _, expected = rollout(load_agent(ppo_run, env), env, seed=1, steps=20)
+    np.testing.assert_array_equal(rollout(load_agent(run_dir, env), env, seed=1, steps=20)[1],
+                                  expected)
 
 
 @pytest.mark.parametrize("case", list(CORRUPTIONS))
