@@ -11,6 +11,10 @@ the last observation, ``info["TimeLimit.truncated"]`` says whether the episode w
 the time limit), rewards are float32, infos a list of dicts.  Same seeds give the same
 observations, rewards, dones and infos as SB3's ``DummyVecEnv`` of single environments
 (tested).  This module imports stable-baselines3; ``import pkm_env`` does not import it.
+
+Measured with ``benchmarks/bench_sb3.py`` (8 copies of ``PKMTrackRandomError-v0``, one
+thread): stepping 44 k steps/s against ``DummyVecEnv``'s 21 k; PPO ``learn`` 3.5 k against
+3.2 k steps/s (its gradient updates dominate).
 """
 
 from __future__ import annotations
