@@ -49,8 +49,11 @@ def git_commit() -> str:
 
 
 def git_dirty() -> bool | None:
-    """True if tracked files differ from the commit, None when git cannot tell."""
-    status = _git("status", "--porcelain", "--untracked-files=no")
+    """True if tracked files outside ``results/`` differ from the commit, None when git cannot
+    tell.  ``results/`` holds outputs, not code: regenerating Table 1 there must not make the
+    figures and the leaderboard that follow it in the same session look uncommitted."""
+    status = _git("status", "--porcelain", "--untracked-files=no", "--", ":(top)",
+                  ":(top,exclude)results")
     return None if status is None else bool(status)
 
 

@@ -52,23 +52,6 @@ def snapshot(directory: Path) -> dict[str, bytes]:
             for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
-class CountingRunJob:
-    def __init__(self):
-        self.ran: list[str] = []
-        self._real = leaderboard.run_job
-
-    def __call__(self, job, *args, **kwargs):
-        self.ran.append(job.key)
-        return self._real(job, *args, **kwargs)
-
-
-@pytest.fixture
-def counting(monkeypatch):
-    counter = CountingRunJob()
-    monkeypatch.setattr(leaderboard, "run_job", counter)
-    return counter
-
-
 @pytest.fixture(scope="module")
 def agents_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("no_agents")

@@ -71,3 +71,28 @@ def test_save_figure_atomic(tmp_path):
     plt.close(fig)
     assert (tmp_path / "f.png").read_bytes()[:8] == PNG_MAGIC
     assert [p.name for p in tmp_path.iterdir()] == ["f.png"]
+
+
+def test_git_dirty_ignores_results_but_not_code(tmp_path, monkeypatch):
+    """Provenance's dirty flag speaks of the code: an output rewritten under results/ leaves a
+    committed tree clean, a changed source file does not."""
+    import subprocess
+
+    from experiments import provenance
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    (tmp_path / "results").mkdir()
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "results" / "table1.json").write_text("{}\n")
+    (tmp_path / "pkg" / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    monkeypatch.setattr(provenance, "_REPO", tmp_path / "pkg")
+    assert provenance.git_dirty() is False
+    (tmp_path / "results" / "table1.json").write_text('{"new": 1}\n')
+    assert provenance.git_dirty() is False
+    (tmp_path / "pkg" / "code.py").write_text("x = 2\n")
+    assert provenance.git_dirty() is True

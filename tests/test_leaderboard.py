@@ -77,26 +77,6 @@ def deterministic_view(board: dict) -> dict:
     }
 
 
-class CountingRunJob:
-    """Stands in for ``leaderboard.run_job`` (``--workers 1`` runs it in-process) and keeps
-    the keys of the jobs that actually ran."""
-
-    def __init__(self):
-        self.ran: list[str] = []
-        self._real = leaderboard.run_job
-
-    def __call__(self, job, *args, **kwargs):
-        self.ran.append(job.key)
-        return self._real(job, *args, **kwargs)
-
-
-@pytest.fixture
-def counting(monkeypatch):
-    counter = CountingRunJob()
-    monkeypatch.setattr(leaderboard, "run_job", counter)
-    return counter
-
-
 def zero_torque_oracle(seed: int) -> dict:
     """The ``zero`` entry's episode computed without ``experiments``: a bare Gymnasium loop."""
     env = gym.make("PKMTrack-v0")
