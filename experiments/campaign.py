@@ -414,17 +414,28 @@ def key_path(key: str) -> PurePosixPath:
     return PurePosixPath(*(special.get(part, part) for part in parts))
 
 
-class JsonStore:
-    """One JSON file per job, ``<root>/<key>.json``, written atomically."""
+class PathStore:
+    """A store with one file or folder per job below ``root`` (subclasses say which:
+    :meth:`path`, :meth:`load`, :meth:`save`, :meth:`discard_partial`)."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
 
-    def path(self, job) -> Path:
-        return self.root / f"{key_path(job.key)}.json"
+    def path(self, job) -> Path:  # pragma: no cover - abstract
+        raise NotImplementedError
 
     def where(self, job) -> str:
         return str(self.path(job))
+
+    def set_aside(self, job) -> str:
+        return str(set_aside(self.path(job)))
+
+
+class JsonStore(PathStore):
+    """One JSON file per job, ``<root>/<key>.json``, written atomically."""
+
+    def path(self, job) -> Path:
+        return self.root / f"{key_path(job.key)}.json"
 
     def load(self, job):
         path = self.path(job)
@@ -444,9 +455,6 @@ class JsonStore:
         from experiments.evaluation import write_json_atomic
 
         write_json_atomic(self.path(job), record)
-
-    def set_aside(self, job) -> str:
-        return str(set_aside(self.path(job)))
 
     def discard_partial(self, job) -> None:
         """Delete the temporaries a killed writer left for this job's record (the

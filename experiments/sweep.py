@@ -139,18 +139,12 @@ def check_run(job: TrainJob, record) -> None:
         raise ValueError(f"run {job.key}: final_eval mean_return {value!r} is not finite")
 
 
-class RunDirStore:
+class RunDirStore(campaign.PathStore):
     """Run directories under ``root``: ``<root>/<key>/``, written atomically (staged, then
     renamed into place)."""
 
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
-
     def path(self, job) -> Path:
         return self.root / campaign.key_path(job.key)
-
-    def where(self, job) -> str:
-        return str(self.path(job))
 
     def load(self, job):
         path = self.path(job)
@@ -160,9 +154,6 @@ class RunDirStore:
             raise ValueError(f"{path} is not a directory")
         return {"key": job.key, "files": {p.relative_to(path).as_posix(): p.read_bytes()
                                           for p in sorted(path.rglob("*")) if p.is_file()}}
-
-    def set_aside(self, job) -> str:
-        return str(campaign.set_aside(self.path(job)))
 
     def discard_partial(self, job) -> None:
         """Delete staging directories a killed driver left for this run (never a run)."""
