@@ -414,16 +414,24 @@ def test_rl_zoo_enjoy_replays_our_run(sac_run):
     assert re.search(r"Mean reward: [0-9.]+", out), out[-1000:]
 
 
-def test_committed_agents_in_the_earlier_format_still_load():
-    """The 12 agents in results/agents (model.zip + normalization.json, VecFrameStack
-    padding) load and act until they are retrained."""
+def test_committed_agents_load_in_either_format():
+    """The committed agents — 4 algorithms x 3 training seeds, the ones not yet retrained in
+    the earlier format (model.zip + normalization.json, VecFrameStack padding), the retrained
+    ones in RL Zoo's layout — are all found by the leaderboard, load and act."""
+    from experiments.leaderboard import discover_agents
+
     env = gym.make(EVAL_ID)
-    runs = sorted((REPO / "results" / "agents").glob("*/seed*"))
-    assert len(runs) == 12
+    found = discover_agents(REPO / "results" / "agents")
+    assert sorted(found) == ["ppo", "residual", "sac", "td3"]
+    assert all(len(runs) == 3 for runs in found.values()), found
+    earlier = set(sorted((REPO / "results" / "agents").glob("*/seed*")))
     obs, _ = env.reset(seed=0)
-    for run in runs:
+    for run in (run for runs in found.values() for run in runs):
         agent = load_agent(run, env)
-        assert agent.padding == "zero" and agent.features is None
+        if run in earlier:
+            assert agent.padding == "zero" and agent.features is None, run
+        else:
+            assert (run / f"{run.name.rsplit('_', 1)[0]}.zip").is_file(), run
         action, _ = agent.predict(obs, episode_start=np.array([True]))
         assert action.shape == (4,) and np.all(np.abs(action) <= 1), run
 
