@@ -320,6 +320,8 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     if timesteps is None:  # RL Zoo writes it as a float (!!float 3e5)
         timesteps = _positive_int(int(float(hp["n_timesteps"])), "n_timesteps of the yml")
     kwargs = sb3_kwargs(hp)  # validates before anything is built
+    # The tree the run is trained from: a commit made while it trains must not be credited.
+    started_from = provenance()
     import stable_baselines3 as sb3
     import torch
 
@@ -372,7 +374,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
             "frame_stack": frame_stack,
             "observation": "tracking_error" if env_id in ERROR_IDS else "raw",
             "mpc": RESIDUAL_MPC if algo == "residual" else None,
-            "env_kwargs": env_kwargs, **provenance(), "final_eval": curve.rows[-1],
+            "env_kwargs": env_kwargs, **started_from, "final_eval": curve.rows[-1],
         }
         write_json_atomic(staging / "metadata.json", meta)
         _replace_directory(staging, run_dir, overwrite)

@@ -452,6 +452,27 @@ def test_overwrite_replaces_a_run_only_when_asked(tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+def test_provenance_is_the_tree_training_started_from(tmp_path, monkeypatch):
+    """A commit (or an edit) made while a run trains is not credited to it: the metadata
+    records the git state read before training."""
+    import experiments.train as train_module
+
+    state = {"git_commit": "0" * 40, "git_dirty": False}
+    monkeypatch.setattr(train_module, "provenance", lambda: dict(state))
+    evaluate = train_module._CurveCallback.evaluate
+
+    def evaluate_then_commit(self, model, timesteps):
+        evaluate(self, model, timesteps)
+        state.update(git_commit="1" * 40, git_dirty=True)
+
+    monkeypatch.setattr(train_module._CurveCallback, "evaluate", evaluate_then_commit)
+    run = train("sac", ENV_ID, seed=0, timesteps=48, out=tmp_path, eval_freq=16,
+                eval_episodes=1, progress=False)
+    meta = json.loads((run / "metadata.json").read_text())
+    assert state["git_commit"] == "1" * 40  # the tree did change during training
+    assert meta["git_commit"] == "0" * 40 and meta["git_dirty"] is False
+
+
 def test_leaderboard_discovers_both_layouts(tmp_path):
     from experiments.leaderboard import discover_agents
 
