@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
-from experiments.leaderboard import (AGENT_NAMES, REFERENCE, discover_agents, family)
+from experiments.leaderboard import AGENT_NAMES, REFERENCE, discover_agents, family
 from experiments.stats import stratified_bootstrap
 
 #: The paper's Exp. 1 configuration (positional MPC, point estimate) on the leaderboard.
@@ -75,9 +75,10 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]], seed: int = 0) -> dic
     common = sorted(set.intersection(*(set(s.tolist()) for s, _ in curves)))
     if not common:
         raise ValueError("the runs share no evaluation step")
-    per_run = np.array([[dict(zip(s.tolist(), r.tolist()))[t] for t in common]
+    per_run = np.array([[dict(zip(s.tolist(), r.tolist(), strict=True))[t] for t in common]
                         for s, r in curves])
-    lo, hi = zip(*(stratified_bootstrap(per_run[:, j], seed=seed) for j in range(len(common))))
+    lo, hi = zip(*(stratified_bootstrap(per_run[:, j], seed=seed) for j in range(len(common))),
+                 strict=True)
     return {"timesteps": common, "mean": per_run.mean(axis=0).tolist(),
             "ci_low": list(lo), "ci_high": list(hi), "per_run": per_run.tolist()}
 
@@ -154,7 +155,8 @@ def write(curves: dict, lines: dict, out: Path) -> list[Path]:
     targets = [out / n for n in names]
     with atomic_outputs(*targets) as temps:
         figures = [(_figure({a: c}, lines, f"{AGENT_NAMES.get(a, a)}: learning curve on the "
-                            "paper reference"), t) for (a, c), t in zip(curves.items(), temps)]
+                            "paper reference"), t)
+                   for (a, c), t in zip(curves.items(), temps, strict=False)]
         figures.append((_figure(curves, lines, "Learning curves on the paper reference"),
                         temps[len(curves)]))
         for fig, tmp in figures:
