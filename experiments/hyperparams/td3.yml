@@ -4,13 +4,14 @@
 # Start: RL Zoo's tuned ReacherBulletEnv-v0 (its pybullet defaults: lr 7e-4, batch 256,
 # buffer 2e5, learning_starts 1e4, normal action noise, train_freq 1 / gradient_steps 1).
 # Changed:
-# - gamma 0.95 (Zoo: 0.98), as for PPO and SAC.
+# - gamma 0.9 (Zoo: 0.98): taken over from the SAC search (experiments/hyperparams/search,
+#   results/agents/README.md), where 0.9 beat 0.95 and 0.98 at every learning rate tried;
+#   not searched for TD3 itself.
 # - noise_std 0.05 (Zoo: 0.1): 10 % of the torque limit is several times the useful torque
 #   and throws the platform out of the workspace; the old raw-observation runs used 0.02.
 # - buffer_size 3e5 = the campaign budget; net_arch 64x64 (Zoo: 400x300), as for SAC: TD3
 #   learns at 229 steps/s here with 64x64, 115 steps/s with 256x256.
 # - normalize observations only; no frame_stack key (see ppo.yml).
-# Not searched yet.
 default: &default
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
@@ -21,7 +22,7 @@ default: &default
   buffer_size: 300000
   batch_size: 256
   learning_starts: 10000
-  gamma: 0.95
+  gamma: 0.9
   train_freq: 1
   gradient_steps: 1
   policy_kwargs: "dict(net_arch=[64, 64])"
