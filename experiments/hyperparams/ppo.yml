@@ -4,17 +4,19 @@
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/ppo.yml
 # Start: RL Zoo's tuned ReacherBulletEnv-v0 (a two-link arm reaching a target, the Zoo's
 # closest task: n_envs 8, n_steps 512, normalize, gSDE with sde_sample_freq 4, log_std_init
-# below 0) and Pendulum-v1 (n_epochs 10, gae_lambda 0.95, lr 1e-3, clip 0.2).  Changed:
-# - gamma 0.95 (Zoo: 0.99 / 0.9): the preview covers 10 steps and an error persists a few
-#   tens of steps, so a ~20-step horizon sees the consequence of a torque.
+# below 0) and Pendulum-v1 (n_epochs 10, gae_lambda 0.95, clip 0.2).  Changed:
+# - gamma 0.9 (Zoo: 0.99 / 0.9): the preview covers 10 steps and an error persists a few
+#   tens of steps, so a ~10-step horizon sees the consequence of a torque.
+# - learning_rate 3e-4 (Zoo Pendulum: 1e-3).
 # - normalize observations only: rewards are already in [0, 1].
 # - log_std_init -2: useful torques are a few per cent of the limit.
 # - net_arch 64x64 (Zoo Reacher: 256x256) keeps the CPU update fast.
 # - no frame_stack key: RL Zoo would apply it as VecFrameStack outside VecNormalize; the
 #   *Error-v0 ids stack inside the env (`--env-kwargs frame_stack:8` to change it).
-# Evidence (issue 10, this observation, these settings, PKMTrackRandom evaluated on paper):
-# 0.48-0.52 mm mean true RMSE after 2e5 steps, 0.39-0.44 mm after 1e6, no terminations.
-# Not searched further yet: the campaign budget is 2e6 steps per seed.
+# Searched (experiments/hyperparams/search/ppo_lr_gamma.yml, 2e5 steps, seed 0, final mean
+# true RMSE on the paper reference; table in results/agents/README.md): lr 3e-4 / 1e-3 x
+# gamma 0.9 / 0.95 gave 0.552 / 0.823 (gamma 0.9) and 0.613 / 0.946 mm (gamma 0.95); the
+# first PPO campaign (lr 1e-3, gamma 0.95) plateaued at ~0.9 from ~3e5 steps to 2e6.
 default: &default
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
@@ -23,10 +25,10 @@ default: &default
   n_steps: 512
   batch_size: 128
   gae_lambda: 0.95
-  gamma: 0.95
+  gamma: 0.9
   n_epochs: 10
   ent_coef: 0.0
-  learning_rate: !!float 1e-3
+  learning_rate: !!float 3e-4
   clip_range: 0.2
   use_sde: True
   sde_sample_freq: 4

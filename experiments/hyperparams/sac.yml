@@ -4,7 +4,7 @@
 # Start: RL Zoo's tuned ReacherBulletEnv-v0 (its pybullet defaults: lr 7.3e-4, batch 256,
 # ent_coef auto, tau 0.02, train_freq 8 / gradient_steps 8, learning_starts 1e4, gSDE with
 # log_std_init -3).  Changed:
-# - gamma 0.95 (Zoo: 0.98), as for PPO: short-horizon tracking.
+# - gamma 0.9 (Zoo: 0.98) and learning_rate 3e-4 (Zoo: 7.3e-4): the search below.
 # - buffer_size 3e5 = the whole campaign budget (Zoo: 3e5 too).
 # - normalize observations only (VecNormalize outside; the frame stack is inside the env, so
 #   the replay buffer stores the stacked, un-normalised observation: RL Zoo's own order).
@@ -12,17 +12,22 @@
 #   learns at 156 steps/s with 64x64 and 68 steps/s with 256x256; 3e5 steps x 3 seeds must
 #   fit a session.  PPO reached 0.4 mm with 64x64 (ppo.yml).
 # - no frame_stack key (see ppo.yml).
-# Evidence (issue 10): 1.86 mm after 3e4 steps with this observation.  Not searched yet.
+# Searched (experiments/hyperparams/search/sac_*.yml, 3e4 steps, final mean true RMSE on the
+# paper reference in mm; table in results/agents/README.md):
+#   lr 3e-4 / 7.3e-4 / 1.5e-3 at gamma 0.9: 1.04 / 1.57 / 1.61; gamma 0.95: 2.76 / 1.89 /
+#   1.97; gamma 0.98: 3.10 / 2.49 / 6.43 (seed 0).  gamma 0.8 (lr 3e-4, seed 1): 2.20 against
+#   1.36 for gamma 0.9 on the same seed.  256x256 at the winner: 3.57 (seed 0) and 2x slower.
+#   Winner: lr 3e-4, gamma 0.9, 64x64.
 default: &default
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
   normalize: "dict(norm_obs=True, norm_reward=False)"
-  learning_rate: !!float 7.3e-4
+  learning_rate: !!float 3e-4
   buffer_size: 300000
   batch_size: 256
   ent_coef: 'auto'
   learning_starts: 10000
-  gamma: 0.95
+  gamma: 0.9
   tau: 0.02
   train_freq: 8
   gradient_steps: 8
