@@ -12,7 +12,9 @@ evaluation seeds that no training run uses:
 
 Every episode is one record, written atomically under ``<out>/leaderboard_runs/`` after
 :func:`validate_record` accepted it; a run that is interrupted resumes from the valid records
-on disk (an invalid one is reported, moved aside and re-run).  The summary goes to
+on disk (an invalid one is reported, moved aside and re-run; an agent's records are
+forgotten and re-run when its run folder's files changed, :func:`forget_retrained_agents`).
+The summary goes to
 ``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the mean
 true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
 complete.  ``<out>`` is ``results/user/leaderboard`` unless given: a default run never
@@ -36,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import glob
 import hashlib
 import importlib
 import inspect
@@ -56,7 +59,7 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from experiments import campaign
 from experiments.evaluation import episode_metrics, run_episode
-from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
+from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic, write_text_atomic
 from experiments.provenance import metadata
 from experiments.stats import iqm, stratified_bootstrap
 
@@ -243,6 +246,38 @@ def _make_policy(job: Job, env, agent_dir: Path):
     from controllers.agents import load_agent
 
     return load_agent(agent_dir / job.entry / job.variant, env)
+
+
+def agent_digest(run_dir: Path) -> str:
+    """12 hex digits of SHA-256 over every file of an agent's run directory (names and bytes):
+    what its cached records were computed from."""
+    h = hashlib.sha256()
+    for path in sorted(p for p in Path(run_dir).rglob("*") if p.is_file()):
+        h.update(path.relative_to(run_dir).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def forget_retrained_agents(jobs: list[Job], runs_dir: Path, agent_dir: Path) -> list[str]:
+    """Delete the cached records of every agent run whose files changed since its records
+    were made (retrained into the same folder), so that they are run again; returns the runs
+    (``entry/variant``) that were forgotten.
+
+    ``<runs_dir>/<entry>/<variant>.digest`` holds :func:`agent_digest` of the run the records
+    belong to; records without one (older boards) count as stale too.
+    """
+    forgotten = []
+    for entry, variant in sorted({(j.entry, j.variant) for j in jobs if j.entry in AGENT_NAMES}):
+        digest = agent_digest(agent_dir / entry / variant)
+        stamp = runs_dir / entry / f"{variant}.digest"
+        if stamp.is_file() and stamp.read_text().strip() == digest:
+            continue
+        stale = sorted((runs_dir / entry).glob(f"*/{glob.escape(variant)}-*.json"))
+        for path in stale:
+            path.unlink()
+        if stale:
+            forgotten.append(f"{entry}/{variant}")
+        write_text_atomic(stamp, digest + "\n")
+    return forgotten
 
 
 # ----------------------------------------------------------------------------- records
@@ -1010,6 +1045,9 @@ def main(argv=None) -> int:
                 path = runs_dir / f"{job.key}.json"
                 if path.is_file():
                     path.unlink()
+    for run in forget_retrained_agents(jobs, runs_dir, args.agents):
+        print(f"{run}: the run changed since its records were made; evaluating it again",
+              file=sys.stderr)
     try:
         records = run_jobs(jobs, runs_dir, args.agents, progress=not args.no_progress,
                            **execution)

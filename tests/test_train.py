@@ -414,26 +414,45 @@ def test_rl_zoo_enjoy_replays_our_run(sac_run):
     assert re.search(r"Mean reward: [0-9.]+", out), out[-1000:]
 
 
-def test_committed_agents_load_in_either_format():
-    """The committed agents — 4 algorithms x 3 training seeds, the ones not yet retrained in
-    the earlier format (model.zip + normalization.json, VecFrameStack padding), the retrained
-    ones in RL Zoo's layout — are all found by the leaderboard, load and act."""
+def test_committed_agents_load_in_every_tool():
+    """The committed agents — 4 algorithms x 3 training seeds in RL Zoo's layout, trained
+    from a clean commit — are all found by the leaderboard and load through load_agent; the
+    pure learners give the same episode in SB3 alone."""
     from experiments.leaderboard import discover_agents
 
     env = gym.make(EVAL_ID)
     found = discover_agents(REPO / "results" / "agents")
     assert sorted(found) == ["ppo", "residual", "sac", "td3"]
     assert all(len(runs) == 3 for runs in found.values()), found
-    earlier = set(sorted((REPO / "results" / "agents").glob("*/seed*")))
-    obs, _ = env.reset(seed=0)
-    for run in (run for runs in found.values() for run in runs):
-        agent = load_agent(run, env)
-        if run in earlier:
-            assert agent.padding == "zero" and agent.features is None, run
-        else:
-            assert (run / f"{run.name.rsplit('_', 1)[0]}.zip").is_file(), run
-        action, _ = agent.predict(obs, episode_start=np.array([True]))
-        assert action.shape == (4,) and np.all(np.abs(action) <= 1), run
+    for algo, runs in found.items():
+        for run in runs:
+            env_id = run.name.rsplit("_", 1)[0]
+            assert (run / f"{env_id}.zip").is_file(), run
+            meta = json.loads((run / "metadata.json").read_text())
+            assert meta["git_dirty"] is False and "dirty" not in meta["git_commit"], run
+            agent = load_agent(run, env)
+            ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
+            if algo != "residual":  # the residual agent needs its MPC: load_agent only
+                assert _episode_returns_sb3(run, algo, env_id, [EVAL_SEED]) == \
+                    pytest.approx([ours], abs=1e-5), run
+
+
+def test_agents_of_release_0_1_still_load_and_act_as_trained():
+    """The 0.1 format (model.zip + normalization.json, raw observation stacked as SB3's
+    VecFrameStack) — a TD3 agent of release 0.1 kept in tests/data — loads through
+    load_agent and reproduces the final evaluation recorded when it was trained (paper
+    reference, evaluation seeds 900 000+; the kernels changed in the last bits since)."""
+    run = REPO / "tests" / "data" / "agents-0.1" / "td3" / "seed0"
+    recorded = json.loads((run / "metadata.json").read_text())["final_eval"]
+    env = gym.make(EVAL_ID)
+    agent = load_agent(run, env)
+    assert agent.padding == "zero" and agent.features is None
+    runs = [episode_metrics(run_episode(env, agent, EVAL_SEED + k)) for k in range(2)]
+    assert np.mean([r["length"] for r in runs]) == recorded["mean_length"]
+    assert np.mean([r["return"] for r in runs]) == pytest.approx(recorded["mean_return"],
+                                                                  rel=2e-3)
+    assert 1e3 * np.mean([r["rmse_true"] for r in runs]) == pytest.approx(
+        recorded["mean_rmse_true_mm"], rel=0.05)
 
 
 def test_overwrite_replaces_a_run_only_when_asked(tmp_path):
@@ -471,6 +490,37 @@ def test_provenance_is_the_tree_training_started_from(tmp_path, monkeypatch):
     meta = json.loads((run / "metadata.json").read_text())
     assert state["git_commit"] == "1" * 40  # the tree did change during training
     assert meta["git_commit"] == "0" * 40 and meta["git_dirty"] is False
+
+
+def test_leaderboard_evaluates_an_agent_retrained_into_the_same_folder_again(
+        sac_run, sac_unstacked_run, tmp_path, capsys):
+    """A cached record belongs to the run it was computed from: after the run folder is
+    replaced by another agent, the board shows the new agent's numbers, not the cache's."""
+    from experiments import leaderboard
+
+    agents, out = tmp_path / "agents", tmp_path / "board"
+    folder = agents / "sac" / sac_run.name
+
+    def board_rmse():
+        assert leaderboard.main(["--out", str(out), "--agents", str(agents), "--tracks",
+                                 "paper", "--episodes", "1", "--entries", "sac",
+                                 "--no-progress"]) == 0
+        board = json.loads((out / "leaderboard.json").read_text())
+        return board["tracks"]["paper"]["sac"]["rmse_true_mm"]
+
+    shutil.copytree(sac_run, folder)
+    first = board_rmse()
+    assert board_rmse() == first  # unchanged run: served from the cache
+    assert "evaluating it again" not in capsys.readouterr().err
+    shutil.rmtree(folder)
+    shutil.copytree(sac_unstacked_run, folder)  # "retrained" into the same folder
+    second = board_rmse()
+    env = gym.make(EVAL_ID)
+    direct = episode_metrics(run_episode(env, load_agent(folder, env),
+                                         leaderboard.TRACKS["paper"][2]))
+    assert second != first
+    assert second == pytest.approx((1e3 * np.asarray(direct["rmse_true"])).tolist())
+    assert f"sac/{sac_run.name}" in capsys.readouterr().err
 
 
 def test_leaderboard_discovers_both_layouts(tmp_path):
