@@ -14,9 +14,8 @@ Every episode is one record, written atomically under ``<out>/leaderboard_runs/`
 :func:`validate_record` accepted it; a run that is interrupted resumes from the valid records
 on disk (an invalid one is reported, moved aside and re-run; an agent's records are
 forgotten and re-run when its run folder's files changed, :func:`forget_retrained_agents`).
-The summary goes to
-``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per track, sorted by the mean
-true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
+The summary goes to ``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per
+track, sorted by the mean true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
 complete.  ``<out>`` is ``results/user/leaderboard`` unless given: a default run never
 replaces the committed board; ``--out results`` regenerates it.  ``--check`` recomputes a
 subset of the episodes, every summary and the Markdown of the committed board (``results``
