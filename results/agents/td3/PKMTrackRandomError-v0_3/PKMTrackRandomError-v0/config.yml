@@ -1,0 +1,27 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 300000
+  - - gamma
+    - 0.9
+  - - gradient_steps
+    - 1
+  - - learning_rate
+    - 0.0007
+  - - learning_starts
+    - 10000
+  - - n_timesteps
+    - 300000
+  - - noise_std
+    - 0.05
+  - - noise_type
+    - normal
+  - - normalize
+    - dict(norm_obs=True, norm_reward=False)
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=[64, 64])
+  - - train_freq
+    - 1
