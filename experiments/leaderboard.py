@@ -15,11 +15,12 @@ Every episode is one record, written atomically under ``<out>/leaderboard_runs/`
 on disk (an invalid one is reported, moved aside and re-run; an agent's records are
 forgotten and re-run when its run folder's files changed, :func:`forget_retrained_agents`).
 The summary goes to ``<out>/leaderboard.json``, ``<out>/leaderboard.md`` (one table per
-track, sorted by the mean true RMSE) and ``<out>/leaderboard.png``, renamed into place together once all three are
-complete.  ``<out>`` is ``results/user/leaderboard`` unless given: a default run never
-replaces the committed board; ``--out results`` regenerates it.  ``--check`` recomputes a
-subset of the episodes, every summary and the Markdown of the committed board (``results``
-unless ``--out``), and exits 1 with a readable diff when anything disagrees.
+track, sorted by the mean true RMSE) and ``<out>/leaderboard.png``, renamed into place
+together once all three are complete.  ``<out>`` is ``results/user/leaderboard`` unless
+given: a default run never replaces the committed board; ``--out results`` regenerates it.
+``--check`` recomputes a subset of the episodes, every summary and the Markdown of the
+committed board (``results`` unless ``--out``), and exits 1 with a readable diff when
+anything disagrees.
 
 ``--policy package.module:factory`` evaluates only the user's policy (``factory(env,
 **kwargs)`` with ``--policy-kwargs``), beside the reference row copied from the committed
@@ -168,9 +169,15 @@ class Job:
 
 def discover_agents(agent_dir: Path) -> dict[str, list[Path]]:
     """Committed agents by algorithm: run directories ``<agent_dir>/<algo>/<env>_<n>/`` (RL
-    Zoo's layout, ``experiments.train``) or ``<agent_dir>/<algo>/seed<k>/`` (earlier runs)."""
+    Zoo's layout, ``experiments.train``) or ``<agent_dir>/<algo>/seed<k>/`` (earlier runs).
+
+    Raises ``ValueError`` if ``<agent_dir>/<algo>`` is itself a run (copied one level too
+    high), which would otherwise be silently left out."""
     found: dict[str, list[Path]] = {}
     for algo in AGENT_NAMES:
+        if (agent_dir / algo / "metadata.json").is_file() or any((agent_dir / algo).glob("*.zip")):
+            raise ValueError(f"{agent_dir / algo} holds a run's files itself: a run goes in a "
+                             f"folder of its own, {agent_dir / algo}/<env>_<seed + 1>/")
         runs = sorted(p for p in (agent_dir / algo).glob("[!.]*") if p.is_dir() and (
             re.fullmatch(r"seed\d+", p.name) or re.fullmatch(r".+_\d+", p.name)))
         if runs:

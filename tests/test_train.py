@@ -523,6 +523,14 @@ def test_leaderboard_evaluates_an_agent_retrained_into_the_same_folder_again(
     assert f"sac/{sac_run.name}" in capsys.readouterr().err
 
 
+def test_a_run_copied_one_level_too_high_is_an_error(sac_run, tmp_path):
+    from experiments.leaderboard import discover_agents
+
+    shutil.copytree(sac_run, tmp_path / "sac")  # agents/sac/<files> instead of agents/sac/<run>/
+    with pytest.raises(ValueError, match="a run goes in a folder of its own"):
+        discover_agents(tmp_path)
+
+
 def test_leaderboard_discovers_both_layouts(tmp_path):
     from experiments.leaderboard import discover_agents
 
