@@ -2,7 +2,7 @@
 - - - algo
     - ppo
   - - conf_file
-    - /work/main/experiments/hyperparams/ppo.yml
+    - /work/wt-sac/experiments/hyperparams/ppo.yml
   - - device
     - cpu
   - - env

@@ -8,9 +8,9 @@
   - - gae_lambda
     - 0.95
   - - gamma
-    - 0.95
+    - 0.9
   - - learning_rate
-    - 0.001
+    - 0.0003
   - - n_envs
     - 8
   - - n_epochs
