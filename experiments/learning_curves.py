@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import sys
 from pathlib import Path
 
@@ -196,7 +195,7 @@ def main(argv=None) -> int:
         print(f"{algo:9s} {len(c['per_run'])} runs, final mean true RMSE {final:.3f} "
               f"[{c['ci_low'][-1]:.3f}, {c['ci_high'][-1]:.3f}] at {c['timesteps'][-1]} steps")
     for label, y in lines.items():
-        print(f"{label}: {y:.3f}" if math.isfinite(y) else label)
+        print(f"{label}: {y:.3f}")
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
