@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from controllers.policies import MPCPolicy, nominal_model_of
+from controllers.policies import MPCPolicy, _episode_starts, nominal_model_of
 from pkm_env.validation import rows
 
 __all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC"]
@@ -149,7 +149,12 @@ class AgentPolicy:
         if self.residual is not None:
             mpc, scale = self.residual
             base, _ = mpc.predict(batch, episode_start=episode_start)
-        seen = batch if self.features is None else self.features(batch)
+        if self.features is None:
+            seen = batch
+        elif getattr(self.features, "stateful", False):  # an observer: one filter per row
+            seen = self.features(batch, _episode_starts(episode_start, len(batch)))
+        else:
+            seen = self.features(batch)
         agent_obs = seen if self.residual is None else np.concatenate([seen, base], axis=1)
         stacked = self._stacked(agent_obs.astype(np.float32), episode_start)
         action, _ = self.model.predict(self._normalize(stacked), deterministic=deterministic)
@@ -351,22 +356,40 @@ def _zoo_metadata(run_dir: Path):
         "normalize": bool(config.get("normalize", False)), "frame_stack": stack}
 
 
-def _features(meta: dict, meta_path: Path):
-    """The training env's :class:`TrackingErrorFeatures` (None for a raw-observation id)."""
+def observation_features(env_id: str, env_kwargs: dict | None = None):
+    """What an agent trained on ``env_id`` sees, as a transform of the raw observation:
+    ``None`` (a raw-observation id), :class:`pkm_env.wrappers.TrackingErrorFeatures`
+    (``*Error-v0``) or a fresh :class:`controllers.observer.FilterObserver` (``*Filtered-v0``,
+    stateful: it takes ``episode_start``).  ``env_kwargs`` are the training env's; the
+    wrapper's own (``frame_stack``, ``filter``) are not passed to the raw environment."""
+    from controllers.observer import FILTERED_IDS, FilterObserver, ObserverLayout
     from pkm_env.wrappers import ERROR_IDS, TrackingErrorFeatures
 
-    env_id = meta.get("env_id")
-    if env_id not in ERROR_IDS:
-        return None
-    kwargs = {k: v for k, v in (meta.get("env_kwargs") or {}).items() if k != "frame_stack"}
-    try:
+    kwargs = dict(env_kwargs or {})
+    if env_id in ERROR_IDS:
+        kwargs.pop("frame_stack", None)
         probe = gym.make(ERROR_IDS[env_id], **kwargs)
+        features = TrackingErrorFeatures.from_env(probe)
+    elif env_id in FILTERED_IDS:
+        observer_filter = kwargs.pop("filter", "set")
+        probe = gym.make(FILTERED_IDS[env_id], **kwargs)
+        features = FilterObserver(probe.unwrapped.nominal_model, ObserverLayout.from_env(probe),
+                                  observer_filter)
+    else:
+        return None
+    probe.close()
+    return features
+
+
+def _features(meta: dict, meta_path: Path):
+    """The training env's observation transform (None for a raw-observation id)."""
+    env_id = meta.get("env_id")
+    kwargs = meta.get("env_kwargs") or {}
+    try:
+        return observation_features(env_id, kwargs)
     except Exception as exc:  # noqa: BLE001 - any failure means the fields are bad
         raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
                          f"({env_id!r}, {kwargs!r}) do not make an environment: {exc}") from exc
-    features = TrackingErrorFeatures.from_env(probe)
-    probe.close()
-    return features
 
 
 def _vecnormalize_stats(path: Path, size: int):

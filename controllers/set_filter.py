@@ -28,7 +28,7 @@ _EPS = np.finfo(float).eps
 # rounding in [A B][c; u], |A| rad and c' -/+ rad' is below ~12 eps of |A||c| + |B||u| + rad'
 # for nx + nu <= 10, so a 32 eps widening keeps the box sound in floating point and a true
 # state sitting on a face is never lost to round-off.
-_GUARD = 32.0 * _EPS
+ROUNDING_GUARD = 32.0 * _EPS
 # HiGHS defaults to 1e-7 feasibility tolerances; the LPs below are posed in coordinates
 # normalised to the box and to the noise bound, so 1e-10 is a relative accuracy.
 _HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
@@ -208,7 +208,7 @@ class UniformSetFilter:
         self._ny = ny
         self._vel_idx = nx // 2 + np.arange(ny)
         self._lo, self._hi = box(lower, upper, nx)
-        self._rho_g = self._rho * (1.0 + _GUARD)
+        self._rho_g = self._rho * (1.0 + ROUNDING_GUARD)
         self.inconsistencies = 0
 
     # ------------------------------------------------------------------ properties
@@ -295,12 +295,13 @@ class UniformSetFilter:
         cn = np.dot(M, v)
         cn *= 0.5
         # Weights of |[A B]|: the radius |A| rad of eq. (16) plus the round-off bound
-        # _GUARD (|A||c| + |B||u|); the (1 + _GUARD) factor covers round-off relative to rad'.
+        # ROUNDING_GUARD (|A||c| + |B||u|); the (1 + ROUNDING_GUARD) factor covers round-off
+        # relative to rad'.
         w = np.abs(v)
-        w *= _GUARD
+        w *= ROUNDING_GUARD
         w[:nx] += hi - lo
         radn = np.dot(np.abs(M), w)
-        radn *= 0.5 * (1.0 + _GUARD)
+        radn *= 0.5 * (1.0 + ROUNDING_GUARD)
         radn += self._rho_g
         # radn is a sum of non-negative terms that include |A|, |B| and |u|, so its sum is
         # finite iff A, B, u are finite and nothing overflowed: one check instead of three.
@@ -333,7 +334,7 @@ class UniformSetFilter:
             raise ValueError(f"y must have shape ({ny},), got {y.shape}")
         vrec = -1.0 if self._vrec is None else self._vrec
         status = _kernels.filter_update(self._lo, self._hi, A, B, u, y, self._r, self._rho_g,
-                                        _GUARD, vrec)
+                                        ROUNDING_GUARD, vrec)
         if status == 1:
             self.inconsistencies += 1
         elif status == 2:

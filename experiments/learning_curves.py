@@ -36,7 +36,10 @@ EXP1 = "mpc-positional-point"
 #: Pure learners should come within this factor of Exp. 1 (issue 10's target).
 TARGET_FACTOR = 1.5
 #: Curve columns read from ``learning_curve.csv``.
-STEPS, RMSE = "timesteps", "mean_rmse_true_mm"
+STEPS, RMSE = "timesteps", "rmse_true_scaled"
+#: The column of runs trained before the scaled metric (the mean of mm, mm and mrad): read
+#: only when a run lacks ``RMSE``, until every committed run has been retrained.
+LEGACY_RMSE = "mean_rmse_true_mm"
 
 
 def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -52,12 +55,13 @@ def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{path}: cannot read it: {exc}") from exc
     if not rows:
         raise ValueError(f"{path}: no evaluation rows")
-    missing = {STEPS, RMSE} - set(rows[0])
+    column = RMSE if RMSE in rows[0] else LEGACY_RMSE
+    missing = {STEPS, column} - set(rows[0])
     if missing:
         raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
     try:
         steps = np.array([int(float(r[STEPS])) for r in rows])
-        rmse = np.array([float(r[RMSE]) for r in rows])
+        rmse = np.array([float(r[column]) for r in rows])
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: not a number: {exc}") from exc
     if not np.all(np.isfinite(rmse)) or np.any(rmse < 0) or np.any(np.diff(steps) <= 0):

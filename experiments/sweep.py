@@ -257,6 +257,14 @@ def summary(jobs: list[TrainJob], metadata: dict[str, dict]) -> dict:
     return {"runs": runs}
 
 
+def _scaled(final: dict) -> str:
+    """The board's metric of a final evaluation, with the per-axis values in their units."""
+    if "rmse_true_scaled" not in final:  # a run trained before the scaled metric
+        return f"n/a (legacy run: mean of mm, mm, mrad {final['mean_rmse_true_mm']:.3f})"
+    return (f"{final['rmse_true_scaled']:.4f} (x {final['rmse_true_x_mm']:.3f} mm, "
+            f"y {final['rmse_true_y_mm']:.3f} mm, phi {final['rmse_true_phi_mrad']:.3f} mrad)")
+
+
 def main(argv=None) -> int:
     from experiments.evaluation import write_json_atomic
     from experiments.train import ALGOS
@@ -321,7 +329,7 @@ def main(argv=None) -> int:
     for row in summary(done, result.records)["runs"]:
         final = row["final_eval"]
         print(f"{row['key']}: {row['timesteps']} steps, final return "
-              f"{final['mean_return']:.1f}, true RMSE {final['mean_rmse_true_mm']:.3f} mm")
+              f"{final['mean_return']:.1f}, scaled true RMSE {_scaled(final)}")
     if result.failures:
         print(campaign.CampaignFailed(result.failures), file=sys.stderr)
         return 1

@@ -54,7 +54,8 @@ import numpy as np
 import yaml
 
 import pkm_env  # noqa: F401  (registers the environments)
-from controllers.agents import RESIDUAL_MPC, AgentPolicy, ResidualMPCEnv
+from controllers.agents import RESIDUAL_MPC, AgentPolicy, ResidualMPCEnv, observation_features
+from controllers.observer import FILTERED_IDS
 from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
@@ -129,7 +130,14 @@ def sb3_kwargs(hp: dict) -> dict:
 
 def base_id(env_id: str) -> str:
     """The raw-observation id of ``env_id`` (``PKMTrackRandomError-v0``: ``PKMTrackRandom-v0``)."""
-    return ERROR_IDS.get(env_id, env_id)
+    return ERROR_IDS.get(env_id, FILTERED_IDS.get(env_id, env_id))
+
+
+def observation_kind(env_id: str) -> str:
+    """``"tracking_error"``, ``"filtered"`` or ``"raw"``: what an agent on ``env_id`` sees."""
+    if env_id in ERROR_IDS:
+        return "tracking_error"
+    return "filtered" if env_id in FILTERED_IDS else "raw"
 
 
 def frame_stack_of(env_id: str, env_kwargs: dict | None) -> int:
@@ -187,12 +195,12 @@ class _CurveCallback:
                 return True
 
         self.callback = Callback()
-        kwargs = {k: v for k, v in (env_kwargs or {}).items() if k != "frame_stack"}
+        kwargs = {k: v for k, v in (env_kwargs or {}).items()
+                  if k not in ("frame_stack", "filter")}
         self.eval_env = gym.make("PKMTrack-v0", **kwargs)
         self.algo, self.residual_scale = algo, residual_scale
         self.frame_stack = frame_stack_of(env_id, env_kwargs)
-        self.features = (TrackingErrorFeatures.from_env(gym.make(base_id(env_id), **kwargs))
-                         if env_id in ERROR_IDS else None)
+        self.features = observation_features(env_id, env_kwargs)
         self.episodes = episodes
 
     def policy(self, model) -> AgentPolicy:
@@ -214,12 +222,19 @@ class _CurveCallback:
         runs = [episode_metrics(run_episode(self.eval_env, policy, EVAL_SEED + k))
                 for k in range(self.episodes)]
         returns = [r["return"] for r in runs]
+        # Per axis in its own unit, and the board's headline metric: the mean over axes of
+        # RMSE / error_scale (nothing averages mm with mrad).
+        rmse = np.mean([r["rmse_true"] for r in runs], axis=0)
+        scale = np.asarray(self.eval_env.unwrapped.error_scale, dtype=np.float64)
         self.rows.append({
             "timesteps": timesteps,
             "mean_return": float(np.mean(returns)),
             "std_return": float(np.std(returns)),
             "mean_length": float(np.mean([r["length"] for r in runs])),
-            "mean_rmse_true_mm": 1e3 * float(np.mean([r["rmse_true"] for r in runs])),
+            "rmse_true_scaled": float(np.mean(rmse / scale)),
+            "rmse_true_x_mm": 1e3 * float(rmse[0]),
+            "rmse_true_y_mm": 1e3 * float(rmse[1]),
+            "rmse_true_phi_mrad": 1e3 * float(rmse[2]),
             "wall_time_s": time.perf_counter() - self.start,
         })
 
@@ -274,6 +289,9 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
     if env_id not in gym.registry:
         raise ValueError(f"env_id {env_id!r} is not a registered Gymnasium environment")
+    if algo == "residual" and env_id in FILTERED_IDS:
+        raise ValueError(f"the residual agent's MPC runs its own filter; env_id must not be an "
+                         f"estimator-fed id ({sorted(FILTERED_IDS)}), got {env_id!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if timesteps is not None:
@@ -372,7 +390,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
             "wall_time_s": wall, "hyperparameters": config, "normalize": normalize is not None,
             "residual_scale": residual_scale if algo == "residual" else None,
             "frame_stack": frame_stack,
-            "observation": "tracking_error" if env_id in ERROR_IDS else "raw",
+            "observation": observation_kind(env_id),
             "mpc": RESIDUAL_MPC if algo == "residual" else None,
             "env_kwargs": env_kwargs, **started_from, "final_eval": curve.rows[-1],
         }

@@ -4,7 +4,10 @@ Importing the package registers the Gymnasium environments ``PKMTrack-v0`` (the 
 reference trajectory) and ``PKMTrackRandom-v0`` (a new random reference at every reset),
 and for learners ``PKMTrackError-v0`` / ``PKMTrackRandomError-v0``: the same environments
 with the tracking-error observation and a frame stack (:mod:`pkm_env.wrappers`;
-``gymnasium.make("PKMTrackError-v0", frame_stack=8)`` changes the stack).
+``gymnasium.make("PKMTrackError-v0", frame_stack=8)`` changes the stack), and
+``PKMTrackFiltered-v0`` / ``PKMTrackRandomFiltered-v0``: observed through the MPC's set filter
+(:mod:`controllers.observer`, registered by name so that this package never imports it;
+``gymnasium.make("PKMTrackFiltered-v0", filter="sound")`` runs the sound filter).
 """
 
 __version__ = "0.1.0"
@@ -33,6 +36,14 @@ for _id, _reference in (("PKMTrackError-v0", "paper"), ("PKMTrackRandomError-v0"
         id=_id,
         entry_point="pkm_env.wrappers:make_tracking_error_env",
         vector_entry_point="pkm_env.wrappers:make_tracking_error_vector_env",
+        max_episode_steps=EPISODE_STEPS,
+        kwargs={"reference": _reference},
+    )
+for _id, _reference in (("PKMTrackFiltered-v0", "paper"), ("PKMTrackRandomFiltered-v0", "random")):
+    register(
+        id=_id,
+        entry_point="controllers.observer:make_filtered_env",
+        vector_entry_point="controllers.observer:make_filtered_vector_env",
         max_episode_steps=EPISODE_STEPS,
         kwargs={"reference": _reference},
     )

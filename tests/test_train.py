@@ -107,7 +107,9 @@ def check_run_dir(run_dir: Path, algo: str, min_steps: int, frame_stack: int,
     assert args["env"] == ENV_ID and args["algo"] == algo and args["seed"] == 0
     with (run_dir / "learning_curve.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert rows and {"timesteps", "mean_return", "mean_rmse_true_mm"} <= set(rows[0])
+    assert rows and {"timesteps", "mean_return", "rmse_true_scaled", "rmse_true_x_mm",
+                     "rmse_true_y_mm", "rmse_true_phi_mrad"} <= set(rows[0])
+    assert "mean_rmse_true_mm" not in rows[0]  # nothing averages mm with mrad
     assert int(rows[-1]["timesteps"]) == meta["timesteps"]
     assert float(rows[-1]["mean_return"]) == pytest.approx(meta["final_eval"]["mean_return"])
     assert (run_dir / "learning_curve.png").read_bytes()[:8] == PNG_MAGIC

@@ -35,3 +35,13 @@ default: &default
   policy_kwargs: "dict(log_std_init=-2, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
 PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default
+# The estimator-fed observation (PKMTrackFiltered-v0 / PKMTrackRandomFiltered-v0: the MPC's set
+# filter as an observer, controllers/observer.py; no frame stack, the filter is the memory):
+# the same values; it plateaus by ~3e5 steps (scaled RMSE 0.0256 at 3e5 and 0.0257 at 4e5 on
+# the paper track in a first one-seed run), so 6e5 steps show the plateau at a third of the
+# error-observation budget.
+estimator: &estimator
+  <<: *default
+  n_timesteps: !!float 6e5
+PKMTrackFiltered-v0: *estimator
+PKMTrackRandomFiltered-v0: *estimator

@@ -1,0 +1,524 @@
+"""The set filter as an observer: what the MPC knows, as an observation for learners.
+
+A learner that sees only noisy poses must re-learn the filtering that the MPC gets from its
+set filter.  :class:`FilterObserver` runs the MPC's own estimator — the paper's uniform set
+filter (eq. 15-17) or the sound one (``controllers.model_error``) — on the raw ``PKMTrack``
+observation, with the model update of :class:`controllers.policies.MPCPolicy` (the nominal
+model discretised at the estimate, the previous action as the input), and emits the
+estimate in scaled units.  It uses nothing privileged: the observation and the public
+nominal model.
+
+* :class:`FilterObserver` — batched and stateful (one filter per row), plain arrays in and
+  out; the same object serves a trained agent at evaluation (``controllers.agents``).
+* :class:`FilteredObservation` / :class:`FilteredObservationVector` — the Gymnasium
+  wrappers of ``PKMTrackFiltered-v0`` / ``PKMTrackRandomFiltered-v0`` (registered by
+  ``pkm_env`` through a string entry point, so ``pkm_env`` never imports ``controllers``).
+
+Every row runs the same compiled kernel (:func:`_observe_rows`), so the vector wrapper is
+bit-identical to single wrapped environments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector.utils import batch_space
+from numba import njit
+
+from controllers import kernels as _kernels
+from controllers.set_filter import ROUNDING_GUARD
+from pkm_env import kernels as _machine
+from pkm_env.nominal import NominalModel
+from pkm_env.params import N_DRIVES, POSE_DIM
+from pkm_env.validation import choice, finite_array, rows
+from pkm_env.wrappers import _round_up32
+
+__all__ = ["ObserverLayout", "FilterObserver", "FilteredObservation",
+           "FilteredObservationVector", "make_filtered_env", "make_filtered_vector_env",
+           "FILTERED_IDS", "OBSERVER_FILTERS", "VELOCITY_SCALE", "FEATURE_LIMIT"]
+
+#: The registered estimator-fed ids and the raw-observation id each wraps.
+FILTERED_IDS = {"PKMTrackFiltered-v0": "PKMTrack-v0",
+                "PKMTrackRandomFiltered-v0": "PKMTrackRandom-v0"}
+#: Estimators the observer can run (those of ``MPCPolicy(filter=...)`` with a box).
+OBSERVER_FILTERS = ("set", "sound")
+#: Scale of the velocity features [m/s, m/s, rad/s]: about the peak platform speed of the
+#: paper and random references (0.10-0.19 m/s, 0.23-0.46 rad/s), so they are O(1).
+VELOCITY_SCALE = (0.1, 0.1, 0.3)
+#: The velocity, velocity half-width and innovation features have no bound the filter can
+#: guarantee (a wrong model can carry them anywhere); beyond this many scale units they are
+#: clipped, and every clip is counted (``FilterObserver.clip_count``, ``info``).
+FEATURE_LIMIT = 100.0
+#: Half-width of the prior velocity box [m/s, m/s, rad/s]: ``MPCPolicy``'s default.
+INITIAL_VELOCITY_BOUND = 1e-3
+
+_STATE = 2 * POSE_DIM
+
+
+@dataclass(frozen=True)
+class ObserverLayout:
+    """Layout and bounds of one row of the observer's output (length ``3 H + 19``, 49 for
+    ``H = 10``; all values dimensionless, float32).
+
+    | slice            | content                                                   | bound      |
+    |------------------|-----------------------------------------------------------|------------|
+    | ``[0:3H]``       | ``(w_{t+k} - p_t) / error_scale``, k = 1..H, (H, 3)        | exact      |
+    | ``[3H:3H+3]``    | ``p_t / workspace_box``: the estimated pose                | exact      |
+    | ``[3H+3:3H+6]``  | ``v_t / velocity_scale``: the estimated velocity          | clipped    |
+    | ``[3H+6:3H+9]``  | pose half-widths of the filter box / ``r``, in [0, 1]     | exact      |
+    | ``[3H+9:3H+12]`` | velocity half-widths / ``velocity_scale``                 | clipped    |
+    | ``[3H+12:3H+15]``| innovation ``(y_t - p_t^-) / error_scale``                | clipped    |
+    | ``[3H+15:]``     | the previous action                                       | [-1, 1]    |
+
+    ``(p_t, v_t)`` is the point estimate (the box centre, eq. 19; with the sound filter the
+    paper filter's centre clipped into the sound box, as ``MPCPolicy(filter="sound")``),
+    ``p_t^-`` the predicted pose before the data update (``y_t`` itself at a reset) and
+    ``y_t`` the measured pose.  *Exact* bounds follow from the wrapped observation's bounds:
+    the posterior pose interval lies in the measurement strip ``y_t ± r``, so
+    ``|w - p| <= |w|max + |y|max + r`` and a pose half-width is at most ``r``.  *Clipped*
+    features are limited to ``± FEATURE_LIMIT``.
+    """
+
+    preview: int
+    error_scale: np.ndarray  # (3,) [m, m, rad]
+    workspace_box: np.ndarray  # (3,) [m, m, rad]
+    r: np.ndarray  # (3,) [m, m, rad]
+    velocity_scale: np.ndarray  # (3,) [m/s, m/s, rad/s]
+    source_high: np.ndarray  # (3 (1 + H) + 4,) float32: the wrapped observation's bound
+
+    @classmethod
+    def from_env(cls, env) -> ObserverLayout:
+        """The layout for a ``PKMTrack`` environment (single or vector, wrapped or not)."""
+        base = env.unwrapped
+        nominal = getattr(base, "nominal_model", None)
+        scale = getattr(base, "error_scale", None)
+        if not isinstance(nominal, NominalModel) or scale is None:
+            raise ValueError(f"env must be a PKMTrack environment, got {base!r}")
+        space = getattr(base, "single_observation_space", None) or base.observation_space
+        return cls(nominal.preview, np.array(scale, dtype=np.float64),
+                   np.array(nominal.workspace_box, dtype=np.float64),
+                   np.array(nominal.r, dtype=np.float64),
+                   np.array(VELOCITY_SCALE, dtype=np.float64),
+                   np.array(space.high, dtype=np.float32))
+
+    @property
+    def source_dim(self) -> int:
+        return POSE_DIM * (1 + self.preview) + N_DRIVES
+
+    @property
+    def dim(self) -> int:
+        return POSE_DIM * self.preview + 5 * POSE_DIM + N_DRIVES
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        """Named slices of an output row."""
+        e = POSE_DIM * self.preview
+        names = ("pose", "velocity", "pose_half_width", "velocity_half_width", "innovation")
+        out = {"preview_error": slice(0, e)}
+        for k, name in enumerate(names):
+            out[name] = slice(e + POSE_DIM * k, e + POSE_DIM * (k + 1))
+        out["previous_action"] = slice(e + 5 * POSE_DIM, self.dim)
+        return out
+
+    @property
+    def clipped(self) -> np.ndarray:
+        """Boolean mask (dim,) of the features limited to ``± FEATURE_LIMIT``."""
+        mask = np.zeros(self.dim, dtype=bool)
+        s = self.slices
+        for name in ("velocity", "velocity_half_width", "innovation"):
+            mask[s[name]] = True
+        return mask
+
+    @property
+    def high(self) -> np.ndarray:
+        """Upper bound of every feature (lower = minus this, except the half-widths, whose
+        lower bound is 0), float32 (dim,)."""
+        src = self.source_high.astype(np.float64)
+        h = self.preview
+        pose_max = src[:POSE_DIM] + self.r
+        preview_max = src[POSE_DIM:POSE_DIM * (1 + h)].reshape(h, POSE_DIM)
+        high = np.empty(self.dim)
+        s = self.slices
+        high[s["preview_error"]] = ((preview_max + pose_max) / self.error_scale).ravel()
+        high[s["pose"]] = pose_max / self.workspace_box
+        high[s["pose_half_width"]] = 1.0
+        high[self.clipped] = FEATURE_LIMIT
+        high[s["previous_action"]] = 1.0
+        return _round_up32(high)
+
+    @property
+    def space(self) -> spaces.Box:
+        high = self.high
+        low = -high
+        s = self.slices
+        low[s["pose_half_width"]] = 0.0
+        low[s["velocity_half_width"]] = 0.0
+        return spaces.Box(low, high, dtype=np.float32)
+
+
+@njit(cache=True)
+def _discretize_or_hold(consts, point, Ts, A, B):  # pragma: no cover - compiled
+    """``(A, B)`` at ``point``; at the measured pose at rest if ``point`` cannot be
+    assembled; else the identity (hold) and zero input.  Returns 0, 1 or 2 accordingly."""
+    if _machine.discretize_into(consts, point, Ts, A, B) == _machine.OK:
+        return 0
+    rest = point.copy()
+    rest[3:] = 0.0
+    if _machine.discretize_into(consts, rest, Ts, A, B) == _machine.OK:
+        return 1
+    A[:] = 0.0
+    for k in range(A.shape[0]):
+        A[k, k] = 1.0
+    B[:] = 0.0
+    return 2
+
+
+@njit(cache=True)
+def _observe_rows(consts, Ts, torque_limit, obs, starts, lo, hi, slo, shi, A, B, r, rho_g,
+                  srho_g, vrec, velocity_bound, sound, error_scale, workspace_box,
+                  velocity_scale, out, events):  # pragma: no cover - compiled
+    """One observer step for every row of ``obs`` (n, 3 (1 + H) + 4), in place.
+
+    ``lo``/``hi`` (n, 6): the paper filter's box; ``slo``/``shi``: the sound box (used when
+    ``sound``); ``A``/``B`` (n, 6, 6)/(n, 6, 4): the model of the last step.  ``out`` (n, dim)
+    receives the features (unclipped); ``events`` (n, 2) counts empty intersections and
+    model updates at a fallback point.  The filter arithmetic is
+    :func:`controllers.kernels.filter_update`'s, as in ``MPCPolicy``.
+    """
+    n = obs.shape[0]
+    h = (obs.shape[1] - POSE_DIM - N_DRIVES) // POSE_DIM
+    a0 = POSE_DIM * (1 + h)
+    e = POSE_DIM * h
+    y = np.empty(POSE_DIM)
+    u = np.empty(N_DRIVES)
+    prior = np.empty(POSE_DIM)
+    point = np.empty(_STATE)
+    for i in range(n):
+        for k in range(POSE_DIM):
+            y[k] = obs[i, k]
+        for k in range(N_DRIVES):
+            u[k] = obs[i, a0 + k] * torque_limit
+        if starts[i]:
+            for k in range(POSE_DIM):  # prior box, eq. (14): the first measurement ± r
+                lo[i, k] = y[k] - r[k]
+                hi[i, k] = y[k] + r[k]
+                lo[i, POSE_DIM + k] = -velocity_bound[k]
+                hi[i, POSE_DIM + k] = velocity_bound[k]
+                prior[k] = y[k]
+            slo[i] = lo[i]
+            shi[i] = hi[i]
+        else:
+            for k in range(POSE_DIM):  # predicted pose: C (A x_c + B u)
+                acc = 0.0
+                for j in range(_STATE):
+                    acc += A[i, k, j] * (0.5 * (lo[i, j] + hi[i, j]))
+                for j in range(N_DRIVES):
+                    acc += B[i, k, j] * u[j]
+                prior[k] = acc
+            status = _kernels.filter_update(lo[i], hi[i], A[i], B[i], u, y, r, rho_g,
+                                            ROUNDING_GUARD, vrec)
+            if sound:
+                s2 = _kernels.filter_update(slo[i], shi[i], A[i], B[i], u, y, r, srho_g,
+                                            ROUNDING_GUARD, vrec)
+                status = s2 if s2 != 0 else status
+            if status != 0:
+                events[i, 0] += 1
+        for k in range(_STATE):
+            point[k] = 0.5 * (lo[i, k] + hi[i, k])
+            if sound:
+                point[k] = min(max(point[k], slo[i, k]), shi[i, k])
+        if _discretize_or_hold(consts, point, Ts, A[i], B[i]) != 0:
+            events[i, 1] += 1
+        blo = slo[i] if sound else lo[i]
+        bhi = shi[i] if sound else hi[i]
+        for k in range(h):
+            for j in range(POSE_DIM):
+                out[i, POSE_DIM * k + j] = (obs[i, POSE_DIM * (1 + k) + j] - point[j]) \
+                    / error_scale[j]
+        for j in range(POSE_DIM):
+            half_pose = 0.5 * (bhi[j] - blo[j])
+            half_vel = 0.5 * (bhi[POSE_DIM + j] - blo[POSE_DIM + j])
+            out[i, e + j] = point[j] / workspace_box[j]
+            out[i, e + 3 + j] = point[POSE_DIM + j] / velocity_scale[j]
+            out[i, e + 6 + j] = half_pose / r[j] if r[j] > 0 else 0.0
+            out[i, e + 9 + j] = half_vel / velocity_scale[j]
+            out[i, e + 12 + j] = (y[j] - prior[j]) / error_scale[j]
+        for k in range(N_DRIVES):
+            out[i, e + 15 + k] = obs[i, a0 + k]
+
+
+class FilterObserver:
+    """One set filter per observation row, run on raw ``PKMTrack`` observations.
+
+    Parameters
+    ----------
+    model : NominalModel
+        The environment's public nominal model (``env.unwrapped.nominal_model``).
+    layout : ObserverLayout
+        Scales and bounds (``ObserverLayout.from_env(env)``).
+    filter : ``"set"`` (the paper's filter, eq. 15-17) or ``"sound"`` (``rho`` widened by
+        :func:`controllers.model_error.model_error_bound`, as ``MPCPolicy(filter="sound")``).
+    initial_velocity_bound : float or (3,), half-width of the prior velocity box [m/s, m/s,
+        rad/s].
+
+    Calling the observer with raw observations ``(n, obs_dim)`` (or one ``(obs_dim,)``) and
+    ``starts`` (n,) booleans — the rows whose episode begins with this observation — returns
+    the features ``(n, dim)`` float32 (layout in :class:`ObserverLayout`).  A change of ``n``
+    restarts every row.  ``inconsistencies`` (n,) counts each row's empty intersections (the
+    filter's recovery, ``UniformSetFilter``'s notes), ``fallbacks`` (n,) its model updates at
+    a fallback point, ``clip_count`` (n,) its clipped features; all three restart with the row.
+    """
+
+    #: The observer keeps per-row state: callers pass ``starts``.
+    stateful = True
+
+    def __init__(self, model: NominalModel, layout: ObserverLayout, filter: str = "set",
+                 initial_velocity_bound=INITIAL_VELOCITY_BOUND) -> None:
+        if not isinstance(model, NominalModel):
+            raise ValueError(f"model must be a NominalModel, got {type(model).__name__}")
+        if not isinstance(layout, ObserverLayout):
+            raise ValueError(f"layout must be an ObserverLayout, got {type(layout).__name__}")
+        if layout.source_dim != model.obs_dim:
+            raise ValueError(f"layout is for observations of length {layout.source_dim}, the "
+                             f"model's are {model.obs_dim}")
+        self.filter = choice(filter, OBSERVER_FILTERS, "filter")
+        bound = finite_array(initial_velocity_bound, "initial_velocity_bound",
+                             non_negative=True)
+        if bound.shape not in ((), (1,), (POSE_DIM,)):
+            raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
+                             f"{bound.shape}")
+        self.velocity_bound = np.broadcast_to(bound, (POSE_DIM,)).astype(np.float64)
+        self.model, self.layout = model, layout
+        rho = np.asarray(model.rho, dtype=np.float64)
+        self._rho_g = rho * (1.0 + ROUNDING_GUARD)
+        self._srho_g = self._rho_g
+        if self.filter == "sound":
+            from controllers.model_error import model_error_bound
+
+            self._srho_g = (rho + model_error_bound(model)) * (1.0 + ROUNDING_GUARD)
+        self._r = np.asarray(model.r, dtype=np.float64)
+        self._consts = np.ascontiguousarray(model.kernel_constants, dtype=np.float64)
+        self._clipped = layout.clipped
+        self._allocate(0)
+
+    def _allocate(self, n: int) -> None:
+        self.n = n
+        self._lo = np.zeros((n, _STATE))
+        self._hi = np.zeros((n, _STATE))
+        self._slo = np.zeros((n, _STATE))
+        self._shi = np.zeros((n, _STATE))
+        self._A = np.zeros((n, _STATE, _STATE))
+        self._B = np.zeros((n, _STATE, N_DRIVES))
+        self._events = np.zeros((n, 2), dtype=np.int64)
+        self.clip_count = np.zeros(n, dtype=np.int64)
+
+    @property
+    def dim(self) -> int:
+        """Length of one output row."""
+        return self.layout.dim
+
+    @property
+    def source_dim(self) -> int:
+        """Length of one raw observation."""
+        return self.layout.source_dim
+
+    @property
+    def inconsistencies(self) -> np.ndarray:
+        return self._events[:, 0].copy()
+
+    @property
+    def fallbacks(self) -> np.ndarray:
+        return self._events[:, 1].copy()
+
+    @property
+    def lower(self) -> np.ndarray:
+        """The box each row's point lies in (the sound box with ``filter="sound"``), (n, 6)."""
+        return (self._slo if self.filter == "sound" else self._lo).copy()
+
+    @property
+    def upper(self) -> np.ndarray:
+        return (self._shi if self.filter == "sound" else self._hi).copy()
+
+    def __call__(self, observation, starts=None) -> np.ndarray:
+        obs = rows(observation, "observation", self.layout.source_dim)
+        single = obs.ndim == 1
+        batch = np.ascontiguousarray(obs[None] if single else obs, dtype=np.float64)
+        n = batch.shape[0]
+        if starts is None:
+            starts = np.zeros(n, dtype=bool)
+        starts = np.asarray(starts)
+        if starts.dtype != np.bool_ or starts.shape != (n,):
+            raise ValueError(f"starts must be {n} booleans, got {starts!r:.80}")
+        if n != self.n:
+            self._allocate(n)
+            starts = np.ones(n, dtype=bool)
+        features = self._run(batch, starts, slice(None))
+        return features[0] if single else features
+
+    def restart(self, observation, index) -> np.ndarray:
+        """Start new episodes in the rows ``index`` only (the other rows' filters are not
+        stepped); returns their features (len(index), dim)."""
+        obs = rows(observation, "observation", self.layout.source_dim)
+        index = np.asarray(index, dtype=np.int64)
+        if obs.ndim != 2 or obs.shape[0] != self.n or index.ndim != 1 \
+                or ((index < 0) | (index >= self.n)).any():
+            raise ValueError(f"restart needs {self.n} observation rows and row indices below "
+                             f"{self.n}, got shapes {obs.shape} and {index.shape}")
+        batch = np.ascontiguousarray(obs[index], dtype=np.float64)
+        return self._run(batch, np.ones(index.size, dtype=bool), index)
+
+    def _run(self, batch, starts, rows_) -> np.ndarray:
+        state = [np.ascontiguousarray(a[rows_]) for a in
+                 (self._lo, self._hi, self._slo, self._shi, self._A, self._B, self._events)]
+        state[6][starts] = 0
+        clips = self.clip_count[rows_].copy()
+        clips[starts] = 0
+        out = np.empty((batch.shape[0], self.layout.dim))
+        lay = self.layout
+        _observe_rows(self._consts, float(self.model.Ts), float(self.model.torque_limit), batch,
+                      starts, *state[:6], self._r, self._rho_g, self._srho_g,
+                      1.0 / self.model.Ts, self.velocity_bound, self.filter == "sound",
+                      lay.error_scale, lay.workspace_box, lay.velocity_scale, out, state[6])
+        for target, value in zip((self._lo, self._hi, self._slo, self._shi, self._A, self._B,
+                                  self._events), state, strict=True):
+            target[rows_] = value
+        # Only the features without a guaranteed bound can leave it (the others are bounded
+        # by the filter's construction; the space adds a float32 margin to those).
+        unbounded = out[:, self._clipped]
+        beyond = np.abs(unbounded) > FEATURE_LIMIT
+        if beyond.any():
+            clips += beyond.sum(axis=1)
+            out[:, self._clipped] = np.clip(unbounded, -FEATURE_LIMIT, FEATURE_LIMIT)
+        self.clip_count[rows_] = clips
+        return out.astype(np.float32)
+
+
+def _observer_for(env, filter: str) -> FilterObserver:
+    return FilterObserver(env.unwrapped.nominal_model, ObserverLayout.from_env(env), filter)
+
+
+def _observer_info(observer: FilterObserver) -> dict[str, np.ndarray]:
+    """The observer's per-row counters, by their ``info`` keys."""
+    return {"observer_inconsistencies": observer.inconsistencies,
+            "observer_fallbacks": observer.fallbacks,
+            "observer_clip_count": observer.clip_count.copy()}
+
+
+class FilteredObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """``PKMTrack`` observed through the MPC's set filter.
+
+    ## Description
+    The raw observation's noisy pose (±1 mm) holds no velocity; the MPC recovers both from the
+    whole history with its set filter.  This wrapper runs that filter
+    (:class:`FilterObserver`) and observes its estimate, its box and the innovation, in
+    scaled units, so that a learner sees what the MPC sees.
+
+    ## Observation Space
+    ``Box(float32)`` of length ``3 H + 19`` (49 for ``H = 10``); layout and bounds in
+    :class:`ObserverLayout`.  Every observation the wrapped environment can emit maps
+    inside it.
+
+    Action space, rewards, starting state and episode end are those of ``PKMTrack-v0``;
+    ``info`` adds ``observer_inconsistencies`` (empty intersections this episode: the filter
+    recovered from a measurement its model did not predict), ``observer_fallbacks`` and
+    ``observer_clip_count``.
+
+    ## Arguments
+    ``env``: a ``PKMTrack`` environment with its raw observation; ``filter``: ``"set"``
+    (default) or ``"sound"``.
+    """
+
+    def __init__(self, env: gym.Env, filter: str = "set") -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, filter=filter)
+        gym.Wrapper.__init__(self, env)
+        self.observer = _observer_for(env, filter)
+        if env.observation_space.shape != (self.observer.layout.source_dim,):
+            raise ValueError(f"env must give PKMTrack's raw observation of length "
+                             f"{self.observer.layout.source_dim}, got {env.observation_space}")
+        self.observation_space = self.observer.layout.space
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        features = self.observer(obs[None], np.ones(1, dtype=bool))[0]
+        return features, {**info, **self._counters()}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        features = self.observer(obs[None], np.zeros(1, dtype=bool))[0]
+        return features, reward, terminated, truncated, {**info, **self._counters()}
+
+    def _counters(self) -> dict[str, int]:
+        return {key: int(value[0]) for key, value in _observer_info(self.observer).items()}
+
+
+class FilteredObservationVector(VectorWrapper):
+    """:class:`FilteredObservation` for a ``PKMTrack`` vector environment, in one compiled
+    call per step; row ``i`` equals the single wrapper on copy ``i``, bit for bit.  A copy's
+    filter restarts on a reset, a ``reset_mask`` reset and Gymnasium's NEXT_STEP autoreset.
+    Observer counters are in ``info`` with the vector convention (arrays and ``_key`` masks).
+    """
+
+    def __init__(self, env: VectorEnv, filter: str = "set") -> None:
+        super().__init__(env)
+        mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        if mode != AutoresetMode.NEXT_STEP:
+            raise ValueError(f"FilteredObservationVector needs a NEXT_STEP autoreset env, got "
+                             f"{mode}")
+        self.observer = _observer_for(env, filter)
+        self.single_observation_space = self.observer.layout.space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._restart = np.ones(self.num_envs, dtype=bool)
+        self._features: np.ndarray | None = None
+
+    def _info(self, info: dict) -> dict:
+        info = dict(info)
+        for key, value in _observer_info(self.observer).items():
+            info[key] = value
+            info["_" + key] = np.ones(self.num_envs, dtype=bool)
+        return info
+
+    def reset(self, *, seed=None, options=None):
+        mask = None
+        if isinstance(options, dict) and "reset_mask" in options:
+            mask = np.array(options["reset_mask"], dtype=bool)  # the env may pop it
+            options = dict(options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        if mask is None or self._features is None:
+            starts = np.ones(self.num_envs, dtype=bool)
+            features = self.observer(obs, starts)
+        else:  # the other rows keep their filters and their last features
+            starts = mask
+            features = self._features.copy()
+            idx = np.flatnonzero(starts)
+            if idx.size:
+                features[idx] = self.observer.restart(obs, idx)
+        self._features = features
+        self._restart[starts] = False
+        return features.copy(), self._info(info)
+
+    def step(self, actions):
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        features = self.observer(obs, self._restart.copy())
+        self._features = features
+        self._restart = np.logical_or(terminated, truncated)
+        return features.copy(), rewards, terminated, truncated, self._info(info)
+
+
+def make_filtered_env(filter: str = "set", **kwargs) -> gym.Env:
+    """``FilteredObservation(PKMTrackEnv(**kwargs), filter)``: the entry point of
+    ``PKMTrackFiltered-v0`` / ``PKMTrackRandomFiltered-v0``."""
+    from pkm_env.env import PKMTrackEnv
+
+    return FilteredObservation(PKMTrackEnv(**kwargs), filter)
+
+
+def make_filtered_vector_env(num_envs: int = 1, filter: str = "set", **kwargs) -> VectorEnv:
+    """The native vector environment with the same observation as :func:`make_filtered_env`;
+    ``gymnasium.make_vec`` calls it."""
+    from pkm_env.vector_env import PKMTrackVectorEnv
+
+    return FilteredObservationVector(PKMTrackVectorEnv(num_envs=num_envs, **kwargs), filter)
