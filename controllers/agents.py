@@ -16,6 +16,7 @@ stable-baselines3 and torch are imported lazily: they are the ``rl`` extra.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import gymnasium as gym
@@ -25,7 +26,53 @@ from gymnasium import spaces
 from controllers.policies import MPCPolicy, _episode_starts, nominal_model_of
 from pkm_env.validation import rows
 
-__all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC"]
+__all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC", "ALGORITHMS",
+           "algorithm_class", "observation_features"]
+
+#: Algorithms by their RL Zoo names -> (module, class).  ``residual`` is SAC learning a
+#: correction of the MPC; ``ppo_lstm``, ``tqc`` and ``crossq`` come from sb3-contrib.
+ALGORITHMS = {
+    "ppo": ("stable_baselines3", "PPO"),
+    "sac": ("stable_baselines3", "SAC"),
+    "td3": ("stable_baselines3", "TD3"),
+    "residual": ("stable_baselines3", "SAC"),
+    "ppo_lstm": ("sb3_contrib", "RecurrentPPO"),
+    "tqc": ("sb3_contrib", "TQC"),
+    "crossq": ("sb3_contrib", "CrossQ"),
+}
+
+
+#: The same algorithms in sbx (JAX; the optional ``jax`` extra): several times faster for
+#: the off-policy learners on a CPU (measured here, 64x64 networks, one thread: SAC ~400
+#: against ~70 steps/s, TQC ~200 against ~27).  Runs record their framework.
+JAX_ALGORITHMS = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "tqc": "TQC", "crossq": "CrossQ"}
+#: Frameworks of :func:`algorithm_class`.
+FRAMEWORKS = ("torch", "jax")
+
+
+def algorithm_class(algo: str, framework: str = "torch"):
+    """The class of an algorithm of :data:`ALGORITHMS`: stable-baselines3 / sb3-contrib
+    (``framework="torch"``) or sbx (``"jax"``, :data:`JAX_ALGORITHMS`); imported now."""
+    import importlib
+
+    if not isinstance(algo, str) or algo not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {sorted(ALGORITHMS)}, got {algo!r}")
+    if framework not in FRAMEWORKS:
+        raise ValueError(f"framework must be one of {FRAMEWORKS}, got {framework!r}")
+    if framework == "jax":
+        if algo not in JAX_ALGORITHMS:
+            raise ValueError(f"algo {algo!r} has no sbx (JAX) implementation; framework 'jax' "
+                             f"takes one of {sorted(JAX_ALGORITHMS)}")
+        # One XLA thread, as one torch thread: small networks, one training per core.
+        os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
+                                           "intra_op_parallelism_threads=1")
+        try:
+            sbx = importlib.import_module("sbx")
+        except ImportError as exc:
+            raise ValueError("framework 'jax' needs sbx: pip install -e \".[jax]\"") from exc
+        return getattr(sbx, JAX_ALGORITHMS[algo])
+    module, name = ALGORITHMS[algo]
+    return getattr(importlib.import_module(module), name)
 
 #: The MPC under the residual agent: the paper's positional algorithm with the point
 #: estimate (Exp. 1), the cheapest variant that tracks the default machine well.
@@ -132,6 +179,11 @@ class AgentPolicy:
         self.frame_stack = int(frame_stack)
         self.name = name
         self._stack: np.ndarray | None = None
+        #: A recurrent model (sb3-contrib's RecurrentPPO) keeps its LSTM state here, one row
+        #: per observation row, reset by ``episode_start`` (the caller's ``state`` is unused).
+        self.recurrent = hasattr(getattr(model, "policy", None), "lstm_actor")
+        self._hidden = None
+        self._hidden_rows = 0
 
     def _normalize(self, obs: np.ndarray) -> np.ndarray:
         if self.obs_mean is None:
@@ -157,7 +209,16 @@ class AgentPolicy:
             seen = self.features(batch)
         agent_obs = seen if self.residual is None else np.concatenate([seen, base], axis=1)
         stacked = self._stacked(agent_obs.astype(np.float32), episode_start)
-        action, _ = self.model.predict(self._normalize(stacked), deterministic=deterministic)
+        if self.recurrent:
+            starts = _episode_starts(episode_start, len(batch))
+            if self._hidden is None or self._hidden_rows != len(batch):
+                self._hidden, self._hidden_rows = None, len(batch)
+                starts = np.ones(len(batch), dtype=bool)
+            action, self._hidden = self.model.predict(
+                self._normalize(stacked), state=self._hidden, episode_start=starts,
+                deterministic=deterministic)
+        else:
+            action, _ = self.model.predict(self._normalize(stacked), deterministic=deterministic)
         action = np.clip(action, -1.0, 1.0)
         if self.residual is not None:
             action = np.clip(base + scale * action, -1.0, 1.0)
@@ -244,17 +305,17 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     if not model_path.is_file():
         raise ValueError(f"agent checkpoint incomplete: {model_path} is missing")
 
-    import stable_baselines3 as sb3
-
-    classes = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}
     algo = meta.get("algo")
-    if not isinstance(algo, str) or algo not in classes:
-        raise bad("algo", f"must be one of {sorted(classes)}")
+    if not isinstance(algo, str) or algo not in ALGORITHMS:
+        raise bad("algo", f"must be one of {sorted(ALGORITHMS)}")
     frame_stack = meta.get("frame_stack", 1)
     if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
         raise bad("frame_stack", "must be a positive integer")
     if not isinstance(meta.get("normalize", False), bool):
         raise bad("normalize", "must be true or false")
+    framework = meta.get("framework", "torch")
+    if framework not in FRAMEWORKS:
+        raise bad("framework", f"must be one of {FRAMEWORKS}")
     residual_scale = mpc_kwargs = None
     if algo == "residual":
         residual_scale = meta.get("residual_scale")
@@ -267,7 +328,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
         if env is None:
             raise ValueError("a residual agent needs env= to rebuild its MPC")
     try:
-        model = classes[algo].load(model_path, device="cpu")
+        model = algorithm_class(algo, framework).load(model_path, device="cpu")
     except Exception as exc:  # noqa: BLE001 - zip, pickle, torch and SB3 errors all mean corrupt
         raise ValueError(f"agent model {model_path} is corrupt: {exc!r}") from exc
     size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))

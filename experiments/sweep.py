@@ -70,6 +70,8 @@ class TrainJob:
     eval_episodes: int
     point: str = ""  # grid point name, "" without a grid
     overrides: tuple[tuple[str, Any], ...] = ()
+    env_kwargs: tuple[tuple[str, Any], ...] = ()  # the learner's observation options
+    framework: str = "torch"
 
     @property
     def key(self) -> str:
@@ -88,7 +90,8 @@ def run_training(job: TrainJob) -> dict:
     with tempfile.TemporaryDirectory(prefix="pkm-sweep-") as scratch:
         run_dir = train(job.algo, job.env_id, job.seed, job.timesteps, Path(scratch),
                         job.eval_freq, job.eval_episodes, progress=False,
-                        hyperparams=dict(job.overrides))
+                        hyperparams=dict(job.overrides),
+                        env_kwargs=dict(job.env_kwargs) or None, framework=job.framework)
         files = {p.relative_to(run_dir).as_posix(): p.read_bytes()
                  for p in sorted(run_dir.rglob("*")) if p.is_file()}
     return {"key": job.key, "files": files}
@@ -119,10 +122,13 @@ def check_run(job: TrainJob, record) -> None:
         meta = json.loads(files["metadata.json"])
     except ValueError as exc:
         raise ValueError(f"run {job.key}: metadata.json is not JSON: {exc}") from exc
-    expected = {"algo": job.algo, "env_id": job.env_id, "seed": job.seed}
+    expected = {"algo": job.algo, "env_id": job.env_id, "seed": job.seed,
+                "env_kwargs": dict(job.env_kwargs),
+                "framework": job.framework}
+    recorded = {"env_kwargs": {}, "framework": "torch", **meta}  # runs before these fields
     for name, value in expected.items():
-        if meta.get(name) != value:
-            raise ValueError(f"run {job.key}: metadata {name} is {meta.get(name)!r}, "
+        if recorded.get(name) != value:
+            raise ValueError(f"run {job.key}: metadata {name} is {recorded.get(name)!r}, "
                              f"expected {value!r}")
     steps = meta.get("timesteps")
     if not isinstance(steps, int) or (job.timesteps is not None and steps < job.timesteps):
@@ -228,16 +234,19 @@ def load_grid(path: Path, algo: str) -> list[tuple[str, tuple[tuple[str, Any], .
 
 
 def _hyperparameter_names(algo: str) -> set[str]:
-    import stable_baselines3 as sb3
+    from controllers.agents import algorithm_class
 
-    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}[algo]
+    cls = algorithm_class(algo)
     return (set(inspect.signature(cls.__init__).parameters) - {"self", "env"}) | TRAIN_KEYS
 
 
 def build_jobs(algo: str, env_id: str, seeds: list[int], timesteps: int | None,
-               eval_freq: int, eval_episodes: int, grid=None) -> list[TrainJob]:
+               eval_freq: int, eval_episodes: int, grid=None, env_kwargs: dict | None = None,
+               framework: str = "torch") -> list[TrainJob]:
     points = grid or [("", ())]
-    return [TrainJob(algo, env_id, seed, timesteps, eval_freq, eval_episodes, name, overrides)
+    kwargs = tuple(sorted((env_kwargs or {}).items()))
+    return [TrainJob(algo, env_id, seed, timesteps, eval_freq, eval_episodes, name, overrides,
+                     kwargs, framework)
             for name, overrides in points for seed in seeds]
 
 
@@ -267,7 +276,7 @@ def _scaled(final: dict) -> str:
 
 def main(argv=None) -> int:
     from experiments.evaluation import write_json_atomic
-    from experiments.train import ALGOS
+    from experiments.train import ALGOS, add_observation_arguments, observation_kwargs
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
@@ -284,8 +293,10 @@ def main(argv=None) -> int:
                         help="re-run existing runs made with other settings (moved aside to "
                              "<run>.invalid)")
     parser.add_argument("--no-progress", action="store_true")
+    add_observation_arguments(parser)
     campaign.add_backend_arguments(parser, workers=1)
     args = parser.parse_args(argv)
+    env_kwargs = observation_kwargs(parser, args)
     execution = campaign.backend_options(parser, args)
     if args.timesteps is not None and args.timesteps < 1:
         parser.error(f"--timesteps must be >= 1, got {args.timesteps}")
@@ -308,7 +319,7 @@ def main(argv=None) -> int:
         parser.error(f"--env {args.env!r} is not a registered environment")
 
     jobs = build_jobs(args.algo, args.env, seeds, args.timesteps, args.eval_freq,
-                      args.eval_episodes, grid)
+                      args.eval_episodes, grid, env_kwargs, args.framework)
     store = RunDirStore(args.out)
     conflicts = []
     for job in jobs:

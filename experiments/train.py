@@ -54,8 +54,16 @@ import numpy as np
 import yaml
 
 import pkm_env  # noqa: F401  (registers the environments)
-from controllers.agents import RESIDUAL_MPC, AgentPolicy, ResidualMPCEnv, observation_features
-from controllers.observer import FILTERED_IDS
+from controllers.agents import (
+    ALGORITHMS,
+    FRAMEWORKS,
+    RESIDUAL_MPC,
+    AgentPolicy,
+    ResidualMPCEnv,
+    algorithm_class,
+    observation_features,
+)
+from controllers.observer import FILTERED_IDS, OBSERVER_FILTERS
 from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
@@ -63,7 +71,7 @@ from experiments.provenance import metadata as provenance
 from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS, TrackingErrorFeatures
 
 HYPERPARAMS = Path(__file__).parent / "hyperparams"
-ALGOS = ("ppo", "sac", "td3", "residual")
+ALGOS = tuple(ALGORITHMS)
 #: The training environment of the committed agents: random references (the evaluation's
 #: ``heldout`` family, other seeds), the learners' observation.
 DEFAULT_ENV = "PKMTrackRandomError-v0"
@@ -318,12 +326,14 @@ def _yaml_dump(path: Path, data: dict) -> None:
 def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
           eval_freq: int = 10_000, eval_episodes: int = 2, progress: bool = True,
           env_kwargs: dict | None = None, hyperparams: dict | None = None,
-          overwrite: bool = False) -> Path:
+          overwrite: bool = False, framework: str = "torch") -> Path:
     """Train one agent and write its run directory ``<out>/<algo>/<env_id>_<seed + 1>``;
     returns it.
 
     ``hyperparams`` override entries of the hyperparameter file (RL Zoo names and formats);
-    ``env_kwargs`` go to the environment (e.g. ``{"frame_stack": 8}`` for a *Error-v0 id).
+    ``env_kwargs`` go to the environment (e.g. ``{"frame_stack": 8}`` for a *Error-v0 id,
+    ``{"filter": "sound"}`` for a *Filtered-v0 id).  ``framework="jax"`` trains with sbx
+    (:data:`controllers.agents.JAX_ALGORITHMS`), several times faster off-policy on a CPU.
 
     Raises ``ValueError`` naming the argument — before any training — for an unknown
     ``algo`` or ``env_id``, a negative or non-integer ``seed``, ``timesteps``, ``eval_freq``
@@ -337,10 +347,10 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     hp = {**load_hyperparams(algo, env_id), **(hyperparams or {})}
     if timesteps is None:  # RL Zoo writes it as a float (!!float 3e5)
         timesteps = _positive_int(int(float(hp["n_timesteps"])), "n_timesteps of the yml")
+    cls = algorithm_class(algo, framework)  # ValueError if sbx is missing or has no algo
     kwargs = sb3_kwargs(hp)  # validates before anything is built
     # The tree the run is trained from: a commit made while it trains must not be credited.
     started_from = provenance()
-    import stable_baselines3 as sb3
     import torch
 
     torch.set_num_threads(1)  # small networks: one thread is faster and reproducible
@@ -351,7 +361,6 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     env_kwargs = dict(env_kwargs or {})
     frame_stack = frame_stack_of(env_id, env_kwargs)
     venv = make_env(env_id, algo, n_envs, seed, residual_scale, normalize, env_kwargs)
-    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3, "residual": sb3.SAC}[algo]
     model = cls(env=venv, seed=seed, device="cpu", verbose=0, **kwargs)
     curve = _CurveCallback(env_id, algo, residual_scale, eval_freq, eval_episodes, env_kwargs)
     tic = time.perf_counter()
@@ -388,6 +397,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
             "format": "rl-zoo", "model": f"{env_id}.zip",
             "algo": algo, "env_id": env_id, "seed": seed, "timesteps": int(model.num_timesteps),
             "wall_time_s": wall, "hyperparameters": config, "normalize": normalize is not None,
+            "framework": framework,
             "residual_scale": residual_scale if algo == "residual" else None,
             "frame_stack": frame_stack,
             "observation": observation_kind(env_id),
@@ -440,6 +450,31 @@ def _cli_int(name: str, minimum: int):
     return parse
 
 
+def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
+    """The learner-side options shared by ``train`` and ``sweep``."""
+    parser.add_argument("--frame-stack", type=_cli_int("--frame-stack", 1), default=None,
+                        help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
+    parser.add_argument("--observer-filter", choices=OBSERVER_FILTERS, default=None,
+                        help="the filter of a *Filtered-v0 env (default set)")
+    parser.add_argument("--framework", choices=FRAMEWORKS, default="torch",
+                        help="torch: stable-baselines3 / sb3-contrib (default); jax: sbx")
+
+
+def observation_kwargs(parser: argparse.ArgumentParser, args) -> dict | None:
+    """``env_kwargs`` of ``--frame-stack`` / ``--observer-filter`` (checked against --env)."""
+    if args.frame_stack is not None and args.env not in ERROR_IDS:
+        parser.error(f"--frame-stack needs one of {sorted(ERROR_IDS)}, got --env {args.env}")
+    if args.observer_filter is not None and args.env not in FILTERED_IDS:
+        parser.error(f"--observer-filter needs one of {sorted(FILTERED_IDS)}, got --env "
+                     f"{args.env}")
+    kwargs = {}
+    if args.frame_stack is not None:
+        kwargs["frame_stack"] = args.frame_stack
+    if args.observer_filter is not None:
+        kwargs["filter"] = args.observer_filter
+    return kwargs or None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
@@ -452,18 +487,13 @@ def main(argv=None) -> int:
                              "results/runs/<time>)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing <out>/<algo>/<env>_<seed+1>")
-    parser.add_argument("--frame-stack", type=_cli_int("--frame-stack", 1), default=None,
-                        help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
     parser.add_argument("--eval-freq", type=_cli_int("--eval-freq", 1), default=10_000)
     parser.add_argument("--eval-episodes", type=_cli_int("--eval-episodes", 1), default=2)
     parser.add_argument("--no-progress", action="store_true")
+    add_observation_arguments(parser)
     args = parser.parse_args(argv)
     out = default_out() if args.out is None else args.out
-    env_kwargs = None
-    if args.frame_stack is not None:
-        if args.env not in ERROR_IDS:
-            parser.error(f"--frame-stack needs one of {sorted(ERROR_IDS)}, got --env {args.env}")
-        env_kwargs = {"frame_stack": args.frame_stack}
+    env_kwargs = observation_kwargs(parser, args)
     try:
         check_arguments(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
                         args.eval_episodes, args.overwrite, env_kwargs)
@@ -471,7 +501,7 @@ def main(argv=None) -> int:
         parser.error(str(exc))
     run_dir = train(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
                     args.eval_episodes, not args.no_progress, env_kwargs=env_kwargs,
-                    overwrite=args.overwrite)
+                    overwrite=args.overwrite, framework=args.framework)
     meta = json.loads((run_dir / "metadata.json").read_text())
     print(f"{run_dir}: {meta['timesteps']} steps in {meta['wall_time_s']:.0f} s, "
           f"final return {meta['final_eval']['mean_return']:.1f}")

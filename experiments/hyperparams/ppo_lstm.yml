@@ -1,0 +1,27 @@
+# RecurrentPPO (sb3-contrib) on the error observation with ONE frame: the LSTM is the memory
+# that the 4-frame stack of PKMTrackError-v0 stands in for (the standard answer to partial
+# observability).  RL Zoo format; train it unmodified with
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo ppo_lstm --env PKMTrackRandomError-v0 \
+#       --gym-packages pkm_env --conf-file experiments/hyperparams/ppo_lstm.yml \
+#       --env-kwargs frame_stack:1
+# (experiments.train: --frame-stack 1).  Values: ppo.yml's (n_envs 8, n_steps 512, gamma 0.9,
+# lr 3e-4, log_std_init -2), with a CPU-sized recurrent core: one 64-unit LSTM shared by actor
+# and critic (sb3-contrib's default 256-unit LSTMs, one each, ran ~10x slower here: ~45 against
+# ~450 steps/s) and a 64-unit head each.  No gSDE: its noise matrix is resampled per rollout
+# step, which the recurrent rollout buffer does not replay faithfully.
+default: &default
+  n_timesteps: !!float 5e5
+  policy: 'MlpLstmPolicy'
+  normalize: "dict(norm_obs=True, norm_reward=False)"
+  n_envs: 8
+  n_steps: 512
+  batch_size: 512
+  gae_lambda: 0.95
+  gamma: 0.9
+  n_epochs: 10
+  ent_coef: 0.0
+  learning_rate: !!float 3e-4
+  clip_range: 0.2
+  policy_kwargs: "dict(log_std_init=-2, lstm_hidden_size=64, shared_lstm=True, enable_critic_lstm=False, net_arch=dict(pi=[64], vf=[64]))"
+PKMTrackError-v0: *default
+PKMTrackRandomError-v0: *default

@@ -1,0 +1,114 @@
+"""sb3-contrib learners (RecurrentPPO, TQC, CrossQ) and the estimator-fed observation:
+RL Zoo trains and replays them with our files, experiments.train writes them, and
+load_agent runs them on the raw observation exactly as SB3 runs them on their own env.
+
+Budgets are a few hundred steps: these test the pipeline, not learning.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+import pkm_env  # noqa: F401  (registers the environments)
+from controllers.agents import algorithm_class, load_agent
+from controllers.observer import FilterObserver
+from experiments.evaluation import episode_metrics, run_episode
+from experiments.train import EVAL_SEED, train
+
+REPO = Path(__file__).resolve().parents[1]
+ZOO_ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+FILTERED = "PKMTrackRandomFiltered-v0"
+ERROR = "PKMTrackRandomError-v0"
+#: (algo, env id, extra RL Zoo arguments, steps)
+ZOO_CASES = [
+    ("ppo_lstm", ERROR, ["--env-kwargs", "frame_stack:1"], 4096),
+    ("tqc", FILTERED, ["--hyperparams", "learning_starts:100"], 300),
+    ("crossq", FILTERED, ["--hyperparams", "learning_starts:100"], 300),
+    ("ppo", FILTERED, [], 4096),
+]
+
+
+def _run(module, *args, cwd):
+    proc = subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=600, env=ZOO_ENV)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout + proc.stderr
+
+
+def _sb3_returns(run_dir: Path, algo: str, env_id: str, env_kwargs: dict, seed: int) -> float:
+    """The run under SB3's own API: Algo.load + VecNormalize.load + evaluate_policy on the
+    paper-reference id of its training env (``env_id`` without ``Random``)."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    model = algorithm_class(algo).load(run_dir / f"{env_id}.zip", device="cpu")
+    venv = DummyVecEnv([lambda: Monitor(gym.make(env_id.replace("Random", ""), **env_kwargs))])
+    venv = VecNormalize.load(str(run_dir / env_id / "vecnormalize.pkl"), venv)
+    venv.training, venv.norm_reward = False, False
+    venv.seed(seed)
+    rewards, _ = evaluate_policy(model, venv, n_eval_episodes=1, deterministic=True,
+                                 return_episode_rewards=True)
+    return rewards[0]
+
+
+@pytest.mark.parametrize("algo, env_id, extra, n", ZOO_CASES)
+def test_rl_zoo_trains_and_enjoys_with_our_files(algo, env_id, extra, n, tmp_path):
+    logs = tmp_path / "logs"
+    text = _run("rl_zoo3.train", "--algo", algo, "--env", env_id, "--gym-packages", "pkm_env",
+                "-n", str(n), "-f", str(logs), "--seed", "0", "--eval-freq", "-1",
+                "--conf-file", str(REPO / f"experiments/hyperparams/{algo}.yml"), *extra,
+                cwd=REPO)
+    assert "Normalization activated" in text
+    run = logs / algo / f"{env_id}_1"
+    assert (run / f"{env_id}.zip").is_file(), text[-2000:]
+    out = _run("rl_zoo3.enjoy", "--algo", algo, "--env", env_id, "--gym-packages", "pkm_env",
+               "-f", str(logs), "--exp-id", "1", "--no-render", "-n", "50", "--deterministic",
+               *(extra if algo == "ppo_lstm" else []),  # the one-frame env again
+               cwd=REPO)
+    assert "Loading" in out
+    # The Zoo's own run, read by load_agent on the raw observation, acts as under SB3.
+    env = gym.make("PKMTrack-v0")
+    agent = load_agent(run, env)
+    ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
+    kwargs = {"frame_stack": 1} if algo == "ppo_lstm" else {}
+    assert _sb3_returns(run, algo, env_id, kwargs, EVAL_SEED) == pytest.approx(ours, abs=1e-5)
+
+
+@pytest.mark.parametrize("algo, env_id, kwargs, n", [
+    ("ppo_lstm", ERROR, {"frame_stack": 1}, 4096),
+    ("tqc", FILTERED, {}, 200),
+    ("ppo", FILTERED, {"filter": "sound"}, 4096),
+])
+def test_train_writes_runs_that_load_agent_replays(algo, env_id, kwargs, n, tmp_path):
+    hyper = {"learning_starts": 100} if algo == "tqc" else None
+    run = train(algo, env_id, seed=0, timesteps=n, out=tmp_path, eval_freq=10**9,
+                eval_episodes=1, progress=False, env_kwargs=kwargs, hyperparams=hyper)
+    env = gym.make("PKMTrack-v0")
+    agent = load_agent(run, env)
+    assert agent.recurrent == (algo == "ppo_lstm")
+    if env_id == FILTERED:
+        assert isinstance(agent.features, FilterObserver)
+        assert agent.features.filter == kwargs.get("filter", "set")
+    first = episode_metrics(run_episode(env, agent, EVAL_SEED))
+    again = episode_metrics(run_episode(env, load_agent(run, env), EVAL_SEED))
+    assert first["return"] == again["return"]  # deterministic, state reset between episodes
+    second = episode_metrics(run_episode(env, agent, EVAL_SEED))  # same object, new episode
+    assert second["return"] == first["return"]
+    assert _sb3_returns(run, algo, env_id, kwargs, EVAL_SEED) == pytest.approx(
+        first["return"], abs=1e-5)
+
+
+def test_residual_on_a_filtered_id_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="env_id"):
+        train("residual", FILTERED, seed=0, timesteps=100, out=tmp_path, progress=False)
+
+
+def test_unknown_algorithm_lists_the_known_ones():
+    with pytest.raises(ValueError, match="ppo_lstm"):
+        algorithm_class("a3c")
