@@ -5,7 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from pkm_env import kernels, validation
+from pkm_env import kernels_task as kt
+from pkm_env import validation
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.render import render_machine
@@ -148,20 +149,20 @@ class PKMTrackEnv(gym.Env):
         out = task.last[0]
         state = task.state[0]
         t = int(task.t[0])
-        code = int(out[kernels.O_CODE])
+        code = int(out[kt.O_CODE])
         info = {
             "true_pose": state[:POSE_DIM].copy(),
             "true_velocity": state[POSE_DIM:].copy(),
-            "tracking_error": out[kernels.O_ERROR : kernels.O_ERROR + POSE_DIM].copy(),
+            "tracking_error": out[kt.O_ERROR : kt.O_ERROR + POSE_DIM].copy(),
             "reference": task.refs[0, t].copy(),
-            "torque": out[kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES].copy(),
-            "clipped": bool(out[kernels.O_CLIPPED]),
+            "torque": out[kt.O_TORQUE : kt.O_TORQUE + N_DRIVES].copy(),
+            "clipped": bool(out[kt.O_CLIPPED]),
             "clip_count": int(task.clip_count[0]),
             "step": t,
         }
         if code:
             info["termination"] = TERMINATIONS[code - 1]
-        return obs[0], float(out[kernels.O_REWARD]), code > 0, bool(out[kernels.O_TRUNCATED]), info
+        return obs[0], float(out[kt.O_REWARD]), code > 0, bool(out[kt.O_TRUNCATED]), info
 
     def _observation(self) -> np.ndarray:
         """The observation of the current state (used by tests of what it contains)."""

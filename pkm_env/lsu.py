@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pkm_env import kernels
-from pkm_env.kernels import TINY_VELOCITY
+from pkm_env import kernels_lsu
+from pkm_env.kernels_lsu import TINY_VELOCITY
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM
 from pkm_env.robot import PKMRobot
 from pkm_env.validation import array as _as_array
@@ -42,7 +42,7 @@ def linear_like_decomposition(robot: PKMRobot, pose, vel) -> np.ndarray:
     with components ``0..j`` zeroed.  Because ``f`` is a quadratic form plus a linear
     friction term in ``y_dot`` (at fixed pose), that derivative is computed exactly by
     polarisation, ``df/dv_j (a) = f(a + e_j) - f(a) - q(e_j)`` with ``q`` the quadratic part,
-    not by finite differences (:func:`pkm_env.kernels.decomposition_into`).
+    not by finite differences (:func:`pkm_env.kernels_lsu.decomposition_into`).
     """
     pose = _as_array(pose, "pose", POSE_DIM)
     vel = _as_array(vel, "vel", POSE_DIM)
@@ -56,7 +56,7 @@ def _decomposition(robot: PKMRobot, pose, vel) -> tuple[np.ndarray, np.ndarray]:
     flat_v = np.ascontiguousarray(vel.reshape(-1, POSE_DIM))
     n = flat_p.shape[0]
     a1, g = np.empty((n, POSE_DIM, POSE_DIM)), np.empty((n, POSE_DIM, N_DRIVES))
-    if kernels.decomposition_batch(robot.kernel_constants, flat_p, flat_v, a1, g) >= 0:
+    if kernels_lsu.decomposition_batch(robot.kernel_constants, flat_p, flat_v, a1, g) >= 0:
         robot.inverse_kinematics(pose)  # raises, naming the arm's reach
     return a1.reshape(batch + (POSE_DIM, POSE_DIM)), g.reshape(batch + (POSE_DIM, N_DRIVES))
 
@@ -81,7 +81,7 @@ def discretize(robot: PKMRobot, state, Ts: float) -> tuple[np.ndarray, np.ndarra
     Eq. (7), in closed form for ``A_c = [[0, I], [0, a1]]``: ``A_t = [[I, Psi1], [0,
     e^{a1 Ts}]]``, ``B_t = [[Psi2 g], [Psi1 g]]`` with ``Psi1``, ``Psi2`` the first and second
     integrals of ``e^{a1 t}`` (fixed-order Taylor with scaling and squaring, see
-    :func:`pkm_env.kernels.zoh_into`; agrees with ``expm`` of the block matrix to rounding).
+    :func:`pkm_env.kernels_lsu.zoh_into`; agrees with ``expm`` of the block matrix to rounding).
     Shapes (..., 6, 6) and (..., 6, 4).
     """
     Ts = period(Ts)
@@ -90,7 +90,7 @@ def discretize(robot: PKMRobot, state, Ts: float) -> tuple[np.ndarray, np.ndarra
     flat = np.ascontiguousarray(state.reshape(-1, STATE_DIM))
     n = flat.shape[0]
     A, B = np.empty((n, STATE_DIM, STATE_DIM)), np.empty((n, STATE_DIM, N_DRIVES))
-    if kernels.discretize_batch(robot.kernel_constants, flat, Ts, A, B) >= 0:
+    if kernels_lsu.discretize_batch(robot.kernel_constants, flat, Ts, A, B) >= 0:
         robot.inverse_kinematics(state[..., :POSE_DIM])
     return A.reshape(batch + (STATE_DIM, STATE_DIM)), B.reshape(batch + (STATE_DIM, N_DRIVES))
 

@@ -7,7 +7,8 @@ from functools import cached_property
 
 import numpy as np
 
-from pkm_env import kernels
+from pkm_env import kernels_lsu
+from pkm_env.kernels_machine import OK
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
 from pkm_env.robot import PKMRobot, UnassemblableError
 from pkm_env.validation import fixed_array
@@ -106,7 +107,7 @@ class NominalModel:
         elif not np.isfinite(state).all():
             raise ValueError(f"state must be finite, got {state}")
         A, B = np.empty((STATE_DIM, STATE_DIM)), np.empty((STATE_DIM, N_DRIVES))
-        if kernels.discretize_into(self.kernel_constants, state, self.Ts, A, B) != kernels.OK:
+        if kernels_lsu.discretize_into(self.kernel_constants, state, self.Ts, A, B) != OK:
             raise UnassemblableError(f"state {state}: the pose cannot be assembled")
         return A, B
 

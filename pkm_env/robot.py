@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pkm_env import kernels
+from pkm_env import kernels_machine as machine
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
 from pkm_env.validation import array as _as_array
 from pkm_env.validation import period, positive_int
@@ -87,7 +87,7 @@ class PKMRobot:
     def __post_init__(self) -> None:
         if not isinstance(self.params, RobotParams):
             raise ValueError(f"params must be a RobotParams, got {type(self.params).__name__}")
-        object.__setattr__(self, "_consts", kernels.constants(self.params))
+        object.__setattr__(self, "_consts", machine.constants(self.params))
 
     @property
     def kernel_constants(self) -> np.ndarray:
@@ -99,7 +99,7 @@ class PKMRobot:
     def base_points(self) -> np.ndarray:
         """Drive axes ``A_i`` in the frame, shape (4, 2) [m]."""
         c = self._consts
-        return np.stack([c[kernels.AX : kernels.AX + 4], c[kernels.AY : kernels.AY + 4]], -1)
+        return np.stack([c[machine.AX : machine.AX + 4], c[machine.AY : machine.AY + 4]], -1)
 
     def _kinematics(self, pose, *, strict: bool = True):
         pose = _as_array(pose, "pose", POSE_DIM)
@@ -109,7 +109,7 @@ class PKMRobot:
         theta, sine, reach = np.zeros((n, 4)), np.zeros((n, 4)), np.zeros(n)
         elbows, joints = np.zeros((n, 4, 2)), np.zeros((n, 4, 2))
         jac = np.zeros((n, 4, 3))
-        bad = kernels.kinematics_batch(self._consts, flat, theta, elbows, joints, jac, sine,
+        bad = machine.kinematics_batch(self._consts, flat, theta, elbows, joints, jac, sine,
                                        reach)
         if strict and bad >= 0:
             raise _unassemblable(float(np.max(reach)))
@@ -154,11 +154,11 @@ class PKMRobot:
         if _is_vector(pose, POSE_DIM):
             if not np.isfinite(pose).all():
                 raise ValueError(f"pose must be finite, got {pose}")
-            return np.bool_(kernels.in_workspace_one(self._consts, pose[0], pose[1], pose[2]))
+            return np.bool_(machine.in_workspace_one(self._consts, pose[0], pose[1], pose[2]))
         pose = _as_array(pose, "pose", POSE_DIM)
         flat = _flat(pose, pose.shape[:-1], (POSE_DIM,))
         out = np.empty(flat.shape[0], dtype=bool)
-        kernels.in_workspace_batch(self._consts, flat, out)
+        machine.in_workspace_batch(self._consts, flat, out)
         return out[0] if pose.ndim == 1 else out.reshape(pose.shape[:-1])
 
     def forward_kinematics(
@@ -221,7 +221,7 @@ class PKMRobot:
         n = flat.shape[0]
         mass, jac = np.empty((n, 6)), np.empty((n, 4, 3))
         forces = np.empty((n, vels.shape[1], 3))
-        if kernels.terms_batch(self._consts, flat, vels, friction, mass, jac, forces) >= 0:
+        if machine.terms_batch(self._consts, flat, vels, friction, mass, jac, forces) >= 0:
             self._kinematics(pose)  # raises with the reach of the offending arm
         return batch, mass, jac, forces
 
@@ -241,7 +241,7 @@ class PKMRobot:
         flat_v = _flat(vels, batch, (k, POSE_DIM))
         n = flat.shape[0]
         drift, g = np.empty((n, k, POSE_DIM)), np.empty((n, POSE_DIM, N_DRIVES))
-        if kernels.drift_and_input_batch(self._consts, flat, flat_v, drift, g) >= 0:
+        if machine.drift_and_input_batch(self._consts, flat, flat_v, drift, g) >= 0:
             self._kinematics(pose)
         return drift.reshape(batch + (k, POSE_DIM)), g.reshape(batch + (POSE_DIM, N_DRIVES))
 
@@ -284,7 +284,7 @@ class PKMRobot:
         batch = np.broadcast_shapes(pose.shape[:-1], vel.shape[:-1], torque.shape[:-1])
         state = _flat(np.concatenate(np.broadcast_arrays(pose, vel), -1), batch, (STATE_DIM,))
         out = np.empty((state.shape[0], POSE_DIM))
-        if kernels.acceleration_batch(self._consts, state, _flat(torque, batch, (N_DRIVES,)),
+        if machine.acceleration_batch(self._consts, state, _flat(torque, batch, (N_DRIVES,)),
                                       out) >= 0:
             self._kinematics(pose)
         return out.reshape(batch + (POSE_DIM,))
@@ -303,7 +303,7 @@ class PKMRobot:
                 if not np.isfinite(value).all():
                     raise ValueError(f"{name} must be finite, got {value}")
             out = np.empty(STATE_DIM)
-            if kernels.rk4_into(self._consts, state, torque, dt, substeps, out) != kernels.OK:
+            if machine.rk4_into(self._consts, state, torque, dt, substeps, out) != machine.OK:
                 raise UnassemblableError(
                     "the motion within the step reached a pose that cannot be assembled "
                     f"(state {state})"
@@ -315,11 +315,11 @@ class PKMRobot:
         flat = _flat(state, batch, (STATE_DIM,))
         out = np.empty_like(flat)
         status = np.empty(flat.shape[0], dtype=np.int64)
-        kernels.rk4_batch(self._consts, flat, _flat(torque, batch, (N_DRIVES,)), dt, substeps,
+        machine.rk4_batch(self._consts, flat, _flat(torque, batch, (N_DRIVES,)), dt, substeps,
                           out, status)
-        if np.any(status != kernels.OK):
+        if np.any(status != machine.OK):
             raise UnassemblableError(
                 "the motion within the step reached a pose that cannot be assembled "
-                f"(state {flat[int(np.argmax(status != kernels.OK))]})"
+                f"(state {flat[int(np.argmax(status != machine.OK))]})"
             )
         return out.reshape(batch + (STATE_DIM,))

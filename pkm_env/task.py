@@ -2,7 +2,7 @@
 
 :class:`TaskConfig` validates the constructor arguments shared by the single and the vector
 environment; :class:`TrackingTask` holds the state of ``n`` independent copies and advances
-them with the one compiled step kernel (:func:`pkm_env.kernels.task_step`), so a copy of the
+them with the one compiled step kernel (:func:`pkm_env.kernels_task.task_step`), so a copy of the
 vector environment computes bit for bit what a single environment computes.
 """
 
@@ -15,7 +15,9 @@ import numpy as np
 from gymnasium import spaces
 from numba import typed
 
-from pkm_env import kernels, validation
+from pkm_env import kernels_task as kt
+from pkm_env import validation
+from pkm_env.kernels_machine import in_workspace_one
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
 from pkm_env.robot import PKMRobot
@@ -165,29 +167,29 @@ class TrackingTask:
         self._stored: list = [None] * n  # the read-only reference each copy holds in refs
         # The kernel takes packed arrays (few arguments: each costs dispatch time); the named
         # attributes are views into them.
-        self._fstate = np.zeros((n, kernels.F_COLUMNS))
-        self._istate = np.zeros((n, kernels.I_COLUMNS), dtype=np.int64)
-        self.state = self._fstate[:, kernels.F_STATE : kernels.F_STATE + STATE_DIM]
-        self.meas_noise = self._fstate[:, kernels.F_NOISE : kernels.F_NOISE + POSE_DIM]
-        self.prev_action = self._fstate[:, kernels.F_ACTION : kernels.F_ACTION + N_DRIVES]
-        self.t = self._istate[:, kernels.I_T]
-        self.length = self._istate[:, kernels.I_LENGTH]
-        self.clip_count = self._istate[:, kernels.I_CLIPS]
+        self._fstate = np.zeros((n, kt.F_COLUMNS))
+        self._istate = np.zeros((n, kt.I_COLUMNS), dtype=np.int64)
+        self.state = self._fstate[:, kt.F_STATE : kt.F_STATE + STATE_DIM]
+        self.meas_noise = self._fstate[:, kt.F_NOISE : kt.F_NOISE + POSE_DIM]
+        self.prev_action = self._fstate[:, kt.F_ACTION : kt.F_ACTION + N_DRIVES]
+        self.t = self._istate[:, kt.I_T]
+        self.length = self._istate[:, kt.I_LENGTH]
+        self.clip_count = self._istate[:, kt.I_CLIPS]
         self.refs = np.zeros((n, 0, POSE_DIM))
-        params = np.zeros(kernels.P_COLUMNS)
-        params[kernels.P_TS] = config.Ts
-        params[kernels.P_ACTION_COST] = config.action_cost
-        params[kernels.P_RHO : kernels.P_RHO + STATE_DIM] = config.rho
-        params[kernels.P_R : kernels.P_R + POSE_DIM] = config.r
-        params[kernels.P_MAX_ERROR : kernels.P_MAX_ERROR + POSE_DIM] = config.max_tracking_error
-        params[kernels.P_ERROR_SCALE : kernels.P_ERROR_SCALE + POSE_DIM] = config.error_scale
-        params.setflags(write=False)
-        self._params = params
+        packed = np.zeros(kt.P_COLUMNS)  # the task vector of the kernels (layout kt.P_*)
+        packed[kt.P_TS] = config.Ts
+        packed[kt.P_ACTION_COST] = config.action_cost
+        packed[kt.P_RHO : kt.P_RHO + STATE_DIM] = config.rho
+        packed[kt.P_R : kt.P_R + POSE_DIM] = config.r
+        packed[kt.P_MAX_ERROR : kt.P_MAX_ERROR + POSE_DIM] = config.max_tracking_error
+        packed[kt.P_ERROR_SCALE : kt.P_ERROR_SCALE + POSE_DIM] = config.error_scale
+        packed.setflags(write=False)
+        self._packed = packed
         high = observation_bounds(config)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (N_DRIVES,), dtype=np.float32)
         self._all = np.arange(n, dtype=np.int64)
-        self._out = np.zeros((n, kernels.O_COLUMNS))  # per-step outputs, reused
+        self._out = np.zeros((n, kt.O_COLUMNS))  # per-step outputs, reused
         self._rngs = None
         self._rng_refs: list = []
 
@@ -200,7 +202,7 @@ class TrackingTask:
     @property
     def ended(self) -> np.ndarray:
         """Copies whose episode has ended (terminated or reference over) since their reset."""
-        return self._istate[:, kernels.I_ENDED] != 0
+        return self._istate[:, kt.I_ENDED] != 0
 
     # -------------------------------------------------------------- episodes
     def _reference(self, rng: np.random.Generator, choice) -> np.ndarray:
@@ -232,7 +234,7 @@ class TrackingTask:
         if offset is None:
             offset = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.initial_offset
         pose = ref[0] + offset
-        if not kernels.in_workspace_one(self._consts, pose[0], pose[1], pose[2]):
+        if not in_workspace_one(self._consts, pose[0], pose[1], pose[2]):
             raise ValueError(
                 f"initial_offset: the initial pose {pose} lies outside the usable workspace"
             )
@@ -251,7 +253,7 @@ class TrackingTask:
         self.prev_action[i] = 0.0
         self.t[i] = 0
         self.clip_count[i] = 0
-        self._istate[i, kernels.I_ENDED] = 0
+        self._istate[i, kt.I_ENDED] = 0
 
     def autoreset(self, idx: np.ndarray, rngs, typed_rngs=None) -> None:
         """Reset the copies ``idx`` (int64 array) without options, as :meth:`reset` does.
@@ -261,7 +263,7 @@ class TrackingTask:
 
         With a fixed reference (``"paper"`` or an array, already stored in every copy since
         its first reset) the whole batch is reset in one compiled call
-        (:func:`pkm_env.kernels.task_reset`, the same draws in the same order); a random
+        (:func:`pkm_env.kernels_task.task_reset`, the same draws in the same order); a random
         reference is drawn in Python per copy.
         """
         ref = self._paper if self._paper is not None else self.config.reference
@@ -269,7 +271,7 @@ class TrackingTask:
             for i in idx:
                 self.reset(int(i), rngs[int(i)], None)
             return
-        bad = kernels.task_reset(self._consts, self._params, self.config.initial_offset, idx,
+        bad = kt.task_reset(self._consts, self._packed, self.config.initial_offset, idx,
                                  self.generators(rngs if typed_rngs is None else typed_rngs),
                                  ref[0], self._fstate, self._istate)
         if bad >= 0:
@@ -299,7 +301,7 @@ class TrackingTask:
         """Observations (k, obs_dim) float32 of the copies ``idx`` (default: all)."""
         idx = self._all if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
         out = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
-        kernels.task_observe(idx, self._fstate, self._istate, self.refs, self.config.preview,
+        kt.task_observe(idx, self._fstate, self._istate, self.refs, self.config.preview,
                              out)
         return out
 
@@ -335,7 +337,7 @@ class TrackingTask:
 
         ``rngs`` holds the generators of *all* copies (a list or a ``numba.typed.List``).
         Returns the observations (k, obs_dim) float32.  :attr:`last` holds the per-step
-        outputs (k, ...) until the next step, columns ``kernels.O_*``: reward, termination
+        outputs (k, ...) until the next step, columns ``kernels_task.O_*``: reward, termination
         code, clipped, truncated, torque, tracking error.  Raises ``RuntimeError``, changing
         nothing, if an episode has ended.
         """
@@ -345,27 +347,27 @@ class TrackingTask:
             # list, whose numba code compiles at first use in every process.
             n = idx[0]
             istate = self._istate
-            if istate[n, kernels.I_ENDED] or istate[n, kernels.I_T] >= istate[
-                    n, kernels.I_LENGTH] - 1:
-                status = kernels.task_step_drawn(  # refuses, naming why
-                    self._consts, self._params, self.config.substeps, idx, _NO_NOISE, action,
+            if istate[n, kt.I_ENDED] or istate[n, kt.I_T] >= istate[
+                    n, kt.I_LENGTH] - 1:
+                status = kt.task_step_drawn(  # refuses, naming why
+                    self._consts, self._packed, self.config.substeps, idx, _NO_NOISE, action,
                     self._fstate, istate, self.refs, self._out, obs)
             else:
                 noise = rngs[n].uniform(-1.0, 1.0, (1, STATE_DIM + POSE_DIM))
-                status = kernels.task_step_drawn(
-                    self._consts, self._params, self.config.substeps, idx, noise, action,
+                status = kt.task_step_drawn(
+                    self._consts, self._packed, self.config.substeps, idx, noise, action,
                     self._fstate, istate, self.refs, self._out, obs)
         else:
-            status = kernels.task_step(
-                self._consts, self._params, self.config.substeps, idx, self.generators(rngs),
+            status = kt.task_step(
+                self._consts, self._packed, self.config.substeps, idx, self.generators(rngs),
                 action, self._fstate, self._istate, self.refs, self._out, obs,
             )
-        if status == kernels.EPISODE_ENDED:
+        if status == kt.EPISODE_ENDED:
             raise RuntimeError(
                 "the episode has ended (terminated or reference over): call reset() before "
                 "step()"
             )
-        if status == kernels.REFERENCE_OVER:
+        if status == kt.REFERENCE_OVER:
             raise RuntimeError("the reference has ended: call reset() before step()")
         self.last = self._out[: len(idx)]
         return obs

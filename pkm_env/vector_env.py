@@ -8,7 +8,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numba import typed
 
-from pkm_env import kernels, validation
+from pkm_env import kernels_task as kt
+from pkm_env import validation
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.render import render_machine
 from pkm_env.task import RESET_OPTIONS, TaskConfig, TrackingTask
@@ -177,25 +178,25 @@ class PKMTrackVectorEnv(VectorEnv):
             if len(active):
                 obs[active] = task.step(np.ascontiguousarray(act[active]), self._typed_rngs,
                                         active)
-        out = task.last if len(active) else np.zeros((0, kernels.O_COLUMNS))
-        code = out[:, kernels.O_CODE].astype(np.int64)
+        out = task.last if len(active) else np.zeros((0, kt.O_COLUMNS))
+        code = out[:, kt.O_CODE].astype(np.int64)
         term = code > 0
-        trunc = out[:, kernels.O_TRUNCATED] != 0
+        trunc = out[:, kt.O_TRUNCATED] != 0
         t = task.t[active]
         if self.max_episode_steps is not None:
             trunc |= ~term & (t >= self.max_episode_steps)
         values = {
             "true_pose": task.state[active, :POSE_DIM],
             "true_velocity": task.state[active, POSE_DIM:],
-            "tracking_error": out[:, kernels.O_ERROR : kernels.O_ERROR + POSE_DIM],
+            "tracking_error": out[:, kt.O_ERROR : kt.O_ERROR + POSE_DIM],
             "reference": task.refs[active, t],
-            "torque": out[:, kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES],
-            "clipped": out[:, kernels.O_CLIPPED] != 0,
+            "torque": out[:, kt.O_TORQUE : kt.O_TORQUE + N_DRIVES],
+            "clipped": out[:, kt.O_CLIPPED] != 0,
             "clip_count": task.clip_count[active],
             "step": t,
         }
         if everyone:  # the common case: the arrays themselves, no scatter
-            rewards = out[:, kernels.O_REWARD].copy()
+            rewards = out[:, kt.O_REWARD].copy()
             terminated, truncated = term, trunc
             infos = {}
             for key, value in values.items():
@@ -205,7 +206,7 @@ class PKMTrackVectorEnv(VectorEnv):
             rewards = np.zeros(n)
             terminated = np.zeros(n, dtype=bool)
             truncated = np.zeros(n, dtype=bool)
-            rewards[active] = out[:, kernels.O_REWARD]
+            rewards[active] = out[:, kt.O_REWARD]
             terminated[active] = term
             truncated[active] = trunc
             infos = {}

@@ -1,0 +1,252 @@
+"""The tracking task, compiled: the packed-array layout and the step, reset and observe kernels.
+
+One period of the noisy machine (paper eq. 7-8) for any number of copies, shared by the single
+and the vector environment through :class:`pkm_env.task.TrackingTask`, which owns the packed
+arrays.  ``packed`` is the read-only float64 task vector (sample period, costs, noise bounds,
+limits; layout ``P_*``), not the machine's parameter vector ``consts``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from pkm_env.kernels_machine import (
+    HALF_WIDTH,
+    MAX_ROTATION,
+    OK,
+    SINGULARITY,
+    TORQUE_LIMIT,
+    _rk4,
+    in_workspace_one,
+    min_singularity,
+)
+
+__all__ = [
+    "RUNNING",
+    "LEFT_WORKSPACE",
+    "SINGULAR",
+    "TRACKING_ERROR",
+    "STEP_DONE",
+    "EPISODE_ENDED",
+    "REFERENCE_OVER",
+    "task_step",
+    "task_step_drawn",
+    "task_reset",
+    "task_observe",
+]
+
+#: Termination codes of :func:`task_step` (index into ``pkm_env.task.TERMINATIONS`` + 1).
+RUNNING = 0
+LEFT_WORKSPACE = 1
+SINGULAR = 2
+TRACKING_ERROR = 3
+
+#: Return values of :func:`task_step` that refuse the step (nothing is changed).
+STEP_DONE = 0
+EPISODE_ENDED = 1
+REFERENCE_OVER = 2
+
+# Layout of the packed task arrays (see pkm_env.task.TrackingTask).
+F_STATE = 0  # fstate[:, 0:6]: true state [y, y_dot]
+F_NOISE = 6  # fstate[:, 6:9]: measurement noise of the current observation
+F_ACTION = 9  # fstate[:, 9:13]: previous (clipped) action
+F_COLUMNS = 13
+I_T = 0  # istate[:, 0]: step index t
+I_LENGTH = 1  # reference length
+I_CLIPS = 2  # clipped steps this episode
+I_ENDED = 3  # 1 once terminated or the reference is over, until reset
+I_COLUMNS = 4
+P_TS = 0  # packed[0]: sample period [s]
+P_ACTION_COST = 1
+P_RHO = 2  # packed[2:8]
+P_R = 8  # packed[8:11]
+P_MAX_ERROR = 11  # packed[11:14]
+P_ERROR_SCALE = 14  # packed[14:17]
+P_COLUMNS = 17
+O_REWARD = 0  # out[:, 0]
+O_CODE = 1
+O_CLIPPED = 2
+O_TRUNCATED = 3
+O_TORQUE = 4  # out[:, 4:8]
+O_ERROR = 8  # out[:, 8:11]
+O_COLUMNS = 11
+
+
+@njit(cache=True)
+def task_observe(idx, fstate, istate, refs, preview, obs):
+    """Observations (k, 3 (1 + H) + 4) float32 of the copies ``idx``: measured pose
+    ``y + n``, the reference preview ``refs[n, t+1 .. t+H]`` and the previous action."""
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        t = istate[n, I_T]
+        for i in range(3):
+            obs[j, i] = fstate[n, F_STATE + i] + fstate[n, F_NOISE + i]
+        for h in range(preview):
+            for i in range(3):
+                obs[j, 3 + 3 * h + i] = refs[n, t + 1 + h, i]
+        base = 3 + 3 * preview
+        for i in range(4):
+            obs[j, base + i] = fstate[n, F_ACTION + i]
+
+
+@njit(cache=True)
+def task_reset(consts, packed, offset_bound, idx, rngs, start, fstate, istate):
+    """Reset the copies ``idx`` to rest at ``start`` (3,) plus a random offset.
+
+    Per copy ``n = idx[j]``, drawing from ``rngs[n]`` in the order of
+    ``pkm_env.task.TrackingTask.reset``: the offset ``U(-1, 1)^3 * offset_bound``, then the
+    measurement noise ``U(-1, 1)^3 * r``.  Returns -1, or the index ``j`` of the first copy
+    whose initial pose lies outside the usable workspace (that copy and the following ones
+    are left as they were, the generator of ``idx[j]`` advanced by its offset draw).
+    """
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        rng = rngs[n]
+        o0 = rng.uniform(-1.0, 1.0) * offset_bound[0]
+        o1 = rng.uniform(-1.0, 1.0) * offset_bound[1]
+        o2 = rng.uniform(-1.0, 1.0) * offset_bound[2]
+        x = start[0] + o0
+        y = start[1] + o1
+        phi = start[2] + o2
+        if not in_workspace_one(consts, x, y, phi):
+            return j
+        fstate[n, F_STATE] = x
+        fstate[n, F_STATE + 1] = y
+        fstate[n, F_STATE + 2] = phi
+        for i in range(3):
+            fstate[n, F_STATE + 3 + i] = 0.0
+        for i in range(3):
+            fstate[n, F_NOISE + i] = rng.uniform(-1.0, 1.0) * packed[P_R + i]
+        for i in range(4):
+            fstate[n, F_ACTION + i] = 0.0
+        istate[n, I_T] = 0
+        istate[n, I_CLIPS] = 0
+        istate[n, I_ENDED] = 0
+    return -1
+
+
+@njit(cache=True)
+def _refusal(idx, istate):
+    """``EPISODE_ENDED`` / ``REFERENCE_OVER`` if a copy of ``idx`` cannot step, else
+    ``STEP_DONE``."""
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        if istate[n, I_ENDED] != 0:
+            return EPISODE_ENDED
+        if istate[n, I_T] >= istate[n, I_LENGTH] - 1:
+            return REFERENCE_OVER
+    return STEP_DONE
+
+
+@njit(cache=True)
+def task_step(consts, packed, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
+    """:func:`task_step_drawn` with the noise drawn from the copies' generators ``rngs`` (a
+    ``numba.typed.List``): 9 uniforms in [-1, 1) from ``rngs[idx[j]]`` per copy, the draw
+    order of ``rng.uniform(-1, 1, 9)``.  Refuses (returns ``EPISODE_ENDED`` or
+    ``REFERENCE_OVER``, drawing and changing nothing) if a copy's episode has ended."""
+    status = _refusal(idx, istate)
+    if status != STEP_DONE:
+        return status
+    noise = np.empty((idx.shape[0], 9))
+    for j in range(idx.shape[0]):
+        rng = rngs[idx[j]]
+        for i in range(9):
+            noise[j, i] = rng.uniform(-1.0, 1.0)
+    return task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istate, refs,
+                           out, obs)
+
+
+@njit(cache=True)
+def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
+                    obs):
+    """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).
+
+    Refuses (returns ``EPISODE_ENDED`` or ``REFERENCE_OVER``, changing nothing) if a copy's
+    episode has ended.  Otherwise, per copy ``n = idx[j]``: clip ``actions[j]`` (4,) to
+    [-1, 1], hold the torque over ``Ts`` (RK4 with ``substeps``), add the process noise
+    ``noise[j, :6] * rho`` (``noise`` (k, 9): uniforms in [-1, 1)), set the measurement
+    noise ``noise[j, 6:] * r``, advance ``t``, score the true pose against ``refs[n, t]``,
+    write the per-step outputs ``out[j]`` and the observation ``obs[j]``.  A period whose
+    motion reaches an unassemblable pose (at a stage of RK4 or at its end, noise included)
+    keeps the state before the step and ends the episode as ``LEFT_WORKSPACE``.  Returns
+    ``STEP_DONE``.
+    """
+    status = _refusal(idx, istate)
+    if status != STEP_DONE:
+        return status
+    limit = consts[TORQUE_LIMIT]
+    work = np.empty((11, 6))
+    jac = np.empty((4, 3))
+    new = work[0]
+    u = np.empty(4)
+    noisy = np.empty(6)
+    cost_per_drive = packed[P_ACTION_COST] / 4
+    for j in range(idx.shape[0]):
+        n = idx[j]
+        state = fstate[n, F_STATE : F_STATE + 6]
+        was_clipped = False
+        effort = 0.0
+        for i in range(4):
+            a = actions[j, i]
+            ca = min(max(a, -1.0), 1.0)
+            if ca != a:
+                was_clipped = True
+            fstate[n, F_ACTION + i] = ca
+            effort += ca * ca
+            u[i] = ca * limit
+            out[j, O_TORQUE + i] = u[i]
+        failed = _rk4(consts, state, u, packed[P_TS], substeps, work, jac) != OK
+        for i in range(6):
+            noisy[i] = new[i] + noise[j, i] * packed[P_RHO + i]
+        for i in range(3):
+            fstate[n, F_NOISE + i] = noise[j, 6 + i] * packed[P_R + i]
+        # The new pose must be one the machine can take; if not, the state stays put.
+        sine = -math.inf if failed else min_singularity(consts, noisy[0], noisy[1], noisy[2])
+        if sine == -math.inf:
+            failed = True
+        else:
+            for i in range(6):
+                state[i] = noisy[i]
+        t = istate[n, I_T] + 1
+        istate[n, I_T] = t
+        out[j, O_CLIPPED] = 1.0 if was_clipped else 0.0
+        if was_clipped:
+            istate[n, I_CLIPS] += 1
+        far = False
+        score = 0.0
+        for i in range(3):
+            e = state[i] - refs[n, t, i]
+            out[j, O_ERROR + i] = e
+            if abs(e) > packed[P_MAX_ERROR + i]:
+                far = True
+            q = e / packed[P_ERROR_SCALE + i]
+            score += q * q
+        x = state[0]
+        y = state[1]
+        phi = state[2]
+        outside = (
+            abs(x) > consts[HALF_WIDTH]
+            or abs(y) > consts[HALF_WIDTH]
+            or abs(phi) > consts[MAX_ROTATION]
+        )
+        c = RUNNING
+        if failed or outside:
+            c = LEFT_WORKSPACE
+        elif sine < consts[SINGULARITY]:
+            c = SINGULAR
+        elif far:
+            c = TRACKING_ERROR
+        out[j, O_CODE] = c
+        over = c == RUNNING and t >= istate[n, I_LENGTH] - 1
+        out[j, O_TRUNCATED] = 1.0 if over else 0.0
+        if c != RUNNING or over:
+            istate[n, I_ENDED] = 1
+        if c == RUNNING:
+            out[j, O_REWARD] = 1.0 / (1.0 + (score + cost_per_drive * effort))
+        else:
+            out[j, O_REWARD] = 0.0
+    task_observe(idx, fstate, istate, refs, obs.shape[1] // 3 - 2, obs)
+    return STEP_DONE
