@@ -1,53 +1,56 @@
 """Compiled (numba) control step: set-filter update, prediction matrices, stacked least squares
 and point selection of the paper's MPC (eq. 15-17, 20-25, 33-39), in scalar loops.
 
-The numpy/scipy implementation in :mod:`controllers.set_filter`, :mod:`controllers.mpc` and
-:mod:`controllers.selection` is the reference and the fallback; the kernels here cover the
-configuration the paper uses and are tested equal to it to ~1e-12:
-
-- filter: closed-form data update for ``C = [I 0]`` (with the velocity recovery);
-- weights: diagonal ``Q_yw`` and diagonal, nonsingular ``Q_u`` / ``Q_du``;
-- selection: ``center``, ``vertices``, ``optimal`` (BVLS).
-
-*Least squares through the dual, by QR.*  With diagonal weights the stacked problem
-(33)/(35) is ``min ||G~ U - b||^2 + ||Lam U||^2`` with ``G~ = Q_YW G`` (N ny x N nu, here
-30 x 40) and ``b = b0 - Bx x_hat``.  With ``H = G~ Lam^-1`` and ``M = I + H H^T`` the optimum is
-``Lam U = H^T M^-1 b`` and its cost ``J = b^T M^-1 b``.  ``M`` is not formed: a Householder QR
-of ``K = [H^T; I] = Q R`` (70 x 30, ``M = R^T R``) gives ``c_z = R^-T b`` (a loss vector of the
-same norm as the QR one of eq. 37; the two differ by an orthogonal map) and
-``Lam U = Q_top c_z`` (because ``H^T = Q_top R``), both with the accuracy of a QR of a matrix
-of condition ``cond(R) = sqrt(cond M) ~ cond(K)``, the stacked matrix: against a 60-digit
-solution on the machine's incremental problem (``cond(K) ~ 7e3-9e3``) the error is
-0.1-2.3e-12 relative, LAPACK's QR 0.5-7e-13 (``tests/test_control_kernels.py``).  A Cholesky
-of ``M`` would square the condition: with ``Q_du = 2.5e-5``, ``cond(M) ~ 1e8`` because
-``s_min(H) < 1``, and it lost two more digits in the same comparison.  ``K`` is block
-triangular: column ``c`` is nonzero only in rows ``[c, top(c))`` of ``H^T`` and the first
-``c + 1`` rows of ``I``, so the QR costs ~30k flops instead of ~110k.
-
-*BVLS.*  :func:`bvls_box`, the one implementation of the exact selection (the public
-:func:`controllers.bvls.bvls` validates and calls it): the Lawson-Hanson active set on the
-problem compressed to ``nx + 1`` rows, with Householder QR sub-solves.  In :func:`mpc_step` a
-rank-deficient sub-problem or the iteration cap returns status 1 and the caller falls back to
-:func:`controllers.bvls.bvls` (minimum-norm sub-solves, then ``scipy.optimize.lsq_linear``).
-
-Status codes returned by :func:`mpc_step`: 0 ok, 1 BVLS needs the fallback (the rest of the
-outputs are valid), 2 a result is not finite (use the numpy path, which reports the cause).
+The numpy/scipy code of :mod:`controllers.set_filter`, :mod:`controllers.mpc` and
+:mod:`controllers.selection` is the reference and the fallback; these kernels cover the paper's
+configuration (``C = [I 0]``, diagonal weights, selection ``center``/``vertices``/``optimal``)
+and return status codes (``STATUS_*`` of :func:`mpc_step`, ``FILTER_*`` of
+:func:`filter_update`) instead of raising.  Why the least squares go through the dual by QR,
+and how the BVLS works: ``docs/kernels.md``.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
-__all__ = ["filter_update", "mpc_step", "bvls_box", "POSITIONAL", "MODEL", "PRINTED",
-           "CENTER", "VERTICES", "OPTIMAL"]
+__all__ = ["filter_update", "mpc_step", "decision", "bvls_box", "warmup", "MPCStepResult",
+           "POSITIONAL", "MODEL", "PRINTED", "CENTER", "VERTICES", "OPTIMAL", "STATUS_OK",
+           "STATUS_BVLS_FALLBACK", "STATUS_NOT_FINITE", "FILTER_OK", "FILTER_INCONSISTENT",
+           "FILTER_BAD_MODEL", "FILTER_BAD_MEASUREMENT"]
 
 #: Algorithm codes of :func:`mpc_step`.
 POSITIONAL, MODEL, PRINTED = 0, 1, 2
 #: Selection codes of :func:`mpc_step`.
 CENTER, VERTICES, OPTIMAL = 0, 1, 2
+
+#: Status codes of :func:`mpc_step`: every output is valid; the exact selection (BVLS) hit a
+#: rank-deficient sub-problem or its iteration cap, so the point is the box centre and the
+#: caller must select with :func:`controllers.bvls.bvls` (the other outputs are valid); the
+#: cost or the torque is not finite (the numpy path reports the cause).
+STATUS_OK, STATUS_BVLS_FALLBACK, STATUS_NOT_FINITE = 0, 1, 2
+#: Status codes of :func:`filter_update`: the measurement is consistent with the predicted
+#: box; the intersection was empty (resolved as the numpy filter does, the box updated);
+#: ``A``, ``B`` or ``u`` is not finite or the time update overflowed (nothing changed);
+#: ``y`` is not finite (nothing changed).
+FILTER_OK, FILTER_INCONSISTENT, FILTER_BAD_MODEL, FILTER_BAD_MEASUREMENT = 0, 1, 2, 3
+
+
+class MPCStepResult(NamedTuple):
+    """What :func:`mpc_step` returns, by name (build it with ``MPCStepResult._make``)."""
+
+    status: int  #: a ``STATUS_*`` code
+    cost: float  #: ``J = ||c_z(point)||^2``
+    point: np.ndarray  #: (nx,) the selected state
+    torque: np.ndarray  #: (nu,) the control of eq. (38)/(39)
+    z0: np.ndarray  #: (N ny,) loss vector ``c_z(x) = z0 - Z x``
+    Z: np.ndarray  #: (N ny, nx)
+    KT: np.ndarray  #: Householder factor (transposed), for :func:`decision`
+    beta: np.ndarray  #: its reflector scales
+    top: np.ndarray  #: its row bounds
 
 _EPS = np.finfo(np.float64).eps
 
@@ -59,16 +62,17 @@ def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cove
 
     Same arithmetic as ``UniformSetFilter.time_update`` / ``data_update`` (centre/radius form
     with the outward-rounding ``guard``; ``rho_g = rho (1 + guard)``); ``vrec < 0`` means no
-    velocity recovery.  Returns 0 (consistent), 1 (empty intersection, resolved as the numpy
-    filter does) or 2 (non-finite ``A``, ``B``, ``u`` or overflow: nothing is changed) or 3
-    (non-finite ``y``: nothing is changed).
+    velocity recovery.  Returns ``FILTER_OK`` (consistent), ``FILTER_INCONSISTENT`` (empty
+    intersection, resolved as the numpy filter does), ``FILTER_BAD_MODEL`` (non-finite ``A``,
+    ``B``, ``u`` or overflow: nothing is changed) or ``FILTER_BAD_MEASUREMENT`` (non-finite
+    ``y``: nothing is changed).
     """
     nx = lo.shape[0]
     nu = u.shape[0]
     ny = y.shape[0]
     for i in range(ny):
         if not math.isfinite(y[i]):
-            return 3
+            return FILTER_BAD_MEASUREMENT
     cn = np.empty(nx)
     radn = np.empty(nx)
     total = 0.0
@@ -87,11 +91,11 @@ def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cove
         radn[i] = rad * (0.5 * (1.0 + guard)) + rho_g[i]
         total += radn[i]
     if not math.isfinite(total):
-        return 2
+        return FILTER_BAD_MODEL
     for i in range(nx):
         lo[i] = cn[i] - radn[i]
         hi[i] = cn[i] + radn[i]
-    status = 0
+    status = FILTER_OK
     half = nx // 2
     for i in range(ny):
         ylo = y[i] - r[i]
@@ -99,7 +103,7 @@ def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cove
         nlo = max(lo[i], ylo)
         nhi = min(hi[i], yhi)
         if nlo > nhi:
-            status = 1
+            status = FILTER_INCONSISTENT
             if vrec >= 0.0:
                 if ylo > hi[i]:
                     hi[half + i] += (ylo - hi[i]) * vrec
@@ -485,7 +489,8 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
 
     Returns
     -------
-    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), KT, beta, top) with
+    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), KT, beta, top), the
+    fields of :class:`MPCStepResult` (a plain tuple, so that compiled code can call it), with
     ``c_z = z0 - Z x`` and the torque of eq. (38)/(39); ``(KT, beta, top)`` is the Householder
     factor, from which :func:`decision` gives the whole plan ``U = U0 - KU x``.
     """
@@ -588,14 +593,14 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
     z0 = Y[:, 0].copy()
     Zs = Y[:, 1:].copy()
     # Point selection
-    status = 0
+    status = STATUS_OK
     point = 0.5 * (lo + hi)
     if strategy == OPTIMAL:
         x, ok = bvls_box(Zs, z0, lo, hi, False)
         if ok:
             point = x
         else:
-            status = 1
+            status = STATUS_BVLS_FALLBACK
     elif strategy == VERTICES:
         # The centre, then the 2^nx corners in Gray-code order: consecutive corners differ on
         # one axis, so each loss vector is the previous one plus one column (nrow flops, not
@@ -628,7 +633,7 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
     for b in range(nu):
         torque[b] = X[b, 0] / lam[b] + (u_prev[b] if mode != POSITIONAL else 0.0)
     if not (math.isfinite(cost) and np.isfinite(torque).all()):
-        status = 2
+        status = STATUS_NOT_FINITE
     return status, cost, point, torque, z0, Zs, KT, beta, top
 
 
@@ -646,9 +651,10 @@ def warmup() -> None:
     lo, hi = -np.ones(nx), np.ones(nx)
     for mode in (POSITIONAL, MODEL, PRINTED):
         for strategy in (CENTER, VERTICES, OPTIMAL):
-            out = mpc_step(A, B, C, np.zeros((N, ny)), np.zeros(ny), np.zeros(nx),
-                           np.zeros(nu), mode, np.ones(ny), np.ones(nu), lo, hi, strategy)
-    decision(out[6], out[7], out[8], out[4], out[5], np.ones(nu))
+            out = MPCStepResult._make(mpc_step(
+                A, B, C, np.zeros((N, ny)), np.zeros(ny), np.zeros(nx), np.zeros(nu), mode,
+                np.ones(ny), np.ones(nu), lo, hi, strategy))
+    decision(out.KT, out.beta, out.top, out.z0, out.Z, np.ones(nu))
     filter_update(lo.copy(), hi.copy(), A, B, np.zeros(nu), np.zeros(ny), np.ones(ny),
                   np.zeros(nx), 1e-15, -1.0)
     bvls_box(np.eye(nx), np.ones(nx), lo, hi, False)

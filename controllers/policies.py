@@ -463,21 +463,22 @@ class MPCPolicy(BasePolicy):
         mode, qy, lam, strategy = self._kernel_args
         lo, hi = est.lower, est.upper
         f64 = np.float64
-        status, cost, point, torque, z0, Z, KT, beta, top = _kernels.mpc_step(
+        out = _kernels.MPCStepResult._make(_kernels.mpc_step(
             np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,
             np.ascontiguousarray(preview[: self.N], dtype=f64), np.ascontiguousarray(y, f64),
             np.ascontiguousarray(x_prev, f64), np.ascontiguousarray(u_prev, f64), mode, qy,
             lam, lo, hi, strategy,
-        )
-        if status == 2:
+        ))
+        if out.status == _kernels.STATUS_NOT_FINITE:
             return None
         incremental = mode != _kernels.POSITIONAL
         # The MPCStep (the whole plan) is only built if diagnostics() or the fallback ask.
-        step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, z0, Z, KT, beta,
-                                 top, lam, u_prev if incremental else None)
-        if status == 1:  # BVLS sub-problem rank deficient: the minimum-norm BVLS decides
+        step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, out.z0, out.Z,
+                                 out.KT, out.beta, out.top, lam, u_prev if incremental else None)
+        point, cost, torque = out.point, out.cost, out.torque
+        if out.status == _kernels.STATUS_BVLS_FALLBACK:  # the minimum-norm BVLS decides
             step = step()
-            point = _bvls(Z, z0, lo, hi)
+            point = _bvls(out.Z, out.z0, lo, hi)
             cost = step.cost(point)
             torque = step.control(point)
         return step, point, float(cost), torque

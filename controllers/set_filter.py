@@ -334,12 +334,12 @@ class UniformSetFilter:
         vrec = -1.0 if self._vrec is None else self._vrec
         status = _kernels.filter_update(self._lo, self._hi, A, B, u, y, self._r, self._rho_g,
                                         _GUARD, vrec)
-        if status == 1:
+        if status == _kernels.FILTER_INCONSISTENT:
             self.inconsistencies += 1
-        elif status == 2:
+        elif status == _kernels.FILTER_BAD_MODEL:
             self.time_update(A, B, u)  # raises the finiteness / overflow error
             raise AssertionError("unreachable")  # pragma: no cover
-        elif status == 3:
+        elif status == _kernels.FILTER_BAD_MEASUREMENT:
             raise ValueError("y must be finite")
 
     def data_update(self, y) -> None:

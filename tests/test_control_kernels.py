@@ -76,7 +76,7 @@ def test_compiled_step_matches_the_numpy_path(seed, mode_name, strategy, paper_w
     weights = weights_for(None if paper_weights else np.random.default_rng(seed))
     status, cost, point, torque, z0, Z, KT, beta, top = run_kernel(p, mode_name, weights,
                                                                    strategy)
-    assert status == 0
+    assert status == kernels.STATUS_OK
     algorithm = MODES[mode_name][0]
     U0, KU = kernels.decision(KT, beta, top, z0, Z, lam_of(weights, algorithm))
     step = numpy_step(p, mode_name, weights)
@@ -239,9 +239,9 @@ def test_compiled_policy_tracks_the_numpy_policy(algorithm, form, estimate, sele
     assert fast._kernel_args is not None and ref._kernel_args is None
 
 
-@pytest.mark.parametrize("status", [1, 2])
+@pytest.mark.parametrize("status", [kernels.STATUS_BVLS_FALLBACK, kernels.STATUS_NOT_FINITE])
 def test_policy_falls_back_when_the_kernel_asks(monkeypatch, status):
-    """Status 1 (BVLS needs the numpy solver) and 2 (numpy path): same actions as numpy."""
+    """BVLS needs the numpy solver, or the numpy path takes over: same actions as numpy."""
     env = gym.make("PKMTrack-v0")
     kw = dict(algorithm="incremental", estimate="set", selection="optimal")
     ref = MPCPolicy.from_env(env, backend="numpy", **kw)
