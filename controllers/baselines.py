@@ -19,8 +19,8 @@ import numpy as np
 
 from controllers.kalman import KalmanFilter, process_scale_pair
 from controllers.policies import BasePolicy, prior_box
-from pkm_env.env import NominalModel
 from pkm_env.lsu import discretize
+from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, PKMRobot
 from pkm_env.validation import non_negative, positive
 

@@ -26,8 +26,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from controllers.set_filter import SoundSetFilter  # noqa: F401  (it lived here before)
-from pkm_env.env import NominalModel
 from pkm_env.lsu import discretize
+from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, POSE_DIM, STATE_DIM, PKMRobot, RobotParams
 from pkm_env.validation import finite_array, non_negative, positive_int, real
 

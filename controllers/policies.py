@@ -29,8 +29,8 @@ from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
 from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
 from controllers.set_filter import SoundSetFilter, UniformSetFilter
-from pkm_env.env import NominalModel
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
+from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, PKMRobot
 from pkm_env.validation import choice, real_array, rows
 
