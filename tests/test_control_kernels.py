@@ -9,6 +9,7 @@ import pytest
 from _systems import C0, NU, NX, NY, double_integrator, workspace_poses
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.optimize import lsq_linear
 
 import pkm_env  # noqa: F401
 from controllers import kernels
@@ -138,10 +139,25 @@ def test_qr_and_compiled_solutions_match_a_60_digit_reference(mode_name, seed):
         assert np.abs(NE - U_ref).max() > 10 * tol * scale
 
 
+def _scipy_bvls(Z, z0, lo, hi):
+    """``scipy.optimize.lsq_linear(method="bvls")``, the independent reference; it takes no
+    fixed axis (``lo == hi``), so those are substituted out first."""
+    fixed = lo == hi
+    x = lo.copy()
+    if not fixed.all():
+        keep = ~fixed
+        res = lsq_linear(Z[:, keep], z0 - Z[:, fixed] @ lo[fixed], bounds=(lo[keep], hi[keep]),
+                         method="bvls", tol=1e-14, lsq_solver="exact")
+        x[keep] = np.clip(res.x, lo[keep], hi[keep])
+    return x
+
+
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n_fixed=st.integers(0, 3),
        m=st.sampled_from([7, 30]), spread=st.floats(1e-3, 1e3))
-def test_compiled_bvls_matches_bvls(seed, n_fixed, m, spread):
+def test_compiled_bvls_matches_scipy_bvls(seed, n_fixed, m, spread):
+    """The compiled BVLS (what the MPC step and ``controllers.bvls.bvls`` run) reaches
+    scipy's BVLS cost on random boxes, wide and narrow, with fixed axes."""
     rng = np.random.default_rng(seed)
     n = 6
     Z = rng.standard_normal((m, n)) * np.logspace(-2, 2, n)[rng.permutation(n)]
@@ -152,11 +168,17 @@ def test_compiled_bvls_matches_bvls(seed, n_fixed, m, spread):
     hi = np.maximum(hi, lo)
     x, ok = kernels.bvls_box(Z, z0, lo, hi)
     assert ok
-    x_ref = bvls(Z, z0, lo, hi)
     assert np.all(x >= lo) and np.all(x <= hi)
+    x_ref = _scipy_bvls(Z, z0, lo, hi)
     J = float(np.sum((Z @ x - z0) ** 2))
     J_ref = float(np.sum((Z @ x_ref - z0) ** 2))
-    assert J == pytest.approx(J_ref, rel=1e-12, abs=1e-14 * float(z0 @ z0))
+    # Both are exact active-set methods: equal optima, to rounding (never worse than scipy).
+    assert J == pytest.approx(J_ref, rel=1e-10, abs=1e-13 * float(z0 @ z0))
+    # Z has full column rank: the minimiser is unique, so the points agree too.
+    width = np.maximum(hi - lo, 1e-300)
+    np.testing.assert_allclose((x - x_ref) / width, 0.0, atol=1e-6)
+    # The validated entry point runs the same kernel.
+    np.testing.assert_array_equal(bvls(Z, z0, lo, hi), kernels.bvls_box(Z, z0, lo, hi, True)[0])
 
 
 def test_compiled_bvls_reports_rank_deficiency():
