@@ -14,10 +14,9 @@ printed separately.  Target: ray at 2 workers >= 90 % of local at 2 workers.
 
 from __future__ import annotations
 
-import os
+from experiments.threads import one_thread_default
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+one_thread_default()  # before numpy
 
 import argparse  # noqa: E402
 import functools  # noqa: E402

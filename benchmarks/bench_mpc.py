@@ -16,11 +16,11 @@ Targets (issue 9): full step at most 100 µs, goal 50 µs.
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # see experiments/__init__.py
+from experiments.threads import one_thread_default
+
+one_thread_default()  # before numpy
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402

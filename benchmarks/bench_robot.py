@@ -26,7 +26,7 @@ import sys
 import tempfile
 import time
 
-_BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+from experiments.threads import THREAD_VARS  # its package defaults to one thread
 
 
 def _states(robot, n: int, seed: int = 0):
@@ -146,7 +146,7 @@ def main(argv=None) -> None:
     if args.repeat < 1 or args.batch < 1:
         parser.error("--repeat and --batch must be positive")
     if args.blas_threads is not None:
-        for name in _BLAS_VARS:
+        for name in THREAD_VARS:
             os.environ[name] = str(args.blas_threads)
     # Imported here so that --blas-threads takes effect before BLAS starts its threads.
     import numpy as np
@@ -180,7 +180,7 @@ def main(argv=None) -> None:
          _time(lambda: kernels.discretize_one(consts, one, args.ts), args.repeat,
                args.min_time), 1),
     ]
-    blas = ", ".join(f"{name}={os.environ.get(name, 'unset')}" for name in _BLAS_VARS)
+    blas = ", ".join(f"{name}={os.environ.get(name, 'unset')}" for name in THREAD_VARS)
     print(f"Ts = {args.ts * 1e3:g} ms, median of {args.repeat} rounds, {blas}")
     print(f"{'operation':<26}{'input':<12}{'us / call':>12}{'us / state':>12}")
     for name, what, seconds, n in rows:

@@ -15,10 +15,9 @@ Wall-clock on a shared machine: run it alone.  One torch thread (as ``experiment
 
 from __future__ import annotations
 
-import os
+from experiments.threads import one_thread_default
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+one_thread_default()  # before numpy
 
 import argparse  # noqa: E402
 import time  # noqa: E402

@@ -48,15 +48,13 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Protocol
 
+from experiments.threads import THREAD_VARS, one_thread_default
+
 __all__ = ["BACKENDS", "CampaignFailed", "CampaignResult", "JobError", "JsonStore",
            "MemoryStore", "Store", "add_backend_arguments", "backend_options", "chunk_size_for",
            "key_path", "run", "run_campaign"]
 
 BACKENDS = ("local", "ray")
-#: Environment variables that keep numerical libraries at one thread per job (see
-#: ``experiments/__init__.py``); passed to Ray workers, whose numpy is imported before any
-#: job runs.
-THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 #: Largest automatic chunk: bounds the work a killed driver loses to ``workers × 8`` jobs
 #: while keeping Ray's ~1–2 ms per task below 1 % of a 0.3 s episode (benchmarks/bench_campaign.py).
 MAX_AUTO_CHUNK = 8
@@ -257,13 +255,13 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
             # A new local instance ("local": not a cluster that `ray start` left running on
             # this machine, which ray.init() would join), inheriting this environment: one
             # BLAS thread per job.
-            for var in THREAD_VARS:
-                os.environ.setdefault(var, "1")
+            one_thread_default()
             cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
             ray.init(address="local", num_cpus=int(math.ceil(cpus)), include_dashboard=False,
                      runtime_env=runtime_env)
         else:
-            # Workers of `ray start` inherit that shell's environment, not ours.
+            # Workers of `ray start` inherit that shell's environment, not ours, and import
+            # numpy before any job runs: the thread variables go in the runtime env.
             env = dict(runtime_env or {})
             env["env_vars"] = {**{v: os.environ.get(v, "1") for v in THREAD_VARS},
                                **env.get("env_vars", {})}

@@ -1,11 +1,10 @@
-"""Test configuration: one BLAS thread (see ``experiments/__init__.py`` for why)."""
+"""Test configuration: one BLAS thread (see ``experiments/threads.py`` for why)."""
 
-import os
+from experiments.threads import one_thread_default
 
-import pytest
+one_thread_default()
 
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+import pytest  # noqa: E402
 
 
 class CountingRunJob:
