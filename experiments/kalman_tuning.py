@@ -33,7 +33,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-import pkm_env  # noqa: F401  (registers the environments)
+import pkm_env  # registers the environments
 from controllers.baselines import ComputedTorquePolicy
 from controllers.kalman import KalmanFilter
 from controllers.policies import MPCPolicy, prior_box
@@ -48,7 +48,7 @@ FIRST_EVALUATION_SEED = 10000
 
 #: Normalisation of the per-axis errors: ``PKMTrack-v0``'s default ``error_scale``
 #: (5 mm, 5 mm, 10 mrad), the scale of its reward.
-ERROR_SCALE = (5e-3, 5e-3, 1e-2)
+ERROR_SCALE = pkm_env.DEFAULT_ERROR_SCALE
 
 
 class _ScaledKalmanMPC(MPCPolicy):

@@ -74,7 +74,7 @@ EPISODES = 20
 #: Per-axis scale of the headline metric: the env's default ``error_scale`` (x, y [m], φ [rad]),
 #: the same scale its reward uses.  The mean over axes of RMSE_i / ERROR_SCALE_i is
 #: dimensionless: no metric here averages metres with radians.
-ERROR_SCALE = (5e-3, 5e-3, 1e-2)
+ERROR_SCALE = pkm_env.DEFAULT_ERROR_SCALE
 #: Metrics that do not depend on timing; ``--check`` compares these.
 DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
                  "length", "failed", "containment")

@@ -13,6 +13,9 @@ from gymnasium.envs.registration import register
 
 #: Steps of the default 7 s reference at the default Ts = 10 ms.
 EPISODE_STEPS = 700
+#: Default per-axis scale of the reward's tracking error (x, y [m], phi [rad]): 5 mm, 5 mm,
+#: 10 mrad.  Studies that normalise errors "as the reward does" read it from here.
+DEFAULT_ERROR_SCALE = (5e-3, 5e-3, 1e-2)
 
 register(
     id="PKMTrack-v0",

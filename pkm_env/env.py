@@ -15,7 +15,8 @@ from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackEnv", "NominalModel", "TrackingTask", "TaskConfig", "TERMINATIONS"]
 
-_ONE = np.zeros(1, dtype=np.int64)
+#: The index array ``[0]``: the one copy of the task this environment steps.
+_COPY_0 = np.zeros(1, dtype=np.int64)
 
 
 class PKMTrackEnv(gym.Env):
@@ -126,8 +127,8 @@ class PKMTrackEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = validation.seed(seed)
-        options = validation.options(options, ("reference", "initial_offset"))
-        # Validate on a copy of the generator: a rejected reset leaves everything untouched.
+        # check_reset validates the options, on a copy of the generator: a rejected reset
+        # leaves everything untouched.
         previous = self._np_random, self._np_random_seed
         super().reset(seed=seed)
         trial = _copy_generator(self.np_random)
@@ -139,13 +140,13 @@ class PKMTrackEnv(gym.Env):
         self._np_random = trial
         self._task.apply_reset(0, trial, ref, pose)
         self._started = True
-        return self._task.observe(_ONE)[0], {"step": 0}
+        return self._task.observe(_COPY_0)[0], {"step": 0}
 
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         task = self._task
-        obs = task.step(task.check_action(action, (N_DRIVES,))[None], (self.np_random,), _ONE)
+        obs = task.step(task.check_action(action, (N_DRIVES,))[None], (self.np_random,), _COPY_0)
         out = task.last[0]
         state = task.state[0]
         t = int(task.t[0])
@@ -166,7 +167,7 @@ class PKMTrackEnv(gym.Env):
 
     def _observation(self) -> np.ndarray:
         """The observation of the current state (used by tests of what it contains)."""
-        return self._task.observe(_ONE)[0]
+        return self._task.observe(_COPY_0)[0]
 
     def render(self):
         if self.render_mode != "rgb_array":

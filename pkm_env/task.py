@@ -15,15 +15,16 @@ import numpy as np
 from gymnasium import spaces
 from numba import typed
 
+from pkm_env import DEFAULT_ERROR_SCALE, validation
 from pkm_env import kernels_task as kt
-from pkm_env import validation
 from pkm_env.kernels_machine import in_workspace_one
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
 from pkm_env.robot import PKMRobot
 from pkm_env.trajectories import paper_reference, random_reference, validate_reference
 
-__all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "observation_bounds", "copy_generator"]
+__all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "RESET_OPTIONS", "DEFAULT_ERROR_SCALE",
+           "observation_bounds", "round_up_float32", "copy_generator"]
 
 #: Reasons an episode can end early, as reported in ``info["termination"]``.
 TERMINATIONS = ("workspace", "singularity", "tracking_error")
@@ -37,7 +38,8 @@ MAX_SUBSTEPS = 10_000
 
 _NO_NOISE = np.zeros((1, STATE_DIM + POSE_DIM))
 
-#: ``reset(options=...)`` keys.
+#: ``reset(options=...)`` keys of both environments (the vector one adds ``reset_mask``),
+#: validated in one place: :meth:`TrackingTask.check_reset`.
 RESET_OPTIONS = ("reference", "initial_offset")
 
 
@@ -54,7 +56,7 @@ class TaskConfig:
     mass_mismatch: float = 1.0
     initial_offset: float | np.ndarray = (2e-3, 2e-3, 5e-3)
     max_tracking_error: float | np.ndarray = (0.03, 0.03, 0.15)
-    error_scale: float | np.ndarray = (5e-3, 5e-3, 1e-2)
+    error_scale: float | np.ndarray = DEFAULT_ERROR_SCALE
     action_cost: float = 0.1
     substeps: int = 1
 
@@ -135,8 +137,14 @@ def observation_bounds(config: TaskConfig) -> np.ndarray:
         max(math.pi, p.workspace_max_rotation + math.pi / 2 + noise[2]),
     ])
     preview = np.array([p.frame_half_size, p.frame_half_size, math.pi])
-    high = np.concatenate([pose, np.tile(preview, config.preview), np.ones(N_DRIVES)])
-    # Round up to float32, so that a float32 observation below the float64 bound stays inside.
+    return round_up_float32(
+        np.concatenate([pose, np.tile(preview, config.preview), np.ones(N_DRIVES)]))
+
+
+def round_up_float32(high) -> np.ndarray:
+    """``high`` (float64) rounded up to float32, so that a float32 value below the float64
+    bound stays inside the float32 one."""
+    high = np.asarray(high, dtype=np.float64)
     high32 = high.astype(np.float32)
     low_side = high32.astype(np.float64) < high
     high32[low_side] = np.nextafter(high32[low_side], np.float32(np.inf))

@@ -12,7 +12,7 @@ from pkm_env import kernels_task as kt
 from pkm_env import validation
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.render import render_machine
-from pkm_env.task import RESET_OPTIONS, TaskConfig, TrackingTask
+from pkm_env.task import TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackVectorEnv"]
@@ -123,8 +123,8 @@ class PKMTrackVectorEnv(VectorEnv):
         options = dict(options) if isinstance(options, dict) else options
         mask = self._reset_mask(options.pop("reset_mask") if isinstance(options, dict)
                                 and "reset_mask" in options else None)
-        options = validation.options(options, RESET_OPTIONS)
-        # All-or-nothing: draw and validate every copy's episode on trial generators first.
+        # All-or-nothing: draw and validate (options included) every copy's episode on trial
+        # generators first.
         trials, plans = [], []
         chosen = np.flatnonzero(mask).tolist()
         for i in chosen:

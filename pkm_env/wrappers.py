@@ -26,6 +26,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorObservationWrapper,
 from gymnasium.vector.utils import batch_space
 
 from pkm_env.params import N_DRIVES, POSE_DIM
+from pkm_env.task import round_up_float32
 
 __all__ = ["TrackingErrorFeatures", "TrackingErrorObservation",
            "TrackingErrorObservationVector", "FrameStackVector", "make_tracking_error_env",
@@ -40,13 +41,9 @@ ERROR_IDS = {"PKMTrackError-v0": "PKMTrack-v0", "PKMTrackRandomError-v0": "PKMTr
 
 
 def _round_up32(high: np.ndarray) -> np.ndarray:
-    """``high`` (float64) rounded outward to float32 (1e-6 relative margin for the float64
-    arithmetic of the transform), so every float32 feature below it lies inside."""
-    high = np.asarray(high, dtype=np.float64) * (1.0 + 1e-6)
-    high32 = high.astype(np.float32)
-    low_side = high32.astype(np.float64) < high
-    high32[low_side] = np.nextafter(high32[low_side], np.float32(np.inf))
-    return high32
+    """``high`` (float64) rounded outward to float32 with a 1e-6 relative margin for the
+    float64 arithmetic of the transform, so every float32 feature below it lies inside."""
+    return round_up_float32(np.asarray(high, dtype=np.float64) * (1.0 + 1e-6))
 
 
 @dataclass(frozen=True)
