@@ -9,7 +9,6 @@ from pkm_env import kernels_task as kt
 from pkm_env import validation
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
-from pkm_env.render import render_machine
 from pkm_env.task import TERMINATIONS, TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
@@ -174,12 +173,5 @@ class PKMTrackEnv(gym.Env):
             return None
         if not self._started:
             raise RuntimeError("call reset() before render()")
-        task = self._task
-        t = int(task.t[0])
-        return render_machine(
-            self._task.plant,
-            task.state[0, :POSE_DIM],
-            task.refs[0, t],
-            task.refs[0, : task.length[0]],
-        )
+        return self._task.render(0)
 

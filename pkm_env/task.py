@@ -20,6 +20,7 @@ from pkm_env import kernels_task as kt
 from pkm_env.kernels_machine import in_workspace_one
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
+from pkm_env.render import render_machine
 from pkm_env.robot import PKMRobot
 from pkm_env.trajectories import paper_reference, random_reference, validate_reference
 
@@ -312,6 +313,11 @@ class TrackingTask:
         kt.task_observe(idx, self._fstate, self._istate, self.refs, self.config.preview,
                              out)
         return out
+
+    def render(self, i: int) -> np.ndarray:
+        """RGB frame of copy ``i``: the machine, the current reference point and the path."""
+        return render_machine(self.plant, self.state[i, :POSE_DIM], self.refs[i, self.t[i]],
+                              self.refs[i, : self.length[i]])
 
     # -------------------------------------------------------------- dynamics
     def check_action(self, action, shape) -> np.ndarray:

@@ -11,7 +11,6 @@ from numba import typed
 from pkm_env import kernels_task as kt
 from pkm_env import validation
 from pkm_env.params import N_DRIVES, POSE_DIM
-from pkm_env.render import render_machine
 from pkm_env.task import TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
@@ -231,9 +230,6 @@ class PKMTrackVectorEnv(VectorEnv):
             return None
         if not self._started:
             raise RuntimeError("call reset() before render()")
-        task = self._task
-        return tuple(
-            render_machine(task.plant, task.state[i, :POSE_DIM], task.refs[i, task.t[i]])
-            for i in range(self.num_envs)
-        )
+        # One frame per copy, each drawn as the single environment draws it (path included).
+        return tuple(self._task.render(i) for i in range(self.num_envs))
 

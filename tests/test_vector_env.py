@@ -13,6 +13,7 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 import pkm_env  # noqa: F401  (registers the environments)
+from pkm_env.render import render_machine
 from pkm_env.robot import RobotParams
 from pkm_env.vector_env import PKMTrackVectorEnv
 
@@ -292,6 +293,28 @@ def test_vector_render():
     for frame in frames:
         assert frame.dtype == np.uint8 and frame.shape == (400, 400, 3)
     assert gym.make_vec("PKMTrack-v0", num_envs=2).render() is None
+
+
+@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+def test_vector_frame_is_the_single_env_frame(env_id):
+    """Copy 0 of the vector env and a single env, same seed and actions: the same picture,
+    reference path included."""
+    vec = gym.make_vec(env_id, num_envs=2, render_mode="rgb_array")
+    single = gym.make(env_id, render_mode="rgb_array")
+    vec.reset(seed=7)
+    single.reset(seed=7)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        np.testing.assert_array_equal(vec.render()[0], single.render())
+        actions = rng.uniform(-1, 1, (2, 4)).astype(np.float32)
+        vec.step(actions)
+        single.step(actions[0])
+    frame = single.render()
+    np.testing.assert_array_equal(vec.render()[0], frame)
+    # The path is drawn: the frame differs from the machine alone.
+    task = single.unwrapped._task
+    bare = render_machine(task.plant, task.state[0, :3], task.refs[0, task.t[0]])
+    assert (frame != bare).any()
 
 
 def test_vector_info_keys_match_single_env():
