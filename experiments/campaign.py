@@ -450,7 +450,7 @@ class JsonStore(PathStore):
         return record
 
     def save(self, job, record) -> None:
-        from experiments.evaluation import write_json_atomic
+        from experiments.io import write_json_atomic
 
         write_json_atomic(self.path(job), record)
 

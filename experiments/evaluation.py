@@ -10,8 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.io import write_json_atomic  # noqa: F401  (old import path, kept for callers)
-
 __all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "progress_bar"]
 
 

@@ -258,7 +258,7 @@ def summary(jobs: list[TrainJob], metadata: dict[str, dict]) -> dict:
 
 
 def main(argv=None) -> int:
-    from experiments.evaluation import write_json_atomic
+    from experiments.io import write_json_atomic
     from experiments.train import ALGOS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

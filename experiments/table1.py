@@ -18,7 +18,6 @@ form of ``docs/model.md``); Exp. 3p and 4p the incremental MPC as printed
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import time
 from dataclasses import dataclass
@@ -117,14 +116,6 @@ def make_policy(env, name: str, seed: int = 0) -> MPCPolicy:
     """The ``MPCPolicy`` of experiment ``name`` with the paper's weights and horizon."""
     return MPCPolicy.from_env(env, **EXPERIMENTS[name].policy_kwargs(), N=PAPER_SETTINGS["N"],
                               weights=MPCWeights.paper(), seed=seed)
-
-
-def unavailable(names) -> list[str]:
-    """The experiments of ``names`` that this ``MPCPolicy`` cannot run (with the reason)."""
-    accepted = inspect.signature(MPCPolicy).parameters
-    return [f"{n} needs MPCPolicy(incremental_form=...), which this version lacks (issue 8 §1)"
-            for n in names
-            if EXPERIMENTS[n].incremental_form is not None and "incremental_form" not in accepted]
 
 
 @dataclass(frozen=True)
@@ -352,9 +343,6 @@ def _parse(argv):
         for name in ("table1.json", "table1.md"):
             if (args.out / name).is_dir():
                 parser.error(f"--out: {args.out / name} is a directory")
-    missing = unavailable(args.experiments)
-    if missing:
-        parser.error("; ".join(missing) + ".  Choose rows with --experiments.")
     return args
 
 

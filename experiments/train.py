@@ -56,6 +56,7 @@ import yaml
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import RESIDUAL_MPC, AgentPolicy, ResidualMPCEnv
 from controllers.policies import MPCPolicy
+from experiments.cli import int_at_least
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
 from experiments.provenance import metadata as provenance
@@ -409,35 +410,22 @@ def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def _cli_int(name: str, minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"{name} must be >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
     parser.add_argument("--env", default=DEFAULT_ENV)
-    parser.add_argument("--seed", type=_cli_int("--seed", 0), default=0)
-    parser.add_argument("--timesteps", type=_cli_int("--timesteps", 1), default=None,
+    parser.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    parser.add_argument("--timesteps", type=int_at_least("--timesteps", 1), default=None,
                         help="default: n_timesteps of the hyperparameter file")
     parser.add_argument("--out", type=Path, default=None,
                         help="root of <algo>/<env>_<seed+1> (default: a fresh "
                              "results/runs/<time>)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing <out>/<algo>/<env>_<seed+1>")
-    parser.add_argument("--frame-stack", type=_cli_int("--frame-stack", 1), default=None,
+    parser.add_argument("--frame-stack", type=int_at_least("--frame-stack", 1), default=None,
                         help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
-    parser.add_argument("--eval-freq", type=_cli_int("--eval-freq", 1), default=10_000)
-    parser.add_argument("--eval-episodes", type=_cli_int("--eval-episodes", 1), default=2)
+    parser.add_argument("--eval-freq", type=int_at_least("--eval-freq", 1), default=10_000)
+    parser.add_argument("--eval-episodes", type=int_at_least("--eval-episodes", 1), default=2)
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     out = default_out() if args.out is None else args.out

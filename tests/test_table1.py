@@ -7,7 +7,6 @@ cannot fall below the measurement noise's own standard deviation r / sqrt(3) = 0
 
 from __future__ import annotations
 
-import inspect
 import json
 import re
 import time
@@ -32,10 +31,6 @@ from experiments.table1 import (
     implied_true_rmse,
     run_table,
 )
-
-HAS_FORMS = "incremental_form" in inspect.signature(MPCPolicy).parameters
-needs_forms = pytest.mark.skipif(
-    not HAS_FORMS, reason="MPCPolicy(incremental_form=...) lands with issue 8 §1 (helper ctrl)")
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 NOISE_VAR = PAPER_SETTINGS["r"] ** 2 / 3.0  # variance of U(-r, r)
@@ -208,7 +203,7 @@ def test_format_table_reads_back_to_the_numbers(small_table):
     assert _cells(text, "Exp.1", 1)[1] == pytest.approx([0.385, 0.405, 0.405], abs=5e-4)
 
 
-MAIN_ROWS = ["Exp.1", "Exp.2", "Exp.3", "Exp.4"] + (["Exp.3p", "Exp.4p"] if HAS_FORMS else [])
+MAIN_ROWS = ["Exp.1", "Exp.2", "Exp.3", "Exp.4", "Exp.3p", "Exp.4p"]
 
 
 def test_main_writes_json_and_markdown(tmp_path, capsys, small_table):
@@ -262,17 +257,13 @@ def test_main_validates_arguments_before_any_work(argv, tmp_path, monkeypatch):
     assert not (tmp_path / "o").exists()
 
 
-def test_main_rejects_a_file_as_out_and_unavailable_rows(tmp_path, monkeypatch):
+def test_main_rejects_a_file_as_out(tmp_path, monkeypatch):
     monkeypatch.setattr(table1, "run_table", lambda *a, **k: pytest.fail("work started"))
     target = tmp_path / "file"
     target.write_text("keep")
     with pytest.raises(SystemExit):
         table1.main(["--out", str(target)])
     assert target.read_text() == "keep"
-    monkeypatch.setattr(table1, "unavailable", lambda names: ["Exp.3p needs something"])
-    with pytest.raises(SystemExit):
-        table1.main(["--experiments", "Exp.3p", "--out", str(tmp_path / "o")])
-    assert not (tmp_path / "o").exists()
 
 
 def _write_all(files: dict) -> None:
@@ -305,7 +296,6 @@ def test_printed_rows_ask_for_the_printed_form():
     assert table1.paper_row("Exp.4p") == table1.paper_row("Exp.4*") == "Exp.4"
 
 
-@needs_forms
 def test_printed_row_equals_the_printed_policy_and_default_is_model_form():
     row = run_table(seeds=2, workers=1, names=("Exp.3p",), progress=False)["Exp.3p"]
     assert row["incremental_form"] == "printed"
