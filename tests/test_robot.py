@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from _systems import workspace_poses
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 from oracle import OracleRobot
 from scipy.integrate import solve_ivp
@@ -126,6 +126,8 @@ def test_energy_change_over_a_step_equals_work(pose, vel, torque):
 
 @settings(max_examples=40, deadline=None, database=None)
 @given(poses(), velocities())
+# Tiny velocity, c ~ |v|^2 ~ 1e-8: the case that a tolerance without a round-off floor failed.
+@example(np.zeros(3), np.array([0.0, 0.0, 1e-4]))
 def test_velocity_product_follows_lagrange_equations_of_the_mass_matrix(pose, vel):
     # No potential energy: c = (dM/dt) v - 1/2 grad_y (v^T M v), from M alone.
     h = 1e-5
@@ -142,13 +144,6 @@ def test_velocity_product_follows_lagrange_equations_of_the_mass_matrix(pose, ve
     speed = np.abs(vel).max()
     floor = 20 * EPS * np.abs(ROBOT.mass_matrix(pose)).max() * (speed + speed**2) / h
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-8 * scale + floor)
-
-
-def test_lagrange_check_holds_at_tiny_velocity():
-    # The case that a tolerance without a round-off floor failed: c ~ |v|^2 ~ 1e-8.
-    test_velocity_product_follows_lagrange_equations_of_the_mass_matrix.hypothesis.inner_test(
-        np.zeros(3), np.array([0.0, 0.0, 1e-4])
-    )
 
 
 @SETTINGS
