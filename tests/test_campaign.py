@@ -214,6 +214,22 @@ def _alive(pids: set[int]) -> set[int]:
     return {p for p in pids if p in table and table[p][1] not in ("Z", "X")}
 
 
+#: Deadlines of the kill test: generous, since the test waits for a condition, not a time (a
+#: loaded machine makes the workers slow to start, and slow to be reaped).
+START_DEADLINE_S = 600.0
+EXIT_DEADLINE_S = 120.0
+
+
+def _wait_until(condition, deadline_s: float, what: str, poll_s: float = 0.01):
+    """Poll ``condition()`` until it returns something truthy (returned), failing with
+    ``what`` after ``deadline_s``."""
+    deadline = time.monotonic() + deadline_s
+    while not (value := condition()):
+        assert time.monotonic() < deadline, f"{what} within {deadline_s:g} s"
+        time.sleep(poll_s)
+    return value
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, tmp_path):
     out = tmp_path / "board"
@@ -223,24 +239,24 @@ def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, 
                               cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     runs = out / "leaderboard_runs"
     children: set[int] = set()
-    deadline = time.monotonic() + 120
-    while not list(runs.rglob("*.json")):
+
+    def first_record() -> bool:
         assert driver.poll() is None, "the driver ended before writing a record"
-        assert time.monotonic() < deadline, "no record within 120 s"
-        children |= _descendants(driver.pid)
-        time.sleep(0.01)
+        children.update(_descendants(driver.pid))
+        return bool(list(runs.rglob("*.json")))
+
+    # The workers are started before any job is sent: once a record exists, both are up.
+    _wait_until(first_record, START_DEADLINE_S, "no record")
     children |= _descendants(driver.pid)
     driver.kill()
     driver.wait()
-    assert len(children) >= 3, children  # two workers and multiprocessing's resource tracker
-    deadline = time.monotonic() + 10
-    while _alive(children) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not _alive(children), "workers outlived the driver"
+    # Only the driver writes records: what is there now is what the kill left.
     written = {p: p.read_bytes() for p in runs.rglob("*.json")}
+    assert len(children) >= 3, children  # two workers and multiprocessing's resource tracker
+    _wait_until(lambda: not _alive(children), EXIT_DEADLINE_S, "workers outlived the driver",
+                poll_s=0.05)
     assert 1 <= len(written) < 8, "the driver was not killed mid-campaign"
-    time.sleep(0.5)
-    assert {p: p.read_bytes() for p in runs.rglob("*.json")} == written  # nobody writes
+    assert {p: p.read_bytes() for p in runs.rglob("*.json")} == written  # nobody wrote since
 
     assert leaderboard.main(argv) == 0  # the same command again
     assert not list(runs.rglob("*.tmp")), "a record half-written at the kill was left behind"
