@@ -1,10 +1,7 @@
-"""One BLAS/OpenMP thread per process, the default of every study.
+"""One BLAS/OpenMP thread per process, the default of every study (why: ``docs/architecture.md``).
 
-Every control step here multiplies matrices of size 10 or so.  Multi-threaded BLAS gains
-nothing on them and, on a loaded machine or beside a second worker process, its spinning
-threads make each step 10-50 times slower (measured: 0.6 ms -> 7.6 ms per MPC step).  The
-variables take effect only if set before numpy is imported: ``python -m experiments.<name>``
-imports the package, which calls :func:`one_thread_default`, before numpy.
+The variables take effect only if set before numpy is imported: ``python -m
+experiments.<name>`` imports the package, which calls :func:`one_thread_default`, first.
 """
 
 import os

@@ -94,14 +94,29 @@ class PKMTrackEnv(gym.Env):
     the argument, before any state changes.  Stepping an episode that has ended (terminated,
     or the reference is over) without ``reset()`` raises ``RuntimeError``.
 
+    ## Example
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import pkm_env  # registers the environments
+    >>> env = gym.make("PKMTrack-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, info
+    ((37,), {'step': 0})
+    >>> obs, reward, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
+    >>> info["step"], terminated, truncated, 0.0 < reward <= 1.0
+    (1, False, False, True)
+
     ## Version History
-    * v0 (pkm-track 0.1): initial release.  Since the compiled kernels (same version, same
-      numbers): the simulation runs in one compiled kernel shared with the vector
-      environment, which is now bit-identical to single environments seeded ``seed + i``;
-      the observation bounds widen with large noise bounds ``r``/``rho`` so that every
-      observation lies in ``observation_space`` (unchanged for the defaults); a
-      user-supplied reference is copied and frozen; stepping after the episode ended
-      raises.
+    Still ``-v0``: nothing observable changed since pkm-track 0.1 but what is listed here, and
+    none of it changes the numbers of the default task.
+
+    * v0 (pkm-track 0.1): initial release.
+    * v0: the simulation runs in compiled kernels, one step kernel shared with the vector
+      environment (same numbers).
+    * v0: the observation bounds widen with large noise bounds ``r``/``rho``, so that every
+      observation lies in ``observation_space`` (unchanged for the defaults).
+    * v0: a user-supplied reference is copied and frozen.
+    * v0: stepping after the episode ended raises ``RuntimeError``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}

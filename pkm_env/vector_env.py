@@ -44,7 +44,30 @@ class PKMTrackVectorEnv(VectorEnv):
     a ``TimeLimit`` wrapper instead).  ``reset`` validates every argument before it resets
     any copy.  ``reset(options={"reset_mask": mask})`` (a boolean array, Gymnasium's
     convention) resets only the copies where ``mask`` is true; the others keep their state
-    (and a pending autoreset).
+    (and a pending autoreset).  ``render()`` returns one frame per copy, each the frame of the
+    single environment (reference path included).
+
+    ## Example
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import pkm_env  # registers the environments
+    >>> vec = gym.make_vec("PKMTrack-v0", num_envs=3)
+    >>> type(vec).__name__
+    'PKMTrackVectorEnv'
+    >>> obs, info = vec.reset(seed=0)
+    >>> obs.shape
+    (3, 37)
+    >>> obs, rewards, terminated, truncated, infos = vec.step(np.zeros((3, 4), np.float32))
+    >>> rewards.shape, infos["step"].tolist(), bool(terminated.any() or truncated.any())
+    ((3,), [1, 1, 1], False)
+
+    ## Version History
+    Still ``-v0`` (see :class:`~pkm_env.env.PKMTrackEnv`); changes since pkm-track 0.1:
+
+    * v0 (pkm-track 0.1): initial release.
+    * v0: bit-identical to single environments seeded ``seed + i`` (the step kernel of the
+      single environment, each copy drawing from its own generator).
+    * v0: ``render()`` draws the reference path in every frame, as the single environment.
     """
 
     metadata = {
