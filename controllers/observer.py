@@ -34,8 +34,8 @@ from controllers.set_filter import ROUNDING_GUARD
 from pkm_env import kernels as _machine
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
+from pkm_env.task import round_up_float32
 from pkm_env.validation import choice, finite_array, rows
-from pkm_env.wrappers import _round_up32
 
 __all__ = ["ObserverLayout", "FilterObserver", "FilteredObservation",
            "FilteredObservationVector", "make_filtered_env", "make_filtered_vector_env",
@@ -148,7 +148,8 @@ class ObserverLayout:
         high[s["pose_half_width"]] = 1.0
         high[self.clipped] = FEATURE_LIMIT
         high[s["previous_action"]] = 1.0
-        return _round_up32(high)
+        # 1e-6 relative margin: the features are float64 arithmetic on the bounded inputs.
+        return round_up_float32(high * (1.0 + 1e-6))
 
     @property
     def space(self) -> spaces.Box:
@@ -224,8 +225,8 @@ def _observe_rows(consts, Ts, torque_limit, obs, starts, lo, hi, slo, shi, A, B,
             if sound:
                 s2 = _kernels.filter_update(slo[i], shi[i], A[i], B[i], u, y, r, srho_g,
                                             ROUNDING_GUARD, vrec)
-                status = s2 if s2 != 0 else status
-            if status != 0:
+                status = s2 if s2 != _kernels.FILTER_OK else status
+            if status != _kernels.FILTER_OK:
                 events[i, 0] += 1
         for k in range(_STATE):
             point[k] = 0.5 * (lo[i, k] + hi[i, k])

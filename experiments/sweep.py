@@ -275,7 +275,7 @@ def _scaled(final: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from experiments.evaluation import write_json_atomic
+    from experiments.io import write_json_atomic
     from experiments.train import ALGOS, add_observation_arguments, observation_kwargs
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

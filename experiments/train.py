@@ -65,6 +65,7 @@ from controllers.agents import (
 )
 from controllers.observer import FILTERED_IDS, OBSERVER_FILTERS
 from controllers.policies import MPCPolicy
+from experiments.cli import int_at_least
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
 from experiments.provenance import metadata as provenance
@@ -437,22 +438,9 @@ def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def _cli_int(name: str, minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"{name} must be >= {minimum}, got {value}")
-        return value
-
-    return parse
-
-
 def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
     """The learner-side options shared by ``train`` and ``sweep``."""
-    parser.add_argument("--frame-stack", type=_cli_int("--frame-stack", 1), default=None,
+    parser.add_argument("--frame-stack", type=int_at_least("--frame-stack", 1), default=None,
                         help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
     parser.add_argument("--observer-filter", choices=OBSERVER_FILTERS, default=None,
                         help="the filter of a *Filtered-v0 env (default set)")
@@ -479,16 +467,16 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
     parser.add_argument("--env", default=DEFAULT_ENV)
-    parser.add_argument("--seed", type=_cli_int("--seed", 0), default=0)
-    parser.add_argument("--timesteps", type=_cli_int("--timesteps", 1), default=None,
+    parser.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
+    parser.add_argument("--timesteps", type=int_at_least("--timesteps", 1), default=None,
                         help="default: n_timesteps of the hyperparameter file")
     parser.add_argument("--out", type=Path, default=None,
                         help="root of <algo>/<env>_<seed+1> (default: a fresh "
                              "results/runs/<time>)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing <out>/<algo>/<env>_<seed+1>")
-    parser.add_argument("--eval-freq", type=_cli_int("--eval-freq", 1), default=10_000)
-    parser.add_argument("--eval-episodes", type=_cli_int("--eval-episodes", 1), default=2)
+    parser.add_argument("--eval-freq", type=int_at_least("--eval-freq", 1), default=10_000)
+    parser.add_argument("--eval-episodes", type=int_at_least("--eval-episodes", 1), default=2)
     parser.add_argument("--no-progress", action="store_true")
     add_observation_arguments(parser)
     args = parser.parse_args(argv)

@@ -5,16 +5,17 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from pkm_env import kernels, validation
+from pkm_env import kernels_task as kt
+from pkm_env import validation
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
-from pkm_env.render import render_machine
 from pkm_env.task import TERMINATIONS, TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackEnv", "NominalModel", "TrackingTask", "TaskConfig", "TERMINATIONS"]
 
-_ONE = np.zeros(1, dtype=np.int64)
+#: The index array ``[0]``: the one copy of the task this environment steps.
+_COPY_0 = np.zeros(1, dtype=np.int64)
 
 
 class PKMTrackEnv(gym.Env):
@@ -93,14 +94,29 @@ class PKMTrackEnv(gym.Env):
     the argument, before any state changes.  Stepping an episode that has ended (terminated,
     or the reference is over) without ``reset()`` raises ``RuntimeError``.
 
+    ## Example
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import pkm_env  # registers the environments
+    >>> env = gym.make("PKMTrack-v0")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape, info
+    ((37,), {'step': 0})
+    >>> obs, reward, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
+    >>> info["step"], terminated, truncated, 0.0 < reward <= 1.0
+    (1, False, False, True)
+
     ## Version History
-    * v0 (pkm-track 0.1): initial release.  Since the compiled kernels (same version, same
-      numbers): the simulation runs in one compiled kernel shared with the vector
-      environment, which is now bit-identical to single environments seeded ``seed + i``;
-      the observation bounds widen with large noise bounds ``r``/``rho`` so that every
-      observation lies in ``observation_space`` (unchanged for the defaults); a
-      user-supplied reference is copied and frozen; stepping after the episode ended
-      raises.
+    Still ``-v0``: nothing observable changed since pkm-track 0.1 but what is listed here, and
+    none of it changes the numbers of the default task.
+
+    * v0 (pkm-track 0.1): initial release.
+    * v0: the simulation runs in compiled kernels, one step kernel shared with the vector
+      environment (same numbers).
+    * v0: the observation bounds widen with large noise bounds ``r``/``rho``, so that every
+      observation lies in ``observation_space`` (unchanged for the defaults).
+    * v0: a user-supplied reference is copied and frozen.
+    * v0: stepping after the episode ended raises ``RuntimeError``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
@@ -125,8 +141,8 @@ class PKMTrackEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = validation.seed(seed)
-        options = validation.options(options, ("reference", "initial_offset"))
-        # Validate on a copy of the generator: a rejected reset leaves everything untouched.
+        # check_reset validates the options, on a copy of the generator: a rejected reset
+        # leaves everything untouched.
         previous = self._np_random, self._np_random_seed
         super().reset(seed=seed)
         trial = _copy_generator(self.np_random)
@@ -138,46 +154,39 @@ class PKMTrackEnv(gym.Env):
         self._np_random = trial
         self._task.apply_reset(0, trial, ref, pose)
         self._started = True
-        return self._task.observe(_ONE)[0], {"step": 0}
+        return self._task.observe(_COPY_0)[0], {"step": 0}
 
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         task = self._task
-        obs = task.step(task.check_action(action, (N_DRIVES,))[None], (self.np_random,), _ONE)
+        obs = task.step(task.check_action(action, (N_DRIVES,))[None], (self.np_random,), _COPY_0)
         out = task.last[0]
         state = task.state[0]
         t = int(task.t[0])
-        code = int(out[kernels.O_CODE])
+        code = int(out[kt.O_CODE])
         info = {
             "true_pose": state[:POSE_DIM].copy(),
             "true_velocity": state[POSE_DIM:].copy(),
-            "tracking_error": out[kernels.O_ERROR : kernels.O_ERROR + POSE_DIM].copy(),
+            "tracking_error": out[kt.O_ERROR : kt.O_ERROR + POSE_DIM].copy(),
             "reference": task.refs[0, t].copy(),
-            "torque": out[kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES].copy(),
-            "clipped": bool(out[kernels.O_CLIPPED]),
+            "torque": out[kt.O_TORQUE : kt.O_TORQUE + N_DRIVES].copy(),
+            "clipped": bool(out[kt.O_CLIPPED]),
             "clip_count": int(task.clip_count[0]),
             "step": t,
         }
         if code:
             info["termination"] = TERMINATIONS[code - 1]
-        return obs[0], float(out[kernels.O_REWARD]), code > 0, bool(out[kernels.O_TRUNCATED]), info
+        return obs[0], float(out[kt.O_REWARD]), code > 0, bool(out[kt.O_TRUNCATED]), info
 
     def _observation(self) -> np.ndarray:
         """The observation of the current state (used by tests of what it contains)."""
-        return self._task.observe(_ONE)[0]
+        return self._task.observe(_COPY_0)[0]
 
     def render(self):
         if self.render_mode != "rgb_array":
             return None
         if not self._started:
             raise RuntimeError("call reset() before render()")
-        task = self._task
-        t = int(task.t[0])
-        return render_machine(
-            self._task.plant,
-            task.state[0, :POSE_DIM],
-            task.refs[0, t],
-            task.refs[0, : task.length[0]],
-        )
+        return self._task.render(0)
 

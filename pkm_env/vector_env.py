@@ -8,10 +8,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numba import typed
 
-from pkm_env import kernels, validation
+from pkm_env import kernels_task as kt
+from pkm_env import validation
 from pkm_env.params import N_DRIVES, POSE_DIM
-from pkm_env.render import render_machine
-from pkm_env.task import RESET_OPTIONS, TaskConfig, TrackingTask
+from pkm_env.task import TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackVectorEnv"]
@@ -44,7 +44,30 @@ class PKMTrackVectorEnv(VectorEnv):
     a ``TimeLimit`` wrapper instead).  ``reset`` validates every argument before it resets
     any copy.  ``reset(options={"reset_mask": mask})`` (a boolean array, Gymnasium's
     convention) resets only the copies where ``mask`` is true; the others keep their state
-    (and a pending autoreset).
+    (and a pending autoreset).  ``render()`` returns one frame per copy, each the frame of the
+    single environment (reference path included).
+
+    ## Example
+    >>> import gymnasium as gym
+    >>> import numpy as np
+    >>> import pkm_env  # registers the environments
+    >>> vec = gym.make_vec("PKMTrack-v0", num_envs=3)
+    >>> type(vec).__name__
+    'PKMTrackVectorEnv'
+    >>> obs, info = vec.reset(seed=0)
+    >>> obs.shape
+    (3, 37)
+    >>> obs, rewards, terminated, truncated, infos = vec.step(np.zeros((3, 4), np.float32))
+    >>> rewards.shape, infos["step"].tolist(), bool(terminated.any() or truncated.any())
+    ((3,), [1, 1, 1], False)
+
+    ## Version History
+    Still ``-v0`` (see :class:`~pkm_env.env.PKMTrackEnv`); changes since pkm-track 0.1:
+
+    * v0 (pkm-track 0.1): initial release.
+    * v0: bit-identical to single environments seeded ``seed + i`` (the step kernel of the
+      single environment, each copy drawing from its own generator).
+    * v0: ``render()`` draws the reference path in every frame, as the single environment.
     """
 
     metadata = {
@@ -122,8 +145,8 @@ class PKMTrackVectorEnv(VectorEnv):
         options = dict(options) if isinstance(options, dict) else options
         mask = self._reset_mask(options.pop("reset_mask") if isinstance(options, dict)
                                 and "reset_mask" in options else None)
-        options = validation.options(options, RESET_OPTIONS)
-        # All-or-nothing: draw and validate every copy's episode on trial generators first.
+        # All-or-nothing: draw and validate (options included) every copy's episode on trial
+        # generators first.
         trials, plans = [], []
         chosen = np.flatnonzero(mask).tolist()
         for i in chosen:
@@ -177,25 +200,25 @@ class PKMTrackVectorEnv(VectorEnv):
             if len(active):
                 obs[active] = task.step(np.ascontiguousarray(act[active]), self._typed_rngs,
                                         active)
-        out = task.last if len(active) else np.zeros((0, kernels.O_COLUMNS))
-        code = out[:, kernels.O_CODE].astype(np.int64)
+        out = task.last if len(active) else np.zeros((0, kt.O_COLUMNS))
+        code = out[:, kt.O_CODE].astype(np.int64)
         term = code > 0
-        trunc = out[:, kernels.O_TRUNCATED] != 0
+        trunc = out[:, kt.O_TRUNCATED] != 0
         t = task.t[active]
         if self.max_episode_steps is not None:
             trunc |= ~term & (t >= self.max_episode_steps)
         values = {
             "true_pose": task.state[active, :POSE_DIM],
             "true_velocity": task.state[active, POSE_DIM:],
-            "tracking_error": out[:, kernels.O_ERROR : kernels.O_ERROR + POSE_DIM],
+            "tracking_error": out[:, kt.O_ERROR : kt.O_ERROR + POSE_DIM],
             "reference": task.refs[active, t],
-            "torque": out[:, kernels.O_TORQUE : kernels.O_TORQUE + N_DRIVES],
-            "clipped": out[:, kernels.O_CLIPPED] != 0,
+            "torque": out[:, kt.O_TORQUE : kt.O_TORQUE + N_DRIVES],
+            "clipped": out[:, kt.O_CLIPPED] != 0,
             "clip_count": task.clip_count[active],
             "step": t,
         }
         if everyone:  # the common case: the arrays themselves, no scatter
-            rewards = out[:, kernels.O_REWARD].copy()
+            rewards = out[:, kt.O_REWARD].copy()
             terminated, truncated = term, trunc
             infos = {}
             for key, value in values.items():
@@ -205,7 +228,7 @@ class PKMTrackVectorEnv(VectorEnv):
             rewards = np.zeros(n)
             terminated = np.zeros(n, dtype=bool)
             truncated = np.zeros(n, dtype=bool)
-            rewards[active] = out[:, kernels.O_REWARD]
+            rewards[active] = out[:, kt.O_REWARD]
             terminated[active] = term
             truncated[active] = trunc
             infos = {}
@@ -230,9 +253,6 @@ class PKMTrackVectorEnv(VectorEnv):
             return None
         if not self._started:
             raise RuntimeError("call reset() before render()")
-        task = self._task
-        return tuple(
-            render_machine(task.plant, task.state[i, :POSE_DIM], task.refs[i, task.t[i]])
-            for i in range(self.num_envs)
-        )
+        # One frame per copy, each drawn as the single environment draws it (path included).
+        return tuple(self._task.render(i) for i in range(self.num_envs))
 
