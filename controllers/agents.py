@@ -27,7 +27,8 @@ from controllers.policies import MPCPolicy, _episode_starts, nominal_model_of
 from pkm_env.validation import rows
 
 __all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC", "ALGORITHMS",
-           "algorithm_class", "observation_features"]
+           "RESIDUAL_BASES", "REFERENCE_RESIDUAL_MPC", "algorithm_class",
+           "observation_features"]
 
 #: Algorithms by their RL Zoo names -> (module, class).  ``residual`` is SAC learning a
 #: correction of the MPC; ``ppo_lstm``, ``tqc`` and ``crossq`` come from sb3-contrib.
@@ -36,6 +37,7 @@ ALGORITHMS = {
     "sac": ("stable_baselines3", "SAC"),
     "td3": ("stable_baselines3", "TD3"),
     "residual": ("stable_baselines3", "SAC"),
+    "residual_ref": ("stable_baselines3", "SAC"),
     "ppo_lstm": ("sb3_contrib", "RecurrentPPO"),
     "tqc": ("sb3_contrib", "TQC"),
     "crossq": ("sb3_contrib", "CrossQ"),
@@ -77,6 +79,13 @@ def algorithm_class(algo: str, framework: str = "torch"):
 #: The MPC under the residual agent: the paper's positional algorithm with the point
 #: estimate (Exp. 1), the cheapest variant that tracks the default machine well.
 RESIDUAL_MPC = {"algorithm": "positional", "estimate": "point"}
+#: The MPC under ``residual_ref``: the reference policy (incremental, point estimate) with its
+#: increment taken from its own last output, so that the correction added after it is not
+#: integrated away as a disturbance (``MPCPolicy(increment_from="planned")``).
+REFERENCE_RESIDUAL_MPC = {"algorithm": "incremental", "estimate": "point",
+                          "increment_from": "planned"}
+#: Residual algorithms and the MPC each corrects.
+RESIDUAL_BASES = {"residual": RESIDUAL_MPC, "residual_ref": REFERENCE_RESIDUAL_MPC}
 
 
 class ResidualMPCEnv(gym.Wrapper):
@@ -317,12 +326,12 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     if framework not in FRAMEWORKS:
         raise bad("framework", f"must be one of {FRAMEWORKS}")
     residual_scale = mpc_kwargs = None
-    if algo == "residual":
+    if algo in RESIDUAL_BASES:
         residual_scale = meta.get("residual_scale")
         if (isinstance(residual_scale, bool) or not isinstance(residual_scale, int | float)
                 or not 0 < residual_scale <= 1):
             raise bad("residual_scale", "must be a number in (0, 1] for a residual agent")
-        mpc_kwargs = meta.get("mpc", RESIDUAL_MPC)
+        mpc_kwargs = meta.get("mpc", RESIDUAL_BASES[algo])
         if not isinstance(mpc_kwargs, dict):
             raise bad("mpc", "must be an object of MPCPolicy arguments")
         if env is None:
@@ -334,7 +343,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))
     features = _features(meta, meta_path) if zoo else None
     raw = features.dim if features is not None else _raw_observation_size(meta, env, meta_path)
-    extra = 4 if algo == "residual" else 0
+    extra = 4 if algo in RESIDUAL_BASES else 0
     expected = (raw + extra) * frame_stack
     if size != expected:
         raise bad("frame_stack", f"does not match the model: it observes {size} values, "
@@ -352,7 +361,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
         else:
             mean, var, clip_obs, epsilon = _json_stats(run_dir / "normalization.json", size)
     residual = None
-    if algo == "residual":
+    if algo in RESIDUAL_BASES:
         try:
             mpc = MPCPolicy.from_env(env, **mpc_kwargs)
         except (TypeError, ValueError) as exc:

@@ -101,7 +101,7 @@ def _kernel_args(mpc: SquareRootMPC, selection: str):
             np.ascontiguousarray(np.diag(q_in), dtype=np.float64), strategies[selection])
 
 
-__all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "FILTERS",
+__all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "FILTERS", "INCREMENT_BASES",
            "nominal_model_of", "prior_box"]
 
 
@@ -145,6 +145,10 @@ class Policy(Protocol):
             The next hidden state.
         """
         ...
+
+#: What the incremental MPC increments (eq. 39): ``"applied"``, the previous action in the
+#: observation (what the machine received), or ``"planned"``, the policy's own last output.
+INCREMENT_BASES = ("applied", "planned")
 
 #: State estimators of ``MPCPolicy``: the paper's set filter, the set filter with rho widened
 #: by the model-error bound (``controllers.model_error``), the Kalman filter with the textbook
@@ -243,6 +247,7 @@ class _MPCRow:
     x_prev: np.ndarray
     model: tuple[np.ndarray, np.ndarray] | None = None  # (A, B) used for the next time update
     first: bool = True
+    own_action: np.ndarray | None = None  # the policy's last (clipped, normalised) output
     # (point, cost, torque, solve_time, step) of the last step; MPCDiagnostics is built from it
     # (and the estimator's box) only when asked for, off the control path.
     last: tuple | None = None
@@ -301,6 +306,11 @@ class MPCPolicy(BasePolicy):
     incremental_form : ``"model"`` (default) or ``"printed"``: how the incremental algorithm
         forms its free response (see :class:`controllers.mpc.SquareRootMPC`); ``"printed"``
         is eq. (25) read literally (measured ``y_t``, difference of chosen points).
+    increment_from : ``"applied"`` (default) or ``"planned"``: the ``u_{t-1}`` the
+        incremental algorithm adds its increment to (eq. 39) — the previous action of the
+        observation, or the policy's own last output.  They differ only when something
+        changes the action between the policy and the machine (a residual learner); the
+        filter's input is always the applied action.
     backend : ``"auto"`` (default) runs the control step in compiled code
         (:mod:`controllers.kernels`) whenever it covers the configuration — the set filter with
         ``C = [I 0]``, diagonal weights with a nonsingular input weight, selection ``center``,
@@ -322,6 +332,7 @@ class MPCPolicy(BasePolicy):
         seed: int = 0,
         incremental_form: str = "model",
         backend: str = "auto",
+        increment_from: str = "applied",
     ) -> None:
         _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
                          incremental_form, backend, seed)
@@ -355,6 +366,7 @@ class MPCPolicy(BasePolicy):
                              f"{self.weights.ny} and {self.weights.nu}")
         self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
         self.incremental_form = incremental_form
+        self.increment_from = choice(increment_from, INCREMENT_BASES, "increment_from")
         self.backend = choice(backend, ("auto", "numpy"), "backend")
         self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
@@ -421,7 +433,11 @@ class MPCPolicy(BasePolicy):
         start = time.perf_counter()
         y, preview, prev_action = self.model.split(obs)
         limit = self.model.torque_limit
-        u_prev = prev_action * limit
+        u_prev = prev_action * limit  # what the machine received: the filter's input
+        # The incremental MPC's u_{t-1} (eq. 39): the applied torque, or its own last output
+        # (a correction added after it is then not integrated away as a disturbance).
+        u_base = u_prev if self.increment_from == "applied" or row.first \
+            else row.own_action * limit
         est = row.estimator
         compiled = (self._kernel_args is not None and isinstance(est, UniformSetFilter)
                     and est.uses_closed_form)
@@ -438,10 +454,10 @@ class MPCPolicy(BasePolicy):
             A, B = discretize(self.robot, center, self.model.Ts)
         solved = None
         if compiled:
-            solved = self._compiled_step(A, B, preview, y, row.x_prev, u_prev, est)
+            solved = self._compiled_step(A, B, preview, y, row.x_prev, u_base, est)
         if solved is None:
             step = self.mpc.setup(
-                A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_prev
+                A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_base
             )
             if self.estimate == "point":
                 point, cost = center, float(step.cost(center))
@@ -452,6 +468,9 @@ class MPCPolicy(BasePolicy):
             step, point, cost, torque = solved
         action = np.minimum(np.maximum(torque / limit, -1.0), 1.0)  # np.clip: 2 µs of wrapper
         row.model = (A, B)
+        # As the observation records it (float32), so that "planned" equals "applied" when
+        # nothing changes the action on its way to the machine.
+        row.own_action = action.astype(np.float32).astype(np.float64)
         row.x_prev = np.asarray(point, dtype=float)
         row.first = False
         row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step)

@@ -3,8 +3,12 @@
     OMP_NUM_THREADS=1 python -m experiments.train --algo sac --env PKMTrackRandomError-v0 \
         --seed 0 --timesteps 300000
 
-Algorithms: ``ppo``, ``sac``, ``td3`` and ``residual`` (SAC learning a bounded correction on
-top of ``MPCPolicy``'s torque).  Hyperparameters come from ``experiments/hyperparams/<algo>.yml``
+Algorithms (RL Zoo's names): ``ppo``, ``sac``, ``td3``; from sb3-contrib ``ppo_lstm``
+(RecurrentPPO), ``tqc`` and ``crossq``; and ``residual`` / ``residual_ref``, SAC learning a
+bounded correction on top of the Exp. 1 MPC / of the reference MPC (whose increment is then
+taken from its own output, ``MPCPolicy(increment_from="planned")``).  ``--framework jax``
+trains the off-policy ones with sbx.
+Hyperparameters come from ``experiments/hyperparams/<algo>.yml``
 in RL Zoo's format (the entry of the environment id, else ``default``); the same files train
 under RL Zoo unmodified.  The learners' ids ``PKMTrackError-v0`` / ``PKMTrackRandomError-v0``
 (:mod:`pkm_env.wrappers`) stack frames *inside* the environment and ``VecNormalize`` wraps
@@ -57,7 +61,7 @@ import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import (
     ALGORITHMS,
     FRAMEWORKS,
-    RESIDUAL_MPC,
+    RESIDUAL_BASES,
     AgentPolicy,
     ResidualMPCEnv,
     algorithm_class,
@@ -165,14 +169,14 @@ def make_env(env_id: str, algo: str, n_envs: int, seed: int, residual_scale: flo
 
     from pkm_env.sb3 import make_sb3_vec_env
 
-    if algo == "residual":
+    if algo in RESIDUAL_BASES:
         kwargs = dict(env_kwargs or {})
         stack = frame_stack_of(env_id, kwargs)
         kwargs.pop("frame_stack", None)
 
         def wrapper(env):
             features = TrackingErrorFeatures.from_env(env) if env_id in ERROR_IDS else None
-            env = ResidualMPCEnv(env, residual_scale, features=features)
+            env = ResidualMPCEnv(env, residual_scale, RESIDUAL_BASES[algo], features=features)
             if stack > 1:
                 env = gym.wrappers.FlattenObservation(
                     gym.wrappers.FrameStackObservation(env, stack))
@@ -221,8 +225,9 @@ class _CurveCallback:
             "obs_mean": norm.obs_rms.mean, "obs_var": norm.obs_rms.var,
             "clip_obs": norm.clip_obs, "epsilon": norm.epsilon}
         residual = None
-        if self.algo == "residual":
-            residual = (MPCPolicy.from_env(self.eval_env, **RESIDUAL_MPC), self.residual_scale)
+        if self.algo in RESIDUAL_BASES:
+            residual = (MPCPolicy.from_env(self.eval_env, **RESIDUAL_BASES[self.algo]),
+                        self.residual_scale)
         return AgentPolicy(model, residual=residual, frame_stack=self.frame_stack,
                            features=self.features, padding="reset", **stats)
 
@@ -298,7 +303,7 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
         raise ValueError(f"algo must be one of {ALGOS}, got {algo!r}")
     if env_id not in gym.registry:
         raise ValueError(f"env_id {env_id!r} is not a registered Gymnasium environment")
-    if algo == "residual" and env_id in FILTERED_IDS:
+    if algo in RESIDUAL_BASES and env_id in FILTERED_IDS:
         raise ValueError(f"the residual agent's MPC runs its own filter; env_id must not be an "
                          f"estimator-fed id ({sorted(FILTERED_IDS)}), got {env_id!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
@@ -386,7 +391,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
             "n_timesteps": timesteps, "gym_packages": ["pkm_env"],
             "conf_file": str(HYPERPARAMS / f"{algo}.yml"),
             "hyperparams": dict(hyperparams) if hyperparams else None, "device": "cpu",
-            "vec_env": "dummy" if algo == "residual" else "pkm_env.sb3.NativeVecEnv",
+            "vec_env": "dummy" if algo in RESIDUAL_BASES else "pkm_env.sb3.NativeVecEnv",
             "trained_with": "experiments.train",
         })
         with (staging / "learning_curve.csv").open("w", newline="") as fh:
@@ -399,10 +404,10 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
             "algo": algo, "env_id": env_id, "seed": seed, "timesteps": int(model.num_timesteps),
             "wall_time_s": wall, "hyperparameters": config, "normalize": normalize is not None,
             "framework": framework,
-            "residual_scale": residual_scale if algo == "residual" else None,
+            "residual_scale": residual_scale if algo in RESIDUAL_BASES else None,
             "frame_stack": frame_stack,
             "observation": observation_kind(env_id),
-            "mpc": RESIDUAL_MPC if algo == "residual" else None,
+            "mpc": RESIDUAL_BASES.get(algo),
             "env_kwargs": env_kwargs, **started_from, "final_eval": curve.rows[-1],
         }
         write_json_atomic(staging / "metadata.json", meta)

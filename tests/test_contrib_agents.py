@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 import pkm_env  # noqa: F401  (registers the environments)
@@ -112,3 +113,44 @@ def test_residual_on_a_filtered_id_is_refused(tmp_path):
 def test_unknown_algorithm_lists_the_known_ones():
     with pytest.raises(ValueError, match="ppo_lstm"):
         algorithm_class("a3c")
+
+
+def test_planned_increment_is_the_applied_one_when_nothing_changes_the_action():
+    """increment_from="planned" equals the default when the machine receives the policy's
+    own action, bit for bit; when a correction is added after the policy it differs."""
+    from controllers.policies import MPCPolicy
+
+    def actions(increment_from, correction):
+        env = gym.make("PKMTrack-v0")
+        policy = MPCPolicy.from_env(env, increment_from=increment_from)
+        obs, _ = env.reset(seed=1)
+        out = []
+        for t in range(150):
+            action, _ = policy.predict(obs)
+            out.append(action)
+            applied = np.clip(action + (correction if t % 2 else 0.0), -1, 1).astype(np.float32)
+            obs, *_ = env.step(applied)
+        return np.array(out)
+
+    np.testing.assert_array_equal(actions("applied", 0.0), actions("planned", 0.0))
+    # A constant correction on odd steps: the applied-base MPC integrates it away (its next
+    # action moves by about minus the correction); the planned-base one keeps its own plan.
+    applied, planned = actions("applied", 0.02), actions("planned", 0.02)
+    assert not np.array_equal(applied, planned)
+    with pytest.raises(ValueError, match="increment_from"):
+        MPCPolicy.from_env(gym.make("PKMTrack-v0"), increment_from="measured")
+
+
+def test_residual_on_the_reference_trains_and_loads(tmp_path):
+    from controllers.agents import REFERENCE_RESIDUAL_MPC
+
+    run = train("residual_ref", ERROR, seed=0, timesteps=300, out=tmp_path, eval_freq=10**9,
+                eval_episodes=1, progress=False, hyperparams={"learning_starts": 100})
+    meta = __import__("json").loads((run / "metadata.json").read_text())
+    assert meta["mpc"] == REFERENCE_RESIDUAL_MPC
+    env = gym.make("PKMTrack-v0")
+    agent = load_agent(run, env)
+    mpc, scale = agent.residual
+    assert mpc.increment_from == "planned" and mpc.algorithm == "incremental"
+    first = episode_metrics(run_episode(env, agent, EVAL_SEED))
+    assert first["return"] == pytest.approx(meta["final_eval"]["mean_return"], rel=1e-9)
