@@ -17,7 +17,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-__all__ = ["filter_update", "mpc_step", "decision", "bvls_box", "warmup", "MPCStepResult",
+__all__ = ["filter_update", "mpc_step", "prediction_system", "decision", "bvls_box", "warmup",
+           "MPCStepResult",
            "POSITIONAL", "MODEL", "PRINTED", "CENTER", "VERTICES", "OPTIMAL", "STATUS_OK",
            "STATUS_BVLS_FALLBACK", "STATUS_NOT_FINITE", "FILTER_OK", "FILTER_INCONSISTENT",
            "FILTER_BAD_MODEL", "FILTER_BAD_MEASUREMENT"]
@@ -51,6 +52,7 @@ class MPCStepResult(NamedTuple):
     KT: np.ndarray  #: Householder factor (transposed), for :func:`decision`
     beta: np.ndarray  #: its reflector scales
     top: np.ndarray  #: its row bounds
+    plan: np.ndarray  #: (N, nu) the planned torques u_t ... u_{t+N-1} at the point
 
 _EPS = np.finfo(np.float64).eps
 
@@ -472,33 +474,18 @@ def _sumsq(r):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
-             strategy):  # pragma: no cover - compiled
-    """One square-root MPC step with diagonal weights and its point selection.
+def prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy):  # pragma: no cover - compiled
+    """Markov blocks and right-hand side of the step's least squares (eq. 20 / 25, 31 / 34).
 
-    Parameters
-    ----------
-    A (nx, nx), B (nx, nu), C (ny, nx) : model of the step (eq. 7-8).
-    W (N, ny) : references (eq. 29).
-    y (ny,), x_prev (nx,) : used by ``mode == PRINTED`` only.
-    u_prev (nu,) : used by the incremental modes.
-    mode : POSITIONAL, MODEL or PRINTED (see ``SquareRootMPC``).
-    qy (ny,), lam (nu,) : diagonals of ``Q_yw`` and ``Q_u`` / ``Q_du``.
-    lo, hi (nx,) : set estimate (18).
-    strategy : CENTER, VERTICES or OPTIMAL.
-
-    Returns
-    -------
-    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), KT, beta, top), the
-    fields of :class:`MPCStepResult` (a plain tuple, so that compiled code can call it), with
-    ``c_z = z0 - Z x`` and the torque of eq. (38)/(39); ``(KT, beta, top)`` is the Householder
-    factor, from which :func:`decision` gives the whole plan ``U = U0 - KU x``.
+    Returns ``(blk, rhs)``: ``blk`` (N, ny, nu) the blocks ``C A^j B`` (cumulated for the
+    incremental modes: block ``(j, k)`` of ``G`` / ``G2`` is ``blk[j - k]``), and ``rhs``
+    (N ny, 1 + nx) with ``b(x) = rhs[:, 0] - rhs[:, 1:] x = Q_YW (W' - F x)``.  Arguments as
+    :func:`mpc_step`'s.
     """
     N, ny = W.shape
     nx = A.shape[0]
     nu = B.shape[1]
     nrow = N * ny
-    nU = N * nu
     # C A^j, j = 0..N
     Hp = np.empty((N + 1, ny, nx))
     for a in range(ny):
@@ -547,6 +534,39 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
                 for b in range(nx):
                     w += acc[a, b] * x_prev[b]
             rhs[row, 0] = q * w
+    return blk, rhs
+
+
+@njit(cache=True)
+def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
+             strategy):  # pragma: no cover - compiled
+    """One square-root MPC step with diagonal weights and its point selection.
+
+    Parameters
+    ----------
+    A (nx, nx), B (nx, nu), C (ny, nx) : model of the step (eq. 7-8).
+    W (N, ny) : references (eq. 29).
+    y (ny,), x_prev (nx,) : used by ``mode == PRINTED`` only.
+    u_prev (nu,) : used by the incremental modes.
+    mode : POSITIONAL, MODEL or PRINTED (see ``SquareRootMPC``).
+    qy (ny,), lam (nu,) : diagonals of ``Q_yw`` and ``Q_u`` / ``Q_du``.
+    lo, hi (nx,) : set estimate (18).
+    strategy : CENTER, VERTICES or OPTIMAL.
+
+    Returns
+    -------
+    (status, cost, point (nx,), torque (nu,), z0 (N ny,), Z (N ny, nx), KT, beta, top,
+    plan (N, nu)), the
+    fields of :class:`MPCStepResult` (a plain tuple, so that compiled code can call it), with
+    ``c_z = z0 - Z x`` and the torque of eq. (38)/(39); ``(KT, beta, top)`` is the Householder
+    factor, from which :func:`decision` gives the whole plan ``U = U0 - KU x``.
+    """
+    N, ny = W.shape
+    nx = A.shape[0]
+    nu = B.shape[1]
+    nrow = N * ny
+    nU = N * nu
+    blk, rhs = prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy)
     # T_l = Q_yw blk_l Lam^-1: H = G~ Lam^-1 is block lower Toeplitz in the T_l.
     T = np.empty((N, ny, nu))
     for j in range(N):
@@ -634,7 +654,16 @@ def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
         torque[b] = X[b, 0] / lam[b] + (u_prev[b] if mode != POSITIONAL else 0.0)
     if not (math.isfinite(cost) and np.isfinite(torque).all()):
         status = STATUS_NOT_FINITE
-    return status, cost, point, torque, z0, Zs, KT, beta, top
+    # The whole planned torque sequence at the point (eq. 38 / 39 for every step of the
+    # horizon): what a torque constraint is checked against.
+    plan = np.empty((N, nu))
+    for j in range(N):
+        for b in range(nu):
+            v = X[j * nu + b, 0] / lam[b]
+            if mode != POSITIONAL:
+                v += plan[j - 1, b] if j > 0 else u_prev[b]
+            plan[j, b] = v
+    return status, cost, point, torque, z0, Zs, KT, beta, top, plan
 
 
 def warmup() -> None:

@@ -25,6 +25,12 @@ import numpy as np
 
 from controllers import kernels as _kernels
 from controllers.bvls import _bvls
+from controllers.constrained import (
+    CONSTRAINTS,
+    PLAN_INACTIVE,
+    constrained_plan,
+    constrained_plan_reference,
+)
 from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
 from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
@@ -239,6 +245,7 @@ class MPCDiagnostics:
     solve_time: float  # wall time of the whole control step [s]
     inconsistencies: int  # filter data updates with an empty intersection so far
     problem: MPCStep  # the step's factorised problem: cost of any other candidate point
+    constraint_active: bool = False  # constraints="torque": a planned torque is at the limit
 
 
 @dataclass
@@ -255,16 +262,16 @@ class _MPCRow:
 
     def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
         if self._diagnostics is None and self.last is not None:
-            point, cost, torque, solve_time, step = self.last
+            point, cost, torque, solve_time, step, active = self.last
             if not isinstance(step, MPCStep):
                 step = step()
-                self.last = (point, cost, torque, solve_time, step)
+                self.last = (point, cost, torque, solve_time, step, active)
             est = self.estimator
             self._diagnostics = MPCDiagnostics(
                 point=point, cost=float(cost), lower=est.lower, upper=est.upper,
                 torque=torque, saturated=bool(np.any(np.abs(torque) > torque_limit)),
                 solve_time=solve_time, inconsistencies=getattr(est, "inconsistencies", 0),
-                problem=step,
+                problem=step, constraint_active=active,
             )
         return self._diagnostics
 
@@ -306,6 +313,13 @@ class MPCPolicy(BasePolicy):
     incremental_form : ``"model"`` (default) or ``"printed"``: how the incremental algorithm
         forms its free response (see :class:`controllers.mpc.SquareRootMPC`); ``"printed"``
         is eq. (25) read literally (measured ``y_t``, difference of chosen points).
+    constraints : ``None`` (default: the paper's unconstrained MPC, its torque clipped) or
+        ``"torque"``: every planned torque of the horizon within ``±torque_limit``, solved
+        exactly (:mod:`controllers.constrained`; for the incremental algorithm a constraint
+        on ``u_{t-1} + cumsum(dU)``), so the applied torque is the planned one.  The point
+        estimate is chosen on the unconstrained cost (``estimate="set"``), then the
+        constrained plan is solved at it.  When the unconstrained plan is within the limit
+        the step is the unconstrained one, bit for bit.
     increment_from : ``"applied"`` (default) or ``"planned"``: the ``u_{t-1}`` the
         incremental algorithm adds its increment to (eq. 39) — the previous action of the
         observation, or the policy's own last output.  They differ only when something
@@ -333,6 +347,7 @@ class MPCPolicy(BasePolicy):
         incremental_form: str = "model",
         backend: str = "auto",
         increment_from: str = "applied",
+        constraints: str | None = None,
     ) -> None:
         _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
                          incremental_form, backend, seed)
@@ -367,6 +382,9 @@ class MPCPolicy(BasePolicy):
         self.mpc = SquareRootMPC(self.N, self.weights, algorithm, incremental_form)
         self.incremental_form = incremental_form
         self.increment_from = choice(increment_from, INCREMENT_BASES, "increment_from")
+        if constraints not in CONSTRAINTS:
+            raise ValueError(f"constraints must be one of {CONSTRAINTS}, got {constraints!r:.80}")
+        self.constraints = constraints
         self.backend = choice(backend, ("auto", "numpy"), "backend")
         self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
         self.robot = PKMRobot(model.robot_params)
@@ -396,7 +414,8 @@ class MPCPolicy(BasePolicy):
         sel = f"/{self.selection}" if self.estimate == "set" else ""
         printed = self.algorithm == "incremental" and self.incremental_form == "printed"
         form = "-printed" if printed else ""
-        return f"mpc-{self.algorithm}{form}-{est}{sel}"
+        limited = "-constrained" if self.constraints else ""
+        return f"mpc-{self.algorithm}{form}-{est}{sel}{limited}"
 
     def reset(self) -> None:
         super().reset()
@@ -464,8 +483,13 @@ class MPCPolicy(BasePolicy):
             else:
                 point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
             torque = step.control(point)
+            plan = step.sequence(point) if self.constraints else None
         else:
-            step, point, cost, torque = solved
+            step, point, cost, torque, plan = solved
+        active = False
+        if self.constraints == "torque":
+            torque, active = self._constrained_torque(A, B, preview, y, row.x_prev, u_base,
+                                                      point, torque, plan)
         action = np.minimum(np.maximum(torque / limit, -1.0), 1.0)  # np.clip: 2 µs of wrapper
         row.model = (A, B)
         # As the observation records it (float32), so that "planned" equals "applied" when
@@ -473,9 +497,32 @@ class MPCPolicy(BasePolicy):
         row.own_action = action.astype(np.float32).astype(np.float64)
         row.x_prev = np.asarray(point, dtype=float)
         row.first = False
-        row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step)
+        row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step, active)
         row._diagnostics = None
         return action
+
+    def _constrained_torque(self, A, B, preview, y, x_prev, u_base, point, torque, plan):
+        """``(torque, active)``: the first torque of the plan within the torque limit
+        (:mod:`controllers.constrained`); the unconstrained ``torque`` itself when its
+        ``plan`` (N, nu) is within the limit."""
+        limit = self.model.torque_limit
+        if np.all(np.abs(plan) <= limit):
+            return torque, False
+        W = np.ascontiguousarray(preview[: self.N], dtype=np.float64)
+        point = np.ascontiguousarray(point, dtype=np.float64)
+        if self._kernel_args is None:  # the numpy path: scipy's BVLS on the stacked system
+            plan = constrained_plan_reference(self.mpc, A, B, OUTPUT_MATRIX, W, point, limit,
+                                              y=y, x_prev=x_prev, u_prev=u_base)
+            return plan[0], True
+        mode, qy, lam, _ = self._kernel_args
+        f64 = np.float64
+        status, plan = constrained_plan(
+            np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C, W,
+            np.ascontiguousarray(y, f64), np.ascontiguousarray(x_prev, f64),
+            np.ascontiguousarray(u_base, f64), mode, qy, lam, point, float(limit))
+        if status == PLAN_INACTIVE:
+            return torque, False
+        return plan[0].copy(), True
 
     def _compiled_step(self, A, B, preview, y, x_prev, u_prev, est):
         """MPC and selection in one compiled call; None if the numpy path must take over."""
@@ -494,10 +541,11 @@ class MPCPolicy(BasePolicy):
         # The MPCStep (the whole plan) is only built if diagnostics() or the fallback ask.
         step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, out.z0, out.Z,
                                  out.KT, out.beta, out.top, lam, u_prev if incremental else None)
-        point, cost, torque = out.point, out.cost, out.torque
+        point, cost, torque, plan = out.point, out.cost, out.torque, out.plan
         if out.status == _kernels.STATUS_BVLS_FALLBACK:  # the minimum-norm BVLS decides
             step = step()
             point = _bvls(out.Z, out.z0, lo, hi)
             cost = step.cost(point)
             torque = step.control(point)
-        return step, point, float(cost), torque
+            plan = step.sequence(point)
+        return step, point, float(cost), torque, plan

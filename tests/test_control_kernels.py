@@ -75,8 +75,8 @@ def numpy_step(p, mode_name, weights):
 def test_compiled_step_matches_the_numpy_path(seed, mode_name, strategy, paper_weights):
     p = machine_problem(seed)
     weights = weights_for(None if paper_weights else np.random.default_rng(seed))
-    status, cost, point, torque, z0, Z, KT, beta, top = run_kernel(p, mode_name, weights,
-                                                                   strategy)
+    status, cost, point, torque, z0, Z, KT, beta, top, plan = run_kernel(p, mode_name,
+                                                                         weights, strategy)
     assert status == kernels.STATUS_OK
     algorithm = MODES[mode_name][0]
     U0, KU = kernels.decision(KT, beta, top, z0, Z, lam_of(weights, algorithm))
@@ -90,6 +90,9 @@ def test_compiled_step_matches_the_numpy_path(seed, mode_name, strategy, paper_w
         np.testing.assert_allclose(point, x_ref, rtol=0, atol=1e-9 * width.max())
     u_ref = step.control(x_ref)
     np.testing.assert_allclose(torque, u_ref, rtol=1e-11, atol=1e-11 * np.abs(u_ref).max())
+    seq = step.sequence(x_ref)  # the whole planned torque sequence, eq. (38)/(39) per step
+    np.testing.assert_allclose(plan, seq, rtol=1e-10, atol=1e-10 * np.abs(seq).max())
+    np.testing.assert_array_equal(plan[0], torque)
     np.testing.assert_allclose(U0, step.U0, rtol=1e-11, atol=1e-11 * np.abs(step.U0).max())
     np.testing.assert_allclose(KU, step.KU, rtol=1e-11, atol=1e-11 * np.abs(step.KU).max())
     # Loss vectors differ by an orthogonal map: their Gram data agree.
