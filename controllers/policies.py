@@ -25,7 +25,7 @@ import numpy as np
 
 from controllers import kernels as _kernels
 from controllers.bvls import _bvls
-from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter
+from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter, process_scale_pair
 from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
 from controllers.set_filter import SoundSetFilter, UniformSetFilter
@@ -307,6 +307,14 @@ class MPCPolicy(BasePolicy):
         ``vertices`` or ``optimal`` — and numpy/scipy otherwise; ``"numpy"`` always uses the
         numpy/scipy reference path (bit for bit the behaviour before the compiled path).  The
         two agree to ~1e-12 relative per step.
+    process_scale : Kalman filters only: the ``(s_pose, s_vel)`` inflation of their
+        ``Q = diag(rho^2 / 3)`` (``KalmanFilter.from_box``), overriding the filter's own —
+        ``(1, 1)`` for ``"kalman"``, ``TUNED_PROCESS_SCALE`` for ``"kalman-tuned"`` (what
+        ``experiments/kalman_tuning.py`` searches over).
+
+    ``name`` is ``mpc-<algorithm>-<filter>-<estimate or selection>`` (e.g.
+    ``mpc-incremental-set-point`` for the defaults), the name of the same configuration in
+    :mod:`controllers.registry`.
     """
 
     def __init__(
@@ -322,6 +330,7 @@ class MPCPolicy(BasePolicy):
         seed: int = 0,
         incremental_form: str = "model",
         backend: str = "auto",
+        process_scale=None,
     ) -> None:
         _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
                          incremental_form, backend, seed)
@@ -345,6 +354,15 @@ class MPCPolicy(BasePolicy):
             )
         if filter.startswith("kalman") and estimate == "set":
             raise ValueError("the Kalman filter gives a point estimate; use estimate='point'")
+        if process_scale is not None:
+            if not filter.startswith("kalman"):
+                raise ValueError(f"process_scale applies to filter='kalman' or 'kalman-tuned' "
+                                 f"only, got filter={filter!r}")
+            process_scale = process_scale_pair(process_scale)
+        elif filter.startswith("kalman"):
+            process_scale = process_scale_pair(
+                TUNED_PROCESS_SCALE if filter == "kalman-tuned" else (1, 1))
+        self.process_scale = process_scale
         self.algorithm, self.estimate, self.selection, self.filter = (
             algorithm, estimate, selection, filter
         )
@@ -379,12 +397,16 @@ class MPCPolicy(BasePolicy):
 
     @property
     def name(self) -> str:
-        est = {"set": self.estimate, "sound": f"sound-{self.estimate}"}.get(
-            self.filter, self.filter)
-        sel = f"/{self.selection}" if self.estimate == "set" else ""
+        """``mpc-<algorithm>-<filter>-<estimate or selection>``, e.g.
+        ``mpc-incremental-set-point`` or ``mpc-positional-set-vertices``."""
         printed = self.algorithm == "incremental" and self.incremental_form == "printed"
-        form = "-printed" if printed else ""
-        return f"mpc-{self.algorithm}{form}-{est}{sel}"
+        algorithm = self.algorithm + ("-printed" if printed else "")
+        filter = self.filter
+        default = TUNED_PROCESS_SCALE if filter == "kalman-tuned" else (1, 1)
+        if self.process_scale is not None and self.process_scale != process_scale_pair(default):
+            filter += "-q{:g},{:g}".format(*self.process_scale)
+        estimate = self.selection if self.estimate == "set" else "point"
+        return f"mpc-{algorithm}-{filter}-{estimate}"
 
     def reset(self) -> None:
         super().reset()
@@ -412,8 +434,7 @@ class MPCPolicy(BasePolicy):
             )
         else:
             estimator = KalmanFilter.from_box(
-                self.model.rho, self.model.r, lower, upper,
-                process_scale=TUNED_PROCESS_SCALE if self.filter == "kalman-tuned" else (1, 1),
+                self.model.rho, self.model.r, lower, upper, process_scale=self.process_scale,
             )
         return _MPCRow(estimator=estimator, x_prev=0.5 * (lower + upper))
 

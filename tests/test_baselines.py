@@ -216,7 +216,7 @@ def test_tuned_filters_use_the_tuned_constants():
     mpc = MPCPolicy.from_env(env, algorithm="positional", filter="kalman-tuned")
     mpc.predict(obs)
     assert mpc._rows[0].estimator.process_scale == tuple(map(float, TUNED_PROCESS_SCALE))
-    assert mpc.name == "mpc-positional-kalman-tuned"
+    assert mpc.name == "mpc-positional-kalman-tuned-point"
     ct = ComputedTorquePolicy.from_env(env, process_scale="tuned")
     ct.predict(obs)
     assert ct._rows[0]["kf"].process_scale == tuple(map(float, TUNED_CT_PROCESS_SCALE))

@@ -269,7 +269,7 @@ def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
 def test_sound_policy_name_and_validation():
     env = gym.make("PKMTrack-v0")
     assert MPCPolicy.from_env(env, filter="sound").name == "mpc-incremental-sound-point"
-    assert MPCPolicy.from_env(env).name == "mpc-incremental-point"  # the reference policy
+    assert MPCPolicy.from_env(env).name == "mpc-incremental-set-point"  # the reference policy
     with pytest.raises(ValueError, match="sound"):
         MPCPolicy.from_env(env, filter="sound", estimate="set")
     with pytest.raises(ValueError, match="filter"):
