@@ -9,8 +9,8 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 
 class CountingRunJob:
-    """Stands in for ``experiments.leaderboard.run_job`` (``--workers 1`` runs it in-process)
-    and keeps the keys of the jobs that actually ran."""
+    """Stands in for ``experiments.leaderboard.records.run_job`` (``--workers 1`` runs it
+    in-process) and keeps the keys of the jobs that actually ran."""
 
     def __init__(self, real):
         self.ran: list[str] = []
@@ -24,8 +24,25 @@ class CountingRunJob:
 @pytest.fixture
 def counting(monkeypatch):
     """The leaderboard's job runner, counting the jobs it runs (``counting.ran``)."""
+    from experiments.leaderboard import records
+
+    counter = CountingRunJob(records.run_job)
+    monkeypatch.setattr(records, "run_job", counter)  # where run_jobs looks it up
+    return counter
+
+
+@pytest.fixture(scope="module")
+def agents_dir(tmp_path_factory):
+    """An empty agent folder: the test boards rank built-in entries only."""
+    return tmp_path_factory.mktemp("no_agents")
+
+
+@pytest.fixture(scope="module")
+def board_dir(request, tmp_path_factory, agents_dir):
+    """A small board made once per test module, by ``experiments.leaderboard.main`` with the
+    arguments of the module's ``board_args(out, agents)`` (its entries, tracks, episodes)."""
     from experiments import leaderboard
 
-    counter = CountingRunJob(leaderboard.run_job)
-    monkeypatch.setattr(leaderboard, "run_job", counter)
-    return counter
+    out = tmp_path_factory.mktemp("board")
+    assert leaderboard.main(request.module.board_args(out, agents_dir)) == 0
+    return out

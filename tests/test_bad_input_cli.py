@@ -52,18 +52,6 @@ def snapshot(directory: Path) -> dict[str, bytes]:
             for p in sorted(directory.rglob("*")) if p.is_file()}
 
 
-@pytest.fixture(scope="module")
-def agents_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("no_agents")
-
-
-@pytest.fixture(scope="module")
-def board_dir(tmp_path_factory, agents_dir):
-    out = tmp_path_factory.mktemp("board")
-    assert leaderboard.main(board_args(out, agents_dir)) == 0
-    return out
-
-
 @pytest.fixture
 def board_copy(board_dir, tmp_path):
     out = tmp_path / "board"
@@ -233,7 +221,7 @@ def _no_work(*_args, **_kwargs):
 @pytest.mark.parametrize("extra", BAD_BOARD_ARGS, ids=" ".join)
 def test_bad_arguments_are_rejected_before_any_work(extra, committed_board, agents_dir,
                                                     monkeypatch, capsys):
-    monkeypatch.setattr(leaderboard, "run_jobs", _no_work)
+    monkeypatch.setattr(leaderboard.records, "run_jobs", _no_work)
     before = snapshot(committed_board)
     args = ["--out", str(committed_board), "--agents", str(agents_dir), "--no-progress",
             "--tracks", "paper", "--entries", "zero"]
@@ -257,7 +245,7 @@ def _positive_int_text(text: str) -> bool:
     lambda s: not _positive_int_text(s)))
 def test_any_non_positive_episode_count_is_rejected(committed_board, agents_dir, monkeypatch,
                                                     value):
-    monkeypatch.setattr(leaderboard, "run_jobs", _no_work)
+    monkeypatch.setattr(leaderboard.records, "run_jobs", _no_work)
     before = snapshot(committed_board)
     with pytest.raises(SystemExit):
         leaderboard.main(["--out", str(committed_board), "--agents", str(agents_dir),
@@ -283,7 +271,7 @@ def test_a_failure_while_writing_leaves_the_old_board(board_copy, agents_dir, mo
     def broken_plot(board):
         raise RuntimeError("plot failed")
 
-    monkeypatch.setattr(leaderboard, "plot", broken_plot)
+    monkeypatch.setattr(leaderboard.report, "plot", broken_plot)
     (board_copy / "leaderboard_runs" / "zero" / "paper" / f"run-{SEED0}.json").unlink()
     with pytest.raises(RuntimeError, match="plot failed"):
         leaderboard.main(board_args(board_copy, agents_dir))
@@ -426,8 +414,8 @@ def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, v
 
 def test_an_invalid_new_record_is_never_written(tmp_path, agents_dir, monkeypatch):
     """The records a run produces pass the same schema before they are written."""
-    real = leaderboard.episode_metrics
-    monkeypatch.setattr(leaderboard, "episode_metrics",
+    real = leaderboard.records.episode_metrics
+    monkeypatch.setattr(leaderboard.records, "episode_metrics",
                         lambda rec: {**real(rec), "rmse_true": [math.nan, 0.0, 0.0]})
     out = tmp_path / "o"
     try:
@@ -717,7 +705,7 @@ def test_check_catches_a_change_of_any_number(board_dir, board_leaves, agents_di
     def stored(jobs, *_args, **_kwargs):
         return {j.key: leaderboard.read_record(runs / f"{j.key}.json", j) for j in jobs}
 
-    monkeypatch.setattr(leaderboard, "run_jobs", stored)
+    monkeypatch.setattr(leaderboard.records, "run_jobs", stored)
     args = ("--check-episodes", str(EPISODES))
     assert leaderboard.main(check_args(board_dir, agents_dir, *args)) == 0  # unedited
     shutil.copy(board_dir / "leaderboard.md", tmp_path)

@@ -18,7 +18,9 @@ from experiments import leaderboard
 from experiments.leaderboard import TRACKS
 
 REPO = Path(__file__).resolve().parents[1]
-ENTRIES = ("zero", "random", "mpc-incremental-point")
+#: The reference policy (MPCPolicy's defaults) and its name before the naming grammar.
+REFERENCE, OLD_REFERENCE = "mpc-incremental-set-point", "mpc-incremental-point"
+ENTRIES = ("zero", "random", REFERENCE)
 EPISODES = 2
 USER_SPEC = "tests.test_leaderboard:make_policy"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -42,24 +44,19 @@ def make_policy(env):
     return ZeroTorque()
 
 
-def run_main(out: Path, agents: Path, *extra, entries=ENTRIES, episodes=EPISODES) -> int:
+def board_args(out: Path, agents: Path, *extra, entries=ENTRIES,
+               episodes=EPISODES) -> list[str]:
+    """The arguments of this module's board (``board_dir``, tests/conftest.py)."""
     args = ["--out", str(out), "--agents", str(agents), "--tracks", "paper",
             "--episodes", str(episodes), "--workers", "1", "--no-progress", *extra]
     if entries is not None:
         args += ["--entries", ",".join(entries)]
-    return leaderboard.main(args)
+    return args
 
 
-@pytest.fixture(scope="module")
-def agents_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("no_agents")
-
-
-@pytest.fixture(scope="module")
-def board_dir(tmp_path_factory, agents_dir):
-    out = tmp_path_factory.mktemp("board")
-    assert run_main(out, agents_dir) == 0
-    return out
+def run_main(out: Path, agents: Path, *extra, entries=ENTRIES, episodes=EPISODES) -> int:
+    return leaderboard.main(board_args(out, agents, *extra, entries=entries,
+                                       episodes=episodes))
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +117,7 @@ def test_containment_of_the_mpc_entry_is_the_independent_figure(board):
     assert paper["zero"]["containment"] is None and paper["random"]["containment"] is None
     seed0 = TRACKS["paper"][2]
     oracle = np.mean([containment_oracle(seed0 + k) for k in range(EPISODES)], axis=0)
-    np.testing.assert_allclose(paper["mpc-incremental-point"]["containment"], oracle,
+    np.testing.assert_allclose(paper[REFERENCE]["containment"], oracle,
                                rtol=0, atol=1e-12)
     for record in board["episodes"]["paper"]["zero"]:
         assert record["containment"] == []
@@ -160,16 +157,16 @@ def test_json_structure(board):
         assert 0.0 <= s["failure_rate"] <= 1.0 and 0.0 <= s["saturation"] <= 1.0
         assert s["median_compute_us"] > 0
     assert paper["random"]["failure_rate"] == 1.0
-    assert paper["mpc-incremental-point"]["failure_rate"] == 0.0
+    assert paper[REFERENCE]["failure_rate"] == 0.0
     # D4RL-normalised score of the mean return: 0 = zero torque, 100 = the reference MPC.
     returns = {e: np.mean([r["return"] for r in board["episodes"]["paper"][e]]) for e in paper}
-    assert paper["zero"]["score"] == 0.0 and paper["mpc-incremental-point"]["score"] == 100.0
+    assert paper["zero"]["score"] == 0.0 and paper[REFERENCE]["score"] == 100.0
     assert paper["random"]["score"] == pytest.approx(
         100 * (returns["random"] - returns["zero"])
-        / (returns["mpc-incremental-point"] - returns["zero"]), rel=1e-12)
+        / (returns[REFERENCE] - returns["zero"]), rel=1e-12)
     assert board["score_anchors"] == {"paper": {"zero": returns["zero"],
-                                                "reference": returns["mpc-incremental-point"]}}
-    assert max(paper["mpc-incremental-point"]["rmse_true_mm"]) < 1.0
+                                                "reference": returns[REFERENCE]}}
+    assert max(paper[REFERENCE]["rmse_true_mm"]) < 1.0
     meta = board["meta"]
     assert {"python", "numpy", "gymnasium", "pkm_track"} <= set(meta["versions"])
     assert meta["git_commit"] == "unknown" or len(meta["git_commit"]) == 40
@@ -222,7 +219,7 @@ def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
     assert ranks == list(range(1, len(ENTRIES) + 1))
     means = [paper[n]["rmse_true_scaled"] for n in names]
     assert means == sorted(means)
-    assert names[0] == "mpc-incremental-point"
+    assert names[0] == REFERENCE
     assert "## Track `paper`" in md
 
 
@@ -238,7 +235,7 @@ def test_check_passes_on_an_untouched_board(board_dir, agents_dir, capsys):
 
 def test_check_fails_on_a_tampered_number(board_dir, agents_dir, tmp_path, capsys):
     board = json.loads((board_dir / "leaderboard.json").read_text())
-    first = board["episodes"]["paper"]["mpc-incremental-point"][0]
+    first = board["episodes"]["paper"][REFERENCE][0]
     first["return"] += 1.0
     (tmp_path / "leaderboard.json").write_text(json.dumps(board))
     code = leaderboard.main(["--out", str(tmp_path), "--agents", str(agents_dir),
@@ -265,6 +262,65 @@ def test_unknown_entry_or_track_is_rejected(tmp_path, agents_dir):
         leaderboard.main(["--out", str(tmp_path), "--agents", str(agents_dir), "--tracks",
                           "moon", "--no-progress"])
     assert not (tmp_path / "leaderboard.json").exists()
+
+
+# ----------------------------------------------------------------------------- old names
+def board_with_old_names(board_dir: Path, out: Path) -> Path:
+    """``board_dir``'s board as written before the naming grammar: the reference under its
+    old name in the JSON (summaries, episodes, job keys, descriptions) and the Markdown."""
+    out.mkdir(parents=True, exist_ok=True)
+    text = (board_dir / "leaderboard.json").read_text()
+    (out / "leaderboard.json").write_text(text.replace(f'"{REFERENCE}', f'"{OLD_REFERENCE}'))
+    md = (board_dir / "leaderboard.md").read_text()
+    (out / "leaderboard.md").write_text(md.replace(REFERENCE, OLD_REFERENCE))
+    return out
+
+
+def test_check_passes_on_a_board_with_the_old_names(board_dir, agents_dir, tmp_path, capsys):
+    old = board_with_old_names(board_dir, tmp_path / "old")
+    board = json.loads((old / "leaderboard.json").read_text())
+    assert OLD_REFERENCE in board["tracks"]["paper"] and REFERENCE not in board["tracks"]["paper"]
+    assert f"100 = `{OLD_REFERENCE}`" in (old / "leaderboard.md").read_text()
+    check = ["--out", str(old), "--agents", str(agents_dir), "--check", "--no-progress"]
+    assert leaderboard.main(check) == 0, capsys.readouterr().out
+    assert "--check passed: 3 episodes" in capsys.readouterr().out
+    # --entries takes either name of an entry.
+    for name in (REFERENCE, OLD_REFERENCE):
+        assert leaderboard.main([*check, "--entries", name]) == 0
+        assert "--check passed: 1 episodes" in capsys.readouterr().out
+    # One entry under both names is a board no run writes.
+    for section in ("tracks", "episodes"):
+        board[section]["paper"][REFERENCE] = board[section]["paper"][OLD_REFERENCE]
+    (old / "leaderboard.json").write_text(json.dumps(board))
+    assert leaderboard.main(check) == 1
+    assert f"{REFERENCE}/paper: the same entry as {OLD_REFERENCE}/paper" in \
+        capsys.readouterr().out
+
+
+def test_old_names_run_under_the_new_ones(board_dir, board, agents_dir, tmp_path, counting):
+    """``--entries`` with an old name resumes from, and writes, the records of the new name."""
+    out = tmp_path / "board"
+    shutil.copytree(board_dir, out)
+    assert run_main(out, agents_dir, entries=("zero", "random", OLD_REFERENCE)) == 0
+    assert counting.ran == []
+    assert deterministic_view(json.loads((out / "leaderboard.json").read_text())) == \
+        deterministic_view(board)
+    with pytest.raises(SystemExit):  # the same entry twice
+        run_main(out, agents_dir, entries=(REFERENCE, OLD_REFERENCE))
+
+
+def test_policy_board_copies_the_reference_of_an_old_board_under_its_new_name(
+        user_module, board_dir, agents_dir, tmp_path):
+    old = board_with_old_names(board_dir, tmp_path / "old")
+    out = tmp_path / "user"
+    assert leaderboard.main(["--policy", f"{user_module[0]}:make", "--out", str(out),
+                             "--agents", str(agents_dir), "--tracks", "paper", "--episodes",
+                             "1", "--no-progress", "--committed",
+                             str(old / "leaderboard.json")]) == 0
+    board = json.loads((out / "leaderboard.json").read_text())
+    row = json.loads((old / "leaderboard.json").read_text())["tracks"]["paper"][OLD_REFERENCE]
+    assert board["reference"] == {"paper": {REFERENCE: row}}
+    assert board["score_anchors"]["paper"]["reference"] == row["return_mean"]
 
 
 # ----------------------------------------------------------------------------- user policy
@@ -341,10 +397,10 @@ def test_policy_board_holds_the_user_and_the_committed_reference(
     assert list(board["tracks"]["paper"]) == [f"user:{spec}"]
     assert {k.split("/")[0] for k in counting.ran} == {f"user:{spec}"}
     reference = json.loads((board_dir / "leaderboard.json").read_text())["tracks"]["paper"][
-        "mpc-incremental-point"]
-    assert board["reference"] == {"paper": {"mpc-incremental-point": reference}}
+        REFERENCE]
+    assert board["reference"] == {"paper": {REFERENCE: reference}}
     md = (out / "leaderboard.md").read_text()
-    assert "mpc-incremental-point (committed)" in md and f"user:{spec}" in md
+    assert f"{REFERENCE} (committed)" in md and f"user:{spec}" in md
     assert {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()} == committed
     # The user board checks like any other (the reference row is shown, not recomputed).
     assert leaderboard.main(["--out", str(out), "--agents", str(agents_dir), "--check",

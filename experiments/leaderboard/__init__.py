@@ -1,0 +1,101 @@
+"""The PKMTrack leaderboard: ``python -m experiments.leaderboard``.
+
+Ranks every built-in policy (:mod:`controllers.registry`) and every committed agent under
+``results/agents`` on three tracks with fixed evaluation seeds (``paper``, ``heldout``,
+``mismatch``); ``docs/leaderboard.md`` describes the tracks, the records and resuming,
+``--check``, ``--policy`` and the entry names (old names are aliases).
+
+    python -m experiments.leaderboard --workers 2                # -> results/user/leaderboard
+    python -m experiments.leaderboard --workers 2 --out results  # the committed board
+    python -m experiments.leaderboard --backend ray --address auto   # on a Ray cluster
+    python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
+    python -m experiments.leaderboard --check
+
+Modules: :mod:`~experiments.leaderboard.entries` (tracks, entries, agents, user policies),
+:mod:`~experiments.leaderboard.records` (episode jobs, records, the runner, resuming),
+:mod:`~experiments.leaderboard.summary` (statistics and scores),
+:mod:`~experiments.leaderboard.report` (Markdown, figure, writing the board),
+:mod:`~experiments.leaderboard.jobs` (the episodes of a board),
+:mod:`~experiments.leaderboard.check` (``--check``), :mod:`~experiments.leaderboard.cli`
+(the command line).
+"""
+
+from experiments.evaluation import episode_metrics
+from experiments.leaderboard.check import (
+    MAX_DIFFS,
+    check,
+    committed_jobs,
+    compare_markdown,
+    run_check,
+)
+from experiments.leaderboard.cli import main, parse
+from experiments.leaderboard.entries import (
+    AGENT_NAMES,
+    BUILTIN,
+    EPISODES,
+    REFERENCE,
+    SCORE_ZERO,
+    TRACKS,
+    agent_digest,
+    canonical,
+    description,
+    discover_agents,
+    find_entry,
+    is_builtin,
+    load_user_policy,
+    make_policy,
+    user_digest,
+)
+from experiments.leaderboard.jobs import build_jobs
+from experiments.leaderboard.records import (
+    CONTAINMENT_LENGTH,
+    DETERMINISTIC,
+    EPISODE_FIELDS,
+    RECORD_FIELDS,
+    EpisodeJob,
+    episode_steps,
+    forget_retrained_agents,
+    forget_user_records,
+    read_record,
+    run_job,
+    run_jobs,
+    validate_record,
+)
+from experiments.leaderboard.report import (
+    FAMILIES,
+    family,
+    format_markdown,
+    plot,
+    reference_label,
+    write_board,
+)
+from experiments.leaderboard.summary import (
+    COMMITTED,
+    ERROR_SCALE,
+    add_scores,
+    assemble,
+    rows_of,
+    score_anchors_of,
+    score_matrix,
+    summarize,
+    tracks_of,
+)
+
+#: The name of :class:`EpisodeJob` before the split (not :class:`experiments.campaign.Job`,
+#: the protocol every campaign job satisfies).
+Job = EpisodeJob
+#: Former private name, still imported by callers.
+_load_user_policy = load_user_policy
+
+__all__ = [
+    "AGENT_NAMES", "BUILTIN", "COMMITTED", "CONTAINMENT_LENGTH", "DETERMINISTIC",
+    "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE", "FAMILIES", "MAX_DIFFS", "RECORD_FIELDS",
+    "REFERENCE", "SCORE_ZERO", "TRACKS", "EpisodeJob", "Job", "add_scores", "agent_digest",
+    "assemble", "build_jobs", "canonical", "check", "committed_jobs", "compare_markdown",
+    "description", "discover_agents", "episode_metrics", "episode_steps", "family",
+    "find_entry", "forget_retrained_agents", "forget_user_records", "format_markdown",
+    "is_builtin", "load_user_policy", "main", "make_policy", "parse", "plot", "read_record",
+    "reference_label", "rows_of", "run_check", "run_job", "run_jobs", "score_anchors_of",
+    "score_matrix", "summarize", "tracks_of", "user_digest", "validate_record",
+    "write_board",
+]

@@ -1,0 +1,304 @@
+"""``--check``: recompute a subset of a committed board's episodes, every summary and the
+Markdown, and list every difference.
+
+A board written before the naming grammar of :mod:`controllers.registry` holds the old
+entry names; they are aliases, so its episodes are recomputed with the same policies and
+compared under the names the board uses (nothing is renamed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from experiments import campaign
+from experiments.leaderboard import records as episode_records
+from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin
+from experiments.leaderboard.records import DETERMINISTIC, EPISODE_FIELDS, EpisodeJob, _is_int
+from experiments.leaderboard.report import format_markdown
+from experiments.leaderboard.summary import add_scores, assemble
+
+#: Differences ``--check`` prints (it counts all of them).
+MAX_DIFFS = 40
+
+
+def _compare(path: str, old, new, rtol: float, diffs: list[str]) -> None:
+    """Append to ``diffs`` every place where the JSON values ``old`` and ``new`` differ."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            if key not in new:
+                diffs.append(f"{path}.{key}: in the committed file, not recomputed")
+            elif key not in old:
+                diffs.append(f"{path}.{key}: recomputed, missing from the committed file")
+            else:
+                _compare(f"{path}.{key}", old[key], new[key], rtol, diffs)
+    elif isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for k, (a, b) in enumerate(zip(old, new, strict=True)):
+            _compare(f"{path}[{k}]", a, b, rtol, diffs)
+    elif _is_number(old) and _is_number(new) and bool not in (type(old), type(new)):
+        if not math.isclose(old, new, rel_tol=rtol, abs_tol=1e-12):
+            diffs.append(f"{path}: committed {old} recomputed {new}")
+    elif old != new or type(old) is not type(new):
+        diffs.append(f"{path}: committed {old!r} recomputed {new!r}")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float)
+
+
+def compare_markdown(old: str, new: str) -> list[str]:
+    """Lines of the committed Markdown ``old`` that differ from the recomputed ``new``."""
+    old_lines, new_lines = old.rstrip("\n").splitlines(), new.rstrip("\n").splitlines()
+    diffs = [f"leaderboard.md line {k}: committed {a!r} recomputed {b!r}"
+             for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1) if a != b]
+    if len(old_lines) != len(new_lines):
+        diffs.append(f"leaderboard.md: {len(old_lines)} lines committed, {len(new_lines)} "
+                     "recomputed")
+    return diffs
+
+
+def committed_jobs(committed: dict) -> tuple[list[EpisodeJob], list[str]]:
+    """Every episode a committed board must hold (from its summaries' variants and its
+    ``episodes_per_seed``), and the structural problems found on the way."""
+    problems = []
+    tracks, episodes = committed.get("tracks"), committed.get("episodes")
+    n = committed.get("meta", {}).get("episodes_per_seed") if isinstance(
+        committed.get("meta"), dict) else None
+    if not isinstance(tracks, dict) or not isinstance(episodes, dict) or not tracks:
+        return [], ["the committed file has no 'tracks' and 'episodes' sections"]
+    if not _is_int(n) or n < 1:
+        return [], [f"the committed meta.episodes_per_seed is {n!r}, not a positive integer"]
+    jobs = []
+    present = set(tracks) | set(episodes)  # in TRACKS order: JSON keys come back sorted
+    for track in [t for t in TRACKS if t in present] + sorted(present - set(TRACKS)):
+        if track not in TRACKS:
+            problems.append(f"track {track!r}: not a track of this leaderboard")
+            continue
+        summaries, eps = tracks.get(track, {}), episodes.get(track, {})
+        seen: dict[str, str] = {}
+        for entry in sorted(set(summaries) | set(eps)):
+            if canonical(entry) in seen:  # e.g. an old name beside its new one
+                problems.append(f"{entry}/{track}: the same entry as "
+                                f"{seen[canonical(entry)]}/{track}")
+            seen.setdefault(canonical(entry), entry)
+            if entry not in eps:
+                problems.append(f"{entry}/{track}: summarised, but its episodes are missing")
+            if entry not in summaries:
+                problems.append(f"{entry}/{track}: episodes without a summary")
+                continue
+            variants = summaries[entry].get("variants") if isinstance(
+                summaries[entry], dict) else None
+            if not isinstance(variants, list) or not variants:
+                problems.append(f"{entry}/{track}: summary without variants")
+                continue
+            seed0 = TRACKS[track][2]
+            options = ""
+            if entry.startswith(USER):
+                users = committed["meta"].get("user_policies") or {}
+                options = (users.get(entry) or {}).get("options", "")
+            jobs += [EpisodeJob(entry, v, track, s, options) for v in variants
+                     for s in range(seed0, seed0 + n)]
+    return jobs, problems
+
+
+def _stored_episodes(committed: dict) -> dict[str, dict]:
+    """The committed ``episodes`` section by job key (malformed items skipped)."""
+    stored: dict[str, dict] = {}
+    for es in committed["episodes"].values():
+        for rs in es.values() if isinstance(es, dict) else ():
+            for r in rs if isinstance(rs, list) else ():
+                if isinstance(r, dict) and isinstance(r.get("job"), str):
+                    stored[r["job"]] = r
+    return stored
+
+
+def _merge(expected: list[EpisodeJob], stored: dict[str, dict],
+           diffs: list[str]) -> dict[str, dict]:
+    """The committed episodes of ``expected`` by key, appending to ``diffs`` the missing,
+    malformed and unaccounted-for ones."""
+    merged: dict[str, dict] = {}
+    malformed = []
+    for job in expected:
+        old = stored.get(job.key)
+        if old is None:
+            diffs.append(f"{job.key}: missing from the committed episodes")
+        elif set(old) != set(EPISODE_FIELDS):
+            malformed.append(job.key)
+        else:  # which episode it is comes from the job, never from the file
+            merged[job.key] = {**old, "job": job.key, "variant": job.variant, "seed": job.seed}
+    if malformed:
+        fields = sorted(set(EPISODE_FIELDS) ^ set(stored[malformed[0]]))
+        diffs.append(f"{len(malformed)} committed episode(s), e.g. {malformed[0]}, differ from "
+                     f"the episode format in field(s) {', '.join(fields)} (a board from an "
+                     "older version? regenerate it)")
+    extra = set(stored) - {j.key for j in expected}
+    diffs += [f"{key}: a committed episode no summary accounts for" for key in sorted(extra)]
+    return merged
+
+
+def _episode_diffs(jobs: list[EpisodeJob], stored: dict[str, dict], recomputed: dict[str, dict],
+                   rtol: float) -> list[str]:
+    """The recomputed episodes' :data:`DETERMINISTIC` fields that differ from the committed."""
+    diffs = []
+    for job in jobs:
+        old = stored.get(job.key)
+        if old is None:
+            diffs.append(f"{job.key}: not in the committed leaderboard")
+            continue
+        new = recomputed[job.key]
+        for key in DETERMINISTIC:
+            try:
+                a, b = np.asarray(old.get(key), dtype=float), np.asarray(new[key], dtype=float)
+                same = a.shape == b.shape and np.allclose(a, b, rtol=rtol, atol=1e-12)
+            except (TypeError, ValueError):
+                same = False
+            if not same:
+                diffs.append(f"{job.key}: {key} committed {old.get(key)} recomputed {new[key]}")
+    return diffs
+
+
+def check(committed: dict, committed_md: str | None, jobs: list[EpisodeJob],
+          records: dict[str, dict], rtol: float) -> list[str]:
+    """Differences between a committed board and its recomputation (empty if they agree).
+
+    ``jobs``/``records`` are the recomputed episodes (a subset of the board).  Fails on:
+    a recomputed episode that differs from (or is absent in) the committed ``episodes``;
+    any episode, entry or track the committed summaries imply but the file lacks; any
+    number of the summaries that differs from the summary recomputed from the episodes; any
+    line of ``leaderboard.md`` that differs from the Markdown of the recomputed board; no
+    episode recomputed.  (Once the recomputed episodes agree with the committed ones within
+    ``rtol``, the summaries are recomputed from the committed episodes, so that the
+    Markdown, which rounds, must agree character for character.)  A field of an episode
+    that is not recomputed and that no summary uses (``length``) is verified only by
+    recomputing it: ``--check-episodes`` up to ``episodes_per_seed`` recomputes everything.
+    """
+    if not jobs:
+        return ["no episode was recomputed: nothing checked"]
+    expected, diffs = committed_jobs(committed)
+    if not expected:
+        return diffs
+    stored = _stored_episodes(committed)
+    merged = _merge(expected, stored, diffs)
+    diffs += _episode_diffs(jobs, stored, records, rtol)
+    if diffs:
+        return diffs
+    try:
+        board = assemble(expected, merged)
+    except (KeyError, TypeError, ValueError) as exc:
+        return [f"the committed episodes cannot be summarised: {exc!r}"]
+    if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
+        board["reference"] = committed["reference"]
+    add_scores(board, committed.get("score_anchors"))
+    _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
+    _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
+    _compare("score_anchors", committed.get("score_anchors"), board["score_anchors"], rtol,
+             diffs)
+    if committed_md is None:
+        diffs.append("leaderboard.md: missing")
+    else:
+        diffs += compare_markdown(committed_md, format_markdown(board))
+    return diffs
+
+
+# ----------------------------------------------------------------------------- the driver
+def _read_board(json_path: Path) -> dict:
+    """The committed board at ``json_path``; ``ValueError`` if it is not a JSON object."""
+    try:
+        committed = json.loads(json_path.read_text())
+    except OSError as exc:
+        raise ValueError(str(exc)) from None
+    if not isinstance(committed, dict):
+        raise ValueError("not a JSON object")
+    return committed
+
+
+def _jobs_to_recompute(expected: list[EpisodeJob], tracks: list[str], entries: list[str] | None,
+                       agent_dir: Path, agents: dict, per_group: int,
+                       problems: list[str]) -> list[EpisodeJob]:
+    """The first ``per_group`` seeds of every entry, track and variant on the board (within
+    ``tracks`` and ``entries``, canonical names or None for all): every policy is exercised.
+    Appends to ``problems`` the entries that cannot be recomputed here."""
+    first: dict[tuple, list[EpisodeJob]] = {}
+    for job in expected:
+        first.setdefault((job.entry, job.track, job.variant), []).append(job)
+    jobs = []
+    for (entry, track, _), group in first.items():
+        if track not in tracks or (entries is not None and canonical(entry) not in entries):
+            continue
+        if not is_builtin(entry) and entry not in agents and not entry.startswith(USER):
+            problems.append(f"{entry}/{track}: cannot be recomputed (not a built-in entry, "
+                            f"no agent under {agent_dir})")
+            continue
+        if entry in agents and group[0].variant not in {p.name for p in agents[entry]}:
+            problems.append(f"{entry}/{track}: cannot be recomputed (no run "
+                            f"{agent_dir / entry / group[0].variant})")
+            continue
+        jobs += group[:per_group]
+    return jobs
+
+
+def _agent_run_problems(committed: dict, tracks: list[str], agent_dir: Path,
+                        agents: dict) -> list[str]:
+    """An agent's board row covers all its training runs: the runs it aggregates must be
+    those under ``agent_dir``."""
+    problems = []
+    section = committed.get("tracks") if isinstance(committed.get("tracks"), dict) else {}
+    for entry, runs in agents.items():
+        for track in tracks:
+            rows = section.get(track)
+            summary = rows.get(entry) if isinstance(rows, dict) else None
+            if isinstance(summary, dict) and sorted(summary.get("variants") or []) != sorted(
+                    p.name for p in runs):
+                problems.append(f"{entry}/{track}: the board aggregates runs "
+                                f"{summary.get('variants')}, {agent_dir / entry} holds "
+                                f"{[p.name for p in runs]}")
+    return problems
+
+
+def run_check(json_path: Path, *, tracks: list[str], entries: list[str] | None,
+              agent_dir: Path, agents: dict, check_episodes: int = 1, rtol: float = 1e-7,
+              progress: bool = True, **execution) -> int:
+    """``--check`` of the board at ``json_path`` (and the ``.md`` beside it): 0 if it
+    agrees with its recomputation, else 1 after printing the differences.
+
+    ``entries`` are canonical names (None: every entry on the board); ``execution`` goes to
+    :func:`~experiments.leaderboard.records.run_jobs` (the backend options).
+    """
+    if not json_path.is_file():
+        print(f"--check: {json_path} does not exist", file=sys.stderr)
+        return 1
+    try:
+        committed = _read_board(json_path)
+    except ValueError as exc:
+        print(f"--check FAILED: {json_path} cannot be read: {exc}")
+        return 1
+    md_path = json_path.with_suffix(".md")
+    committed_md = md_path.read_text() if md_path.is_file() else None
+    expected, problems = committed_jobs(committed)
+    jobs = _jobs_to_recompute(expected, tracks, entries, agent_dir, agents, check_episodes,
+                              problems)
+    problems += _agent_run_problems(committed, tracks, agent_dir, agents)
+    recomputed = {}
+    if jobs and not problems:
+        with tempfile.TemporaryDirectory(prefix="leaderboard-check-") as scratch:
+            try:
+                recomputed = episode_records.run_jobs(jobs, Path(scratch), agent_dir,
+                                                      progress=progress, **execution)
+            except campaign.CampaignFailed as exc:
+                print(f"--check FAILED: {exc}", file=sys.stderr)
+                return 1
+    diffs = problems or check(committed, committed_md, jobs, recomputed, rtol)
+    if diffs:
+        print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
+        print("\n".join(f"  {d}" for d in diffs[:MAX_DIFFS]))
+        if len(diffs) > MAX_DIFFS:
+            print(f"  ... and {len(diffs) - MAX_DIFFS} more")
+        return 1
+    print(f"--check passed: {len(jobs)} episodes agree with {json_path}, and every summary "
+          f"number of {json_path.name} and {md_path.name} agrees with its episodes")
+    return 0

@@ -1,0 +1,337 @@
+"""``python -m experiments.leaderboard``: parse and validate the command line, then build
+the jobs, run them, and write or check the board."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+
+from experiments import campaign
+from experiments.leaderboard import records as episode_records
+from experiments.leaderboard.check import run_check
+from experiments.leaderboard.entries import (
+    BUILTIN,
+    EPISODES,
+    REFERENCE,
+    SCORE_ZERO,
+    TRACKS,
+    USER,
+    canonical,
+    description,
+    discover_agents,
+    find_entry,
+    is_builtin,
+    load_user_policy,
+)
+from experiments.leaderboard.jobs import build_jobs
+from experiments.leaderboard.records import EpisodeJob
+from experiments.leaderboard.report import write_board
+from experiments.leaderboard.summary import add_scores, assemble, score_anchors_of
+from experiments.provenance import metadata
+
+DESCRIPTION = "The PKMTrack leaderboard: python -m experiments.leaderboard."
+EPILOG = """\
+examples:
+  python -m experiments.leaderboard --workers 2                # -> results/user/leaderboard
+  python -m experiments.leaderboard --workers 2 --out results  # the committed board
+  python -m experiments.leaderboard --backend ray --address auto   # on a Ray cluster
+  python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
+  python -m experiments.leaderboard --check
+
+Entries, tracks, records, --check and --policy: docs/leaderboard.md."""
+
+
+@dataclass
+class Settings:
+    """The validated command line."""
+
+    out: Path
+    agent_dir: Path
+    tracks: list[str]
+    entries: list[str]  # canonical names of built-in entries, agent names
+    entries_given: bool  # --entries was given (--check then recomputes only these)
+    agents: dict[str, list[Path]]  # discover_agents(agent_dir)
+    policies: list[str]  # --policy specs
+    options: str  # their keyword arguments as canonical JSON ("" for none)
+    episodes: int
+    committed: Path
+    check: bool
+    check_episodes: int
+    rtol: float
+    fresh: bool
+    progress: bool
+    execution: dict = field(default_factory=dict)  # experiments.campaign.run options
+
+    @property
+    def runs_dir(self) -> Path:
+        return self.out / "leaderboard_runs"
+
+
+# ----------------------------------------------------------------------------- parse
+def _positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {value}")
+        return value
+
+    return parse
+
+
+def _tolerance(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--rtol must be a number, got {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"--rtol must be finite and >= 0, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m experiments.leaderboard``."""
+    parser = argparse.ArgumentParser(prog="python -m experiments.leaderboard",
+                                     description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default: results/user/leaderboard; with --policy: "
+                             "results/user/<name>; with --check: results, the committed "
+                             "board; --out results regenerates the committed board)")
+    parser.add_argument("--agents", type=Path, default=Path("results/agents"))
+    parser.add_argument("--tracks", default=",".join(TRACKS), help="comma-separated")
+    parser.add_argument("--entries", default=None,
+                        help="comma-separated built-in (or old built-in) or agent names "
+                             "(default: all; with --policy: none)")
+    parser.add_argument("--episodes", type=_positive_int("--episodes"), default=EPISODES,
+                        help="per track and seed")
+    parser.add_argument("--policy", action="append", default=[],
+                        help="package.module:factory (called as factory(env, **kwargs)) or a "
+                             "path to an SB3 model file or training run; may be repeated")
+    parser.add_argument("--policy-kwargs", default="{}",
+                        help="JSON object of keyword arguments for the --policy factories")
+    parser.add_argument("--fresh", action="store_true",
+                        help="re-run the --policy episodes even if cached records exist")
+    parser.add_argument("--committed", type=Path, default=Path("results/leaderboard.json"),
+                        help=f"committed board whose {REFERENCE} row a --policy board shows")
+    parser.add_argument("--check", action="store_true",
+                        help="recompute a subset and compare with <out>/leaderboard.json")
+    parser.add_argument("--check-episodes", type=_positive_int("--check-episodes"), default=1)
+    parser.add_argument("--rtol", type=_tolerance, default=1e-7)
+    parser.add_argument("--no-progress", action="store_true")
+    campaign.add_backend_arguments(parser, workers=1)
+    return parser
+
+
+def _names(text: str) -> list[str]:
+    return [name for name in text.split(",") if name]
+
+
+def _tracks(parser, text: str) -> list[str]:
+    tracks = _names(text)
+    if not tracks:
+        parser.error("--tracks is empty")
+    for t in tracks:
+        if t not in TRACKS:
+            parser.error(f"unknown track {t!r}; choose from {', '.join(TRACKS)}")
+    if len(set(tracks)) != len(tracks):
+        parser.error(f"--tracks names a track twice: {text!r}")
+    return tracks
+
+
+def _default_out(args) -> Path:
+    """A default run never replaces the committed board in results/."""
+    if args.check:
+        return Path("results")
+    if args.policy:
+        return Path("results/user") / _user_name(args.policy)
+    return Path("results/user/leaderboard")
+
+
+def _user_name(specs: list[str]) -> str:
+    """A folder name for a user's board: the specs with path separators replaced."""
+    name = "+".join(re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(s).name if Path(s).exists() else s)
+                    .strip("-") for s in specs)
+    return name[:120] or "policy"
+
+
+def _entries(parser, args, agents: dict) -> list[str]:
+    """``--entries`` as canonical names (an old name of a built-in entry is its alias)."""
+    if args.entries is None:
+        return [] if args.policy else list(BUILTIN) + list(agents)
+    entries = _names(args.entries)
+    if not entries and not args.policy:
+        parser.error("--entries is empty")
+    for e in entries:
+        if not is_builtin(e) and e not in agents:
+            parser.error(f"unknown entry {e!r}; known: {', '.join([*BUILTIN, *agents])} (or "
+                         "an old name of a built-in entry, docs/leaderboard.md)")
+    entries = [canonical(e) for e in entries]
+    if len(set(entries)) != len(entries):
+        parser.error(f"--entries names an entry twice: {args.entries!r}")
+    return entries
+
+
+def _validate_policy_spec(parser, spec: str) -> None:
+    """``--policy`` must be an existing model path or an importable ``module:callable``."""
+    if Path(spec).exists():
+        return
+    module_name, sep, attr = spec.partition(":")
+    if not sep or not module_name or not attr:
+        parser.error(f"--policy {spec!r}: expected package.module:factory or a model path")
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        parser.error(f"--policy {spec!r}: cannot import it ({exc})")
+    if not callable(factory):
+        parser.error(f"--policy {spec!r}: {attr} is not callable")
+
+
+def _policy_options(parser, text: str) -> str:
+    """``--policy-kwargs`` as canonical JSON ("" for none)."""
+    try:
+        kwargs = json.loads(text)
+    except ValueError as exc:
+        parser.error(f"--policy-kwargs is not JSON: {exc}")
+    if not isinstance(kwargs, dict):
+        parser.error(f"--policy-kwargs must be a JSON object, got {text!r}")
+    return json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
+
+
+def parse(argv=None) -> Settings:
+    """Parse and validate every argument, before any work or any file is touched
+    (``SystemExit`` 2 naming the bad argument; ``ValueError`` for a ``--policy`` that
+    cannot be built or an agent folder laid out wrongly)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    execution = campaign.backend_options(parser, args)
+    tracks = _tracks(parser, args.tracks)
+    args.out = args.out if args.out is not None else _default_out(args)
+    for name in ("out", "agents"):
+        path = getattr(args, name)
+        if path.exists() and not path.is_dir():
+            parser.error(f"--{name} {path} exists and is not a directory")
+    agents = discover_agents(args.agents)
+    entries = _entries(parser, args, agents)
+    for spec in args.policy:
+        _validate_policy_spec(parser, spec)
+    options = _policy_options(parser, args.policy_kwargs)
+    if args.policy and not args.check and (
+            args.out.resolve() == args.committed.resolve().parent):
+        parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
+                     "--policy board is written elsewhere (default results/user/<name>)")
+    # A --policy that cannot be loaded fails here (ValueError), not once per job in workers.
+    for spec in args.policy:
+        env_id, env_kwargs, _ = TRACKS[tracks[0]]
+        with gym.make(env_id, **env_kwargs) as env:
+            load_user_policy(spec, env, json.loads(options) if options else None)
+    return Settings(out=args.out, agent_dir=args.agents, tracks=tracks, entries=entries,
+                    entries_given=args.entries is not None, agents=agents,
+                    policies=list(args.policy), options=options, episodes=args.episodes,
+                    committed=args.committed, check=args.check,
+                    check_episodes=args.check_episodes, rtol=args.rtol, fresh=args.fresh,
+                    progress=not args.no_progress, execution=execution)
+
+
+# ----------------------------------------------------------------------------- run
+def _run(settings: Settings, jobs: list[EpisodeJob]) -> dict[str, dict] | None:
+    """Every job's record (resumed from ``<out>/leaderboard_runs`` where valid), or None
+    after reporting the jobs that failed."""
+    if settings.fresh:
+        episode_records.forget_user_records(jobs, settings.runs_dir)
+    for run in episode_records.forget_retrained_agents(jobs, settings.runs_dir,
+                                                       settings.agent_dir):
+        print(f"{run}: the run changed since its records were made; evaluating it again",
+              file=sys.stderr)
+    try:
+        return episode_records.run_jobs(jobs, settings.runs_dir, settings.agent_dir,
+                                        progress=settings.progress, **settings.execution)
+    except campaign.CampaignFailed as exc:
+        print(exc, file=sys.stderr)
+        return None
+
+
+def _read_committed(path: Path) -> dict:
+    """The committed board (for the reference row and the score anchors), or {}."""
+    try:
+        committed = json.loads(path.read_text())
+        if not isinstance(committed, dict):
+            raise ValueError("not a JSON object")
+        return committed
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as exc:
+        print(f"ignoring the committed board {path}: {exc}", file=sys.stderr)
+        return {}
+
+
+def _committed_reference(committed: dict, tracks: list[str], entries: list[str]) -> dict:
+    """The committed board's reference row per track (unless it is being recomputed), under
+    the reference's canonical name (a board before the naming grammar has the old one)."""
+    if REFERENCE in entries:
+        return {}
+    required = {"rmse_true_scaled", "rmse_true_scaled_ci", "rmse_true_mm", "return_iqm",
+                "return_mean"}
+    rows = {}
+    for t in tracks:
+        section = committed.get("tracks", {}).get(t, {})
+        name = find_entry(section, REFERENCE) if isinstance(section, dict) else None
+        row = section.get(name) if name is not None else None
+        if isinstance(row, dict) and required <= set(row):
+            rows[t] = {REFERENCE: row}
+    return rows
+
+
+def _board(settings: Settings, jobs: list[EpisodeJob], records: dict[str, dict],
+           wall_time: float) -> dict:
+    """The board of the records, with its metadata, the reference row of a ``--policy``
+    board and the scores."""
+    board = assemble(jobs, records)
+    # The committed board gives a --policy board its reference row, and any board without
+    # both score anchors on it the anchors of its scores.
+    committed = {} if {SCORE_ZERO, REFERENCE} <= set(settings.entries) else _read_committed(
+        settings.committed)
+    users = {j.entry: {"spec": j.entry.removeprefix(USER), "options": j.options,
+                       "digest": j.variant} for j in jobs if j.entry.startswith(USER)}
+    board["meta"] = {**metadata(), "episodes_per_seed": settings.episodes,
+                     "wall_time_s": wall_time,
+                     "descriptions": {e: description(e) for e in settings.entries}}
+    if users:
+        board["meta"]["user_policies"] = users
+        reference = _committed_reference(committed, settings.tracks, settings.entries)
+        if reference:
+            board["reference"] = reference
+            board["meta"]["reference_from"] = str(settings.committed)
+    add_scores(board, score_anchors_of(committed, settings.tracks))
+    return board
+
+
+def main(argv=None) -> int:
+    """Run the leaderboard (or ``--check`` it); returns the exit status."""
+    settings = parse(argv)
+    if settings.check:
+        return run_check(settings.out / "leaderboard.json", tracks=settings.tracks,
+                         entries=settings.entries if settings.entries_given else None,
+                         agent_dir=settings.agent_dir, agents=settings.agents,
+                         check_episodes=settings.check_episodes, rtol=settings.rtol,
+                         progress=settings.progress, **settings.execution)
+    jobs = build_jobs(settings.entries, settings.tracks, settings.episodes, settings.agents,
+                      [(spec, settings.options) for spec in settings.policies])
+    tic = time.perf_counter()
+    records = _run(settings, jobs)
+    if records is None:
+        return 1
+    board = _board(settings, jobs, records, time.perf_counter() - tic)
+    print(write_board(board, settings.out))
+    return 0

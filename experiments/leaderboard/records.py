@@ -1,0 +1,262 @@
+"""Episode records: the job of one episode, the record schema and its validation, the
+runner that writes records under ``<out>/leaderboard_runs/``, and resuming (which records
+are reused, which are forgotten)."""
+
+from __future__ import annotations
+
+import functools
+import glob
+import json
+import math
+import os
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+
+import pkm_env  # noqa: F401  (registers the environments)
+from experiments import campaign
+from experiments.evaluation import episode_metrics, run_episode
+from experiments.io import write_text_atomic
+from experiments.leaderboard.entries import AGENT_NAMES, TRACKS, USER, agent_digest, make_policy
+
+
+@dataclass(frozen=True)
+class EpisodeJob:
+    """One episode of the board: entry, variant, track, evaluation seed (a job of
+    :mod:`experiments.campaign`, whose record is ``<runs>/<key>.json``).
+
+    ``variant`` is an agent's run folder (``<env>_<n>`` or ``seed<k>``), ``""`` for a built-in
+    entry, and for a user's ``--policy`` the digest of its source and keyword arguments
+    (:func:`~experiments.leaderboard.entries.user_digest`), so that editing the policy
+    invalidates its cached records.  ``options`` holds a user policy's keyword arguments as
+    canonical JSON.
+    """
+
+    entry: str
+    variant: str
+    track: str
+    seed: int
+    options: str = ""
+
+    @property
+    def key(self) -> str:
+        return f"{self.entry}/{self.track}/{self.variant or 'run'}-{self.seed}"
+
+
+#: Fields of a record file ``<runs>/<job.key>.json`` (one episode), exactly these.
+RECORD_FIELDS = frozenset({"job", "entry", "track", "variant", "seed", "rmse_measured",
+                           "rmse_true", "max_abs_u", "tv_u", "saturation", "return", "length",
+                           "failed", "termination", "mean_cost", "median_compute",
+                           "inconsistencies", "containment"})
+
+#: ``containment`` of a record: the share of steps with each state component (x, y, φ, ẋ, ẏ,
+#: φ̇) inside the box the policy's filter reports, then the share with the whole state inside
+#: (privileged evaluation, ``experiments.containment``); empty for a policy without a box.
+CONTAINMENT_LENGTH = 7
+
+#: Metrics that do not depend on timing; ``--check`` compares these.
+DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
+                 "length", "failed", "containment")
+#: Per-episode fields kept in the JSON's ``episodes`` section: enough to recompute every
+#: summary number from the JSON alone (``--check`` does).
+EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
+
+
+def episode_steps(track: str) -> int:
+    """Steps of a complete episode on ``track`` (the env's ``max_episode_steps``)."""
+    return int(gym.spec(TRACKS[track][0]).max_episode_steps)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def validate_record(job: EpisodeJob, record) -> dict:
+    """Check that ``record`` is a complete, plausible episode record of ``job``.
+
+    Returns the record; raises ``ValueError`` naming the first offending field otherwise.
+    Checked: a dict with exactly :data:`RECORD_FIELDS`; its own job key, entry, track,
+    variant and seed; per-axis RMSEs of length 3, finite, ≥ 0; finite non-negative torques,
+    TV and compute time; saturation in [0, 1]; ``1 ≤ length ≤`` the track's episode steps,
+    and a full episode unless ``failed`` (which must agree with ``termination``);
+    ``0 ≤ return ≤ length`` (every reward is in [0, 1]).  The job runner calls this on every
+    record before writing it, and on every record file before counting it; the argument
+    order is that of ``experiments.campaign``'s ``validate(job, record)``.
+    """
+    def bad(why: str) -> ValueError:
+        return ValueError(f"record of {job.key}: {why}")
+
+    if not isinstance(record, dict):
+        raise bad(f"must be a JSON object, got {type(record).__name__}")
+    missing = sorted(RECORD_FIELDS - set(record))
+    if missing:
+        raise bad(f"lacks field(s) {', '.join(missing)}")
+    extra = sorted(set(record) - RECORD_FIELDS)
+    if extra:
+        raise bad(f"has unknown field(s) {', '.join(extra)}")
+    for field, want in (("job", job.key), ("entry", job.entry), ("track", job.track),
+                        ("variant", job.variant)):
+        if record[field] != want:
+            raise bad(f"{field} is {record[field]!r}, expected {want!r}")
+    if not _is_int(record["seed"]) or record["seed"] != job.seed:
+        raise bad(f"seed is {record['seed']!r}, expected {job.seed}")
+    for field in ("rmse_true", "rmse_measured"):
+        v = record[field]
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(_is_real(x) and x >= 0 for x in v)):
+            raise bad(f"{field} must be 3 finite values >= 0, got {v!r}")
+    for field in ("max_abs_u", "tv_u", "median_compute"):
+        if not _is_real(record[field]) or record[field] < 0:
+            raise bad(f"{field} must be finite and >= 0, got {record[field]!r}")
+    if not _is_real(record["saturation"]) or not 0 <= record["saturation"] <= 1:
+        raise bad(f"saturation must be in [0, 1], got {record['saturation']!r}")
+    steps = episode_steps(job.track)
+    length = record["length"]
+    if not _is_int(length) or not 1 <= length <= steps:
+        raise bad(f"length must be an integer in [1, {steps}], got {length!r}")
+    if not isinstance(record["failed"], bool):
+        raise bad(f"failed must be true or false, got {record['failed']!r}")
+    if not isinstance(record["termination"], str) or record["failed"] != bool(
+            record["termination"]):
+        raise bad(f"termination {record['termination']!r} contradicts "
+                  f"failed={record['failed']}")
+    if not record["failed"] and length != steps:
+        raise bad(f"length {length} < {steps} steps, yet the episode did not fail")
+    ret = record["return"]
+    if not _is_real(ret) or not 0 <= ret <= length:
+        raise bad(f"return must be in [0, length={length}], got {ret!r}")
+    cost = record["mean_cost"]
+    if cost is not None and (not _is_real(cost) or cost < 0):
+        raise bad(f"mean_cost must be null or finite and >= 0, got {cost!r}")
+    if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
+        raise bad(f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}")
+    share = record["containment"]
+    if (not isinstance(share, list) or len(share) not in (0, CONTAINMENT_LENGTH)
+            or not all(_is_real(v) and 0 <= v <= 1 for v in share)):
+        raise bad(f"containment must be [] or {CONTAINMENT_LENGTH} shares in [0, 1], got "
+                  f"{share!r:.80}")
+    return record
+
+
+def read_record(path: Path, job: EpisodeJob) -> dict | None:
+    """The valid record of ``job`` at ``path``, or None (the job must run).
+
+    An invalid record — unreadable, not JSON, failing :func:`validate_record`, or a directory
+    in its place — is reported on stderr by path and moved aside to ``<path>.invalid[-k]``
+    (nothing is deleted), so that the re-run can write its record there.
+    """
+    if not path.exists():
+        return None
+    try:
+        if path.is_dir():
+            raise ValueError("a directory is in its place")
+        return validate_record(job, json.loads(path.read_text()))
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        aside = path.with_name(path.name + ".invalid")
+        k = 1
+        while aside.exists():
+            aside, k = path.with_name(f"{path.name}.invalid-{k}"), k + 1
+        os.replace(path, aside)
+        print(f"invalid record {path}: {exc}; moved to {aside.name}, re-running",
+              file=sys.stderr)
+        return None
+
+
+def run_job(job: EpisodeJob, agent_dir: str) -> dict:
+    """Run one episode (in a worker) and return its record; the driver validates and writes
+    it (no filesystem is shared with the workers)."""
+    env_id, kwargs, _ = TRACKS[job.track]
+    from controllers.policies import MPCPolicy
+    from experiments.containment import containment_episode, containment_fractions
+
+    env = gym.make(env_id, **kwargs)
+    policy = make_policy(job, env, Path(agent_dir))
+    share: list[float] = []
+    if isinstance(policy, MPCPolicy):  # a filter box to hold against the true state
+        episode = containment_episode(env, policy, seed=job.seed)
+        metrics = episode_metrics(episode["record"])
+        if len(episode["inside"]):
+            fractions = containment_fractions(episode["inside"])
+            share = [*fractions["state_per_axis"], fractions["state"]]
+    else:
+        metrics = episode_metrics(run_episode(env, policy, seed=job.seed))
+    record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
+              "variant": job.variant, **metrics, "containment": share}
+    env.close()
+    return record
+
+
+def _init_worker(paths: list[str]) -> None:
+    """Set up a worker (called before each chunk of jobs, so idempotent): one BLAS and one
+    torch thread (see experiments/__init__.py; a torch reduction split over other thread
+    counts could change an agent's last digits) and the user's import path for --policy
+    modules."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    sys.path[:0] = [p for p in paths if p not in sys.path]
+    # torch reads OMP_NUM_THREADS when it is imported; one already imported is set here.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(1)
+
+
+def run_jobs(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: Path, workers: int | None = 1,
+             progress: bool = True, *, validate: Callable | None = None,
+             **options) -> dict[str, dict]:
+    """Run the jobs without a valid record under ``runs_dir``; return every record by key.
+
+    Records are validated at the driver (``validate(job, record)``, default
+    :func:`validate_record`) and written atomically there; an invalid stored record is re-run.
+    ``options`` go to :func:`experiments.campaign.run` (``backend``, ``address``,
+    ``chunk_size``, ``num_cpus_per_job``, ...).  Raises
+    :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after every
+    other job was written.
+    """
+    result = campaign.run_campaign(
+        jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
+        campaign.JsonStore(runs_dir), validate or validate_record, workers=workers,
+        setup=functools.partial(_init_worker, list(sys.path)), progress=progress,
+        progress_label="episodes", **options)
+    result.raise_on_failure()
+    return result.records
+
+
+# ----------------------------------------------------------------------------- resume
+def forget_retrained_agents(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: Path) -> list[str]:
+    """Delete the cached records of every agent run whose files changed since its records
+    were made (retrained into the same folder), so that they are run again; returns the runs
+    (``entry/variant``) that were forgotten.
+
+    ``<runs_dir>/<entry>/<variant>.digest`` holds
+    :func:`~experiments.leaderboard.entries.agent_digest` of the run the records belong to;
+    records without one (older boards) count as stale too.
+    """
+    forgotten = []
+    for entry, variant in sorted({(j.entry, j.variant) for j in jobs if j.entry in AGENT_NAMES}):
+        digest = agent_digest(agent_dir / entry / variant)
+        stamp = runs_dir / entry / f"{variant}.digest"
+        if stamp.is_file() and stamp.read_text().strip() == digest:
+            continue
+        stale = sorted((runs_dir / entry).glob(f"*/{glob.escape(variant)}-*.json"))
+        for path in stale:
+            path.unlink()
+        if stale:
+            forgotten.append(f"{entry}/{variant}")
+        write_text_atomic(stamp, digest + "\n")
+    return forgotten
+
+
+def forget_user_records(jobs: list[EpisodeJob], runs_dir: Path) -> None:
+    """Delete the cached records of the user's ``--policy`` jobs (``--fresh``)."""
+    for job in jobs:
+        if job.entry.startswith(USER):
+            path = runs_dir / f"{job.key}.json"
+            if path.is_file():
+                path.unlink()
