@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     jobs = episode_jobs(args.episodes)
     fn = functools.partial(leaderboard.run_job, agent_dir="")
     noop = [leaderboard.Job("noop", "", "paper", k) for k in range(args.noop_tasks)]
-    warm = episode_jobs(1, ("zero", "random", "mpc-positional-point"))
+    warm = episode_jobs(1, ("zero", "random", "mpc-positional-set-point"))
     timed(warm, fn, backend="local", workers=1)  # imports of the in-process run
     configs = [("local", 1), ("local", 2)]
     init_s = None

@@ -27,12 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers import registry
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
-from experiments.leaderboard import AGENT_NAMES, REFERENCE, discover_agents, family
+from experiments.leaderboard import AGENT_NAMES, REFERENCE, discover_agents, family, find_entry
 from experiments.stats import stratified_bootstrap
 
 #: The paper's Exp. 1 configuration (positional MPC, point estimate) on the leaderboard.
-EXP1 = "mpc-positional-point"
+EXP1 = "mpc-positional-set-point"
 #: Pure learners should come within this factor of Exp. 1 (issue 10's target).
 TARGET_FACTOR = 1.5
 #: Curve columns read from ``learning_curve.csv``.
@@ -85,23 +86,30 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]], seed: int = 0) -> dic
 def reference_lines(board: dict) -> dict[str, float]:
     """Label -> mean true RMSE (mm, mm, mrad averaged, as in the curves) on the ``paper``
     track of a leaderboard: the reference MPC, Exp. 1, 1.5× Exp. 1 and the best classical
-    controller.  Raises ``ValueError`` if the board lacks one of them."""
+    controller, each labelled with its name on the board (a board written before the naming
+    grammar of :mod:`controllers.registry` has the old names).  Raises ``ValueError`` if the
+    board lacks one of them."""
     try:
         paper = board["tracks"]["paper"]
     except (KeyError, TypeError) as exc:
         raise ValueError("the leaderboard has no 'paper' track") from exc
 
+    def named(name):
+        found = find_entry(paper, name)
+        if found is None:
+            old = "".join(f" or {a!r}" for a in registry.spec(name).aliases)
+            raise ValueError(f"the leaderboard's paper track has no entry {name!r}{old}")
+        return found
+
     def value(name):
-        if name not in paper:
-            raise ValueError(f"the leaderboard's paper track has no entry {name!r}")
-        return float(np.mean(paper[name]["rmse_true_mm"]))
+        return float(np.mean(paper[named(name)]["rmse_true_mm"]))
 
     classical = [n for n in paper if family(n) == "classical"]
     if not classical:
         raise ValueError("the leaderboard's paper track has no classical controller")
     best = min(classical, key=value)
-    return {f"reference MPC ({REFERENCE})": value(REFERENCE),
-            f"Exp. 1 MPC ({EXP1})": value(EXP1),
+    return {f"reference MPC ({named(REFERENCE)})": value(REFERENCE),
+            f"Exp. 1 MPC ({named(EXP1)})": value(EXP1),
             f"{TARGET_FACTOR:g}× Exp. 1 (target)": TARGET_FACTOR * value(EXP1),
             f"best classical ({best})": value(best)}
 

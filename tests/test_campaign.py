@@ -32,7 +32,7 @@ ray = pytest.importorskip("ray")
 REPO = Path(__file__).resolve().parents[1]
 SEED0 = leaderboard.TRACKS["paper"][2]
 #: The small leaderboard of the guarantees: 2 entries x 1 track x 4 seeds.
-BOARD_ARGS = ["--tracks", "paper", "--entries", "zero,mpc-positional-point", "--episodes", "4",
+BOARD_ARGS = ["--tracks", "paper", "--entries", "zero,mpc-positional-set-point", "--episodes", "4",
               "--no-progress"]
 #: A tiny SAC sweep, 2 runs; learning_starts below the budget so that the networks train.
 SWEEP_ARGS = ["--algo", "sac", "--seeds", "0-1", "--timesteps", "200", "--eval-freq",

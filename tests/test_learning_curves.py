@@ -66,6 +66,19 @@ def test_reference_lines_pick_the_reference_exp1_and_the_best_classical():
     assert "task-space-pd" in list(lines)[3]
 
 
+def test_reference_lines_read_the_old_and_the_new_entry_names():
+    """A board from before the naming grammar (fake_board) and one after give the same lines,
+    each labelled with the board's own names."""
+    old = lc.reference_lines(fake_board())
+    board = fake_board()
+    paper = board["tracks"]["paper"]
+    paper["mpc-incremental-set-point"] = paper.pop("mpc-incremental-point")
+    paper["mpc-positional-set-point"] = paper.pop("mpc-positional-point")
+    new = lc.reference_lines(board)
+    assert list(new.values()) == list(old.values())
+    assert "mpc-positional-point" in list(old)[1] and "mpc-positional-set-point" in list(new)[1]
+
+
 def test_a_board_without_the_needed_entries_is_refused():
     board = fake_board()
     del board["tracks"]["paper"]["mpc-positional-point"]
