@@ -5,10 +5,10 @@ The textbook Kalman filter of the LSU model takes ``Q = diag(rho^2 / 3)``, i.e. 
 the linearised model to 1e-6 — no practitioner would run it so on a nonlinear machine.  This
 script searches the inflation ``(s_pose, s_vel)`` of ``Q`` (pose block and velocity block,
 ``KalmanFilter.from_box(..., process_scale=...)``) on a log grid, for the MPC with a Kalman
-filter (``MPCPolicy(filter="kalman")``, positional, point estimate) and for the
-computed-torque baseline, on the nominal ``paper`` track with *training* seeds (default
-100–104) disjoint from every evaluation seed of the leaderboard (paper 20000+, heldout 10000+,
-mismatch 30000+).
+filter (``mpc-positional-kalman-point`` of :mod:`controllers.registry`: positional, point
+estimate) and for the computed-torque baseline (``computed-torque``), on the nominal
+``paper`` track with *training* seeds (default 100–104) disjoint from every evaluation seed
+of the leaderboard (paper 20000+, heldout 10000+, mismatch 30000+).
 
 Score of one configuration: the mean over the training seeds of
 ``sum_i RMSE_true,i / error_scale_i`` (x, y, phi normalised by the env's error scale 5 mm,
@@ -34,9 +34,7 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env  # noqa: F401  (registers the environments)
-from controllers.baselines import ComputedTorquePolicy
-from controllers.kalman import KalmanFilter
-from controllers.policies import MPCPolicy, prior_box
+from controllers import registry
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import atomic_outputs, write_json_atomic
 from experiments.provenance import metadata
@@ -51,28 +49,11 @@ FIRST_EVALUATION_SEED = 10000
 ERROR_SCALE = (5e-3, 5e-3, 1e-2)
 
 
-class _ScaledKalmanMPC(MPCPolicy):
-    """``MPCPolicy(filter="kalman")`` with ``Q`` inflated by a given ``process_scale``."""
-
-    def __init__(self, model, process_scale, **kwargs) -> None:
-        super().__init__(model, filter="kalman", **kwargs)
-        self.process_scale = process_scale
-
-    def _new_row(self, obs):
-        row = super()._new_row(obs)
-        y, _, _ = self.model.split(obs)
-        lower, upper = prior_box(y, self.model.r, self.velocity_bound)
-        row.estimator = KalmanFilter.from_box(self.model.rho, self.model.r, lower, upper,
-                                              process_scale=self.process_scale)
-        return row
-
-
-#: The tuned policies: name -> factory(env, process_scale).
-POLICIES = {
-    "mpc-kalman": lambda env, scale: _ScaledKalmanMPC.from_env(env, process_scale=scale),
-    "computed-torque": lambda env, scale: ComputedTorquePolicy.from_env(
-        env, process_scale=scale),
-}
+#: The tuned policies, by their names in :mod:`controllers.registry` (``--policies`` takes
+#: their aliases too, e.g. ``mpc-kalman``): each is built with ``process_scale=(s_pose,
+#: s_vel)``.  The MPC is the positional one, as in docs/tuning.md (whose tables this search
+#: made); the leaderboard's ``mpc-kalman`` is the same policy.
+POLICIES = ("mpc-positional-kalman-point", "computed-torque")
 
 
 def score(metrics: list[dict], error_scale) -> float:
@@ -85,7 +66,7 @@ def score(metrics: list[dict], error_scale) -> float:
 
 def _evaluate(policy_name: str, scale: tuple[float, float], seeds) -> dict:
     env = gym.make("PKMTrack-v0")
-    policy = POLICIES[policy_name](env, scale)
+    policy = registry.make(policy_name, env, seed=0, process_scale=scale)
     metrics = [episode_metrics(run_episode(env, policy, seed=s)) for s in seeds]
     env.close()
     return {
@@ -165,9 +146,22 @@ def _exponents(text: str) -> list[int]:
     return values
 
 
+def _policy(text: str) -> str:
+    """A ``--policies`` name (or an alias of it in the registry) as its registry name."""
+    try:
+        name = registry.canonical_name(text)
+    except ValueError:
+        name = None
+    if name not in POLICIES:
+        raise argparse.ArgumentTypeError(f"--policies must be among {', '.join(POLICIES)}, "
+                                         f"got {text!r}")
+    return name
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policies", nargs="+", default=list(POLICIES), choices=list(POLICIES))
+    parser.add_argument("--policies", nargs="+", type=_policy, default=list(POLICIES),
+                        help=f"registry names, default: {' '.join(POLICIES)}")
     parser.add_argument("--pose-exponents", type=_exponents, default=[0, 2, 4, 6],
                         help="log10 of s_pose, comma-separated (default 0,2,4,6)")
     parser.add_argument("--velocity-exponents", type=_exponents, default=[0, 2, 4, 6, 8],

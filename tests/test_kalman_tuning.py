@@ -30,7 +30,7 @@ def test_search_refines_around_the_best_point(monkeypatch):
                 "score": (p - 1) ** 2 + (v - 3) ** 2, "rmse_true": [0.0, 0.0, 0.0]}
 
     monkeypatch.setattr(kalman_tuning, "_evaluate", fake)
-    rows = search("mpc-kalman", [0, 2], [2, 4], seeds=[100])
+    rows = search("mpc-positional-kalman-point", [0, 2], [2, 4], seeds=[100])
     best = min(rows, key=lambda r: r["score"])
     assert best["exponents"] == [1, 3]
     # 4 coarse points, then the 3 x 3 neighbourhood of a coarse best, without repeats.
@@ -41,7 +41,8 @@ def test_search_refines_around_the_best_point(monkeypatch):
 def test_cli_validates_before_any_work(tmp_path, monkeypatch):
     monkeypatch.setattr(kalman_tuning, "search", lambda *a, **k: pytest.fail("ran"))
     for argv in (["--seeds", "20000"], ["--seeds", "100", "100"], ["--workers", "2"],
-                 ["--pose-exponents", "a,b"], ["--velocity-exponents", ""]):
+                 ["--pose-exponents", "a,b"], ["--velocity-exponents", ""],
+                 ["--policies", "zero"], ["--policies", "mpc-incremental-kalman-point"]):
         with pytest.raises(SystemExit):
             kalman_tuning.main([*argv, "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
@@ -60,3 +61,28 @@ def test_cli_runs_a_tiny_search_and_writes_both_files(tmp_path, capsys):
     assert "| 1e0 |" in md and "Best:" in md
     assert not list(out.glob("*.tmp"))
     assert "computed-torque" in capsys.readouterr().out
+
+
+def test_the_tuned_mpc_is_the_positional_kalman_mpc_with_the_given_inflation():
+    """The policy of docs/tuning.md, built by its registry name (or its old one)."""
+    import gymnasium as gym
+
+    from controllers import registry
+
+    env = gym.make("PKMTrack-v0")
+    obs, _ = env.reset(seed=100)
+    policy = registry.make(kalman_tuning.POLICIES[0], env, seed=0, process_scale=(1e2, 1e4))
+    assert (policy.algorithm, policy.estimate, policy.filter) == ("positional", "point",
+                                                                  "kalman")
+    policy.predict(obs)
+    assert policy._rows[0].estimator.process_scale == (1e2, 1e4)
+    ct = registry.make(kalman_tuning.POLICIES[1], env, seed=0, process_scale=(1e2, 1e4))
+    assert ct.process_scale == (1e2, 1e4)
+
+
+def test_the_untuned_mpc_reproduces_docs_tuning_md():
+    """The (1, 1) cell of the MPC table in docs/tuning.md: score 0.1173, true RMSE 0.277,
+    0.158, 0.303 (1e-3 m, m, rad) on seeds 100-104."""
+    row = kalman_tuning._evaluate("mpc-kalman", (1.0, 1.0), [100, 101, 102, 103, 104])
+    assert round(row["score"], 4) == 0.1173
+    assert [round(1e3 * v, 3) for v in row["rmse_true"]] == [0.277, 0.158, 0.303]
