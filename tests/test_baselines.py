@@ -13,6 +13,7 @@ import pytest
 from scipy.linalg import null_space
 
 import pkm_env  # noqa: F401  (registers the environments)
+from controllers import registry
 from controllers.baselines import (
     TUNED_CT_PROCESS_SCALE,
     ComputedTorquePolicy,
@@ -25,27 +26,35 @@ from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
 from pkm_env.robot import PKMRobot
 
-FACTORIES = {
-    "computed-torque": lambda env: ComputedTorquePolicy.from_env(env),
-    "mpc-kalman": lambda env: MPCPolicy.from_env(env, algorithm="positional", filter="kalman"),
-    "mpc-kalman-tuned": lambda env: MPCPolicy.from_env(env, algorithm="positional",
-                                                    filter="kalman-tuned"),
-    "computed-torque-tuned": lambda env: ComputedTorquePolicy.from_env(env,
-                                                                       process_scale="tuned"),
-    "task-space-pd": lambda env: TaskSpacePDPolicy.from_env(env),
-    "zero": lambda env: ZeroPolicy.from_env(env),
-    "random": lambda env: RandomPolicy.from_env(env, seed=3),
+#: The entries tested here, by their names in controllers.registry: the classical baselines,
+#: the floors and the MPC with a Kalman filter.
+NAMES = ("computed-torque", "mpc-positional-kalman-point", "mpc-positional-kalman-tuned-point",
+         "computed-torque-tuned", "task-space-pd", "zero", "random")
+#: True RMSE x, y [mm], φ [mrad] on the paper reference, per axis the worse of seeds 0 and 1,
+#: as measured when the bounds were set; a full episode may be at most 1.5x of it, so that a
+#: regression of a filter or a controller fails the test.
+MEASURED_RMSE = {
+    "computed-torque": (0.214, 0.226, 0.663),
+    "mpc-positional-kalman-point": (0.262, 0.227, 0.368),
+    "mpc-positional-kalman-tuned-point": (0.269, 0.221, 0.282),
+    "computed-torque-tuned": (0.231, 0.229, 0.603),
+    "task-space-pd": (0.361, 0.353, 1.085),
 }
+TOLERANCE = 1.5
+
+
+def build(name: str, env):
+    return registry.make(name, env, seed=3)
 
 
 def make_env(**kwargs):
     return gym.make("PKMTrack-v0", **kwargs)
 
 
-@pytest.mark.parametrize("name", list(FACTORIES))
+@pytest.mark.parametrize("name", NAMES)
 def test_predict_signature_and_output(name):
     env = make_env()
-    policy = FACTORIES[name](env)
+    policy = build(name, env)
     params = list(inspect.signature(policy.predict).parameters)
     assert params == ["observation", "state", "episode_start", "deterministic"]
     obs, _ = env.reset(seed=0)
@@ -62,16 +71,17 @@ def test_predict_signature_and_output(name):
         policy.predict(obs[:-1])
 
 
-@pytest.mark.parametrize("name", ["computed-torque", "mpc-kalman", "mpc-kalman-tuned",
-                                  "computed-torque-tuned"])
+@pytest.mark.parametrize("name", ["computed-torque", "mpc-positional-kalman-point",
+                                  "mpc-positional-kalman-tuned-point", "computed-torque-tuned"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_model_based_baselines_track_the_paper_reference(name, seed):
     env = make_env()
-    rec = run_episode(env, FACTORIES[name](env), seed=seed)
+    rec = run_episode(env, build(name, env), seed=seed)
     m = episode_metrics(rec)
     assert m["termination"] == "" and not m["failed"]
     assert m["length"] == 700
-    assert np.all(np.array(m["rmse_true"]) < 1e-3), m["rmse_true"]
+    bound = TOLERANCE * 1e-3 * np.array(MEASURED_RMSE[name])  # [m, m, rad]
+    assert np.all(np.array(m["rmse_true"]) < bound), (m["rmse_true"], bound)
     assert m["saturation"] == 0.0
     assert m["return"] > 650  # sub-millimetre errors earn ~0.96+ per step
 
@@ -275,7 +285,8 @@ def test_task_space_pd_tracks_but_the_reference_mpc_beats_it_on_paper():
     pd = episode_metrics(run_episode(env, TaskSpacePDPolicy.from_env(env), seed=0))
     mpc = episode_metrics(run_episode(env, MPCPolicy.from_env(env), seed=0))
     assert not pd["failed"] and pd["length"] == 700 and pd["saturation"] == 0.0
-    assert np.all(np.array(pd["rmse_true"]) < 2e-3), pd["rmse_true"]
+    bound = TOLERANCE * 1e-3 * np.array(MEASURED_RMSE["task-space-pd"])  # [m, m, rad]
+    assert np.all(np.array(pd["rmse_true"]) < bound), (pd["rmse_true"], bound)
     assert np.all(np.array(mpc["rmse_true"]) < np.array(pd["rmse_true"]))
 
 
