@@ -406,7 +406,7 @@ def key_path(key: str) -> PurePosixPath:
     """The relative path of a job's record: the key's ``/``-separated segments, escaped so
     that every key stays inside the store and two keys never share a path (``%`` -> ``%25``;
     an empty segment -> ``%``; ``.`` and ``..`` -> ``%2E``, ``%2E%2E``).  Plain keys such as
-    ``mpc-positional-point/paper/run-20000`` map to themselves."""
+    ``mpc-positional-set-point/paper/run-20000`` map to themselves."""
     if not isinstance(key, str) or not key:
         raise ValueError(f"a job key must be a non-empty string, got {key!r}")
     special = {"": "%", ".": "%2E", "..": "%2E%2E"}
