@@ -65,7 +65,6 @@ def compare_markdown(old: str, new: str) -> list[str]:
 def committed_jobs(committed: dict) -> tuple[list[EpisodeJob], list[str]]:
     """Every episode a committed board must hold (from its summaries' variants and its
     ``episodes_per_seed``), and the structural problems found on the way."""
-    problems = []
     tracks, episodes = committed.get("tracks"), committed.get("episodes")
     n = committed.get("meta", {}).get("episodes_per_seed") if isinstance(
         committed.get("meta"), dict) else None
@@ -73,39 +72,45 @@ def committed_jobs(committed: dict) -> tuple[list[EpisodeJob], list[str]]:
         return [], ["the committed file has no 'tracks' and 'episodes' sections"]
     if not _is_int(n) or n < 1:
         return [], [f"the committed meta.episodes_per_seed is {n!r}, not a positive integer"]
-    jobs = []
+    jobs: list[EpisodeJob] = []
+    problems: list[str] = []
     present = set(tracks) | set(episodes)  # in TRACKS order: JSON keys come back sorted
     for track in [t for t in TRACKS if t in present] + sorted(present - set(TRACKS)):
         if track not in TRACKS:
             problems.append(f"track {track!r}: not a track of this leaderboard")
             continue
-        summaries, eps = tracks.get(track, {}), episodes.get(track, {})
-        seen: dict[str, str] = {}
-        for entry in sorted(set(summaries) | set(eps)):
-            if canonical(entry) in seen:  # e.g. an old name beside its new one
-                problems.append(f"{entry}/{track}: the same entry as "
-                                f"{seen[canonical(entry)]}/{track}")
-            seen.setdefault(canonical(entry), entry)
-            if entry not in eps:
-                problems.append(f"{entry}/{track}: summarised, but its episodes are missing")
-            if entry not in summaries:
-                problems.append(f"{entry}/{track}: episodes without a summary")
-                continue
-            variants = summaries[entry].get("variants") if isinstance(
-                summaries[entry], dict) else None
-            if not isinstance(variants, list) or not variants:
-                problems.append(f"{entry}/{track}: summary without variants")
-                continue
-            seed0 = TRACKS[track][2]
-            options = ""
-            if entry.startswith(USER):
-                users = committed["meta"].get("user_policies") or {}
-                options = (users.get(entry) or {}).get("options", "")
-            jobs += [EpisodeJob(entry, v, track, s, options) for v in variants
-                     for s in range(seed0, seed0 + n)]
+        jobs += _track_jobs(committed, track, n, problems)
     return jobs, problems
 
 
+def _track_jobs(committed: dict, track: str, n: int, problems: list[str]) -> list[EpisodeJob]:
+    """The episodes of one track of a committed board (``n`` seeds per entry and variant);
+    appends to ``problems`` what is missing or inconsistent."""
+    summaries = committed["tracks"].get(track, {})
+    eps = committed["episodes"].get(track, {})
+    users = committed["meta"].get("user_policies") or {}
+    seed0 = TRACKS[track][2]
+    jobs = []
+    seen: dict[str, str] = {}
+    for entry in sorted(set(summaries) | set(eps)):
+        if canonical(entry) in seen:  # e.g. an old name beside its new one
+            problems.append(f"{entry}/{track}: the same entry as "
+                            f"{seen[canonical(entry)]}/{track}")
+        seen.setdefault(canonical(entry), entry)
+        if entry not in eps:
+            problems.append(f"{entry}/{track}: summarised, but its episodes are missing")
+        if entry not in summaries:
+            problems.append(f"{entry}/{track}: episodes without a summary")
+            continue
+        variants = summaries[entry].get("variants") if isinstance(
+            summaries[entry], dict) else None
+        if not isinstance(variants, list) or not variants:
+            problems.append(f"{entry}/{track}: summary without variants")
+            continue
+        options = (users.get(entry) or {}).get("options", "") if entry.startswith(USER) else ""
+        jobs += [EpisodeJob(entry, v, track, s, options) for v in variants
+                 for s in range(seed0, seed0 + n)]
+    return jobs
 def _stored_episodes(committed: dict) -> dict[str, dict]:
     """The committed ``episodes`` section by job key (malformed items skipped)."""
     stored: dict[str, dict] = {}

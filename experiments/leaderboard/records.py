@@ -78,6 +78,74 @@ def _is_real(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _schema_problem(job: EpisodeJob, record) -> str | None:
+    """Exactly :data:`RECORD_FIELDS`, and the job's own key, entry, track, variant, seed."""
+    if not isinstance(record, dict):
+        return f"must be a JSON object, got {type(record).__name__}"
+    missing = sorted(RECORD_FIELDS - set(record))
+    if missing:
+        return f"lacks field(s) {', '.join(missing)}"
+    extra = sorted(set(record) - RECORD_FIELDS)
+    if extra:
+        return f"has unknown field(s) {', '.join(extra)}"
+    for field, want in (("job", job.key), ("entry", job.entry), ("track", job.track),
+                        ("variant", job.variant)):
+        if record[field] != want:
+            return f"{field} is {record[field]!r}, expected {want!r}"
+    if not _is_int(record["seed"]) or record["seed"] != job.seed:
+        return f"seed is {record['seed']!r}, expected {job.seed}"
+    return None
+
+
+def _metrics_problem(record: dict) -> str | None:
+    """RMSEs, torques, TV, compute time and saturation."""
+    for field in ("rmse_true", "rmse_measured"):
+        v = record[field]
+        if (not isinstance(v, list) or len(v) != 3
+                or not all(_is_real(x) and x >= 0 for x in v)):
+            return f"{field} must be 3 finite values >= 0, got {v!r}"
+    for field in ("max_abs_u", "tv_u", "median_compute"):
+        if not _is_real(record[field]) or record[field] < 0:
+            return f"{field} must be finite and >= 0, got {record[field]!r}"
+    if not _is_real(record["saturation"]) or not 0 <= record["saturation"] <= 1:
+        return f"saturation must be in [0, 1], got {record['saturation']!r}"
+    return None
+
+
+def _episode_problem(record: dict, track: str) -> str | None:
+    """Length, termination and return of an episode on ``track``."""
+    steps = episode_steps(track)
+    length = record["length"]
+    if not _is_int(length) or not 1 <= length <= steps:
+        return f"length must be an integer in [1, {steps}], got {length!r}"
+    if not isinstance(record["failed"], bool):
+        return f"failed must be true or false, got {record['failed']!r}"
+    if not isinstance(record["termination"], str) or record["failed"] != bool(
+            record["termination"]):
+        return f"termination {record['termination']!r} contradicts failed={record['failed']}"
+    if not record["failed"] and length != steps:
+        return f"length {length} < {steps} steps, yet the episode did not fail"
+    ret = record["return"]
+    if not _is_real(ret) or not 0 <= ret <= length:
+        return f"return must be in [0, length={length}], got {ret!r}"
+    return None
+
+
+def _diagnostics_problem(record: dict) -> str | None:
+    """The MPC's mean cost, the filter's inconsistencies and the containment shares."""
+    cost = record["mean_cost"]
+    if cost is not None and (not _is_real(cost) or cost < 0):
+        return f"mean_cost must be null or finite and >= 0, got {cost!r}"
+    if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
+        return f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}"
+    share = record["containment"]
+    if (not isinstance(share, list) or len(share) not in (0, CONTAINMENT_LENGTH)
+            or not all(_is_real(v) and 0 <= v <= 1 for v in share)):
+        return (f"containment must be [] or {CONTAINMENT_LENGTH} shares in [0, 1], got "
+                f"{share!r:.80}")
+    return None
+
+
 def validate_record(job: EpisodeJob, record) -> dict:
     """Check that ``record`` is a complete, plausible episode record of ``job``.
 
@@ -90,58 +158,10 @@ def validate_record(job: EpisodeJob, record) -> dict:
     record before writing it, and on every record file before counting it; the argument
     order is that of ``experiments.campaign``'s ``validate(job, record)``.
     """
-    def bad(why: str) -> ValueError:
-        return ValueError(f"record of {job.key}: {why}")
-
-    if not isinstance(record, dict):
-        raise bad(f"must be a JSON object, got {type(record).__name__}")
-    missing = sorted(RECORD_FIELDS - set(record))
-    if missing:
-        raise bad(f"lacks field(s) {', '.join(missing)}")
-    extra = sorted(set(record) - RECORD_FIELDS)
-    if extra:
-        raise bad(f"has unknown field(s) {', '.join(extra)}")
-    for field, want in (("job", job.key), ("entry", job.entry), ("track", job.track),
-                        ("variant", job.variant)):
-        if record[field] != want:
-            raise bad(f"{field} is {record[field]!r}, expected {want!r}")
-    if not _is_int(record["seed"]) or record["seed"] != job.seed:
-        raise bad(f"seed is {record['seed']!r}, expected {job.seed}")
-    for field in ("rmse_true", "rmse_measured"):
-        v = record[field]
-        if (not isinstance(v, list) or len(v) != 3
-                or not all(_is_real(x) and x >= 0 for x in v)):
-            raise bad(f"{field} must be 3 finite values >= 0, got {v!r}")
-    for field in ("max_abs_u", "tv_u", "median_compute"):
-        if not _is_real(record[field]) or record[field] < 0:
-            raise bad(f"{field} must be finite and >= 0, got {record[field]!r}")
-    if not _is_real(record["saturation"]) or not 0 <= record["saturation"] <= 1:
-        raise bad(f"saturation must be in [0, 1], got {record['saturation']!r}")
-    steps = episode_steps(job.track)
-    length = record["length"]
-    if not _is_int(length) or not 1 <= length <= steps:
-        raise bad(f"length must be an integer in [1, {steps}], got {length!r}")
-    if not isinstance(record["failed"], bool):
-        raise bad(f"failed must be true or false, got {record['failed']!r}")
-    if not isinstance(record["termination"], str) or record["failed"] != bool(
-            record["termination"]):
-        raise bad(f"termination {record['termination']!r} contradicts "
-                  f"failed={record['failed']}")
-    if not record["failed"] and length != steps:
-        raise bad(f"length {length} < {steps} steps, yet the episode did not fail")
-    ret = record["return"]
-    if not _is_real(ret) or not 0 <= ret <= length:
-        raise bad(f"return must be in [0, length={length}], got {ret!r}")
-    cost = record["mean_cost"]
-    if cost is not None and (not _is_real(cost) or cost < 0):
-        raise bad(f"mean_cost must be null or finite and >= 0, got {cost!r}")
-    if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
-        raise bad(f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}")
-    share = record["containment"]
-    if (not isinstance(share, list) or len(share) not in (0, CONTAINMENT_LENGTH)
-            or not all(_is_real(v) and 0 <= v <= 1 for v in share)):
-        raise bad(f"containment must be [] or {CONTAINMENT_LENGTH} shares in [0, 1], got "
-                  f"{share!r:.80}")
+    why = (_schema_problem(job, record) or _metrics_problem(record)
+           or _episode_problem(record, job.track) or _diagnostics_problem(record))
+    if why is not None:
+        raise ValueError(f"record of {job.key}: {why}")
     return record
 
 
