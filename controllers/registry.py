@@ -163,16 +163,21 @@ def _baseline(cls_name: str, **settings) -> Callable:
 
 
 def _register_mpc(algorithm: str, filter: str, estimate: str, description: str,
-                  old: str, incremental_form: str = "model") -> None:
-    """One MPC entry: ``estimate`` is ``"point"`` or a selection of the set estimate."""
+                  old: str | None, incremental_form: str = "model",
+                  constraints: str | None = None) -> None:
+    """One MPC entry: ``estimate`` is ``"point"`` or a selection of the set estimate;
+    ``constraints="torque"`` adds the suffix ``-constrained``."""
     settings = {"algorithm": algorithm, "filter": filter}
     if estimate != "point":
         settings |= {"estimate": "set", "selection": estimate}
     if incremental_form != "model":
         settings["incremental_form"] = incremental_form
+    if constraints is not None:
+        settings["constraints"] = constraints
     form = "-printed" if incremental_form == "printed" else ""
-    register(f"mpc-{algorithm}{form}-{filter}-{estimate}", _mpc(**settings), family="mpc",
-             description=description, aliases=(old,))
+    limited = "-constrained" if constraints else ""
+    register(f"mpc-{algorithm}{form}-{filter}-{estimate}{limited}", _mpc(**settings),
+             family="mpc", description=description, aliases=() if old is None else (old,))
 
 
 def _register_builtins() -> None:
@@ -211,6 +216,10 @@ def _register_builtins() -> None:
     ]
     for algorithm, filter, description, old in filters:
         _register_mpc(algorithm, filter, "point", description, old)
+    for algorithm, what in (("incremental", "the reference"), ("positional", "Exp. 1")):
+        _register_mpc(algorithm, "set", "point", f"{what} with every planned torque of the "
+                      "horizon within the torque limit (exact box QP, no clip)", None,
+                      constraints="torque")
     register("computed-torque", _baseline("ComputedTorquePolicy"), family="classical",
              description="computed-torque control + Kalman filter, Q = diag(rho²/3)")
     register("computed-torque-tuned", _baseline("ComputedTorquePolicy", process_scale="tuned"),

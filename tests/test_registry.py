@@ -35,7 +35,7 @@ OLD_NAMES = {
     "mpc-incremental-kalman-tuned": "mpc-incremental-kalman-tuned-point",
 }
 MPC_NAME = re.compile(r"mpc-(positional|incremental(-printed)?)-(set|sound|kalman|kalman-tuned)"
-                      r"-(point|vertices|optimal|center|grid:\d+|random:\d+)")
+                      r"-(point|vertices|optimal|center|grid:\d+|random:\d+)(-constrained)?")
 
 
 @pytest.fixture
@@ -65,7 +65,7 @@ def test_every_entry_builds_a_policy_that_predicts(name):
 def test_mpc_entries_follow_the_naming_grammar_and_the_policy_name():
     env = gym.make("PKMTrack-v0")
     mpc = registry.entries("mpc")
-    assert len(mpc) == 13
+    assert len(mpc) == 15
     for spec in mpc:
         assert MPC_NAME.fullmatch(spec.name), spec.name
         assert registry.make(spec.name, env).name == spec.name
