@@ -10,7 +10,8 @@ nominal model's ``discretize`` if it has one, else ``pkm_env.lsu.discretize``; t
 tight loop, so "rest" = step - model update is an upper estimate of the controller's share),
 and, on the same problems, the exact box selection by ``controllers.mpc.bvls`` beside
 ``scipy.optimize.lsq_linear(method="bvls")``.
-Targets (issue 9): full step at most 100 µs, goal 50 µs.
+Targets: full step at most 100 µs, goal 50 µs; the torque-constrained step at most 2x the
+unconstrained one (last table).
 """
 
 from __future__ import annotations
@@ -98,7 +99,33 @@ def main(argv=None) -> int:
                     for p in problems])
                 line += f"{ours:>10.0f}{scipy_:>15.0f}"
             print(line, flush=True)
+    constrained_section(args.steps)
     return 0
+
+
+def constrained_section(steps: int) -> None:
+    """The torque-constrained step (``constraints="torque"``) beside the unconstrained one
+    on the heavier machine (mass_mismatch=1.2) at the default 1 N·m limit, where the limit
+    binds in about half of the steps; both compiled."""
+    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    print(f"\n{'algorithm':<12}{'constraints':<13}{'median µs':>10}{'mean µs':>9}{'p90':>7}"
+          f"{'active':>8}   (mass_mismatch=1.2, torque limit 1 N·m)")
+    for algorithm in ("incremental", "positional"):
+        for constraints in (None, "torque"):
+            policy = MPCPolicy.from_env(env, algorithm=algorithm, constraints=constraints)
+            obs, _ = env.reset(seed=0)
+            times, active = [], []
+            for k in range(steps):
+                tic = time.perf_counter()
+                action, _ = policy.predict(obs, episode_start=np.array([k == 0]))
+                times.append(time.perf_counter() - tic)
+                active.append(policy.diagnostics().constraint_active)
+                obs, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    break
+            t = 1e6 * np.array(times)
+            print(f"{algorithm:<12}{str(constraints):<13}{np.median(t):>10.0f}{t.mean():>9.0f}"
+                  f"{np.percentile(t, 90):>7.0f}{100 * np.mean(active):>7.0f}%", flush=True)
 
 
 if __name__ == "__main__":
