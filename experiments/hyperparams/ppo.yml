@@ -37,11 +37,13 @@ PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default
 # The estimator-fed observation (PKMTrackFiltered-v0 / PKMTrackRandomFiltered-v0: the MPC's set
 # filter as an observer, controllers/observer.py; no frame stack, the filter is the memory):
-# the same values; it plateaus by ~3e5 steps (scaled RMSE 0.0256 at 3e5 and 0.0257 at 4e5 on
-# the paper track in a first one-seed run), so 6e5 steps show the plateau at a third of the
-# error-observation budget.
+# the same values, 1.2e6 steps.  With the paper filter (filter="set", 6e5 steps, 6 seeds) it
+# reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine (the observer
+# trusts the nominal model); with the sound filter (--env-kwargs filter:"'sound'", the entry on
+# the board) 0.025 / 0.027 / 0.063 on paper / heldout / mismatch at 6e5 steps (one seed,
+# 5 episodes each), still improving (0.026 at 3.5e5, 0.023 at 5.9e5 in training evaluations).
 estimator: &estimator
   <<: *default
-  n_timesteps: !!float 6e5
+  n_timesteps: !!float 1.2e6
 PKMTrackFiltered-v0: *estimator
 PKMTrackRandomFiltered-v0: *estimator
