@@ -16,6 +16,7 @@ stable-baselines3 and torch are imported lazily: they are the ``rl`` extra.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -207,19 +208,21 @@ class AgentPolicy:
         obs = self._check_observation(observation)  # before any state changes
         single = obs.ndim == 1
         batch = obs[None] if single else obs
+        # MPCPolicy's checks (a boolean or one per row), also before any state changes.
+        starts = _episode_starts(episode_start, len(batch))
         if self.residual is not None:
             mpc, scale = self.residual
-            base, _ = mpc.predict(batch, episode_start=episode_start)
+            base, _ = mpc.predict(batch, episode_start=starts)
         if self.features is None:
             seen = batch
         elif getattr(self.features, "stateful", False):  # an observer: one filter per row
-            seen = self.features(batch, _episode_starts(episode_start, len(batch)))
+            seen = self.features(batch, starts)
         else:
             seen = self.features(batch)
         agent_obs = seen if self.residual is None else np.concatenate([seen, base], axis=1)
-        stacked = self._stacked(agent_obs.astype(np.float32), episode_start)
+        stacked = self._stacked(agent_obs.astype(np.float32),
+                                None if episode_start is None else starts)
         if self.recurrent:
-            starts = _episode_starts(episode_start, len(batch))
             if self._hidden is None or self._hidden_rows != len(batch):
                 self._hidden, self._hidden_rows = None, len(batch)
                 starts = np.ones(len(batch), dtype=bool)
@@ -354,6 +357,9 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
                          f"agent was trained on observations of length {features.source_dim}")
     mean = var = None
     clip_obs, epsilon = 10.0, 1e-8
+    if zoo and not meta.get("normalize") and (run_dir / env_id / "vecnormalize.pkl").exists():
+        raise bad("normalize", f"is false but {run_dir / env_id / 'vecnormalize.pkl'} exists "
+                  "(an agent trained with normalisation would be fed raw observations)")
     if meta.get("normalize"):
         if zoo:
             mean, var, clip_obs, epsilon = _vecnormalize_stats(
@@ -462,6 +468,23 @@ def _features(meta: dict, meta_path: Path):
                          f"({env_id!r}, {kwargs!r}) do not make an environment: {exc}") from exc
 
 
+def _checked_stats(path: Path, size: int, mean, var, clip_obs, epsilon):
+    """The normalisation statistics if they can normalise an observation, else a
+    ``ValueError`` naming the file and the field."""
+    if mean.shape != (size,) or var.shape != (size,):
+        raise ValueError(f"agent normalisation {path} has statistics of shape {mean.shape}, "
+                         f"the model observes {size} values")
+    for field, bad in (("mean", not np.isfinite(mean).all()),
+                       ("var", not (np.isfinite(var).all() and (var >= 0).all())),
+                       ("clip_obs", not (math.isfinite(clip_obs) and clip_obs > 0)),
+                       ("epsilon", not (math.isfinite(epsilon) and epsilon > 0))):
+        if bad:
+            raise ValueError(f"agent normalisation {path}: field {field!r} must be finite"
+                             + (" and non-negative" if field == "var" else "")
+                             + (" and positive" if field in ("clip_obs", "epsilon") else ""))
+    return mean, var, clip_obs, epsilon
+
+
 def _vecnormalize_stats(path: Path, size: int):
     """``(mean, var, clip_obs, epsilon)`` of an SB3 ``vecnormalize.pkl``."""
     import pickle
@@ -478,10 +501,7 @@ def _vecnormalize_stats(path: Path, size: int):
             raise ValueError("it does not normalise observations")
     except Exception as exc:  # noqa: BLE001 - unpickling errors of every kind mean corrupt
         raise ValueError(f"agent normalisation {path} is corrupt: {exc!r}") from exc
-    if mean.shape != (size,) or var.shape != (size,):
-        raise ValueError(f"agent normalisation {path} has statistics of shape {mean.shape}, "
-                         f"the model observes {size} values")
-    return mean, var, clip_obs, epsilon
+    return _checked_stats(path, size, mean, var, clip_obs, epsilon)
 
 
 def _json_stats(path: Path, size: int):
@@ -494,10 +514,7 @@ def _json_stats(path: Path, size: int):
         clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
     except (ValueError, KeyError, TypeError) as exc:
         raise ValueError(f"agent normalisation {path} is corrupt: {exc!r}") from exc
-    if mean.shape != (size,) or var.shape != (size,):
-        raise ValueError(f"agent normalisation {path} has statistics of shape {mean.shape}, "
-                         f"the model observes {size} values")
-    return mean, var, clip_obs, epsilon
+    return _checked_stats(path, size, mean, var, clip_obs, epsilon)
 
 
 def _raw_observation_size(meta: dict, env, meta_path: Path) -> int:

@@ -71,7 +71,9 @@ class ComputedTorquePolicy(BasePolicy):
         self.kp = natural_frequency**2
         self.kd = 2.0 * damping * natural_frequency
         self.robot = PKMRobot(model.robot_params)
-        self.velocity_bound = np.full(3, float(initial_velocity_bound))
+        # Checked here, not at the first predict: a bad bound fails where it is given.
+        self.velocity_bound = np.full(3, non_negative(initial_velocity_bound,
+                                                      "initial_velocity_bound"))
 
     @property
     def name(self) -> str:

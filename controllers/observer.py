@@ -523,3 +523,8 @@ def make_filtered_vector_env(num_envs: int = 1, filter: str = "set", **kwargs) -
     from pkm_env.vector_env import PKMTrackVectorEnv
 
     return FilteredObservationVector(PKMTrackVectorEnv(num_envs=num_envs, **kwargs), filter)
+
+
+# As for the *Error-v0 ids (pkm_env.wrappers): gymnasium.make reads the entry point's render
+# modes, so render_mode="human" is honoured as for PKMTrack-v0.
+make_filtered_env.metadata = {"render_modes": ["rgb_array"]}

@@ -582,6 +582,11 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
 
 
 # ----------------------------------------------------------------------------- CLI
+#: Smallest per-task reservations Ray can express (its resource unit; 1 MiB of memory).
+MIN_CPUS_PER_JOB = 1e-4
+MIN_MEMORY_PER_JOB = 1.0
+
+
 def add_backend_arguments(parser: argparse.ArgumentParser, workers: int = 1) -> None:
     """``--backend``, ``--address``, ``--workers``, ``--num-cpus-per-job``,
     ``--memory-per-job``, ``--chunk-size``, ``--max-retries`` (see :func:`run`)."""
@@ -623,10 +628,14 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     workers = args.workers
     if workers is None and args.backend == "local":
         workers = getattr(args, "local_workers_default", 1)
-    if args.num_cpus_per_job is not None and not args.num_cpus_per_job > 0:
-        parser.error(f"--num-cpus-per-job must be > 0, got {args.num_cpus_per_job}")
-    if args.memory_per_job is not None and not args.memory_per_job > 0:
-        parser.error(f"--memory-per-job must be > 0 MiB, got {args.memory_per_job}")
+    # Ray counts resources in units of 1e-4 and memory in bytes: smaller values round to 0.
+    cpus, memory = args.num_cpus_per_job, args.memory_per_job
+    if cpus is not None and not (math.isfinite(cpus) and MIN_CPUS_PER_JOB <= cpus):
+        parser.error(f"--num-cpus-per-job must be a finite number >= {MIN_CPUS_PER_JOB}, "
+                     f"got {cpus}")
+    if memory is not None and not (math.isfinite(memory) and MIN_MEMORY_PER_JOB <= memory):
+        parser.error(f"--memory-per-job must be a finite number >= {MIN_MEMORY_PER_JOB} MiB, "
+                     f"got {memory}")
     if args.chunk_size is not None and args.chunk_size < 1:
         parser.error(f"--chunk-size must be >= 1, got {args.chunk_size}")
     if args.max_retries < 0:

@@ -186,7 +186,7 @@ def main(argv=None) -> int:
                 print(_format(rows[-1:]).splitlines()[-1], file=sys.stderr)
     print(_format(rows))
     print(f"\n{len(rows)} configurations x {len(seeds)} seeds (seeds {seeds[0]}-{seeds[-1]}) "
-          f"in {time.perf_counter() - tic:.0f} s")
+          f"in {time.perf_counter() - tic:.0f} s", file=sys.stderr)
     if args.out is not None:
         write_json_atomic(args.out, {"seeds": seeds, "model_error_bound": bound.tolist(),
                                      "rows": rows, "meta": metadata()})

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -23,6 +24,8 @@ import numpy as np
 from experiments.evaluation import run_episode
 from experiments.io import atomic_outputs
 from experiments.table1 import EXPERIMENTS, env_kwargs, make_policy
+
+__all__ = ["history_figure", "cost_figure", "HISTORY_FIGURES", "COST_FIGURES", "main"]
 
 HISTORY_FIGURES = {"Exp.1": 3, "Exp.2": 4, "Exp.3": 6, "Exp.4": 7}
 COST_FIGURES = {"Exp.2": 5, "Exp.4": 8}
@@ -158,7 +161,7 @@ def main(argv=None) -> int:
                 data[name] = _rollout(name, args.seed)
             _save(draw(name, number, data[name]), tmp)
     for path in paths:
-        print(path)
+        print(f"wrote {Path(path).resolve()}", file=sys.stderr)
     return 0
 
 

@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     text = format_tables(results)
     print(text)
     print(f"\n{sum(len(r) for r in results.values())} configurations x {len(args.seeds)} "
-          f"seeds in {wall:.0f} s")
+          f"seeds in {wall:.0f} s", file=sys.stderr)
     args.out.mkdir(parents=True, exist_ok=True)
     md = (f"# Kalman process-covariance search\n\nProduced by `python -m "
           f"experiments.kalman_tuning` (paper track, seeds {args.seeds}).\n\n{text}\n")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +31,9 @@ from experiments import campaign
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.table1 import PAPER_RMSE, UNCONSTRAINED_TORQUE
 from pkm_env.robot import RobotParams
+
+__all__ = ["StudyJob", "EXPERIMENTS", "VARIANTS", "build_jobs", "run_study_job", "check_record",
+           "format_rows", "ratios", "variant_params", "main"]
 
 #: (mass scale of the default machine, platform inertia [kg·m²] or None, Ts [s]).
 VARIANTS = (
@@ -155,7 +159,7 @@ def main(argv=None) -> int:
                                    progress=not args.no_progress, progress_label="episodes",
                                    **execution)
     if result.failures:
-        print(campaign.CampaignFailed(result.failures))
+        print(campaign.CampaignFailed(result.failures), file=sys.stderr)
         return 1
     print("\n".join(format_rows(jobs, result.records)))
     return 0

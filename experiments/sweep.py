@@ -49,6 +49,9 @@ from typing import Any
 
 from experiments import campaign
 
+__all__ = ["TrainJob", "RunDirStore", "build_jobs", "run_training", "check_run", "load_grid",
+           "parse_seeds", "summary", "main"]
+
 #: Files every run directory must contain besides the model ``<env>.zip`` (and
 #: ``<env>/vecnormalize.pkl`` when normalising).
 REQUIRED_FILES = ("metadata.json", "learning_curve.csv")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,10 @@ from experiments.evaluation import episode_metrics
 from experiments.io import atomic_outputs
 from experiments.provenance import metadata
 from pkm_env.robot import RobotParams
+
+__all__ = ["Experiment", "Table1Job", "EXPERIMENTS", "PAPER_RMSE", "PAPER_SETTINGS", "run_table",
+           "summarize", "format_table", "claims", "band_summary", "implied_true_rmse",
+           "make_policy", "env_kwargs", "paper_row", "main"]
 
 
 class Experiment(NamedTuple):
@@ -360,7 +365,7 @@ def main(argv=None) -> int:
     print(text)
     print()
     print("\n".join(claim_lines + bands))
-    print(f"\n{len(names)} experiments x {args.seeds} seeds in {wall:.1f} s")
+    print(f"\n{len(names)} experiments x {args.seeds} seeds in {wall:.1f} s", file=sys.stderr)
     if args.out is None:
         return 0
     meta = {

@@ -75,6 +75,11 @@ from experiments.io import write_json_atomic
 from experiments.provenance import metadata as provenance
 from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS, TrackingErrorFeatures
 
+__all__ = ["ALGOS", "DEFAULT_ENV", "EVAL_SEED", "train", "load_hyperparams", "sb3_kwargs",
+           "normalize_kwargs", "make_env", "check_arguments", "run_directory", "run_name",
+           "base_id", "observation_kind", "frame_stack_of", "add_observation_arguments",
+           "observation_kwargs", "default_out", "main"]
+
 HYPERPARAMS = Path(__file__).parent / "hyperparams"
 ALGOS = tuple(ALGORITHMS)
 #: The training environment of the committed agents: random references (the evaluation's
@@ -306,8 +311,13 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
     if algo in RESIDUAL_BASES and env_id in FILTERED_IDS:
         raise ValueError(f"the residual agent's MPC runs its own filter; env_id must not be an "
                          f"estimator-fed id ({sorted(FILTERED_IDS)}), got {env_id!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    entry = str(gym.spec(env_id).entry_point)
+    if not entry.startswith(("pkm_env.", "controllers.observer:")):
+        raise ValueError(f"env_id must be a PKMTrack environment (PKMTrack*-v0), got "
+                         f"{env_id!r} ({entry})")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) \
+            or not 0 <= seed < 2**32:
+        raise ValueError(f"seed must be an integer in [0, 2**32), got {seed!r}")
     if timesteps is not None:
         timesteps = _positive_int(timesteps, "timesteps")
     eval_freq = _positive_int(eval_freq, "eval_freq")

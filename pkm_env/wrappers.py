@@ -262,3 +262,9 @@ def make_tracking_error_vector_env(num_envs: int = 1, frame_stack: int = DEFAULT
     frame_stack = _check_stack(frame_stack)
     env = TrackingErrorObservationVector(PKMTrackVectorEnv(num_envs=num_envs, **kwargs))
     return FrameStackVector(env, frame_stack) if frame_stack > 1 else env
+
+
+# gymnasium.make reads an entry point's ``metadata`` to decide how to honour a render mode the
+# environment lacks ("human" becomes "rgb_array" + HumanRendering, as for PKMTrack-v0); a
+# function has none unless given one.
+make_tracking_error_env.metadata = {"render_modes": ["rgb_array"]}
