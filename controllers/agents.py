@@ -48,7 +48,8 @@ ALGORITHMS = {
 #: The same algorithms in sbx (JAX; the optional ``jax`` extra): several times faster for
 #: the off-policy learners on a CPU (measured here, 64x64 networks, one thread: SAC ~400
 #: against ~70 steps/s, TQC ~200 against ~27).  Runs record their framework.
-JAX_ALGORITHMS = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "tqc": "TQC", "crossq": "CrossQ"}
+JAX_ALGORITHMS = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "tqc": "TQC", "crossq": "CrossQ",
+                  "residual": "SAC", "residual_ref": "SAC"}
 #: Frameworks of :func:`algorithm_class`.
 FRAMEWORKS = ("torch", "jax")
 
