@@ -36,6 +36,7 @@ from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.task import round_up_float32
 from pkm_env.validation import choice, finite_array, rows
+from pkm_env.wrappers import reset_mask_of
 
 __all__ = ["ObserverLayout", "FilterObserver", "FilteredObservation",
            "FilteredObservationVector", "make_filtered_env", "make_filtered_vector_env",
@@ -483,10 +484,7 @@ class FilteredObservationVector(VectorWrapper):
         return info
 
     def reset(self, *, seed=None, options=None):
-        mask = None
-        if isinstance(options, dict) and "reset_mask" in options:
-            mask = np.array(options["reset_mask"], dtype=bool)  # the env may pop it
-            options = dict(options)
+        mask, options = reset_mask_of(options)
         obs, info = self.env.reset(seed=seed, options=options)
         if mask is None or self._features is None:
             starts = np.ones(self.num_envs, dtype=bool)

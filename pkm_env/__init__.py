@@ -34,19 +34,19 @@ register(
     max_episode_steps=EPISODE_STEPS,
     kwargs={"reference": "random"},
 )
-for _id, _reference in (("PKMTrackError-v0", "paper"), ("PKMTrackRandomError-v0", "random")):
+# The learners' ids: a wrapper module's entry points around the raw environment.  The
+# estimator-fed ones live with the filter (controllers.observer) and are registered by name,
+# so that importing pkm_env never imports controllers.
+for _id, _reference, _entry in (
+    ("PKMTrackError-v0", "paper", "pkm_env.wrappers:make_tracking_error"),
+    ("PKMTrackRandomError-v0", "random", "pkm_env.wrappers:make_tracking_error"),
+    ("PKMTrackFiltered-v0", "paper", "controllers.observer:make_filtered"),
+    ("PKMTrackRandomFiltered-v0", "random", "controllers.observer:make_filtered"),
+):
     register(
         id=_id,
-        entry_point="pkm_env.wrappers:make_tracking_error_env",
-        vector_entry_point="pkm_env.wrappers:make_tracking_error_vector_env",
-        max_episode_steps=EPISODE_STEPS,
-        kwargs={"reference": _reference},
-    )
-for _id, _reference in (("PKMTrackFiltered-v0", "paper"), ("PKMTrackRandomFiltered-v0", "random")):
-    register(
-        id=_id,
-        entry_point="controllers.observer:make_filtered_env",
-        vector_entry_point="controllers.observer:make_filtered_vector_env",
+        entry_point=f"{_entry}_env",
+        vector_entry_point=f"{_entry}_vector_env",
         max_episode_steps=EPISODE_STEPS,
         kwargs={"reference": _reference},
     )

@@ -30,7 +30,7 @@ from pkm_env.task import round_up_float32
 
 __all__ = ["TrackingErrorFeatures", "TrackingErrorObservation",
            "TrackingErrorObservationVector", "FrameStackVector", "make_tracking_error_env",
-           "make_tracking_error_vector_env", "DEFAULT_FRAME_STACK", "ERROR_IDS"]
+           "make_tracking_error_vector_env", "reset_mask_of", "DEFAULT_FRAME_STACK", "ERROR_IDS"]
 
 #: Frames the registered ``*Error-v0`` environments stack (40 ms at Ts = 10 ms): enough for
 #: a learner to difference the noisy poses into a velocity.
@@ -210,10 +210,7 @@ class FrameStackVector(VectorWrapper):
         return self._frames.reshape(self.num_envs, -1).copy()
 
     def reset(self, *, seed=None, options=None):
-        mask = None
-        if isinstance(options, dict) and "reset_mask" in options:
-            mask = np.array(options["reset_mask"], dtype=bool)  # the env may pop it
-            options = dict(options)
+        mask, options = reset_mask_of(options)
         obs, info = self.env.reset(seed=seed, options=options)
         rows = slice(None) if mask is None else mask
         self._frames[rows] = obs[rows][:, None, :]
@@ -229,6 +226,14 @@ class FrameStackVector(VectorWrapper):
             self._frames[restart] = obs[restart][:, None, :]
         self._restart = np.logical_or(terminated, truncated)
         return self._stacked(), rewards, terminated, truncated, info
+
+
+def reset_mask_of(options) -> tuple[np.ndarray | None, dict | None]:
+    """``(mask, options)``: a copy of the ``reset_mask`` of a vector reset's ``options`` (None
+    if absent) and the options as a new dict, since the environment may pop the mask."""
+    if isinstance(options, dict) and "reset_mask" in options:
+        return np.array(options["reset_mask"], dtype=bool), dict(options)
+    return None, options
 
 
 def _check_stack(frame_stack) -> int:
