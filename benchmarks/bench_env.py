@@ -19,7 +19,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
-import pkm_env  # noqa: F401  (registers the environments)
+import pkm_env  # registers the environments
 from pkm_env import kernels
 
 TARGETS = {"single": (0.3, 0.6), "vector-256": (4.0, 10.0)}

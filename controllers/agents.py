@@ -342,7 +342,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
             raise ValueError("a residual agent needs env= to rebuild its MPC")
     try:
         model = algorithm_class(algo, framework).load(model_path, device="cpu")
-    except Exception as exc:  # noqa: BLE001 - zip, pickle, torch and SB3 errors all mean corrupt
+    except Exception as exc:  # zip, pickle, torch and SB3 errors all mean corrupt
         raise ValueError(f"agent model {model_path} is corrupt: {exc!r}") from exc
     size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))
     features = _features(meta, meta_path) if zoo else None
@@ -464,7 +464,7 @@ def _features(meta: dict, meta_path: Path):
     kwargs = meta.get("env_kwargs") or {}
     try:
         return observation_features(env_id, kwargs)
-    except Exception as exc:  # noqa: BLE001 - any failure means the fields are bad
+    except Exception as exc:  # any failure means the fields are bad
         raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
                          f"({env_id!r}, {kwargs!r}) do not make an environment: {exc}") from exc
 
@@ -500,7 +500,7 @@ def _vecnormalize_stats(path: Path, size: int):
         clip_obs, epsilon = float(norm.clip_obs), float(norm.epsilon)
         if not norm.norm_obs:
             raise ValueError("it does not normalise observations")
-    except Exception as exc:  # noqa: BLE001 - unpickling errors of every kind mean corrupt
+    except Exception as exc:  # unpickling errors of every kind mean corrupt
         raise ValueError(f"agent normalisation {path} is corrupt: {exc!r}") from exc
     return _checked_stats(path, size, mean, var, clip_obs, epsilon)
 
@@ -524,7 +524,7 @@ def _raw_observation_size(meta: dict, env, meta_path: Path) -> int:
         env_id, kwargs = meta.get("env_id", "PKMTrack-v0"), meta.get("env_kwargs") or {}
         try:
             probe = gym.make(env_id, **kwargs)
-        except Exception as exc:  # noqa: BLE001 - any failure means the fields are bad
+        except Exception as exc:  # any failure means the fields are bad
             raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
                              f"({env_id!r}, {kwargs!r}) do not make an environment: "
                              f"{exc}") from exc

@@ -166,7 +166,7 @@ def test_rejected_unseeded_reset_leaves_the_generator_untouched(bad):
     env, twin = PKMTrackEnv(reference="random"), PKMTrackEnv(reference="random")
     env.reset(seed=11)
     twin.reset(seed=11)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="options|reference|initial_offset"):
         env.reset(options=options)
     # The next (unseeded) episode is the one the twin gets: same reference, same noise.
     np.testing.assert_array_equal(env.reset()[0], twin.reset()[0])

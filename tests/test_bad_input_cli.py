@@ -592,7 +592,7 @@ def test_bad_metadata_field_gives_value_error_naming_file_and_field(algo, field,
     else:
         meta[field] = value
     (run / "metadata.json").write_text(json.dumps(meta))
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(ValueError, match=r"metadata\.json") as err:
         load_agent(run, gym.make("PKMTrack-v0"))
     message = str(err.value)
     assert str(run / "metadata.json") in message and repr(field) in message, message

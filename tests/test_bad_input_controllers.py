@@ -38,7 +38,7 @@ def names_argument(exc: BaseException, *names: str) -> bool:
 
 
 def raises_naming(fn, *names):
-    with pytest.raises(ValueError) as info:
+    with pytest.raises(ValueError, match="|".join(map(re.escape, names))) as info:
         fn()
     assert names_argument(info.value, *names), (names, str(info.value))
 

@@ -67,7 +67,7 @@ def test_predict_signature_and_output(name):
         obs, *_ = env.step(action)
     batch, _ = policy.predict(np.stack([obs, obs]), episode_start=np.array([True, True]))
     assert batch.shape == (2, 4) and batch.dtype == np.float32
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="observation"):
         policy.predict(obs[:-1])
 
 
@@ -154,7 +154,7 @@ def test_computed_torque_rejects_bad_gains():
     env = make_env()
     for kwargs in ({"natural_frequency": 0.0}, {"damping": -1.0},
                    {"natural_frequency": float("nan")}):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="natural_frequency|damping"):
             ComputedTorquePolicy.from_env(env, **kwargs)
 
 

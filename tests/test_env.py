@@ -331,9 +331,9 @@ def test_bad_action_rejected_and_state_untouched(bad):
 def test_bad_action_rejected_through_wrappers():
     env = gym.make("PKMTrack-v0")
     env.reset(seed=0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="action"):
         env.step(np.full(4, np.nan, dtype=np.float32))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="action"):
         env.step(np.zeros(5, dtype=np.float32))
     _, _, _, _, info = env.step(np.zeros(4, dtype=np.float32))
     assert info["step"] == 1

@@ -290,11 +290,11 @@ def test_lsu_model_validation(changes, field):
 
 
 def test_from_state_rejects_batches_and_bad_period():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="state"):
         LSUModel.from_state(ROBOT, np.zeros((2, 6)), 0.01, 0.0, 0.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="Ts"):
         LSUModel.from_state(ROBOT, np.zeros(6), 0.0, 0.0, 0.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="rho"):
         LSUModel.from_state(ROBOT, np.zeros(6), 0.01, -1.0, 0.0)
 
 
@@ -305,11 +305,11 @@ def test_discretize_rejects_bad_period(ts):
 
 
 def test_decomposition_rejects_unassemblable_or_non_finite_state():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="assembl|reach|workspace"):
         continuous_matrices(ROBOT, np.array([0.6, 0, 0, 0, 0, 0]))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="vel"):
         linear_like_decomposition(ROBOT, np.zeros(3), np.array([np.nan, 0.0, 0.0]))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="state"):
         continuous_matrices(ROBOT, np.zeros(5))
 
 

@@ -42,7 +42,7 @@ def bound(model):
 def test_bound_shape_cache_and_read_only(model, bound):
     assert bound.shape == (6,) and np.all(np.isfinite(bound)) and np.all(bound > 0)
     assert model_error_bound(model) is bound  # cached per (params, Ts, envelope)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         bound[0] = 1.0
     # A shorter period has a smaller one-step error (second order in Ts).
     shorter = model_error_bound(replace(model, Ts=model.Ts / 2))
@@ -274,5 +274,5 @@ def test_sound_policy_name_and_validation():
         MPCPolicy.from_env(env, filter="sound", estimate="set")
     with pytest.raises(ValueError, match="filter"):
         MPCPolicy.from_env(env, filter="Sound")
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="estimate"):
         MPCPolicy.from_env(env, filter="kalman-tuned", estimate="set")

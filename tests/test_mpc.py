@@ -140,7 +140,7 @@ def test_weights():
     np.testing.assert_array_equal(w.q_u, 1e-2 * np.eye(4))
     np.testing.assert_array_equal(w.q_du, 2.5e-5 * np.eye(4))
     assert (w.ny, w.nu) == (3, 4)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         w.q_u[0, 0] = 1.0
     with pytest.raises(ValueError, match="^q_yw "):
         MPCWeights(np.ones((3, 2)), np.eye(4), np.eye(4))

@@ -156,7 +156,7 @@ def test_bad_observation_raises(bad):
         obs = obs.copy()
         obs[5] = np.nan if bad == "nan" else np.inf
         bad = obs
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="observation"):
         policy.predict(bad)
 
 
@@ -181,14 +181,14 @@ def test_bad_observation_raises(bad):
 )
 def test_bad_constructor_arguments(kwargs):
     env = make_env()
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="|".join(kwargs)):
         MPCPolicy.from_env(env, **kwargs)
 
 
 def test_horizon_may_equal_the_preview_and_names_are_distinct():
     env = make_env(preview=6)
     MPCPolicy.from_env(env, N=6)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="N must be"):
         MPCPolicy.from_env(env, N=7)
     names = {MPCPolicy.from_env(make_env(), algorithm=a, estimate=e, selection=s).name
              for a, e, s in COMBOS}

@@ -438,9 +438,9 @@ def test_step_rejects_bad_period_and_substeps():
     for substeps in (0, -1, 1.5):
         with pytest.raises(ValueError, match="substeps"):
             ROBOT.step(state, np.zeros(4), 0.01, substeps=substeps)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="state"):
         ROBOT.step(np.zeros(5), np.zeros(4), 0.01)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="torque"):
         ROBOT.step(state, np.zeros(3), 0.01)
 
 
@@ -613,7 +613,7 @@ def test_invalid_parameters_name_the_field(changes, field):
 
 def test_scaled_masses_rejects_bad_factor():
     for factor in (0.0, -1.0, np.nan):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="factor"):
             P.scaled_masses(factor)
 
 
@@ -645,11 +645,11 @@ def test_non_finite_or_misshapen_pose_raises(bad):
         ROBOT.inverse_kinematics, ROBOT.mass_matrix, ROBOT.in_workspace, ROBOT.g,
         ROBOT.platform_points,
     ):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="pose"):
             fun(bad)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="vel"):
         ROBOT.f(np.zeros(3), bad)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="torque"):
         ROBOT.acceleration(np.zeros(3), np.zeros(3), [np.nan, 0.0, 0.0, 0.0])
 
 

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor  # noqa: E402
+from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-import pkm_env  # noqa: E402,F401  (registers the environments)
-from pkm_env.robot import RobotParams  # noqa: E402
-from pkm_env.sb3 import NativeVecEnv, make_sb3_vec_env  # noqa: E402
+import pkm_env  # noqa: F401  (registers the environments)
+from pkm_env.robot import RobotParams
+from pkm_env.sb3 import NativeVecEnv, make_sb3_vec_env
 
 
 def short_reference(n: int = 25) -> np.ndarray:

@@ -278,7 +278,7 @@ def test_outputs_are_all_or_nothing(tmp_path):
     good.write_text("old")
     blocker = tmp_path / "sub"
     blocker.write_text("a file where a directory is needed")
-    with pytest.raises(OSError):
+    with pytest.raises(FileExistsError):  # a file stands where the folder must go
         _write_all({good: "new", blocker / "table1.md": "new"})
     assert good.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sub", "table1.json"]

@@ -147,7 +147,7 @@ def test_frame_stack_hyperparameter_is_refused(tmp_path):
 
 
 def test_unknown_algorithm(tmp_path):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="algo"):
         train("dqn", ENV_ID, seed=0, timesteps=10, out=tmp_path, progress=False)
 
 

@@ -272,7 +272,7 @@ def test_vector_reset_options_apply_to_every_copy():
     np.testing.assert_allclose(obs[:, :3], np.tile([1e-3, 0.0, 0.0], (3, 1)), atol=1e-8)
     slc = vec.unwrapped.nominal_model.slices["reference_preview"]
     np.testing.assert_allclose(obs[:, slc], np.tile(ref[1:11].ravel(), (3, 1)), atol=1e-7)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="bogus|options"):
         vec.reset(seed=0, options={"bogus": 1})
 
 
