@@ -2,12 +2,16 @@
 bootstrap confidence intervals (Agarwal et al., "Deep RL at the edge of the statistical
 precipice", NeurIPS 2021).
 
-Scores are a matrix ``(runs, tasks)``.  rliable's convention, used by the leaderboard:
+Scores are a matrix ``(runs, tasks)``.  rliable's convention, used by the leaderboard: one
+track is one task, and a run's score on it is the mean over its evaluation episodes;
 
-* a learned agent — runs are its independent **training seeds**, tasks are the evaluation
-  episodes (one column per evaluation seed, the same seeds for every run);
-* a controller without training randomness — runs are the **noise seeds** of its episodes,
-  one task: ``scores[:, None]``.
+* a learned agent — runs are its independent **training seeds**;
+* a controller without training randomness — runs are the **noise seeds** of its
+  episodes (one episode each).
+
+On one track (one task, ``scores[:, None]`` or a 1-D array) the stratified bootstrap is the
+plain percentile bootstrap over the runs: the board's per-track intervals.  Over the tracks
+(the board's overall section) the runs are resampled within each track.
 
 The bootstrap resamples runs with replacement *independently within each task* (the
 stratified bootstrap), applies ``statistic`` to the resampled matrix and reports the

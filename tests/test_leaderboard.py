@@ -25,8 +25,9 @@ EPISODES = 2
 USER_SPEC = "tests.test_leaderboard:make_policy"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: Per-entry summary fields that do not depend on timing.
-DETERMINISTIC_SUMMARY = ("runs", "variants", "rmse_true_mm", "rmse_true_scaled",
-                         "rmse_true_scaled_ci", "rmse_true_scaled_per_variant", "score",
+DETERMINISTIC_SUMMARY = ("family", "episodes", "n", "unit", "variants", "rmse_true_mm",
+                         "rmse_true_scaled", "rmse_true_scaled_ci", "rmse_true_scaled_per_run",
+                         "rmse_true_scaled_per_variant", "score", "score_ci",
                          "rmse_measured_mm", "return_iqm", "return_iqm_ci", "return_mean",
                          "max_abs_u", "tv_u", "saturation", "failure_rate")
 
@@ -141,7 +142,7 @@ def test_json_structure(board):
     # The zero entry against a bare env loop (a different code path from run_episode).
     oracle = [zero_torque_oracle(seed0 + k) for k in range(EPISODES)]
     zero = paper["zero"]
-    assert zero["runs"] == EPISODES
+    assert zero["episodes"] == EPISODES
     np.testing.assert_allclose(zero["rmse_true_mm"],
                                1e3 * np.mean([o["rmse_true"] for o in oracle], axis=0),
                                rtol=1e-12)
@@ -152,20 +153,29 @@ def test_json_structure(board):
         [o["length"] for o in oracle]
     assert zero["max_abs_u"] == 0.0 and zero["tv_u"] == 0.0
     for name, s in paper.items():
-        assert s["runs"] == EPISODES and s["variants"] == [""], name
+        assert s["episodes"] == s["n"] == EPISODES and s["variants"] == [""], name
+        assert s["unit"] == "episode", name  # a controller's runs are its noise seeds
         assert len(s["rmse_true_mm"]) == 3 and len(s["rmse_measured_mm"]) == 3
         assert 0.0 <= s["failure_rate"] <= 1.0 and 0.0 <= s["saturation"] <= 1.0
         assert s["median_compute_us"] > 0
     assert paper["random"]["failure_rate"] == 1.0
     assert paper[REFERENCE]["failure_rate"] == 0.0
-    # D4RL-normalised score of the mean return: 0 = zero torque, 100 = the reference MPC.
-    returns = {e: np.mean([r["return"] for r in board["episodes"]["paper"][e]]) for e in paper}
-    assert paper["zero"]["score"] == 0.0 and paper[REFERENCE]["score"] == 100.0
-    assert paper["random"]["score"] == pytest.approx(
-        100 * (returns["random"] - returns["zero"])
-        / (returns[REFERENCE] - returns["zero"]), rel=1e-12)
-    assert board["score_anchors"] == {"paper": {"zero": returns["zero"],
-                                                "reference": returns[REFERENCE]}}
+    # The score of the ranking metric: 100 x the reference's scaled RMSE / the entry's.
+    scale = np.array([5e-3, 5e-3, 1e-2])  # the env's documented default error_scale
+    scaled = {e: np.mean([np.mean(np.array(r["rmse_true"]) / scale)
+                          for r in board["episodes"]["paper"][e]]) for e in paper}
+    assert paper[REFERENCE]["score"] == 100.0
+    for name, s in paper.items():
+        assert s["score"] == pytest.approx(100 * scaled[REFERENCE] / scaled[name], rel=1e-12)
+        lo, hi = s["rmse_true_scaled_ci"]
+        assert s["score_ci"] == pytest.approx([100 * scaled[REFERENCE] / hi,
+                                               100 * scaled[REFERENCE] / lo], rel=1e-12)
+    assert board["score_anchors"] == {"paper": {"entry": REFERENCE,
+                                                "rmse_true_scaled": paper[REFERENCE][
+                                                    "rmse_true_scaled"]}}
+    assert {e: s["family"] for e, s in paper.items()} == {"zero": "floor", "random": "floor",
+                                                          REFERENCE: "MPC"}
+    assert board["schema"] == leaderboard.SCHEMA == 2
     assert max(paper[REFERENCE]["rmse_true_mm"]) < 1.0
     meta = board["meta"]
     assert {"python", "numpy", "gymnasium", "pkm_track"} <= set(meta["versions"])
@@ -208,19 +218,52 @@ def test_episodes_section_matches_the_records(board, board_dir):
         assert s["return_iqm_ci"] == pytest.approx([min(returns), max(returns)], rel=1e-12)
 
 
+def markdown_sections(md: str) -> dict[str, list[list[str]]]:
+    """The ranked rows of every ``## `` section of a board's Markdown, as lists of cells."""
+    sections: dict[str, list[list[str]]] = {}
+    title = None
+    for line in md.splitlines():
+        if line.startswith("## "):
+            title = line[3:]
+            sections[title] = []
+        elif title and line.startswith("| ") and line.split("|")[1].strip().isdigit():
+            sections[title].append([c.strip() for c in line.strip("|").split("|")])
+    return sections
+
+
 def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
     md = (board_dir / "leaderboard.md").read_text()
-    rows = [line for line in md.splitlines() if line.startswith("| ") and
-            line.split("|")[1].strip().isdigit()]
-    names = [row.split("|")[2].strip() for row in rows]
-    ranks = [int(row.split("|")[1]) for row in rows]
+    rows = markdown_sections(md)["Track `paper`"]
+    names = [row[1] for row in rows]
+    ranks = [int(row[0]) for row in rows]
     paper = board["tracks"]["paper"]
     assert sorted(names) == sorted(ENTRIES)
     assert ranks == list(range(1, len(ENTRIES) + 1))
     means = [paper[n]["rmse_true_scaled"] for n in names]
     assert means == sorted(means)
     assert names[0] == REFERENCE
-    assert "## Track `paper`" in md
+    # The family column, the score falling with the rank, n shown.
+    header = next(line for line in md.splitlines()
+                  if line.startswith("| # | entry | family") and "score" in line)
+    columns = [c.strip() for c in header.strip("|").split("|")]
+    score, n = columns.index("score [95 % CI]"), columns.index("n")
+    assert [row[2] for row in rows] == [paper[name]["family"] for name in names]
+    scores = [float(row[score].split(" [")[0]) for row in rows]
+    assert scores == sorted(scores, reverse=True) and scores[0] == 100.0
+    assert [int(row[n]) for row in rows] == [EPISODES] * len(ENTRIES)
+    assert "*score* = 100 × (scaled RMSE of" in md
+
+
+def test_markdown_has_the_overall_section(board, board_dir):
+    md = (board_dir / "leaderboard.md").read_text()
+    rows = markdown_sections(md)["Overall (IQM of the score over tracks)"]
+    assert [row[1] for row in rows] == sorted(board["overall"],
+                                              key=lambda e: -board["overall"][e]["iqm"])
+    for row in rows:
+        summary = board["overall"][row[1]]
+        assert row[2] == summary["family"] and int(row[4]) == summary["n"] == EPISODES
+        assert row[3] == (f"{summary['iqm']:.1f} [{summary['iqm_ci'][0]:.1f}, "
+                          f"{summary['iqm_ci'][1]:.1f}]")
 
 
 # ----------------------------------------------------------------------------- --check
@@ -247,6 +290,39 @@ def test_check_fails_on_a_tampered_number(board_dir, agents_dir, tmp_path, capsy
     diff_lines = [line for line in out.splitlines() if first["job"] in line]
     assert len(diff_lines) == 1 and "return" in diff_lines[0]
     assert f"committed {first['return']}" in diff_lines[0]
+
+
+def test_check_of_a_board_of_an_older_schema_says_so_first(board_dir, agents_dir, tmp_path,
+                                                            capsys):
+    """A board written before schema 2 (no ``schema`` field, the D4RL score, no ``n``)
+    cannot agree with this version's summaries: --check says that first, still compares
+    its episodes, and lists the rest briefly instead of crashing."""
+    board = json.loads((board_dir / "leaderboard.json").read_text())
+    del board["schema"], board["overall"]
+    for s in board["tracks"]["paper"].values():
+        s["runs"] = s.pop("episodes")
+        for key in ("n", "unit", "family", "score_ci", "rmse_true_scaled_per_run"):
+            del s[key]
+    board["score_anchors"] = {"paper": {"zero": 90.0, "reference": 697.0}}
+    (tmp_path / "leaderboard.json").write_text(json.dumps(board))
+    shutil.copy(board_dir / "leaderboard.md", tmp_path)
+    code = leaderboard.main(["--out", str(tmp_path), "--agents", str(agents_dir), "--check",
+                             "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 1
+    lines = out.splitlines()
+    assert lines[0].startswith("--check FAILED")
+    assert lines[1].startswith("  schema: the committed board has no 'schema' field")
+    assert "tracks.paper.zero.n: recomputed, missing from the committed file" in out
+    assert all(len(line) < 400 for line in lines)
+    # An episode that differs is still found (and reported before any summary).
+    board["episodes"]["paper"]["zero"][0]["return"] += 1.0
+    (tmp_path / "leaderboard.json").write_text(json.dumps(board))
+    assert leaderboard.main(["--out", str(tmp_path), "--agents", str(agents_dir), "--check",
+                             "--no-progress"]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert "schema" in lines[1] and "zero/paper/run-20000: return committed" in lines[2]
+    assert len(lines) == 3
 
 
 def test_check_without_a_board_fails(tmp_path, agents_dir, capsys):
@@ -320,7 +396,8 @@ def test_policy_board_copies_the_reference_of_an_old_board_under_its_new_name(
     board = json.loads((out / "leaderboard.json").read_text())
     row = json.loads((old / "leaderboard.json").read_text())["tracks"]["paper"][OLD_REFERENCE]
     assert board["reference"] == {"paper": {REFERENCE: row}}
-    assert board["score_anchors"]["paper"]["reference"] == row["return_mean"]
+    assert board["score_anchors"]["paper"]["rmse_true_scaled"] == row["rmse_true_scaled"]
+    assert board["reference"]["paper"][REFERENCE]["score"] == 100.0
 
 
 # ----------------------------------------------------------------------------- user policy
@@ -331,7 +408,8 @@ def test_user_policy_is_ranked(tmp_path, agents_dir, board, monkeypatch):
     paper = result["tracks"]["paper"]
     user = f"user:{USER_SPEC}"
     assert set(paper) == {"zero", user}
-    assert paper[user]["runs"] == EPISODES
+    assert paper[user]["episodes"] == paper[user]["n"] == EPISODES
+    assert paper[user]["family"] == "user" and paper[user]["unit"] == "episode"
     assert paper[user]["variants"] == [leaderboard.user_digest(USER_SPEC)]
     # Zero torque is zero torque: the user's policy scores exactly like the built-in floor.
     for key in ("rmse_true_mm", "return_iqm", "failure_rate", "tv_u"):

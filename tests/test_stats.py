@@ -85,10 +85,10 @@ def test_one_task_agrees_with_scipy_bootstrap():
 
 
 def test_runs_are_the_unit_of_resampling():
-    """Issue 10 §4: with training seeds as runs and evaluation episodes as tasks, the spread
-    between seeds sets the interval (SAC's per-seed RMSEs 4.86 / 2.11 / 1.44 mm gave
-    [2.42, 3.19] in the issue); resampling episodes within fixed seeds (the transposed
-    matrix, today's unit) gives an interval that only reflects the episode noise."""
+    """With training seeds as runs the spread between seeds sets the interval; resampling
+    episodes within fixed seeds (the transposed matrix) gives an interval that only reflects
+    the episode noise.  (The board goes further and bootstraps the per-seed means, one task
+    per track: tests/test_board_stats.py.)"""
     rng = np.random.default_rng(0)
     seed_means = np.array([4.86, 2.11, 1.44])
     runs, tasks = 3, 20
@@ -118,8 +118,9 @@ def test_stratified_bootstrap_rejects_bad_arguments(kwargs, match):
 
 def test_issue_10_fixture_interval():
     """SAC's committed per-episode RMSEs (3 training seeds x 20 episodes): resampling seeds
-    within episodes gives the interval issue 10 reports for rliable's convention,
-    [2.42, 3.19]; the transposed (old) unit gave the committed [2.796, 2.809]."""
+    independently within each episode gives [2.42, 3.19]; the transposed unit gave the
+    committed [2.796, 2.809]; the board's unit now — one task, the per-seed means
+    resampled — spans the seeds' means, as wide as their spread."""
     import json
     from pathlib import Path
 
@@ -130,6 +131,8 @@ def test_issue_10_fixture_interval():
     assert lo == pytest.approx(2.42, abs=0.03) and hi == pytest.approx(3.19, abs=0.03)
     lo_t, hi_t = stratified_bootstrap(scores.T, np.mean, samples=20_000)
     assert lo_t == pytest.approx(2.796, abs=0.003) and hi_t == pytest.approx(2.809, abs=0.003)
+    seeds = scores.mean(axis=1)
+    assert stratified_bootstrap(seeds, np.mean) == (seeds.min(), seeds.max())
 
 
 @pytest.mark.parametrize("shape", [(20, 1), (3, 7), (1, 5)])

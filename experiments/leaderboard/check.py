@@ -3,7 +3,9 @@ Markdown, and list every difference.
 
 A board written before the naming grammar of :mod:`controllers.registry` holds the old
 entry names; they are aliases, so its episodes are recomputed with the same policies and
-compared under the names the board uses (nothing is renamed).
+compared under the names the board uses (nothing is renamed).  A board of an older
+:data:`~experiments.leaderboard.summary.SCHEMA` (other summaries, another score) fails with
+that said first; its episodes are still compared, which is what a regeneration reuses.
 """
 
 from __future__ import annotations
@@ -21,10 +23,18 @@ from experiments.leaderboard import records as episode_records
 from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin
 from experiments.leaderboard.records import DETERMINISTIC, EPISODE_FIELDS, EpisodeJob, _is_int
 from experiments.leaderboard.report import format_markdown
-from experiments.leaderboard.summary import add_scores, assemble
+from experiments.leaderboard.summary import SCHEMA, add_scores, assemble, score_anchors_of
 
 #: Differences ``--check`` prints (it counts all of them).
 MAX_DIFFS = 40
+#: Characters of a value a difference line shows (a whole section would bury the others).
+MAX_VALUE_CHARS = 120
+
+
+def _short(value) -> str:
+    """``repr(value)``, cut to :data:`MAX_VALUE_CHARS`."""
+    text = repr(value)
+    return text if len(text) <= MAX_VALUE_CHARS else text[:MAX_VALUE_CHARS - 3] + "..."
 
 
 def _compare(path: str, old, new, rtol: float, diffs: list[str]) -> None:
@@ -44,18 +54,36 @@ def _compare(path: str, old, new, rtol: float, diffs: list[str]) -> None:
         if not math.isclose(old, new, rel_tol=rtol, abs_tol=1e-12):
             diffs.append(f"{path}: committed {old} recomputed {new}")
     elif old != new or type(old) is not type(new):
-        diffs.append(f"{path}: committed {old!r} recomputed {new!r}")
+        diffs.append(f"{path}: committed {_short(old)} recomputed {_short(new)}")
 
 
 def _is_number(v) -> bool:
     return isinstance(v, int | float)
 
 
+def _around(line: str, at: int) -> str:
+    """The part of a long ``line`` around column ``at`` (where two lines first differ)."""
+    start = max(0, at - MAX_VALUE_CHARS // 3)
+    part = line[start:start + MAX_VALUE_CHARS]
+    return ("..." if start else "") + part + ("..." if start + MAX_VALUE_CHARS < len(line)
+                                              else "")
+
+
+def _first_difference(a: str, b: str) -> int:
+    return next((k for k, (x, y) in enumerate(zip(a, b, strict=False)) if x != y),
+                min(len(a), len(b)))
+
+
 def compare_markdown(old: str, new: str) -> list[str]:
-    """Lines of the committed Markdown ``old`` that differ from the recomputed ``new``."""
+    """Lines of the committed Markdown ``old`` that differ from the recomputed ``new`` (long
+    lines shown around their first difference)."""
     old_lines, new_lines = old.rstrip("\n").splitlines(), new.rstrip("\n").splitlines()
-    diffs = [f"leaderboard.md line {k}: committed {a!r} recomputed {b!r}"
-             for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1) if a != b]
+    diffs = []
+    for k, (a, b) in enumerate(zip(old_lines, new_lines, strict=False), 1):
+        if a != b:
+            at = _first_difference(a, b)
+            diffs.append(f"leaderboard.md line {k}: committed {_around(a, at)!r} recomputed "
+                         f"{_around(b, at)!r}")
     if len(old_lines) != len(new_lines):
         diffs.append(f"leaderboard.md: {len(old_lines)} lines committed, {len(new_lines)} "
                      "recomputed")
@@ -167,47 +195,75 @@ def _episode_diffs(jobs: list[EpisodeJob], stored: dict[str, dict], recomputed: 
     return diffs
 
 
-def check(committed: dict, committed_md: str | None, jobs: list[EpisodeJob],
-          records: dict[str, dict], rtol: float) -> list[str]:
-    """Differences between a committed board and its recomputation (empty if they agree).
+def schema_problem(committed: dict) -> str | None:
+    """Why the committed board's summaries cannot agree with this version's (its ``schema``
+    is not :data:`SCHEMA`), or None."""
+    schema = committed.get("schema")
+    if schema == SCHEMA:
+        return None
+    found = "no 'schema' field (schema 1)" if schema is None else f"schema {schema!r}"
+    return (f"schema: the committed board has {found}, this version writes schema {SCHEMA} "
+            "(intervals over runs with n, the score of the scaled RMSE, families, the "
+            "overall section): its summaries and Markdown cannot agree; its episodes are "
+            "compared below; regenerate it (python -m experiments.leaderboard --out results)")
 
-    ``jobs``/``records`` are the recomputed episodes (a subset of the board).  Fails on:
-    a recomputed episode that differs from (or is absent in) the committed ``episodes``;
-    any episode, entry or track the committed summaries imply but the file lacks; any
-    number of the summaries that differs from the summary recomputed from the episodes; any
-    line of ``leaderboard.md`` that differs from the Markdown of the recomputed board; no
-    episode recomputed.  (Once the recomputed episodes agree with the committed ones within
-    ``rtol``, the summaries are recomputed from the committed episodes, so that the
-    Markdown, which rounds, must agree character for character.)  A field of an episode
-    that is not recomputed and that no summary uses (``length``) is verified only by
-    recomputing it: ``--check-episodes`` up to ``episodes_per_seed`` recomputes everything.
-    """
-    if not jobs:
-        return ["no episode was recomputed: nothing checked"]
-    expected, diffs = committed_jobs(committed)
-    if not expected:
-        return diffs
-    stored = _stored_episodes(committed)
-    merged = _merge(expected, stored, diffs)
-    diffs += _episode_diffs(jobs, stored, records, rtol)
-    if diffs:
-        return diffs
-    try:
-        board = assemble(expected, merged)
-    except (KeyError, TypeError, ValueError) as exc:
-        return [f"the committed episodes cannot be summarised: {exc!r}"]
-    if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
-        board["reference"] = committed["reference"]
-    add_scores(board, committed.get("score_anchors"))
+
+def _summary_diffs(committed: dict, committed_md: str | None, board: dict,
+                   rtol: float) -> list[str]:
+    """Every summary number, anchor, overall row and Markdown line of the committed board
+    that differs from ``board``, recomputed from its episodes."""
+    diffs: list[str] = []
     _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
     _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
-    _compare("score_anchors", committed.get("score_anchors"), board["score_anchors"], rtol,
-             diffs)
+    for section in ("score_anchors", "overall"):
+        _compare(section, committed.get(section), board[section], rtol, diffs)
     if committed_md is None:
         diffs.append("leaderboard.md: missing")
     else:
         diffs += compare_markdown(committed_md, format_markdown(board))
     return diffs
+
+
+def check(committed: dict, committed_md: str | None, jobs: list[EpisodeJob],
+          records: dict[str, dict], rtol: float,
+          families: dict[str, str] | None = None) -> list[str]:
+    """Differences between a committed board and its recomputation (empty if they agree).
+
+    ``jobs``/``records`` are the recomputed episodes (a subset of the board); ``families``
+    the agents' families (from their runs' metadata; :func:`~experiments.leaderboard.
+    summary.assemble`).  Fails on: a board of another :data:`SCHEMA` (said first); a
+    recomputed episode that differs from (or is absent in) the committed ``episodes``;
+    any episode, entry or track the committed summaries imply but the file lacks; any
+    number of the summaries, anchors or overall section that differs from those recomputed
+    from the episodes; any line of ``leaderboard.md`` that differs from the Markdown of the
+    recomputed board; no episode recomputed.  (Once the recomputed episodes agree with the
+    committed ones within ``rtol``, the summaries are recomputed from the committed
+    episodes, so that the Markdown, which rounds, must agree character for character.)  A
+    field of an episode that is not recomputed and that no summary uses (``length``) is
+    verified only by recomputing it: ``--check-episodes`` up to ``episodes_per_seed``
+    recomputes everything.
+    """
+    if not jobs:
+        return ["no episode was recomputed: nothing checked"]
+    schema = schema_problem(committed)
+    expected, diffs = committed_jobs(committed)
+    if schema is not None:
+        diffs.insert(0, schema)
+    if not expected:
+        return diffs
+    stored = _stored_episodes(committed)
+    merged = _merge(expected, stored, diffs)
+    diffs += _episode_diffs(jobs, stored, records, rtol)
+    if len(diffs) > (schema is not None):
+        return diffs
+    try:
+        board = assemble(expected, merged, families)
+    except (KeyError, TypeError, ValueError) as exc:
+        return [*diffs, f"the committed episodes cannot be summarised: {exc!r}"]
+    if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
+        board["reference"] = committed["reference"]
+    add_scores(board, score_anchors_of(committed, list(committed["tracks"])))
+    return diffs + _summary_diffs(committed, committed_md, board, rtol)
 
 
 # ----------------------------------------------------------------------------- the driver
@@ -266,12 +322,14 @@ def _agent_run_problems(committed: dict, tracks: list[str], agent_dir: Path,
 
 
 def run_check(json_path: Path, *, tracks: list[str], entries: list[str] | None,
-              agent_dir: Path, agents: dict, check_episodes: int = 1, rtol: float = 1e-7,
-              progress: bool = True, **execution) -> int:
+              agent_dir: Path, agents: dict, families: dict[str, str] | None = None,
+              check_episodes: int = 1, rtol: float = 1e-7, progress: bool = True,
+              **execution) -> int:
     """``--check`` of the board at ``json_path`` (and the ``.md`` beside it): 0 if it
     agrees with its recomputation, else 1 after printing the differences.
 
-    ``entries`` are canonical names (None: every entry on the board); ``execution`` goes to
+    ``entries`` are canonical names (None: every entry on the board); ``families`` the
+    agents' (:func:`check`); ``execution`` goes to
     :func:`~experiments.leaderboard.records.run_jobs` (the backend options).
     """
     if not json_path.is_file():
@@ -297,7 +355,7 @@ def run_check(json_path: Path, *, tracks: list[str], entries: list[str] | None,
             except campaign.CampaignFailed as exc:
                 print(f"--check FAILED: {exc}", file=sys.stderr)
                 return 1
-    diffs = problems or check(committed, committed_md, jobs, recomputed, rtol)
+    diffs = problems or check(committed, committed_md, jobs, recomputed, rtol, families)
     if diffs:
         print(f"--check FAILED: {len(diffs)} difference(s) against {json_path}:")
         print("\n".join(f"  {d}" for d in diffs[:MAX_DIFFS]))

@@ -23,10 +23,11 @@ from experiments.leaderboard.entries import (
     BUILTIN,
     EPISODES,
     REFERENCE,
-    SCORE_ZERO,
     TRACKS,
     USER,
+    agent_summary,
     canonical,
+    describe_agent,
     description,
     discover_agents,
     find_entry,
@@ -61,6 +62,7 @@ class Settings:
     entries: list[str]  # canonical names of built-in entries, agent names
     entries_given: bool  # --entries was given (--check then recomputes only these)
     agents: dict[str, list[Path]]  # discover_agents(agent_dir)
+    agent_info: dict[str, dict]  # entries.agent_summary of each agent (family, description)
     policies: list[str]  # --policy specs
     options: str  # their keyword arguments as canonical JSON ("" for none)
     episodes: int
@@ -211,6 +213,8 @@ def parse(argv=None) -> Settings:
         if path.exists() and not path.is_dir():
             parser.error(f"--{name} {path} exists and is not a directory")
     agents = discover_agents(args.agents)
+    # Read every agent's metadata now: runs of one folder that disagree fail here.
+    agent_info = {name: agent_summary(name, runs) for name, runs in agents.items()}
     entries = _entries(parser, args, agents)
     for spec in args.policy:
         _validate_policy_spec(parser, spec)
@@ -226,6 +230,7 @@ def parse(argv=None) -> Settings:
             load_user_policy(spec, env, json.loads(options) if options else None)
     return Settings(out=args.out, agent_dir=args.agents, tracks=tracks, entries=entries,
                     entries_given=args.entries is not None, agents=agents,
+                    agent_info=agent_info,
                     policies=list(args.policy), options=options, episodes=args.episodes,
                     committed=args.committed, check=args.check,
                     check_episodes=args.check_episodes, rtol=args.rtol, fresh=args.fresh,
@@ -281,20 +286,35 @@ def _committed_reference(committed: dict, tracks: list[str], entries: list[str])
     return rows
 
 
+def families(settings: Settings) -> dict[str, str]:
+    """The family of every agent of the board, from its runs' metadata."""
+    return {name: info["family"] for name, info in settings.agent_info.items()}
+
+
+def _description(settings: Settings, entry: str) -> str:
+    """One line on an entry; an agent's from its runs' metadata (read once, in parse)."""
+    if entry in settings.agent_info:
+        return describe_agent(entry, settings.agent_info[entry])
+    return description(entry)
+
+
 def _board(settings: Settings, jobs: list[EpisodeJob], records: dict[str, dict],
            wall_time: float) -> dict:
     """The board of the records, with its metadata, the reference row of a ``--policy``
     board and the scores."""
-    board = assemble(jobs, records)
+    board = assemble(jobs, records, families(settings))
     # The committed board gives a --policy board its reference row, and any board without
-    # both score anchors on it the anchors of its scores.
-    committed = {} if {SCORE_ZERO, REFERENCE} <= set(settings.entries) else _read_committed(
-        settings.committed)
+    # the reference on it the anchors of its scores.
+    committed = {} if REFERENCE in settings.entries else _read_committed(settings.committed)
     users = {j.entry: {"spec": j.entry.removeprefix(USER), "options": j.options,
                        "digest": j.variant} for j in jobs if j.entry.startswith(USER)}
     board["meta"] = {**metadata(), "episodes_per_seed": settings.episodes,
                      "wall_time_s": wall_time,
-                     "descriptions": {e: description(e) for e in settings.entries}}
+                     "descriptions": {e: _description(settings, e)
+                                      for e in settings.entries}}
+    agents = {e: settings.agent_info[e] for e in settings.entries if e in settings.agent_info}
+    if agents:
+        board["meta"]["agents"] = agents
     if users:
         board["meta"]["user_policies"] = users
         reference = _committed_reference(committed, settings.tracks, settings.entries)
@@ -312,6 +332,7 @@ def main(argv=None) -> int:
         return run_check(settings.out / "leaderboard.json", tracks=settings.tracks,
                          entries=settings.entries if settings.entries_given else None,
                          agent_dir=settings.agent_dir, agents=settings.agents,
+                         families=families(settings),
                          check_episodes=settings.check_episodes, rtol=settings.rtol,
                          progress=settings.progress, **settings.execution)
     jobs = build_jobs(settings.entries, settings.tracks, settings.episodes, settings.agents,

@@ -22,14 +22,26 @@ TRACKS = {
 }
 #: Episodes per track and seed of a full board.
 EPISODES = 20
-#: Algorithms of the committed agents (folders of ``--agents``) and their labels.
+#: Labels of the committed agents of the first campaign (folders of ``--agents``); any other
+#: folder is described from its runs' metadata alone (:func:`description`).
 AGENT_NAMES = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "residual": "residual SAC on MPC"}
 
-#: The anchors of the normalised score (D4RL's convention): 0 = this entry's mean return ...
-SCORE_ZERO = "zero"
-#: ... and 100 = the reference policy's (``MPCPolicy``'s defaults), which a ``--policy`` board
-#: shows beside the user's entry.
+#: The reference policy (``MPCPolicy``'s defaults): score 100 on every track, the row a
+#: ``--policy`` board shows beside the user's entry.
 REFERENCE = "mpc-incremental-set-point"
+
+#: The labels of the registry's families on the board (Markdown, figure legend); the learned
+#: families (``controllers.registry.FAMILIES``) keep their names.
+FAMILY_LABELS = {"mpc": "MPC", "classical": "classical", "floor": "floor"}
+#: The family of a user's ``--policy`` entry.
+USER_FAMILY = "user"
+#: Every family a board can show, in the legend's order.
+FAMILY_ORDER = ("MPC", "classical", "floor", "model-free RL", "RL with memory",
+                "RL with estimator", "residual RL", USER_FAMILY)
+#: ``algo`` of the agents that learn a correction of an MPC (``experiments.train``).
+RESIDUAL_ALGOS = ("residual", "residual_ref")
+#: ``algo`` of the agents with a recurrent policy.
+MEMORY_ALGOS = ("ppo_lstm",)
 
 #: Built-in entries, the registry's: canonical name -> (description, factory(env, seed)).
 #: Old names are aliases (:func:`canonical`); this view holds the canonical names only.
@@ -66,29 +78,128 @@ def find_entry(rows, entry: str) -> str | None:
     return next((name for name in rows if same_entry(name, entry)), None)
 
 
-def description(entry: str) -> str:
-    """One line on an entry: the registry's description, an agent's label, or the name."""
-    if is_builtin(entry):
-        return BUILTIN[canonical(entry)][0]
-    return AGENT_NAMES.get(entry, entry)
+def _run_folders(folder: Path) -> list[Path]:
+    """The run directories of one agent folder: ``<env>_<n>`` (RL Zoo's layout,
+    ``experiments.train``) or ``seed<k>`` (earlier runs); hidden folders (a training run's
+    staging folder) and files are not runs."""
+    return sorted(p for p in folder.glob("[!.]*") if p.is_dir() and (
+        re.fullmatch(r"seed\d+", p.name) or re.fullmatch(r".+_\d+", p.name)))
 
 
 def discover_agents(agent_dir: Path) -> dict[str, list[Path]]:
-    """Committed agents by algorithm: run directories ``<agent_dir>/<algo>/<env>_<n>/`` (RL
-    Zoo's layout, ``experiments.train``) or ``<agent_dir>/<algo>/seed<k>/`` (earlier runs).
+    """Committed agents by entry name: every sub-folder ``<agent_dir>/<name>/`` that holds run
+    directories (:func:`_run_folders`), whatever its name (``ppo``, ``ppo-filtered``,
+    ``tqc-filtered``, ``residual-ref``, ...); the entry is named after the folder.
 
-    Raises ``ValueError`` if ``<agent_dir>/<algo>`` is itself a run (copied one level too
-    high), which would otherwise be silently left out."""
+    Raises ``ValueError`` if a folder is itself a run (copied one level too high), which would
+    otherwise be silently left out, or if its name is that of a built-in entry (or an old
+    name of one), which the agent would shadow."""
     found: dict[str, list[Path]] = {}
-    for algo in AGENT_NAMES:
-        if (agent_dir / algo / "metadata.json").is_file() or any((agent_dir / algo).glob("*.zip")):
-            raise ValueError(f"{agent_dir / algo} holds a run's files itself: a run goes in a "
-                             f"folder of its own, {agent_dir / algo}/<env>_<seed + 1>/")
-        runs = sorted(p for p in (agent_dir / algo).glob("[!.]*") if p.is_dir() and (
-            re.fullmatch(r"seed\d+", p.name) or re.fullmatch(r".+_\d+", p.name)))
-        if runs:
-            found[algo] = runs
+    folders = sorted(p for p in Path(agent_dir).glob("[!.]*") if p.is_dir())
+    for folder in folders:
+        if (folder / "metadata.json").is_file() or any(folder.glob("*.zip")):
+            raise ValueError(f"{folder} holds a run's files itself: a run goes in a "
+                             f"folder of its own, {folder}/<env>_<seed + 1>/")
+        runs = _run_folders(folder)
+        if not runs:
+            continue
+        if is_builtin(folder.name) or folder.name.startswith(USER):
+            raise ValueError(f"agent folder {folder}: {folder.name!r} is the name of a "
+                             "built-in entry; rename the folder")
+        found[folder.name] = runs
     return found
+
+
+def run_metadata(run: Path) -> dict:
+    """``metadata.json`` of an agent run, or ``{}`` if it has none or it is unreadable (a run
+    of an earlier layout, or a folder being trained into: described by its name alone)."""
+    try:
+        meta = json.loads((Path(run) / "metadata.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def agent_family(meta: dict) -> str:
+    """The family of an agent run from its metadata (``experiments.train``): a learned
+    correction of an MPC is *residual RL*, a recurrent policy *RL with memory*, a policy on
+    the filter's estimate *RL with estimator*, any other *model-free RL*."""
+    if meta.get("algo") in RESIDUAL_ALGOS:
+        return "residual RL"
+    if meta.get("algo") in MEMORY_ALGOS:
+        return "RL with memory"
+    if meta.get("observation") == "filtered":
+        return "RL with estimator"
+    return "model-free RL"
+
+
+def agent_summary(name: str, runs: list[Path]) -> dict:
+    """What the runs of one agent folder are: ``{"algo", "observation", "timesteps", "seeds",
+    "family"}`` from their metadata.  A folder without metadata is read by its name
+    (``AGENT_NAMES``' folders: ``residual`` is residual RL).
+
+    Raises ``ValueError`` if the runs disagree on ``algo`` or ``observation``: one row of the
+    board aggregates the training seeds of one configuration."""
+    metas = [run_metadata(run) for run in runs]
+    fallback = name if name in AGENT_NAMES else None
+    algos = {m.get("algo", fallback) for m in metas}
+    observations = {m.get("observation") for m in metas}
+    if len(algos) > 1 or len(observations) > 1:
+        raise ValueError(f"agent folder {name!r}: its runs differ in algo "
+                         f"{sorted(map(str, algos))} or observation "
+                         f"{sorted(map(str, observations))}; one folder holds the training "
+                         "seeds of one configuration")
+    (algo,), (observation,) = algos, observations
+    return {"algo": algo, "observation": observation,
+            "timesteps": sorted({m["timesteps"] for m in metas if "timesteps" in m}),
+            "seeds": len(runs), "family": agent_family({"algo": algo,
+                                                        "observation": observation})}
+
+
+def _steps(n: int) -> str:
+    """A step budget in the README's notation: 2e6, 3e5, 1.5e5 (exact below 1000)."""
+    if n < 1000:
+        return str(n)
+    mantissa, exponent = f"{n:.2e}".split("e")
+    return f"{float(mantissa):g}e{int(exponent)}"
+
+
+def describe_agent(name: str, info: dict) -> str:
+    """One line on an agent from :func:`agent_summary`, e.g. ``PPO (ppo, tracking_error
+    observation, 2e6 steps × 3 seeds)``."""
+    parts = [info["algo"] or "unknown algo"]
+    if info["observation"]:
+        parts.append(f"{info['observation']} observation")
+    steps = "/".join(_steps(n) for n in info["timesteps"]) or "?"
+    seeds = info["seeds"]
+    parts.append(f"{steps} steps × {seeds} seed{'s' if seeds != 1 else ''}")
+    return f"{AGENT_NAMES.get(name, name)} ({', '.join(parts)})"
+
+
+def description(entry: str, agents: dict[str, list[Path]] | None = None) -> str:
+    """One line on an entry: the registry's description, an agent's from its runs' metadata
+    (``agents``: :func:`discover_agents`), or the name."""
+    if is_builtin(entry):
+        return BUILTIN[canonical(entry)][0]
+    if agents and entry in agents:
+        return describe_agent(entry, agent_summary(entry, agents[entry]))
+    return AGENT_NAMES.get(entry, entry)
+
+
+def family_of(entry: str, agents: dict[str, list[Path]] | None = None) -> str:
+    """The family label of an entry (one of :data:`FAMILY_ORDER`): a built-in entry's from the
+    registry (:data:`FAMILY_LABELS`), a user's ``--policy`` is ``user``, an agent's from its
+    runs' metadata (``agents``: :func:`discover_agents`); an agent not in ``agents`` (a board
+    read without its run folders) is taken for a model-free one unless its name says
+    residual."""
+    if is_builtin(entry):
+        family = registry.spec(entry).family
+        return FAMILY_LABELS.get(family, family)
+    if entry.startswith(USER):
+        return USER_FAMILY
+    if agents and entry in agents:
+        return agent_summary(entry, agents[entry])["family"]
+    return agent_family({"algo": entry if entry in AGENT_NAMES else None})
 
 
 def agent_digest(run_dir: Path) -> str:

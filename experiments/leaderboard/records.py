@@ -20,7 +20,13 @@ import pkm_env  # noqa: F401  (registers the environments)
 from experiments import campaign
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_text_atomic
-from experiments.leaderboard.entries import AGENT_NAMES, TRACKS, USER, agent_digest, make_policy
+from experiments.leaderboard.entries import (
+    TRACKS,
+    USER,
+    agent_digest,
+    is_builtin,
+    make_policy,
+)
 from experiments.threads import one_thread_default
 
 
@@ -259,7 +265,9 @@ def forget_retrained_agents(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: P
     records without one (older boards) count as stale too.
     """
     forgotten = []
-    for entry, variant in sorted({(j.entry, j.variant) for j in jobs if j.entry in AGENT_NAMES}):
+    agent_runs = {(j.entry, j.variant) for j in jobs
+                  if not is_builtin(j.entry) and not j.entry.startswith(USER)}
+    for entry, variant in sorted(agent_runs):
         digest = agent_digest(agent_dir / entry / variant)
         stamp = runs_dir / entry / f"{variant}.digest"
         if stamp.is_file() and stamp.read_text().strip() == digest:

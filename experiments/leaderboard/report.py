@@ -1,5 +1,6 @@
-"""The board as Markdown (one table per track, sorted by the mean true RMSE) and as a figure;
-writing ``leaderboard.json``, ``.md`` and ``.png`` together."""
+"""The board as Markdown (the overall aggregate, then one table per track, ranked by the
+scaled true RMSE, whose score says the same) and as a figure; writing ``leaderboard.json``,
+``.md`` and ``.png`` together."""
 
 from __future__ import annotations
 
@@ -9,24 +10,27 @@ from pathlib import Path
 
 import numpy as np
 
-from controllers import registry
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.entries import (
-    AGENT_NAMES,
+    FAMILY_ORDER,
     REFERENCE,
-    SCORE_ZERO,
     TRACKS,
-    USER,
-    canonical,
+    family_of,
     find_entry,
-    is_builtin,
 )
-from experiments.leaderboard.summary import COMMITTED, ERROR_SCALE, rows_of, tracks_of
+from experiments.leaderboard.summary import (
+    COMMITTED,
+    ERROR_SCALE,
+    rank_order,
+    rows_of,
+    tracks_of,
+)
 
-#: The table's columns, after the rank and the entry.
-_COLUMNS = ("true RMSE x, y, φ", "scaled [95 % CI]", "per seed", "score", "measured RMSE x, y, φ",
-            "return IQM [95 % CI]", "max abs(u)", "TV(u)", "saturation", "in box", "failures",
-            "compute [µs]", "runs")
+#: The table's columns, after the rank and the entry (the scaled RMSE stays the first number:
+#: the rank's metric).
+_COLUMNS = ("family", "scaled [95 % CI]", "score [95 % CI]", "n", "per seed",
+            "true RMSE x, y, φ", "measured RMSE x, y, φ", "return IQM [95 % CI]", "max abs(u)",
+            "TV(u)", "saturation", "in box", "failures", "compute [µs]", "episodes")
 
 
 def reference_label(board: dict) -> str:
@@ -42,39 +46,53 @@ def reference_label(board: dict) -> str:
 
 def _legend(board: dict) -> list[str]:
     """The paragraph under the title: what every column means."""
+    ref = reference_label(board)
     return [
-        "Produced by `python -m experiments.leaderboard`.  True-output RMSE per axis "
-        "(mm, mm, mrad); *scaled* = the mean over the axes of RMSE / error_scale "
+        "Produced by `python -m experiments.leaderboard`.  Rows are ranked by the *scaled* "
+        "true RMSE, the mean over the axes of RMSE / error_scale "
         f"(error_scale = {', '.join(f'{1e3 * s:g}' for s in ERROR_SCALE)} mm, mm, mrad, "
-        "the env's reward scale), with a 95 % stratified-bootstrap interval (rliable's "
-        "convention: resampling training seeds for agents, noise seeds for "
-        "controllers); per seed = the scaled RMSE of each training seed of an agent; "
-        f"score = 100 (R - R_zero) / (R_ref - R_zero) of the mean return R (D4RL's "
-        f"normalisation: 0 = `{SCORE_ZERO}`, 100 = `{reference_label(board)}`); "
-        "measured RMSE is paper eq. (40); return IQM with its 95 % interval; max |u| and "
-        "TV(u) in N·m; saturation = share of steps with a drive at its limit; in box = share "
-        "of steps with the whole true state inside the filter's box (MPC entries; "
-        "privileged evaluation, `experiments.containment`; for a Kalman filter the box of "
-        "the uniform density with its variances).", ""]
+        "the env's reward scale); *score* = 100 × (scaled RMSE of "
+        f"`{ref}` on the track) / (the entry's scaled RMSE): 100 = `{ref}`, higher is "
+        "better, the same order as the rank.  Intervals are 95 % percentile-bootstrap "
+        "intervals over *n* runs, rliable's unit: an agent's runs are its training seeds "
+        "(each scored by the mean over its evaluation episodes; per seed = those means), a "
+        "controller's are its noise seeds (one episode each); the score's interval is the "
+        "RMSE's, mapped.  *Overall* = the IQM over runs × tracks of the per-run scores, with "
+        "rliable's stratified bootstrap (runs resampled within each track), for the entries "
+        "on every track.  True RMSE per axis in mm, mm, mrad; measured RMSE is paper "
+        "eq. (40); return IQM = the IQM of the runs' mean returns; max |u| and TV(u) in N·m; "
+        "saturation = share of steps with a drive at its limit; in box = share of steps with "
+        "the whole true state inside the filter's box (MPC entries; privileged evaluation, "
+        "`experiments.containment`; for a Kalman filter the box of the uniform density with "
+        "its variances); episodes = evaluation episodes summarised.", ""]
+
+
+def _fmt_ci(value, ci, digits: int) -> str:
+    """``value [lo, hi]`` with ``digits`` decimals, ``–`` for a missing value or bound."""
+    if value is None:
+        return "–"
+    if not ci or None in ci:
+        return f"{value:.{digits}f}"
+    return f"{value:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
 def _row(rank: int, name: str, s: dict) -> str:
-    """One line of a track's table."""
-    lo, hi = s["rmse_true_scaled_ci"]
-    rlo, rhi = s["return_iqm_ci"]
+    """One line of a track's table (a row copied from an older board may lack fields)."""
     per_seed = s.get("rmse_true_scaled_per_variant", {})
     seeds = " / ".join(f"{v:.4f}" for v in per_seed.values()) if len(per_seed) > 1 else "–"
-    score = "–" if s.get("score") is None else f"{s['score']:.1f}"
     box = s.get("containment")
     in_box = "–" if box is None else f"{100 * box[-1]:.1f} %"
-    return (
-        f"| {rank} | {name} | {_fmt3(s['rmse_true_mm'])} | "
-        f"{s['rmse_true_scaled']:.4f} [{lo:.4f}, {hi:.4f}] | {seeds} | {score} | "
-        f"{_fmt3(s['rmse_measured_mm'])} | {s['return_iqm']:.1f} [{rlo:.1f}, {rhi:.1f}] | "
-        f"{s['max_abs_u']:.3g} | {s['tv_u']:.3g} | {100 * s['saturation']:.0f} % | "
-        f"{in_box} | "
-        f"{100 * s['failure_rate']:.0f} % | {s['median_compute_us']:.0f} | {s['runs']} |"
-    )
+    cells = [
+        str(rank), name, s.get("family") or family(name),
+        _fmt_ci(s["rmse_true_scaled"], s["rmse_true_scaled_ci"], 4),
+        _fmt_ci(s.get("score"), s.get("score_ci"), 1), str(s.get("n", "–")), seeds,
+        _fmt3(s["rmse_true_mm"]), _fmt3(s["rmse_measured_mm"]),
+        _fmt_ci(s["return_iqm"], s["return_iqm_ci"], 1), f"{s['max_abs_u']:.3g}",
+        f"{s['tv_u']:.3g}", f"{100 * s['saturation']:.0f} %", in_box,
+        f"{100 * s['failure_rate']:.0f} %", f"{s['median_compute_us']:.0f}",
+        str(s.get("episodes", s.get("runs", "–"))),
+    ]
+    return "| " + " | ".join(cells) + " |"
 
 
 def _track_table(board: dict, track: str) -> list[str]:
@@ -86,17 +104,34 @@ def _track_table(board: dict, track: str) -> list[str]:
              f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
              "| # | entry | " + " | ".join(_COLUMNS) + " |",
              "|---" * (len(_COLUMNS) + 2) + "|"]
-    order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))
-    lines += [_row(rank, name, entries[name]) for rank, name in enumerate(order, 1)]
+    lines += [_row(rank, name, entries[name])
+              for rank, name in enumerate(rank_order(entries), 1)]
+    return [*lines, ""]
+
+
+def _overall_table(board: dict) -> list[str]:
+    """The overall section: per entry on every track, the IQM of its per-run scores."""
+    rows = board.get("overall") or {}
+    if not rows:
+        return []
+    tracks = ", ".join(f"`{t}`" for t in tracks_of(board))
+    lines = ["## Overall (IQM of the score over tracks)", "",
+             f"Tracks {tracks}; n = runs per track.", "",
+             "| # | entry | family | IQM [95 % CI] | n |", "|---|---|---|---|---|"]
+    order = sorted(rows, key=lambda e: (-rows[e]["iqm"], e))
+    lines += [f"| {rank} | {name} | {rows[name]['family'] or family(name)} | "
+              f"{_fmt_ci(rows[name]['iqm'], rows[name]['iqm_ci'], 1)} | {rows[name]['n']} |"
+              for rank, name in enumerate(order, 1)]
     return [*lines, ""]
 
 
 def format_markdown(board: dict) -> str:
-    """``leaderboard.md``: the legend, then one table per track."""
+    """``leaderboard.md``: the legend, the overall table, then one table per track."""
     lines = ["# PKMTrack leaderboard", "", *_legend(board)]
     if board.get("reference"):
         lines += [f"Rows marked *{COMMITTED}* are copied from the committed board, not "
                   "recomputed.", ""]
+    lines += _overall_table(board)
     for track in tracks_of(board):
         lines += _track_table(board, track)
     return "\n".join(lines)
@@ -106,31 +141,28 @@ def _fmt3(v) -> str:
     return ", ".join(f"{x:.3f}" for x in v)
 
 
-#: Colours of the figure, one per family of entries.
-FAMILIES = {"set-filter MPC": "C0", "Kalman MPC": "C1", "classical": "C2", "learned": "C3",
-            "trivial": "0.5", "user": "C4"}
-#: The figure's family of each registry family (:data:`controllers.registry.FAMILIES`).
-_FIGURE_FAMILY = {"classical": "classical", "floor": "trivial"}
+#: Colours of the figure, one per family of entries (:data:`~experiments.leaderboard.
+#: entries.FAMILY_ORDER`).
+FAMILIES = dict(zip(FAMILY_ORDER, ("C0", "C2", "0.5", "C3", "C1", "C5", "C4", "C6"),
+                    strict=True))
 
 
 def family(entry: str) -> str:
-    """The family of an entry in the figure (a key of :data:`FAMILIES`)."""
-    entry = entry.removesuffix(f" {COMMITTED}")
-    if entry.startswith(USER):
-        return "user"
-    if entry in AGENT_NAMES:
-        return "learned"
-    if is_builtin(entry):
-        kind = registry.spec(entry).family
-        if kind == "mpc":
-            return "Kalman MPC" if "kalman" in canonical(entry) else "set-filter MPC"
-        return _FIGURE_FAMILY.get(kind, "learned")
-    return "classical"
+    """The family label of an entry by its name (a key of :data:`FAMILIES`); a summary's
+    ``family`` field, read from an agent's metadata, takes precedence where present."""
+    return family_of(entry.removesuffix(f" {COMMITTED}"))
+
+
+def _family_of_row(name: str, summary: dict) -> str:
+    """A row's family in the figure: the summary's, else by name; an unknown one (a newer
+    board) is drawn as ``user``'s."""
+    fam = summary.get("family") or family(name)
+    return fam if fam in FAMILIES else FAMILY_ORDER[-1]
 
 
 def plot(board: dict):
-    """The board as a matplotlib figure (one panel per track, one colour per family, the
-    95 % intervals as bars); the caller saves it."""
+    """The board as a matplotlib figure (one panel per track, rows in rank order, one colour
+    per family with a legend, the 95 % intervals as bars); the caller saves it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,18 +175,18 @@ def plot(board: dict):
     handles: dict = {}
     for ax, track in zip(axes[0], tracks, strict=True):
         entries = rows_of(board, track)
-        order = sorted(entries, key=lambda e: (entries[e]["rmse_true_scaled"], e))[::-1]
+        order = rank_order(entries)[::-1]
         means = np.array([entries[e]["rmse_true_scaled"] for e in order])
         ci = np.array([entries[e]["rmse_true_scaled_ci"] for e in order])
         y = np.arange(len(order))
         for k, name in enumerate(order):
-            fam = family(name)
+            fam = _family_of_row(name, entries[name])
             handles[fam] = ax.errorbar(
                 means[k], y[k], xerr=[[means[k] - ci[k, 0]], [ci[k, 1] - means[k]]], fmt="o",
                 capsize=3, color=FAMILIES[fam])
         ax.set_yticks(y, order, fontsize=8)
         ax.set_xscale("log")
-        ax.set_xlabel("mean over axes of true RMSE / error_scale (log)")
+        ax.set_xlabel("scaled true RMSE: mean over axes of RMSE / error_scale (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
     names = [f for f in FAMILIES if f in handles]

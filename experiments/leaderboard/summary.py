@@ -1,11 +1,26 @@
 """Statistics of the board: one summary per entry and track from its episodes (intervals
-over the right unit), the normalised score, and the board itself from the records."""
+over the right unit), the score, the overall aggregate over tracks, and the board itself
+from the records.
+
+The unit of every interval is the *run*, rliable's unit: one track is one task, and a run's
+score on it is the mean over its evaluation episodes.  A learned entry's runs are its
+training seeds (a percentile bootstrap over the per-run means: the spread between seeds sets
+the interval); a controller has no training randomness, its runs are the noise seeds of its
+episodes (one episode each).
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from experiments.leaderboard.entries import REFERENCE, SCORE_ZERO, TRACKS, find_entry
+from experiments.leaderboard.entries import (
+    REFERENCE,
+    TRACKS,
+    USER,
+    family_of,
+    find_entry,
+    is_builtin,
+)
 from experiments.leaderboard.records import EPISODE_FIELDS, EpisodeJob
 from experiments.stats import iqm, stratified_bootstrap
 from pkm_env import DEFAULT_ERROR_SCALE
@@ -16,59 +31,79 @@ from pkm_env import DEFAULT_ERROR_SCALE
 ERROR_SCALE = DEFAULT_ERROR_SCALE
 #: Suffix of the reference rows a ``--policy`` board copies from the committed board.
 COMMITTED = "(committed)"
+#: Version of the board's JSON.  1 (no ``schema`` field): intervals over episodes within
+#: seeds, the D4RL score of the return.  2: intervals over runs with their ``n``, the score
+#: of the scaled RMSE, families, the ``overall`` section.
+SCHEMA = 2
+#: ``unit`` of a summary: what its ``n`` counts and its intervals resample.
+RUN_UNITS = {True: "training run", False: "episode"}
 
 
-def score_matrix(episodes: list[dict], values) -> np.ndarray:
-    """Scores in rliable's (runs, tasks) layout for :func:`experiments.stats.
-    stratified_bootstrap`.
+def run_matrix(episodes: list[dict], values, learned: bool) -> np.ndarray:
+    """``values`` (``values[i]`` of ``episodes[i]``) as a (runs, episodes per run) matrix.
 
-    ``values[i]`` belongs to ``episodes[i]``.  An entry with one variant (a controller: its
-    randomness is the measurement noise) gives ``(episodes, 1)`` — runs are the noise seeds.
-    An entry with several variants (an agent's training seeds) gives ``(variants, seeds)`` —
-    runs are training seeds, the evaluation episodes (shared seeds) are the tasks; every
-    variant must have been evaluated on the same seeds.
+    ``learned``: runs are the variants (an agent's training seeds, sorted), columns their
+    evaluation seeds (sorted; every variant must have been evaluated on the same seeds).
+    Otherwise (a controller, a user's policy) every episode is a run: ``(episodes, 1)``,
+    sorted by seed.
     """
+    if not learned:
+        order = sorted(range(len(episodes)),
+                       key=lambda i: (episodes[i]["seed"], episodes[i]["variant"]))
+        return np.asarray(values, dtype=float)[order][:, None]
     by_variant: dict[str, dict[int, float]] = {}
     for ep, v in zip(episodes, values, strict=True):
         by_variant.setdefault(ep["variant"], {})[ep["seed"]] = v
-    if len(by_variant) == 1:
-        (cells,) = by_variant.values()
-        return np.array([cells[k] for k in sorted(cells)])[:, None]
     seeds = sorted(next(iter(by_variant.values())))
     for variant, cells in by_variant.items():
         if sorted(cells) != seeds:
-            raise ValueError(f"variant {variant!r} was evaluated on seeds {sorted(cells)}, "
-                             f"the others on {seeds}: no (runs, tasks) matrix")
-    return np.array([[by_variant[v][k] for k in seeds] for v in sorted(by_variant)])
+            raise ValueError(f"episodes: variant {variant!r} was evaluated on seeds "
+                             f"{sorted(cells)}, the others on {seeds}: no (runs, episodes) "
+                             "matrix")
+    return np.array([[by_variant[v][k] for k in seeds] for v in sorted(by_variant)],
+                    dtype=float)
 
 
-def summarize(episodes: list[dict]) -> dict:
+def run_means(episodes: list[dict], values, learned: bool) -> np.ndarray:
+    """(runs,) score of each run: the mean of ``values`` over its episodes
+    (:func:`run_matrix`)."""
+    return run_matrix(episodes, values, learned).mean(axis=1)
+
+
+def summarize(episodes: list[dict], *, family: str | None = None,
+              learned: bool | None = None) -> dict:
     """Aggregate one entry on one track from its episodes (``EPISODE_FIELDS`` suffice).
 
-    Intervals are 95 % stratified-bootstrap intervals over the right unit (see
-    :func:`score_matrix`): training seeds for agents, noise seeds for controllers.
+    ``learned``: whether the variants are training runs (None: if there are several).
+    The 95 % intervals are percentile bootstraps over the runs (:func:`run_means`) — of the
+    mean scaled RMSE and of the IQM of the per-run mean returns; ``n`` is the number of runs
+    they resample, ``unit`` what a run is.
     """
     if not episodes:
-        raise ValueError("summarize: no episodes")
+        raise ValueError("episodes: none to summarize")
+    variants = sorted({r["variant"] for r in episodes})
+    learned = len(variants) > 1 if learned is None else bool(learned)
     true = np.array([r["rmse_true"] for r in episodes])  # (episodes, 3) [m, m, rad]
-    scaled = (true / np.asarray(ERROR_SCALE)).mean(axis=1)  # dimensionless, per episode
+    per_episode = (true / np.asarray(ERROR_SCALE)).mean(axis=1)  # dimensionless
+    scaled = run_means(episodes, per_episode, learned)  # (n,)
     returns = np.array([r["return"] for r in episodes], dtype=float)
-    per_variant: dict[str, list[float]] = {}
-    for r, m in zip(episodes, scaled, strict=True):
-        per_variant.setdefault(r["variant"], []).append(float(m))
+    per_run_return = run_means(episodes, returns, learned)
+    per_variant = run_means(episodes, per_episode, learned=True)  # (variants,)
     return {
-        "runs": len(episodes),
-        "variants": sorted(per_variant),
+        "family": family if family is not None else "",
+        "episodes": len(episodes),
+        "n": len(scaled),
+        "unit": RUN_UNITS[learned],
+        "variants": variants,
         "rmse_true_mm": (1e3 * true.mean(axis=0)).tolist(),
         "rmse_true_scaled": float(scaled.mean()),
-        "rmse_true_scaled_ci": list(stratified_bootstrap(score_matrix(episodes, scaled),
-                                                         np.mean)),
-        "rmse_true_scaled_per_variant": {v: float(np.mean(ms))
-                                         for v, ms in sorted(per_variant.items())},
+        "rmse_true_scaled_ci": list(stratified_bootstrap(scaled, np.mean)),
+        "rmse_true_scaled_per_run": scaled.tolist(),
+        "rmse_true_scaled_per_variant": dict(zip(variants, per_variant.tolist(), strict=True)),
         "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in episodes])
                              .mean(axis=0)).tolist(),
-        "return_iqm": iqm(returns),
-        "return_iqm_ci": list(stratified_bootstrap(score_matrix(episodes, returns), iqm)),
+        "return_iqm": iqm(per_run_return),
+        "return_iqm_ci": list(stratified_bootstrap(per_run_return, iqm)),
         "return_mean": float(returns.mean()),
         "max_abs_u": float(max(r["max_abs_u"] for r in episodes)),
         "tv_u": float(np.mean([r["tv_u"] for r in episodes])),
@@ -94,55 +129,147 @@ def rows_of(board: dict, track: str) -> dict:
     return rows
 
 
+def rank_order(rows: dict) -> list[str]:
+    """The names of ``rows`` in rank order: by scaled true RMSE, then by name."""
+    return sorted(rows, key=lambda e: (rows[e]["rmse_true_scaled"], e))
+
+
+# ----------------------------------------------------------------------------- the score
 def _anchor(rows: dict) -> dict | None:
-    """``{"zero", "reference"}`` mean returns of the two anchor rows, if both are among
-    ``rows`` (under their names or aliases)."""
-    zero, reference = find_entry(rows, SCORE_ZERO), find_entry(rows, REFERENCE)
-    if zero is None or reference is None:
+    """``{"entry", "rmse_true_scaled"}`` of the reference row among ``rows`` (under its name
+    or an alias), or None."""
+    name = find_entry(rows, REFERENCE)
+    if name is None:
         return None
-    return {"zero": rows[zero]["return_mean"], "reference": rows[reference]["return_mean"]}
+    return {"entry": name, "rmse_true_scaled": rows[name]["rmse_true_scaled"]}
+
+
+def score_of(reference: float, scaled: float) -> float | None:
+    """``100 × reference / scaled``: the score of a scaled RMSE against the reference's on
+    the same track (100 = the reference, higher is better; None for a zero RMSE)."""
+    # The ratio first: exactly 1 for the reference itself, so its score is exactly 100.
+    return float(100.0 * (reference / scaled)) if scaled > 0 else None
+
+
+def _score(summary: dict, anchor: dict | None) -> None:
+    """Set ``score`` and ``score_ci`` of one summary (the RMSE interval mapped through
+    :func:`score_of`, which reverses it)."""
+    if anchor is None:
+        summary["score"], summary["score_ci"] = None, None
+        return
+    ref = anchor["rmse_true_scaled"]
+    lo, hi = summary["rmse_true_scaled_ci"]
+    summary["score"] = score_of(ref, summary["rmse_true_scaled"])
+    summary["score_ci"] = [score_of(ref, hi), score_of(ref, lo)]
 
 
 def add_scores(board: dict, anchors: dict | None = None) -> None:
-    """Give every summary a ``score`` = 100 (R - R_zero) / (R_ref - R_zero), R the mean
-    return on that track, R_zero of the zero-torque policy, R_ref of the reference MPC.
+    """Give every summary (the copied reference rows too) a ``score`` = 100 × S_ref / S, S its
+    scaled true RMSE on that track and S_ref the reference MPC's: the ranking metric itself,
+    so that sorting by the score (descending) is the rank order; ``score_ci`` is the
+    interval of S mapped the same way.  Then add the ``overall`` section (:func:`overall`).
 
-    The anchors come from the board's own rows when both are on it, else from ``anchors``
-    (``{track: {"zero": R_zero, "reference": R_ref}}``, e.g. of the committed board); they
-    are stored in ``board["score_anchors"]``.  Without anchors the score is None.
+    The anchor S_ref comes from the board's own rows when the reference is on it, else from
+    ``anchors`` (``{track: {"entry", "rmse_true_scaled"}}``, :func:`score_anchors_of` of the
+    committed board); anchors are stored in ``board["score_anchors"]``.  Without one the
+    score is None.
     """
     board["score_anchors"] = {}
-    for track, entries in board["tracks"].items():
-        anchor = _anchor(rows_of(board, track))
-        if anchor is None:
-            anchor = (anchors or {}).get(track)
+    for track in board["tracks"]:
+        anchor = _anchor(rows_of(board, track)) or (anchors or {}).get(track)
         if anchor is not None:
             board["score_anchors"][track] = anchor
-        span = None if anchor is None else anchor["reference"] - anchor["zero"]
-        for summary in entries.values():
-            summary["score"] = None if not span else float(
-                100.0 * (summary["return_mean"] - anchor["zero"]) / span)
+        for summary in rows_of(board, track).values():
+            _score(summary, anchor)
+    board["overall"] = overall(board)
 
 
 def score_anchors_of(board: dict, tracks) -> dict:
-    """``{track: {"zero", "reference"}}`` mean returns of a (committed) board, where known."""
+    """``{track: {"entry", "rmse_true_scaled"}}`` of a (committed) board, where known: its
+    reference row's scaled RMSE (any schema has it), else its stored anchor of schema 2."""
     anchors = {}
     for track in tracks:
-        anchor = _anchor(board.get("tracks", {}).get(track, {}))
+        section = board.get("tracks", {}).get(track, {})
+        anchor = _anchor(section) if isinstance(section, dict) else None
+        stored = board.get("score_anchors", {}).get(track)
+        if anchor is None and isinstance(stored, dict) and "rmse_true_scaled" in stored:
+            anchor = stored  # a --policy board: the anchor it took from its committed board
         if anchor is not None:
             anchors[track] = anchor
-        elif track in board.get("score_anchors", {}):
-            anchors[track] = board["score_anchors"][track]
     return anchors
 
 
-def assemble(jobs: list[EpisodeJob], records: dict[str, dict]) -> dict:
-    """The board (``tracks`` summaries and the ``episodes`` section) of the jobs' records."""
+# ----------------------------------------------------------------------------- overall
+def overall_matrix(per_run: list, references: list[float]) -> np.ndarray:
+    """(runs, tracks) per-run scores ``100 × S_ref,t / S_run,t`` for
+    :func:`experiments.stats.stratified_bootstrap`.
+
+    ``per_run[t]`` are the per-run scaled RMSEs on track t (the same number of runs on every
+    track; a controller's runs are its noise seeds, so row k holds the k-th seed of each
+    track), ``references[t]`` the reference's scaled RMSE there.
+    """
+    if len(per_run) != len(references) or not per_run:
+        raise ValueError(f"per_run: {len(per_run)} tracks, references: {len(references)}")
+    runs = {len(r) for r in per_run}
+    if len(runs) != 1:
+        raise ValueError(f"per_run: different numbers of runs on the tracks {sorted(runs)}")
+    rmse = np.array(per_run, dtype=float).T  # (runs, tracks)
+    if not np.all(rmse > 0):
+        raise ValueError("per_run: a scaled RMSE is not > 0")
+    return 100.0 * np.asarray(references, dtype=float) / rmse
+
+
+def overall(board: dict) -> dict:
+    """Per entry on every track of the board: the IQM over (runs × tracks) of the per-run
+    scores, its 95 % interval by rliable's stratified bootstrap (runs resampled within each
+    track) and ``n`` (runs per track).  Entries missing from a track, without per-run values
+    (a row copied from a schema-1 board) or with different numbers of runs on the tracks are
+    left out; without a score anchor on every track the section is empty."""
+    tracks = tracks_of(board)
+    if not tracks or any(t not in board.get("score_anchors", {}) for t in tracks):
+        return {}
+    rows = {t: rows_of(board, t) for t in tracks}
+    references = [board["score_anchors"][t]["rmse_true_scaled"] for t in tracks]
+    out = {}
+    for name in rows[tracks[0]]:
+        summaries = [rows[t].get(name) for t in tracks]
+        if any(s is None or "rmse_true_scaled_per_run" not in s for s in summaries):
+            continue
+        try:
+            scores = overall_matrix([s["rmse_true_scaled_per_run"] for s in summaries],
+                                    references)
+        except ValueError:
+            continue
+        out[name] = {"family": summaries[0].get("family", ""), "iqm": iqm(scores),
+                     "iqm_ci": list(stratified_bootstrap(scores, iqm)),
+                     "n": int(scores.shape[0]), "tracks": tracks}
+    return out
+
+
+# ----------------------------------------------------------------------------- the board
+def _is_learned(entry: str) -> bool:
+    """An agent (its variants are training runs), not a built-in entry or a user's policy."""
+    return not is_builtin(entry) and not entry.startswith(USER)
+
+
+def assemble(jobs: list[EpisodeJob], records: dict[str, dict],
+             families: dict[str, str] | None = None) -> dict:
+    """The board (``schema``, ``tracks`` summaries and the ``episodes`` section) of the jobs'
+    records.  ``families``: entry -> family label of the agents (from their runs' metadata,
+    :func:`~experiments.leaderboard.entries.agent_summary`); any other entry's family comes
+    from its name (:func:`~experiments.leaderboard.entries.family_of`)."""
     episodes: dict = {}
     for job in jobs:
         rec = records[job.key]
         episodes.setdefault(job.track, {}).setdefault(job.entry, []).append(
             {k: rec[k] for k in EPISODE_FIELDS})
-    return {"tracks": {t: {e: summarize(rs) for e, rs in es.items()}
+    families = families or {}
+
+    def summary(entry: str, rs: list[dict]) -> dict:
+        family = families[entry] if entry in families else family_of(entry)
+        return summarize(rs, family=family, learned=_is_learned(entry))
+
+    return {"schema": SCHEMA,
+            "tracks": {t: {e: summary(e, rs) for e, rs in es.items()}
                        for t, es in episodes.items()},
             "episodes": episodes}
