@@ -3,19 +3,24 @@
     python -m experiments.learning_curves                         # -> results/user/learning_curves
     python -m experiments.learning_curves --out results/agents    # the committed figures
 
-Every run directory under ``--agents`` (:func:`experiments.leaderboard.discover_agents`) holds
-``learning_curve.csv``: the periodic deterministic evaluation :mod:`experiments.train` makes
-on the paper reference (``PKMTrack-v0``, evaluation seeds 900 000+).  Per algorithm, this
-plots the **mean over training seeds** of the true RMSE (mean of the three axes' RMSEs, in
-mm, mm and mrad, the unit the training logs use) against environment steps, with a 95 %
-bootstrap interval over the seeds (the runs are the resampling unit, as in
-:func:`experiments.stats.stratified_bootstrap`).  Horizontal lines give, on the same metric
-from the leaderboard's ``paper`` track (``--board``), the reference MPC, the paper's Exp. 1
-MPC (positional, point estimate) with 1.5× of it (the issue-10 target for pure learners) and
-the best classical controller.
+Every run directory under ``--agents`` — the folders the leaderboard ranks, whatever their
+names (:func:`experiments.leaderboard.discover_agents`) — holds ``learning_curve.csv``: the
+periodic deterministic evaluation :mod:`experiments.train` makes on the paper reference
+(``PKMTrack-v0``, evaluation seeds 900 000+).  Per folder, this plots the **mean over
+training seeds** of the board's headline metric, the scaled true RMSE (the mean over the axes
+of RMSE / error_scale, column ``rmse_true_scaled``), against environment steps, with a 95 %
+bootstrap interval over the seeds (the runs are the resampling unit, as on the board).
+Horizontal lines give the same metric on the leaderboard's ``paper`` track (``--board``):
+the reference MPC, the paper's Exp. 1 MPC (positional, point estimate) with 1.5× of it (the
+target for pure learners) and the best classical controller.
 
-Outputs (written together, atomically): ``<algo>.png`` per algorithm and ``learning_curves.png``
-with all algorithms, plus ``learning_curves.json`` with the plotted numbers.
+Runs trained before the scaled metric log only ``mean_rmse_true_mm``, the mean of mm, mm and
+mrad: not comparable, so they are *legacy* runs, left out with a warning on stderr (and
+listed in the JSON) until they are retrained; a folder of legacy runs only has no curve.
+
+Outputs (written together, atomically): ``<folder>.png`` per agent folder and
+``learning_curves.png`` with all of them, plus ``learning_curves.json`` with the plotted
+numbers.
 """
 
 from __future__ import annotations
@@ -29,25 +34,40 @@ import numpy as np
 
 from controllers import registry
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
-from experiments.leaderboard import AGENT_NAMES, REFERENCE, discover_agents, family, find_entry
+from experiments.leaderboard import (
+    REFERENCE,
+    agent_summary,
+    discover_agents,
+    family,
+    find_entry,
+)
 from experiments.stats import stratified_bootstrap
 
 #: The paper's Exp. 1 configuration (positional MPC, point estimate) on the leaderboard.
 EXP1 = "mpc-positional-set-point"
-#: Pure learners should come within this factor of Exp. 1 (issue 10's target).
+#: Pure learners should come within this factor of Exp. 1.
 TARGET_FACTOR = 1.5
-#: Curve columns read from ``learning_curve.csv``.
+#: Curve columns read from ``learning_curve.csv``: the board's scaled true RMSE.
 STEPS, RMSE = "timesteps", "rmse_true_scaled"
-#: The column of runs trained before the scaled metric (the mean of mm, mm and mrad): read
-#: only when a run lacks ``RMSE``, until every committed run has been retrained.
+#: The column of runs trained before the scaled metric (the mean of mm, mm and mrad): such a
+#: run is a legacy run, never plotted beside the scaled ones.
 LEGACY_RMSE = "mean_rmse_true_mm"
+#: The combined figure and the JSON (an agent folder may not take these names).
+COMBINED = "learning_curves"
+#: The y axis of every figure.
+Y_LABEL = "scaled true RMSE: mean over x, y, φ of RMSE / error_scale"
+
+
+class LegacyCurve(ValueError):
+    """A ``learning_curve.csv`` that logs only :data:`LEGACY_RMSE` (not comparable)."""
 
 
 def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(timesteps, mean true RMSE)`` of one run's ``learning_curve.csv``.
+    """``(timesteps, scaled true RMSE)`` of one run's ``learning_curve.csv``.
 
-    Raises ``ValueError`` naming the file when it is unreadable, lacks a column, is empty or
-    holds a non-finite or negative value.
+    Raises :class:`LegacyCurve` for a run that logs only :data:`LEGACY_RMSE`, and
+    ``ValueError`` naming the file when it is unreadable, lacks a column, is empty or holds
+    a non-finite or negative value.
     """
     try:
         with open(path, newline="") as fh:
@@ -56,13 +76,15 @@ def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"{path}: cannot read it: {exc}") from exc
     if not rows:
         raise ValueError(f"{path}: no evaluation rows")
-    column = RMSE if RMSE in rows[0] else LEGACY_RMSE
-    missing = {STEPS, column} - set(rows[0])
+    if RMSE not in rows[0] and LEGACY_RMSE in rows[0]:
+        raise LegacyCurve(f"{path}: a legacy run: it logs {LEGACY_RMSE} (a mean of mm, mm and "
+                          f"mrad), not {RMSE}; retrain it to plot it")
+    missing = {STEPS, RMSE} - set(rows[0])
     if missing:
         raise ValueError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
     try:
         steps = np.array([int(float(r[STEPS])) for r in rows])
-        rmse = np.array([float(r[column]) for r in rows])
+        rmse = np.array([float(r[RMSE]) for r in rows])
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: not a number: {exc}") from exc
     if not np.all(np.isfinite(rmse)) or np.any(rmse < 0) or np.any(np.diff(steps) <= 0):
@@ -88,11 +110,11 @@ def aggregate(curves: list[tuple[np.ndarray, np.ndarray]], seed: int = 0) -> dic
 
 
 def reference_lines(board: dict) -> dict[str, float]:
-    """Label -> mean true RMSE (mm, mm, mrad averaged, as in the curves) on the ``paper``
+    """Label -> scaled true RMSE (``rmse_true_scaled``, the curves' metric) on the ``paper``
     track of a leaderboard: the reference MPC, Exp. 1, 1.5× Exp. 1 and the best classical
     controller, each labelled with its name on the board (a board written before the naming
     grammar of :mod:`controllers.registry` has the old names).  Raises ``ValueError`` if the
-    board lacks one of them."""
+    board lacks one of them or their scaled RMSE."""
     try:
         paper = board["tracks"]["paper"]
     except (KeyError, TypeError) as exc:
@@ -106,7 +128,10 @@ def reference_lines(board: dict) -> dict[str, float]:
         return found
 
     def value(name):
-        return float(np.mean(paper[named(name)]["rmse_true_mm"]))
+        summary = paper[named(name)]
+        if RMSE not in summary:
+            raise ValueError(f"the leaderboard's paper track has no {RMSE} for {name!r}")
+        return float(summary[RMSE])
 
     classical = [n for n in paper if family(n) == "classical"]
     if not classical:
@@ -122,23 +147,24 @@ _LINE_STYLES = ("-", "--", ":", "-.")
 
 
 def _figure(curves: dict[str, dict], lines: dict[str, float], title: str):
+    """One figure: a line with its interval per agent folder, the reference lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    for k, (algo, c) in enumerate(curves.items()):
+    for k, (name, c) in enumerate(curves.items()):
         n = len(c["per_run"])
         ax.plot(c["timesteps"], c["mean"], color=f"C{k}", lw=1.6,
-                label=f"{AGENT_NAMES.get(algo, algo)} (mean of {n} seeds, 95 % CI)")
+                label=f"{name}, {c['family']} (mean of {n} seeds, 95 % CI)")
         ax.fill_between(c["timesteps"], c["ci_low"], c["ci_high"], color=f"C{k}", alpha=0.2)
     for style, (label, y) in zip(_LINE_STYLES, lines.items(), strict=False):
-        ax.axhline(y, color="k", ls=style, lw=0.9, label=f"{label}: {y:.3f}")
+        ax.axhline(y, color="k", ls=style, lw=0.9, label=f"{label}: {y:.4f}")
     ax.set_xscale("log")  # off-policy budgets (3e5) and PPO's (2e6) on one axis
     ax.set_yscale("log")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("true RMSE, mean of x, y, φ [mm, mm, mrad]")
+    ax.set_ylabel(Y_LABEL, fontsize=8)
     ax.set_title(title)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="upper right")
@@ -146,27 +172,57 @@ def _figure(curves: dict[str, dict], lines: dict[str, float], title: str):
     return fig
 
 
-def build(agent_dir: Path, board: dict) -> tuple[dict, dict]:
-    """``(curves by algorithm, reference lines)`` for :func:`write`."""
+def _folder_curves(name: str, runs: list[Path], agent_dir: Path,
+                   legacy: list[str]) -> dict | None:
+    """The aggregate curve of one agent folder over its runs that log :data:`RMSE`; appends
+    its legacy runs to ``legacy`` (with a warning on stderr).  None if every run is legacy."""
+    curves, used = [], []
+    for run in runs:
+        label = str(run.relative_to(agent_dir))
+        try:
+            curves.append(read_curve(run / "learning_curve.csv"))
+        except LegacyCurve as exc:
+            print(f"warning: skipping {exc}", file=sys.stderr)
+            legacy.append(label)
+            continue
+        used.append(label)
+    if not curves:
+        return None
+    return {**aggregate(curves), "runs": used, "family": agent_summary(name, runs)["family"]}
+
+
+def build(agent_dir: Path, board: dict) -> tuple[dict, dict, list[str]]:
+    """``(curves by agent folder, reference lines, legacy runs)`` for :func:`write`: the
+    folders of :func:`~experiments.leaderboard.discover_agents`, each over its runs that log
+    the scaled RMSE; the legacy runs are left out (warned on stderr).  Raises ``ValueError``
+    if there is no run, or no run but legacy ones."""
     found = discover_agents(agent_dir)
     if not found:
         raise ValueError(f"no agent runs under {agent_dir}")
-    curves = {algo: aggregate([read_curve(run / "learning_curve.csv") for run in runs])
-              for algo, runs in found.items()}
-    for algo, runs in found.items():
-        curves[algo]["runs"] = [str(r.relative_to(agent_dir)) for r in runs]
-    return curves, reference_lines(board)
+    if COMBINED in found:
+        raise ValueError(f"agent folder {agent_dir / COMBINED}: the name of the combined "
+                         "figure; rename the folder")
+    legacy: list[str] = []
+    curves = {}
+    for name, runs in found.items():
+        curve = _folder_curves(name, runs, agent_dir, legacy)
+        if curve is not None:
+            curves[name] = curve
+    if not curves:
+        raise ValueError(f"no agent run under {agent_dir} logs {RMSE}: only legacy runs "
+                         f"({LEGACY_RMSE}, not comparable), e.g. {legacy[0]}; retrain them")
+    return curves, reference_lines(board), legacy
 
 
-def write(curves: dict, lines: dict, out: Path) -> list[Path]:
-    """Write ``<algo>.png``, ``learning_curves.png`` and ``learning_curves.json`` to ``out``."""
+def write(curves: dict, lines: dict, out: Path, legacy: list[str] = ()) -> list[Path]:
+    """Write ``<folder>.png``, ``learning_curves.png`` and ``learning_curves.json`` (with the
+    legacy runs left out) to ``out``."""
     import matplotlib.pyplot as plt
 
-    names = [f"{algo}.png" for algo in curves] + ["learning_curves.png", "learning_curves.json"]
+    names = [f"{name}.png" for name in curves] + [f"{COMBINED}.png", f"{COMBINED}.json"]
     targets = [out / n for n in names]
     with atomic_outputs(*targets) as temps:
-        figures = [(_figure({a: c}, lines, f"{AGENT_NAMES.get(a, a)}: learning curve on the "
-                            "paper reference"), t)
+        figures = [(_figure({a: c}, lines, f"{a}: learning curve on the paper reference"), t)
                    for (a, c), t in zip(curves.items(), temps, strict=False)]
         figures.append((_figure(curves, lines, "Learning curves on the paper reference"),
                         temps[len(curves)]))
@@ -175,7 +231,8 @@ def write(curves: dict, lines: dict, out: Path) -> list[Path]:
                 save_figure_atomic(fig, tmp, format="png", dpi=100)
             finally:
                 plt.close(fig)
-        write_json_atomic(temps[-1], {"curves": curves, "reference_lines": lines})
+        write_json_atomic(temps[-1], {"metric": RMSE, "curves": curves,
+                                      "reference_lines": lines, "legacy_runs": list(legacy)})
     return targets
 
 
@@ -197,17 +254,19 @@ def main(argv=None) -> int:
         print(f"error: --board {args.board}: {exc}", file=sys.stderr)
         return 2
     try:
-        curves, lines = build(args.agents, board)
-        paths = write(curves, lines, args.out)
+        curves, lines, legacy = build(args.agents, board)
+        paths = write(curves, lines, args.out, legacy)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    for algo, c in curves.items():
+    for name, c in curves.items():
         final = c["mean"][-1]
-        print(f"{algo:9s} {len(c['per_run'])} runs, final mean true RMSE {final:.3f} "
-              f"[{c['ci_low'][-1]:.3f}, {c['ci_high'][-1]:.3f}] at {c['timesteps'][-1]} steps")
+        print(f"{name:14s} {len(c['per_run'])} runs, final mean scaled true RMSE {final:.4f} "
+              f"[{c['ci_low'][-1]:.4f}, {c['ci_high'][-1]:.4f}] at {c['timesteps'][-1]} steps")
     for label, y in lines.items():
-        print(f"{label}: {y:.3f}")
+        print(f"{label}: {y:.4f}")
+    if legacy:
+        print(f"left out {len(legacy)} legacy run(s) without {RMSE}: {', '.join(legacy)}")
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
