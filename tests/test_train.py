@@ -374,18 +374,20 @@ def test_rl_zoo_trains_with_our_hyperparameter_files_unmodified(algo, n, tmp_pat
                                atol=1e-5)
 
 
-def _episode_returns_sb3(run_dir: Path, algo: str, env_id: str, seeds) -> list[float]:
+def _episode_returns_sb3(run_dir: Path, algo: str, env_id: str, seeds, cls=None,
+                        env_kwargs=None) -> list[float]:
     """The run loaded with SB3's own API only: SAC.load + VecNormalize.load + evaluate_policy."""
     import stable_baselines3 as sb3
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+    cls = cls or {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
     model = cls.load(run_dir / f"{env_id}.zip", device="cpu")
+    kwargs = env_kwargs or {}
     returns = []
     for seed in seeds:
-        venv = DummyVecEnv([lambda: Monitor(gym.make(env_id.replace("Random", "")))])
+        venv = DummyVecEnv([lambda: Monitor(gym.make(env_id.replace("Random", ""), **kwargs))])
         venv = VecNormalize.load(str(run_dir / env_id / "vecnormalize.pkl"), venv)
         venv.training, venv.norm_reward = False, False
         venv.seed(seed)
@@ -417,16 +419,18 @@ def test_rl_zoo_enjoy_replays_our_run(sac_run):
 
 
 def test_committed_agents_load_in_every_tool():
-    """The committed agents — 4 algorithms x 3 training seeds in RL Zoo's layout, trained
-    from a clean commit — are all found by the leaderboard and load through load_agent; the
-    pure learners give the same episode in SB3 alone."""
+    """Every committed agent — in RL Zoo's layout, trained from a clean commit — is found by
+    the leaderboard and loads through load_agent; the pure learners give the same episode
+    under their framework's own API (Algo.load + VecNormalize.load + evaluate_policy on their
+    training env)."""
+    from controllers.agents import RESIDUAL_BASES, algorithm_class
     from experiments.leaderboard import discover_agents
 
     env = gym.make(EVAL_ID)
     found = discover_agents(REPO / "results" / "agents")
-    assert sorted(found) == ["ppo", "residual", "sac", "td3"]
-    assert all(len(runs) == 3 for runs in found.values()), found
-    for algo, runs in found.items():
+    assert {"ppo", "residual", "sac", "td3"} <= set(found)
+    assert all(len(runs) >= 3 for runs in found.values()), found
+    for runs in found.values():
         for run in runs:
             env_id = run.name.rsplit("_", 1)[0]
             assert (run / f"{env_id}.zip").is_file(), run
@@ -434,9 +438,12 @@ def test_committed_agents_load_in_every_tool():
             assert meta["git_dirty"] is False and "dirty" not in meta["git_commit"], run
             agent = load_agent(run, env)
             ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
-            if algo != "residual":  # the residual agent needs its MPC: load_agent only
-                assert _episode_returns_sb3(run, algo, env_id, [EVAL_SEED]) == \
-                    pytest.approx([ours], abs=1e-5), run
+            if meta["algo"] in RESIDUAL_BASES:  # the residual agent needs its MPC
+                continue
+            cls = algorithm_class(meta["algo"], meta.get("framework", "torch"))
+            assert _episode_returns_sb3(run, meta["algo"], env_id, [EVAL_SEED], cls=cls,
+                                        env_kwargs=meta.get("env_kwargs") or {}) == \
+                pytest.approx([ours], abs=1e-5), run
 
 
 def test_agents_of_release_0_1_still_load_and_act_as_trained():
