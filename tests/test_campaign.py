@@ -350,7 +350,8 @@ def test_bad_arguments_are_rejected(tmp_path, agents, capsys):
     for extra, message in ((["--address", "auto"], "--backend ray only"),
                            (["--num-cpus-per-job", "2"], "--backend ray only"),
                            (["--workers", "0"], "--workers must be >= 1"),
-                           (["--backend", "ray", "--num-cpus-per-job", "0"], "must be > 0"),
+                           (["--backend", "ray", "--num-cpus-per-job", "0"],
+                            "--num-cpus-per-job must be a finite number >= 0.0001"),
                            (["--chunk-size", "0"], "--chunk-size must be >= 1"),
                            (["--backend", "dask"], "invalid choice")):
         with pytest.raises(SystemExit):
