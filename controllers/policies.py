@@ -35,6 +35,7 @@ from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter, process_scale_
 from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
 from controllers.set_filter import SoundSetFilter, UniformSetFilter
+from controllers.zonotope import ConstrainedZonotopeFilter
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, PKMRobot
@@ -108,7 +109,7 @@ def _kernel_args(mpc: SquareRootMPC, selection: str):
 
 
 __all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "FILTERS", "INCREMENT_BASES",
-           "nominal_model_of", "prior_box"]
+           "ZONOTOPE_SELECTIONS", "nominal_model_of", "prior_box"]
 
 
 @runtime_checkable
@@ -158,8 +159,12 @@ INCREMENT_BASES = ("applied", "planned")
 
 #: State estimators of ``MPCPolicy``: the paper's set filter, the set filter with rho widened
 #: by the model-error bound (``controllers.model_error``), the Kalman filter with the textbook
-#: ``Q = diag(rho^2 / 3)`` and with ``Q`` inflated by ``controllers.kalman.TUNED_PROCESS_SCALE``.
-FILTERS = ("set", "sound", "kalman", "kalman-tuned")
+#: ``Q = diag(rho^2 / 3)`` and with ``Q`` inflated by ``controllers.kalman.TUNED_PROCESS_SCALE``,
+#: and the constrained-zonotope filter with the same widened rho (``controllers.zonotope``).
+FILTERS = ("set", "sound", "kalman", "kalman-tuned", "zonotope")
+#: Selections of the set estimate for ``filter="zonotope"``: points of the set itself (the
+#: hull's vertices, grid or random points need not be).
+ZONOTOPE_SELECTIONS = ("optimal", "center")
 
 
 def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
@@ -306,7 +311,12 @@ class MPCPolicy(BasePolicy):
         ``model_error_bound(model)``, so that it holds the true state of the nonlinear
         machine, and the paper filter's centre clipped into it as the point), ``"kalman"``
         (Gaussian, ``Q = diag(rho^2/3)``) or ``"kalman-tuned"`` (``Q`` inflated per block by
-        ``TUNED_PROCESS_SCALE``, chosen by ``experiments/kalman_tuning.py``).
+        ``TUNED_PROCESS_SCALE``, chosen by ``experiments/kalman_tuning.py``) or ``"zonotope"``
+        (:class:`controllers.zonotope.ConstrainedZonotopeFilter` with ``rho`` widened by the
+        same bound: a sound set that keeps the pose-velocity correlation, so its velocity
+        intervals shrink; the point is its interval hull's centre, and ``estimate="set"``
+        takes ``selection="optimal"`` (the default for it: the cheapest point of the set) or
+        ``"center"``).
     initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
         prior pose box is the first measurement ``± r`` (what that measurement proves).
     seed : seed of the generator used by ``random:m`` selection.
@@ -371,12 +381,17 @@ class MPCPolicy(BasePolicy):
                 raise ValueError("selection applies to estimate='set' only")
             selection = "center"
         elif selection is None:
-            selection = "vertices"
+            selection = "optimal" if filter == "zonotope" else "vertices"
         if filter == "sound" and estimate == "set":
             raise ValueError(
                 "filter='sound' takes estimate='point': the sound box's velocity intervals "
                 "carry no information (docs/model.md, section 10), so a point chosen in it by "
                 "cost is a wishful estimate (episodes fail)"
+            )
+        if filter == "zonotope" and selection not in ZONOTOPE_SELECTIONS:
+            raise ValueError(
+                f"filter='zonotope' with estimate='set' takes selection 'optimal' or 'center' "
+                f"(points of the set), got selection={selection!r:.80}"
             )
         if filter.startswith("kalman") and estimate == "set":
             raise ValueError("the Kalman filter gives a point estimate; use estimate='point'")
@@ -463,6 +478,11 @@ class MPCPolicy(BasePolicy):
                 self.model.rho, self.model.r, lower, upper, model_error_bound(self.model),
                 velocity_recovery=1.0 / self.model.Ts,
             )
+        elif self.filter == "zonotope":
+            estimator = ConstrainedZonotopeFilter(
+                self.model.rho, self.model.r, lower, upper, model_error_bound(self.model),
+                velocity_recovery=1.0 / self.model.Ts,
+            )
         else:
             estimator = KalmanFilter.from_box(
                 self.model.rho, self.model.r, lower, upper, process_scale=self.process_scale,
@@ -479,10 +499,11 @@ class MPCPolicy(BasePolicy):
         u_base = u_prev if self.increment_from == "applied" or row.first \
             else row.own_action * limit
         est = row.estimator
-        compiled = (self._kernel_args is not None and isinstance(est, UniformSetFilter)
-                    and est.uses_closed_form)
+        zonotope = isinstance(est, ConstrainedZonotopeFilter)
+        compiled = self._kernel_args is not None and (
+            zonotope or isinstance(est, UniformSetFilter) and est.uses_closed_form)
         if not row.first:
-            if compiled:
+            if compiled or zonotope:  # one compiled call (the same updates in sequence)
                 est.update(row.model[0], row.model[1], u_prev, y)
             else:
                 est.time_update(row.model[0], row.model[1], u_prev)
@@ -499,8 +520,11 @@ class MPCPolicy(BasePolicy):
             step = self.mpc.setup(
                 A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_base
             )
-            if self.estimate == "point":
+            if self.estimate == "point" or self.selection == "center" and zonotope:
                 point, cost = center, float(step.cost(center))
+            elif zonotope:
+                point = est.optimal_point(step.Z, step.z0)
+                cost = float(step.cost(point))
             else:
                 point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
             torque = step.control(point)
@@ -549,6 +573,9 @@ class MPCPolicy(BasePolicy):
         """MPC and selection in one compiled call; None if the numpy path must take over."""
         mode, qy, lam, strategy = self._kernel_args
         lo, hi = est.lower, est.upper
+        zonotope = isinstance(est, ConstrainedZonotopeFilter)
+        if zonotope:  # the hull's centre here; the optimal point of the set below
+            strategy = _kernels.CENTER
         f64 = np.float64
         out = _kernels.MPCStepResult._make(_kernels.mpc_step(
             np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,
@@ -563,7 +590,13 @@ class MPCPolicy(BasePolicy):
         step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, out.z0, out.Z,
                                  out.KT, out.beta, out.top, lam, u_prev if incremental else None)
         point, cost, torque, plan = out.point, out.cost, out.torque, out.plan
-        if out.status == _kernels.STATUS_BVLS_FALLBACK:  # the minimum-norm BVLS decides
+        if zonotope and self.selection == "optimal":
+            step = step()
+            point = est.optimal_point(out.Z, out.z0)
+            cost = step.cost(point)
+            torque = step.control(point)
+            plan = step.sequence(point)
+        elif out.status == _kernels.STATUS_BVLS_FALLBACK:  # the minimum-norm BVLS decides
             step = step()
             point = _bvls(out.Z, out.z0, lo, hi)
             cost = step.cost(point)
