@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -251,6 +252,9 @@ class MPCDiagnostics:
     inconsistencies: int  # filter data updates with an empty intersection so far
     problem: MPCStep  # the step's factorised problem: cost of any other candidate point
     constraint_active: bool = False  # constraints="torque": a planned torque is at the limit
+    #: Exact membership of a state (6,) in the filter's set now (the constrained zonotope by
+    #: its LP test, a box by its bounds); None for the Kalman filters.  Privileged evaluation.
+    contains: Callable[[np.ndarray], bool] | None = field(default=None, repr=False)
 
 
 @dataclass
@@ -277,6 +281,7 @@ class _MPCRow:
                 torque=torque, saturated=bool(np.any(np.abs(torque) > torque_limit)),
                 solve_time=solve_time, inconsistencies=getattr(est, "inconsistencies", 0),
                 problem=step, constraint_active=active,
+                contains=getattr(est, "contains", None),
             )
         return self._diagnostics
 

@@ -74,9 +74,16 @@ def containment_episode(env, policy, seed: int, options: dict | None = None) -> 
 
     recorder = TrueStateRecorder(env)
     boxes = []  # the box reported after each predict (copies: the filter updates in place)
+    in_set = []  # exact membership of the state in the filter's set, tested at the step
 
     def record_box(step, diag):
         boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
+        contains = getattr(diag, "contains", None)
+        if contains is not None:
+            # The recorder holds the state this observation measured (none yet at t = 0,
+            # whose prior set is not a filter output and is dropped below).
+            in_set.append(bool(contains(np.asarray(recorder.states[-1], dtype=float)))
+                          if recorder.states else True)
 
     record = run_episode(recorder, policy, seed=seed, options=options, callback=record_box)
     states = np.array(recorder.states[:-1])
@@ -84,6 +91,7 @@ def containment_episode(env, policy, seed: int, options: dict | None = None) -> 
     upper = np.array([b[1] for b in boxes[1:]])
     return {
         "record": record,
+        "in_set": np.array(in_set[1:], dtype=bool) if in_set else None,
         "inside": (states >= lower) & (states <= upper),
         "excess": np.maximum(lower - states, 0.0) + np.maximum(states - upper, 0.0),
         "half_width": 0.5 * (upper - lower),

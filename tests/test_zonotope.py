@@ -401,3 +401,24 @@ def test_optimal_point_lies_in_the_set_and_costs_least(backend):
             assert lp_contains(c, G, A, b, d.point, tol=1e-8)
             others = points_of(rng, c, G, A, b, 20)
             assert d.cost <= d.problem.cost(others).min() * (1 + 1e-9) + 1e-15
+
+
+def test_board_containment_is_exact_membership_in_the_set():
+    """experiments.containment tests the true state against the filter's set itself: for a
+    box the same as its bounds, for the constrained zonotope the LP (never more than the
+    hull)."""
+    from controllers import registry
+    from experiments.containment import containment_episode
+    from pkm_env.trajectories import paper_reference
+
+    reference = paper_reference(0.01)[:120]
+    for name in ("mpc-incremental-set-point", "mpc-incremental-zonotope-point"):
+        env = gym.make("PKMTrack-v0", reference=reference, mass_mismatch=1.2)
+        episode = containment_episode(env, registry.make(name, env, 0), seed=0)
+        hull = episode["inside"].all(axis=1)
+        assert episode["in_set"] is not None and len(episode["in_set"]) == len(hull)
+        assert not np.any(episode["in_set"] & ~hull)  # inside the set => inside its hull
+        if name.endswith("set-point"):
+            np.testing.assert_array_equal(episode["in_set"], hull)
+        else:
+            assert episode["in_set"].all()

@@ -211,7 +211,11 @@ def run_job(job: EpisodeJob, agent_dir: str) -> dict:
         metrics = episode_metrics(episode["record"])
         if len(episode["inside"]):
             fractions = containment_fractions(episode["inside"])
-            share = [*fractions["state_per_axis"], fractions["state"]]
+            # The whole state: exact membership in the filter's set where it has a test (a
+            # constrained zonotope by LP; for a box the same as its bounds), else the box.
+            whole = fractions["state"] if episode["in_set"] is None \
+                else float(episode["in_set"].mean())
+            share = [*fractions["state_per_axis"], whole]
     else:
         metrics = episode_metrics(run_episode(env, policy, seed=job.seed))
     record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
