@@ -278,7 +278,7 @@ class FilterObserver:
     #: The observer keeps per-row state: callers pass ``starts``.
     stateful = True
 
-    def __init__(self, model: NominalModel, layout: ObserverLayout, filter: str = "set",
+    def __init__(self, model: NominalModel, layout: ObserverLayout, filter: str = "set",  # noqa: A002 - public name
                  initial_velocity_bound=INITIAL_VELOCITY_BOUND) -> None:
         if not isinstance(model, NominalModel):
             raise ValueError(f"model must be a NominalModel, got {type(model).__name__}")
@@ -399,8 +399,8 @@ class FilterObserver:
         return out.astype(np.float32)
 
 
-def _observer_for(env, filter: str) -> FilterObserver:
-    return FilterObserver(env.unwrapped.nominal_model, ObserverLayout.from_env(env), filter)
+def _observer_for(env, estimator: str) -> FilterObserver:
+    return FilterObserver(env.unwrapped.nominal_model, ObserverLayout.from_env(env), estimator)
 
 
 def _observer_info(observer: FilterObserver) -> dict[str, np.ndarray]:
@@ -434,7 +434,7 @@ class FilteredObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     (default) or ``"sound"``.
     """
 
-    def __init__(self, env: gym.Env, filter: str = "set") -> None:
+    def __init__(self, env: gym.Env, filter: str = "set") -> None:  # noqa: A002 - public name
         gym.utils.RecordConstructorArgs.__init__(self, filter=filter)
         gym.Wrapper.__init__(self, env)
         self.observer = _observer_for(env, filter)
@@ -464,7 +464,7 @@ class FilteredObservationVector(VectorWrapper):
     Observer counters are in ``info`` with the vector convention (arrays and ``_key`` masks).
     """
 
-    def __init__(self, env: VectorEnv, filter: str = "set") -> None:
+    def __init__(self, env: VectorEnv, filter: str = "set") -> None:  # noqa: A002 - public name
         super().__init__(env)
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if mode != AutoresetMode.NEXT_STEP:
@@ -507,7 +507,7 @@ class FilteredObservationVector(VectorWrapper):
         return features.copy(), rewards, terminated, truncated, self._info(info)
 
 
-def make_filtered_env(filter: str = "set", **kwargs) -> gym.Env:
+def make_filtered_env(filter: str = "set", **kwargs) -> gym.Env:  # noqa: A002 - public name
     """``FilteredObservation(PKMTrackEnv(**kwargs), filter)``: the entry point of
     ``PKMTrackFiltered-v0`` / ``PKMTrackRandomFiltered-v0``."""
     from pkm_env.env import PKMTrackEnv
@@ -515,7 +515,7 @@ def make_filtered_env(filter: str = "set", **kwargs) -> gym.Env:
     return FilteredObservation(PKMTrackEnv(**kwargs), filter)
 
 
-def make_filtered_vector_env(num_envs: int = 1, filter: str = "set", **kwargs) -> VectorEnv:
+def make_filtered_vector_env(num_envs: int = 1, filter: str = "set", **kwargs) -> VectorEnv:  # noqa: A002 - public name
     """The native vector environment with the same observation as :func:`make_filtered_env`;
     ``gymnasium.make_vec`` calls it."""
     from pkm_env.vector_env import PKMTrackVectorEnv

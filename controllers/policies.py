@@ -72,13 +72,13 @@ def _episode_starts(episode_start, n: int) -> np.ndarray:
     return np.full(n, arr.astype(bool)) if arr.ndim == 0 else np.resize(arr.astype(bool), n)
 
 
-def _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
+def _check_arguments(model, algorithm, estimate, selection, N, weights, estimator,
                      incremental_form, backend, seed) -> None:
     """Types of MPCPolicy's arguments (values are checked where they are used)."""
     if not isinstance(model, NominalModel):
         raise ValueError(f"model must be a NominalModel (use MPCPolicy.from_env(env)), got "
                          f"{type(model).__name__}")
-    for name, value in (("algorithm", algorithm), ("estimate", estimate), ("filter", filter),
+    for name, value in (("algorithm", algorithm), ("estimate", estimate), ("filter", estimator),
                         ("incremental_form", incremental_form), ("backend", backend)):
         if not isinstance(value, str):
             raise ValueError(f"{name} must be a string, got {value!r:.80}")
@@ -364,7 +364,7 @@ class MPCPolicy(BasePolicy):
         selection: str | None = None,
         N: int = 10,
         weights: MPCWeights | None = None,
-        filter: str = "set",
+        filter: str = "set",  # noqa: A002 - the paper's word; a keyword argument only
         initial_velocity_bound: float | np.ndarray = 1e-3,
         seed: int = 0,
         incremental_form: str = "model",

@@ -162,12 +162,12 @@ def _baseline(cls_name: str, **settings) -> Callable:
     return factory
 
 
-def _register_mpc(algorithm: str, filter: str, estimate: str, description: str,
+def _register_mpc(algorithm: str, estimator: str, estimate: str, description: str,
                   old: str | None, incremental_form: str = "model",
                   constraints: str | None = None) -> None:
     """One MPC entry: ``estimate`` is ``"point"`` or a selection of the set estimate;
     ``constraints="torque"`` adds the suffix ``-constrained``."""
-    settings = {"algorithm": algorithm, "filter": filter}
+    settings = {"algorithm": algorithm, "filter": estimator}
     if estimate != "point":
         settings |= {"estimate": "set", "selection": estimate}
     if incremental_form != "model":
@@ -176,7 +176,7 @@ def _register_mpc(algorithm: str, filter: str, estimate: str, description: str,
         settings["constraints"] = constraints
     form = "-printed" if incremental_form == "printed" else ""
     limited = "-constrained" if constraints else ""
-    register(f"mpc-{algorithm}{form}-{filter}-{estimate}{limited}", _mpc(**settings),
+    register(f"mpc-{algorithm}{form}-{estimator}-{estimate}{limited}", _mpc(**settings),
              family="mpc", description=description, aliases=() if old is None else (old,))
 
 
