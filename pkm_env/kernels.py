@@ -20,6 +20,7 @@ from pkm_env.kernels_lsu import (
     zoh_into,
 )
 from pkm_env.kernels_machine import (
+    ACC_ROWS,
     AX,
     AY,
     BRANCH,
@@ -32,11 +33,13 @@ from pkm_env.kernels_machine import (
     HALF_WIDTH,
     L1,
     L2,
+    LANES,
     MAX_ROTATION,
     N_CONSTANTS,
     OK,
     PLATFORM_INERTIA,
     PLATFORM_MASS,
+    RK4_ROWS,
     SINGULARITY,
     TORQUE_LIMIT,
     UNASSEMBLABLE,
@@ -47,8 +50,10 @@ from pkm_env.kernels_machine import (
     in_workspace_one,
     kinematics_batch,
     min_singularity,
+    min_singularity_lanes,
     rk4_batch,
     rk4_into,
+    rk4_lanes,
     terms_batch,
 )
 from pkm_env.kernels_task import (
@@ -97,6 +102,7 @@ __all__ = [
     "CY", "AX", "AY", "BRANCH", "N_CONSTANTS", "OK", "UNASSEMBLABLE", "constants",
     "kinematics_batch", "min_singularity", "in_workspace_one", "in_workspace_batch",
     "terms_batch", "drift_and_input_batch", "acceleration_batch", "rk4_into", "rk4_batch",
+    "LANES", "ACC_ROWS", "RK4_ROWS", "rk4_lanes", "min_singularity_lanes",
     "TINY_VELOCITY", "decomposition_into", "decomposition_batch", "zoh_into",
     "discretize_into", "discretize_one", "discretize_batch", "RUNNING", "LEFT_WORKSPACE",
     "SINGULAR", "TRACKING_ERROR", "STEP_DONE", "EPISODE_ENDED", "REFERENCE_OVER", "F_STATE",

@@ -28,6 +28,11 @@ __all__ = [
     "min_singularity",
     "in_workspace_one",
     "in_workspace_batch",
+    "LANES",
+    "ACC_ROWS",
+    "RK4_ROWS",
+    "rk4_lanes",
+    "min_singularity_lanes",
 ]
 
 # ---------------------------------------------------------------- parameter vector layout
@@ -84,50 +89,63 @@ def constants(params) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- kinematics
+#
+# The per-arm formulas are scalar functions of scalars, written once and used both by the
+# one-machine kernels and by the lane kernels below (one machine per lane, loops over lanes
+# that LLVM vectorises).  They are branch-free and compiled with ``error_model="numpy"``
+# (no zero-division check, whose branch to an exception would stop vectorisation); no
+# division in them can meet a zero for an assemblable arm.
 
 
-@njit(cache=True)
-def _platform_offset(consts, k, c, s):
-    """Vector TCP -> platform joint ``k`` in the frame for a platform at angle (cos, sin)."""
-    cx = consts[CX + k]
-    cy = consts[CY + k]
-    return c * cx - s * cy, s * cx + c * cy
-
-
-@njit(cache=True)
-def _arm(consts, k, x, y, c, s):
-    """Inverse kinematics of arm ``k``: (ok, cos of the shoulder angle, qx, qy, rx, ry, ux,
-    uy, dx, dy, cross) with q = drive axis -> platform joint, r = TCP -> joint, u =
-    proximal, d = distal vector and cross = u x d = l1 l2 sin(elbow angle).  ``ok`` is False
-    when the joint is out of reach.
+@njit(cache=True, error_model="numpy")
+def _arm_at(l1, l2, cx, cy, ax, ay, branch, x, y, c, s):
+    """Inverse kinematics of one arm, its constants given as scalars (a loop over lanes then
+    reads no array but the lanes'): (ok, cos of the shoulder angle, qx, qy, rx, ry, ux, uy,
+    dx, dy, cross) with q = drive axis -> platform joint, r = TCP -> joint, u = proximal,
+    d = distal vector and cross = u x d = l1 l2 sin(elbow angle).  ``ok`` is False when the
+    joint is out of reach; the vectors after ``ry`` are then those of a stand-in elbow
+    (``cos(beta) = 0``, ``cross = 1``): finite, to be ignored.
 
     The proximal vector is ``q`` turned by the shoulder angle ``branch * beta`` and scaled to
     ``l1``: ``u = l1 / |q| (q cos(beta) + branch sin(beta) E q)`` with ``E`` the quarter turn,
     ``cos(beta)`` from the law of cosines: no trigonometric function per arm.
     """
-    l1 = consts[L1]
-    l2 = consts[L2]
-    rx, ry = _platform_offset(consts, k, c, s)
-    qx = x + rx - consts[AX + k]
-    qy = y + ry - consts[AY + k]
+    rx = c * cx - s * cy
+    ry = s * cx + c * cy
+    qx = x + rx - ax
+    qy = y + ry - ay
     dist2 = qx * qx + qy * qy
-    # A joint on its drive axis (dist2 == 0) cannot be assembled either.
-    if dist2 > 0.0:
-        dist = math.sqrt(dist2)
-        cos_beta = (l1 * l1 + dist2 - l2 * l2) / (2.0 * l1 * dist)
-    else:
-        dist = 0.0
-        cos_beta = math.inf
-    if not abs(cos_beta) < 1.0:
-        return False, cos_beta, qx, qy, rx, ry, 0.0, 0.0, 0.0, 0.0, 0.0
-    sin_beta = consts[BRANCH + k] * math.sqrt(1.0 - cos_beta * cos_beta)
+    # A joint on its drive axis (dist2 == 0) cannot be assembled either.  Everything is
+    # computed, then selected: a select vectorises, a branch around a square root does not.
+    reach = dist2 > 0.0
+    dist = math.sqrt(dist2)
+    dist = dist if reach else 1.0
+    cos_beta = (l1 * l1 + dist2 - l2 * l2) / (2.0 * l1 * dist)
+    cos_beta = cos_beta if reach else math.inf
+    ok = abs(cos_beta) < 1.0
+    cb = cos_beta if ok else 0.0
+    sin_beta = branch * math.sqrt(1.0 - cb * cb)
     scale = l1 / dist
-    ux = scale * (qx * cos_beta - qy * sin_beta)
-    uy = scale * (qy * cos_beta + qx * sin_beta)
+    ux = scale * (qx * cb - qy * sin_beta)
+    uy = scale * (qy * cb + qx * sin_beta)
     dx = qx - ux
     dy = qy - uy
     cross = ux * dy - uy * dx
-    return True, cos_beta, qx, qy, rx, ry, ux, uy, dx, dy, cross
+    cross = cross if ok else 1.0
+    return ok, cos_beta, qx, qy, rx, ry, ux, uy, dx, dy, cross
+
+
+@njit(cache=True)
+def _arm(consts, k, x, y, c, s):
+    """:func:`_arm_at` of arm ``k`` of the machine ``consts``."""
+    return _arm_at(consts[L1], consts[L2], consts[CX + k], consts[CY + k], consts[AX + k],
+                   consts[AY + k], consts[BRANCH + k], x, y, c, s)
+
+
+@njit(cache=True, error_model="numpy")
+def _elbow_sine(l1, l2, branch, cross):
+    """Signed sine of the elbow angle (positive in the assembly mode) from ``cross``."""
+    return -branch * cross / (l1 * l2)
 
 
 @njit(cache=True)
@@ -158,7 +176,7 @@ def kinematics_batch(consts, poses, theta, elbows, joints, jac, sine, reach):
             jac[n, k, 0] = dx / cross
             jac[n, k, 1] = dy / cross
             jac[n, k, 2] = (rx * dy - ry * dx) / cross
-            sine[n, k] = -consts[BRANCH + k] * cross / (consts[L1] * consts[L2])
+            sine[n, k] = _elbow_sine(consts[L1], consts[L2], consts[BRANCH + k], cross)
         reach[n] = worst
     return first
 
@@ -173,7 +191,7 @@ def min_singularity(consts, x, y, phi):
         ok, _, _, _, _, _, _, _, _, _, cross = _arm(consts, k, x, y, c, s)
         if not ok:
             return -math.inf
-        smallest = min(smallest, -consts[BRANCH + k] * cross / (consts[L1] * consts[L2]))
+        smallest = min(smallest, _elbow_sine(consts[L1], consts[L2], consts[BRANCH + k], cross))
     return smallest
 
 
@@ -199,6 +217,81 @@ def in_workspace_batch(consts, poses, out):
 
 
 @njit(cache=True)
+def _inertia(consts):
+    """(drive inertia, distal mass, distal inertia, 1 / l2^2): the constants of the arm terms."""
+    l2 = consts[L2]
+    return consts[DRIVE_INERTIA], consts[DISTAL_MASS], consts[DISTAL_INERTIA], 1.0 / (l2 * l2)
+
+
+@njit(cache=True, error_model="numpy")
+def _arm_rows(inv_l2sq, geometry):
+    """Velocity Jacobian rows of an arm of ``geometry`` (rx, ry, ux, uy, dx, dy, cross):
+    (j0, j1, j2) of the drive angle (a row of ``J_theta``), (gx*, gy*) of the distal centre of
+    mass and (jw*) of the distal link's rotation."""
+    rx, ry, ux, uy, dx, dy, cross = geometry
+    j0 = dx / cross
+    j1 = dy / cross
+    j2 = (rx * dy - ry * dx) / cross
+    gx0 = 0.5 * (1.0 - uy * j0)
+    gx1 = 0.5 * (-uy * j1)
+    gx2 = 0.5 * (-ry - uy * j2)
+    gy0 = 0.5 * (ux * j0)
+    gy1 = 0.5 * (1.0 + ux * j1)
+    gy2 = 0.5 * (rx + ux * j2)
+    jw0 = (dx * (-ux * j0) - dy * (1.0 + uy * j0)) * inv_l2sq
+    jw1 = (dx * (1.0 - ux * j1) - dy * (uy * j1)) * inv_l2sq
+    jw2 = (dx * (rx - ux * j2) - dy * (-ry + uy * j2)) * inv_l2sq
+    return j0, j1, j2, gx0, gx1, gx2, gy0, gy1, gy2, jw0, jw1, jw2
+
+
+@njit(cache=True)
+def _arm_mass(inertia, rows):
+    """The arm's share (m00, m11, m22, m01, m02, m12) of the mass matrix: drive, distal centre
+    of mass and distal rotation."""
+    i_d, m2, i2, _ = inertia
+    j0, j1, j2, gx0, gx1, gx2, gy0, gy1, gy2, jw0, jw1, jw2 = rows
+    return (
+        i_d * j0 * j0 + m2 * (gx0 * gx0 + gy0 * gy0) + i2 * jw0 * jw0,
+        i_d * j1 * j1 + m2 * (gx1 * gx1 + gy1 * gy1) + i2 * jw1 * jw1,
+        i_d * j2 * j2 + m2 * (gx2 * gx2 + gy2 * gy2) + i2 * jw2 * jw2,
+        i_d * j0 * j1 + m2 * (gx0 * gx1 + gy0 * gy1) + i2 * jw0 * jw1,
+        i_d * j0 * j2 + m2 * (gx0 * gx2 + gy0 * gy2) + i2 * jw0 * jw2,
+        i_d * j1 * j2 + m2 * (gx1 * gx2 + gy1 * gy2) + i2 * jw1 * jw2,
+    )
+
+
+@njit(cache=True, error_model="numpy")
+def _arm_force(inertia, friction, geometry, rows, vx, vy, w, torque):
+    """The arm's share of ``J^T u - (c(y, v) + friction J^T J v)`` at platform velocity
+    (vx, vy, w) and drive torque ``torque``: the body accelerations at zero platform
+    acceleration (differentiating the closure ``|C_i - B_i|^2 = l2^2`` twice)."""
+    i_d, m2, i2, inv_l2sq = inertia
+    rx, ry, ux, uy, dx, dy, cross = geometry
+    j0, j1, j2, gx0, gx1, gx2, gy0, gy1, gy2, jw0, jw1, jw2 = rows
+    thd = j0 * vx + j1 * vy + j2 * w
+    # Accelerations at zero platform acceleration: platform joint (centripetal only),
+    # relative velocity of the distal link ends, drive, elbow, distal link.
+    acx = -w * w * rx
+    acy = -w * w * ry
+    ddx = vx - w * ry + thd * uy
+    ddy = vy + w * rx - thd * ux
+    thdd = (
+        dx * acx + dy * acy + thd * thd * (dx * ux + dy * uy) + ddx * ddx + ddy * ddy
+    ) / cross
+    abx = -thdd * uy - thd * thd * ux
+    aby = thdd * ux - thd * thd * uy
+    agx = 0.5 * (abx + acx)
+    agy = 0.5 * (aby + acy)
+    alpha = (dx * (acy - aby) - dy * (acx - abx)) * inv_l2sq
+    drive = torque - i_d * thdd - friction * thd
+    return (
+        j0 * drive - m2 * (gx0 * agx + gy0 * agy) - i2 * jw0 * alpha,
+        j1 * drive - m2 * (gx1 * agx + gy1 * agy) - i2 * jw1 * alpha,
+        j2 * drive - m2 * (gx2 * agx + gy2 * agy) - i2 * jw2 * alpha,
+    )
+
+
+@njit(cache=True)
 def _dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
     """Mass matrix, actuator Jacobian and generalised forces of one pose.
 
@@ -208,14 +301,9 @@ def _dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
 
     ``M = sum_k J_k^T m_k J_k`` over the drive (rotor and proximal link), the distal link's
     centre of mass and rotation, plus the platform; ``c = sum_k J_k^T m_k (dJ_k/dt) v`` from
-    the body accelerations at zero platform acceleration (differentiating the closure
-    ``|C_i - B_i|^2 = l2^2`` twice).  See ``docs/model.md``.
+    the body accelerations at zero platform acceleration.  See ``docs/model.md``.
     """
-    l2 = consts[L2]
-    i_d = consts[DRIVE_INERTIA]
-    m2 = consts[DISTAL_MASS]
-    i2 = consts[DISTAL_INERTIA]
-    inv_l2sq = 1.0 / (l2 * l2)
+    inertia = _inertia(consts)
     c = math.cos(phi)
     s = math.sin(phi)
     m00 = consts[PLATFORM_MASS]
@@ -233,52 +321,24 @@ def _dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
         ok, _, _, _, rx, ry, ux, uy, dx, dy, cross = _arm(consts, k, x, y, c, s)
         if not ok:
             return UNASSEMBLABLE
-        j0 = dx / cross
-        j1 = dy / cross
-        j2 = (rx * dy - ry * dx) / cross
-        jac[k, 0] = j0
-        jac[k, 1] = j1
-        jac[k, 2] = j2
-        # Distal centre of mass and rotation: velocity Jacobian rows.
-        gx0 = 0.5 * (1.0 - uy * j0)
-        gx1 = 0.5 * (-uy * j1)
-        gx2 = 0.5 * (-ry - uy * j2)
-        gy0 = 0.5 * (ux * j0)
-        gy1 = 0.5 * (1.0 + ux * j1)
-        gy2 = 0.5 * (rx + ux * j2)
-        jw0 = (dx * (-ux * j0) - dy * (1.0 + uy * j0)) * inv_l2sq
-        jw1 = (dx * (1.0 - ux * j1) - dy * (uy * j1)) * inv_l2sq
-        jw2 = (dx * (rx - ux * j2) - dy * (-ry + uy * j2)) * inv_l2sq
-        m00 += i_d * j0 * j0 + m2 * (gx0 * gx0 + gy0 * gy0) + i2 * jw0 * jw0
-        m11 += i_d * j1 * j1 + m2 * (gx1 * gx1 + gy1 * gy1) + i2 * jw1 * jw1
-        m22 += i_d * j2 * j2 + m2 * (gx2 * gx2 + gy2 * gy2) + i2 * jw2 * jw2
-        m01 += i_d * j0 * j1 + m2 * (gx0 * gx1 + gy0 * gy1) + i2 * jw0 * jw1
-        m02 += i_d * j0 * j2 + m2 * (gx0 * gx2 + gy0 * gy2) + i2 * jw0 * jw2
-        m12 += i_d * j1 * j2 + m2 * (gx1 * gx2 + gy1 * gy2) + i2 * jw1 * jw2
-        ui = torque[k]
+        geometry = (rx, ry, ux, uy, dx, dy, cross)
+        rows = _arm_rows(inertia[3], geometry)
+        jac[k, 0] = rows[0]
+        jac[k, 1] = rows[1]
+        jac[k, 2] = rows[2]
+        d00, d11, d22, d01, d02, d12 = _arm_mass(inertia, rows)
+        m00 += d00
+        m11 += d11
+        m22 += d22
+        m01 += d01
+        m02 += d02
+        m12 += d12
         for v in range(nv):
-            vx = vels[v, 0]
-            vy = vels[v, 1]
-            w = vels[v, 2]
-            thd = j0 * vx + j1 * vy + j2 * w
-            # Accelerations at zero platform acceleration: platform joint (centripetal only),
-            # relative velocity of the distal link ends, drive, elbow, distal link.
-            acx = -w * w * rx
-            acy = -w * w * ry
-            ddx = vx - w * ry + thd * uy
-            ddy = vy + w * rx - thd * ux
-            thdd = (
-                dx * acx + dy * acy + thd * thd * (dx * ux + dy * uy) + ddx * ddx + ddy * ddy
-            ) / cross
-            abx = -thdd * uy - thd * thd * ux
-            aby = thdd * ux - thd * thd * uy
-            agx = 0.5 * (abx + acx)
-            agy = 0.5 * (aby + acy)
-            alpha = (dx * (acy - aby) - dy * (acx - abx)) * inv_l2sq
-            drive = ui - i_d * thdd - friction * thd
-            forces[v, 0] += j0 * drive - m2 * (gx0 * agx + gy0 * agy) - i2 * jw0 * alpha
-            forces[v, 1] += j1 * drive - m2 * (gx1 * agx + gy1 * agy) - i2 * jw1 * alpha
-            forces[v, 2] += j2 * drive - m2 * (gx2 * agx + gy2 * agy) - i2 * jw2 * alpha
+            f0, f1, f2 = _arm_force(inertia, friction, geometry, rows, vels[v, 0], vels[v, 1],
+                                    vels[v, 2], torque[k])
+            forces[v, 0] += f0
+            forces[v, 1] += f1
+            forces[v, 2] += f2
     mass[0] = m00
     mass[1] = m11
     mass[2] = m22
@@ -288,19 +348,25 @@ def _dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
     return OK
 
 
-@njit(cache=True)
-def _cholesky3(m):
-    """Cholesky factor of the SPD 3x3 (m00, m11, m22, m01, m02, m12)."""
-    l00 = math.sqrt(m[0])
-    l10 = m[3] / l00
-    l20 = m[4] / l00
-    l11 = math.sqrt(m[1] - l10 * l10)
-    l21 = (m[5] - l20 * l10) / l11
-    l22 = math.sqrt(m[2] - l20 * l20 - l21 * l21)
+@njit(cache=True, error_model="numpy")
+def _cholesky_of(m00, m11, m22, m01, m02, m12):
+    """Cholesky factor of the SPD 3x3 with these entries."""
+    l00 = math.sqrt(m00)
+    l10 = m01 / l00
+    l20 = m02 / l00
+    l11 = math.sqrt(m11 - l10 * l10)
+    l21 = (m12 - l20 * l10) / l11
+    l22 = math.sqrt(m22 - l20 * l20 - l21 * l21)
     return l00, l10, l20, l11, l21, l22
 
 
 @njit(cache=True)
+def _cholesky3(m):
+    """Cholesky factor of the SPD 3x3 (m00, m11, m22, m01, m02, m12)."""
+    return _cholesky_of(m[0], m[1], m[2], m[3], m[4], m[5])
+
+
+@njit(cache=True, error_model="numpy")
 def _solve3(chol, f0, f1, f2):
     """Solve ``L L^T a = f`` for the factor of :func:`_cholesky3`."""
     l00, l10, l20, l11, l21, l22 = chol
@@ -357,81 +423,197 @@ def drift_and_input_batch(consts, poses, vels, drift, g):
     return -1
 
 
-@njit(cache=True)
-def _acceleration(consts, state, torque, out, vel, force, mass, jac):
-    """Platform acceleration ``f + g u`` of one state (6,) into ``out`` (3,); a status."""
-    vel[0, 0] = state[3]
-    vel[0, 1] = state[4]
-    vel[0, 2] = state[5]
-    status = _dynamics(
-        consts, state[0], state[1], state[2], vel, torque, consts[FRICTION], mass, jac, force
-    )
-    if status != OK:
-        return status
-    a0, a1, a2 = _solve3(_cholesky3(mass), force[0, 0], force[0, 1], force[0, 2])
-    out[0] = a0
-    out[1] = a1
-    out[2] = a2
-    return OK
+# ---------------------------------------------------------------- lanes
+#
+# The same machine for many copies at once: arrays (rows, L), one copy per column ("lane"),
+# and every formula a loop over the lanes that calls the scalar functions above, so the
+# lanes compute exactly what one machine computes, operation for operation (no fastmath,
+# no reassociation), several lanes per SIMD instruction.  The loops neither return early
+# nor read ``consts`` (its entries are hoisted: an array that might alias the outputs would
+# need more run-time overlap checks than LLVM makes).  A lane that fails is flagged in
+# ``bad`` and carried on with zero acceleration, its results meaningless.
+
+#: Copies per pass of the lane kernels (their scratch, ~25 KB, then stays in L1).
+LANES = 64
+#: Rows of the scratch of :func:`_acceleration_lanes`: cos, sin, mass matrix (6), forces (3).
+ACC_ROWS = 11
+#: Rows of the scratch of :func:`rk4_lanes`: state, three stage states, four accelerations,
+#: the acceleration's scratch.
+RK4_ROWS = 36 + ACC_ROWS
+
+
+@njit(cache=True, error_model="numpy")
+def _angles_lanes(phi, scratch):
+    """cos and sin of the angles ``phi`` (L,) into ``scratch[0]``, ``scratch[1]``."""
+    for lane in range(phi.shape[0]):
+        scratch[0, lane] = math.cos(phi[lane])
+        scratch[1, lane] = math.sin(phi[lane])
+
+
+@njit(cache=True, error_model="numpy")
+def _acceleration_lanes(consts, xs, torque, acc, bad, scratch):
+    """Platform accelerations ``f + g u`` of the states ``xs`` (6, L) under ``torque`` (4, L)
+    into ``acc`` (3, L); ``bad[l]`` (L,) becomes nonzero where the pose cannot be assembled
+    (``acc`` 0 there).  ``scratch`` (ACC_ROWS, L)."""
+    lanes = xs.shape[1]
+    inertia = _inertia(consts)
+    friction = consts[FRICTION]
+    l1 = consts[L1]
+    l2 = consts[L2]
+    _angles_lanes(xs[2], scratch)
+    for lane in range(lanes):
+        scratch[2, lane] = consts[PLATFORM_MASS]
+        scratch[3, lane] = consts[PLATFORM_MASS]
+        scratch[4, lane] = consts[PLATFORM_INERTIA]
+        for i in range(5, ACC_ROWS):
+            scratch[i, lane] = 0.0
+    for k in range(4):
+        cx = consts[CX + k]
+        cy = consts[CY + k]
+        ax = consts[AX + k]
+        ay = consts[AY + k]
+        branch = consts[BRANCH + k]
+        for lane in range(lanes):
+            ok, _, _, _, rx, ry, ux, uy, dx, dy, cross = _arm_at(
+                l1, l2, cx, cy, ax, ay, branch, xs[0, lane], xs[1, lane], scratch[0, lane],
+                scratch[1, lane])
+            geometry = (rx, ry, ux, uy, dx, dy, cross)
+            rows = _arm_rows(inertia[3], geometry)
+            d00, d11, d22, d01, d02, d12 = _arm_mass(inertia, rows)
+            scratch[2, lane] += d00
+            scratch[3, lane] += d11
+            scratch[4, lane] += d22
+            scratch[5, lane] += d01
+            scratch[6, lane] += d02
+            scratch[7, lane] += d12
+            f0, f1, f2 = _arm_force(inertia, friction, geometry, rows, xs[3, lane],
+                                    xs[4, lane], xs[5, lane], torque[k, lane])
+            scratch[8, lane] += f0
+            scratch[9, lane] += f1
+            scratch[10, lane] += f2
+            bad[lane] += 0.0 if ok else 1.0  # (a select of the loaded value would not vectorise)
+    for lane in range(lanes):
+        chol = _cholesky_of(scratch[2, lane], scratch[3, lane], scratch[4, lane],
+                            scratch[5, lane], scratch[6, lane], scratch[7, lane])
+        a0, a1, a2 = _solve3(chol, scratch[8, lane], scratch[9, lane], scratch[10, lane])
+        fine = bad[lane] == 0.0
+        acc[0, lane] = a0 if fine else 0.0
+        acc[1, lane] = a1 if fine else 0.0
+        acc[2, lane] = a2 if fine else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def rk4_lanes(consts, torque, dt, substeps, work, bad):
+    """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4, L) held, of the
+    states ``work[0:6]`` (6, L), in place; ``work`` (RK4_ROWS, L).  ``bad[l]`` (L,) becomes
+    nonzero where a stage pose cannot be assembled (that lane's state is then meaningless)."""
+    lanes = work.shape[1]
+    x = work[0:6]
+    x2 = work[6:12]
+    x3 = work[12:18]
+    x4 = work[18:24]
+    a1 = work[24:27]
+    a2 = work[27:30]
+    a3 = work[30:33]
+    a4 = work[33:36]
+    scratch = work[36:RK4_ROWS]
+    h = dt / substeps
+    # Lanes outermost: one loop (vectorised) per stage, the rows unrolled inside it.
+    for _ in range(substeps):
+        _acceleration_lanes(consts, x, torque, a1, bad, scratch)
+        for lane in range(lanes):
+            for i in range(3):
+                x2[i, lane] = x[i, lane] + 0.5 * h * x[i + 3, lane]
+                x2[i + 3, lane] = x[i + 3, lane] + 0.5 * h * a1[i, lane]
+        _acceleration_lanes(consts, x2, torque, a2, bad, scratch)
+        for lane in range(lanes):
+            for i in range(3):
+                x3[i, lane] = x[i, lane] + 0.5 * h * x2[i + 3, lane]
+                x3[i + 3, lane] = x[i + 3, lane] + 0.5 * h * a2[i, lane]
+        _acceleration_lanes(consts, x3, torque, a3, bad, scratch)
+        for lane in range(lanes):
+            for i in range(3):
+                x4[i, lane] = x[i, lane] + h * x3[i + 3, lane]
+                x4[i + 3, lane] = x[i + 3, lane] + h * a3[i, lane]
+        _acceleration_lanes(consts, x4, torque, a4, bad, scratch)
+        for lane in range(lanes):
+            for i in range(3):
+                pos = x[i, lane] + h / 6.0 * (x[i + 3, lane] + 2.0 * x2[i + 3, lane]
+                                              + 2.0 * x3[i + 3, lane] + x4[i + 3, lane])
+                x[i + 3, lane] = x[i + 3, lane] + h / 6.0 * (
+                    a1[i, lane] + 2.0 * a2[i, lane] + 2.0 * a3[i, lane] + a4[i, lane])
+                x[i, lane] = pos
+
+
+@njit(cache=True, error_model="numpy")
+def min_singularity_lanes(consts, poses, sine, scratch):
+    """:func:`min_singularity` of the poses ``poses`` (3+, L) into ``sine`` (L,);
+    ``scratch`` (2+, L)."""
+    lanes = poses.shape[1]
+    if lanes == 1:  # the same numbers; the lane loops' set-up would triple its cost
+        sine[0] = min_singularity(consts, poses[0, 0], poses[1, 0], poses[2, 0])
+        return
+    l1 = consts[L1]
+    l2 = consts[L2]
+    _angles_lanes(poses[2], scratch)
+    for lane in range(lanes):
+        sine[lane] = math.inf
+    for k in range(4):
+        cx = consts[CX + k]
+        cy = consts[CY + k]
+        ax = consts[AX + k]
+        ay = consts[AY + k]
+        branch = consts[BRANCH + k]
+        for lane in range(lanes):
+            ok, _, _, _, _, _, _, _, _, _, cross = _arm_at(
+                l1, l2, cx, cy, ax, ay, branch, poses[0, lane], poses[1, lane],
+                scratch[0, lane], scratch[1, lane])
+            arm = _elbow_sine(l1, l2, branch, cross) if ok else -math.inf
+            sine[lane] = min(sine[lane], arm)
 
 
 @njit(cache=True)
 def acceleration_batch(consts, states, torques, out):
     """Accelerations (n, 3) of states (n, 6) under torques (n, 4); first bad index or -1."""
-    vel = np.empty((1, 3))
-    force = np.empty((1, 3))
-    mass = np.empty(6)
-    jac = np.empty((4, 3))
-    for n in range(states.shape[0]):
-        if _acceleration(consts, states[n], torques[n], out[n], vel, force, mass, jac) != OK:
-            return n
+    for start in range(0, states.shape[0], LANES):
+        stop = min(start + LANES, states.shape[0])
+        lanes = stop - start
+        xs = np.ascontiguousarray(states[start:stop].T)
+        torque = np.ascontiguousarray(torques[start:stop].T)
+        acc = np.empty((3, lanes))
+        bad = np.zeros(lanes)
+        _acceleration_lanes(consts, xs, torque, acc, bad, np.empty((ACC_ROWS, lanes)))
+        for lane in range(lanes):
+            if bad[lane] != 0.0:
+                return start + lane
+            for i in range(3):
+                out[start + lane, i] = acc[i, lane]
     return -1
 
 
 # ---------------------------------------------------------------- integration
 
 
+# Rows of the scratch of _rk4_checked after those of rk4_lanes (whose first six are the state).
+_R_TORQUE = RK4_ROWS  # 4 rows
+_R_BAD = RK4_ROWS + 4  # nonzero where the period failed
+_R_SINE = RK4_ROWS + 5
+_R_ROWS = RK4_ROWS + 6
+
+
 @njit(cache=True)
-def _rk4(consts, state, torque, dt, substeps, work, jac):
-    """RK4 core: integrates ``state`` (6,) into ``work[0]`` (scratch ``work`` (11, 6), ``jac``
-    (4, 3)); returns ``UNASSEMBLABLE`` if a stage pose cannot be assembled."""
-    x = work[0]
-    x2 = work[1]
-    x3 = work[2]
-    x4 = work[3]
-    a1 = work[4, :3]
-    a2 = work[5, :3]
-    a3 = work[6, :3]
-    a4 = work[7, :3]
-    vel = work[8:9, :3]
-    force = work[9:10, :3]
-    mass = work[10]
-    for i in range(6):
-        x[i] = state[i]
-    h = dt / substeps
-    for _ in range(substeps):
-        if _acceleration(consts, x, torque, a1, vel, force, mass, jac) != OK:
-            return UNASSEMBLABLE
-        for i in range(3):
-            x2[i] = x[i] + 0.5 * h * x[i + 3]
-            x2[i + 3] = x[i + 3] + 0.5 * h * a1[i]
-        if _acceleration(consts, x2, torque, a2, vel, force, mass, jac) != OK:
-            return UNASSEMBLABLE
-        for i in range(3):
-            x3[i] = x[i] + 0.5 * h * x2[i + 3]
-            x3[i + 3] = x[i + 3] + 0.5 * h * a2[i]
-        if _acceleration(consts, x3, torque, a3, vel, force, mass, jac) != OK:
-            return UNASSEMBLABLE
-        for i in range(3):
-            x4[i] = x[i] + h * x3[i + 3]
-            x4[i + 3] = x[i + 3] + h * a3[i]
-        if _acceleration(consts, x4, torque, a4, vel, force, mass, jac) != OK:
-            return UNASSEMBLABLE
-        for i in range(3):
-            pos = x[i] + h / 6.0 * (x[i + 3] + 2.0 * x2[i + 3] + 2.0 * x3[i + 3] + x4[i + 3])
-            x[i + 3] = x[i + 3] + h / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
-            x[i] = pos
-    return OK
+def _rk4_checked(consts, dt, substeps, work):
+    """:func:`rk4_lanes` of the states and torques in ``work`` (_R_ROWS, L), then the check
+    that the end of the period is a pose of the machine too (a fast motion can jump out of
+    the assemblable set between the stages): ``work[_R_BAD]`` is nonzero where it failed."""
+    bad = work[_R_BAD]
+    bad[:] = 0.0
+    rk4_lanes(consts, work[_R_TORQUE : _R_TORQUE + 4], dt, substeps, work[:RK4_ROWS], bad)
+    sine = work[_R_SINE]
+    min_singularity_lanes(consts, work[0:3], sine, work[RK4_ROWS - ACC_ROWS : RK4_ROWS])
+    for lane in range(work.shape[1]):
+        if sine[lane] == -math.inf:
+            bad[lane] = 1.0
 
 
 @njit(cache=True)
@@ -439,22 +621,34 @@ def rk4_into(consts, state, torque, dt, substeps, out):
     """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4,) held, from ``state``
     (6,) into ``out`` (6,) (may be the same array).  Returns a status, ``UNASSEMBLABLE`` if a
     stage or the final pose cannot be assembled; on failure ``out`` is left unchanged."""
-    work = np.empty((11, 6))
-    jac = np.empty((4, 3))
-    if _rk4(consts, state, torque, dt, substeps, work, jac) != OK:
-        return UNASSEMBLABLE
-    x = work[0]
-    # The end of the period must be a pose of the machine too (a fast motion can jump out
-    # of the assemblable set between the stages).
-    if min_singularity(consts, x[0], x[1], x[2]) == -math.inf:
+    work = np.empty((_R_ROWS, 1))
+    for i in range(6):
+        work[i, 0] = state[i]
+    for i in range(4):
+        work[_R_TORQUE + i, 0] = torque[i]
+    _rk4_checked(consts, dt, substeps, work)
+    if work[_R_BAD, 0] != 0.0:
         return UNASSEMBLABLE
     for i in range(6):
-        out[i] = x[i]
+        out[i] = work[i, 0]
     return OK
 
 
 @njit(cache=True)
 def rk4_batch(consts, states, torques, dt, substeps, out, status):
-    """:func:`rk4_into` for states (n, 6), torques (n, 4) into out (n, 6), status (n,)."""
-    for n in range(states.shape[0]):
-        status[n] = rk4_into(consts, states[n], torques[n], dt, substeps, out[n])
+    """:func:`rk4_into` for states (n, 6), torques (n, 4) into out (n, 6), status (n,), a
+    block of :data:`LANES` states at a time."""
+    for start in range(0, states.shape[0], LANES):
+        stop = min(start + LANES, states.shape[0])
+        work = np.empty((_R_ROWS, stop - start))
+        work[0:6] = states[start:stop].T
+        work[_R_TORQUE : _R_TORQUE + 4] = torques[start:stop].T
+        _rk4_checked(consts, dt, substeps, work)
+        for lane in range(stop - start):
+            n = start + lane
+            if work[_R_BAD, lane] != 0.0:
+                status[n] = UNASSEMBLABLE
+                continue
+            status[n] = OK
+            for i in range(6):
+                out[n, i] = work[i, lane]

@@ -14,14 +14,16 @@ import numpy as np
 from numba import njit
 
 from pkm_env.kernels_machine import (
+    ACC_ROWS,
     HALF_WIDTH,
+    LANES,
     MAX_ROTATION,
-    OK,
+    RK4_ROWS,
     SINGULARITY,
     TORQUE_LIMIT,
-    _rk4,
     in_workspace_one,
-    min_singularity,
+    min_singularity_lanes,
+    rk4_lanes,
 )
 
 __all__ = [
@@ -172,21 +174,64 @@ def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istat
     write the per-step outputs ``out[j]`` and the observation ``obs[j]``.  A period whose
     motion reaches an unassemblable pose (at a stage of RK4 or at its end, noise included)
     keeps the state before the step and ends the episode as ``LEFT_WORKSPACE``.  Returns
-    ``STEP_DONE``.
+    ``STEP_DONE``.  The copies are integrated :data:`~pkm_env.kernels_machine.LANES` at a
+    time by the lane kernels; one copy is a block of one lane.
     """
     status = _refusal(idx, istate)
     if status != STEP_DONE:
         return status
-    limit = consts[TORQUE_LIMIT]
-    work = np.empty((11, 6))
-    jac = np.empty((4, 3))
-    new = work[0]
-    u = np.empty(4)
-    noisy = np.empty(6)
-    cost_per_drive = packed[P_ACTION_COST] / 4
-    for j in range(idx.shape[0]):
+    k = idx.shape[0]
+    for start in range(0, k, LANES):
+        _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
+                    start, min(start + LANES, k))
+    task_observe(idx, fstate, istate, refs, obs.shape[1] // 3 - 2, obs)
+    return STEP_DONE
+
+
+# Rows of the scratch of _step_lanes after those of rk4_lanes (whose first six are the state).
+_W_TORQUE = RK4_ROWS  # 4 rows
+_W_NOISY = RK4_ROWS + 4  # 6 rows: the state after the period, noise included
+_W_EFFORT = RK4_ROWS + 10  # sum of the squared clipped actions
+_W_CLIPPED = RK4_ROWS + 11  # 1 where an action was clipped
+_W_BAD = RK4_ROWS + 12  # nonzero where RK4 met an unassemblable pose
+_W_SINE = RK4_ROWS + 13  # smallest elbow sine of the noisy pose
+_W_ROWS = RK4_ROWS + 14
+
+
+@njit(cache=True)
+def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
+                start, stop):
+    """:func:`task_step_drawn` (without the refusal and the observation) for the copies
+    ``idx[start:stop]``, one per lane."""
+    work = np.empty((_W_ROWS, stop - start))
+    _load_lanes(consts, idx, actions, fstate, out, start, work)
+    rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + 4], packed[P_TS], substeps,
+              work[:RK4_ROWS], work[_W_BAD])
+    noisy = work[_W_NOISY : _W_NOISY + 6]
+    for lane in range(stop - start):
+        j = start + lane
         n = idx[j]
-        state = fstate[n, F_STATE : F_STATE + 6]
+        for i in range(6):
+            noisy[i, lane] = work[i, lane] + noise[j, i] * packed[P_RHO + i]
+        for i in range(3):
+            fstate[n, F_NOISE + i] = noise[j, 6 + i] * packed[P_R + i]
+    # The new pose must be one the machine can take; if not, the state stays put.
+    min_singularity_lanes(consts, noisy, work[_W_SINE], work[RK4_ROWS - ACC_ROWS : RK4_ROWS])
+    for lane in range(stop - start):
+        j = start + lane
+        failed = work[_W_BAD, lane] != 0.0
+        sine = -math.inf if failed else work[_W_SINE, lane]
+        _settle(consts, packed, idx[j], work, lane, sine, fstate, istate, refs, out, j)
+
+
+@njit(cache=True)
+def _load_lanes(consts, idx, actions, fstate, out, start, work):
+    """Clip the actions of the copies ``idx[start:]`` (one per lane of ``work``), keep them as
+    the previous actions, write the torques to ``out`` and to the lanes with the states."""
+    limit = consts[TORQUE_LIMIT]
+    for lane in range(work.shape[1]):
+        j = start + lane
+        n = idx[j]
         was_clipped = False
         effort = 0.0
         for i in range(4):
@@ -196,57 +241,64 @@ def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istat
                 was_clipped = True
             fstate[n, F_ACTION + i] = ca
             effort += ca * ca
-            u[i] = ca * limit
-            out[j, O_TORQUE + i] = u[i]
-        failed = _rk4(consts, state, u, packed[P_TS], substeps, work, jac) != OK
+            u = ca * limit
+            work[_W_TORQUE + i, lane] = u
+            out[j, O_TORQUE + i] = u
         for i in range(6):
-            noisy[i] = new[i] + noise[j, i] * packed[P_RHO + i]
-        for i in range(3):
-            fstate[n, F_NOISE + i] = noise[j, 6 + i] * packed[P_R + i]
-        # The new pose must be one the machine can take; if not, the state stays put.
-        sine = -math.inf if failed else min_singularity(consts, noisy[0], noisy[1], noisy[2])
-        if sine == -math.inf:
-            failed = True
-        else:
-            for i in range(6):
-                state[i] = noisy[i]
-        t = istate[n, I_T] + 1
-        istate[n, I_T] = t
-        out[j, O_CLIPPED] = 1.0 if was_clipped else 0.0
-        if was_clipped:
-            istate[n, I_CLIPS] += 1
-        far = False
-        score = 0.0
-        for i in range(3):
-            e = state[i] - refs[n, t, i]
-            out[j, O_ERROR + i] = e
-            if abs(e) > packed[P_MAX_ERROR + i]:
-                far = True
-            q = e / packed[P_ERROR_SCALE + i]
-            score += q * q
-        x = state[0]
-        y = state[1]
-        phi = state[2]
-        outside = (
-            abs(x) > consts[HALF_WIDTH]
-            or abs(y) > consts[HALF_WIDTH]
-            or abs(phi) > consts[MAX_ROTATION]
-        )
-        c = RUNNING
-        if failed or outside:
-            c = LEFT_WORKSPACE
-        elif sine < consts[SINGULARITY]:
-            c = SINGULAR
-        elif far:
-            c = TRACKING_ERROR
-        out[j, O_CODE] = c
-        over = c == RUNNING and t >= istate[n, I_LENGTH] - 1
-        out[j, O_TRUNCATED] = 1.0 if over else 0.0
-        if c != RUNNING or over:
-            istate[n, I_ENDED] = 1
-        if c == RUNNING:
-            out[j, O_REWARD] = 1.0 / (1.0 + (score + cost_per_drive * effort))
-        else:
-            out[j, O_REWARD] = 0.0
-    task_observe(idx, fstate, istate, refs, obs.shape[1] // 3 - 2, obs)
-    return STEP_DONE
+            work[i, lane] = fstate[n, F_STATE + i]
+        work[_W_EFFORT, lane] = effort
+        work[_W_CLIPPED, lane] = 1.0 if was_clipped else 0.0
+        work[_W_BAD, lane] = 0.0
+
+
+@njit(cache=True, error_model="numpy")  # its divisors are validated positive: no zero check
+def _settle(consts, packed, n, work, lane, sine, fstate, istate, refs, outs, j):
+    """Copy ``n`` (lane ``lane`` of ``work``, row ``j`` of ``outs``) after its period: take the
+    noisy state unless ``sine`` is -inf (an unassemblable pose), advance ``t``, score, and
+    write the outputs ``outs[j]``."""
+    out = outs[j]
+    was_clipped = work[_W_CLIPPED, lane] != 0.0
+    effort = work[_W_EFFORT, lane]
+    state = fstate[n, F_STATE : F_STATE + 6]
+    failed = sine == -math.inf
+    if not failed:
+        for i in range(6):
+            state[i] = work[_W_NOISY + i, lane]
+    t = istate[n, I_T] + 1
+    istate[n, I_T] = t
+    out[O_CLIPPED] = 1.0 if was_clipped else 0.0
+    if was_clipped:
+        istate[n, I_CLIPS] += 1
+    far = False
+    score = 0.0
+    for i in range(3):
+        e = state[i] - refs[n, t, i]
+        out[O_ERROR + i] = e
+        if abs(e) > packed[P_MAX_ERROR + i]:
+            far = True
+        q = e / packed[P_ERROR_SCALE + i]
+        score += q * q
+    x = state[0]
+    y = state[1]
+    phi = state[2]
+    outside = (
+        abs(x) > consts[HALF_WIDTH]
+        or abs(y) > consts[HALF_WIDTH]
+        or abs(phi) > consts[MAX_ROTATION]
+    )
+    c = RUNNING
+    if failed or outside:
+        c = LEFT_WORKSPACE
+    elif sine < consts[SINGULARITY]:
+        c = SINGULAR
+    elif far:
+        c = TRACKING_ERROR
+    out[O_CODE] = c
+    over = c == RUNNING and t >= istate[n, I_LENGTH] - 1
+    out[O_TRUNCATED] = 1.0 if over else 0.0
+    if c != RUNNING or over:
+        istate[n, I_ENDED] = 1
+    if c == RUNNING:
+        out[O_REWARD] = 1.0 / (1.0 + (score + packed[P_ACTION_COST] / 4 * effort))
+    else:
+        out[O_REWARD] = 0.0

@@ -68,6 +68,8 @@ class PKMTrackVectorEnv(VectorEnv):
     * v0: bit-identical to single environments seeded ``seed + i`` (the step kernel of the
       single environment, each copy drawing from its own generator).
     * v0: ``render()`` draws the reference path in every frame, as the single environment.
+    * v0: the copies are integrated in SIMD lanes (the same numbers, about twice the steps
+      per second).
     """
 
     metadata = {

@@ -570,6 +570,39 @@ def test_batched_kernel_equals_looped_oracle(name):
     np.testing.assert_allclose(batched, looped.reshape(batched.shape), rtol=1e-11, atol=1e-13)
 
 
+def test_lanes_compute_each_state_as_it_computes_alone():
+    # The batch kernels integrate LANES states per pass in SIMD lanes: a state's numbers (bit
+    # for bit) and status must not depend on its neighbours or on its place in a block, also
+    # next to states that fail (out of reach, or jumping out within the period).
+    from pkm_env import kernels
+
+    rng = np.random.default_rng(4)
+    n = 2 * kernels.LANES + 7
+    states = np.zeros((n, 6))
+    wide = np.where(rng.random(n) < 0.3, 0.45, 0.08)
+    states[:, :2] = rng.uniform(-1, 1, (n, 2)) * wide[:, None]
+    states[:, 2] = rng.uniform(-1, 1, n) * wide * 6
+    states[:, 3:] = rng.normal(0.0, 2.0, (n, 3))
+    torques = rng.normal(0.0, 3.0, (n, 4))
+    consts = ROBOT.kernel_constants
+    out = np.zeros((n, 6))
+    status = np.zeros(n, dtype=np.int64)
+    kernels.rk4_batch(consts, states, torques, 0.02, 2, out, status)
+    assert 0 < np.count_nonzero(status) < n
+    for i in range(n):
+        alone = np.zeros(6)
+        assert kernels.rk4_into(consts, states[i], torques[i], 0.02, 2, alone) == status[i]
+        if status[i] == kernels.OK:
+            np.testing.assert_array_equal(out[i], alone)
+        one = np.zeros((1, 3))
+        row = kernels.acceleration_batch(consts, states[i : i + 1], torques[i : i + 1], one)
+        many = np.zeros((n - i, 3))
+        first = kernels.acceleration_batch(consts, states[i:], torques[i:], many)
+        assert (row == 0) == (first == 0)
+        if row < 0:
+            np.testing.assert_array_equal(many[0], one[0])
+
+
 def test_in_workspace_batch_mixes_true_and_false():
     poses_ = np.array([[0.0, 0.0, 0.0], [0.6, 0.0, 0.0], [0.0, 0.0, 0.6], [0.14, 0.0, 0.0]])
     np.testing.assert_array_equal(ROBOT.in_workspace(poses_), [True, False, False, True])
