@@ -38,6 +38,7 @@ __all__ = [
     "task_step_drawn",
     "task_reset",
     "task_observe",
+    "task_report",
 ]
 
 #: Termination codes of :func:`task_step` (index into ``pkm_env.task.TERMINATIONS`` + 1).
@@ -75,6 +76,19 @@ O_TRUNCATED = 3
 O_TORQUE = 4  # out[:, 4:8]
 O_ERROR = 8  # out[:, 8:11]
 O_COLUMNS = 11
+# Layout of the vector environment's step report (task_report), arrays over all n copies.
+R_TERMINATED = 0  # flags[0] (bool)
+R_TRUNCATED = 1
+R_CLIPPED = 2
+R_FLAGS = 3
+R_CLIPS = 0  # ints[0]: clipped steps this episode
+R_STEP = 1  # step index t
+R_CODE = 2  # termination code
+R_INTS = 3
+#: floats: consecutive C-contiguous blocks (n, width), by name and width.
+R_BLOCKS = (("true_pose", 3), ("true_velocity", 3), ("tracking_error", 3), ("reference", 3),
+            ("torque", 4))
+R_FLOATS = 16  # floats has R_FLOATS * n entries
 
 
 @njit(cache=True)
@@ -92,6 +106,35 @@ def task_observe(idx, fstate, istate, refs, preview, obs):
         base = 3 + 3 * preview
         for i in range(4):
             obs[j, base + i] = fstate[n, F_ACTION + i]
+
+
+@njit(cache=True)
+def task_report(idx, fstate, istate, refs, out, limit, rewards, flags, ints, floats):
+    """Scatter the outputs ``out`` (k, O_COLUMNS) of the step of the copies ``idx`` (k,) into
+    the vector environment's arrays over all ``n`` copies (layout ``R_*``; entries of other
+    copies are left untouched): ``rewards`` (n,), ``flags`` (R_FLAGS, n) bool, ``ints``
+    (R_INTS, n) int64, ``floats`` (R_FLOATS n,).  A copy at step ``limit`` (> 0) that did
+    not terminate is truncated."""
+    n = rewards.shape[0]
+    for j in range(idx.shape[0]):
+        c = idx[j]
+        t = istate[c, I_T]
+        code = int(out[j, O_CODE])
+        rewards[c] = out[j, O_REWARD]
+        flags[R_TERMINATED, c] = code != RUNNING
+        flags[R_TRUNCATED, c] = out[j, O_TRUNCATED] != 0.0 or (
+            limit > 0 and code == RUNNING and t >= limit)
+        flags[R_CLIPPED, c] = out[j, O_CLIPPED] != 0.0
+        ints[R_CLIPS, c] = istate[c, I_CLIPS]
+        ints[R_STEP, c] = t
+        ints[R_CODE, c] = code
+        for i in range(3):
+            floats[3 * c + i] = fstate[c, F_STATE + i]
+            floats[3 * (n + c) + i] = fstate[c, F_STATE + 3 + i]
+            floats[3 * (2 * n + c) + i] = out[j, O_ERROR + i]
+            floats[3 * (3 * n + c) + i] = refs[c, t, i]
+        for i in range(4):
+            floats[12 * n + 4 * c + i] = out[j, O_TORQUE + i]
 
 
 @njit(cache=True)

@@ -19,6 +19,7 @@ from pkm_env.kernels_machine import (
     rk4_batch,
     terms_batch,
 )
+from pkm_env.kernels_task import R_FLAGS, R_FLOATS, R_INTS, task_report
 from pkm_env.params import RobotParams
 from pkm_env.task import TaskConfig, TrackingTask
 
@@ -54,6 +55,10 @@ def warmup(with_vector: bool = True) -> None:
     task.step(np.zeros((1, 4)), [rng], np.zeros(1, dtype=np.int64))
     if with_vector:
         rngs = typed.List([rng])
-        task.step(np.zeros((1, 4)), rngs, np.zeros(1, dtype=np.int64))
-        task.autoreset(np.zeros(1, dtype=np.int64), [rng], rngs)
+        first = np.zeros(1, dtype=np.int64)
+        task.step(np.zeros((1, 4)), rngs, first)
+        task_report(first, task._fstate, task._istate, task.refs, task.last, 0, np.zeros(1),
+                    np.zeros((R_FLAGS, 1), dtype=np.bool_), np.zeros((R_INTS, 1), np.int64),
+                    np.zeros(R_FLOATS))
+        task.autoreset(first, [rng], rngs)
     task.observe()

@@ -10,24 +10,14 @@ from numba import typed
 
 from pkm_env import kernels_task as kt
 from pkm_env import validation
-from pkm_env.params import N_DRIVES, POSE_DIM
+from pkm_env.params import N_DRIVES
 from pkm_env.task import TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackVectorEnv"]
 
-#: Info fields of a step (see ``PKMTrackEnv``): shape per sub-environment and dtype.
-_INFO_FIELDS = {
-    "true_pose": ((POSE_DIM,), np.float64),
-    "true_velocity": ((POSE_DIM,), np.float64),
-    "tracking_error": ((POSE_DIM,), np.float64),
-    "reference": ((POSE_DIM,), np.float64),
-    "torque": ((N_DRIVES,), np.float64),
-    "clipped": ((), np.bool_),
-    "clip_count": ((), np.int64),
-    "step": ((), np.int64),
-    "termination": ((), object),
-}
+#: Info fields of a step (see ``PKMTrackEnv``) besides ``termination``, in order.
+_INFO_KEYS = tuple(key for key, _ in kt.R_BLOCKS) + ("clipped", "clip_count", "step")
 
 
 class PKMTrackVectorEnv(VectorEnv):
@@ -68,8 +58,8 @@ class PKMTrackVectorEnv(VectorEnv):
     * v0: bit-identical to single environments seeded ``seed + i`` (the step kernel of the
       single environment, each copy drawing from its own generator).
     * v0: ``render()`` draws the reference path in every frame, as the single environment.
-    * v0: the copies are integrated in SIMD lanes (the same numbers, about twice the steps
-      per second).
+    * v0: the copies are integrated in SIMD lanes (the same numbers, ~3x the steps per
+      second) and the step's infos filled in one compiled call.
     """
 
     metadata = {
@@ -202,53 +192,46 @@ class PKMTrackVectorEnv(VectorEnv):
             if len(active):
                 obs[active] = task.step(np.ascontiguousarray(act[active]), self._typed_rngs,
                                         active)
-        out = task.last if len(active) else np.zeros((0, kt.O_COLUMNS))
-        code = out[:, kt.O_CODE].astype(np.int64)
-        term = code > 0
-        trunc = out[:, kt.O_TRUNCATED] != 0
-        t = task.t[active]
-        if self.max_episode_steps is not None:
-            trunc |= ~term & (t >= self.max_episode_steps)
-        values = {
-            "true_pose": task.state[active, :POSE_DIM],
-            "true_velocity": task.state[active, POSE_DIM:],
-            "tracking_error": out[:, kt.O_ERROR : kt.O_ERROR + POSE_DIM],
-            "reference": task.refs[active, t],
-            "torque": out[:, kt.O_TORQUE : kt.O_TORQUE + N_DRIVES],
-            "clipped": out[:, kt.O_CLIPPED] != 0,
-            "clip_count": task.clip_count[active],
-            "step": t,
-        }
-        if everyone:  # the common case: the arrays themselves, no scatter
-            rewards = out[:, kt.O_REWARD].copy()
-            terminated, truncated = term, trunc
-            infos = {}
-            for key, value in values.items():
-                infos[key] = np.array(value, dtype=_INFO_FIELDS[key][1])
-                infos["_" + key] = np.ones(n, dtype=bool)
-        else:
-            rewards = np.zeros(n)
-            terminated = np.zeros(n, dtype=bool)
-            truncated = np.zeros(n, dtype=bool)
-            rewards[active] = out[:, kt.O_REWARD]
-            terminated[active] = term
-            truncated[active] = trunc
-            infos = {}
-            for key, value in values.items():
-                shape, dtype = _INFO_FIELDS[key]
-                infos[key] = np.zeros((n,) + shape, dtype=dtype)
-                infos[key][active] = value
-                mask = np.zeros(n, dtype=bool)
-                mask[active] = True
-                infos["_" + key] = mask
-        infos["termination"] = np.full(n, None, dtype=object)
-        infos["_termination"] = np.zeros(n, dtype=bool)
-        if term.any():
-            ended = active[term]
-            infos["termination"][ended] = task.reasons(code[term])
-            infos["_termination"][ended] = True
+        rewards, terminated, truncated, infos = self._report(
+            active, None if everyone else self._autoreset)
         self._autoreset = terminated | truncated
         return obs, rewards, terminated, truncated, infos
+
+    def _report(self, active: np.ndarray, resetting: np.ndarray | None):
+        """Rewards, terminated, truncated and infos of the step of the copies ``active``, the
+        copies ``resetting`` (a mask, or None) zero and masked out.  One compiled call fills
+        every array; the infos are fresh C-contiguous arrays (views of per-step buffers, each
+        its own part)."""
+        n = self.num_envs
+        task = self._task
+        rewards = np.zeros(n)
+        flags = np.zeros((kt.R_FLAGS, n), dtype=bool)
+        ints = np.zeros((kt.R_INTS, n), dtype=np.int64)
+        floats = np.zeros(kt.R_FLOATS * n)
+        out = task.last if len(active) else np.zeros((0, kt.O_COLUMNS))
+        kt.task_report(active, task._fstate, task._istate, task.refs, out,
+                       self.max_episode_steps or 0, rewards, flags, ints, floats)
+        masks = np.ones((len(_INFO_KEYS), n), dtype=bool)
+        if resetting is not None:
+            masks[:, resetting] = False
+        values = {}
+        start = 0
+        for key, width in kt.R_BLOCKS:
+            values[key] = floats[start * n : (start + width) * n].reshape(n, width)
+            start += width
+        values["clipped"] = flags[kt.R_CLIPPED]
+        values["clip_count"] = ints[kt.R_CLIPS]
+        values["step"] = ints[kt.R_STEP]
+        infos = {}
+        for key, mask in zip(_INFO_KEYS, masks, strict=True):
+            infos[key] = values[key]
+            infos["_" + key] = mask
+        terminated = flags[kt.R_TERMINATED]
+        infos["termination"] = np.full(n, None, dtype=object)
+        infos["_termination"] = terminated.copy()
+        if terminated.any():
+            infos["termination"][terminated] = task.reasons(ints[kt.R_CODE][terminated])
+        return rewards, terminated, flags[kt.R_TRUNCATED], infos
 
     def render(self):
         if self.render_mode != "rgb_array":

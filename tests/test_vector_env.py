@@ -343,3 +343,22 @@ def test_vector_env_pickles_and_continues_identically():
             np.testing.assert_array_equal(a[0], b[0])
             np.testing.assert_array_equal(a[1], b[1])
         vec = twin
+
+
+def test_infos_are_fresh_contiguous_arrays():
+    # The infos are views of per-step buffers: each its own memory, C-contiguous, and not
+    # overwritten by the next step.
+    vec = PKMTrackVectorEnv(num_envs=3)
+    vec.reset(seed=0)
+    first = vec.step(np.full((3, 4), 0.3))[4]
+    kept = {key: value.copy() for key, value in first.items()}
+    second = vec.step(np.full((3, 4), -0.3))[4]
+    arrays = [value for value in first.values()] + [value for value in second.values()]
+    for i, x in enumerate(arrays):
+        assert x.flags.c_contiguous
+        for y in arrays[i + 1 :]:
+            assert not np.shares_memory(x, y)
+    for key, value in kept.items():
+        np.testing.assert_array_equal(first[key], value)
+    assert first["true_pose"].shape == (3, 3) and first["torque"].shape == (3, 4)
+    assert first["clip_count"].dtype == np.int64 and first["clipped"].dtype == np.bool_
