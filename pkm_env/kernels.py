@@ -97,6 +97,7 @@ from pkm_env.kernels_task import (
     SINGULAR,
     STEP_DONE,
     TRACKING_ERROR,
+    task_draw,
     task_observe,
     task_report,
     task_reset,
@@ -122,5 +123,5 @@ __all__ = [
     "O_REWARD", "O_CODE", "O_CLIPPED", "O_TRUNCATED", "O_TORQUE", "O_ERROR", "O_COLUMNS",
     "R_TERMINATED", "R_TRUNCATED", "R_CLIPPED", "R_FLAGS", "R_CLIPS", "R_STEP", "R_CODE",
     "R_INTS", "R_BLOCKS", "R_FLOATS", "task_observe", "task_reset", "task_step",
-    "task_step_drawn", "task_report", "warmup",
+    "task_step_drawn", "task_draw", "task_report", "warmup",
 ]

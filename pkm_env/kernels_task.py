@@ -35,6 +35,7 @@ __all__ = [
     "EPISODE_ENDED",
     "REFERENCE_OVER",
     "task_step",
+    "task_draw",
     "task_step_drawn",
     "task_reset",
     "task_observe",
@@ -187,6 +188,18 @@ def _refusal(idx, istate):
 
 
 @njit(cache=True)
+def _draw(idx, rngs):
+    """The step's noise (k, 9): 9 uniforms in [-1, 1) from ``rngs[idx[j]]`` per copy, the draw
+    order of ``rng.uniform(-1, 1, 9)``."""
+    noise = np.empty((idx.shape[0], 9))
+    for j in range(idx.shape[0]):
+        rng = rngs[idx[j]]
+        for i in range(9):
+            noise[j, i] = rng.uniform(-1.0, 1.0)
+    return noise
+
+
+@njit(cache=True)
 def task_step(consts, packed, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
     """:func:`task_step_drawn` with the noise drawn from the copies' generators ``rngs`` (a
     ``numba.typed.List``): 9 uniforms in [-1, 1) from ``rngs[idx[j]]`` per copy, the draw
@@ -195,16 +208,21 @@ def task_step(consts, packed, substeps, idx, rngs, actions, fstate, istate, refs
     status = _refusal(idx, istate)
     if status != STEP_DONE:
         return status
-    noise = np.empty((idx.shape[0], 9))
-    for j in range(idx.shape[0]):
-        rng = rngs[idx[j]]
-        for i in range(9):
-            noise[j, i] = rng.uniform(-1.0, 1.0)
-    return task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istate, refs,
-                           out, obs)
+    return task_step_drawn(consts, packed, substeps, idx, _draw(idx, rngs), actions, fstate,
+                           istate, refs, out, obs)
 
 
 @njit(cache=True)
+def task_draw(idx, istate, rngs, noise):
+    """The noise of :func:`task_step` into ``noise`` (k, 9), for a step split between
+    threads (:func:`task_step_drawn` on parts of ``idx``); refuses as :func:`task_step`."""
+    status = _refusal(idx, istate)
+    if status == STEP_DONE:
+        noise[:] = _draw(idx, rngs)
+    return status
+
+
+@njit(cache=True, nogil=True)  # nogil: threads may step disjoint sets of copies at once
 def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
                     obs):
     """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).

@@ -19,7 +19,7 @@ from pkm_env.kernels_machine import (
     rk4_batch,
     terms_batch,
 )
-from pkm_env.kernels_task import R_FLAGS, R_FLOATS, R_INTS, task_report
+from pkm_env.kernels_task import R_FLAGS, R_FLOATS, R_INTS, task_draw, task_report
 from pkm_env.params import RobotParams
 from pkm_env.task import TaskConfig, TrackingTask
 
@@ -60,5 +60,6 @@ def warmup(with_vector: bool = True) -> None:
         task_report(first, task._fstate, task._istate, task.refs, task.last, 0, np.zeros(1),
                     np.zeros((R_FLAGS, 1), dtype=np.bool_), np.zeros((R_INTS, 1), np.int64),
                     np.zeros(R_FLOATS))
+        task_draw(first, task._istate, rngs, np.empty((1, 9)))
         task.autoreset(first, [rng], rngs)
     task.observe()

@@ -9,6 +9,7 @@ vector environment computes bit for bit what a single environment computes.
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +18,7 @@ from numba import typed
 
 from pkm_env import DEFAULT_ERROR_SCALE, validation
 from pkm_env import kernels_task as kt
-from pkm_env.kernels_machine import in_workspace_one
+from pkm_env.kernels_machine import LANES, in_workspace_one
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
 from pkm_env.render import render_machine
@@ -156,14 +157,16 @@ class TrackingTask:
     """The noisy machine and the tracking task for ``n`` independent copies (batched).
 
     The single environment is ``n = 1``; the native vector environment steps all copies in
-    one kernel call.  Randomness is never drawn here from a private generator: ``reset``
-    takes the generator of the copy, ``step`` the list of all copies' generators, so the
-    owner decides seeding.
+    one kernel call, split between ``threads`` threads when more than one block of lanes
+    (:data:`~pkm_env.kernels_machine.LANES` copies) steps.  Randomness is never drawn here
+    from a private generator: ``reset`` takes the generator of the copy, ``step`` the list
+    of all copies' generators, so the owner decides seeding.
     """
 
-    def __init__(self, config: TaskConfig, n: int) -> None:
+    def __init__(self, config: TaskConfig, n: int, threads: int = 1) -> None:
         self.config = config
         self.n = n
+        self.threads = threads  # for steps of more copies than a block of lanes
         self.nominal = NominalModel(
             config.robot_params, float(config.Ts), config.rho.copy(), config.r.copy(),
             config.preview,
@@ -201,11 +204,13 @@ class TrackingTask:
         self._out = np.zeros((n, kt.O_COLUMNS))  # per-step outputs, reused
         self._rngs = None
         self._rng_refs: list = []
+        self._pool: ThreadPoolExecutor | None = None
 
     def __getstate__(self) -> dict:
-        # A numba typed list cannot be pickled; it is a cache, rebuilt on the next step.
+        # A numba typed list cannot be pickled; it is a cache, rebuilt on the next step.  So
+        # are the threads.
         state = self.__dict__.copy()
-        state["_rngs"], state["_rng_refs"] = None, []
+        state["_rngs"], state["_rng_refs"], state["_pool"] = None, [], None
         return state
 
     @property
@@ -371,6 +376,8 @@ class TrackingTask:
                 status = kt.task_step_drawn(
                     self._consts, self._packed, self.config.substeps, idx, noise, action,
                     self._fstate, istate, self.refs, self._out, obs)
+        elif self.threads > 1 and len(idx) > LANES:
+            status = self._step_threads(action, self.generators(rngs), idx, obs)
         else:
             status = kt.task_step(
                 self._consts, self._packed, self.config.substeps, idx, self.generators(rngs),
@@ -385,6 +392,41 @@ class TrackingTask:
             raise RuntimeError("the reference has ended: call reset() before step()")
         self.last = self._out[: len(idx)]
         return obs
+
+    def _step_threads(self, action, rngs, idx, obs) -> int:
+        """:meth:`step` split between ``threads`` threads, whole blocks of lanes each.
+
+        The noise is drawn first, in this thread (a generator is never shared); then every
+        thread steps its own copies with the kernel of one thread, which releases the GIL.
+        Python threads sleep while idle, where the spinning workers of an OpenMP ``prange``
+        took the CPU from the caller (2 threads were 15x slower on a loaded machine)."""
+        k = len(idx)
+        noise = np.empty((k, STATE_DIM + POSE_DIM))
+        status = kt.task_draw(idx, self._istate, rngs, noise)
+        if status != kt.STEP_DONE:
+            return status
+        blocks = -(-k // LANES)
+        cuts = [min(k, LANES * (blocks * p // self.threads)) for p in range(self.threads + 1)]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads - 1, thread_name_prefix="pkm-step")
+
+        def part(a: int, b: int) -> int:
+            return kt.task_step_drawn(
+                self._consts, self._packed, self.config.substeps, idx[a:b], noise[a:b],
+                action[a:b], self._fstate, self._istate, self.refs, self._out[a:b], obs[a:b])
+
+        others = [self._pool.submit(part, a, b)
+                  for a, b in zip(cuts[1:-1], cuts[2:], strict=True) if a < b]
+        part(cuts[0], cuts[1])
+        for future in others:
+            future.result()
+        return kt.STEP_DONE
+
+    def close(self) -> None:
+        """Stop the threads of :meth:`step` (started at the first threaded step)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
 
     @staticmethod
     def reasons(code: np.ndarray) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -35,7 +36,10 @@ class PKMTrackVectorEnv(VectorEnv):
     any copy.  ``reset(options={"reset_mask": mask})`` (a boolean array, Gymnasium's
     convention) resets only the copies where ``mask`` is true; the others keep their state
     (and a pending autoreset).  ``render()`` returns one frame per copy, each the frame of the
-    single environment (reference path included).
+    single environment (reference path included).  ``num_threads`` (default 1) splits each
+    step of more than :data:`~pkm_env.kernels_machine.LANES` copies between that many
+    threads (at most ``numba.config.NUMBA_NUM_THREADS``, the number of CPUs); the results
+    do not depend on it, and it only pays on otherwise idle cores.
 
     ## Example
     >>> import gymnasium as gym
@@ -59,7 +63,7 @@ class PKMTrackVectorEnv(VectorEnv):
       single environment, each copy drawing from its own generator).
     * v0: ``render()`` draws the reference path in every frame, as the single environment.
     * v0: the copies are integrated in SIMD lanes (the same numbers, ~3x the steps per
-      second) and the step's infos filled in one compiled call.
+      second) and the step's infos filled in one compiled call; ``num_threads``.
     """
 
     metadata = {
@@ -72,16 +76,19 @@ class PKMTrackVectorEnv(VectorEnv):
         num_envs: int = 1,
         render_mode: str | None = None,
         max_episode_steps: int | None = None,
+        num_threads: int = 1,
         **kwargs,
     ) -> None:
         num_envs = validation.positive_int(num_envs, "num_envs")
+        self.num_threads = validation.positive_int(num_threads, "num_threads",
+                                                   numba.config.NUMBA_NUM_THREADS)
         render_mode = validation.render_mode(render_mode, self.metadata["render_modes"])
         if max_episode_steps is not None:
             max_episode_steps = validation.positive_int(max_episode_steps, "max_episode_steps")
         self.max_episode_steps = max_episode_steps
         self.num_envs = num_envs
         self.render_mode = render_mode
-        self._task = TrackingTask(TaskConfig(**kwargs), self.num_envs)
+        self._task = TrackingTask(TaskConfig(**kwargs), self.num_envs, self.num_threads)
         self.single_observation_space = self._task.observation_space
         self.single_action_space = self._task.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -232,6 +239,9 @@ class PKMTrackVectorEnv(VectorEnv):
         if terminated.any():
             infos["termination"][terminated] = task.reasons(ints[kt.R_CODE][terminated])
         return rewards, terminated, flags[kt.R_TRUNCATED], infos
+
+    def close_extras(self, **kwargs) -> None:
+        self._task.close()
 
     def render(self):
         if self.render_mode != "rgb_array":

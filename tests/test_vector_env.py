@@ -8,6 +8,7 @@ autoreset, so training on the fast vector environment is training on the documen
 from __future__ import annotations
 
 import gymnasium as gym
+import numba
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
@@ -343,6 +344,47 @@ def test_vector_env_pickles_and_continues_identically():
             np.testing.assert_array_equal(a[0], b[0])
             np.testing.assert_array_equal(a[1], b[1])
         vec = twin
+
+
+def _step_outputs_equal(a, b) -> bool:
+    same = all(np.array_equal(x, y) for x, y in zip(a[:4], b[:4], strict=True))
+    return same and a[4].keys() == b[4].keys() and all(
+        np.array_equal(a[4][key], b[4][key]) for key in a[4])
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="one CPU")
+def test_threads_give_the_numbers_of_one_thread():
+    # Blocks of copies on two threads, through terminations, truncations and autoresets; a
+    # deep copy (without its threads) continues the same.
+    import copy
+
+    from pkm_env.kernels import LANES
+
+    n = 2 * LANES + 5
+    kwargs = {"reference": short_reference(30), "robot_params": RobotParams(torque_limit=5.0)}
+    one = gym.make_vec("PKMTrack-v0", num_envs=n, **kwargs)
+    two = gym.make_vec("PKMTrack-v0", num_envs=n, num_threads=2, **kwargs)
+    assert two.unwrapped.num_threads == 2
+    np.testing.assert_array_equal(one.reset(seed=3)[0], two.reset(seed=3)[0])
+    rng = np.random.default_rng(0)
+    ended = 0
+    for k in range(70):
+        actions = (rng.uniform(-1.2, 1.2, (n, 4)) * rng.uniform(0, 0.5, (n, 1))).astype(
+            np.float32)
+        a, b = one.step(actions), two.step(actions)
+        assert _step_outputs_equal(a, b), k
+        ended += int(a[2].sum() + a[3].sum())
+        if k == 40:
+            two = copy.deepcopy(two)
+    assert ended > n
+    one.close()
+    two.close()
+
+
+def test_num_threads_is_validated():
+    for bad in (0, -1, 1.5, "2", numba.config.NUMBA_NUM_THREADS + 1):
+        with pytest.raises(ValueError, match="num_threads"):
+            PKMTrackVectorEnv(num_envs=2, num_threads=bad)
 
 
 def test_infos_are_fresh_contiguous_arrays():
