@@ -14,14 +14,16 @@ import numpy as np
 from numba import njit
 
 from pkm_env.kernels_machine import (
+    ACC_ROWS,
     HALF_WIDTH,
+    LANES,
     MAX_ROTATION,
-    OK,
+    RK4_ROWS,
     SINGULARITY,
     TORQUE_LIMIT,
-    _rk4,
     in_workspace_one,
-    min_singularity,
+    min_singularity_lanes,
+    rk4_lanes,
 )
 
 __all__ = [
@@ -33,9 +35,11 @@ __all__ = [
     "EPISODE_ENDED",
     "REFERENCE_OVER",
     "task_step",
+    "task_draw",
     "task_step_drawn",
     "task_reset",
     "task_observe",
+    "task_report",
 ]
 
 #: Termination codes of :func:`task_step` (index into ``pkm_env.task.TERMINATIONS`` + 1).
@@ -73,6 +77,19 @@ O_TRUNCATED = 3
 O_TORQUE = 4  # out[:, 4:8]
 O_ERROR = 8  # out[:, 8:11]
 O_COLUMNS = 11
+# Layout of the vector environment's step report (task_report), arrays over all n copies.
+R_TERMINATED = 0  # flags[0] (bool)
+R_TRUNCATED = 1
+R_CLIPPED = 2
+R_FLAGS = 3
+R_CLIPS = 0  # ints[0]: clipped steps this episode
+R_STEP = 1  # step index t
+R_CODE = 2  # termination code
+R_INTS = 3
+#: floats: consecutive C-contiguous blocks (n, width), by name and width.
+R_BLOCKS = (("true_pose", 3), ("true_velocity", 3), ("tracking_error", 3), ("reference", 3),
+            ("torque", 4))
+R_FLOATS = 16  # floats has R_FLOATS * n entries
 
 
 @njit(cache=True)
@@ -90,6 +107,35 @@ def task_observe(idx, fstate, istate, refs, preview, obs):
         base = 3 + 3 * preview
         for i in range(4):
             obs[j, base + i] = fstate[n, F_ACTION + i]
+
+
+@njit(cache=True)
+def task_report(idx, fstate, istate, refs, out, limit, rewards, flags, ints, floats):
+    """Scatter the outputs ``out`` (k, O_COLUMNS) of the step of the copies ``idx`` (k,) into
+    the vector environment's arrays over all ``n`` copies (layout ``R_*``; entries of other
+    copies are left untouched): ``rewards`` (n,), ``flags`` (R_FLAGS, n) bool, ``ints``
+    (R_INTS, n) int64, ``floats`` (R_FLOATS n,).  A copy at step ``limit`` (> 0) that did
+    not terminate is truncated."""
+    n = rewards.shape[0]
+    for j in range(idx.shape[0]):
+        c = idx[j]
+        t = istate[c, I_T]
+        code = int(out[j, O_CODE])
+        rewards[c] = out[j, O_REWARD]
+        flags[R_TERMINATED, c] = code != RUNNING
+        flags[R_TRUNCATED, c] = out[j, O_TRUNCATED] != 0.0 or (
+            limit > 0 and code == RUNNING and t >= limit)
+        flags[R_CLIPPED, c] = out[j, O_CLIPPED] != 0.0
+        ints[R_CLIPS, c] = istate[c, I_CLIPS]
+        ints[R_STEP, c] = t
+        ints[R_CODE, c] = code
+        for i in range(3):
+            floats[3 * c + i] = fstate[c, F_STATE + i]
+            floats[3 * (n + c) + i] = fstate[c, F_STATE + 3 + i]
+            floats[3 * (2 * n + c) + i] = out[j, O_ERROR + i]
+            floats[3 * (3 * n + c) + i] = refs[c, t, i]
+        for i in range(4):
+            floats[12 * n + 4 * c + i] = out[j, O_TORQUE + i]
 
 
 @njit(cache=True)
@@ -142,6 +188,18 @@ def _refusal(idx, istate):
 
 
 @njit(cache=True)
+def _draw(idx, rngs):
+    """The step's noise (k, 9): 9 uniforms in [-1, 1) from ``rngs[idx[j]]`` per copy, the draw
+    order of ``rng.uniform(-1, 1, 9)``."""
+    noise = np.empty((idx.shape[0], 9))
+    for j in range(idx.shape[0]):
+        rng = rngs[idx[j]]
+        for i in range(9):
+            noise[j, i] = rng.uniform(-1.0, 1.0)
+    return noise
+
+
+@njit(cache=True)
 def task_step(consts, packed, substeps, idx, rngs, actions, fstate, istate, refs, out, obs):
     """:func:`task_step_drawn` with the noise drawn from the copies' generators ``rngs`` (a
     ``numba.typed.List``): 9 uniforms in [-1, 1) from ``rngs[idx[j]]`` per copy, the draw
@@ -150,16 +208,21 @@ def task_step(consts, packed, substeps, idx, rngs, actions, fstate, istate, refs
     status = _refusal(idx, istate)
     if status != STEP_DONE:
         return status
-    noise = np.empty((idx.shape[0], 9))
-    for j in range(idx.shape[0]):
-        rng = rngs[idx[j]]
-        for i in range(9):
-            noise[j, i] = rng.uniform(-1.0, 1.0)
-    return task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istate, refs,
-                           out, obs)
+    return task_step_drawn(consts, packed, substeps, idx, _draw(idx, rngs), actions, fstate,
+                           istate, refs, out, obs)
 
 
 @njit(cache=True)
+def task_draw(idx, istate, rngs, noise):
+    """The noise of :func:`task_step` into ``noise`` (k, 9), for a step split between
+    threads (:func:`task_step_drawn` on parts of ``idx``); refuses as :func:`task_step`."""
+    status = _refusal(idx, istate)
+    if status == STEP_DONE:
+        noise[:] = _draw(idx, rngs)
+    return status
+
+
+@njit(cache=True, nogil=True)  # nogil: threads may step disjoint sets of copies at once
 def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
                     obs):
     """One period of the noisy machine (paper eq. 7-8) for the copies ``idx`` (k,).
@@ -172,21 +235,64 @@ def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istat
     write the per-step outputs ``out[j]`` and the observation ``obs[j]``.  A period whose
     motion reaches an unassemblable pose (at a stage of RK4 or at its end, noise included)
     keeps the state before the step and ends the episode as ``LEFT_WORKSPACE``.  Returns
-    ``STEP_DONE``.
+    ``STEP_DONE``.  The copies are integrated :data:`~pkm_env.kernels_machine.LANES` at a
+    time by the lane kernels; one copy is a block of one lane.
     """
     status = _refusal(idx, istate)
     if status != STEP_DONE:
         return status
-    limit = consts[TORQUE_LIMIT]
-    work = np.empty((11, 6))
-    jac = np.empty((4, 3))
-    new = work[0]
-    u = np.empty(4)
-    noisy = np.empty(6)
-    cost_per_drive = packed[P_ACTION_COST] / 4
-    for j in range(idx.shape[0]):
+    k = idx.shape[0]
+    for start in range(0, k, LANES):
+        _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
+                    start, min(start + LANES, k))
+    task_observe(idx, fstate, istate, refs, obs.shape[1] // 3 - 2, obs)
+    return STEP_DONE
+
+
+# Rows of the scratch of _step_lanes after those of rk4_lanes (whose first six are the state).
+_W_TORQUE = RK4_ROWS  # 4 rows
+_W_NOISY = RK4_ROWS + 4  # 6 rows: the state after the period, noise included
+_W_EFFORT = RK4_ROWS + 10  # sum of the squared clipped actions
+_W_CLIPPED = RK4_ROWS + 11  # 1 where an action was clipped
+_W_BAD = RK4_ROWS + 12  # nonzero where RK4 met an unassemblable pose
+_W_SINE = RK4_ROWS + 13  # smallest elbow sine of the noisy pose
+_W_ROWS = RK4_ROWS + 14
+
+
+@njit(cache=True)
+def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, refs, out,
+                start, stop):
+    """:func:`task_step_drawn` (without the refusal and the observation) for the copies
+    ``idx[start:stop]``, one per lane."""
+    work = np.empty((_W_ROWS, stop - start))
+    _load_lanes(consts, idx, actions, fstate, out, start, work)
+    rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + 4], packed[P_TS], substeps,
+              work[:RK4_ROWS], work[_W_BAD])
+    noisy = work[_W_NOISY : _W_NOISY + 6]
+    for lane in range(stop - start):
+        j = start + lane
         n = idx[j]
-        state = fstate[n, F_STATE : F_STATE + 6]
+        for i in range(6):
+            noisy[i, lane] = work[i, lane] + noise[j, i] * packed[P_RHO + i]
+        for i in range(3):
+            fstate[n, F_NOISE + i] = noise[j, 6 + i] * packed[P_R + i]
+    # The new pose must be one the machine can take; if not, the state stays put.
+    min_singularity_lanes(consts, noisy, work[_W_SINE], work[RK4_ROWS - ACC_ROWS : RK4_ROWS])
+    for lane in range(stop - start):
+        j = start + lane
+        failed = work[_W_BAD, lane] != 0.0
+        sine = -math.inf if failed else work[_W_SINE, lane]
+        _settle(consts, packed, idx[j], work, lane, sine, fstate, istate, refs, out, j)
+
+
+@njit(cache=True)
+def _load_lanes(consts, idx, actions, fstate, out, start, work):
+    """Clip the actions of the copies ``idx[start:]`` (one per lane of ``work``), keep them as
+    the previous actions, write the torques to ``out`` and to the lanes with the states."""
+    limit = consts[TORQUE_LIMIT]
+    for lane in range(work.shape[1]):
+        j = start + lane
+        n = idx[j]
         was_clipped = False
         effort = 0.0
         for i in range(4):
@@ -196,57 +302,64 @@ def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istat
                 was_clipped = True
             fstate[n, F_ACTION + i] = ca
             effort += ca * ca
-            u[i] = ca * limit
-            out[j, O_TORQUE + i] = u[i]
-        failed = _rk4(consts, state, u, packed[P_TS], substeps, work, jac) != OK
+            u = ca * limit
+            work[_W_TORQUE + i, lane] = u
+            out[j, O_TORQUE + i] = u
         for i in range(6):
-            noisy[i] = new[i] + noise[j, i] * packed[P_RHO + i]
-        for i in range(3):
-            fstate[n, F_NOISE + i] = noise[j, 6 + i] * packed[P_R + i]
-        # The new pose must be one the machine can take; if not, the state stays put.
-        sine = -math.inf if failed else min_singularity(consts, noisy[0], noisy[1], noisy[2])
-        if sine == -math.inf:
-            failed = True
-        else:
-            for i in range(6):
-                state[i] = noisy[i]
-        t = istate[n, I_T] + 1
-        istate[n, I_T] = t
-        out[j, O_CLIPPED] = 1.0 if was_clipped else 0.0
-        if was_clipped:
-            istate[n, I_CLIPS] += 1
-        far = False
-        score = 0.0
-        for i in range(3):
-            e = state[i] - refs[n, t, i]
-            out[j, O_ERROR + i] = e
-            if abs(e) > packed[P_MAX_ERROR + i]:
-                far = True
-            q = e / packed[P_ERROR_SCALE + i]
-            score += q * q
-        x = state[0]
-        y = state[1]
-        phi = state[2]
-        outside = (
-            abs(x) > consts[HALF_WIDTH]
-            or abs(y) > consts[HALF_WIDTH]
-            or abs(phi) > consts[MAX_ROTATION]
-        )
-        c = RUNNING
-        if failed or outside:
-            c = LEFT_WORKSPACE
-        elif sine < consts[SINGULARITY]:
-            c = SINGULAR
-        elif far:
-            c = TRACKING_ERROR
-        out[j, O_CODE] = c
-        over = c == RUNNING and t >= istate[n, I_LENGTH] - 1
-        out[j, O_TRUNCATED] = 1.0 if over else 0.0
-        if c != RUNNING or over:
-            istate[n, I_ENDED] = 1
-        if c == RUNNING:
-            out[j, O_REWARD] = 1.0 / (1.0 + (score + cost_per_drive * effort))
-        else:
-            out[j, O_REWARD] = 0.0
-    task_observe(idx, fstate, istate, refs, obs.shape[1] // 3 - 2, obs)
-    return STEP_DONE
+            work[i, lane] = fstate[n, F_STATE + i]
+        work[_W_EFFORT, lane] = effort
+        work[_W_CLIPPED, lane] = 1.0 if was_clipped else 0.0
+        work[_W_BAD, lane] = 0.0
+
+
+@njit(cache=True, error_model="numpy")  # its divisors are validated positive: no zero check
+def _settle(consts, packed, n, work, lane, sine, fstate, istate, refs, outs, j):
+    """Copy ``n`` (lane ``lane`` of ``work``, row ``j`` of ``outs``) after its period: take the
+    noisy state unless ``sine`` is -inf (an unassemblable pose), advance ``t``, score, and
+    write the outputs ``outs[j]``."""
+    out = outs[j]
+    was_clipped = work[_W_CLIPPED, lane] != 0.0
+    effort = work[_W_EFFORT, lane]
+    state = fstate[n, F_STATE : F_STATE + 6]
+    failed = sine == -math.inf
+    if not failed:
+        for i in range(6):
+            state[i] = work[_W_NOISY + i, lane]
+    t = istate[n, I_T] + 1
+    istate[n, I_T] = t
+    out[O_CLIPPED] = 1.0 if was_clipped else 0.0
+    if was_clipped:
+        istate[n, I_CLIPS] += 1
+    far = False
+    score = 0.0
+    for i in range(3):
+        e = state[i] - refs[n, t, i]
+        out[O_ERROR + i] = e
+        if abs(e) > packed[P_MAX_ERROR + i]:
+            far = True
+        q = e / packed[P_ERROR_SCALE + i]
+        score += q * q
+    x = state[0]
+    y = state[1]
+    phi = state[2]
+    outside = (
+        abs(x) > consts[HALF_WIDTH]
+        or abs(y) > consts[HALF_WIDTH]
+        or abs(phi) > consts[MAX_ROTATION]
+    )
+    c = RUNNING
+    if failed or outside:
+        c = LEFT_WORKSPACE
+    elif sine < consts[SINGULARITY]:
+        c = SINGULAR
+    elif far:
+        c = TRACKING_ERROR
+    out[O_CODE] = c
+    over = c == RUNNING and t >= istate[n, I_LENGTH] - 1
+    out[O_TRUNCATED] = 1.0 if over else 0.0
+    if c != RUNNING or over:
+        istate[n, I_ENDED] = 1
+    if c == RUNNING:
+        out[O_REWARD] = 1.0 / (1.0 + (score + packed[P_ACTION_COST] / 4 * effort))
+    else:
+        out[O_REWARD] = 0.0
