@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import gymnasium as gym
 import numpy as np
 
-import pkm_env
+import pkm_env  # registers the environments
 from pkm_env import kernels
 
 TARGETS = {"single": (0.3, 0.6), "vector-256": (4.0, 10.0)}
