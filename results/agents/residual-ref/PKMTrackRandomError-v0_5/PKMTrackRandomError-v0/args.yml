@@ -1,0 +1,23 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - residual_ref
+  - - conf_file
+    - /work/wt-train4/experiments/hyperparams/residual_ref.yml
+  - - device
+    - cpu
+  - - env
+    - PKMTrackRandomError-v0
+  - - env_kwargs
+    - null
+  - - gym_packages
+    - - pkm_env
+  - - hyperparams
+    - null
+  - - n_timesteps
+    - 100000
+  - - seed
+    - 4
+  - - trained_with
+    - experiments.train
+  - - vec_env
+    - dummy

@@ -1,0 +1,31 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 100000
+  - - ent_coef
+    - auto
+  - - gamma
+    - 0.95
+  - - gradient_steps
+    - 8
+  - - learning_rate
+    - 0.0003
+  - - learning_starts
+    - 2000
+  - - n_timesteps
+    - 100000
+  - - normalize
+    - dict(norm_obs=True, norm_reward=False)
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(log_std_init=-3, net_arch=[64, 64])
+  - - residual_scale
+    - 0.05
+  - - tau
+    - 0.02
+  - - train_freq
+    - 8
+  - - use_sde
+    - true
