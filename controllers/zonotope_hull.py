@@ -88,6 +88,14 @@ def _dual_bound(A, b, cost, y):  # pragma: no cover - compiled
     return s - GUARD * mag
 
 
+@njit(cache=True, inline="always")
+def _eligible(x, a, below):  # pragma: no cover - compiled
+    """Whether a non-basic variable at its bound ``x`` (sign) may enter with pivot ``a``."""
+    if below:
+        return (x < 0.0 and a < -_PIVOT_TOL) or (x > 0.0 and a > _PIVOT_TOL)
+    return (x < 0.0 and a > _PIVOT_TOL) or (x > 0.0 and a < -_PIVOT_TOL)
+
+
 @njit(cache=True)
 def _dual_simplex(A, b, cost, basis, isbasic, Binv, xs, maxit):  # pragma: no cover - compiled
     """``min cost.xi`` s.t. ``A xi = b``, ``-1 <= xi <= 1`` by the bounded dual simplex.
@@ -159,10 +167,7 @@ def _dual_simplex(A, b, cost, basis, isbasic, Binv, xs, maxit):  # pragma: no co
             if isbasic[j]:
                 continue
             a = alpha[j]
-            if below:
-                ok = (xs[j] < 0.0 and a < -_PIVOT_TOL) or (xs[j] > 0.0 and a > _PIVOT_TOL)
-            else:
-                ok = (xs[j] < 0.0 and a > _PIVOT_TOL) or (xs[j] > 0.0 and a < -_PIVOT_TOL)
+            ok = _eligible(xs[j], a, below)
             if ok:
                 theta_max = min(theta_max, (abs(d[j]) + _DUAL_TOL) / abs(a))
         if theta_max == np.inf:
@@ -174,10 +179,7 @@ def _dual_simplex(A, b, cost, basis, isbasic, Binv, xs, maxit):  # pragma: no co
             if isbasic[j]:
                 continue
             a = alpha[j]
-            if below:
-                ok = (xs[j] < 0.0 and a < -_PIVOT_TOL) or (xs[j] > 0.0 and a > _PIVOT_TOL)
-            else:
-                ok = (xs[j] < 0.0 and a > _PIVOT_TOL) or (xs[j] > 0.0 and a < -_PIVOT_TOL)
+            ok = _eligible(xs[j], a, below)
             if ok and abs(d[j]) / abs(a) <= theta_max and abs(a) > best:
                 best = abs(a)
                 q = j
