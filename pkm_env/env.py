@@ -117,6 +117,8 @@ class PKMTrackEnv(gym.Env):
       observation lies in ``observation_space`` (unchanged for the defaults).
     * v0: a user-supplied reference is copied and frozen.
     * v0: stepping after the episode ended raises ``RuntimeError``.
+    * v0: an arm exactly at a singular pose (zero elbow cross product) ends the episode as
+      ``"workspace"`` instead of raising ``ZeroDivisionError``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
