@@ -374,8 +374,11 @@ class FilterObserver:
         return self._run(batch, np.ones(index.size, dtype=bool), index)
 
     def _run(self, batch, starts, rows_) -> np.ndarray:
-        state = [np.ascontiguousarray(a[rows_]) for a in
-                 (self._lo, self._hi, self._slo, self._shi, self._A, self._B, self._events)]
+        """Step the rows ``rows_`` (``slice(None)``: all, in place; else an index array, on
+        copies written back)."""
+        arrays = (self._lo, self._hi, self._slo, self._shi, self._A, self._B, self._events)
+        every = isinstance(rows_, slice)
+        state = arrays if every else [np.ascontiguousarray(a[rows_]) for a in arrays]
         state[6][starts] = 0
         clips = self.clip_count[rows_].copy()
         clips[starts] = 0
@@ -385,9 +388,9 @@ class FilterObserver:
                       starts, *state[:6], self._r, self._rho_g, self._srho_g,
                       1.0 / self.model.Ts, self.velocity_bound, self.filter == "sound",
                       lay.error_scale, lay.workspace_box, lay.velocity_scale, out, state[6])
-        for target, value in zip((self._lo, self._hi, self._slo, self._shi, self._A, self._B,
-                                  self._events), state, strict=True):
-            target[rows_] = value
+        if not every:
+            for target, value in zip(arrays, state, strict=True):
+                target[rows_] = value
         # Only the features without a guaranteed bound can leave it (the others are bounded
         # by the filter's construction; the space adds a float32 margin to those).
         unbounded = out[:, self._clipped]

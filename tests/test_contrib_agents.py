@@ -14,6 +14,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from _agents import sb3_episode_returns
 
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import algorithm_class, load_agent
@@ -41,23 +42,6 @@ def _run(module, *args, cwd):
     return proc.stdout + proc.stderr
 
 
-def _sb3_returns(run_dir: Path, algo: str, env_id: str, env_kwargs: dict, seed: int) -> float:
-    """The run under SB3's own API: Algo.load + VecNormalize.load + evaluate_policy on the
-    paper-reference id of its training env (``env_id`` without ``Random``)."""
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    model = algorithm_class(algo).load(run_dir / f"{env_id}.zip", device="cpu")
-    venv = DummyVecEnv([lambda: Monitor(gym.make(env_id.replace("Random", ""), **env_kwargs))])
-    venv = VecNormalize.load(str(run_dir / env_id / "vecnormalize.pkl"), venv)
-    venv.training, venv.norm_reward = False, False
-    venv.seed(seed)
-    rewards, _ = evaluate_policy(model, venv, n_eval_episodes=1, deterministic=True,
-                                 return_episode_rewards=True)
-    return rewards[0]
-
-
 @pytest.mark.parametrize("algo, env_id, extra, n", ZOO_CASES)
 def test_rl_zoo_trains_and_enjoys_with_our_files(algo, env_id, extra, n, tmp_path):
     logs = tmp_path / "logs"
@@ -78,7 +62,8 @@ def test_rl_zoo_trains_and_enjoys_with_our_files(algo, env_id, extra, n, tmp_pat
     agent = load_agent(run, env)
     ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
     kwargs = {"frame_stack": 1} if algo == "ppo_lstm" else {}
-    assert _sb3_returns(run, algo, env_id, kwargs, EVAL_SEED) == pytest.approx(ours, abs=1e-5)
+    theirs = sb3_episode_returns(run, algo, env_id, [EVAL_SEED], env_kwargs=kwargs)
+    assert theirs == pytest.approx([ours], abs=1e-5)
 
 
 @pytest.mark.parametrize("algo, env_id, kwargs, n", [
@@ -101,8 +86,8 @@ def test_train_writes_runs_that_load_agent_replays(algo, env_id, kwargs, n, tmp_
     assert first["return"] == again["return"]  # deterministic, state reset between episodes
     second = episode_metrics(run_episode(env, agent, EVAL_SEED))  # same object, new episode
     assert second["return"] == first["return"]
-    assert _sb3_returns(run, algo, env_id, kwargs, EVAL_SEED) == pytest.approx(
-        first["return"], abs=1e-5)
+    theirs = sb3_episode_returns(run, algo, env_id, [EVAL_SEED], env_kwargs=kwargs)
+    assert theirs == pytest.approx([first["return"]], abs=1e-5)
 
 
 def test_residual_on_a_filtered_id_is_refused(tmp_path):

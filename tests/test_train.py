@@ -23,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import yaml
+from _agents import sb3_episode_returns
 
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import RESIDUAL_MPC, AgentPolicy, load_agent
@@ -370,31 +371,8 @@ def test_rl_zoo_trains_with_our_hyperparameter_files_unmodified(algo, n, tmp_pat
     agent = load_agent(run, env)
     assert agent.frame_stack == 4 and agent.padding == "reset"
     ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
-    np.testing.assert_allclose(_episode_returns_sb3(run, algo, ENV_ID, [EVAL_SEED]), [ours],
+    np.testing.assert_allclose(sb3_episode_returns(run, algo, ENV_ID, [EVAL_SEED]), [ours],
                                atol=1e-5)
-
-
-def _episode_returns_sb3(run_dir: Path, algo: str, env_id: str, seeds, cls=None,
-                        env_kwargs=None) -> list[float]:
-    """The run loaded with SB3's own API only: SAC.load + VecNormalize.load + evaluate_policy."""
-    import stable_baselines3 as sb3
-    from stable_baselines3.common.evaluation import evaluate_policy
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    cls = cls or {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
-    model = cls.load(run_dir / f"{env_id}.zip", device="cpu")
-    kwargs = env_kwargs or {}
-    returns = []
-    for seed in seeds:
-        venv = DummyVecEnv([lambda: Monitor(gym.make(env_id.replace("Random", ""), **kwargs))])
-        venv = VecNormalize.load(str(run_dir / env_id / "vecnormalize.pkl"), venv)
-        venv.training, venv.norm_reward = False, False
-        venv.seed(seed)
-        rewards, _ = evaluate_policy(model, venv, n_eval_episodes=1, deterministic=True,
-                                     return_episode_rewards=True)
-        returns += rewards
-    return returns
 
 
 @pytest.mark.parametrize("fixture, algo", [("sac_run", "sac"), ("ppo_run", "ppo"),
@@ -403,7 +381,7 @@ def test_sb3_alone_loads_and_evaluates_our_run(fixture, algo, request):
     """SB3's API on the run directory gives the returns load_agent gives on the raw env."""
     run_dir = request.getfixturevalue(fixture)
     seeds = [EVAL_SEED, EVAL_SEED + 1]
-    sb3_returns = _episode_returns_sb3(run_dir, algo, ENV_ID, seeds)
+    sb3_returns = sb3_episode_returns(run_dir, algo, ENV_ID, seeds)
     env = gym.make(EVAL_ID)
     ours = [episode_metrics(run_episode(env, load_agent(run_dir, env), s))["return"]
             for s in seeds]
@@ -423,7 +401,7 @@ def test_committed_agents_load_in_every_tool():
     the leaderboard and loads through load_agent; the pure learners give the same episode
     under their framework's own API (Algo.load + VecNormalize.load + evaluate_policy on their
     training env)."""
-    from controllers.agents import RESIDUAL_BASES, algorithm_class
+    from controllers.agents import RESIDUAL_BASES
     from experiments.leaderboard import discover_agents
 
     env = gym.make(EVAL_ID)
@@ -440,9 +418,9 @@ def test_committed_agents_load_in_every_tool():
             ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
             if meta["algo"] in RESIDUAL_BASES:  # the residual agent needs its MPC
                 continue
-            cls = algorithm_class(meta["algo"], meta.get("framework", "torch"))
-            assert _episode_returns_sb3(run, meta["algo"], env_id, [EVAL_SEED], cls=cls,
-                                        env_kwargs=meta.get("env_kwargs") or {}) == \
+            assert sb3_episode_returns(run, meta["algo"], env_id, [EVAL_SEED],
+                                       meta.get("framework", "torch"),
+                                       meta.get("env_kwargs")) == \
                 pytest.approx([ours], abs=1e-5), run
 
 
