@@ -350,6 +350,10 @@ class MPCPolicy(BasePolicy):
         ``Q = diag(rho^2 / 3)`` (``KalmanFilter.from_box``), overriding the filter's own —
         ``(1, 1)`` for ``"kalman"``, ``TUNED_PROCESS_SCALE`` for ``"kalman-tuned"`` (what
         ``experiments/kalman_tuning.py`` searches over).
+    outlier_gate : set and sound filters only: set aside the first of a run of measurements
+        inconsistent with the filter's box as a possible outlier (``UniformSetFilter``'s
+        ``outlier_gate``; a second in a row resets the box as the paper's filter does).
+        Default False: the paper's filter.  Adds the suffix ``-gated`` to ``name``.
 
     ``name`` is ``mpc-<algorithm>-<filter>-<estimate or selection>`` (e.g.
     ``mpc-incremental-set-point`` for the defaults), the name of the same configuration in
@@ -372,6 +376,7 @@ class MPCPolicy(BasePolicy):
         increment_from: str = "applied",
         constraints: str | None = None,
         process_scale=None,
+        outlier_gate: bool = False,
     ) -> None:
         _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
                          incremental_form, backend, seed)
@@ -408,6 +413,12 @@ class MPCPolicy(BasePolicy):
         elif filter.startswith("kalman"):
             process_scale = process_scale_pair(
                 TUNED_PROCESS_SCALE if filter == "kalman-tuned" else (1, 1))
+        if not isinstance(outlier_gate, bool | np.bool_):
+            raise ValueError(f"outlier_gate must be a bool, got {outlier_gate!r:.80}")
+        if outlier_gate and filter not in ("set", "sound"):
+            raise ValueError(f"outlier_gate applies to filter='set' or 'sound' only, got "
+                             f"filter={filter!r}")
+        self.outlier_gate = bool(outlier_gate)
         self.process_scale = process_scale
         self.algorithm, self.estimate, self.selection, self.filter = (
             algorithm, estimate, selection, filter
@@ -457,7 +468,8 @@ class MPCPolicy(BasePolicy):
             filter += "-q{:g},{:g}".format(*self.process_scale)
         estimate = self.selection if self.estimate == "set" else "point"
         limited = "-constrained" if self.constraints else ""
-        return f"mpc-{algorithm}-{filter}-{estimate}{limited}"
+        gated = "-gated" if self.outlier_gate else ""
+        return f"mpc-{algorithm}-{filter}-{estimate}{limited}{gated}"
 
     def reset(self) -> None:
         super().reset()
@@ -476,12 +488,12 @@ class MPCPolicy(BasePolicy):
         if self.filter == "set":
             estimator = UniformSetFilter(
                 self.model.rho, self.model.r, lower, upper,
-                velocity_recovery=1.0 / self.model.Ts,
+                velocity_recovery=1.0 / self.model.Ts, outlier_gate=self.outlier_gate,
             )
         elif self.filter == "sound":
             estimator = SoundSetFilter(
                 self.model.rho, self.model.r, lower, upper, model_error_bound(self.model),
-                velocity_recovery=1.0 / self.model.Ts,
+                velocity_recovery=1.0 / self.model.Ts, outlier_gate=self.outlier_gate,
             )
         elif self.filter == "zonotope":
             estimator = ConstrainedZonotopeFilter(

@@ -164,9 +164,9 @@ def _baseline(cls_name: str, **settings) -> Callable:
 
 def _register_mpc(algorithm: str, estimator: str, estimate: str, description: str,
                   old: str | None, incremental_form: str = "model",
-                  constraints: str | None = None) -> None:
+                  constraints: str | None = None, outlier_gate: bool = False) -> None:
     """One MPC entry: ``estimate`` is ``"point"`` or a selection of the set estimate;
-    ``constraints="torque"`` adds the suffix ``-constrained``."""
+    ``constraints="torque"`` adds the suffix ``-constrained``, ``outlier_gate`` ``-gated``."""
     settings = {"algorithm": algorithm, "filter": estimator}
     if estimate != "point":
         settings |= {"estimate": "set", "selection": estimate}
@@ -174,8 +174,10 @@ def _register_mpc(algorithm: str, estimator: str, estimate: str, description: st
         settings["incremental_form"] = incremental_form
     if constraints is not None:
         settings["constraints"] = constraints
+    if outlier_gate:
+        settings["outlier_gate"] = True
     form = "-printed" if incremental_form == "printed" else ""
-    limited = "-constrained" if constraints else ""
+    limited = ("-constrained" if constraints else "") + ("-gated" if outlier_gate else "")
     register(f"mpc-{algorithm}{form}-{estimator}-{estimate}{limited}", _mpc(**settings),
              family="mpc", description=description, aliases=() if old is None else (old,))
 
@@ -224,6 +226,9 @@ def _register_builtins() -> None:
         _register_mpc(algorithm, "set", "point", f"{what} with every planned torque of the "
                       "horizon within the torque limit (exact box QP, no clip)", None,
                       constraints="torque")
+    _register_mpc("incremental", "set", "point", "the reference with its set filter's outlier "
+                  "gate: the first of a run of inconsistent measurements set aside", None,
+                  outlier_gate=True)
     register("computed-torque", _baseline("ComputedTorquePolicy"), family="classical",
              description="computed-torque control + Kalman filter, Q = diag(rho²/3)")
     register("computed-torque-tuned", _baseline("ComputedTorquePolicy", process_scale="tuned"),

@@ -144,6 +144,12 @@ class UniformSetFilter:
     velocity_recovery : float, optional
         Rate in 1/s (typically ``1/Ts``) used when a measurement is inconsistent with the
         prior, see below.  Only valid with ``C = [I 0]`` and ``nx >= 2 ny``.
+    outlier_gate : bool, optional
+        If True, a measurement inconsistent with the prior is first set aside as a possible
+        outlier (the box keeps its time update; counted in :attr:`rejections`); only a second
+        inconsistent measurement in a row is resolved as below.  One measurement cannot tell
+        an outlier (beyond ``r``: the noise assumption broken) from a model error; two in a
+        row are taken as the model's fault.  Default False: the paper's filter.
     model_error : array_like, shape (nx,), optional
         Non-negative bound on the one-step error of the linear model on the real plant, in
         state units, added to ``rho`` in the time update (the *sound* mode; see
@@ -170,12 +176,20 @@ class UniformSetFilter:
       The event is counted once.  If it is still empty (e.g. a zero row of ``C`` contradicts
       ``y``) the prior box is kept.
 
+    With ``outlier_gate``, the first inconsistent measurement of a run is not used at all
+    (``inconsistencies`` still counts it).
+
     *Soundness.*  The time update widens the exact interval image by a few ulps, so a state
     that satisfies the model is never excluded by round-off.
     """
 
     def __init__(self, rho, r, lower, upper, C=None, *, velocity_recovery=None,
-                 model_error=None):
+                 model_error=None, outlier_gate=False):
+        if not isinstance(outlier_gate, bool | np.bool_):
+            raise ValueError(f"outlier_gate must be a bool, got {outlier_gate!r:.80}")
+        self._gate = bool(outlier_gate)
+        self._rejected_last = False
+        self.rejections = 0
         self._rho = finite_array(rho, "rho", (None,), non_negative=True).copy()
         if model_error is not None:
             self._rho += finite_array(model_error, "model_error", self._rho.shape,
@@ -333,10 +347,19 @@ class UniformSetFilter:
         if y.shape != (ny,):
             raise ValueError(f"y must have shape ({ny},), got {y.shape}")
         vrec = -1.0 if self._vrec is None else self._vrec
+        gate = self._gate and not self._rejected_last
+        if gate:
+            saved = self._lo.copy(), self._hi.copy()
         status = _kernels.filter_update(self._lo, self._hi, A, B, u, y, self._r, self._rho_g,
                                         ROUNDING_GUARD, vrec)
+        self._rejected_last = False
         if status == _kernels.FILTER_INCONSISTENT:
             self.inconsistencies += 1
+            if gate:  # set the measurement aside: the time update alone
+                self._lo[:], self._hi[:] = saved
+                self.time_update(A, B, u)
+                self.rejections += 1
+                self._rejected_last = True
         elif status == _kernels.FILTER_BAD_MODEL:
             self.time_update(A, B, u)  # raises the finiteness / overflow error
             raise AssertionError("unreachable")  # pragma: no cover
@@ -376,8 +399,14 @@ class UniformSetFilter:
         nlo = np.maximum(plo, ylo)
         nhi = np.minimum(phi, yhi)
         bad = nlo > nhi
+        gate = self._gate and not self._rejected_last
+        self._rejected_last = False
         if bad.any():
             self.inconsistencies += 1
+            if gate:  # set the measurement aside (see outlier_gate)
+                self.rejections += 1
+                self._rejected_last = True
+                return
             above = bad & (ylo > phi)
             below = bad & ~above
             if self._vrec is not None:
@@ -392,8 +421,14 @@ class UniformSetFilter:
 
     def _data_update_lp(self, y):
         box = _lp_box(self._lo, self._hi, self._C, y, self._r)
+        gate = self._gate and not self._rejected_last
+        self._rejected_last = False
         if box is None:
             self.inconsistencies += 1
+            if gate:  # set the measurement aside (see outlier_gate)
+                self.rejections += 1
+                self._rejected_last = True
+                return
             c = 0.5 * (self._lo + self._hi)
             rad = 0.5 * (self._hi - self._lo)
             # Doubling a zero radius would stay zero; start such axes from a small fraction
@@ -430,11 +465,13 @@ class SoundSetFilter:
     ``nominal_inconsistencies`` the paper's.
     """
 
-    def __init__(self, rho, r, lower, upper, model_error, *, velocity_recovery=None) -> None:
+    def __init__(self, rho, r, lower, upper, model_error, *, velocity_recovery=None,
+                 outlier_gate=False) -> None:
         self.sound = UniformSetFilter(rho, r, lower, upper, velocity_recovery=velocity_recovery,
-                                      model_error=model_error)
+                                      model_error=model_error, outlier_gate=outlier_gate)
         self.nominal = UniformSetFilter(rho, r, lower, upper,
-                                        velocity_recovery=velocity_recovery)
+                                        velocity_recovery=velocity_recovery,
+                                        outlier_gate=outlier_gate)
 
     @property
     def lower(self) -> np.ndarray:
@@ -458,6 +495,10 @@ class SoundSetFilter:
     @property
     def nominal_inconsistencies(self) -> int:
         return self.nominal.inconsistencies
+
+    @property
+    def rejections(self) -> int:
+        return self.sound.rejections
 
     def contains(self, x) -> bool:
         """True if ``x`` lies in the sound box."""

@@ -100,6 +100,8 @@ BAD_POLICY_ARGS = {
                       st.sampled_from([-1, 1.5, True, "3"])),
     "incremental_form": st.one_of(GARBAGE, st.sampled_from(["literal", "Model"])),
     "backend": st.one_of(GARBAGE, st.sampled_from(["numba", "jax"])),
+    "outlier_gate": st.one_of(GARBAGE.filter(lambda v: not isinstance(v, bool | np.bool_)),
+                              st.sampled_from(["yes", 1, 0.0, None])),
 }
 
 
@@ -116,6 +118,12 @@ def test_policy_constructor_rejects_bad_arguments(data, name):
         kw[name] = value
         raises_naming(lambda: MPCPolicy(MODEL, **kw), name)
     np.testing.assert_array_equal(policy_actions(MPCPolicy(MODEL, **POLICY_KW)), REFERENCE)
+
+
+@pytest.mark.parametrize("filter_", ["kalman", "kalman-tuned", "zonotope"])
+def test_outlier_gate_only_for_the_box_filters(filter_):
+    with pytest.raises(ValueError, match="^outlier_gate applies to filter='set' or 'sound'"):
+        MPCPolicy(MODEL, filter=filter_, outlier_gate=True)
 
 
 def test_policy_constructor_names_selection_with_point_estimate():
@@ -195,6 +203,7 @@ BAD_FILTER_INIT = {
     "C": bad_array((NY, NX)).filter(lambda v: v is not None),
     "velocity_recovery": st.one_of(st.sampled_from([-1.0, np.nan, np.inf, "fast", [1.0, 2.0],
                                                     1j])),
+    "outlier_gate": st.sampled_from(["yes", 1, None, [True]]),
 }
 
 

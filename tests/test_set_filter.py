@@ -207,6 +207,73 @@ def test_empty_intersection_without_velocity_recovery():
     np.testing.assert_allclose(filt.upper[3:], 1.0)
 
 
+def _outlier_run(gate: bool, update: str, outliers=(150,), steps=300, seed=5):
+    """A linear plant measured with one 10 r outlier at each step of ``outliers``: the
+    filter's containment of the true state per step, and the filter."""
+    rng = np.random.default_rng(seed)
+    A, B = double_integrator(rng)
+    rho = np.array([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4])
+    r = np.full(NY, 1e-3)
+    x = rng.uniform(-0.1, 0.1, NX)
+    filt = UniformSetFilter(rho, r, x - 0.05, x + 0.05, velocity_recovery=1.0 / TS,
+                            outlier_gate=gate)
+    inside = []
+    for t in range(steps):
+        u = rng.uniform(-1.0, 1.0, NU)
+        x = A @ x + B @ u + rng.uniform(-rho, rho)
+        y = C0 @ x + rng.uniform(-r, r) + (10 * r * np.array([1, -1, 1]) if t in outliers else 0)
+        if update == "update":
+            filt.update(A, B, u, y)
+        else:
+            filt.time_update(A, B, u)
+            filt.data_update(y)
+        inside.append(filt.contains(x))
+    return np.array(inside), filt
+
+
+@pytest.mark.parametrize("update", ["update", "separate"])
+def test_outlier_gate_keeps_the_true_state_through_an_outlier(update):
+    # The paper's filter trusts the outlier: the box jumps to the outlier's strip and loses
+    # the true state, which the next measurement (inconsistent with that box) brings back;
+    # the gated filter sets the outlier aside and never loses the state.
+    plain, f_plain = _outlier_run(False, update)
+    gated, f_gated = _outlier_run(True, update)
+    assert not plain[150] and plain[:150].all() and plain[151:].all()
+    assert gated.all()
+    assert (f_plain.inconsistencies, f_plain.rejections) == (2, 0)
+    assert (f_gated.inconsistencies, f_gated.rejections) == (1, 1)
+
+
+def test_outlier_gate_rejects_one_measurement_then_resets_on_the_second():
+    rho, r = np.full(NX, 1e-5), np.full(NY, 1e-3)
+    lo = np.array([0.0, 0.0, 0.0, -0.01, -0.01, -0.01])
+    hi = np.full(NX, 0.01)
+    A, B, u = np.eye(NX), np.zeros((NX, NU)), np.zeros(NU)
+    gated = UniformSetFilter(rho, r, lo, hi, velocity_recovery=1.0 / TS, outlier_gate=True)
+    plain = UniformSetFilter(rho, r, lo, hi, velocity_recovery=1.0 / TS)
+    y = np.array([0.5, 0.005, 0.005])  # component 0 far above its interval
+    prior = UniformSetFilter(rho, r, lo, hi)
+    prior.time_update(A, B, u)
+    gated.update(A, B, u, y)
+    # Set aside: exactly the time update, nothing of y.
+    np.testing.assert_array_equal(gated.lower, prior.lower)
+    np.testing.assert_array_equal(gated.upper, prior.upper)
+    assert (gated.inconsistencies, gated.rejections) == (1, 1)
+    # The second inconsistent measurement in a row is the model's fault: reset as the
+    # paper's filter does from the same prior.
+    plain_prior = gated.lower.copy(), gated.upper.copy()
+    plain = UniformSetFilter(rho, r, *plain_prior, velocity_recovery=1.0 / TS)
+    gated.update(A, B, u, y)
+    plain.update(A, B, u, y)
+    np.testing.assert_array_equal(gated.lower, plain.lower)
+    np.testing.assert_array_equal(gated.upper, plain.upper)
+    assert (gated.inconsistencies, gated.rejections) == (2, 1)
+    # After a consistent step the gate is armed again.
+    gated.update(A, B, u, gated.center[:NY])
+    gated.update(A, B, u, y + 1.0)
+    assert gated.rejections == 2
+
+
 def test_empty_intersection_recovery_lp_path():
     rng = np.random.default_rng(11)
     C = rng.standard_normal((NY, NX))
@@ -238,6 +305,8 @@ def test_empty_intersection_recovery_lp_path():
         (dict(C=np.ones((NY, NX + 1))), "^C "),
         (dict(velocity_recovery=-1.0), "^velocity_recovery "),
         (dict(C=np.ones((NY, NX)), velocity_recovery=1.0), "^velocity_recovery "),
+        (dict(outlier_gate="yes"), "^outlier_gate "),
+        (dict(outlier_gate=1), "^outlier_gate "),
     ],
 )
 def test_constructor_rejects_bad_inputs(kwargs, match):
