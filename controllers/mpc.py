@@ -193,6 +193,13 @@ def block_penalty(Q, N):
 
 
 # ---------------------------------------------------------------------------- weights
+#: Factor on the paper's input-increment weight ``Q_du`` of :meth:`MPCWeights.smooth`, chosen
+#: with the torque constraint on the ``mismatch`` track (seeds 30000-30003; factors 1, 3.2,
+#: 6.3, 8, 10, 20 tried): 8 is the smallest of them that halves TV(u) (2387 -> 899 N·m on
+#: seeds 30000-30007, scaled RMSE 0.053); 20 costs 9 % of RMSE there.
+SMOOTH_DU_SCALE = 8.0
+
+
 @dataclass(frozen=True, eq=False)
 class MPCWeights:
     """Square-root weights of the cost functions (26)/(27).
@@ -229,6 +236,21 @@ class MPCWeights:
     def paper(cls, ny: int = 3, nu: int = 4) -> MPCWeights:
         """The paper's weights (Sec. 5.1): ``Q_yw = I``, ``Q_u = 1e-2 I``, ``Q_du = 2.5e-5 I``."""
         return cls(np.eye(ny), 1e-2 * np.eye(nu), 2.5e-5 * np.eye(nu))
+
+    @classmethod
+    def smooth(cls, ny: int = 3, nu: int = 4) -> MPCWeights:
+        """The paper's weights with ``Q_du`` :data:`SMOOTH_DU_SCALE` times larger
+        (``2e-4 I``: 64 times the increment cost), the ``-smooth`` entries.  With the torque
+        constraint this halves TV(u) under a 20 % mass mismatch at no loss of tracking
+        (docs/model.md, section 11)."""
+        paper = cls.paper(ny, nu)
+        return cls(paper.q_yw, paper.q_u, SMOOTH_DU_SCALE * paper.q_du)
+
+    def is_preset(self, preset: str) -> bool:
+        """Whether these are exactly the weights of ``MPCWeights.<preset>()``."""
+        other = getattr(MPCWeights, preset)(self.ny, self.nu)
+        return all(np.array_equal(getattr(self, n), getattr(other, n))
+                   for n in ("q_yw", "q_u", "q_du"))
 
     @property
     def ny(self) -> int:

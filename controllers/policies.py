@@ -353,7 +353,8 @@ class MPCPolicy(BasePolicy):
     outlier_gate : set and sound filters only: set aside the first of a run of measurements
         inconsistent with the filter's box as a possible outlier (``UniformSetFilter``'s
         ``outlier_gate``; a second in a row resets the box as the paper's filter does).
-        Default False: the paper's filter.  Adds the suffix ``-gated`` to ``name``.
+        Default False: the paper's filter.  Adds the suffix ``-gated`` to ``name``; the
+        weights of ``MPCWeights.smooth()`` add ``-smooth``.
 
     ``name`` is ``mpc-<algorithm>-<filter>-<estimate or selection>`` (e.g.
     ``mpc-incremental-set-point`` for the defaults), the name of the same configuration in
@@ -468,8 +469,9 @@ class MPCPolicy(BasePolicy):
             filter += "-q{:g},{:g}".format(*self.process_scale)
         estimate = self.selection if self.estimate == "set" else "point"
         limited = "-constrained" if self.constraints else ""
+        smooth = "-smooth" if self.weights.is_preset("smooth") else ""
         gated = "-gated" if self.outlier_gate else ""
-        return f"mpc-{algorithm}-{filter}-{estimate}{limited}{gated}"
+        return f"mpc-{algorithm}-{filter}-{estimate}{limited}{smooth}{gated}"
 
     def reset(self) -> None:
         super().reset()

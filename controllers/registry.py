@@ -141,11 +141,15 @@ def aliases() -> dict[str, str]:
 
 
 # ----------------------------------------------------------------------------- built-ins
-def _mpc(**settings) -> Callable:
+def _mpc(weights: str | None = None, **settings) -> Callable:
+    """``weights``: the name of an ``MPCWeights`` preset (built when the policy is, so that
+    importing the registry stays cheap)."""
     def factory(env, seed, **kwargs):
+        from controllers.mpc import MPCWeights
         from controllers.policies import MPCPolicy
 
-        return MPCPolicy.from_env(env, seed=seed, **{**settings, **kwargs})
+        preset = {} if weights is None else {"weights": getattr(MPCWeights, weights)()}
+        return MPCPolicy.from_env(env, seed=seed, **{**settings, **preset, **kwargs})
 
     return factory
 
@@ -164,9 +168,11 @@ def _baseline(cls_name: str, **settings) -> Callable:
 
 def _register_mpc(algorithm: str, estimator: str, estimate: str, description: str,
                   old: str | None, incremental_form: str = "model",
-                  constraints: str | None = None, outlier_gate: bool = False) -> None:
+                  constraints: str | None = None, outlier_gate: bool = False,
+                  smooth: bool = False) -> None:
     """One MPC entry: ``estimate`` is ``"point"`` or a selection of the set estimate;
-    ``constraints="torque"`` adds the suffix ``-constrained``, ``outlier_gate`` ``-gated``."""
+    ``constraints="torque"`` adds the suffix ``-constrained``, ``smooth`` (the weights of
+    ``MPCWeights.smooth()``) ``-smooth``, ``outlier_gate`` ``-gated``."""
     settings = {"algorithm": algorithm, "filter": estimator}
     if estimate != "point":
         settings |= {"estimate": "set", "selection": estimate}
@@ -176,8 +182,11 @@ def _register_mpc(algorithm: str, estimator: str, estimate: str, description: st
         settings["constraints"] = constraints
     if outlier_gate:
         settings["outlier_gate"] = True
+    if smooth:
+        settings["weights"] = "smooth"
     form = "-printed" if incremental_form == "printed" else ""
-    limited = ("-constrained" if constraints else "") + ("-gated" if outlier_gate else "")
+    limited = ("-constrained" if constraints else "") + ("-smooth" if smooth else "") + (
+        "-gated" if outlier_gate else "")
     register(f"mpc-{algorithm}{form}-{estimator}-{estimate}{limited}", _mpc(**settings),
              family="mpc", description=description, aliases=() if old is None else (old,))
 
@@ -226,6 +235,9 @@ def _register_builtins() -> None:
         _register_mpc(algorithm, "set", "point", f"{what} with every planned torque of the "
                       "horizon within the torque limit (exact box QP, no clip)", None,
                       constraints="torque")
+    _register_mpc("incremental", "set", "point", "the constrained reference with Q_du 8x the "
+                  "paper's (MPCWeights.smooth): half the torque variation under mismatch",
+                  None, constraints="torque", smooth=True)
     _register_mpc("incremental", "set", "point", "the reference with its set filter's outlier "
                   "gate: the first of a run of inconsistent measurements set aside", None,
                   outlier_gate=True)

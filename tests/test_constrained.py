@@ -171,3 +171,33 @@ def test_bad_constraints_argument_is_named():
     env = gym.make("PKMTrack-v0")
     with pytest.raises(ValueError, match="constraints"):
         MPCPolicy.from_env(env, constraints="rate")
+
+
+def test_smooth_weights_are_the_paper_s_with_a_larger_increment_weight():
+    paper, smooth = MPCWeights.paper(), MPCWeights.smooth()
+    np.testing.assert_array_equal(smooth.q_yw, paper.q_yw)
+    np.testing.assert_array_equal(smooth.q_u, paper.q_u)
+    np.testing.assert_array_equal(smooth.q_du, 8.0 * paper.q_du)
+    assert smooth.is_preset("smooth") and not smooth.is_preset("paper")
+    assert paper.is_preset("paper")
+    env = gym.make("PKMTrack-v0")
+    assert MPCPolicy.from_env(env, constraints="torque", weights=smooth).name == \
+        "mpc-incremental-set-point-constrained-smooth"
+
+
+def test_smooth_constrained_mpc_varies_the_torque_less_under_mismatch():
+    # What the entry is for: under a heavier machine the integral action and the filter's
+    # resets make the torque chatter; the larger increment weight smooths it.
+    tv = {}
+    for name, weights in (("constrained", MPCWeights.paper()), ("smooth", MPCWeights.smooth())):
+        env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+        policy = MPCPolicy.from_env(env, constraints="torque", weights=weights)
+        obs, _ = env.reset(seed=30000)
+        torques = []
+        for t in range(300):
+            action, _ = policy.predict(obs, episode_start=np.array([t == 0]))
+            obs, _, terminated, _, info = env.step(action)
+            assert not terminated
+            torques.append(info["torque"])
+        tv[name] = np.abs(np.diff(np.array(torques), axis=0)).sum()
+    assert tv["smooth"] < 0.7 * tv["constrained"]

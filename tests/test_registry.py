@@ -36,7 +36,7 @@ OLD_NAMES = {
 }
 MPC_NAME = re.compile(r"mpc-(positional|incremental(-printed)?)-"
                       r"(set|sound|kalman|kalman-tuned|zonotope)"
-                      r"-(point|vertices|optimal|center|grid:\d+|random:\d+)(-constrained)?(-gated)?")
+                      r"-(point|vertices|optimal|center|grid:\d+|random:\d+)(-constrained)?(-smooth)?(-gated)?")
 
 
 @pytest.fixture
@@ -66,7 +66,7 @@ def test_every_entry_builds_a_policy_that_predicts(name):
 def test_mpc_entries_follow_the_naming_grammar_and_the_policy_name():
     env = gym.make("PKMTrack-v0")
     mpc = registry.entries("mpc")
-    assert len(mpc) == 18
+    assert len(mpc) == 19
     for spec in mpc:
         assert MPC_NAME.fullmatch(spec.name), spec.name
         assert registry.make(spec.name, env).name == spec.name
