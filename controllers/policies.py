@@ -319,9 +319,9 @@ class MPCPolicy(BasePolicy):
         ``TUNED_PROCESS_SCALE``, chosen by ``experiments/kalman_tuning.py``) or ``"zonotope"``
         (:class:`controllers.zonotope.ConstrainedZonotopeFilter` with ``rho`` widened by the
         same bound: a sound set that keeps the pose-velocity correlation, so its velocity
-        intervals shrink; the point is its interval hull's centre, and ``estimate="set"``
-        takes ``selection="optimal"`` (the default for it: the cheapest point of the set) or
-        ``"center"``).
+        intervals shrink; the point is the paper filter's centre clipped into its
+        interval hull, and ``estimate="set"`` takes ``selection="optimal"`` (the default
+        for it: the cheapest point of the set) or ``"center"``).
     initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
         prior pose box is the first measurement ``± r`` (what that measurement proves).
     seed : seed of the generator used by ``random:m`` selection.
@@ -593,8 +593,9 @@ class MPCPolicy(BasePolicy):
         mode, qy, lam, strategy = self._kernel_args
         lo, hi = est.lower, est.upper
         zonotope = isinstance(est, ConstrainedZonotopeFilter)
-        if zonotope:  # the hull's centre here; the optimal point of the set below
-            strategy = _kernels.CENTER
+        if zonotope:  # its point estimate (the centre of a one-point box) here; the optimal
+            strategy = _kernels.CENTER  # point of the set below
+            lo = hi = est.center
         f64 = np.float64
         out = _kernels.MPCStepResult._make(_kernels.mpc_step(
             np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,

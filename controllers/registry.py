@@ -228,7 +228,8 @@ def _register_builtins() -> None:
     for algorithm, filter, description, old in filters:
         _register_mpc(algorithm, filter, "point", description, old)
     _register_mpc("incremental", "zonotope", "point", "incremental MPC, sound constrained-"
-                  "zonotope filter (rho + model-error bound), its hull's centre", None)
+                  "zonotope filter (rho + model-error bound), the paper filter's centre "
+                  "clipped into its hull", None)
     _register_mpc("incremental", "zonotope", "optimal", "incremental MPC, sound constrained-"
                   "zonotope filter, the cheapest point of the set (BVLS)", None)
     for algorithm, what in (("incremental", "the reference"), ("positional", "Exp. 1")):

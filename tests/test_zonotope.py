@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from _systems import NU, NX, NY, double_integrator
-from scipy.optimize import linprog
+from scipy.optimize import Bounds, LinearConstraint, linprog, minimize
 
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers import registry
@@ -401,6 +401,17 @@ def test_optimal_point_lies_in_the_set_and_costs_least(backend):
             assert lp_contains(c, G, A, b, d.point, tol=1e-8)
             others = points_of(rng, c, G, A, b, 20)
             assert d.cost <= d.problem.cost(others).min() * (1 + 1e-9) + 1e-15
+            # ... and that of an independent solver of the same QP over xi.
+            Z, z0 = d.problem.Z, d.problem.z0
+            m = G.shape[1]
+            def cost(xi, Z=Z, z0=z0, c=c, G=G):
+                return np.sum((z0 - Z @ (c + G @ xi)) ** 2)
+
+            exact = minimize(cost, np.zeros(m),
+                             method="trust-constr", bounds=Bounds(-np.ones(m), np.ones(m)),
+                             constraints=[LinearConstraint(A, b, b)],
+                             options={"maxiter": 3000, "gtol": 1e-14, "xtol": 1e-14})
+            assert d.cost <= exact.fun * (1 + 1e-4)
 
 
 def test_board_containment_is_exact_membership_in_the_set():
