@@ -224,7 +224,7 @@ def run_job(job: EpisodeJob, agent_dir: str) -> dict:
     return record
 
 
-def _init_worker(paths: list[str]) -> None:
+def init_worker(paths: list[str]) -> None:
     """Set up a worker (called before each chunk of jobs, so idempotent): one BLAS and one
     torch thread (see experiments/__init__.py; a torch reduction split over other thread
     counts could change an agent's last digits) and the user's import path for --policy
@@ -252,7 +252,7 @@ def run_jobs(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: Path, workers: i
     result = campaign.run_campaign(
         jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
         campaign.JsonStore(runs_dir), validate or validate_record, workers=workers,
-        setup=functools.partial(_init_worker, list(sys.path)), progress=progress,
+        setup=functools.partial(init_worker, list(sys.path)), progress=progress,
         progress_label="episodes", **options)
     result.raise_on_failure()
     return result.records

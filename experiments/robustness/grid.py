@@ -1,0 +1,119 @@
+"""The knobs of the robustness study and their default grid.
+
+Each knob breaks one assumption of the paper's method on the *simulated* machine only (the
+nominal model every policy knows stays the paper's): the masses, the friction, a payload
+picked up mid-episode, an external wrench, the noise bounds, measurement outliers beyond
+the bound, the speed of the reference and a measurement delay.  A level of a knob is a set
+of ``PKMTrack-v0`` keyword arguments (:meth:`Knob.env_kwargs`); its nominal level is the
+default task, the same episodes for every knob (run once, shared).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: Radius of gyration of a payload about the TCP [m]: the payload's inertia is
+#: ``mass * PAYLOAD_GYRATION**2`` (the platform's own is 0.01 kg·m² for 0.9 kg: ~0.105 m).
+PAYLOAD_GYRATION = 0.1
+#: Moment per unit force of the external wrench [N·m / N]: the wrench acts 2 cm off the TCP.
+WRENCH_ARM = 0.02
+#: Size of an outlier in multiples of the measurement-noise bound ``r``.
+OUTLIER_SIZE = 10.0
+#: Default threshold of the summary on the scaled true RMSE (0.1 = 0.5 mm, 0.5 mm, 1 mrad
+#: on every axis; the reference scores 0.018 on the paper's track, task-space PD 0.064).
+THRESHOLD = 0.1
+#: First noise seed of the study's episodes: disjoint from training (0-999 999 offsets below
+#: 900 000) and from the leaderboard (10 000-30 999).
+SEED0 = 40_000
+
+
+@dataclass(frozen=True)
+class Knob:
+    """One broken assumption: its levels (the nominal one among them, ordered), label and
+    unit, and how a level becomes environment arguments."""
+
+    name: str
+    label: str
+    unit: str
+    levels: tuple[float, ...]
+    nominal: float
+
+    def env_kwargs(self, level: float) -> dict:
+        """The ``PKMTrack-v0`` keyword arguments of ``level``; ``{}`` at the nominal level."""
+        if level == self.nominal:
+            return {}
+        return _KWARGS[self.name](level)
+
+
+_KWARGS = {
+    "mass": lambda v: {"mass_mismatch": v},
+    "friction": lambda v: {"friction_mismatch": v},
+    "payload": lambda v: {"payload_mass": v, "payload_inertia": v * PAYLOAD_GYRATION**2},
+    "wrench": lambda v: {"wrench": (v, v, v * WRENCH_ARM), "wrench_profile": "random"},
+    "noise": lambda v: {"noise_scale": v},
+    "outliers": lambda v: {"outlier_probability": v, "outlier_size": OUTLIER_SIZE},
+    "speed": lambda v: {"speed": v},
+    "delay": lambda v: {"delay": int(v)},
+}
+
+#: The default grid: every knob with its levels (the nominal one included).
+KNOBS: dict[str, Knob] = {k.name: k for k in (
+    Knob("mass", "mass and inertia of the machine (× nominal)", "×",
+         (0.8, 1.0, 1.2, 1.35, 1.5), 1.0),
+    Knob("friction", "viscous drive friction (× nominal)", "×", (0.5, 1.0, 2.0, 4.0), 1.0),
+    Knob("payload", "payload picked up at t = 3.5 s", "kg", (0.0, 0.25, 0.5, 1.0), 0.0),
+    Knob("wrench", f"band-limited random wrench (|F| per axis, moment {WRENCH_ARM} m × F)",
+         "N", (0.0, 0.25, 0.5, 1.0), 0.0),
+    Knob("noise", "process and measurement noise bounds (× rho, r)", "×",
+         (0.5, 1.0, 2.0, 4.0), 1.0),
+    Knob("outliers", f"outlier probability per step (size {OUTLIER_SIZE:g} r)", "",
+         (0.0, 0.01, 0.03, 0.1), 0.0),
+    Knob("speed", "reference speed (× the paper's path)", "×", (0.5, 1.0, 1.5, 2.0), 1.0),
+    Knob("delay", "measurement delay", "periods", (0.0, 1.0, 2.0, 3.0), 0.0),
+)}
+
+#: The built-in entries of a default study: the reference, the constrained reference, the
+#: reference with its filter's outlier gate, Exp. 1, the sound-filter entries, the tuned
+#: Kalman MPC and the tuned classical controllers.  The best committed agent of each learned
+#: family is added (:func:`experiments.robustness.study.default_entries`).
+CONTROLLERS = (
+    "mpc-incremental-set-point",
+    "mpc-incremental-set-point-constrained",
+    "mpc-incremental-set-point-gated",
+    "mpc-positional-set-point",
+    "mpc-incremental-sound-point",
+    "mpc-incremental-zonotope-point",
+    "mpc-incremental-kalman-tuned-point",
+    "computed-torque-tuned",
+    "task-space-pd",
+)
+#: Families whose best committed agent (overall IQM on the committed board) a default study
+#: includes.
+LEARNED_FAMILIES = ("model-free RL", "RL with memory", "RL with estimator", "residual RL")
+
+
+def parse_grid(text: str) -> dict[str, tuple[float, ...]]:
+    """``--grid`` text ``knob=l1:l2:...;knob=...`` as levels per knob (each must contain
+    the knob's nominal level: the study is anchored there).  Raises ``ValueError`` naming
+    the problem."""
+    grid: dict[str, tuple[float, ...]] = {}
+    for part in filter(None, (p.strip() for p in text.split(";"))):
+        name, sep, values = part.partition("=")
+        name = name.strip()
+        if not sep or name not in KNOBS:
+            raise ValueError(f"--grid: {part!r} is not knob=level:level:... with a knob of "
+                             f"{', '.join(KNOBS)}")
+        try:
+            levels = tuple(sorted({float(v) for v in values.split(":") if v.strip()}))
+        except ValueError:
+            raise ValueError(f"--grid: the levels of {name} must be numbers, got "
+                             f"{values!r}") from None
+        if KNOBS[name].nominal not in levels:
+            raise ValueError(f"--grid: the levels of {name} must include its nominal level "
+                             f"{KNOBS[name].nominal:g}, got {values!r}")
+        if name == "delay" and any(v != int(v) for v in levels):
+            raise ValueError(f"--grid: delay levels are whole periods, got {values!r}")
+        if name in grid:
+            raise ValueError(f"--grid names {name} twice")
+        grid[name] = levels
+    return grid
