@@ -1,0 +1,62 @@
+"""The default environments reproduce, bit for bit, episodes recorded before the knobs.
+
+``tests/data/default_episodes.npz`` holds seeded episodes of ``PKMTrack-v0``,
+``PKMTrackRandom-v0`` and their vector environments (autoresets included), recorded by
+``tests/_default_episodes.py`` at commit 75dccb9 (``main`` before the robustness knobs; the
+module's docstring says how).  Replaying their actions must give exactly the same
+observations, rewards, flags and infos — with no argument, and with every robustness knob
+passed at its default value.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests import _default_episodes as rec
+
+FIXTURE = Path(__file__).parent / "data" / "default_episodes.npz"
+
+#: Every knob at its default value.
+DEFAULTS: dict = {}
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    with np.load(FIXTURE) as data:
+        return {key: data[key] for key in data.files}
+
+
+def _check(recorded, name: str, got: dict) -> None:
+    for key, value in got.items():
+        want = recorded[f"{name}/{key}"]
+        assert value.dtype == want.dtype, (name, key)
+        assert value.shape == want.shape, (name, key)
+        np.testing.assert_array_equal(value, want, err_msg=f"{name}/{key}")
+    fields = {k.split("/", 1)[1] for k in recorded if k.startswith(name + "/")}
+    assert fields == set(got) | {"actions"}
+
+
+@pytest.mark.parametrize("knobs", [{}, DEFAULTS], ids=["no-arguments", "explicit-defaults"])
+@pytest.mark.parametrize("episode", rec.SINGLE, ids=[e[0] for e in rec.SINGLE])
+def test_single_env_reproduces_recorded_episode(recorded, episode, knobs):
+    name, env_id, seed, _, _ = episode
+    got = rec.replay_single(env_id, seed, recorded[f"{name}/actions"], **knobs)
+    _check(recorded, name, got)
+
+
+@pytest.mark.parametrize("knobs", [{}, DEFAULTS], ids=["no-arguments", "explicit-defaults"])
+@pytest.mark.parametrize("episode", rec.VECTOR, ids=[e[0] for e in rec.VECTOR])
+def test_vector_env_reproduces_recorded_episode(recorded, episode, knobs):
+    name, env_id, seed, _, _ = episode
+    got = rec.replay_vector(env_id, seed, recorded[f"{name}/actions"], **knobs)
+    _check(recorded, name, got)
+
+
+def test_recorded_episodes_cover_truncation_termination_and_autoreset(recorded):
+    assert recorded["paper_pd/truncated"][-1] and len(recorded["paper_pd/reward"]) == 700
+    assert recorded["random_pd/truncated"][-1]
+    assert recorded["paper_random/terminated"][-1]
+    assert recorded["vector_paper/terminated"].sum(axis=0)[0] > 2  # several autoresets
