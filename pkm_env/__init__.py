@@ -14,7 +14,10 @@ __version__ = "0.1.0"
 
 from gymnasium.envs.registration import register
 
-#: Steps of the default 7 s reference at the default Ts = 10 ms.
+#: Steps of the default 7 s reference at the default Ts = 10 ms.  The registrations set no
+#: time limit (``max_episode_steps``): every episode truncates at the end of its reference,
+#: at this step by default, and ``env.spec.max_episode_steps`` reports the configured
+#: reference's length (``speed=0.5`` gives 1400).
 EPISODE_STEPS = 700
 #: Default per-axis scale of the reward's tracking error (x, y [m], phi [rad]): 5 mm, 5 mm,
 #: 10 mrad.  Studies that normalise errors "as the reward does" read it from here.
@@ -24,14 +27,12 @@ register(
     id="PKMTrack-v0",
     entry_point="pkm_env.env:PKMTrackEnv",
     vector_entry_point="pkm_env.vector_env:PKMTrackVectorEnv",
-    max_episode_steps=EPISODE_STEPS,
     kwargs={"reference": "paper"},
 )
 register(
     id="PKMTrackRandom-v0",
     entry_point="pkm_env.env:PKMTrackEnv",
     vector_entry_point="pkm_env.vector_env:PKMTrackVectorEnv",
-    max_episode_steps=EPISODE_STEPS,
     kwargs={"reference": "random"},
 )
 # The learners' ids: a wrapper module's entry points around the raw environment.  The
@@ -47,6 +48,5 @@ for _id, _reference, _entry in (
         id=_id,
         entry_point=f"{_entry}_env",
         vector_entry_point=f"{_entry}_vector_env",
-        max_episode_steps=EPISODE_STEPS,
         kwargs={"reference": _reference},
     )

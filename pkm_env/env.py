@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 
@@ -123,6 +125,8 @@ class PKMTrackEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
 
+    _spec = None  # what gymnasium.make sets as ``spec`` (see the property)
+
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:
         self.render_mode = validation.render_mode(render_mode, self.metadata["render_modes"])
         self._task = TrackingTask(TaskConfig(**kwargs), 1)
@@ -130,6 +134,20 @@ class PKMTrackEnv(gym.Env):
         self.action_space = self._task.action_space
         self.metadata = {**self.metadata, "render_fps": round(1 / self._task.config.Ts)}
         self._started = False
+
+    @property
+    def spec(self):
+        """The registration ``gymnasium.make`` gave, its ``max_episode_steps`` the steps of the
+        configured reference (700 by default) when no ``TimeLimit`` sets one: the task
+        truncates at the reference's end itself, so that ``speed`` sets the episode length."""
+        spec = self._spec
+        if spec is not None and spec.max_episode_steps is None:
+            spec = dataclasses.replace(spec, max_episode_steps=self._task.config.episode_steps)
+        return spec
+
+    @spec.setter
+    def spec(self, value) -> None:
+        self._spec = value
 
     @property
     def nominal_model(self) -> NominalModel:
@@ -156,7 +174,10 @@ class PKMTrackEnv(gym.Env):
         self._np_random = trial
         self._task.apply_reset(0, trial, ref, pose)
         self._started = True
-        return self._task.observe(_COPY_0)[0], {"step": 0}
+        info = {"step": 0}
+        if self._task.knobs.reports_outliers:
+            info["outlier"] = bool(self._task.shown_outlier(_COPY_0)[0])
+        return self._task.observe(_COPY_0)[0], info
 
     def step(self, action):
         if not self._started:
@@ -179,6 +200,8 @@ class PKMTrackEnv(gym.Env):
         }
         if code:
             info["termination"] = TERMINATIONS[code - 1]
+        if task.knobs.reports_outliers:
+            info["outlier"] = bool(task.shown_outlier(_COPY_0)[0])
         return obs[0], float(out[kt.O_REWARD]), code > 0, bool(out[kt.O_TRUNCATED]), info
 
     def _observation(self) -> np.ndarray:

@@ -31,6 +31,7 @@ __all__ = [
     "LANES",
     "ACC_ROWS",
     "RK4_ROWS",
+    "LOAD_ROWS",
     "rk4_lanes",
     "min_singularity_lanes",
 ]
@@ -440,6 +441,20 @@ ACC_ROWS = 11
 #: Rows of the scratch of :func:`rk4_lanes`: state, three stage states, four accelerations,
 #: the acceleration's scratch.
 RK4_ROWS = 36 + ACC_ROWS
+#: Rows of the per-lane load of the lane kernels: platform mass [kg], platform inertia
+#: [kg m^2] (a payload changes them per copy) and the external wrench on the platform
+#: (force x, y [N], moment [N m]), a generalised force on the pose coordinates.
+LOAD_ROWS = 5
+
+
+@njit(cache=True)
+def nominal_load(consts, load):
+    """The load (LOAD_ROWS, L) of the machine ``consts`` itself: its platform, no wrench."""
+    for lane in range(load.shape[1]):
+        load[0, lane] = consts[PLATFORM_MASS]
+        load[1, lane] = consts[PLATFORM_INERTIA]
+        for i in range(2, LOAD_ROWS):
+            load[i, lane] = 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -451,10 +466,11 @@ def _angles_lanes(phi, scratch):
 
 
 @njit(cache=True, error_model="numpy")
-def _acceleration_lanes(consts, xs, torque, acc, bad, scratch):
-    """Platform accelerations ``f + g u`` of the states ``xs`` (6, L) under ``torque`` (4, L)
-    into ``acc`` (3, L); ``bad[l]`` (L,) becomes nonzero where the pose cannot be assembled
-    (``acc`` 0 there).  ``scratch`` (ACC_ROWS, L)."""
+def _acceleration_lanes(consts, xs, torque, load, acc, bad, scratch):
+    """Platform accelerations ``M^-1 (J^T u - c - D v + w)`` of the states ``xs`` (6, L)
+    under ``torque`` (4, L) and ``load`` (LOAD_ROWS, L: platform mass and inertia, wrench
+    ``w``) into ``acc`` (3, L); ``bad[l]`` (L,) becomes nonzero where the pose cannot be
+    assembled (``acc`` 0 there).  ``scratch`` (ACC_ROWS, L)."""
     lanes = xs.shape[1]
     inertia = _inertia(consts)
     friction = consts[FRICTION]
@@ -462,11 +478,15 @@ def _acceleration_lanes(consts, xs, torque, acc, bad, scratch):
     l2 = consts[L2]
     _angles_lanes(xs[2], scratch)
     for lane in range(lanes):
-        scratch[2, lane] = consts[PLATFORM_MASS]
-        scratch[3, lane] = consts[PLATFORM_MASS]
-        scratch[4, lane] = consts[PLATFORM_INERTIA]
-        for i in range(5, ACC_ROWS):
+        # The platform's own mass matrix, and the wrench as the forces' starting value: it
+        # enters the equations of motion beside J^T u (docs/model.md, robustness knobs).
+        scratch[2, lane] = load[0, lane]
+        scratch[3, lane] = load[0, lane]
+        scratch[4, lane] = load[1, lane]
+        for i in range(5, 8):
             scratch[i, lane] = 0.0
+        for i in range(3):
+            scratch[8 + i, lane] = load[2 + i, lane]
     for k in range(4):
         cx = consts[CX + k]
         cy = consts[CY + k]
@@ -503,10 +523,11 @@ def _acceleration_lanes(consts, xs, torque, acc, bad, scratch):
 
 
 @njit(cache=True, error_model="numpy")
-def rk4_lanes(consts, torque, dt, substeps, work, bad):
-    """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4, L) held, of the
-    states ``work[0:6]`` (6, L), in place; ``work`` (RK4_ROWS, L).  ``bad[l]`` (L,) becomes
-    nonzero where a stage pose cannot be assembled (that lane's state is then meaningless)."""
+def rk4_lanes(consts, torque, load, dt, substeps, work, bad):
+    """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4, L) and ``load``
+    (LOAD_ROWS, L) held, of the states ``work[0:6]`` (6, L), in place; ``work`` (RK4_ROWS,
+    L).  ``bad[l]`` (L,) becomes nonzero where a stage pose cannot be assembled (that lane's
+    state is then meaningless)."""
     lanes = work.shape[1]
     x = work[0:6]
     x2 = work[6:12]
@@ -520,22 +541,22 @@ def rk4_lanes(consts, torque, dt, substeps, work, bad):
     h = dt / substeps
     # Lanes outermost: one loop (vectorised) per stage, the rows unrolled inside it.
     for _ in range(substeps):
-        _acceleration_lanes(consts, x, torque, a1, bad, scratch)
+        _acceleration_lanes(consts, x, torque, load, a1, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 x2[i, lane] = x[i, lane] + 0.5 * h * x[i + 3, lane]
                 x2[i + 3, lane] = x[i + 3, lane] + 0.5 * h * a1[i, lane]
-        _acceleration_lanes(consts, x2, torque, a2, bad, scratch)
+        _acceleration_lanes(consts, x2, torque, load, a2, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 x3[i, lane] = x[i, lane] + 0.5 * h * x2[i + 3, lane]
                 x3[i + 3, lane] = x[i + 3, lane] + 0.5 * h * a2[i, lane]
-        _acceleration_lanes(consts, x3, torque, a3, bad, scratch)
+        _acceleration_lanes(consts, x3, torque, load, a3, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 x4[i, lane] = x[i, lane] + h * x3[i + 3, lane]
                 x4[i + 3, lane] = x[i + 3, lane] + h * a3[i, lane]
-        _acceleration_lanes(consts, x4, torque, a4, bad, scratch)
+        _acceleration_lanes(consts, x4, torque, load, a4, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 pos = x[i, lane] + h / 6.0 * (x[i + 3, lane] + 2.0 * x2[i + 3, lane]
@@ -582,7 +603,9 @@ def acceleration_batch(consts, states, torques, out):
         torque = np.ascontiguousarray(torques[start:stop].T)
         acc = np.empty((3, lanes))
         bad = np.zeros(lanes)
-        _acceleration_lanes(consts, xs, torque, acc, bad, np.empty((ACC_ROWS, lanes)))
+        load = np.empty((LOAD_ROWS, lanes))
+        nominal_load(consts, load)
+        _acceleration_lanes(consts, xs, torque, load, acc, bad, np.empty((ACC_ROWS, lanes)))
         for lane in range(lanes):
             if bad[lane] != 0.0:
                 return start + lane
@@ -598,7 +621,8 @@ def acceleration_batch(consts, states, torques, out):
 _R_TORQUE = RK4_ROWS  # 4 rows
 _R_BAD = RK4_ROWS + 4  # nonzero where the period failed
 _R_SINE = RK4_ROWS + 5
-_R_ROWS = RK4_ROWS + 6
+_R_LOAD = RK4_ROWS + 6  # LOAD_ROWS rows: the machine's own platform, no wrench
+_R_ROWS = _R_LOAD + LOAD_ROWS
 
 
 @njit(cache=True)
@@ -608,7 +632,10 @@ def _rk4_checked(consts, dt, substeps, work):
     the assemblable set between the stages): ``work[_R_BAD]`` is nonzero where it failed."""
     bad = work[_R_BAD]
     bad[:] = 0.0
-    rk4_lanes(consts, work[_R_TORQUE : _R_TORQUE + 4], dt, substeps, work[:RK4_ROWS], bad)
+    load = work[_R_LOAD : _R_LOAD + LOAD_ROWS]
+    nominal_load(consts, load)
+    rk4_lanes(consts, work[_R_TORQUE : _R_TORQUE + 4], load, dt, substeps, work[:RK4_ROWS],
+              bad)
     sine = work[_R_SINE]
     min_singularity_lanes(consts, work[0:3], sine, work[RK4_ROWS - ACC_ROWS : RK4_ROWS])
     for lane in range(work.shape[1]):

@@ -17,7 +17,10 @@ from pkm_env.kernels_machine import (
     ACC_ROWS,
     HALF_WIDTH,
     LANES,
+    LOAD_ROWS,
     MAX_ROTATION,
+    PLATFORM_INERTIA,
+    PLATFORM_MASS,
     RK4_ROWS,
     SINGULARITY,
     TORQUE_LIMIT,
@@ -40,6 +43,10 @@ __all__ = [
     "task_reset",
     "task_observe",
     "task_report",
+    "WRENCH_SINES",
+    "WRENCH_NONE",
+    "WRENCH_STEP",
+    "WRENCH_RANDOM",
 ]
 
 #: Termination codes of :func:`task_step` (index into ``pkm_env.task.TERMINATIONS`` + 1).
@@ -57,7 +64,11 @@ REFERENCE_OVER = 2
 F_STATE = 0  # fstate[:, 0:6]: true state [y, y_dot]
 F_NOISE = 6  # fstate[:, 6:9]: measurement noise of the current observation
 F_ACTION = 9  # fstate[:, 9:13]: previous (clipped) action
-F_COLUMNS = 13
+#: Sinusoids per axis of the random wrench (``wrench_profile="random"``).
+WRENCH_SINES = 8
+F_WRENCH_FREQUENCY = 13  # fstate[:, 13:37]: their frequencies (3, WRENCH_SINES) [Hz]
+F_WRENCH_PHASE = F_WRENCH_FREQUENCY + 3 * WRENCH_SINES  # fstate[:, 37:61]: phases [rad]
+F_COLUMNS = F_WRENCH_PHASE + 3 * WRENCH_SINES
 I_T = 0  # istate[:, 0]: step index t
 I_LENGTH = 1  # reference length
 I_CLIPS = 2  # clipped steps this episode
@@ -69,7 +80,18 @@ P_RHO = 2  # packed[2:8]
 P_R = 8  # packed[8:11]
 P_MAX_ERROR = 11  # packed[11:14]
 P_ERROR_SCALE = 14  # packed[14:17]
-P_COLUMNS = 17
+P_PAYLOAD_TIME = 17  # from this time on [s] the platform carries the payload:
+P_LOADED_MASS = 18  # its mass [kg]
+P_LOADED_INERTIA = 19  # and inertia [kg m^2] then
+P_WRENCH_MODE = 20  # WRENCH_NONE, WRENCH_STEP or WRENCH_RANDOM
+P_WRENCH_TIME = 21  # start of the step wrench [s]
+P_WRENCH = 22  # packed[22:25]: wrench amplitude (force x, y [N], moment [N m])
+P_COLUMNS = 25
+#: Values of ``packed[P_WRENCH_MODE]``: no wrench (a zero amplitude), ``"step"``,
+#: ``"random"``.
+WRENCH_NONE = 0.0
+WRENCH_STEP = 1.0
+WRENCH_RANDOM = 2.0
 O_REWARD = 0  # out[:, 0]
 O_CODE = 1
 O_CLIPPED = 2
@@ -229,7 +251,9 @@ def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istat
 
     Refuses (returns ``EPISODE_ENDED`` or ``REFERENCE_OVER``, changing nothing) if a copy's
     episode has ended.  Otherwise, per copy ``n = idx[j]``: clip ``actions[j]`` (4,) to
-    [-1, 1], hold the torque over ``Ts`` (RK4 with ``substeps``), add the process noise
+    [-1, 1], hold the torque, the platform's mass and inertia (with the payload from
+    ``packed[P_PAYLOAD_TIME]`` on) and the external wrench (:func:`_wrench`) at their values
+    at the period's start over ``Ts`` (RK4 with ``substeps``), add the process noise
     ``noise[j, :6] * rho`` (``noise`` (k, 9): uniforms in [-1, 1)), set the measurement
     noise ``noise[j, 6:] * r``, advance ``t``, score the true pose against ``refs[n, t]``,
     write the per-step outputs ``out[j]`` and the observation ``obs[j]``.  A period whose
@@ -256,7 +280,8 @@ _W_EFFORT = RK4_ROWS + 10  # sum of the squared clipped actions
 _W_CLIPPED = RK4_ROWS + 11  # 1 where an action was clipped
 _W_BAD = RK4_ROWS + 12  # nonzero where RK4 met an unassemblable pose
 _W_SINE = RK4_ROWS + 13  # smallest elbow sine of the noisy pose
-_W_ROWS = RK4_ROWS + 14
+_W_LOAD = RK4_ROWS + 14  # LOAD_ROWS rows: platform mass and inertia, wrench of the period
+_W_ROWS = _W_LOAD + LOAD_ROWS
 
 
 @njit(cache=True)
@@ -265,9 +290,9 @@ def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, r
     """:func:`task_step_drawn` (without the refusal and the observation) for the copies
     ``idx[start:stop]``, one per lane."""
     work = np.empty((_W_ROWS, stop - start))
-    _load_lanes(consts, idx, actions, fstate, out, start, work)
-    rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + 4], packed[P_TS], substeps,
-              work[:RK4_ROWS], work[_W_BAD])
+    _load_lanes(consts, packed, idx, actions, fstate, istate, out, start, work)
+    rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + 4], work[_W_LOAD : _W_LOAD + LOAD_ROWS],
+              packed[P_TS], substeps, work[:RK4_ROWS], work[_W_BAD])
     noisy = work[_W_NOISY : _W_NOISY + 6]
     for lane in range(stop - start):
         j = start + lane
@@ -286,13 +311,22 @@ def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, r
 
 
 @njit(cache=True)
-def _load_lanes(consts, idx, actions, fstate, out, start, work):
+def _load_lanes(consts, packed, idx, actions, fstate, istate, out, start, work):
     """Clip the actions of the copies ``idx[start:]`` (one per lane of ``work``), keep them as
-    the previous actions, write the torques to ``out`` and to the lanes with the states."""
+    the previous actions, write the torques to ``out`` and to the lanes with the states and
+    the load of the period (platform with or without the payload, wrench)."""
     limit = consts[TORQUE_LIMIT]
     for lane in range(work.shape[1]):
         j = start + lane
         n = idx[j]
+        # Both the payload and the wrench are held over the period, at their values at its
+        # start t Ts (zero-order hold, like the torque).
+        time = istate[n, I_T] * packed[P_TS]
+        loaded = time >= packed[P_PAYLOAD_TIME]
+        work[_W_LOAD, lane] = packed[P_LOADED_MASS] if loaded else consts[PLATFORM_MASS]
+        work[_W_LOAD + 1, lane] = (packed[P_LOADED_INERTIA] if loaded
+                                   else consts[PLATFORM_INERTIA])
+        _wrench(packed, fstate, n, time, work[_W_LOAD + 2 : _W_LOAD + 5, lane])
         was_clipped = False
         effort = 0.0
         for i in range(4):
@@ -310,6 +344,33 @@ def _load_lanes(consts, idx, actions, fstate, out, start, work):
         work[_W_EFFORT, lane] = effort
         work[_W_CLIPPED, lane] = 1.0 if was_clipped else 0.0
         work[_W_BAD, lane] = 0.0
+
+
+@njit(cache=True)
+def _wrench(packed, fstate, n, time, out):
+    """The external wrench (3,) on the platform of copy ``n`` at ``time`` [s] into ``out``.
+
+    ``"step"``: the amplitude ``packed[P_WRENCH:]`` from ``packed[P_WRENCH_TIME]`` on, zero
+    before.  ``"random"``: per axis the amplitude times the mean of ``WRENCH_SINES`` sinusoids
+    ``sin(2 pi f_k time + theta_k)`` whose frequencies and phases the copy drew at its reset
+    (``fstate`` columns ``F_WRENCH_FREQUENCY``, ``F_WRENCH_PHASE``): band-limited, and never
+    beyond the amplitude.
+    """
+    mode = packed[P_WRENCH_MODE]
+    for i in range(3):
+        out[i] = 0.0
+    if mode == WRENCH_STEP:
+        if time >= packed[P_WRENCH_TIME]:
+            for i in range(3):
+                out[i] = packed[P_WRENCH + i]
+    elif mode == WRENCH_RANDOM:
+        for i in range(3):
+            total = 0.0
+            for k in range(WRENCH_SINES):
+                column = i * WRENCH_SINES + k
+                total += math.sin(2.0 * math.pi * fstate[n, F_WRENCH_FREQUENCY + column] * time
+                                  + fstate[n, F_WRENCH_PHASE + column])
+            out[i] = packed[P_WRENCH + i] * (total / WRENCH_SINES)
 
 
 @njit(cache=True, error_model="numpy")  # its divisors are validated positive: no zero check

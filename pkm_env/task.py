@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium import spaces
 from numba import typed
 
-from pkm_env import DEFAULT_ERROR_SCALE, validation
+from pkm_env import DEFAULT_ERROR_SCALE, knobs, validation
 from pkm_env import kernels_task as kt
 from pkm_env.kernels_machine import LANES, in_workspace_one
 from pkm_env.nominal import NominalModel
@@ -47,7 +47,11 @@ RESET_OPTIONS = ("reference", "initial_offset")
 
 @dataclass
 class TaskConfig:
-    """Validated constructor arguments shared by the single and the vector environment."""
+    """Validated constructor arguments shared by the single and the vector environment.
+
+    The fields after ``substeps`` are the robustness knobs (:mod:`pkm_env.knobs`, units in
+    ``PKMTrackEnv``'s docstring): they change the simulated machine and measurement only.
+    """
 
     reference: str | np.ndarray = "paper"
     preview: int = 10
@@ -61,6 +65,19 @@ class TaskConfig:
     error_scale: float | np.ndarray = DEFAULT_ERROR_SCALE
     action_cost: float = 0.1
     substeps: int = 1
+    friction_mismatch: float = 1.0
+    payload_mass: float = 0.0
+    payload_inertia: float = 0.0
+    payload_time: float = 3.5
+    wrench: float | np.ndarray = 0.0
+    wrench_profile: str = "step"
+    wrench_time: float = 1.0
+    wrench_bandwidth: float = 2.0
+    noise_scale: float = 1.0
+    outlier_probability: float = 0.0
+    outlier_size: float = 10.0
+    speed: float = 1.0
+    delay: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_params, RobotParams):
@@ -85,25 +102,36 @@ class TaskConfig:
             raise ValueError(f"error_scale must be positive, got {self.error_scale}")
         self.action_cost = validation.non_negative(self.action_cost, "action_cost")
         self.mass_mismatch = validation.positive(self.mass_mismatch, "mass_mismatch")
+        knobs.check(self)
         if isinstance(self.reference, str):
             if self.reference not in ("paper", "random"):
                 raise ValueError(
                     f"reference must be 'paper', 'random' or an array, got {self.reference!r}"
                 )
-            # Both built-in references last 7 s (PaperReference, RandomReference).
-            samples = round(7.0 / self.Ts) + 1
+            samples = self.episode_steps + 1
             if samples > MAX_REFERENCE_SAMPLES:
-                raise ValueError(f"Ts = {self.Ts} s gives {samples} reference samples, more "
-                                 f"than {MAX_REFERENCE_SAMPLES}")
+                raise ValueError(f"Ts = {self.Ts} s and speed = {self.speed} give {samples} "
+                                 f"reference samples, more than {MAX_REFERENCE_SAMPLES}")
             if samples < self.preview + 2:
                 raise ValueError(
                     f"preview = {self.preview} needs preview + 2 reference samples; the "
-                    f"{self.reference!r} reference at Ts = {self.Ts} s has {samples}"
+                    f"{self.reference!r} reference at Ts = {self.Ts} s and speed = "
+                    f"{self.speed} has {samples}"
                 )
         else:
             self.reference = validate_reference(
                 PKMRobot(self.robot_params), self.reference, self.preview
             )
+
+    @property
+    def episode_steps(self) -> int:
+        """Steps of an episode that is not terminated: the configured reference's samples
+        minus one (a built-in reference lasts 7 s of path, ``7 / speed`` s of time)."""
+        if isinstance(self.reference, str):
+            # Both built-in references last 7 s (PaperReference, RandomReference), sampled
+            # as paper_reference samples them.
+            return int(round(7.0 / knobs.reference_period(self)))
+        return self.reference.shape[0] - 1
 
 
 def copy_generator(rng: np.random.Generator) -> np.random.Generator:
@@ -125,14 +153,18 @@ def observation_bounds(config: TaskConfig) -> np.ndarray:
       drive at ``(±a, ±a)`` and the TCP within ``sqrt(2) b`` of each joint, so
       ``|x|, |y| <= l1 + l2 + sqrt(2) b - a``; ``|phi|`` is at most ``workspace_max_rotation``
       before the step that ends an episode, and one period adds less than ``pi / 2``; plus
-      the process noise of that step and the measurement noise.  Never below the frame
-      half-size ``a`` (x, y) and ``pi`` (phi), the bounds of version 0.
+      the process noise of that step and the measurement noise (the simulated bounds,
+      ``noise_scale`` times the nominal ones, plus an outlier's offset when outliers are on;
+      a delayed pose is an earlier measurement, inside the same bound).  Never below the
+      frame half-size ``a`` (x, y) and ``pi`` (phi), the bounds of version 0.
     * Reference preview: every reference lies in the usable workspace, inside ``(a, a, pi)``.
     * Previous action: [-1, 1].
     """
     p = config.robot_params
     reach = p.proximal_length + p.distal_length + math.sqrt(2.0) * p.platform_half_size
-    noise = config.rho[:POSE_DIM] + config.r
+    noise = config.noise_scale * (config.rho[:POSE_DIM] + config.r)
+    if config.outlier_probability > 0:
+        noise = noise + config.outlier_size * config.r
     pose = np.array([
         max(p.frame_half_size, reach - p.frame_half_size + noise[0]),
         max(p.frame_half_size, reach - p.frame_half_size + noise[1]),
@@ -171,9 +203,11 @@ class TrackingTask:
             config.robot_params, float(config.Ts), config.rho.copy(), config.r.copy(),
             config.preview,
         )
-        self.plant = PKMRobot(config.robot_params.scaled_masses(config.mass_mismatch))
+        self.plant = PKMRobot(knobs.plant_params(config))
         self._consts = self.plant.kernel_constants
-        self._paper = paper_reference(config.Ts) if isinstance(config.reference, str) else None
+        self._period = knobs.reference_period(config)  # of the built-in references [s]
+        self._paper = (paper_reference(self._period) if isinstance(config.reference, str)
+                       else None)
         if self._paper is not None:
             self._paper.setflags(write=False)
         self._stored: list = [None] * n  # the read-only reference each copy holds in refs
@@ -191,11 +225,12 @@ class TrackingTask:
         packed = np.zeros(kt.P_COLUMNS)  # the task vector of the kernels (layout kt.P_*)
         packed[kt.P_TS] = config.Ts
         packed[kt.P_ACTION_COST] = config.action_cost
-        packed[kt.P_RHO : kt.P_RHO + STATE_DIM] = config.rho
-        packed[kt.P_R : kt.P_R + POSE_DIM] = config.r
         packed[kt.P_MAX_ERROR : kt.P_MAX_ERROR + POSE_DIM] = config.max_tracking_error
         packed[kt.P_ERROR_SCALE : kt.P_ERROR_SCALE + POSE_DIM] = config.error_scale
+        knobs.pack(config, packed)  # the simulated noise bounds, payload and wrench
         packed.setflags(write=False)
+        self._sim_r = packed[kt.P_R : kt.P_R + POSE_DIM].copy()  # simulated bound of n_t
+        self.knobs = knobs.KnobState(config, n)
         self._packed = packed
         high = observation_bounds(config)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
@@ -225,11 +260,14 @@ class TrackingTask:
         if isinstance(choice, str):
             if choice == "paper":
                 return self._paper if self._paper is not None else paper_reference(
-                    self.config.Ts
+                    self._period
                 )
             if choice == "random":
-                return random_reference(rng, self.config.Ts)
+                return random_reference(rng, self._period)
             raise ValueError(f"reference must be 'paper', 'random' or an array, got {choice!r}")
+        if self.config.speed != 1.0:
+            raise ValueError("options['reference']: " + knobs._ARRAY_SPEED.format(
+                self.config.speed))
         return validate_reference(self.plant, choice, self.config.preview)
 
     def check_reset(self, rng: np.random.Generator, options) -> tuple:
@@ -263,11 +301,13 @@ class TrackingTask:
         self._store_reference(i, ref)
         self.state[i, :POSE_DIM] = pose
         self.state[i, POSE_DIM:] = 0.0
-        self.meas_noise[i] = rng.uniform(-1.0, 1.0, POSE_DIM) * self.config.r
+        self.meas_noise[i] = rng.uniform(-1.0, 1.0, POSE_DIM) * self._sim_r
         self.prev_action[i] = 0.0
         self.t[i] = 0
         self.clip_count[i] = 0
         self._istate[i, kt.I_ENDED] = 0
+        if self.knobs.active:
+            self.knobs.after_reset(i, rng, self._fstate)
 
     def autoreset(self, idx: np.ndarray, rngs, typed_rngs=None) -> None:
         """Reset the copies ``idx`` (int64 array) without options, as :meth:`reset` does.
@@ -293,6 +333,9 @@ class TrackingTask:
                 f"initial_offset: the initial pose of copy {idx[bad]} lies outside the usable "
                 "workspace"
             )
+        if self.knobs.active:
+            for i in idx:
+                self.knobs.after_reset(int(i), rngs[int(i)], self._fstate)
 
     def _store_reference(self, i: int, ref: np.ndarray) -> None:
         if self._stored[i] is ref:
@@ -317,7 +360,14 @@ class TrackingTask:
         out = np.empty((len(idx), self.nominal.obs_dim), dtype=np.float32)
         kt.task_observe(idx, self._fstate, self._istate, self.refs, self.config.preview,
                              out)
+        if self.knobs.delay:
+            self.knobs.observe(idx, self._fstate, self._istate, out)
         return out
+
+    def shown_outlier(self, idx=None) -> np.ndarray:
+        """Whether the measured pose each copy ``idx`` (default all) observes is an outlier
+        (always False with ``outlier_probability = 0``)."""
+        return self.knobs.shown_outlier(self._all if idx is None else idx, self._istate)
 
     def render(self, i: int) -> np.ndarray:
         """RGB frame of copy ``i``: the machine, the current reference point and the path."""
@@ -390,6 +440,8 @@ class TrackingTask:
             )
         if status == kt.REFERENCE_OVER:
             raise RuntimeError("the reference has ended: call reset() before step()")
+        if self.knobs.measures:
+            self.knobs.after_step(idx, rngs, self._fstate, self._istate, obs)
         self.last = self._out[: len(idx)]
         return obs
 

@@ -30,12 +30,16 @@ class PKMTrackVectorEnv(VectorEnv):
     generator in the same order.  Sub-environments that end are reset on the *next* call to
     :meth:`step` (``AutoresetMode.NEXT_STEP``), which returns their reset observation with
     reward 0.  Infos follow Gymnasium's vector convention: arrays with a boolean ``_key``
-    mask.  Constructor arguments are those of ``PKMTrackEnv`` plus ``max_episode_steps``
-    (what ``gymnasium.make_vec`` passes from the registration; the single environment gets
-    a ``TimeLimit`` wrapper instead).  ``reset`` validates every argument before it resets
-    any copy.  ``reset(options={"reset_mask": mask})`` (a boolean array, Gymnasium's
-    convention) resets only the copies where ``mask`` is true; the others keep their state
-    (and a pending autoreset).  ``render()`` returns one frame per copy, each the frame of the
+    mask; with ``outlier_probability > 0`` they carry ``outlier`` for every copy (``_outlier``
+    all true), also for a copy autoreset in this step (then that of its reset observation),
+    as the single environment's reset info does.  Constructor arguments are those of
+    ``PKMTrackEnv`` plus ``max_episode_steps``, a time limit (the single environment gets a
+    ``TimeLimit`` wrapper instead); the registered ids set none, and the attribute then
+    reports the steps of the configured reference, at whose end every copy truncates.
+    ``reset`` validates every argument before it resets any copy.
+    ``reset(options={"reset_mask": mask})`` (a boolean array, Gymnasium's convention) resets
+    only the copies where ``mask`` is true; the others keep their state (and a pending
+    autoreset).  ``render()`` returns one frame per copy, each the frame of the
     single environment (reference path included).  ``num_threads`` (default 1) splits each
     step of more than :data:`~pkm_env.kernels_machine.LANES` copies between that many
     threads (at most ``numba.config.NUMBA_NUM_THREADS``, the number of CPUs); the results
@@ -85,7 +89,7 @@ class PKMTrackVectorEnv(VectorEnv):
         render_mode = validation.render_mode(render_mode, self.metadata["render_modes"])
         if max_episode_steps is not None:
             max_episode_steps = validation.positive_int(max_episode_steps, "max_episode_steps")
-        self.max_episode_steps = max_episode_steps
+        self._limit = max_episode_steps
         self.num_envs = num_envs
         self.render_mode = render_mode
         self._task = TrackingTask(TaskConfig(**kwargs), self.num_envs, self.num_threads)
@@ -109,6 +113,11 @@ class PKMTrackVectorEnv(VectorEnv):
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._typed_rngs = typed.List(self._rngs)
+
+    @property
+    def max_episode_steps(self) -> int:
+        """The time limit [steps], or without one the steps of the configured reference."""
+        return self._limit if self._limit is not None else self._task.config.episode_steps
 
     @property
     def nominal_model(self):
@@ -162,8 +171,11 @@ class PKMTrackVectorEnv(VectorEnv):
             self._task.apply_reset(i, rng, ref, pose)
         self._autoreset[mask] = False
         self._started = True
-        return self._task.observe(), {"step": np.where(mask, 0, self._task.t),
-                                      "_step": mask.copy()}
+        info = {"step": np.where(mask, 0, self._task.t), "_step": mask.copy()}
+        if self._task.knobs.reports_outliers:
+            info["outlier"] = self._task.shown_outlier()
+            info["_outlier"] = mask.copy()
+        return self._task.observe(), info
 
     def _reset_mask(self, mask) -> np.ndarray:
         """``options["reset_mask"]`` (Gymnasium's convention: reset only these copies), or
@@ -217,7 +229,7 @@ class PKMTrackVectorEnv(VectorEnv):
         floats = np.zeros(kt.R_FLOATS * n)
         out = task.last if len(active) else np.zeros((0, kt.O_COLUMNS))
         kt.task_report(active, task._fstate, task._istate, task.refs, out,
-                       self.max_episode_steps or 0, rewards, flags, ints, floats)
+                       self._limit or 0, rewards, flags, ints, floats)
         masks = np.ones((len(_INFO_KEYS), n), dtype=bool)
         if resetting is not None:
             masks[:, resetting] = False
@@ -238,6 +250,9 @@ class PKMTrackVectorEnv(VectorEnv):
         infos["_termination"] = terminated.copy()
         if terminated.any():
             infos["termination"][terminated] = task.reasons(ints[kt.R_CODE][terminated])
+        if task.knobs.reports_outliers:
+            infos["outlier"] = task.shown_outlier()
+            infos["_outlier"] = np.ones(n, dtype=bool)
         return rewards, terminated, flags[kt.R_TRUNCATED], infos
 
     def close_extras(self, **kwargs) -> None:

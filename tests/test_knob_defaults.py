@@ -19,8 +19,23 @@ from tests import _default_episodes as rec
 
 FIXTURE = Path(__file__).parent / "data" / "default_episodes.npz"
 
-#: Every knob at its default value.
-DEFAULTS: dict = {}
+#: Every robustness knob at its default value, spelled out (in other types where allowed).
+DEFAULTS = {
+    "friction_mismatch": 1, "payload_mass": 0.0, "payload_inertia": 0, "payload_time": 3.5,
+    "wrench": (0.0, 0.0, 0.0), "wrench_profile": "step", "wrench_time": 1.0,
+    "wrench_bandwidth": 2.0, "noise_scale": 1.0, "outlier_probability": 0,
+    "outlier_size": 10.0, "speed": 1.0, "delay": 0,
+}
+
+
+def test_defaults_name_every_knob():
+    from pkm_env.knobs import KNOBS
+    from pkm_env.task import TaskConfig
+
+    assert tuple(DEFAULTS) == KNOBS
+    config = TaskConfig()
+    for name, value in DEFAULTS.items():
+        assert np.all(getattr(config, name) == value), name
 
 
 @pytest.fixture(scope="module")

@@ -72,9 +72,16 @@ DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "s
 EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
 
 
+@functools.cache
 def episode_steps(track: str) -> int:
-    """Steps of a complete episode on ``track`` (the env's ``max_episode_steps``)."""
-    return int(gym.spec(TRACKS[track][0]).max_episode_steps)
+    """Steps of a complete episode on ``track`` (the env's ``spec.max_episode_steps``: the
+    length of its reference, since the registrations set no time limit)."""
+    env_id, kwargs, _ = TRACKS[track]
+    env = gym.make(env_id, **kwargs)
+    try:
+        return int(env.spec.max_episode_steps)
+    finally:
+        env.close()
 
 
 def _is_int(v) -> bool:
