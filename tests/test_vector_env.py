@@ -61,16 +61,26 @@ def _compare_step(vec_out, singles_out, i):
         assert infos["_termination"][i] and infos["termination"][i] == s_info["termination"]
     else:
         assert not infos["_termination"][i]
+    _compare_outlier(infos, s_info, i)
+
+
+def _compare_outlier(infos, s_info, i):
+    """``outlier`` (only with outliers on) of copy ``i`` against a single env's info."""
+    if "outlier" in s_info:
+        assert infos["_outlier"][i] and bool(infos["outlier"][i]) == s_info["outlier"]
+    else:
+        assert "outlier" not in infos
 
 
 def _lockstep(vec, singles, seed, actions_fn, steps):
     """Step ``vec`` and ``singles`` side by side, comparing every sub-environment; returns
     counts of what happened."""
     n = len(singles)
-    obs, _ = vec.reset(seed=seed)
+    obs, infos = vec.reset(seed=seed)
     for i, env in enumerate(singles):
-        s_obs, _ = env.reset(seed=seed + i)
+        s_obs, s_info = env.reset(seed=seed + i)
         np.testing.assert_array_equal(obs[i], s_obs)
+        _compare_outlier(infos, s_info, i)
     needs_reset = np.zeros(n, dtype=bool)
     counts = {"terminated": 0, "truncated": 0, "autoreset": 0, "one_active": 0}
     for k in range(steps):
@@ -82,11 +92,12 @@ def _lockstep(vec, singles, seed, actions_fn, steps):
             if needs_reset[i]:
                 # NEXT_STEP: this call reset sub-environment i; its generator continues, so
                 # the single environment is reset without a seed.
-                s_obs, _ = env.reset()
+                s_obs, s_info = env.reset()
                 np.testing.assert_array_equal(obs[i], s_obs)
                 assert rewards[i] == 0.0 and not terminated[i] and not truncated[i]
                 for key in ARRAY_KEYS + ("termination", "clipped", "clip_count"):
                     assert not infos["_" + key][i], key
+                _compare_outlier(infos, s_info, i)  # of the reset observation
                 counts["autoreset"] += 1
             else:
                 _compare_step(out, env.step(actions[i]), i)
@@ -117,6 +128,71 @@ def test_vector_equals_single_envs_across_autoreset(env_id):
     assert counts["terminated"] >= 2
     if env_id == "PKMTrack-v0":
         assert counts["truncated"] >= 2
+    vec.close()
+
+
+#: Robustness knobs (pkm_env.knobs), one case each and all at once, for the lockstep tests.
+KNOB_CASES = {
+    "friction": {"friction_mismatch": 0.3},
+    "payload": {"payload_mass": 0.4, "payload_inertia": 0.004, "payload_time": 0.05},
+    "payload-dropped": {"payload_mass": -0.3, "payload_inertia": -0.002, "payload_time": 0.1},
+    "wrench-step": {"wrench": (0.3, -0.2, 0.01), "wrench_time": 0.03},
+    "wrench-random": {"wrench": (0.3, 0.3, 0.01), "wrench_profile": "random",
+                      "wrench_bandwidth": 5.0},
+    "noise-scale": {"noise_scale": 3.0},
+    "outliers": {"outlier_probability": 0.4, "outlier_size": 5.0},
+    "speed-up": {"speed": 2.5},
+    "slow-down": {"speed": 0.5},
+    "fastest": {"speed": 10.0, "max_tracking_error": 0.5},  # truncates after 70 steps
+    "delay": {"delay": 3},
+    "all": {"friction_mismatch": 0.5, "payload_mass": 0.3, "payload_time": 0.2,
+            "wrench": (0.2, 0.1, 0.01), "wrench_profile": "random", "noise_scale": 2.0,
+            "outlier_probability": 0.3, "delay": 2, "speed": 2.0},
+}
+
+
+@pytest.mark.parametrize("case", KNOB_CASES)
+def test_vector_equals_single_envs_with_knobs_across_autoreset(case):
+    # Every knob, bit for bit against single environments, through terminations,
+    # truncations and NEXT_STEP autoresets (speed needs a built-in reference).
+    n = 3
+    kwargs = {"robot_params": RobotParams(torque_limit=5.0), **KNOB_CASES[case]}
+    if "speed" in kwargs:
+        env_id = "PKMTrackRandom-v0"
+    else:
+        env_id, kwargs["reference"] = "PKMTrack-v0", short_reference(40)
+    vec = gym.make_vec(env_id, num_envs=n, **kwargs)
+    singles = [gym.make(env_id, **kwargs) for _ in range(n)]
+    rng = np.random.default_rng(4)
+    strength = np.array([[0.05], [0.3], [0.6]])
+
+    def actions(_k):
+        return (rng.uniform(-1.2, 1.2, (n, 4)) * strength).astype(np.float32)
+
+    counts = _lockstep(vec, singles, 30, actions, 160)
+    assert counts["autoreset"] >= 2 and counts["terminated"] >= 1
+    if case in ("fastest",) or "speed" not in kwargs:
+        assert counts["truncated"] >= 1
+    vec.close()
+
+
+def test_vector_blocks_of_lanes_equal_single_envs_with_knobs():
+    # More copies than a block of lanes: the knobs' per-lane load in the vectorised loops.
+    from pkm_env.kernels import LANES
+
+    n = LANES + 3
+    kwargs = {"robot_params": RobotParams(torque_limit=5.0), "reference": short_reference(30),
+              **{k: v for k, v in KNOB_CASES["all"].items() if k != "speed"}}
+    vec = gym.make_vec("PKMTrack-v0", num_envs=n, **kwargs)
+    singles = [gym.make("PKMTrack-v0", **kwargs) for _ in range(n)]
+    rng = np.random.default_rng(5)
+
+    def actions(_k):
+        return (rng.uniform(-1.2, 1.2, (n, 4)) * rng.uniform(0.0, 0.5, (n, 1))).astype(
+            np.float32)
+
+    counts = _lockstep(vec, singles, 40, actions, 45)
+    assert counts["autoreset"] >= n // 2
     vec.close()
 
 
@@ -329,12 +405,13 @@ def test_vector_info_keys_match_single_env():
     assert set(s_info) - {"termination"} <= set(v_info)
 
 
-def test_vector_env_pickles_and_continues_identically():
+@pytest.mark.parametrize("knobs", ["none", "all"])
+def test_vector_env_pickles_and_continues_identically(knobs):
     # The typed list of generators the step kernel uses is rebuilt, on the same generators.
     import copy
     import pickle
 
-    vec = PKMTrackVectorEnv(num_envs=3)
+    vec = PKMTrackVectorEnv(num_envs=3, **(KNOB_CASES["all"] if knobs == "all" else {}))
     vec.reset(seed=2)
     vec.step(np.full((3, 4), 0.1))
     for duplicate in (lambda v: pickle.loads(pickle.dumps(v)), copy.deepcopy):
@@ -353,7 +430,8 @@ def _step_outputs_equal(a, b) -> bool:
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="one CPU")
-def test_threads_give_the_numbers_of_one_thread():
+@pytest.mark.parametrize("knobs", ["none", "all"])
+def test_threads_give_the_numbers_of_one_thread(knobs):
     # Blocks of copies on two threads, through terminations, truncations and autoresets; a
     # deep copy (without its threads) continues the same.
     import copy
@@ -362,6 +440,8 @@ def test_threads_give_the_numbers_of_one_thread():
 
     n = 2 * LANES + 5
     kwargs = {"reference": short_reference(30), "robot_params": RobotParams(torque_limit=5.0)}
+    if knobs == "all":
+        kwargs.update({k: v for k, v in KNOB_CASES["all"].items() if k != "speed"})
     one = gym.make_vec("PKMTrack-v0", num_envs=n, **kwargs)
     two = gym.make_vec("PKMTrack-v0", num_envs=n, num_threads=2, **kwargs)
     assert two.unwrapped.num_threads == 2
