@@ -44,11 +44,12 @@ class PKMTrackEnv(gym.Env):
 
     | slice (``nominal_model.slices``) | content                                    | unit      |
     |----------------------------------|--------------------------------------------|-----------|
-    | ``[0:3]`` ``measured_pose``      | ``y_t + n_t``: measured x, y, phi            | m, m, rad |
+    | ``[0:3]`` ``measured_pose``      | ``y_t + n_t``: measured x, y, phi          | m, m, rad |
     | ``[3:3+3H]`` ``reference_preview``| ``w_{t+1} ... w_{t+H}``, row-major (H, 3) | m, m, rad |
     | ``[3+3H:]`` ``previous_action``  | the action applied at ``t - 1`` (clipped)  | -         |
 
     Past the end of the reference the preview repeats its last pose (the machine at rest).
+    With ``delay = d`` the measured pose is ``y_{t-d} + n_{t-d}`` (see Arguments).
 
     ## Rewards
     ``r_t = 1 / (1 + c_t)`` in [0, 1] with
@@ -66,7 +67,10 @@ class PKMTrackEnv(gym.Env):
     (default 2 mm, 2 mm, 5 mrad); ``options["initial_offset"]`` sets it exactly.
 
     ## Episode End
-    * ``truncated``: the reference has ended (700 steps for the 7 s ``paper`` reference).
+    * ``truncated``: the reference has ended (700 steps for the 7 s ``paper`` reference,
+      ``round(7 / (Ts speed))`` with ``speed``).  The registered ids add no ``TimeLimit``:
+      ``env.spec.max_episode_steps`` reports that length (``gymnasium.make(...,
+      max_episode_steps=N)`` still adds a limit of ``N``).
     * ``terminated``: ``info["termination"]`` is ``"workspace"`` (the platform left
       ``|x|, |y| <= 0.15 m, |phi| <= 0.5 rad``, or the motion within the period reached a
       pose that cannot be assembled — then the state stays at the pose before the step),
@@ -78,18 +82,48 @@ class PKMTrackEnv(gym.Env):
     ``true_pose`` (3,), ``true_velocity`` (3,), ``tracking_error`` (3,) = true pose minus
     ``reference`` (3,) = ``w_t``, ``torque`` (4,) applied [N·m], ``clipped`` (bool),
     ``clip_count`` (int, this episode), ``step`` (int), and ``termination`` (str) when the
-    episode ended early.
+    episode ended early.  With ``outlier_probability > 0`` (only then), ``outlier`` (bool):
+    whether the measured pose of the observation is an outlier — also in ``reset``'s info.
 
     ## Arguments
     ``gymnasium.make("PKMTrack-v0", reference="paper", preview=10, Ts=0.01, rho=1e-6,
     r=1e-3, robot_params=RobotParams(), mass_mismatch=1.0, initial_offset=(2e-3, 2e-3, 5e-3),
     max_tracking_error=(0.03, 0.03, 0.15), error_scale=(5e-3, 5e-3, 1e-2), action_cost=0.1,
-    substeps=1, render_mode=None)``.  ``reference`` is ``"paper"``, ``"random"`` (a new
+    substeps=1, render_mode=None)`` and the robustness knobs below.  ``reference`` is ``"paper"``, ``"random"`` (a new
     reference from ``self.np_random`` at every reset) or an array ``(T, 3)`` sampled at
     ``Ts``; ``reset(options={"reference": ...})`` overrides it for one episode.
     ``mass_mismatch`` scales every mass and inertia of the *simulated* machine while
     ``nominal_model`` keeps the nominal ones (robustness tests).  ``substeps`` is the number
     of RK4 steps per period.  ``PKMTrackRandom-v0`` is ``reference="random"``.
+
+    Robustness knobs (``docs/model.md`` section 13 has the equations): like
+    ``mass_mismatch`` they change only the simulated machine and measurement, never
+    ``nominal_model``; at their defaults (below) they are inactive and draw nothing.
+
+    * ``friction_mismatch=1.0`` (>= 0): factor on the simulated ``drive_friction``
+      [N·m·s/rad]; 0 is frictionless.
+    * ``payload_mass=0.0`` [kg], ``payload_inertia=0.0`` [kg·m²], ``payload_time=3.5`` [s]
+      (>= 0): from the first step whose start time ``t Ts >= payload_time`` on, the platform's
+      mass and inertia are ``platform_mass * mass_mismatch + payload_mass`` and
+      ``platform_inertia * mass_mismatch + payload_inertia`` (negative: a payload dropped;
+      both must stay positive).
+    * ``wrench=0.0``: scalar or (3,) amplitude of an external force and moment on the platform
+      [N, N, N·m], a generalised force on (x, y, phi) beside ``J_theta^T u``, held over each
+      period at its value at the period's start; ``wrench_profile="step"`` (``wrench`` from
+      ``wrench_time=1.0`` [s] on, any sign) or ``"random"`` (per axis the amplitude (>= 0)
+      times the mean of 8 sinusoids ``sin(2 pi f t + theta)``, ``f ~ U(0,
+      wrench_bandwidth)``, ``wrench_bandwidth=2.0`` [Hz], ``theta ~ U(0, 2 pi)``, drawn at
+      each reset: never beyond the amplitude).
+    * ``noise_scale=1.0`` (>= 0): the simulated noise bounds are ``noise_scale * rho`` and
+      ``noise_scale * r``.
+    * ``outlier_probability=0.0`` (in [0, 1]), ``outlier_size=10.0`` (> 0, multiples of
+      ``r``): each measurement is, with that probability, offset by ``±outlier_size * r_i``
+      per axis (independent signs), outside the bound the filters assume.
+    * ``speed=1.0`` (> 0, <= 10): a built-in reference is the same path sampled at
+      ``k Ts speed``, the episode ``7 / speed`` s long; an array reference needs ``speed=1``.
+    * ``delay=0`` (an integer in [0, 100] periods): the observed pose is the measurement of
+      ``delay`` periods earlier (the episode's first until then); preview, previous action,
+      reward and termination are not delayed.
 
     The nominal model for model-based policies is ``env.unwrapped.nominal_model``.
     Invalid arguments of the constructor, ``reset`` and ``step`` raise ``ValueError`` naming
@@ -121,6 +155,12 @@ class PKMTrackEnv(gym.Env):
     * v0: stepping after the episode ended raises ``RuntimeError``.
     * v0: an arm exactly at a singular pose (zero elbow cross product) ends the episode as
       ``"workspace"`` instead of raising ``ZeroDivisionError``.
+    * v0: the robustness knobs ``friction_mismatch``, ``payload_*``, ``wrench*``,
+      ``noise_scale``, ``outlier_*``, ``speed``, ``delay`` (defaults: the same numbers).  The
+      registrations carry no ``TimeLimit`` any more: every episode still truncates at the end
+      of its reference, step 700 by default as before, and ``spec.max_episode_steps`` reports
+      that length (a non-default ``Ts`` now runs its reference to the end instead of being cut
+      at step 700).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}

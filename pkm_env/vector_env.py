@@ -68,6 +68,10 @@ class PKMTrackVectorEnv(VectorEnv):
     * v0: ``render()`` draws the reference path in every frame, as the single environment.
     * v0: the copies are integrated in SIMD lanes (the same numbers, ~3x the steps per
       second) and the step's infos filled in one compiled call; ``num_threads``.
+    * v0: the robustness knobs of ``PKMTrackEnv`` (bit-identical to single environments for
+      every knob), ``outlier`` in the infos with outliers on; without an explicit
+      ``max_episode_steps`` (the registrations set none any more) ``max_episode_steps``
+      reports the configured reference's steps, where every copy truncates as before.
     """
 
     metadata = {
