@@ -89,9 +89,10 @@ class PKMTrackEnv(gym.Env):
     ``gymnasium.make("PKMTrack-v0", reference="paper", preview=10, Ts=0.01, rho=1e-6,
     r=1e-3, robot_params=RobotParams(), mass_mismatch=1.0, initial_offset=(2e-3, 2e-3, 5e-3),
     max_tracking_error=(0.03, 0.03, 0.15), error_scale=(5e-3, 5e-3, 1e-2), action_cost=0.1,
-    substeps=1, render_mode=None)`` and the robustness knobs below.  ``reference`` is ``"paper"``, ``"random"`` (a new
-    reference from ``self.np_random`` at every reset) or an array ``(T, 3)`` sampled at
-    ``Ts``; ``reset(options={"reference": ...})`` overrides it for one episode.
+    substeps=1, render_mode=None)`` and the robustness knobs below.  ``reference`` is
+    ``"paper"``, ``"random"`` (a new reference from ``self.np_random`` at every reset) or an
+    array ``(T, 3)`` sampled at ``Ts``; ``reset(options={"reference": ...})`` overrides it
+    for one episode.
     ``mass_mismatch`` scales every mass and inertia of the *simulated* machine while
     ``nominal_model`` keeps the nominal ones (robustness tests).  ``substeps`` is the number
     of RK4 steps per period.  ``PKMTrackRandom-v0`` is ``reference="random"``.

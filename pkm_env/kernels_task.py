@@ -290,7 +290,8 @@ def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, r
     """:func:`task_step_drawn` (without the refusal and the observation) for the copies
     ``idx[start:stop]``, one per lane."""
     work = np.empty((_W_ROWS, stop - start))
-    _load_lanes(consts, packed, idx, actions, fstate, istate, out, start, work)
+    _load_lanes(consts, idx, actions, fstate, out, start, work)
+    _platform_load(consts, packed, idx, fstate, istate, start, work)
     rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + 4], work[_W_LOAD : _W_LOAD + LOAD_ROWS],
               packed[P_TS], substeps, work[:RK4_ROWS], work[_W_BAD])
     noisy = work[_W_NOISY : _W_NOISY + 6]
@@ -311,22 +312,13 @@ def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, r
 
 
 @njit(cache=True)
-def _load_lanes(consts, packed, idx, actions, fstate, istate, out, start, work):
+def _load_lanes(consts, idx, actions, fstate, out, start, work):
     """Clip the actions of the copies ``idx[start:]`` (one per lane of ``work``), keep them as
-    the previous actions, write the torques to ``out`` and to the lanes with the states and
-    the load of the period (platform with or without the payload, wrench)."""
+    the previous actions, write the torques to ``out`` and to the lanes with the states."""
     limit = consts[TORQUE_LIMIT]
     for lane in range(work.shape[1]):
         j = start + lane
         n = idx[j]
-        # Both the payload and the wrench are held over the period, at their values at its
-        # start t Ts (zero-order hold, like the torque).
-        time = istate[n, I_T] * packed[P_TS]
-        loaded = time >= packed[P_PAYLOAD_TIME]
-        work[_W_LOAD, lane] = packed[P_LOADED_MASS] if loaded else consts[PLATFORM_MASS]
-        work[_W_LOAD + 1, lane] = (packed[P_LOADED_INERTIA] if loaded
-                                   else consts[PLATFORM_INERTIA])
-        _wrench(packed, fstate, n, time, work[_W_LOAD + 2 : _W_LOAD + 5, lane])
         was_clipped = False
         effort = 0.0
         for i in range(4):
@@ -344,6 +336,36 @@ def _load_lanes(consts, packed, idx, actions, fstate, istate, out, start, work):
         work[_W_EFFORT, lane] = effort
         work[_W_CLIPPED, lane] = 1.0 if was_clipped else 0.0
         work[_W_BAD, lane] = 0.0
+
+
+@njit(cache=True)
+def _platform_load(consts, packed, idx, fstate, istate, start, work):
+    """The load of the period of the copies ``idx[start:]`` (one per lane of ``work``): the
+    platform's mass and inertia, with the payload from ``packed[P_PAYLOAD_TIME]`` on, and the
+    wrench (:func:`_wrench`), both held over the period at their values at its start t Ts
+    (zero-order hold, like the torque).  Without a payload or a wrench (the defaults) it
+    only fills constants."""
+    lanes = work.shape[1]
+    ts = packed[P_TS]
+    mass, inertia = consts[PLATFORM_MASS], consts[PLATFORM_INERTIA]
+    loaded_mass, loaded_inertia = packed[P_LOADED_MASS], packed[P_LOADED_INERTIA]
+    if loaded_mass == mass and loaded_inertia == inertia:
+        for lane in range(lanes):
+            work[_W_LOAD, lane] = mass
+            work[_W_LOAD + 1, lane] = inertia
+    else:
+        for lane in range(lanes):
+            loaded = istate[idx[start + lane], I_T] * ts >= packed[P_PAYLOAD_TIME]
+            work[_W_LOAD, lane] = loaded_mass if loaded else mass
+            work[_W_LOAD + 1, lane] = loaded_inertia if loaded else inertia
+    if packed[P_WRENCH_MODE] == WRENCH_NONE:
+        for i in range(2, LOAD_ROWS):
+            for lane in range(lanes):
+                work[_W_LOAD + i, lane] = 0.0
+    else:
+        for lane in range(lanes):
+            n = idx[start + lane]
+            _wrench(packed, fstate, n, istate[n, I_T] * ts, work[_W_LOAD + 2 : _W_LOAD + 5, lane])
 
 
 @njit(cache=True)
