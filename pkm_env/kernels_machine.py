@@ -32,6 +32,9 @@ __all__ = [
     "ACC_ROWS",
     "RK4_ROWS",
     "LOAD_ROWS",
+    "INPUT_ROWS",
+    "LOAD",
+    "nominal_load",
     "rk4_lanes",
     "min_singularity_lanes",
 ]
@@ -445,6 +448,10 @@ RK4_ROWS = 36 + ACC_ROWS
 #: [kg m^2] (a payload changes them per copy) and the external wrench on the platform
 #: (force x, y [N], moment [N m]), a generalised force on the pose coordinates.
 LOAD_ROWS = 5
+#: Rows of the inputs of the lane kernels, held over a period: the four drive torques
+#: [N m], then the load (LOAD_ROWS).  One array, so that the load costs no argument.
+INPUT_ROWS = 4 + LOAD_ROWS
+LOAD = 4  # first row of the load in the inputs
 
 
 @njit(cache=True)
@@ -466,10 +473,10 @@ def _angles_lanes(phi, scratch):
 
 
 @njit(cache=True, error_model="numpy")
-def _acceleration_lanes(consts, xs, torque, load, acc, bad, scratch):
+def _acceleration_lanes(consts, xs, inputs, acc, bad, scratch):
     """Platform accelerations ``M^-1 (J^T u - c - D v + w)`` of the states ``xs`` (6, L)
-    under ``torque`` (4, L) and ``load`` (LOAD_ROWS, L: platform mass and inertia, wrench
-    ``w``) into ``acc`` (3, L); ``bad[l]`` (L,) becomes nonzero where the pose cannot be
+    under ``inputs`` (INPUT_ROWS, L: torques ``u``, then the load: platform mass and inertia,
+    wrench ``w``) into ``acc`` (3, L); ``bad[l]`` (L,) becomes nonzero where the pose cannot be
     assembled (``acc`` 0 there).  ``scratch`` (ACC_ROWS, L)."""
     lanes = xs.shape[1]
     inertia = _inertia(consts)
@@ -480,13 +487,13 @@ def _acceleration_lanes(consts, xs, torque, load, acc, bad, scratch):
     for lane in range(lanes):
         # The platform's own mass matrix, and the wrench as the forces' starting value: it
         # enters the equations of motion beside J^T u (docs/model.md, robustness knobs).
-        scratch[2, lane] = load[0, lane]
-        scratch[3, lane] = load[0, lane]
-        scratch[4, lane] = load[1, lane]
+        scratch[2, lane] = inputs[LOAD, lane]
+        scratch[3, lane] = inputs[LOAD, lane]
+        scratch[4, lane] = inputs[LOAD + 1, lane]
         for i in range(5, 8):
             scratch[i, lane] = 0.0
         for i in range(3):
-            scratch[8 + i, lane] = load[2 + i, lane]
+            scratch[8 + i, lane] = inputs[LOAD + 2 + i, lane]
     for k in range(4):
         cx = consts[CX + k]
         cy = consts[CY + k]
@@ -507,7 +514,7 @@ def _acceleration_lanes(consts, xs, torque, load, acc, bad, scratch):
             scratch[6, lane] += d02
             scratch[7, lane] += d12
             f0, f1, f2 = _arm_force(inertia, friction, geometry, rows, xs[3, lane],
-                                    xs[4, lane], xs[5, lane], torque[k, lane])
+                                    xs[4, lane], xs[5, lane], inputs[k, lane])
             scratch[8, lane] += f0
             scratch[9, lane] += f1
             scratch[10, lane] += f2
@@ -523,11 +530,11 @@ def _acceleration_lanes(consts, xs, torque, load, acc, bad, scratch):
 
 
 @njit(cache=True, error_model="numpy")
-def rk4_lanes(consts, torque, load, dt, substeps, work, bad):
-    """Classical RK4, ``substeps`` steps over ``dt`` with ``torque`` (4, L) and ``load``
-    (LOAD_ROWS, L) held, of the states ``work[0:6]`` (6, L), in place; ``work`` (RK4_ROWS,
-    L).  ``bad[l]`` (L,) becomes nonzero where a stage pose cannot be assembled (that lane's
-    state is then meaningless)."""
+def rk4_lanes(consts, inputs, dt, substeps, work, bad):
+    """Classical RK4, ``substeps`` steps over ``dt`` with ``inputs`` (INPUT_ROWS, L: torques
+    and load) held, of the states ``work[0:6]`` (6, L), in place; ``work`` (RK4_ROWS, L).
+    ``bad[l]`` (L,) becomes nonzero where a stage pose cannot be assembled (that lane's state
+    is then meaningless)."""
     lanes = work.shape[1]
     x = work[0:6]
     x2 = work[6:12]
@@ -541,22 +548,22 @@ def rk4_lanes(consts, torque, load, dt, substeps, work, bad):
     h = dt / substeps
     # Lanes outermost: one loop (vectorised) per stage, the rows unrolled inside it.
     for _ in range(substeps):
-        _acceleration_lanes(consts, x, torque, load, a1, bad, scratch)
+        _acceleration_lanes(consts, x, inputs, a1, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 x2[i, lane] = x[i, lane] + 0.5 * h * x[i + 3, lane]
                 x2[i + 3, lane] = x[i + 3, lane] + 0.5 * h * a1[i, lane]
-        _acceleration_lanes(consts, x2, torque, load, a2, bad, scratch)
+        _acceleration_lanes(consts, x2, inputs, a2, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 x3[i, lane] = x[i, lane] + 0.5 * h * x2[i + 3, lane]
                 x3[i + 3, lane] = x[i + 3, lane] + 0.5 * h * a2[i, lane]
-        _acceleration_lanes(consts, x3, torque, load, a3, bad, scratch)
+        _acceleration_lanes(consts, x3, inputs, a3, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 x4[i, lane] = x[i, lane] + h * x3[i + 3, lane]
                 x4[i + 3, lane] = x[i + 3, lane] + h * a3[i, lane]
-        _acceleration_lanes(consts, x4, torque, load, a4, bad, scratch)
+        _acceleration_lanes(consts, x4, inputs, a4, bad, scratch)
         for lane in range(lanes):
             for i in range(3):
                 pos = x[i, lane] + h / 6.0 * (x[i + 3, lane] + 2.0 * x2[i + 3, lane]
@@ -600,12 +607,12 @@ def acceleration_batch(consts, states, torques, out):
         stop = min(start + LANES, states.shape[0])
         lanes = stop - start
         xs = np.ascontiguousarray(states[start:stop].T)
-        torque = np.ascontiguousarray(torques[start:stop].T)
+        inputs = np.empty((INPUT_ROWS, lanes))
+        inputs[:LOAD] = torques[start:stop].T
+        nominal_load(consts, inputs[LOAD:])
         acc = np.empty((3, lanes))
         bad = np.zeros(lanes)
-        load = np.empty((LOAD_ROWS, lanes))
-        nominal_load(consts, load)
-        _acceleration_lanes(consts, xs, torque, load, acc, bad, np.empty((ACC_ROWS, lanes)))
+        _acceleration_lanes(consts, xs, inputs, acc, bad, np.empty((ACC_ROWS, lanes)))
         for lane in range(lanes):
             if bad[lane] != 0.0:
                 return start + lane
@@ -618,11 +625,10 @@ def acceleration_batch(consts, states, torques, out):
 
 
 # Rows of the scratch of _rk4_checked after those of rk4_lanes (whose first six are the state).
-_R_TORQUE = RK4_ROWS  # 4 rows
-_R_BAD = RK4_ROWS + 4  # nonzero where the period failed
-_R_SINE = RK4_ROWS + 5
-_R_LOAD = RK4_ROWS + 6  # LOAD_ROWS rows: the machine's own platform, no wrench
-_R_ROWS = _R_LOAD + LOAD_ROWS
+_R_TORQUE = RK4_ROWS  # INPUT_ROWS rows: torques, the machine's own platform, no wrench
+_R_BAD = _R_TORQUE + INPUT_ROWS  # nonzero where the period failed
+_R_SINE = _R_BAD + 1
+_R_ROWS = _R_SINE + 1
 
 
 @njit(cache=True)
@@ -632,10 +638,9 @@ def _rk4_checked(consts, dt, substeps, work):
     the assemblable set between the stages): ``work[_R_BAD]`` is nonzero where it failed."""
     bad = work[_R_BAD]
     bad[:] = 0.0
-    load = work[_R_LOAD : _R_LOAD + LOAD_ROWS]
-    nominal_load(consts, load)
-    rk4_lanes(consts, work[_R_TORQUE : _R_TORQUE + 4], load, dt, substeps, work[:RK4_ROWS],
-              bad)
+    inputs = work[_R_TORQUE : _R_TORQUE + INPUT_ROWS]
+    nominal_load(consts, inputs[LOAD:])
+    rk4_lanes(consts, inputs, dt, substeps, work[:RK4_ROWS], bad)
     sine = work[_R_SINE]
     min_singularity_lanes(consts, work[0:3], sine, work[RK4_ROWS - ACC_ROWS : RK4_ROWS])
     for lane in range(work.shape[1]):

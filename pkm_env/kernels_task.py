@@ -16,7 +16,9 @@ from numba import njit
 from pkm_env.kernels_machine import (
     ACC_ROWS,
     HALF_WIDTH,
+    INPUT_ROWS,
     LANES,
+    LOAD,
     LOAD_ROWS,
     MAX_ROTATION,
     PLATFORM_INERTIA,
@@ -274,14 +276,14 @@ def task_step_drawn(consts, packed, substeps, idx, noise, actions, fstate, istat
 
 
 # Rows of the scratch of _step_lanes after those of rk4_lanes (whose first six are the state).
-_W_TORQUE = RK4_ROWS  # 4 rows
-_W_NOISY = RK4_ROWS + 4  # 6 rows: the state after the period, noise included
-_W_EFFORT = RK4_ROWS + 10  # sum of the squared clipped actions
-_W_CLIPPED = RK4_ROWS + 11  # 1 where an action was clipped
-_W_BAD = RK4_ROWS + 12  # nonzero where RK4 met an unassemblable pose
-_W_SINE = RK4_ROWS + 13  # smallest elbow sine of the noisy pose
-_W_LOAD = RK4_ROWS + 14  # LOAD_ROWS rows: platform mass and inertia, wrench of the period
-_W_ROWS = _W_LOAD + LOAD_ROWS
+_W_TORQUE = RK4_ROWS  # INPUT_ROWS rows: the torques (4), then the load of the period:
+_W_LOAD = _W_TORQUE + LOAD  # platform mass and inertia, wrench (LOAD_ROWS rows)
+_W_NOISY = _W_TORQUE + INPUT_ROWS  # 6 rows: the state after the period, noise included
+_W_EFFORT = _W_NOISY + 6  # sum of the squared clipped actions
+_W_CLIPPED = _W_NOISY + 7  # 1 where an action was clipped
+_W_BAD = _W_NOISY + 8  # nonzero where RK4 met an unassemblable pose
+_W_SINE = _W_NOISY + 9  # smallest elbow sine of the noisy pose
+_W_ROWS = _W_NOISY + 10
 
 
 @njit(cache=True)
@@ -292,8 +294,8 @@ def _step_lanes(consts, packed, substeps, idx, noise, actions, fstate, istate, r
     work = np.empty((_W_ROWS, stop - start))
     _load_lanes(consts, idx, actions, fstate, out, start, work)
     _platform_load(consts, packed, idx, fstate, istate, start, work)
-    rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + 4], work[_W_LOAD : _W_LOAD + LOAD_ROWS],
-              packed[P_TS], substeps, work[:RK4_ROWS], work[_W_BAD])
+    rk4_lanes(consts, work[_W_TORQUE : _W_TORQUE + INPUT_ROWS], packed[P_TS], substeps,
+              work[:RK4_ROWS], work[_W_BAD])
     noisy = work[_W_NOISY : _W_NOISY + 6]
     for lane in range(stop - start):
         j = start + lane
