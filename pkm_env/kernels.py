@@ -63,6 +63,7 @@ from pkm_env.kernels_machine import (
 from pkm_env.kernels_task import (
     EPISODE_ENDED,
     F_ACTION,
+    F_BASE_COLUMNS,
     F_COLUMNS,
     F_NOISE,
     F_STATE,
@@ -136,7 +137,8 @@ __all__ = [
     "TINY_VELOCITY", "decomposition_into", "decomposition_batch", "zoh_into",
     "discretize_into", "discretize_one", "discretize_batch", "RUNNING", "LEFT_WORKSPACE",
     "SINGULAR", "TRACKING_ERROR", "STEP_DONE", "EPISODE_ENDED", "REFERENCE_OVER", "F_STATE",
-    "F_NOISE", "F_ACTION", "F_WRENCH_FREQUENCY", "F_WRENCH_PHASE", "F_COLUMNS", "I_T",
+    "F_NOISE", "F_ACTION", "F_WRENCH_FREQUENCY", "F_WRENCH_PHASE", "F_BASE_COLUMNS",
+    "F_COLUMNS", "I_T",
     "I_LENGTH", "I_CLIPS", "I_ENDED", "I_COLUMNS",
     "P_TS", "P_ACTION_COST", "P_RHO", "P_R", "P_MAX_ERROR", "P_ERROR_SCALE",
     "P_PAYLOAD_TIME", "P_LOADED_MASS", "P_LOADED_INERTIA", "P_WRENCH_MODE", "P_WRENCH_TIME",

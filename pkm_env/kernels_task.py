@@ -68,6 +68,9 @@ F_NOISE = 6  # fstate[:, 6:9]: measurement noise of the current observation
 F_ACTION = 9  # fstate[:, 9:13]: previous (clipped) action
 #: Sinusoids per axis of the random wrench (``wrench_profile="random"``).
 WRENCH_SINES = 8
+#: Columns of every task; the random wrench's follow only when it is on (a narrow fstate
+#: keeps the default step's copies close together in the cache).
+F_BASE_COLUMNS = 13
 F_WRENCH_FREQUENCY = 13  # fstate[:, 13:37]: their frequencies (3, WRENCH_SINES) [Hz]
 F_WRENCH_PHASE = F_WRENCH_FREQUENCY + 3 * WRENCH_SINES  # fstate[:, 37:61]: phases [rad]
 F_COLUMNS = F_WRENCH_PHASE + 3 * WRENCH_SINES

@@ -213,7 +213,8 @@ class TrackingTask:
         self._stored: list = [None] * n  # the read-only reference each copy holds in refs
         # The kernel takes packed arrays (few arguments: each costs dispatch time); the named
         # attributes are views into them.
-        self._fstate = np.zeros((n, kt.F_COLUMNS))
+        random_wrench = knobs.wrench_mode(config) == kt.WRENCH_RANDOM
+        self._fstate = np.zeros((n, kt.F_COLUMNS if random_wrench else kt.F_BASE_COLUMNS))
         self._istate = np.zeros((n, kt.I_COLUMNS), dtype=np.int64)
         self.state = self._fstate[:, kt.F_STATE : kt.F_STATE + STATE_DIM]
         self.meas_noise = self._fstate[:, kt.F_NOISE : kt.F_NOISE + POSE_DIM]
