@@ -31,7 +31,7 @@ from pkm_env import validation
 from pkm_env.params import POSE_DIM, RobotParams
 
 __all__ = ["KNOBS", "WRENCH_PROFILES", "MAX_SPEED", "MAX_DELAY", "check", "plant_params",
-           "reference_period", "wrench_mode", "KnobState"]
+           "reference_period", "wrench_mode", "pack", "array_speed_error", "KnobState"]
 
 #: The knob arguments of ``TaskConfig``, in the order of its fields.
 KNOBS = ("friction_mismatch", "payload_mass", "payload_inertia", "payload_time", "wrench",
@@ -78,13 +78,15 @@ def check(config) -> None:
     if c.speed > MAX_SPEED:
         raise ValueError(f"speed must be at most {MAX_SPEED:g}, got {c.speed}")
     if c.speed != 1.0 and not isinstance(c.reference, str):
-        raise ValueError(_ARRAY_SPEED.format(c.speed))
+        raise ValueError(array_speed_error(c.speed))
     c.delay = _delay(c.delay)
 
 
-#: A user-supplied reference is a sequence of samples, not a function of time to resample.
-_ARRAY_SPEED = ("speed = {} needs a built-in reference ('paper' or 'random'): an array "
-                "reference is already sampled at Ts (resample it yourself and use speed=1)")
+def array_speed_error(speed: float) -> str:
+    """Why an array reference refuses ``speed != 1``: it is a sequence of samples, not a
+    function of time to resample."""
+    return (f"speed = {speed} needs a built-in reference ('paper' or 'random'): an array "
+            "reference is already sampled at Ts (resample it yourself and use speed=1)")
 
 
 def _wrench(value, profile: str) -> np.ndarray:

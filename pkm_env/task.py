@@ -267,7 +267,7 @@ class TrackingTask:
                 return random_reference(rng, self._period)
             raise ValueError(f"reference must be 'paper', 'random' or an array, got {choice!r}")
         if self.config.speed != 1.0:
-            raise ValueError("options['reference']: " + knobs._ARRAY_SPEED.format(
+            raise ValueError("options['reference']: " + knobs.array_speed_error(
                 self.config.speed))
         return validate_reference(self.plant, choice, self.config.preview)
 
