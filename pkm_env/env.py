@@ -118,8 +118,9 @@ class PKMTrackEnv(gym.Env):
     * ``noise_scale=1.0`` (>= 0): the simulated noise bounds are ``noise_scale * rho`` and
       ``noise_scale * r``.
     * ``outlier_probability=0.0`` (in [0, 1]), ``outlier_size=10.0`` (> 0, multiples of
-      ``r``): each measurement is, with that probability, offset by ``±outlier_size * r_i``
-      per axis (independent signs), outside the bound the filters assume.
+      ``r``): each measurement (the reset's too) is, with that probability, offset by
+      ``±outlier_size * r_i`` per axis (independent signs), outside the bound the filters
+      assume.
     * ``speed=1.0`` (> 0, <= 10): a built-in reference is the same path sampled at
       ``k Ts speed``, the episode ``7 / speed`` s long; an array reference needs ``speed=1``.
     * ``delay=0`` (an integer in [0, 100] periods): the observed pose is the measurement of
