@@ -178,7 +178,7 @@ def test_validate_record_names_the_problem():
     (["--grid", "mass=1:-1"], "level -1 of mass is not a valid task"),
     (["--grid", "speed=1:0"], "level 0 of speed is not a valid task"),
     (["--entries", "mpc-nonsense"], "unknown entry 'mpc-nonsense'"),
-    (["--entries", "zero,zero"], "names an entry twice"),
+    (["--entries", "zero,zero"], "--entries names one twice"),
     (["--threshold", "0"], "--threshold must be finite and > 0"),
     (["--threshold", "nan"], "--threshold must be finite and > 0"),
     (["--episodes", "0"], "--episodes"),
@@ -226,8 +226,13 @@ def _run(out: Path, **kw):
 
 
 def _numbers(out: Path) -> dict:
+    """The study without what depends on timing (its metadata, compute times)."""
     study = json.loads((out / "robustness.json").read_text())
     del study["meta"]
+    for knob in study["knobs"].values():
+        for cell in knob["cells"].values():
+            for summary in cell.values():
+                del summary["median_compute_us"]
     return study
 
 
