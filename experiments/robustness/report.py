@@ -125,17 +125,20 @@ def plot_knob(study: dict, name: str):
     import matplotlib.pyplot as plt
 
     k = study["knobs"][name]
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    fig, ax = plt.subplots(figsize=(8, 6.2))
+    # Several entries share a family's colour: line style and marker tell them apart.
     styles = ("-", "--", ":", "-.")
+    markers = ("o", "s", "^", "D", "v", "P", "*")
     seen: dict[str, int] = {}
     for entry, fam in study["families"].items():
         levels, mean, ci, failures = curve(study, name, entry)
         if not len(levels):
             continue
         colour = FAMILIES.get(fam, "grey")
-        style = styles[seen.get(fam, 0) % len(styles)]
-        seen[fam] = seen.get(fam, 0) + 1
-        ax.plot(levels, mean, style, marker="o", ms=3, color=colour, label=f"{entry} ({fam})")
+        k = seen.get(fam, 0)
+        seen[fam] = k + 1
+        ax.plot(levels, mean, styles[k % len(styles)], marker=markers[k % len(markers)], ms=4,
+                color=colour, label=f"{entry} ({fam})")
         ax.fill_between(levels, ci[:, 0], ci[:, 1], color=colour, alpha=0.12, lw=0)
         bad = failures > 0
         if bad.any():
@@ -148,8 +151,9 @@ def plot_knob(study: dict, name: str):
     ax.set_ylabel("scaled true RMSE (log)")
     ax.set_title(f"knob {name}: x = a level with failed episodes; dashed = threshold")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6, loc="upper left", ncol=2, frameon=False)
-    fig.tight_layout()
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7,
+               frameon=False)
+    fig.tight_layout(rect=(0, 0.22, 1, 1))
     return fig
 
 
