@@ -92,7 +92,8 @@ def _run_chunk(fn: Callable, chunk: list, setup: Callable | None) -> list:
     for job in chunk:
         try:
             out.append(fn(job))
-        except Exception as exc:  # noqa: BLE001 - reported by key at the driver
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - reported by key at the driver
+            # SystemExit too: a job calling sys.exit() fails that job, not the campaign.
             out.append(JobError(job.key, f"{type(exc).__name__}: {exc}",
                                 traceback.format_exc()))
     return out
@@ -165,8 +166,8 @@ def _run_inline(chunks, fn, setup) -> Iterator[tuple[list, list]]:
         yield chunk, _run_chunk(fn, chunk, setup)
 
 
-def _run_local(chunks, fn, setup, workers: int, max_retries: int
-               ) -> Iterator[tuple[list, list]]:
+def _run_local(chunks, fn, setup, workers: int, max_retries: int,
+               timeout: float | None = None) -> Iterator[tuple[list, list]]:
     import multiprocessing
     from multiprocessing.connection import wait
 
@@ -174,6 +175,7 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int
     queue = deque(range(len(chunks)))
     attempts = [0] * len(chunks)
     pool: dict = {}  # connection -> [process, index of the chunk it runs or None]
+    deadline: dict = {}  # connection -> time by which its chunk must be done (timeout)
 
     def start() -> None:
         ours, theirs = ctx.Pipe()
@@ -190,12 +192,33 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int
             for conn, slot in pool.items():
                 if slot[1] is None and queue:
                     slot[1] = queue.popleft()
+                    if timeout is not None:
+                        deadline[conn] = time.monotonic() + timeout * len(chunks[slot[1]])
                     try:
                         conn.send((slot[1], chunks[slot[1]]))
                     except OSError:  # died meanwhile: its sentinel reports it below
                         pass
             sentinels = {slot[0].sentinel: conn for conn, slot in pool.items()}
-            for ready in wait([*pool, *sentinels]):
+            busy = {c: t for c, t in deadline.items() if c in pool and pool[c][1] is not None}
+            wait_s = None if not busy else max(0.0, min(busy.values()) - time.monotonic())
+            ready_list = wait([*pool, *sentinels], timeout=wait_s)
+            if not ready_list and busy:
+                # A chunk ran out of time: kill its worker, fail its jobs (no retry: a job that
+                # hangs would hang again), replace the worker.
+                now = time.monotonic()
+                for conn in [c for c, t in busy.items() if t <= now]:
+                    proc, index = pool.pop(conn)
+                    deadline.pop(conn, None)
+                    proc.kill()
+                    proc.join()
+                    conn.close()
+                    yield chunks[index], _lost(
+                        chunks[index], f"timed out: no result within {timeout:g} s per job; "
+                        "its worker was killed")
+                    if queue and len(pool) < workers:
+                        start()
+                continue
+            for ready in ready_list:
                 conn = sentinels.get(ready, ready)
                 if conn not in pool:
                     continue  # already handled through its other handle
@@ -207,12 +230,14 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int
                     pass
                 if message is not None:
                     pool[conn][1] = None
+                    deadline.pop(conn, None)
                     yield chunks[message[0]], message[1]
                     if ready is conn:
                         continue
                 # The worker died (its sentinel fired, or its pipe closed): replace it and
                 # re-run the chunk it was running, or give up on that chunk.
                 proc, index = pool.pop(conn)
+                deadline.pop(conn, None)
                 proc.join(timeout=5.0)
                 if proc.is_alive():
                     proc.kill()
@@ -242,15 +267,101 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int
             conn.close()
 
 
+#: The reaper of a local Ray instance (:func:`_reap_local_ray_with_driver`): a process of its
+#: own that waits for the driver to die, then kills every process of the driver's Ray session.
+_REAPER = r"""
+import os, signal, sys, time
+pid, session = int(sys.argv[1]), sys.argv[2]
+def start_time(p):
+    try:
+        with open(f"/proc/{p}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[19]
+    except OSError:
+        return None
+born = start_time(pid)
+while born is not None and start_time(pid) == born:
+    time.sleep(0.5)
+time.sleep(1.0)  # let Ray's own shutdown run after a normal exit
+me = os.getpid()
+for _ in range(3):
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == me:
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmdline = f.read()
+        except OSError:
+            continue
+        if session.encode() in cmdline:
+            try:
+                os.kill(int(entry), signal.SIGKILL)
+            except OSError:
+                pass
+    time.sleep(0.5)
+"""
+
+
+def _reap_local_ray_with_driver() -> None:
+    """Make the local Ray instance that this driver just started die with it, even by
+    ``kill -9``: Ray's GCS and raylet notice a dead driver, but its dashboard and
+    runtime-env agents did not.  A small reaper process (its own session, so a Ctrl-C of
+    the driver's terminal does not reach it first) waits for the driver to die, then kills
+    every process whose command line names this Ray session's directory.  Linux only (it
+    reads ``/proc``); elsewhere nothing is started."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        from ray._private import worker as ray_worker
+
+        session = Path(ray_worker._global_node.get_session_dir_path()).name
+    except (ImportError, AttributeError):  # another Ray version: nothing to reap by
+        return
+    if not session.startswith("session_"):
+        return
+    import subprocess
+
+    subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid()), session],
+                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                     stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
+
+
+#: Seconds to wait for a TCP connection to an explicit Ray ``--address`` before giving up.
+CONNECT_TIMEOUT_S = 5.0
+
+
+def check_address(address: str | None, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise ``ConnectionError`` if nothing accepts a TCP connection at a ``host:port`` or
+    ``ray://host:port`` address within ``timeout`` seconds (``ray.init`` would wait for
+    minutes); ``None`` and ``"auto"`` are left to Ray."""
+    if address is None or address in ("auto", "local"):
+        return
+    import socket
+
+    target = address.removeprefix("ray://").rstrip("/")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConnectionError(f"Ray address {address!r}: expected host:port, "
+                              "ray://host:port or auto")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ConnectionError(f"no Ray cluster answers at {address} ({exc}); start one with "
+                              "`ray start --head`, or drop --address for a local instance"
+                              ) from None
+
+
 def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | None,
              num_cpus_per_job: float, memory_per_job: int | None, max_retries: int,
-             runtime_env: dict | None) -> Iterator[tuple[list, list]]:
+             runtime_env: dict | None, timeout: float | None = None
+             ) -> Iterator[tuple[list, list]]:
     import ray
 
     started = False
     if address is None and os.environ.get("RAY_ADDRESS"):
         address = os.environ["RAY_ADDRESS"]  # set by `ray job submit`, or by the user
     if not ray.is_initialized():
+        check_address(address)
         if address is None:
             # A new local instance ("local": not a cluster that `ray start` left running on
             # this machine, which ray.init() would join), inheriting this environment: one
@@ -259,6 +370,7 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
             cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
             ray.init(address="local", num_cpus=int(math.ceil(cpus)), include_dashboard=False,
                      runtime_env=runtime_env)
+            _reap_local_ray_with_driver()
         else:
             # Workers of `ray start` inherit that shell's environment, not ours, and import
             # numpy before any job runs: the thread variables go in the runtime env.
@@ -279,15 +391,34 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
         shared = (ray.put(fn), None if setup is None else ray.put(setup))
         queue = deque(range(len(chunks)))
         inflight: dict = {}
+        deadline: dict = {}
+        # Two chunks per worker in flight, so that none idles while the driver writes records;
+        # with a time limit one, so that a task starts when it is submitted.
+        depth = 2 * workers if timeout is None else workers
         try:
             while queue or inflight:
-                # Two chunks per worker in flight: none idles while the driver writes records.
-                while queue and len(inflight) < 2 * workers:
+                while queue and len(inflight) < depth:
                     index = queue.popleft()
-                    inflight[task.remote(shared[0], chunks[index], shared[1])] = index
-                done, _ = ray.wait(list(inflight), num_returns=1)
+                    ref = task.remote(shared[0], chunks[index], shared[1])
+                    inflight[ref] = index
+                    if timeout is not None:
+                        deadline[ref] = time.monotonic() + timeout * len(chunks[index])
+                wait_s = None if not deadline else max(
+                    0.0, min(deadline.values()) - time.monotonic())
+                done, _ = ray.wait(list(inflight), num_returns=1, timeout=wait_s)
+                if not done:
+                    now = time.monotonic()
+                    for ref in [r for r, t in deadline.items() if t <= now]:
+                        index = inflight.pop(ref)
+                        deadline.pop(ref)
+                        ray.cancel(ref, force=True)
+                        yield chunks[index], _lost(
+                            chunks[index], f"timed out: no result within {timeout:g} s per "
+                            "job; its task was cancelled")
+                    continue
                 for ref in done:
                     index = inflight.pop(ref)
+                    deadline.pop(ref, None)
                     try:
                         results = ray.get(ref)
                     except ray.exceptions.RayError as exc:
@@ -306,7 +437,8 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
         address: str | None = None, *, chunk_size: int | None = None,
         num_cpus_per_job: float = 1.0, memory_per_job: int | None = None,
         max_retries: int = 3, setup: Callable | None = None,
-        runtime_env: dict | None = None) -> Iterator[tuple[Any, Any]]:
+        runtime_env: dict | None = None, isolate: bool = False,
+        timeout: float | None = None) -> Iterator[tuple[Any, Any]]:
     """Run ``fn(job)`` for every job; yield ``(job, result)`` in order of completion.
 
     ``result`` is what ``fn`` returned, or a :class:`JobError` when the job raised or its
@@ -326,6 +458,12 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
             import path or thread counts.
         runtime_env: Ray only, passed to ``ray.init`` (e.g. ``{"working_dir": "."}`` to ship
             the code to a cluster whose nodes do not have it).
+        isolate: local only: run the jobs in a worker process even when ``workers == 1``, so
+            that a job that exits, crashes or hangs cannot take the driver with it (code the
+            user supplied runs so).
+        timeout: seconds per job; a chunk not done within ``timeout × its jobs`` has its
+            worker killed (Ray: its task cancelled) and its jobs reported as timed out (not
+            retried).  Implies ``isolate`` and one job per chunk unless ``chunk_size`` is set.
     """
     jobs = list(jobs)
     if backend not in BACKENDS:
@@ -344,17 +482,23 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
                                or memory_per_job is not None or runtime_env is not None):
         raise ValueError("address, num_cpus_per_job, memory_per_job and runtime_env apply to "
                          "the 'ray' backend only")
+    if timeout is not None and not (isinstance(timeout, int | float) and timeout > 0
+                                    and math.isfinite(timeout)):
+        raise ValueError(f"timeout must be a finite number of seconds > 0, got {timeout!r}")
     if backend == "local" and workers is None:
         workers = os.cpu_count() or 1
     if not jobs:
         return
+    if timeout is not None and chunk_size is None:
+        chunk_size = 1  # the time limit is per job: a chunk of one fails one job
     if backend == "ray":
         stream = _run_ray(jobs, chunk_size, fn, setup, workers, address, num_cpus_per_job,
-                          memory_per_job, max_retries, runtime_env)
+                          memory_per_job, max_retries, runtime_env, timeout)
     else:
         chunks = _chunks(jobs, chunk_size_for(len(jobs), workers, chunk_size))
-        stream = (_run_inline(chunks, fn, setup) if workers == 1
-                  else _run_local(chunks, fn, setup, workers, max_retries))
+        inline = workers == 1 and not isolate and timeout is None
+        stream = (_run_inline(chunks, fn, setup) if inline
+                  else _run_local(chunks, fn, setup, workers, max_retries, timeout))
     with _closing(stream):
         for chunk, results in stream:
             yield from zip(chunk, results, strict=True)
@@ -643,6 +787,10 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     options: dict[str, Any] = {"backend": args.backend, "workers": workers,
                                "chunk_size": args.chunk_size, "max_retries": args.max_retries}
     if args.backend == "ray":
+        try:
+            check_address(args.address)  # seconds, where ray.init would wait for minutes
+        except ConnectionError as exc:
+            parser.error(f"--address {args.address}: {exc}")
         options["address"] = args.address
         options["num_cpus_per_job"] = args.num_cpus_per_job or 1.0
         if args.memory_per_job is not None:

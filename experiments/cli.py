@@ -1,11 +1,55 @@
-"""Argument types shared by the command lines of the studies."""
+"""The command-line convention of every ``python -m experiments.<command>`` (``docs/cli.md``).
+
+One module so that every command spells and reads its arguments the same way:
+
+* ``--seeds`` is always a *list* of seeds: ``0-19``, ``0,3,5`` or ``0-4,10`` (one seed:
+  ``7-7``); a count of episodes is ``--episodes N``.  A bare ``--seeds 20`` — the count of
+  earlier versions — is refused with a message pointing at ``--episodes 20``.
+* lists (``--tracks``, ``--entries``, ``--experiments``, ...) are comma-separated, one word:
+  ``--tracks paper,heldout``; the space-separated form is refused with the comma form.
+* tracks are named as on the leaderboard: ``paper``, ``heldout``, ``mismatch``.
+* ``--out`` is always a folder; a default output resolves against the repository root (never
+  the working directory), an explicit relative ``--out`` against the working directory.
+* ``--progress/--no-progress`` (tqdm bars on stderr, on by default), ``--backend``,
+  ``--workers`` and the other execution options of :mod:`experiments.campaign`.
+* results go to stdout, diagnostics to stderr; every command ends by printing the absolute
+  paths of what it wrote (:func:`report_outputs`).
+
+A new command adopts it in a few lines::
+
+    parser = argparse.ArgumentParser(...)
+    cli.add_seeds(parser, default="0-4")
+    cli.add_tracks(parser)
+    cli.add_out(parser, default="results/user/mystudy")
+    cli.add_progress(parser)
+    cli.add_execution(parser)
+    args = parser.parse_args(argv)
+    execution = cli.execution_options(parser, args)
+
+This module imports nothing heavy (``--help`` of every command prints in well under 2 s).
+"""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
+import os
+import re
+import sys
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 
-__all__ = ["int_at_least"]
+__all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
+           "add_list", "add_out", "add_progress", "add_removed", "add_seeds", "add_tracks",
+           "announce_compilation", "check_out_folder", "cold_kernel_cache", "execution_options",
+           "int_at_least", "no_command_line", "parse_seeds", "repo_path", "report_outputs"]
+
+#: The repository root (the folder holding ``experiments/``): default outputs and inputs
+#: (``results/...``) resolve against it, wherever the command is run from.
+REPO_ROOT = Path(__file__).resolve().parents[1]
+#: The tracks of every command, named as on the leaderboard.
+TRACK_NAMES = ("paper", "heldout", "mismatch")
+#: Former names of tracks: refused with the current one.
+OLD_TRACK_NAMES = {"random": "heldout"}
 
 
 def int_at_least(name: str, minimum: int = 1) -> Callable[[str], int]:
@@ -22,3 +66,250 @@ def int_at_least(name: str, minimum: int = 1) -> Callable[[str], int]:
         return value
 
     return parse
+
+
+# ----------------------------------------------------------------------------- seeds
+def parse_seeds(text: str, flag: str = "--seeds", count_flag: str | None = "--episodes"
+                ) -> list[int]:
+    """``"0-19"``, ``"0,3,5"`` or ``"0-4,10"`` -> the seeds in order; ``ValueError`` naming
+    ``flag`` otherwise.  A bare integer (``"20"``, the count of earlier versions) is refused
+    with a pointer to ``count_flag`` (or to ``N-N`` for one seed)."""
+    text = text.strip()
+    if re.fullmatch(r"\d+", text):
+        hint = f"; for a count use {count_flag} {text}" if count_flag else ""
+        raise ValueError(f"{flag} takes a list such as 0-19 or 0,3,5 (one seed: "
+                         f"{text}-{text}){hint}")
+    seeds: list[int] = []
+    for part in text.split(","):
+        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if match is None:
+            raise ValueError(f"{flag} {text!r}: expected a list such as 0-19 or 0,3,5 "
+                             f"(non-negative integers), got {part!r}")
+        lo = int(match.group(1))
+        hi = int(match.group(2)) if match.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"{flag} {text!r}: range {part!r} runs backwards")
+        seeds += range(lo, hi + 1)
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"{flag} {text!r}: a seed is repeated")
+    return seeds
+
+
+class _OneToken(argparse.Action):
+    """Store one comma-separated word; several words (the space-separated lists of earlier
+    versions) are refused with the comma form."""
+
+    def __init__(self, *args, convert: Callable[[str], object] = str, **kwargs):
+        self.convert = convert
+        super().__init__(*args, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if isinstance(values, list):
+            if len(values) != 1:
+                parser.error(f"{option_string} takes one comma-separated list, e.g. "
+                             f"{option_string} {','.join(values)}")
+            values = values[0]
+        try:
+            setattr(namespace, self.dest, self.convert(values))
+        except (ValueError, argparse.ArgumentTypeError) as exc:
+            parser.error(str(exc))
+
+
+class _OneTokenFormat:
+    """Help formatting that shows a one-word list option as ``--tracks A,B`` (not argparse's
+    ``A,B [A,B ...]`` of the ``nargs="+"`` that catches space-separated lists)."""
+
+    def _format_args(self, action, default_metavar):
+        if isinstance(action, _OneToken):
+            return self._metavar_formatter(action, default_metavar)(1)[0]
+        return super()._format_args(action, default_metavar)
+
+
+def _one_token_help(parser: argparse.ArgumentParser) -> None:
+    if not issubclass(parser.formatter_class, _OneTokenFormat):
+        parser.formatter_class = type("Formatter", (_OneTokenFormat, parser.formatter_class),
+                                      {})
+
+
+def add_seeds(parser: argparse.ArgumentParser, default: str | None, *,
+              count_flag: str | None = "--episodes", help: str | None = None) -> None:  # noqa: A002 - argparse's name
+    """``--seeds LIST`` (``args.seeds``: a list of ints, or None when absent and ``default``
+    is None); ``count_flag`` is what an old count is pointed at."""
+    text = f"seeds, e.g. 0-19 or 0,3,5{f' (default {default})' if default else ''}"
+    _one_token_help(parser)
+    parser.add_argument("--seeds", nargs="+", action=_OneToken, metavar="LIST",
+                        convert=lambda t: parse_seeds(t, "--seeds", count_flag),
+                        default=None if default is None else parse_seeds(default),
+                        help=help or text)
+
+
+def add_episodes(parser: argparse.ArgumentParser, default: int | None, minimum: int = 1,
+                 help: str | None = None) -> None:  # noqa: A002 - argparse's name
+    """``--episodes N``: a count of episodes (noise seeds)."""
+    parser.add_argument("--episodes", type=int_at_least("--episodes", minimum), default=default,
+                        metavar="N", help=help or f"episodes (default {default})")
+
+
+def add_removed(parser: argparse.ArgumentParser, flag: str, message: str,
+                nargs: str | int | None = "?") -> None:
+    """An option of an earlier version: hidden, and refused with ``message``."""
+
+    class Removed(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            parser.error(f"{option_string} was removed: {message}")
+
+    parser.add_argument(flag, nargs=nargs, action=Removed, help=argparse.SUPPRESS)
+
+
+# ----------------------------------------------------------------------------- lists
+def _comma_list(flag: str, choices: Sequence[str] | None, renamed: dict[str, str] | None,
+                convert: Callable[[str], str] | None) -> Callable[[str], list[str]]:
+    def parse(text: str) -> list[str]:
+        names = [name.strip() for name in text.split(",") if name.strip()]
+        if not names:
+            raise ValueError(f"{flag} is empty")
+        out = []
+        for name in names:
+            if renamed and name in renamed:
+                raise ValueError(f"{flag}: {name!r} is called {renamed[name]!r} now")
+            if convert is not None:
+                name = convert(name)
+            elif choices is not None and name not in choices:
+                raise ValueError(f"{flag}: unknown name {name!r}; choose from "
+                                 f"{', '.join(choices)}")
+            out.append(name)
+        if len(set(out)) != len(out):
+            raise ValueError(f"{flag} names an item twice: {text!r}")
+        return out
+
+    return parse
+
+
+def add_list(parser, flag: str, default: Sequence[str] | None, *,
+             choices: Sequence[str] | None = None, renamed: dict[str, str] | None = None,
+             convert: Callable[[str], str] | None = None, help: str | None = None,  # noqa: A002 - argparse's name
+             metavar: str = "A,B") -> None:
+    """A comma-separated list option (``args.<flag>``: a list of str, or ``default``);
+    ``choices`` checks each name (``convert`` instead maps and checks it, raising
+    ``ValueError``); ``renamed`` maps former names to their current ones."""
+    parse = _comma_list(flag, choices, renamed, convert)
+    _one_token_help(parser)
+    extra = f"; from {', '.join(choices)}" if choices else ""
+    shown = f" (default {','.join(default)})" if default else ""
+    parser.add_argument(flag, nargs="+", action=_OneToken, convert=parse, metavar=metavar,
+                        default=None if default is None else list(default),
+                        help=(help or "comma-separated") + extra + shown)
+
+
+def add_tracks(parser, default: Sequence[str] = TRACK_NAMES,
+               choices: Sequence[str] = TRACK_NAMES, help: str | None = None) -> None:  # noqa: A002 - argparse's name
+    """``--tracks paper,heldout,mismatch`` (the leaderboard's names)."""
+    add_list(parser, "--tracks", default, choices=choices, renamed=OLD_TRACK_NAMES,
+             help=help or "comma-separated tracks")
+
+
+def add_entries(parser, default: Sequence[str] | None = None, help: str | None = None) -> None:  # noqa: A002 - argparse's name
+    """``--entries a,b`` (policy names of the registry; the command checks them)."""
+    add_list(parser, "--entries", default, help=help or "comma-separated entries")
+
+
+# ----------------------------------------------------------------------------- outputs
+def repo_path(path: str | Path) -> Path:
+    """``path`` resolved against the repository root when relative (a default output or
+    input such as ``results/leaderboard.json``): the same file from any working directory."""
+    path = Path(path)
+    return path if path.is_absolute() else REPO_ROOT / path
+
+
+def add_out(parser, default: str | Path | None, help: str | None = None) -> None:  # noqa: A002 - argparse's name
+    """``--out DIR``, always a folder.  The default (relative to the repository root) is
+    ``args.out`` as an absolute path; an explicit relative ``--out`` is the working
+    directory's.  ``default=None``: print only unless ``--out`` is given."""
+    shown = "print only" if default is None else f"<repository>/{default}"
+    parser.add_argument("--out", type=Path, default=None if default is None
+                        else repo_path(default), metavar="DIR",
+                        help=(help or "output folder") + f" (default: {shown})")
+
+
+def check_out_folder(parser, out: Path | None, files: Iterable[str] = ()) -> None:
+    """``--out`` must be a folder (or not exist yet), and none of the ``files`` it will hold
+    may be a directory: checked before any work."""
+    if out is None:
+        return
+    if out.exists() and not out.is_dir():
+        parser.error(f"--out {out} exists and is not a directory (--out is always a folder)")
+    for name in files:
+        if (out / name).is_dir():
+            parser.error(f"--out: {out / name} is a directory")
+
+
+def report_outputs(paths: Iterable[str | Path], stream=None) -> None:
+    """Print ``wrote <absolute path>`` for every output (stdout by default): the last lines
+    of every command that writes files."""
+    stream = sys.stdout if stream is None else stream
+    for path in paths:
+        print(f"wrote {Path(path).resolve()}", file=stream)
+    stream.flush()
+
+
+# ----------------------------------------------------------------------------- progress
+def add_progress(parser) -> None:
+    """``--progress/--no-progress``: tqdm bars on stderr (default on)."""
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                        help="progress bars on stderr (default: on)")
+
+
+def add_execution(parser, workers: int = 1) -> None:
+    """``--backend``, ``--address``, ``--workers``, ... of :mod:`experiments.campaign`."""
+    from experiments.campaign import add_backend_arguments
+
+    add_backend_arguments(parser, workers=workers)
+
+
+def execution_options(parser, args) -> dict:
+    """The checked execution options (:func:`experiments.campaign.backend_options`)."""
+    from experiments.campaign import backend_options
+
+    return backend_options(parser, args)
+
+
+# ----------------------------------------------------------------------------- numba cache
+#: The modules whose compiled kernels numba caches on disk (``cache=True``).
+KERNEL_MODULES = ("pkm_env/kernels_machine.py", "pkm_env/kernels_lsu.py",
+                  "pkm_env/kernels_task.py", "controllers/kernels.py",
+                  "controllers/kernels_bvls.py", "controllers/constrained.py")
+
+
+def cold_kernel_cache() -> bool:
+    """Whether numba will compile the kernels (rather than load them from its on-disk cache):
+    a kernels module without an index file (``*.nbi``) newer than its source.  Cheap: a few
+    ``stat`` calls, nothing is imported."""
+    if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+        return False
+    cache_dir = os.environ.get("NUMBA_CACHE_DIR")
+    for rel in KERNEL_MODULES:
+        source = REPO_ROOT / rel
+        if not source.is_file():
+            continue
+        where = [source.parent / "__pycache__"]
+        if cache_dir:
+            where = [p for p in Path(cache_dir).rglob("*") if p.is_dir()] + [Path(cache_dir)]
+        mtime = source.stat().st_mtime
+        if not any(index.stat().st_mtime >= mtime for folder in where
+                   for index in folder.glob(f"{source.stem}.*.nbi")):
+            return True
+    return False
+
+
+def announce_compilation() -> None:
+    """One stderr line when numba's cache is cold: the first run sits at 0 % otherwise."""
+    if cold_kernel_cache():
+        print("compiling kernels, once per machine, ~20 s", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- libraries
+def no_command_line(module: str) -> None:
+    """For a library module run as ``python -m``: say it has no command line, exit 2."""
+    print(f"{module} is a library module and has no command line; the commands are listed "
+          "in docs/cli.md", file=sys.stderr)
+    raise SystemExit(2)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -33,7 +32,7 @@ __all__ = ["TrueStateRecorder", "containment_episode", "containment_fractions",
 #: The three tracks of the study: (env id, env kwargs).
 TRACKS = {
     "paper": ("PKMTrack-v0", {}),
-    "random": ("PKMTrackRandom-v0", {}),
+    "heldout": ("PKMTrackRandom-v0", {}),  # called "random" before the CLI convention
     "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}),
 }
 
@@ -126,14 +125,19 @@ def summarize_containment(episodes: list[dict]) -> dict:
     }
 
 
-def _study(track: str, algorithm: str, filt: str, seeds, incremental_form) -> dict:
+def _study(track: str, algorithm: str, filt: str, seeds, incremental_form,
+           bar=None) -> dict:
     from controllers.policies import MPCPolicy
 
-    env_id, kwargs = TRACKS[track]
+    env_id, kwargs = TRACKS["heldout" if track == "random" else track]
     env = gym.make(env_id, **kwargs)
     extra = {} if incremental_form is None else {"incremental_form": incremental_form}
     policy = MPCPolicy.from_env(env, algorithm=algorithm, filter=filt, **extra)
-    episodes = [containment_episode(env, policy, seed) for seed in seeds]
+    episodes = []
+    for seed in seeds:
+        episodes.append(containment_episode(env, policy, seed))
+        if bar is not None:
+            bar.update(1)
     env.close()
     return summarize_containment(episodes)
 
@@ -154,50 +158,67 @@ def _format(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: The first noise seed of ``--episodes N`` (seeds 40000 … 40000 + N - 1).
+FIRST_SEED = 40000
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=5, help="noise seeds per configuration")
-    parser.add_argument("--first-seed", type=int, default=40000)
-    parser.add_argument("--tracks", nargs="+", default=list(TRACKS), choices=list(TRACKS))
-    parser.add_argument("--algorithms", nargs="+", default=["positional", "incremental"],
-                        choices=["positional", "incremental"])
-    parser.add_argument("--filters", nargs="+", default=["set", "sound"],
-                        choices=["set", "sound"])
+    from experiments import cli
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.containment",
+                                     description=__doc__.splitlines()[0])
+    cli.add_episodes(parser, None, help=f"noise seeds per configuration, {FIRST_SEED} … "
+                                        f"{FIRST_SEED} + N - 1 (default 5)")
+    cli.add_seeds(parser, None, help="the noise seeds instead, e.g. 40000-40004")
+    cli.add_removed(parser, "--first-seed", "give the seeds themselves, e.g. --seeds "
+                                            "40000-40004")
+    cli.add_tracks(parser, default=list(TRACKS), choices=list(TRACKS))
+    cli.add_list(parser, "--algorithms", ["positional", "incremental"],
+                 choices=["positional", "incremental"])
+    cli.add_list(parser, "--filters", ["set", "sound"], choices=["set", "sound"])
     parser.add_argument("--incremental-form", choices=["model", "printed"], default=None,
                         help="passed to MPCPolicy (default: the policy's own default)")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="JSON file to write (default: print only)")
+    cli.add_out(parser, None, help="folder for containment.json")
+    cli.add_progress(parser)
     args = parser.parse_args(argv)
-    if args.seeds < 1:
-        parser.error("--seeds must be at least 1")
-    if args.first_seed < 0:
-        parser.error("--first-seed must be non-negative")
-    if args.out is not None and args.out.exists() and args.out.is_dir():
-        parser.error(f"--out {args.out} is a directory; give a file name")
+    if args.seeds is None:
+        args.seeds = list(range(FIRST_SEED, FIRST_SEED + (args.episodes or 5)))
+    elif args.episodes is not None:
+        parser.error("--seeds and --episodes exclude each other: give the seeds or their count")
+    if args.out is not None and args.out.suffix == ".json" and not args.out.is_dir():
+        parser.error(f"--out is a folder (it receives containment.json), got the file name "
+                     f"{args.out}; e.g. --out {args.out.with_suffix('')}")
+    cli.check_out_folder(parser, args.out, ["containment.json"])
     from controllers.model_error import model_error_bound
     from controllers.policies import nominal_model_of
+    from experiments.evaluation import progress_bar
     from experiments.io import write_json_atomic
     from experiments.provenance import metadata
 
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    seeds = args.seeds
+    cli.announce_compilation()
     bound = model_error_bound(nominal_model_of(gym.make("PKMTrack-v0")))
     print("model-error bound (x, y, φ, ẋ, ẏ, φ̇):", ", ".join(f"{v:.3g}" for v in bound))
     rows = []
     tic = time.perf_counter()
-    for track in args.tracks:
-        for algorithm in args.algorithms:
-            for filt in args.filters:
-                form = args.incremental_form if algorithm == "incremental" else None
-                rows.append({"track": track, "algorithm": algorithm, "filter": filt,
-                             "incremental_form": form,
-                             "containment": _study(track, algorithm, filt, seeds, form)})
-                print(_format(rows[-1:]).splitlines()[-1], file=sys.stderr)
+    configs = [(t, a, f) for t in args.tracks for a in args.algorithms for f in args.filters]
+    bar = progress_bar(len(configs) * len(seeds), "containment", args.progress)
+    try:
+        for track, algorithm, filt in configs:
+            form = args.incremental_form if algorithm == "incremental" else None
+            rows.append({"track": track, "algorithm": algorithm, "filter": filt,
+                         "incremental_form": form,
+                         "containment": _study(track, algorithm, filt, seeds, form, bar)})
+    finally:
+        bar.close()
     print(_format(rows))
-    print(f"\n{len(rows)} configurations x {len(seeds)} seeds (seeds {seeds[0]}-{seeds[-1]}) "
-          f"in {time.perf_counter() - tic:.0f} s", file=sys.stderr)
+    print(f"\n{len(rows)} configurations x {len(seeds)} seeds in "
+          f"{time.perf_counter() - tic:.0f} s", file=sys.stderr)
     if args.out is not None:
-        write_json_atomic(args.out, {"seeds": seeds, "model_error_bound": bound.tolist(),
-                                     "rows": rows, "meta": metadata()})
+        target = args.out / "containment.json"
+        write_json_atomic(target, {"seeds": seeds, "model_error_bound": bound.tolist(),
+                                   "rows": rows, "meta": metadata()})
+        cli.report_outputs([target])
     return 0
 
 

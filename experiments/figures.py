@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -136,32 +135,41 @@ def _save(fig, path: Path) -> None:
 
 
 def main(argv=None) -> int:
+    from experiments import cli
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.figures",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=cli.int_at_least("--seed", 0), default=0,
+                        help="noise seed of the runs")
+    cli.add_out(parser, "results/user/figures")
+    cli.add_progress(parser)
+    args = parser.parse_args(argv)
+    cli.check_out_folder(parser, args.out)
     import matplotlib
 
+    from experiments.evaluation import progress_bar
+
     matplotlib.use("Agg")
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=0, help="noise seed of the runs")
-    parser.add_argument("--out", type=Path, default=Path("results/user/figures"))
-    args = parser.parse_args(argv)
-    if args.seed < 0:
-        parser.error("--seed must be non-negative")
-    if args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out} exists and is not a directory")
     figures = []  # (experiment, figure number, drawing, file name suffix)
     for name, number in HISTORY_FIGURES.items():
         figures.append((name, number, _history, ""))
         if name in COST_FIGURES:
             figures.append((name, COST_FIGURES[name], _cost, "_cost"))
     paths = [_path(args.out, name, number, kind) for name, number, _, kind in figures]
+    cli.announce_compilation()
+    bar = progress_bar(len(figures), "figures", args.progress)
     # A failure half-way leaves the previous figures untouched.
-    with atomic_outputs(*paths) as temps:
-        data = {}
-        for (name, number, draw, _), tmp in zip(figures, temps, strict=True):
-            if name not in data:
-                data[name] = _rollout(name, args.seed)
-            _save(draw(name, number, data[name]), tmp)
-    for path in paths:
-        print(f"wrote {Path(path).resolve()}", file=sys.stderr)
+    try:
+        with atomic_outputs(*paths) as temps:
+            data = {}
+            for (name, number, draw, _), tmp in zip(figures, temps, strict=True):
+                if name not in data:
+                    data[name] = _rollout(name, args.seed)
+                _save(draw(name, number, data[name]), tmp)
+                bar.update(1)
+    finally:
+        bar.close()
+    cli.report_outputs(paths)
     return 0
 
 

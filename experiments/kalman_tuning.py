@@ -19,7 +19,9 @@ constants ``controllers.kalman.TUNED_PROCESS_SCALE`` and
 ``controllers.baselines.TUNED_CT_PROCESS_SCALE``; ``docs/tuning.md`` holds the table.
 
 Outputs (``kalman_tuning.json``, ``kalman_tuning.md``) go to ``--out`` (default
-``/tmp/pkm-track/kalman_tuning``), written atomically once the search is complete.
+``results/user/kalman_tuning`` of the repository), written atomically once the search is
+complete.  ``--workers N`` (or ``--backend ray``) evaluates the grid points of each stage in
+parallel; the rows are the same.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import argparse
 import itertools
 import sys
 import time
-from pathlib import Path
+from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -78,26 +80,58 @@ def _evaluate(policy_name: str, scale: tuple[float, float], seeds) -> dict:
     }
 
 
+@dataclass(frozen=True)
+class PointJob:
+    """One grid point of the search (a job of :mod:`experiments.campaign`)."""
+
+    policy: str
+    pose: int
+    velocity: int
+    seeds: tuple[int, ...]
+
+    @property
+    def key(self) -> str:
+        return f"{self.policy}/{self.pose:+d}{self.velocity:+d}"
+
+
+def _evaluate_point(job: PointJob) -> dict:
+    row = _evaluate(job.policy, (10.0**job.pose, 10.0**job.velocity), list(job.seeds))
+    row["exponents"] = [job.pose, job.velocity]
+    return row
+
+
 def search(policy_name: str, pose_exponents, velocity_exponents, seeds,
-           refine: bool = True, log=None) -> list[dict]:
+           refine: bool = True, log=None, progress: bool = False, **execution) -> list[dict]:
     """Evaluate the grid ``10^pose_exponents x 10^velocity_exponents`` (then the neighbouring
-    decades of the best point if ``refine``); returns every evaluated row."""
+    decades of the best point if ``refine``); returns every evaluated row.  The points of
+    each stage are jobs of :mod:`experiments.campaign` (``execution``: ``workers``,
+    ``backend``, ... of :func:`experiments.campaign.run`); the rows do not depend on them."""
+    from experiments import campaign
+    from experiments.evaluation import progress_bar
+
     done: dict[tuple[int, int], dict] = {}
 
-    def run(points):
-        for p, v in points:
-            if (p, v) in done:
-                continue
-            row = _evaluate(policy_name, (10.0**p, 10.0**v), seeds)
-            row["exponents"] = [p, v]
-            done[(p, v)] = row
-            if log is not None:
-                print(f"{policy_name}: 1e{p:+d}, 1e{v:+d} -> score {row['score']:.4f}", file=log)
+    def run(points, label):
+        jobs = [PointJob(policy_name, p, v, tuple(seeds)) for p, v in dict.fromkeys(points)
+                if (p, v) not in done]
+        bar = progress_bar(len(jobs), f"{policy_name} {label}", progress)
+        try:
+            for job, row in campaign.run(jobs, _evaluate_point, **execution):
+                bar.update(1)
+                if isinstance(row, campaign.JobError):
+                    raise RuntimeError(f"grid point {job.key} failed: {row.error}\n"
+                                       f"{row.traceback}")
+                done[(job.pose, job.velocity)] = row
+                if log is not None:
+                    print(f"{policy_name}: 1e{job.pose:+d}, 1e{job.velocity:+d} -> score "
+                          f"{row['score']:.4f}", file=log)
+        finally:
+            bar.close()
 
-    run(itertools.product(pose_exponents, velocity_exponents))
+    run(itertools.product(pose_exponents, velocity_exponents), "grid")
     if refine:
         p0, v0 = min(done, key=lambda k: done[k]["score"])
-        run(itertools.product((p0 - 1, p0, p0 + 1), (v0 - 1, v0, v0 + 1)))
+        run(itertools.product((p0 - 1, p0, p0 + 1), (v0 - 1, v0, v0 + 1)), "refinement")
     return sorted(done.values(), key=lambda r: tuple(r["exponents"]))
 
 
@@ -149,43 +183,51 @@ def _exponents(text: str) -> list[int]:
 def _policy(text: str) -> str:
     """A ``--policies`` name (or an alias of it in the registry) as its registry name."""
     try:
+        return _policy_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _policy_name(text: str) -> str:
+    try:
         name = registry.canonical_name(text)
     except ValueError:
         name = None
     if name not in POLICIES:
-        raise argparse.ArgumentTypeError(f"--policies must be among {', '.join(POLICIES)}, "
-                                         f"got {text!r}")
+        raise ValueError(f"--policies must be among {', '.join(POLICIES)}, got {text!r}")
     return name
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policies", nargs="+", type=_policy, default=list(POLICIES),
-                        help=f"registry names, default: {' '.join(POLICIES)}")
+    from experiments import cli
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.kalman_tuning",
+                                     description=__doc__.splitlines()[0])
+    cli.add_list(parser, "--policies", list(POLICIES), convert=_policy_name,
+                 help="registry names (or aliases), comma-separated")
     parser.add_argument("--pose-exponents", type=_exponents, default=[0, 2, 4, 6],
                         help="log10 of s_pose, comma-separated (default 0,2,4,6)")
     parser.add_argument("--velocity-exponents", type=_exponents, default=[0, 2, 4, 6, 8],
                         help="log10 of s_vel, comma-separated (default 0,2,4,6,8)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[100, 101, 102, 103, 104],
-                        help="training seeds on the paper track (below 10000)")
+    cli.add_seeds(parser, "100-104", count_flag=None,
+                  help="training seeds on the paper track, below 10000 (default 100-104)")
     parser.add_argument("--no-refine", action="store_true")
-    parser.add_argument("--workers", type=int, default=1, help="only 1 is supported")
-    parser.add_argument("--out", type=Path, default=Path("/tmp/pkm-track/kalman_tuning"))
+    cli.add_out(parser, "results/user/kalman_tuning")
+    cli.add_progress(parser)
+    cli.add_execution(parser, workers=1)
     args = parser.parse_args(argv)
-    if args.workers != 1:
-        parser.error("--workers must be 1 (the search is small and runs sequentially)")
+    execution = cli.execution_options(parser, args)
     if any(s < 0 or s >= FIRST_EVALUATION_SEED for s in args.seeds):
         parser.error(f"--seeds must lie in [0, {FIRST_EVALUATION_SEED}): the leaderboard "
                      "evaluates from there")
-    if len(set(args.seeds)) != len(args.seeds):
-        parser.error("--seeds must be distinct")
-    if args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out} exists and is not a directory")
-    if args.out.resolve() == (Path.cwd() / "results").resolve():
+    cli.check_out_folder(parser, args.out, ("kalman_tuning.json", "kalman_tuning.md"))
+    if args.out.resolve() == (cli.REPO_ROOT / "results").resolve():
         parser.error("--out must not be results/ itself (committed results belong to the lead)")
+    cli.announce_compilation()
     tic = time.perf_counter()
     results = {name: search(name, args.pose_exponents, args.velocity_exponents, args.seeds,
-                            refine=not args.no_refine, log=sys.stderr)
+                            refine=not args.no_refine, log=sys.stderr, progress=args.progress,
+                            **execution)
                for name in args.policies}
     wall = time.perf_counter() - tic
     text = format_tables(results)
@@ -195,13 +237,17 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     md = (f"# Kalman process-covariance search\n\nProduced by `python -m "
           f"experiments.kalman_tuning` (paper track, seeds {args.seeds}).\n\n{text}\n")
-    with atomic_outputs(args.out / "kalman_tuning.json", args.out / "kalman_tuning.md") as (
-            tmp_json, tmp_md):
+    targets = (args.out / "kalman_tuning.json", args.out / "kalman_tuning.md")
+    with atomic_outputs(*targets) as (tmp_json, tmp_md):
         write_json_atomic(tmp_json, {"seeds": args.seeds, "wall_time_s": wall,
                                      "results": results, "meta": metadata()})
         tmp_md.write_text(md)
+    cli.report_outputs(targets)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # The importable module's main: workers then unpickle ``experiments.kalman_tuning``.
+    from experiments.kalman_tuning import main as _main
+
+    raise SystemExit(_main())

@@ -214,38 +214,52 @@ def build(agent_dir: Path, board: dict) -> tuple[dict, dict, list[str]]:
     return curves, reference_lines(board), legacy
 
 
-def write(curves: dict, lines: dict, out: Path, legacy: list[str] = ()) -> list[Path]:
+def write(curves: dict, lines: dict, out: Path, legacy: list[str] = (),
+          progress: bool = False) -> list[Path]:
     """Write ``<folder>.png``, ``learning_curves.png`` and ``learning_curves.json`` (with the
-    legacy runs left out) to ``out``."""
+    legacy runs left out) to ``out``; ``progress``: a bar over the figures on stderr."""
     import matplotlib.pyplot as plt
+
+    from experiments.evaluation import progress_bar
 
     names = [f"{name}.png" for name in curves] + [f"{COMBINED}.png", f"{COMBINED}.json"]
     targets = [out / n for n in names]
     with atomic_outputs(*targets) as temps:
-        figures = [(_figure({a: c}, lines, f"{a}: learning curve on the paper reference"), t)
+        figures = [(({a: c}, f"{a}: learning curve on the paper reference"), t)
                    for (a, c), t in zip(curves.items(), temps, strict=False)]
-        figures.append((_figure(curves, lines, "Learning curves on the paper reference"),
+        figures.append(((curves, "Learning curves on the paper reference"),
                         temps[len(curves)]))
-        for fig, tmp in figures:
-            try:
-                save_figure_atomic(fig, tmp, format="png", dpi=100)
-            finally:
-                plt.close(fig)
+        bar = progress_bar(len(figures), "figures", progress)
+        try:
+            for (shown, title), tmp in figures:
+                fig = _figure(shown, lines, title)
+                try:
+                    save_figure_atomic(fig, tmp, format="png", dpi=100)
+                finally:
+                    plt.close(fig)
+                bar.update(1)
+        finally:
+            bar.close()
         write_json_atomic(temps[-1], {"metric": RMSE, "curves": curves,
                                       "reference_lines": lines, "legacy_runs": list(legacy)})
     return targets
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+    from experiments import cli
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.learning_curves",
+                                     description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--agents", type=Path, default=Path("results/agents"),
-                        help="agent folder (default results/agents)")
-    parser.add_argument("--board", type=Path, default=Path("results/leaderboard.json"),
-                        help="leaderboard JSON for the reference lines")
-    parser.add_argument("--out", type=Path, default=Path("results/user/learning_curves"),
-                        help="output folder (default results/user/learning_curves)")
+    parser.add_argument("--agents", type=Path, default=cli.repo_path("results/agents"),
+                        help="agent folder (default <repository>/results/agents)")
+    parser.add_argument("--board", type=Path, default=cli.repo_path("results/leaderboard.json"),
+                        help="leaderboard JSON for the reference lines (default "
+                             "<repository>/results/leaderboard.json)")
+    cli.add_out(parser, "results/user/learning_curves")
+    cli.add_progress(parser)
     args = parser.parse_args(argv)
+    cli.check_out_folder(parser, args.out, [f"{COMBINED}.png", f"{COMBINED}.json"])
     import json
 
     try:
@@ -255,7 +269,7 @@ def main(argv=None) -> int:
         return 2
     try:
         curves, lines, legacy = build(args.agents, board)
-        paths = write(curves, lines, args.out, legacy)
+        paths = write(curves, lines, args.out, legacy, progress=args.progress)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -266,8 +280,9 @@ def main(argv=None) -> int:
     for label, y in lines.items():
         print(f"{label}: {y:.4f}")
     if legacy:
-        print(f"left out {len(legacy)} legacy run(s) without {RMSE}: {', '.join(legacy)}")
-    print("wrote " + ", ".join(str(p) for p in paths))
+        print(f"left out {len(legacy)} legacy run(s) without {RMSE}: {', '.join(legacy)}",
+              file=sys.stderr)
+    cli.report_outputs(paths)
     return 0
 
 

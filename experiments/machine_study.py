@@ -19,7 +19,6 @@ import argparse
 import math
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -140,28 +139,32 @@ def format_rows(jobs: list[StudyJob], records: dict[str, dict]) -> list[str]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=None,
-                        help="write the episode records to OUT/machine_study_runs (resumable)")
-    parser.add_argument("--no-progress", action="store_true")
-    campaign.add_backend_arguments(parser, workers=1)
+    from experiments import cli
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.machine_study",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=cli.int_at_least("--seed", 0), default=0,
+                        help="noise seed of the episodes")
+    cli.add_out(parser, None, help="write the episode records to OUT/machine_study_runs "
+                                   "(resumable)")
+    cli.add_progress(parser)
+    cli.add_execution(parser, workers=1)
     args = parser.parse_args(argv)
-    execution = campaign.backend_options(parser, args)
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out} exists and is not a directory")
+    execution = cli.execution_options(parser, args)
+    cli.check_out_folder(parser, args.out)
     jobs = build_jobs(args.seed)
     store = (campaign.MemoryStore() if args.out is None
              else campaign.JsonStore(args.out / "machine_study_runs"))
+    cli.announce_compilation()
     result = campaign.run_campaign(jobs, run_study_job, store, check_record,
-                                   progress=not args.no_progress, progress_label="episodes",
+                                   progress=args.progress, progress_label="episodes",
                                    **execution)
     if result.failures:
         print(campaign.CampaignFailed(result.failures), file=sys.stderr)
         return 1
     print("\n".join(format_rows(jobs, result.records)))
+    if args.out is not None:
+        cli.report_outputs([args.out / "machine_study_runs"])
     return 0
 
 

@@ -188,21 +188,14 @@ class RunDirStore(campaign.PathStore):
 
 # ----------------------------------------------------------------------------- arguments
 def parse_seeds(text: str) -> list[int]:
-    """``"0-9"``, ``"0,3,5"`` or ``"0-2,7"`` -> the seeds in order (``ValueError`` if bad)."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
-        if match is None:
-            raise ValueError(f"--seeds {text!r}: expected e.g. 0-9 or 0,3,5 (non-negative "
-                             f"integers), got {part!r}")
-        lo = int(match.group(1))
-        hi = int(match.group(2)) if match.group(2) is not None else lo
-        if hi < lo:
-            raise ValueError(f"--seeds {text!r}: range {part!r} runs backwards")
-        seeds += range(lo, hi + 1)
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"--seeds {text!r}: a seed is repeated")
-    return seeds
+    """``"0-9"``, ``"0,3,5"``, ``"0-2,7"`` or one seed ``"3"`` -> the seeds in order
+    (``ValueError`` if bad).  The command line takes lists only
+    (:func:`experiments.cli.parse_seeds`: one seed is ``3-3``)."""
+    from experiments.cli import parse_seeds as parse_list
+
+    if re.fullmatch(r"\s*\d+\s*", text):
+        return [int(text)]
+    return parse_list(text)
 
 
 def _point_name(overrides: tuple[tuple[str, Any], ...]) -> str:
@@ -278,39 +271,41 @@ def _scaled(final: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from experiments import cli
     from experiments.io import write_json_atomic
     from experiments.train import ALGOS, add_observation_arguments, observation_kwargs
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.sweep",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
     parser.add_argument("--env", default="PKMTrackRandomError-v0")
-    parser.add_argument("--seeds", default="0-2", help="e.g. 0-9 or 0,3,5 (default 0-2)")
+    cli.add_seeds(parser, "0-2", count_flag=None, help="training seeds, e.g. 0-9 or 0,3,5 "
+                                                        "(default 0-2)")
     parser.add_argument("--timesteps", type=int, default=None,
                         help="default: n_timesteps of the hyperparameter file")
     parser.add_argument("--grid", type=Path, default=None,
                         help="YAML: hyperparameter name -> list of values (Cartesian product)")
     parser.add_argument("--eval-freq", type=int, default=10_000)
     parser.add_argument("--eval-episodes", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=Path("sweeps"))
+    cli.add_out(parser, "sweeps", help="root of <algo>/<env>_<seed + 1>/ and sweep.json")
     parser.add_argument("--overwrite", action="store_true",
                         help="re-run existing runs made with other settings (moved aside to "
                              "<run>.invalid)")
-    parser.add_argument("--no-progress", action="store_true")
+    cli.add_progress(parser)
     add_observation_arguments(parser)
-    campaign.add_backend_arguments(parser, workers=1)
+    cli.add_execution(parser, workers=1)
     args = parser.parse_args(argv)
     env_kwargs = observation_kwargs(parser, args)
-    execution = campaign.backend_options(parser, args)
+    execution = cli.execution_options(parser, args)
     if args.timesteps is not None and args.timesteps < 1:
         parser.error(f"--timesteps must be >= 1, got {args.timesteps}")
     if args.eval_freq < 1:
         parser.error(f"--eval-freq must be >= 1, got {args.eval_freq}")
     if args.eval_episodes < 1:
         parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
-    if args.out.exists() and not args.out.is_dir():
-        parser.error(f"--out {args.out} exists and is not a directory")
+    cli.check_out_folder(parser, args.out, ["sweep.json"])
+    seeds = args.seeds
     try:
-        seeds = parse_seeds(args.seeds)
         grid = load_grid(args.grid, args.algo) if args.grid is not None else None
     except ValueError as exc:
         parser.error(str(exc))
@@ -335,8 +330,9 @@ def main(argv=None) -> int:
     if conflicts and not args.overwrite:
         parser.error("existing runs were made with other settings (use another --out or "
                      "--overwrite):\n" + "\n".join(conflicts))
+    cli.announce_compilation()
     result = campaign.run_campaign(jobs, run_training, store, check_run,
-                                   progress=not args.no_progress, progress_label="runs",
+                                   progress=args.progress, progress_label="runs",
                                    keep=run_metadata, **execution)
     done = [job for job in jobs if job.key in result.records]
     write_json_atomic(args.out / "sweep.json", summary(done, result.records))
@@ -344,6 +340,7 @@ def main(argv=None) -> int:
         final = row["final_eval"]
         print(f"{row['key']}: {row['timesteps']} steps, final return "
               f"{final['mean_return']:.1f}, scaled true RMSE {_scaled(final)}")
+    cli.report_outputs([*(store.path(job) for job in done), args.out / "sweep.json"])
     if result.failures:
         print(campaign.CampaignFailed(result.failures), file=sys.stderr)
         return 1

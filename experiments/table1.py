@@ -1,7 +1,7 @@
 """Table 1 of the paper (Exp. 1–4), reproduced on ``PKMTrack-v0`` and set beside the paper.
 
-``python -m experiments.table1`` runs every experiment over ``--seeds`` noise seeds (default
-20) on the ``paper`` reference with the paper's settings (section 5.1: rho = 1e-6,
+``python -m experiments.table1`` runs every experiment over ``--episodes`` noise seeds
+(default 20) on the ``paper`` reference with the paper's settings (section 5.1: rho = 1e-6,
 r = 1e-3, N = 10, Q_yw = I, Q_u = 1e-2 I, Q_du = 2.5e-5 I) and a torque limit high enough
 never to act, and prints the table with the paper's twelve RMSE values and the ratios, the
 true-output RMSE beside the value the paper's numbers imply for it, torques, saturation,
@@ -21,8 +21,8 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -31,7 +31,7 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
-from experiments import campaign
+from experiments import campaign, cli
 from experiments.containment import containment_episode, containment_fractions
 from experiments.evaluation import episode_metrics
 from experiments.io import atomic_outputs
@@ -159,20 +159,22 @@ def _check(job: Table1Job, metrics) -> None:
             raise ValueError(f"{job.key}: {key} must be 3 finite values, got {metrics.get(key)}")
 
 
-def run_table(seeds: int, workers: int = 1, names=tuple(EXPERIMENTS), progress: bool = True,
-              **execution) -> dict:
+def run_table(seeds: int | Sequence[int], workers: int = 1, names=tuple(EXPERIMENTS),
+              progress: bool = True, **execution) -> dict:
     """Run the experiments and return the per-experiment summary (the JSON's content).
 
-    The episodes are jobs of :mod:`experiments.campaign` (``execution``: its ``backend``,
-    ``address``, ``chunk_size`` … of :func:`experiments.campaign.run`); the numbers do not
-    depend on the backend or the worker count.
+    ``seeds``: the noise seeds, or their count ``n`` for seeds ``0 … n-1``.  The episodes are
+    jobs of :mod:`experiments.campaign` (``execution``: its ``backend``, ``address``,
+    ``chunk_size`` … of :func:`experiments.campaign.run`); the numbers do not depend on the
+    backend or the worker count.
     """
-    jobs = [Table1Job(name, seed) for name in names for seed in range(seeds)]
+    seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    jobs = [Table1Job(name, seed) for name in names for seed in seeds]
     result = campaign.run_campaign(jobs, _run, campaign.MemoryStore(), _check, workers=workers,
                                    progress=progress, progress_label="Table 1", **execution)
     result.raise_on_failure()
     return {name: summarize(name, [result.records[Table1Job(name, s).key]
-                                   for s in range(seeds)]) for name in names}
+                                   for s in seeds]) for name in names}
 
 
 def summarize(name: str, runs: list[dict]) -> dict:
@@ -327,35 +329,45 @@ def format_table(table: dict) -> str:
 
 
 def _parse(argv):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=20, help="noise seeds per experiment")
-    campaign.add_backend_arguments(parser, workers=1)
-    parser.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS),
-                        choices=list(EXPERIMENTS), metavar="NAME",
-                        help=f"rows to run (default all: {' '.join(EXPERIMENTS)})")
-    parser.add_argument("--out", type=Path, default=None,
-                        help="directory for table1.json and table1.md (default: print only)")
-    parser.add_argument("--no-progress", action="store_true")
+    parser = argparse.ArgumentParser(prog="python -m experiments.table1",
+                                     description=__doc__.splitlines()[0])
+    cli.add_episodes(parser, None, minimum=2,
+                     help="noise seeds 0 … N-1 per experiment (default 20; at least 2: a "
+                          "standard deviation needs two runs)")
+    cli.add_seeds(parser, None, help="the noise seeds instead, e.g. 0-19 or 0,3,5 "
+                                     "(at least two)")
+    cli.add_list(parser, "--experiments", list(EXPERIMENTS), choices=list(EXPERIMENTS),
+                 help="rows to run, comma-separated")
+    cli.add_out(parser, None, help="folder for table1.json and table1.md")
+    cli.add_progress(parser)
+    cli.add_execution(parser, workers=1)
     args = parser.parse_args(argv)
-    if args.seeds < 2:
-        parser.error("--seeds must be at least 2 (a standard deviation needs two runs)")
-    args.execution = campaign.backend_options(parser, args)
-    if len(set(args.experiments)) != len(args.experiments):
-        parser.error("--experiments must not repeat a name")
-    if args.out is not None:
-        if args.out.exists() and not args.out.is_dir():
-            parser.error(f"--out {args.out} exists and is not a directory")
-        for name in ("table1.json", "table1.md"):
-            if (args.out / name).is_dir():
-                parser.error(f"--out: {args.out / name} is a directory")
+    args.execution = cli.execution_options(parser, args)
+    if args.seeds is None:
+        args.seeds = list(range(20 if args.episodes is None else args.episodes))
+    elif args.episodes is not None:
+        parser.error("--seeds and --episodes exclude each other: give the seeds or their count")
+    elif len(args.seeds) < 2:
+        parser.error("--seeds must list at least 2 seeds (a standard deviation needs two runs)")
+    cli.check_out_folder(parser, args.out, ("table1.json", "table1.md"))
     return args
+
+
+def _seed_text(seeds: list[int]) -> str:
+    """``20 noise seeds`` for seeds 0 … 19 (the committed files' words), else with the list."""
+    if seeds == list(range(len(seeds))):
+        return f"{len(seeds)} noise seeds"
+    if seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{len(seeds)} noise seeds, {seeds[0]}-{seeds[-1]},"
+    return f"{len(seeds)} noise seeds, {','.join(map(str, seeds))},"
 
 
 def main(argv=None) -> int:
     args = _parse(argv)
     names = [n for n in EXPERIMENTS if n in args.experiments]  # the table's own order
+    cli.announce_compilation()
     tic = time.perf_counter()
-    table = run_table(args.seeds, names=names, progress=not args.no_progress, **args.execution)
+    table = run_table(args.seeds, names=names, progress=args.progress, **args.execution)
     wall = time.perf_counter() - tic
     text = format_table(table)
     needed = {"Exp.1", "Exp.2", "Exp.3", "Exp.4"}
@@ -365,13 +377,15 @@ def main(argv=None) -> int:
     print(text)
     print()
     print("\n".join(claim_lines + bands))
-    print(f"\n{len(names)} experiments x {args.seeds} seeds in {wall:.1f} s", file=sys.stderr)
+    seeds = args.seeds
+    print(f"\n{len(names)} experiments x {len(seeds)} seeds in {wall:.1f} s", file=sys.stderr)
     if args.out is None:
         return 0
     meta = {
         "settings": {**PAPER_SETTINGS, "Q_yw": 1.0, "Q_u": 1e-2, "Q_du": 2.5e-5,
                      "torque_limit": UNCONSTRAINED_TORQUE, "reference": "paper"},
-        "seeds": args.seeds,
+        # The count for seeds 0 … n-1 (the committed files' form), else the list.
+        "seeds": len(seeds) if seeds == list(range(len(seeds))) else seeds,
         "wall_time_s": wall,
         **metadata(),
     }
@@ -382,11 +396,14 @@ def main(argv=None) -> int:
         "meta": meta,
     }
     md = ("# Table 1 reproduced\n\nProduced by `python -m experiments.table1` "
-          f"({args.seeds} noise seeds per experiment).\n\n{text}\n\n## The paper's claims\n\n"
+          f"({_seed_text(seeds)} per experiment).\n\n{text}\n\n"
+          "## The paper's claims\n\n"
           + "\n".join(f"- {line}" for line in claim_lines + bands) + "\n")
-    with atomic_outputs(args.out / "table1.json", args.out / "table1.md") as (tmp_json, tmp_md):
+    targets = (args.out / "table1.json", args.out / "table1.md")
+    with atomic_outputs(*targets) as (tmp_json, tmp_md):
         tmp_json.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
         tmp_md.write_text(md)
+    cli.report_outputs(targets)
     return 0
 
 

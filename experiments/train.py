@@ -281,7 +281,9 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
 
 def default_out() -> Path:
     """A fresh folder for a new run: ``results/runs/<UTC time>`` (never a committed agent)."""
-    return Path("results/runs") / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+    from experiments.cli import repo_path
+
+    return repo_path("results/runs") / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
 
 
 def _positive_int(value, name: str) -> int:
@@ -479,7 +481,10 @@ def observation_kwargs(parser: argparse.ArgumentParser, args) -> dict | None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from experiments import cli
+
+    parser = argparse.ArgumentParser(prog="python -m experiments.train",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
     parser.add_argument("--env", default=DEFAULT_ENV)
     parser.add_argument("--seed", type=int_at_least("--seed", 0), default=0)
@@ -487,12 +492,12 @@ def main(argv=None) -> int:
                         help="default: n_timesteps of the hyperparameter file")
     parser.add_argument("--out", type=Path, default=None,
                         help="root of <algo>/<env>_<seed+1> (default: a fresh "
-                             "results/runs/<time>)")
+                             "<repository>/results/runs/<time>)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing <out>/<algo>/<env>_<seed+1>")
     parser.add_argument("--eval-freq", type=int_at_least("--eval-freq", 1), default=10_000)
     parser.add_argument("--eval-episodes", type=int_at_least("--eval-episodes", 1), default=2)
-    parser.add_argument("--no-progress", action="store_true")
+    cli.add_progress(parser)
     add_observation_arguments(parser)
     args = parser.parse_args(argv)
     out = default_out() if args.out is None else args.out
@@ -503,11 +508,12 @@ def main(argv=None) -> int:
     except ValueError as exc:
         parser.error(str(exc))
     run_dir = train(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
-                    args.eval_episodes, not args.no_progress, env_kwargs=env_kwargs,
+                    args.eval_episodes, args.progress, env_kwargs=env_kwargs,
                     overwrite=args.overwrite, framework=args.framework)
     meta = json.loads((run_dir / "metadata.json").read_text())
     print(f"{run_dir}: {meta['timesteps']} steps in {meta['wall_time_s']:.0f} s, "
           f"final return {meta['final_eval']['mean_return']:.1f}")
+    cli.report_outputs([run_dir])
     return 0
 
 

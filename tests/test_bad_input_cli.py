@@ -651,8 +651,10 @@ def test_an_existing_run_is_never_replaced_without_overwrite(tmp_path, monkeypat
 
 
 def test_default_out_is_a_fresh_folder_outside_the_committed_agents():
+    from experiments.cli import REPO_ROOT
+
     first, second = train_mod.default_out(), train_mod.default_out()
-    assert first.parts[:2] == ("results", "runs") and first != second
+    assert first.relative_to(REPO_ROOT).parts[:2] == ("results", "runs") and first != second
     assert "agents" not in first.parts
 
 

@@ -340,7 +340,7 @@ def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
     store = sweep.RunDirStore(tmp_path)
     store.save(job, {"key": job.key, "files": files})
     with pytest.raises(SystemExit):
-        sweep.main([*SWEEP_ARGS, "--seeds", "0", "--timesteps", "300", "--out", str(tmp_path),
+        sweep.main([*SWEEP_ARGS, "--seeds", "0-0", "--timesteps", "300", "--out", str(tmp_path),
                     "--env", "PKMTrack-v0"])
     assert json.loads((tmp_path / "sac/PKMTrack-v0_1/metadata.json").read_text()) == meta
 

@@ -40,7 +40,8 @@ def test_search_refines_around_the_best_point(monkeypatch):
 
 def test_cli_validates_before_any_work(tmp_path, monkeypatch):
     monkeypatch.setattr(kalman_tuning, "search", lambda *a, **k: pytest.fail("ran"))
-    for argv in (["--seeds", "20000"], ["--seeds", "100", "100"], ["--workers", "2"],
+    for argv in (["--seeds", "20000-20000"], ["--seeds", "100,100"], ["--seeds", "100", "101"],
+                 ["--seeds", "100"], ["--workers", "0"],
                  ["--pose-exponents", "a,b"], ["--velocity-exponents", ""],
                  ["--policies", "zero"], ["--policies", "mpc-incremental-kalman-point"]):
         with pytest.raises(SystemExit):
@@ -51,8 +52,8 @@ def test_cli_validates_before_any_work(tmp_path, monkeypatch):
 def test_cli_runs_a_tiny_search_and_writes_both_files(tmp_path, capsys):
     out = tmp_path / "tuning"
     assert kalman_tuning.main(["--policies", "computed-torque", "--pose-exponents", "0",
-                               "--velocity-exponents", "0,3", "--seeds", "100",
-                               "--no-refine", "--out", str(out)]) == 0
+                               "--velocity-exponents", "0,3", "--seeds", "100-100",
+                               "--no-refine", "--out", str(out), "--no-progress"]) == 0
     data = json.loads((out / "kalman_tuning.json").read_text())
     rows = data["results"]["computed-torque"]
     assert [r["exponents"] for r in rows] == [[0, 0], [0, 3]]
@@ -61,6 +62,18 @@ def test_cli_runs_a_tiny_search_and_writes_both_files(tmp_path, capsys):
     assert "| 1e0 |" in md and "Best:" in md
     assert not list(out.glob("*.tmp"))
     assert "computed-torque" in capsys.readouterr().out
+
+
+def test_the_search_runs_on_several_workers_with_the_same_rows(tmp_path):
+    """--workers accepted only 1; the grid points are campaign jobs now."""
+    argv = ["--policies", "computed-torque", "--pose-exponents", "0", "--velocity-exponents",
+            "0,3", "--seeds", "100-100", "--no-refine", "--no-progress"]
+    rows = []
+    for workers in ("1", "2"):
+        out = tmp_path / workers
+        assert kalman_tuning.main([*argv, "--workers", workers, "--out", str(out)]) == 0
+        rows.append(json.loads((out / "kalman_tuning.json").read_text())["results"])
+    assert rows[0] == rows[1]
 
 
 def test_the_tuned_mpc_is_the_positional_kalman_mpc_with_the_given_inflation():

@@ -5,6 +5,7 @@ input and damaged records: tests/test_bad_input_cli.py)."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import time
 from pathlib import Path
@@ -456,24 +457,38 @@ def user_module(tmp_path, monkeypatch):
     return name, path
 
 
+def _episodes_run(err: str) -> int:
+    """The count of episodes a board ran, from the line every board prints on stderr."""
+    match = re.search(r"(\d+) episode\(s\) run, (\d+) read back", err)
+    assert match, err
+    return int(match.group(1))
+
+
 def test_policy_board_holds_the_user_and_the_committed_reference(
-        user_module, board_dir, agents_dir, tmp_path, monkeypatch, counting):
+        user_module, board_dir, agents_dir, tmp_path, monkeypatch, capsys):
     """Issue 10 §5: only the user's entry runs, beside the committed reference row; the
-    default output is results/user/<name>/ (relative to the working directory); the
-    committed board is not touched."""
+    default output is results/user/<name>/ of the repository (issue 18: not of the working
+    directory); the committed board is not touched."""
+    from experiments import cli
+
     name, _ = user_module
     committed = {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()}
-    work = tmp_path / "cwd"
+    root, work = tmp_path / "repo", tmp_path / "cwd"
+    (root / "results").mkdir(parents=True)
+    shutil.copy(board_dir / "leaderboard.json", root / "results" / "leaderboard.json")
     work.mkdir()
+    monkeypatch.setattr(cli, "REPO_ROOT", root)  # the defaults' root, not the working dir
     monkeypatch.chdir(work)
     spec = f"{name}:make"
     assert leaderboard.main(["--policy", spec, "--agents", str(agents_dir), "--tracks", "paper",
-                             "--episodes", "1", "--no-progress",
-                             "--committed", str(board_dir / "leaderboard.json")]) == 0
-    out = work / "results" / "user" / f"{name}-make"
+                             "--episodes", "1", "--no-progress"]) == 0
+    out = root / "results" / "user" / f"{name}-make"
+    printed = capsys.readouterr()
+    assert f"wrote {out / 'leaderboard.json'}" in printed.out
+    assert _episodes_run(printed.err) == 1 and not list(work.iterdir())
     board = json.loads((out / "leaderboard.json").read_text())
     assert list(board["tracks"]["paper"]) == [f"user:{spec}"]
-    assert {k.split("/")[0] for k in counting.ran} == {f"user:{spec}"}
+    assert {k.split("/")[0] for k in board["episodes"]["paper"]} == {f"user:{spec}"}
     reference = json.loads((board_dir / "leaderboard.json").read_text())["tracks"]["paper"][
         REFERENCE]
     assert board["reference"] == {"paper": {REFERENCE: reference}}
@@ -495,16 +510,19 @@ def test_policy_board_never_goes_onto_the_committed_board(user_module, board_dir
 
 
 def test_policy_cache_follows_the_source_and_the_kwargs(user_module, agents_dir, tmp_path,
-                                                        counting):
+                                                        capsys):
     name, path = user_module
     out = tmp_path / "user"
 
     def run(*extra):
-        counting.ran.clear()
+        capsys.readouterr()
         assert leaderboard.main(["--policy", f"{name}:make", "--out", str(out), "--agents",
                                  str(agents_dir), "--tracks", "paper", "--episodes", "2",
                                  "--no-progress", *extra]) == 0
-        return len(counting.ran)
+        err = capsys.readouterr().err
+        ran = _episodes_run(err)
+        assert ("reusing 2 cached record(s)" in err) == (ran == 0)  # said loudly
+        return ran
 
     assert run() == 2
     assert run() == 0  # cached

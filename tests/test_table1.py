@@ -209,8 +209,8 @@ MAIN_ROWS = ["Exp.1", "Exp.2", "Exp.3", "Exp.4", "Exp.3p", "Exp.4p"]
 def test_main_writes_json_and_markdown(tmp_path, capsys, small_table):
     out = tmp_path / "out"
     tic = time.perf_counter()
-    assert table1.main(["--seeds", "2", "--workers", "1", "--out", str(out),
-                        "--no-progress", "--experiments", *MAIN_ROWS]) == 0
+    assert table1.main(["--episodes", "2", "--workers", "1", "--out", str(out),
+                        "--no-progress", "--experiments", ",".join(MAIN_ROWS)]) == 0
     wall = time.perf_counter() - tic
     printed = capsys.readouterr().out
     with capsys.disabled():
@@ -241,14 +241,15 @@ def test_main_writes_json_and_markdown(tmp_path, capsys, small_table):
 
 def test_main_without_out_prints_the_table_and_writes_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    assert table1.main(["--seeds", "2", "--experiments", "Exp.1", "--no-progress"]) == 0
+    assert table1.main(["--episodes", "2", "--experiments", "Exp.1", "--no-progress"]) == 0
     assert "| Exp.1 | positional | point |" in capsys.readouterr().out
     assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("argv", [
-    ["--seeds", "1"], ["--seeds", "-3"], ["--workers", "0"], ["--experiments", "Exp.9"],
-    ["--experiments", "Exp.1", "Exp.1"], ["--seeds", "two"],
+    ["--episodes", "1"], ["--episodes", "-3"], ["--workers", "0"], ["--experiments", "Exp.9"],
+    ["--experiments", "Exp.1,Exp.1"], ["--experiments", "Exp.1", "Exp.2"], ["--seeds", "two"],
+    ["--seeds", "20"], ["--seeds", "3-3"], ["--seeds", "0-3", "--episodes", "4"],
 ])
 def test_main_validates_arguments_before_any_work(argv, tmp_path, monkeypatch):
     monkeypatch.setattr(table1, "run_table", lambda *a, **k: pytest.fail("work started"))

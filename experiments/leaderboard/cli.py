@@ -4,7 +4,6 @@ the jobs, run them, and write or check the board."""
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import re
@@ -13,9 +12,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import gymnasium as gym
-
-from experiments import campaign
+from experiments import campaign, cli
 from experiments.cli import int_at_least
 from experiments.leaderboard import records as episode_records
 from experiments.leaderboard.check import run_check
@@ -32,13 +29,16 @@ from experiments.leaderboard.entries import (
     discover_agents,
     find_entry,
     is_builtin,
-    load_user_policy,
+    user_digest,
 )
 from experiments.leaderboard.jobs import build_jobs
 from experiments.leaderboard.records import EpisodeJob
 from experiments.leaderboard.report import write_board
 from experiments.leaderboard.summary import add_scores, assemble, score_anchors_of
 from experiments.provenance import metadata
+
+#: The files of a board in ``--out``.
+BOARD_FILES = ("leaderboard.json", "leaderboard.md", "leaderboard.png")
 
 DESCRIPTION = "The PKMTrack leaderboard: python -m experiments.leaderboard."
 EPILOG = """\
@@ -73,6 +73,8 @@ class Settings:
     fresh: bool
     progress: bool
     execution: dict = field(default_factory=dict)  # experiments.campaign.run options
+    episode_timeout: float | None = None  # --episode-timeout (None: the default)
+    policy_sources: dict = field(default_factory=dict)  # --policy -> files of its digest
 
     @property
     def runs_dir(self) -> Path:
@@ -95,17 +97,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.leaderboard",
                                      description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=None,
-                        help="output folder (default: results/user/leaderboard; with --policy: "
-                             "results/user/<name>; with --check: results, the committed "
-                             "board; --out results regenerates the committed board)")
-    parser.add_argument("--agents", type=Path, default=Path("results/agents"))
-    parser.add_argument("--tracks", default=",".join(TRACKS), help="comma-separated")
-    parser.add_argument("--entries", default=None,
-                        help="comma-separated built-in (or old built-in) or agent names "
-                             "(default: all; with --policy: none)")
-    parser.add_argument("--episodes", type=int_at_least("--episodes"), default=EPISODES,
-                        help="per track and seed")
+    parser.add_argument("--out", type=Path, default=None, metavar="DIR",
+                        help="output folder (default: <repository>/results/user/leaderboard; "
+                             "with --policy: <repository>/results/user/<name>; with --check: "
+                             "<repository>/results, the committed board; --out results "
+                             "regenerates the committed board)")
+    parser.add_argument("--agents", type=Path, default=cli.repo_path("results/agents"),
+                        help="agent folder (default <repository>/results/agents)")
+    cli.add_tracks(parser, default=list(TRACKS), choices=list(TRACKS))
+    cli.add_entries(parser, None, help="comma-separated built-in (or old built-in) or agent "
+                                       "names (default: all; with --policy: none)")
+    cli.add_episodes(parser, EPISODES, help=f"per track and entry, from the track's first "
+                                            f"evaluation seed (default {EPISODES})")
+    cli.add_removed(parser, "--seeds", "the board's evaluation seeds are fixed per track; "
+                                       "give their count with --episodes N")
     parser.add_argument("--policy", action="append", default=[],
                         help="package.module:factory (called as factory(env, **kwargs)) or a "
                              "path to an SB3 model file or training run; may be repeated")
@@ -113,40 +118,49 @@ def build_parser() -> argparse.ArgumentParser:
                         help="JSON object of keyword arguments for the --policy factories")
     parser.add_argument("--fresh", action="store_true",
                         help="re-run the --policy episodes even if cached records exist")
-    parser.add_argument("--committed", type=Path, default=Path("results/leaderboard.json"),
-                        help=f"committed board whose {REFERENCE} row a --policy board shows")
+    parser.add_argument("--episode-timeout", type=_seconds, default=None, metavar="S",
+                        help="seconds an episode of a --policy may take before its worker is "
+                             f"killed and the episode reported failed (default "
+                             f"{episode_records_timeout():g})")
+    parser.add_argument("--committed", type=Path,
+                        default=cli.repo_path("results/leaderboard.json"),
+                        help=f"committed board whose {REFERENCE} row a --policy board shows "
+                             "(default <repository>/results/leaderboard.json)")
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
     parser.add_argument("--check-episodes", type=int_at_least("--check-episodes"), default=1)
     parser.add_argument("--rtol", type=_tolerance, default=1e-7)
-    parser.add_argument("--no-progress", action="store_true")
-    campaign.add_backend_arguments(parser, workers=1)
+    cli.add_progress(parser)
+    cli.add_execution(parser, workers=1)
     return parser
 
 
-def _names(text: str) -> list[str]:
-    return [name for name in text.split(",") if name]
+def episode_records_timeout() -> float:
+    from experiments.leaderboard.records import EPISODE_TIMEOUT_S
+
+    return EPISODE_TIMEOUT_S
 
 
-def _tracks(parser, text: str) -> list[str]:
-    tracks = _names(text)
-    if not tracks:
-        parser.error("--tracks is empty")
-    for t in tracks:
-        if t not in TRACKS:
-            parser.error(f"unknown track {t!r}; choose from {', '.join(TRACKS)}")
-    if len(set(tracks)) != len(tracks):
-        parser.error(f"--tracks names a track twice: {text!r}")
-    return tracks
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--episode-timeout must be a number of seconds, "
+                                         f"got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"--episode-timeout must be finite and > 0, got "
+                                         f"{text}")
+    return value
 
 
 def _default_out(args) -> Path:
-    """A default run never replaces the committed board in results/."""
+    """A default run never replaces the committed board in results/; defaults are the
+    repository's folders, wherever the command is run from."""
     if args.check:
-        return Path("results")
+        return cli.repo_path("results")
     if args.policy:
-        return Path("results/user") / _user_name(args.policy)
-    return Path("results/user/leaderboard")
+        return cli.repo_path("results/user") / _user_name(args.policy)
+    return cli.repo_path("results/user/leaderboard")
 
 
 def _user_name(specs: list[str]) -> str:
@@ -160,32 +174,15 @@ def _entries(parser, args, agents: dict) -> list[str]:
     """``--entries`` as canonical names (an old name of a built-in entry is its alias)."""
     if args.entries is None:
         return [] if args.policy else list(BUILTIN) + list(agents)
-    entries = _names(args.entries)
-    if not entries and not args.policy:
-        parser.error("--entries is empty")
+    entries = list(args.entries)
     for e in entries:
         if not is_builtin(e) and e not in agents:
             parser.error(f"unknown entry {e!r}; known: {', '.join([*BUILTIN, *agents])} (or "
                          "an old name of a built-in entry, docs/leaderboard.md)")
     entries = [canonical(e) for e in entries]
     if len(set(entries)) != len(entries):
-        parser.error(f"--entries names an entry twice: {args.entries!r}")
+        parser.error(f"--entries names an entry twice: {','.join(args.entries)!r}")
     return entries
-
-
-def _validate_policy_spec(parser, spec: str) -> None:
-    """``--policy`` must be an existing model path or an importable ``module:callable``."""
-    if Path(spec).exists():
-        return
-    module_name, sep, attr = spec.partition(":")
-    if not sep or not module_name or not attr:
-        parser.error(f"--policy {spec!r}: expected package.module:factory or a model path")
-    try:
-        factory = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as exc:
-        parser.error(f"--policy {spec!r}: cannot import it ({exc})")
-    if not callable(factory):
-        parser.error(f"--policy {spec!r}: {attr} is not callable")
 
 
 def _policy_options(parser, text: str) -> str:
@@ -199,6 +196,36 @@ def _policy_options(parser, text: str) -> str:
     return json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
 
 
+def _probe_policies(parser, specs: list[str], options: str, track: str,
+                    timeout: float, execution: dict) -> dict[str, list[str]]:
+    """Import, build and step every ``--policy`` once in a worker process (user code never
+    runs in the driver), within ``timeout`` seconds each: ``parser.error`` for a spec that
+    cannot be imported, ``ValueError`` for a policy that cannot be built; returns the files
+    each policy's records depend on (its digest's sources)."""
+    import functools
+
+    from experiments.leaderboard.entries import ProbeJob, probe_user_policy
+    from experiments.leaderboard.records import _init_worker
+
+    run_options = {k: v for k, v in execution.items() if k in ("backend", "address")}
+    if run_options.get("backend") == "ray":
+        run_options["workers"] = 1
+    sources = {}
+    jobs = [ProbeJob(spec, options, track) for spec in specs]
+    for job, outcome in campaign.run(jobs, probe_user_policy, isolate=True, timeout=timeout,
+                                     max_retries=0, setup=functools.partial(
+                                         _init_worker, list(sys.path)), **run_options):
+        if isinstance(outcome, campaign.JobError):
+            raise ValueError(f"--policy {job.spec!r}: building and stepping it once in a "
+                             f"worker failed: {outcome.error}")
+        if "usage" in outcome:
+            parser.error(outcome["usage"])
+        if "error" in outcome:
+            raise ValueError(outcome["error"])
+        sources[job.spec] = outcome["sources"]
+    return sources
+
+
 def parse(argv=None) -> Settings:
     """Parse and validate every argument, before any work or any file is touched
     (``SystemExit`` 2 naming the bad argument; ``ValueError`` for a ``--policy`` that
@@ -206,35 +233,38 @@ def parse(argv=None) -> Settings:
     parser = build_parser()
     args = parser.parse_args(argv)
     execution = campaign.backend_options(parser, args)
-    tracks = _tracks(parser, args.tracks)
+    tracks = list(args.tracks)
     args.out = args.out if args.out is not None else _default_out(args)
     for name in ("out", "agents"):
         path = getattr(args, name)
         if path.exists() and not path.is_dir():
             parser.error(f"--{name} {path} exists and is not a directory")
+    if not args.check:
+        cli.check_out_folder(parser, args.out, BOARD_FILES)
     agents = discover_agents(args.agents)
     # Read every agent's metadata now: runs of one folder that disagree fail here.
     agent_info = {name: agent_summary(name, runs) for name, runs in agents.items()}
     entries = _entries(parser, args, agents)
-    for spec in args.policy:
-        _validate_policy_spec(parser, spec)
+    if not entries and not args.policy:
+        parser.error("--entries is empty")
     options = _policy_options(parser, args.policy_kwargs)
     if args.policy and not args.check and (
             args.out.resolve() == args.committed.resolve().parent):
         parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
                      "--policy board is written elsewhere (default results/user/<name>)")
-    # A --policy that cannot be loaded fails here (ValueError), not once per job in workers.
-    for spec in args.policy:
-        env_id, env_kwargs, _ = TRACKS[tracks[0]]
-        with gym.make(env_id, **env_kwargs) as env:
-            load_user_policy(spec, env, json.loads(options) if options else None)
+    if args.episode_timeout is not None and not args.policy:
+        parser.error("--episode-timeout applies to --policy episodes only")
+    timeout = args.episode_timeout or episode_records_timeout()
+    # A --policy that cannot be loaded fails here, not once per job in workers.
+    sources = _probe_policies(parser, args.policy, options, tracks[0], timeout, execution)
     return Settings(out=args.out, agent_dir=args.agents, tracks=tracks, entries=entries,
                     entries_given=args.entries is not None, agents=agents,
                     agent_info=agent_info,
                     policies=list(args.policy), options=options, episodes=args.episodes,
                     committed=args.committed, check=args.check,
                     check_episodes=args.check_episodes, rtol=args.rtol, fresh=args.fresh,
-                    progress=not args.no_progress, execution=execution)
+                    progress=args.progress, execution=execution,
+                    episode_timeout=args.episode_timeout, policy_sources=sources)
 
 
 # ----------------------------------------------------------------------------- run
@@ -242,14 +272,25 @@ def _run(settings: Settings, jobs: list[EpisodeJob]) -> dict[str, dict] | None:
     """Every job's record (resumed from ``<out>/leaderboard_runs`` where valid), or None
     after reporting the jobs that failed."""
     if settings.fresh:
-        episode_records.forget_user_records(jobs, settings.runs_dir)
+        deleted = episode_records.forget_user_records(jobs, settings.runs_dir)
+        print(f"--fresh: deleted {deleted} cached record(s) of the --policy episodes",
+              file=sys.stderr)
+    elif settings.policies:
+        store = campaign.JsonStore(settings.runs_dir)
+        cached = sum(store.path(j).is_file() for j in jobs if j.entry.startswith(USER))
+        if cached:
+            print(f"reusing {cached} cached record(s) of the --policy episodes from "
+                  f"{settings.runs_dir.resolve()} (keyed by the digest of the policy's files "
+                  "and kwargs); --fresh re-runs them", file=sys.stderr)
     for run in episode_records.forget_retrained_agents(jobs, settings.runs_dir,
                                                        settings.agent_dir):
         print(f"{run}: the run changed since its records were made; evaluating it again",
               file=sys.stderr)
     try:
         return episode_records.run_jobs(jobs, settings.runs_dir, settings.agent_dir,
-                                        progress=settings.progress, **settings.execution)
+                                        progress=settings.progress,
+                                        episode_timeout=settings.episode_timeout,
+                                        **settings.execution)
     except campaign.CampaignFailed as exc:
         print(exc, file=sys.stderr)
         return None
@@ -335,12 +376,21 @@ def main(argv=None) -> int:
                          families=families(settings),
                          check_episodes=settings.check_episodes, rtol=settings.rtol,
                          progress=settings.progress, **settings.execution)
+    users = [(spec, settings.options,
+              user_digest(spec, settings.options, settings.policy_sources.get(spec)))
+             for spec in settings.policies]
     jobs = build_jobs(settings.entries, settings.tracks, settings.episodes, settings.agents,
-                      [(spec, settings.options) for spec in settings.policies])
+                      users)
+    if settings.policies and not settings.committed.is_file():
+        print(f"no committed board at {settings.committed}: the --policy board has no "
+              "reference row (--committed names it)", file=sys.stderr)
+    cli.announce_compilation()
     tic = time.perf_counter()
     records = _run(settings, jobs)
     if records is None:
         return 1
     board = _board(settings, jobs, records, time.perf_counter() - tic)
     print(write_board(board, settings.out))
+    cli.report_outputs(settings.out / name for name in BOARD_FILES
+                       if (settings.out / name).is_file())
     return 0

@@ -212,16 +212,55 @@ def agent_digest(run_dir: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- user policy
+#: Packages whose modules are never a user policy's sources: this project's own.
+PROJECT_PACKAGES = ("pkm_env", "controllers", "experiments")
+
+
+def _library_roots() -> list[Path]:
+    """Folders of installed and standard-library code (site-packages, the stdlib)."""
+    import site
+    import sysconfig
+
+    roots = {sysconfig.get_paths()[k] for k in ("stdlib", "platstdlib", "purelib", "platlib")}
+    roots.update(site.getsitepackages() if hasattr(site, "getsitepackages") else [])
+    roots.add(site.getusersitepackages() if hasattr(site, "getusersitepackages") else "")
+    return [Path(r).resolve() for r in roots if r]
+
+
+def user_modules(modules=None) -> list[Path]:
+    """The source files of the imported modules that are the user's: outside the standard
+    library, site-packages and this project's packages (``modules``: default
+    ``sys.modules``).  In a fresh worker that imported a ``--policy`` factory and built the
+    policy, these are the files it depends on (its helper modules too)."""
+    roots = _library_roots()
+    project = [Path(__file__).resolve().parents[2] / name for name in PROJECT_PACKAGES]
+    found = set()
+    for module in list((sys.modules if modules is None else modules).values()):
+        file = getattr(module, "__file__", None)
+        if not file or not str(file).endswith(".py"):
+            continue
+        path = Path(file).resolve()
+        if "site-packages" in path.parts or "dist-packages" in path.parts:
+            continue
+        if any(path.is_relative_to(r) for r in roots + project):
+            continue
+        if path.is_file():
+            found.add(path)
+    return sorted(found)
+
+
 def _user_source_files(spec: str) -> list[Path]:
-    """The files a user policy's cache depends on: the factory's source file, or the model
-    file / the files of a run directory."""
+    """The files a user policy's cache depends on: every file of a run directory, the model
+    file, or the factory's source file and the user modules its module imports (for the
+    complete set, imported in a worker: :func:`probe_user_policy`)."""
     path = Path(spec)
     if path.is_dir():
-        return sorted(p for p in path.iterdir() if p.is_file())
+        return sorted(p for p in path.rglob("*") if p.is_file())
     if path.exists():
         return [path]
     module_name, _, attr = spec.partition(":")
-    factory = getattr(importlib.import_module(module_name), attr)
+    module = importlib.import_module(module_name)
+    factory = getattr(module, attr)
     try:
         source = inspect.getsourcefile(inspect.unwrap(factory))
     except TypeError:  # not a function or class (e.g. a functools.partial)
@@ -229,18 +268,83 @@ def _user_source_files(spec: str) -> list[Path]:
     source = source or getattr(sys.modules[module_name], "__file__", None)
     if source is None:
         raise ValueError(f"--policy {spec!r}: cannot find the source file of {attr}")
-    return [Path(source)]
+    # The user modules the factory's module refers to (its helpers), one level deep.
+    referenced = {}
+    for value in vars(module).values():
+        name = value.__name__ if inspect.ismodule(value) else getattr(value, "__module__", None)
+        if isinstance(name, str) and name in sys.modules:
+            referenced[name] = sys.modules[name]
+    return sorted({Path(source).resolve(), *user_modules(referenced)})
 
 
-def user_digest(spec: str, options: str = "") -> str:
-    """12 hex digits of SHA-256 over the user policy's source file(s), the spec and its
-    keyword arguments: the cache key of its records."""
+def user_digest(spec: str, options: str = "", sources: list | None = None) -> str:
+    """12 hex digits of SHA-256 over the user policy's source file(s) (``sources``, default
+    :func:`_user_source_files`), the spec and its keyword arguments: the cache key of its
+    records.  For a run directory the files' paths inside it count too."""
     h = hashlib.sha256()
     h.update(spec.encode())
     h.update(b"\0" + options.encode())
-    for path in _user_source_files(spec):
-        h.update(b"\0" + path.name.encode() + b"\0" + path.read_bytes())
+    paths = [Path(p) for p in (_user_source_files(spec) if sources is None else sources)]
+    base = Path(spec) if Path(spec).is_dir() else None
+    for path in paths:
+        name = path.relative_to(base).as_posix() if base is not None and path.is_relative_to(
+            base) else path.name
+        h.update(b"\0" + name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:12]
+
+
+class ProbeJob:
+    """Load a ``--policy`` once, in a worker (:func:`probe_user_policy`)."""
+
+    def __init__(self, spec: str, options: str, track: str):
+        self.spec, self.options, self.track = spec, options, track
+
+    @property
+    def key(self) -> str:
+        return f"probe/{self.spec}"
+
+
+def probe_user_policy(job: ProbeJob) -> dict:
+    """Import and build a ``--policy`` (in a worker: user code never runs in the driver) and
+    step it once; returns ``{"usage": message}`` for a spec that cannot be imported,
+    ``{"error": message}`` for a policy that cannot be built or stepped, else ``{"sources":
+    [the files its records depend on]}``."""
+    import gymnasium as gym
+
+    import pkm_env  # noqa: F401  (registers the environments)
+
+    spec = job.spec
+    if not Path(spec).exists():
+        module_name, sep, attr = spec.partition(":")
+        if not sep or not module_name or not attr:
+            return {"usage": f"--policy {spec!r}: expected package.module:factory or a "
+                             "model path"}
+        try:
+            factory = getattr(importlib.import_module(module_name), attr)
+        except (ImportError, AttributeError) as exc:
+            return {"usage": f"--policy {spec!r}: cannot import it ({exc})"}
+        if not callable(factory):
+            return {"usage": f"--policy {spec!r}: {attr} is not callable"}
+    env_id, env_kwargs, seed = TRACKS[job.track]
+    with gym.make(env_id, **env_kwargs) as env:
+        try:
+            policy = load_user_policy(spec, env, json.loads(job.options) if job.options
+                                      else None)
+            obs, _ = env.reset(seed=seed)
+            import numpy as np
+
+            out = policy.predict(obs, state=None, episode_start=np.array([True]),
+                                 deterministic=True)
+        except ValueError as exc:
+            return {"error": str(exc)}
+        if not (isinstance(out, tuple) and len(out) == 2):
+            return {"error": f"--policy {spec!r}: predict must return (action, state) like "
+                             f"stable-baselines3, got {type(out).__name__}"}
+    if Path(spec).exists():
+        sources = _user_source_files(spec)
+    else:
+        sources = sorted({*_user_source_files(spec), *user_modules()})
+    return {"sources": [str(p) for p in sources]}
 
 
 def load_user_policy(spec: str, env, kwargs: dict | None = None):

@@ -14,9 +14,12 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int,
     """Every episode to run, track by track: ``episodes`` seeds from the track's first
     evaluation seed for each entry (built-in entries under their canonical names; each run of
     an agent in ``agents``, :func:`~experiments.leaderboard.entries.discover_agents`) and
-    each user policy.  ``users`` are ``(spec, kwargs as canonical JSON)`` pairs."""
+    each user policy.  ``users`` are ``(spec, kwargs as canonical JSON)`` pairs, or
+    ``(spec, kwargs, digest)`` with the digest made already (from the files a worker found
+    the policy to depend on: :func:`~experiments.leaderboard.entries.probe_user_policy`)."""
     jobs = []
-    users = [(spec, options, user_digest(spec, options)) for spec, options in users]
+    users = [(user[0], user[1], user[2] if len(user) > 2 else user_digest(user[0], user[1]))
+             for user in users]
     for track in tracks:
         seed0 = TRACKS[track][2]
         seeds = range(seed0, seed0 + episodes)

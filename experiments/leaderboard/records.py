@@ -29,6 +29,10 @@ from experiments.leaderboard.entries import (
 )
 from experiments.threads import one_thread_default
 
+#: Seconds an episode of a user's ``--policy`` may take (``--episode-timeout``): an MPC
+#: episode takes ~0.3 s, a learned agent ~1 s; a first compilation in a worker ~20-60 s.
+EPISODE_TIMEOUT_S = 300.0
+
 
 @dataclass(frozen=True)
 class EpisodeJob:
@@ -239,21 +243,28 @@ def _init_worker(paths: list[str]) -> None:
 
 def run_jobs(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: Path, workers: int | None = 1,
              progress: bool = True, *, validate: Callable | None = None,
-             **options) -> dict[str, dict]:
+             episode_timeout: float | None = None, **options) -> dict[str, dict]:
     """Run the jobs without a valid record under ``runs_dir``; return every record by key.
 
     Records are validated at the driver (``validate(job, record)``, default
     :func:`validate_record`) and written atomically there; an invalid stored record is re-run.
     ``options`` go to :func:`experiments.campaign.run` (``backend``, ``address``,
-    ``chunk_size``, ``num_cpus_per_job``, ...).  Raises
-    :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after every
-    other job was written.
+    ``chunk_size``, ``num_cpus_per_job``, ...).  The jobs of a user's ``--policy`` (user
+    code) always run in worker processes, each within ``episode_timeout`` seconds (default
+    :data:`EPISODE_TIMEOUT_S`): one that exits, crashes or hangs fails that job only.
+    Raises :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after
+    every other job was written.  The counts of episodes run and read back go to stderr.
     """
+    if any(job.entry.startswith(USER) for job in jobs):
+        options.setdefault("isolate", True)
+        options.setdefault("timeout", episode_timeout or EPISODE_TIMEOUT_S)
     result = campaign.run_campaign(
         jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
         campaign.JsonStore(runs_dir), validate or validate_record, workers=workers,
         setup=functools.partial(_init_worker, list(sys.path)), progress=progress,
         progress_label="episodes", **options)
+    print(f"{result.ran} episode(s) run, {result.resumed} read back from {runs_dir}",
+          file=sys.stderr)
     result.raise_on_failure()
     return result.records
 
@@ -285,10 +296,16 @@ def forget_retrained_agents(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: P
     return forgotten
 
 
-def forget_user_records(jobs: list[EpisodeJob], runs_dir: Path) -> None:
-    """Delete the cached records of the user's ``--policy`` jobs (``--fresh``)."""
+def forget_user_records(jobs: list[EpisodeJob], runs_dir: Path) -> int:
+    """Delete the cached records of the user's ``--policy`` jobs (``--fresh``): the files the
+    store wrote (:func:`experiments.campaign.key_path`, which escapes ``..`` and ``%`` in a
+    spec); returns how many were deleted."""
+    store = campaign.JsonStore(runs_dir)
+    deleted = 0
     for job in jobs:
         if job.entry.startswith(USER):
-            path = runs_dir / f"{job.key}.json"
+            path = store.path(job)
             if path.is_file():
                 path.unlink()
+                deleted += 1
+    return deleted
