@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import json
 import pickle
 
@@ -116,3 +117,198 @@ def test_a_bad_constructor_argument_fails_in_the_constructor():
     env = gym.make("PKMTrack-v0")
     with pytest.raises(ValueError, match="initial_velocity_bound"):
         ComputedTorquePolicy.from_env(env, initial_velocity_bound=np.inf)
+
+
+# ============================================================================ issue 18, round 2
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import textwrap  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from experiments.cli import REPO_ROOT  # noqa: E402
+
+#: A user policy module whose predict misbehaves on its ``CALL``-th call (the first call is
+#: the check the leaderboard makes before the episodes): MODE exit / sysexit / segfault / hang.
+BAD_POLICY = textwrap.dedent("""
+    import os, sys, time
+    import numpy as np
+
+    MODE, CALL = {mode!r}, {call}
+
+    class Bad:
+        calls = 0
+
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            Bad.calls += 1
+            if Bad.calls >= CALL:
+                if MODE == "exit":
+                    os._exit(0)
+                if MODE == "sysexit":
+                    raise SystemExit(3)
+                if MODE == "segfault":
+                    import ctypes
+                    ctypes.string_at(0)
+                if MODE == "hang":
+                    while True:
+                        time.sleep(1)
+            return np.zeros(4, dtype=np.float32), state
+
+    def make(env):
+        return Bad()
+""")
+
+
+def _board_cli(tmp_path, *argv, timeout=240):
+    """``python -m experiments.leaderboard`` in a subprocess (a policy may kill its process);
+    returns (exit code, stdout, stderr, seconds)."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(REPO_ROOT)]),
+           "OPENBLAS_NUM_THREADS": "1"}
+    tic = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "experiments.leaderboard", "--agents",
+                           str(tmp_path / "no_agents"), "--tracks", "paper", "--no-progress",
+                           *argv], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                          timeout=timeout, check=False)
+    return done.returncode, done.stdout, done.stderr, time.perf_counter() - tic
+
+
+def _bad_policy(tmp_path, mode, call) -> str:
+    name = f"bad_{mode}_{call}"
+    (tmp_path / f"{name}.py").write_text(BAD_POLICY.format(mode=mode, call=call))
+    (tmp_path / "no_agents").mkdir(exist_ok=True)
+    return f"{name}:make"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["exit", "sysexit", "segfault"])
+def test_a_policy_that_kills_its_process_fails_its_jobs_not_the_driver(mode, tmp_path):
+    """Defect 4: with --workers 1 the policy ran in the driver: os._exit(0) ended the run with
+    exit 0 and no board, SystemExit(3) silently, a segfault killed the driver."""
+    spec = _bad_policy(tmp_path, mode, call=2)
+    code, out, err, _ = _board_cli(tmp_path, "--policy", spec, "--episodes", "2",
+                                   "--max-retries", "0", "--out", str(tmp_path / "board"))
+    assert code == 1, err
+    for seed in (20000, 20001):  # each job is reported by its key
+        assert f"user:{spec}/paper/" in err and f"-{seed}" in err, err
+    assert ("SystemExit: 3" in err) if mode == "sysexit" else ("worker died" in err), err
+    assert not (tmp_path / "board" / "leaderboard.json").exists()
+
+
+@pytest.mark.slow
+def test_a_policy_that_dies_when_first_stepped_is_reported_before_the_episodes(tmp_path):
+    spec = _bad_policy(tmp_path, "exit", call=1)
+    code, _, err, _ = _board_cli(tmp_path, "--policy", spec, "--episodes", "1",
+                                 "--out", str(tmp_path / "board"))
+    assert code == 2 and f"--policy {spec!r}" in err and "worker died" in err, err
+    assert "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_a_policy_that_never_returns_times_out_and_its_job_fails(tmp_path):
+    """Defect 3: a predict that never returns blocked the board forever."""
+    spec = _bad_policy(tmp_path, "hang", call=2)
+    code, _, err, seconds = _board_cli(tmp_path, "--policy", spec, "--episodes", "1",
+                                       "--episode-timeout", "10", "--out",
+                                       str(tmp_path / "board"), timeout=120)
+    assert code == 1 and "timed out" in err and f"user:{spec}/paper/" in err, err
+    assert seconds < 90
+    # Hanging at the first step: the check before the episodes times out the same way.
+    spec = _bad_policy(tmp_path, "hang", call=1)
+    code, _, err, _ = _board_cli(tmp_path, "--policy", spec, "--episode-timeout", "5",
+                                 "--out", str(tmp_path / "board"), timeout=120)
+    assert code == 2 and "timed out" in err, err
+
+
+def test_an_unreachable_ray_address_is_an_error_in_seconds(tmp_path):
+    """Defect 2: --address 127.0.0.1:1 (nothing there) hung for minutes in ray.init."""
+    (tmp_path / "no_agents").mkdir()
+    code, _, err, seconds = _board_cli(tmp_path, "--backend", "ray", "--address",
+                                       "127.0.0.1:1", "--entries", "zero", "--episodes", "1",
+                                       "--out", str(tmp_path / "board"), timeout=100)
+    assert code == 2 and "--address 127.0.0.1:1" in err and "no Ray cluster" in err, err
+    assert seconds < 60
+    with pytest.raises(ConnectionError, match="127.0.0.1:1"):
+        campaign.check_address("127.0.0.1:1")
+
+
+def test_the_digest_of_a_run_directory_covers_its_nested_files(tmp_path):
+    """Defect 5: the digest read only the top-level files: a replaced
+    <env_id>/vecnormalize.pkl reused stale records."""
+    from experiments.leaderboard.entries import user_digest
+
+    run = tmp_path / "sac" / "PKMTrack-v0_1"
+    (run / "PKMTrack-v0").mkdir(parents=True)
+    (run / "PKMTrack-v0.zip").write_bytes(b"model")
+    (run / "PKMTrack-v0" / "vecnormalize.pkl").write_bytes(b"statistics")
+    before = user_digest(str(run))
+    (run / "PKMTrack-v0" / "vecnormalize.pkl").write_bytes(b"other statistics")
+    assert user_digest(str(run)) != before
+
+
+HELPER_FACTORY = """
+import numpy as np
+from {helper} import LEVEL
+
+class Constant:
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.full(4, LEVEL, dtype=np.float32), state
+
+def make(env):
+    return Constant()
+"""
+
+
+@pytest.mark.slow
+def test_editing_a_helper_module_of_a_policy_invalidates_its_records(tmp_path, monkeypatch,
+                                                                     capsys):
+    """Defect 6: the cache hashed only the factory's file; an edited helper it imports
+    reused stale records."""
+    from experiments import leaderboard
+
+    helper = f"helper_{tmp_path.name.replace('-', '_')}"
+    (tmp_path / f"{helper}.py").write_text("LEVEL = 0.0\n")
+    (tmp_path / f"factory_{helper}.py").write_text(HELPER_FACTORY.format(helper=helper))
+    (tmp_path / "agents").mkdir()
+    monkeypatch.syspath_prepend(str(tmp_path))
+    argv = ["--policy", f"factory_{helper}:make", "--out", str(tmp_path / "board"),
+            "--agents", str(tmp_path / "agents"), "--tracks", "paper", "--episodes", "1",
+            "--no-progress"]
+
+    def ran() -> int:
+        capsys.readouterr()
+        assert leaderboard.main(argv) == 0
+        return int(re.search(r"(\d+) episode\(s\) run", capsys.readouterr().err).group(1))
+
+    assert ran() == 1
+    assert ran() == 0  # cached
+    (tmp_path / f"{helper}.py").write_text("LEVEL = 0.0  # edited\n")
+    assert ran() == 1
+
+
+def test_fresh_deletes_the_records_of_a_spec_with_dot_dot(tmp_path):
+    """Defect 7: --fresh deleted an unescaped path, not the record the store wrote."""
+    from experiments.leaderboard.records import EpisodeJob, forget_user_records
+
+    runs = tmp_path / "runs"
+    job = EpisodeJob("user:models/../models/model.zip", "abc", "paper", 20000)
+    store = campaign.JsonStore(runs)
+    store.save(job, {"job": job.key})
+    assert store.path(job).is_file()
+    assert forget_user_records([job], runs) == 1
+    assert not store.path(job).exists()
+
+
+def test_a_board_file_that_is_a_directory_is_refused_before_any_work(tmp_path, monkeypatch):
+    """Defect 10: a leaderboard.json directory in --out ran every episode, then failed."""
+    from experiments import leaderboard
+    from experiments.leaderboard import records
+
+    out = tmp_path / "board"
+    (out / "leaderboard.json").mkdir(parents=True)
+    (tmp_path / "agents").mkdir()
+    monkeypatch.setattr(records, "run_jobs", lambda *a, **k: pytest.fail("work started"))
+    with pytest.raises(SystemExit) as exc:
+        leaderboard.main(["--out", str(out), "--agents", str(tmp_path / "agents"),
+                          "--entries", "zero", "--tracks", "paper", "--episodes", "1"])
+    assert exc.value.code == 2

@@ -196,6 +196,10 @@ def _policy_options(parser, text: str) -> str:
     return json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
 
 
+class PolicyError(ValueError):
+    """A ``--policy`` that cannot be built or stepped (the command prints it, exit 2)."""
+
+
 def _probe_policies(parser, specs: list[str], options: str, track: str,
                     timeout: float, execution: dict) -> dict[str, list[str]]:
     """Import, build and step every ``--policy`` once in a worker process (user code never
@@ -216,12 +220,12 @@ def _probe_policies(parser, specs: list[str], options: str, track: str,
                                      max_retries=0, setup=functools.partial(
                                          _init_worker, list(sys.path)), **run_options):
         if isinstance(outcome, campaign.JobError):
-            raise ValueError(f"--policy {job.spec!r}: building and stepping it once in a "
-                             f"worker failed: {outcome.error}")
+            raise PolicyError(f"--policy {job.spec!r}: building and stepping it once in a "
+                              f"worker failed: {outcome.error}")
         if "usage" in outcome:
             parser.error(outcome["usage"])
         if "error" in outcome:
-            raise ValueError(outcome["error"])
+            raise PolicyError(outcome["error"])
         sources[job.spec] = outcome["sources"]
     return sources
 
