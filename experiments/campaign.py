@@ -268,33 +268,42 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int,
 
 
 #: The reaper of a local Ray instance (:func:`_reap_local_ray_with_driver`): a process of its
-#: own that waits for the driver to die, then kills every process of the driver's Ray session.
+#: own that records the driver's descendants while the driver lives, then kills them.
 _REAPER = r"""
 import os, signal, sys, time
-pid, session = int(sys.argv[1]), sys.argv[2]
-def start_time(p):
-    try:
-        with open(f"/proc/{p}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[19]
-    except OSError:
-        return None
-born = start_time(pid)
-while born is not None and start_time(pid) == born:
-    time.sleep(0.5)
-time.sleep(1.0)  # let Ray's own shutdown run after a normal exit
+driver = int(sys.argv[1])
 me = os.getpid()
-for _ in range(3):
+def stat(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[1]), fields[19]  # parent pid, start time
+    except (OSError, IndexError, ValueError):
+        return None
+def descendants():
+    table = {}
     for entry in os.listdir("/proc"):
-        if not entry.isdigit() or int(entry) == me:
-            continue
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                cmdline = f.read()
-        except OSError:
-            continue
-        if session.encode() in cmdline:
+        if entry.isdigit() and int(entry) != me:
+            info = stat(int(entry))
+            if info is not None:
+                table[int(entry)] = info
+    found, frontier = {}, {driver}
+    while frontier:
+        frontier = {p for p, (ppid, _) in table.items() if ppid in frontier and p not in found}
+        found.update({p: table[p][1] for p in frontier})
+    return found
+born = stat(driver)
+seen = {}
+while born is not None and stat(driver) is not None and stat(driver)[1] == born[1]:
+    seen.update(descendants())
+    time.sleep(1.0)
+time.sleep(1.0)  # a driver that exited normally has stopped Ray by now
+for _ in range(3):
+    for pid, started in list(seen.items()):
+        info = stat(pid)
+        if info is not None and info[1] == started:  # the same process, not a reused pid
             try:
-                os.kill(int(entry), signal.SIGKILL)
+                os.kill(pid, signal.SIGKILL)
             except OSError:
                 pass
     time.sleep(0.5)
@@ -304,23 +313,15 @@ for _ in range(3):
 def _reap_local_ray_with_driver() -> None:
     """Make the local Ray instance that this driver just started die with it, even by
     ``kill -9``: Ray's GCS and raylet notice a dead driver, but its dashboard and
-    runtime-env agents did not.  A small reaper process (its own session, so a Ctrl-C of
-    the driver's terminal does not reach it first) waits for the driver to die, then kills
-    every process whose command line names this Ray session's directory.  Linux only (it
-    reads ``/proc``); elsewhere nothing is started."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        from ray._private import worker as ray_worker
-
-        session = Path(ray_worker._global_node.get_session_dir_path()).name
-    except (ImportError, AttributeError):  # another Ray version: nothing to reap by
-        return
-    if not session.startswith("session_"):
+    runtime-env agents (children of the raylet, renamed ``ray::DashboardAgent`` …) did not.
+    A small reaper process (its own session, so that a Ctrl-C of the driver's terminal does
+    not stop it) records the driver's descendants every second while the driver lives and
+    kills those still alive once it is gone.  Linux only (it reads ``/proc``)."""
+    if not sys.platform.startswith("linux") or not Path("/proc/self/stat").exists():
         return
     import subprocess
 
-    subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid()), session],
+    subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid())],
                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                      stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
 

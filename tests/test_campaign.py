@@ -425,3 +425,48 @@ def test_machine_study_resumes_from_its_records(tmp_path, monkeypatch, capsys):
     assert machine_study.main([*argv, "--workers", "2"]) == 0  # read back, nothing re-run
     assert capsys.readouterr().out == table
     assert {p: p.read_bytes() for p in records} == stored
+
+
+#: The reaper notices a dead driver within a second or two.
+RAY_EXIT_DEADLINE_S = 30.0
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_killed_ray_driver_takes_its_local_ray_instance_along(agents, tmp_path):
+    """Issue 18, defect 11: after `kill -9` of a driver on the Ray backend, the dashboard and
+    runtime-env agents of the local instance it started (``ray::DashboardAgent``,
+    ``ray::RuntimeEnvAgent``, children of its raylet) stayed alive."""
+    pytest.importorskip("ray")
+    out = tmp_path / "board"
+    argv = ["--out", str(out), "--agents", str(agents), "--tracks", "paper", "--entries",
+            "zero,mpc-positional-set-point", "--episodes", "20", "--no-progress",
+            "--backend", "ray", "--workers", "1", "--chunk-size", "1"]
+    driver = subprocess.Popen([sys.executable, "-m", "experiments.leaderboard", *argv],
+                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    runs = out / "leaderboard_runs"
+    children: set[int] = set()
+
+    def agents_up() -> bool:
+        assert driver.poll() is None, "the driver ended before writing a record"
+        children.update(_descendants(driver.pid))
+        names = set()
+        for pid in children:
+            try:
+                names.add(Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0])
+            except OSError:
+                pass
+        return bool(list(runs.rglob("*.json"))) and {b"ray::DashboardAgent",
+                                                      b"ray::RuntimeEnvAgent"} <= names
+
+    try:
+        _wait_until(agents_up, START_DEADLINE_S, "no record and no Ray agents", poll_s=0.2)
+        children |= _descendants(driver.pid)
+        driver.kill()
+        driver.wait()
+        # Ray's agents, left alone, linger for a minute or more (minutes seen here).
+        _wait_until(lambda: not _alive(children), RAY_EXIT_DEADLINE_S,
+                    "processes of the driver's Ray instance outlived it", poll_s=0.5)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
