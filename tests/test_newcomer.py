@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import re
 import json
 import pickle
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -125,7 +125,6 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import textwrap  # noqa: E402
 import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 from experiments.cli import REPO_ROOT  # noqa: E402
 
