@@ -114,3 +114,9 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
             pass
 
     return _Silent()
+
+
+if __name__ == "__main__":
+    from experiments.cli import no_command_line
+
+    no_command_line("experiments.evaluation")

@@ -29,7 +29,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.stats import trim_mean
 
 __all__ = ["iqm", "stratified_bootstrap", "BOOTSTRAP_SAMPLES"]
 
@@ -55,8 +54,16 @@ def iqm(values, axis: int | None = None):
     array).  ``ValueError`` on empty or non-finite values."""
     x = _finite(values, "values")
     if axis is None:
-        return float(trim_mean(x.ravel(), 0.25))
-    return trim_mean(x, 0.25, axis=axis)
+        return float(_trim_mean(x.ravel(), 0.25))
+    return _trim_mean(x, 0.25, axis=axis)
+
+
+def _trim_mean(*args, **kwargs):
+    """``scipy.stats.trim_mean``, imported when first needed (scipy.stats takes ~1-2 s to
+    import: every ``--help`` would pay it)."""
+    from scipy.stats import trim_mean
+
+    return trim_mean(*args, **kwargs)
 
 
 #: Statistics with a form that reduces each row of a (replicates, values) stack at once.
@@ -97,3 +104,9 @@ def stratified_bootstrap(scores, statistic: Callable[[np.ndarray], float] = np.m
     alpha = 100.0 * (1.0 - confidence) / 2.0
     lo, hi = np.percentile(stats, [alpha, 100.0 - alpha])
     return float(lo), float(hi)
+
+
+if __name__ == "__main__":
+    from experiments.cli import no_command_line
+
+    no_command_line("experiments.stats")

@@ -694,6 +694,7 @@ def board_leaves(board_dir):
                    for p in _numeric_leaves(board.get(section), (section,))), key=str)
 
 
+@pytest.mark.slow
 def test_check_catches_a_change_of_any_number(board_dir, board_leaves, agents_dir, tmp_path,
                                               monkeypatch):
     """Item 2, exhaustively: change any one number of the JSON's summaries or episodes (a

@@ -50,6 +50,7 @@ def seed_values(means, episodes: int = 20, noise: float = 0.002, seed: int = 0) 
 
 
 # ----------------------------------------------------------------------------- intervals
+@pytest.mark.slow
 def test_the_interval_of_an_agent_is_scipys_bootstrap_over_its_seeds():
     """Percentile bootstrap over the per-seed means, checked against an independent
     ``scipy.stats.bootstrap`` (other RNG: within 15 % of the width)."""

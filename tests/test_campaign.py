@@ -29,6 +29,9 @@ from tests.campaign_jobs import FaultyEpisode
 
 ray = pytest.importorskip("ray")
 
+#: the campaign tests: processes, Ray, training sweeps: `pytest -m slow`.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 SEED0 = leaderboard.TRACKS["paper"][2]
 #: The small leaderboard of the guarantees: 2 entries x 1 track x 4 seeds.

@@ -22,6 +22,9 @@ from controllers.observer import FilterObserver
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.train import EVAL_SEED, train
 
+#: RL Zoo and sb3-contrib trainings: `pytest -m slow`.
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 ZOO_ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
 FILTERED = "PKMTrackRandomFiltered-v0"

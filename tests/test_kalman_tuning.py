@@ -64,6 +64,7 @@ def test_cli_runs_a_tiny_search_and_writes_both_files(tmp_path, capsys):
     assert "computed-torque" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_the_search_runs_on_several_workers_with_the_same_rows(tmp_path):
     """--workers accepted only 1; the grid points are campaign jobs now."""
     argv = ["--policies", "computed-torque", "--pose-exponents", "0", "--velocity-exponents",

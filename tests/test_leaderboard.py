@@ -509,6 +509,7 @@ def test_policy_board_never_goes_onto_the_committed_board(user_module, board_dir
     assert (board_dir / "leaderboard.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_policy_cache_follows_the_source_and_the_kwargs(user_module, agents_dir, tmp_path,
                                                         capsys):
     name, path = user_module
@@ -576,6 +577,7 @@ def test_resume_reads_the_records_on_disk(board_dir, agents_dir, tmp_path):
     assert again["episodes"]["paper"]["zero"][0]["return"] == 1.5
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_same_numbers(board, agents_dir, tmp_path):
     tic = time.perf_counter()
     code = leaderboard.main(["--out", str(tmp_path), "--agents", str(agents_dir), "--tracks",

@@ -50,7 +50,9 @@ def dummy_factory(env, seed, **kwargs):
     return RandomPolicy.from_env(env, seed=seed)
 
 
-@pytest.mark.parametrize("name", registry.names())
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.slow) if "zonotope" in n else n  # ~30 s to compile
+    for n in registry.names()])
 def test_every_entry_builds_a_policy_that_predicts(name):
     env = gym.make("PKMTrack-v0")
     policy = registry.make(name, env, seed=0)

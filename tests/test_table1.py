@@ -136,6 +136,7 @@ def test_measured_rmse_is_floored_by_the_measurement_noise(small_table):
         np.testing.assert_allclose(meas**2 - true**2, NOISE_VAR, rtol=0.2)
 
 
+@pytest.mark.slow
 def test_run_table_is_deterministic_across_worker_counts(small_table):
     again = run_table(seeds=2, workers=2, names=("Exp.1",), progress=False)["Exp.1"]
     for key, value in small_table["Exp.1"].items():

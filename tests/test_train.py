@@ -329,6 +329,7 @@ def _zoo_train(tmp_path, algo, env_id, n, *extra):
     return text, run
 
 
+@pytest.mark.slow
 def test_rl_zoo_trains_on_the_environment(tmp_path):
     _, run = _zoo_train(tmp_path, "ppo", EVAL_ID, 2000)
     # A plain (unstacked, unnormalised) SB3 model: the leaderboard's --policy path loader.
@@ -350,6 +351,7 @@ def test_rl_zoo_trains_on_the_environment(tmp_path):
         load_agent(run, env)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, n", [("ppo", 4096), ("sac", 300), ("td3", 300)])
 def test_rl_zoo_trains_with_our_hyperparameter_files_unmodified(algo, n, tmp_path):
     extra = [] if algo == "ppo" else ["--hyperparams", "learning_starts:100"]  # updates too
@@ -388,6 +390,7 @@ def test_sb3_alone_loads_and_evaluates_our_run(fixture, algo, request):
     np.testing.assert_allclose(sb3_returns, ours, atol=1e-5)  # Monitor rounds to 1e-6
 
 
+@pytest.mark.slow
 def test_rl_zoo_enjoy_replays_our_run(sac_run):
     out = _run("rl_zoo3.enjoy", "--algo", "sac", "--env", ENV_ID, "--gym-packages", "pkm_env",
                "-f", str(sac_run.parent.parent), "--exp-id", "1", "--no-render", "-n", "800",
@@ -396,6 +399,7 @@ def test_rl_zoo_enjoy_replays_our_run(sac_run):
     assert re.search(r"Mean reward: [0-9.]+", out), out[-1000:]
 
 
+@pytest.mark.slow
 def test_committed_agents_load_in_every_tool():
     """Every committed agent — in RL Zoo's layout, trained from a clean commit — is found by
     the leaderboard and loads through load_agent; the pure learners give the same episode

@@ -329,6 +329,7 @@ def test_vector_info_keys_match_single_env():
     assert set(s_info) - {"termination"} <= set(v_info)
 
 
+@pytest.mark.slow
 def test_vector_env_pickles_and_continues_identically():
     # The typed list of generators the step kernel uses is rebuilt, on the same generators.
     import copy

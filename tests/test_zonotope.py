@@ -82,6 +82,7 @@ def machine_filter(policy):
 
 
 # ----------------------------------------------------------------------------- the hull
+@pytest.mark.slow
 def test_hull_equals_the_lp_hull_and_detects_emptiness():
     rng = np.random.default_rng(0)
     for trial in range(150):
@@ -102,6 +103,7 @@ def test_hull_equals_the_lp_hull_and_detects_emptiness():
 
 
 # ----------------------------------------------------------------------------- data update
+@pytest.mark.slow
 def test_intersection_with_the_strip_is_exact_on_random_2d_examples():
     """A point in the prior and in the strip is kept; one outside either is excluded."""
     rng = np.random.default_rng(1)
@@ -141,6 +143,7 @@ def test_filter_data_update_is_the_exact_intersection_when_no_reduction_is_neede
 
 
 # ----------------------------------------------------------------------------- reduction
+@pytest.mark.slow
 @pytest.mark.parametrize("budget", [(12, 3), (20, 6), (9, 0)])
 def test_reduction_never_loses_a_point(budget):
     rng = np.random.default_rng(3)
@@ -256,6 +259,7 @@ def machine_runs():
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("track", list(TRACKS))
 def test_the_true_state_of_the_machine_is_always_in_the_set(machine_runs, track):
     for seed in (0, 1):
@@ -265,10 +269,12 @@ def test_the_true_state_of_the_machine_is_always_in_the_set(machine_runs, track)
         assert run["inconsistencies"] == 0
 
 
+@pytest.mark.slow
 def test_hull_contains_the_set_in_closed_loop(machine_runs):
     assert machine_runs["paper", 0]["hull_ok"]
 
 
+@pytest.mark.slow
 def test_velocity_intervals_are_ten_times_narrower_than_the_sound_box(machine_runs):
     run = machine_runs["paper", 0]
     ratio = run["sound"].mean(axis=0) / run["hull"].mean(axis=0)

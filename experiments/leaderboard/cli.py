@@ -398,3 +398,9 @@ def main(argv=None) -> int:
     cli.report_outputs(settings.out / name for name in BOARD_FILES
                        if (settings.out / name).is_file())
     return 0
+
+
+if __name__ == "__main__":
+    from experiments.cli import no_command_line
+
+    no_command_line("experiments.leaderboard.cli", "python -m experiments.leaderboard")

@@ -218,3 +218,9 @@ def write_board(board: dict, out: Path) -> str:
             finally:
                 plt.close(fig)
     return md
+
+
+if __name__ == "__main__":
+    from experiments.cli import no_command_line
+
+    no_command_line("experiments.leaderboard.report", "python -m experiments.leaderboard")
