@@ -507,6 +507,7 @@ def main(argv=None) -> int:
                         args.eval_episodes, args.overwrite, env_kwargs)
     except ValueError as exc:
         parser.error(str(exc))
+    cli.announce_compilation()
     run_dir = train(args.algo, args.env, args.seed, args.timesteps, out, args.eval_freq,
                     args.eval_episodes, args.progress, env_kwargs=env_kwargs,
                     overwrite=args.overwrite, framework=args.framework)
