@@ -166,6 +166,15 @@ def _run_inline(chunks, fn, setup) -> Iterator[tuple[list, list]]:
         yield chunk, _run_chunk(fn, chunk, setup)
 
 
+def _answered(conn) -> bool:
+    """Whether a worker's result waits on its pipe (a worker that answered just in time is
+    not timed out)."""
+    try:
+        return conn.poll()
+    except (EOFError, OSError):
+        return False
+
+
 def _run_local(chunks, fn, setup, workers: int, max_retries: int,
                timeout: float | None = None) -> Iterator[tuple[list, list]]:
     import multiprocessing
@@ -202,11 +211,12 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int,
             busy = {c: t for c, t in deadline.items() if c in pool and pool[c][1] is not None}
             wait_s = None if not busy else max(0.0, min(busy.values()) - time.monotonic())
             ready_list = wait([*pool, *sentinels], timeout=wait_s)
-            if not ready_list and busy:
+            now = time.monotonic()
+            expired = [c for c, t in busy.items() if t <= now and not _answered(c)]
+            if expired:
                 # A chunk ran out of time: kill its worker, fail its jobs (no retry: a job that
                 # hangs would hang again), replace the worker.
-                now = time.monotonic()
-                for conn in [c for c, t in busy.items() if t <= now]:
+                for conn in expired:
                     proc, index = pool.pop(conn)
                     deadline.pop(conn, None)
                     proc.kill()

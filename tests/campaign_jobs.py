@@ -43,3 +43,24 @@ def faulty_episode(job: FaultyEpisode) -> dict:
 
 def check(job: FaultyEpisode, record) -> None:
     leaderboard.validate_record(job.episode, record)
+
+
+@dataclass(frozen=True)
+class Sleepy:
+    """A job that takes ``seconds`` (``math.inf``: never returns)."""
+
+    name: str
+    seconds: float
+
+    @property
+    def key(self) -> str:
+        return self.name
+
+
+def sleepy(job: Sleepy) -> dict:
+    import time
+
+    deadline = time.monotonic() + job.seconds
+    while time.monotonic() < deadline:
+        time.sleep(0.05)
+    return {"key": job.key}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import pickle
 import re
 
@@ -311,3 +312,20 @@ def test_a_board_file_that_is_a_directory_is_refused_before_any_work(tmp_path, m
         leaderboard.main(["--out", str(out), "--agents", str(tmp_path / "agents"),
                           "--entries", "zero", "--tracks", "paper", "--episodes", "1"])
     assert exc.value.code == 2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_job_past_its_time_limit_fails_alone(workers):
+    """The campaign layer's per-job time limit (--episode-timeout): the job that hangs is
+    reported as timed out, every other job returns, on one worker or several."""
+    from tests.campaign_jobs import Sleepy, sleepy
+
+    jobs = [Sleepy("hangs", math.inf), *(Sleepy(f"quick-{k}", 0.1) for k in range(4))]
+    tic = time.perf_counter()
+    results = dict(campaign.run(jobs, sleepy, workers=workers, timeout=3.0))
+    assert time.perf_counter() - tic < 60
+    outcome = {job.key: result for job, result in results.items()}
+    assert isinstance(outcome["hangs"], campaign.JobError)
+    assert "timed out" in outcome["hangs"].error
+    assert all(outcome[f"quick-{k}"] == {"key": f"quick-{k}"} for k in range(4))
