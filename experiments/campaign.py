@@ -810,6 +810,6 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.campaign")

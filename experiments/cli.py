@@ -38,6 +38,8 @@ import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from experiments.nocli import no_command_line
+
 __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
            "add_list", "add_out", "add_progress", "add_removed", "add_seeds", "add_tracks",
            "announce_compilation", "check_out_folder", "cold_kernel_cache", "execution_options",
@@ -308,13 +310,5 @@ def announce_compilation() -> None:
 
 
 # ----------------------------------------------------------------------------- libraries
-def no_command_line(module: str, instead: str | None = None) -> None:
-    """For a library module run as ``python -m``: say in one line that it has no command
-    line (and which command to run ``instead``), exit 2."""
-    hint = f"run {instead}" if instead else "the commands are listed in docs/cli.md"
-    print(f"{module} is a library module and has no command line; {hint}", file=sys.stderr)
-    raise SystemExit(2)
-
-
 if __name__ == "__main__":
     no_command_line("experiments.cli")

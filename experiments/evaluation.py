@@ -117,6 +117,6 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.evaluation")

@@ -104,6 +104,6 @@ def save_figure_atomic(fig, path: str | Path, **savefig_kwargs) -> None:
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.io")

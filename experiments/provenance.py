@@ -69,6 +69,6 @@ def metadata() -> dict:
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.provenance")

@@ -107,6 +107,6 @@ def stratified_bootstrap(scores, statistic: Callable[[np.ndarray], float] = np.m
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.stats")

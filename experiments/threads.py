@@ -19,6 +19,6 @@ def one_thread_default() -> None:
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.threads")

@@ -368,6 +368,6 @@ def run_check(json_path: Path, *, tracks: list[str], entries: list[str] | None,
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.check", "python -m experiments.leaderboard")

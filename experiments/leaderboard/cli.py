@@ -401,6 +401,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.cli", "python -m experiments.leaderboard")

@@ -389,6 +389,6 @@ def make_policy(job, env, agent_dir: Path):
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.entries", "python -m experiments.leaderboard")

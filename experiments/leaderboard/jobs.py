@@ -35,6 +35,6 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int,
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.jobs", "python -m experiments.leaderboard")

@@ -312,6 +312,6 @@ def forget_user_records(jobs: list[EpisodeJob], runs_dir: Path) -> int:
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.records", "python -m experiments.leaderboard")

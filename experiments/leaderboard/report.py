@@ -221,6 +221,6 @@ def write_board(board: dict, out: Path) -> str:
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.report", "python -m experiments.leaderboard")

@@ -276,6 +276,6 @@ def assemble(jobs: list[EpisodeJob], records: dict[str, dict],
 
 
 if __name__ == "__main__":
-    from experiments.cli import no_command_line
+    from experiments.nocli import no_command_line
 
     no_command_line("experiments.leaderboard.summary", "python -m experiments.leaderboard")
