@@ -45,7 +45,9 @@ def _python(*args, timeout=120, **kwargs):
                           **kwargs)
 
 
-@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("command", [
+    c if c in ("leaderboard", "table1", "sweep") else pytest.param(c, marks=pytest.mark.slow)
+    for c in COMMANDS])
 def test_help_is_quick_and_imports_nothing_heavy(command):
     module = f"experiments.{command}"
     tic = time.perf_counter()
