@@ -71,6 +71,7 @@ TINY_TABLE = ["--episodes", "2", "--experiments", "Exp.1", "--no-progress"]
 PLAN = [
     (r"python3 -m venv .* -m experiments\.table1$", lambda a, t: [*a, *TINY_TABLE], False),
     (r"python3 -m venv .* -m pytest$", "the test suite itself", False),
+    (r"^\.venv/bin/python -m pytest -m slow$", "the slow half of the test suite itself", False),
     (r"pip install", "an install (network)", False),
     (r"^ray (start|stop)", "starts or stops a Ray cluster", False),
     (r"--address auto", "needs a Ray cluster started with `ray start` (the same flags run "

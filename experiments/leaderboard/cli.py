@@ -121,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episode-timeout", type=_seconds, default=None, metavar="S",
                         help="seconds an episode of a --policy may take before its worker is "
                              f"killed and the episode reported failed (default "
-                             f"{episode_records_timeout():g})")
+                             f"{_default_episode_timeout():g})")
     parser.add_argument("--committed", type=Path,
                         default=cli.repo_path("results/leaderboard.json"),
                         help=f"committed board whose {REFERENCE} row a --policy board shows "
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def episode_records_timeout() -> float:
+def _default_episode_timeout() -> float:
     from experiments.leaderboard.records import EPISODE_TIMEOUT_S
 
     return EPISODE_TIMEOUT_S
@@ -201,7 +201,7 @@ class PolicyError(ValueError):
 
 
 def _probe_policies(parser, specs: list[str], options: str, track: str,
-                    timeout: float, execution: dict) -> dict[str, list[str]]:
+                    timeout: float) -> dict[str, list[str]]:
     """Import, build and step every ``--policy`` once in a worker process (user code never
     runs in the driver), within ``timeout`` seconds each: ``parser.error`` for a spec that
     cannot be imported, ``ValueError`` for a policy that cannot be built; returns the files
@@ -211,14 +211,12 @@ def _probe_policies(parser, specs: list[str], options: str, track: str,
     from experiments.leaderboard.entries import ProbeJob, probe_user_policy
     from experiments.leaderboard.records import _init_worker
 
-    run_options = {k: v for k, v in execution.items() if k in ("backend", "address")}
-    if run_options.get("backend") == "ray":
-        run_options["workers"] = 1
+    # On this machine whatever the backend (a local worker process; no Ray instance for it).
     sources = {}
     jobs = [ProbeJob(spec, options, track) for spec in specs]
     for job, outcome in campaign.run(jobs, probe_user_policy, isolate=True, timeout=timeout,
                                      max_retries=0, setup=functools.partial(
-                                         _init_worker, list(sys.path)), **run_options):
+                                         _init_worker, list(sys.path))):
         if isinstance(outcome, campaign.JobError):
             raise PolicyError(f"--policy {job.spec!r}: building and stepping it once in a "
                               f"worker failed: {outcome.error}")
@@ -258,9 +256,9 @@ def parse(argv=None) -> Settings:
                      "--policy board is written elsewhere (default results/user/<name>)")
     if args.episode_timeout is not None and not args.policy:
         parser.error("--episode-timeout applies to --policy episodes only")
-    timeout = args.episode_timeout or episode_records_timeout()
+    timeout = args.episode_timeout or _default_episode_timeout()
     # A --policy that cannot be loaded fails here, not once per job in workers.
-    sources = _probe_policies(parser, args.policy, options, tracks[0], timeout, execution)
+    sources = _probe_policies(parser, args.policy, options, tracks[0], timeout)
     return Settings(out=args.out, agent_dir=args.agents, tracks=tracks, entries=entries,
                     entries_given=args.entries is not None, agents=agents,
                     agent_info=agent_info,
