@@ -329,3 +329,32 @@ def test_a_job_past_its_time_limit_fails_alone(workers):
     assert isinstance(outcome["hangs"], campaign.JobError)
     assert "timed out" in outcome["hangs"].error
     assert all(outcome[f"quick-{k}"] == {"key": f"quick-{k}"} for k in range(4))
+
+
+ACTION_ONLY = """
+import numpy as np
+
+class ActionOnly:
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.zeros(4, dtype=np.float32)
+
+def make(env):
+    return ActionOnly()
+"""
+
+
+def test_a_predict_returning_only_the_action_is_refused_before_the_episodes(tmp_path,
+                                                                           monkeypatch):
+    """Defect 12: "too many values to unpack" deep in the episodes."""
+    from experiments import leaderboard
+    from experiments.leaderboard import records
+
+    name = f"action_only_{tmp_path.name.replace('-', '_')}"
+    (tmp_path / f"{name}.py").write_text(ACTION_ONLY)
+    (tmp_path / "agents").mkdir()
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(records, "run_jobs", lambda *a, **k: pytest.fail("work started"))
+    with pytest.raises(ValueError, match=r"--policy .*predict must return \(action, state\)"):
+        leaderboard.main(["--policy", f"{name}:make", "--out", str(tmp_path / "board"),
+                          "--agents", str(tmp_path / "agents"), "--tracks", "paper",
+                          "--no-progress"])
