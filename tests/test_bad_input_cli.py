@@ -651,8 +651,10 @@ def test_an_existing_run_is_never_replaced_without_overwrite(tmp_path, monkeypat
 
 
 def test_default_out_is_a_fresh_folder_outside_the_committed_agents():
+    from experiments.cli import REPO_ROOT
+
     first, second = train_mod.default_out(), train_mod.default_out()
-    assert first.parts[:2] == ("results", "runs") and first != second
+    assert first.relative_to(REPO_ROOT).parts[:2] == ("results", "runs") and first != second
     assert "agents" not in first.parts
 
 
@@ -692,6 +694,7 @@ def board_leaves(board_dir):
                    for p in _numeric_leaves(board.get(section), (section,))), key=str)
 
 
+@pytest.mark.slow
 def test_check_catches_a_change_of_any_number(board_dir, board_leaves, agents_dir, tmp_path,
                                               monkeypatch):
     """Item 2, exhaustively: change any one number of the JSON's summaries or episodes (a

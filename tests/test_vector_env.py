@@ -405,6 +405,7 @@ def test_vector_info_keys_match_single_env():
     assert set(s_info) - {"termination"} <= set(v_info)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("knobs", ["none", "all"])
 def test_vector_env_pickles_and_continues_identically(knobs):
     # The typed list of generators the step kernel uses is rebuilt, on the same generators.
