@@ -17,7 +17,7 @@ from experiments import cli
 
 REPO = cli.REPO_ROOT
 COMMANDS = ("leaderboard", "table1", "figures", "containment", "kalman_tuning",
-            "machine_study", "train", "sweep", "learning_curves")
+            "machine_study", "train", "sweep", "learning_curves", "robustness")
 #: What a ``--help`` must not import (seconds each): the learners, Ray, plotting, scipy.stats.
 HEAVY = ("torch", "stable_baselines3", "ray", "matplotlib", "scipy.stats", "rl_zoo3", "jax",
          "sbx")

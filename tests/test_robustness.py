@@ -171,14 +171,14 @@ def test_validate_record_names_the_problem():
 
 # ----------------------------------------------------------------------------- CLI
 @pytest.mark.parametrize(("argv", "match"), [
-    (["--knobs", "mass,weight"], "unknown knob 'weight'"),
+    (["--knobs", "mass,weight"], "--knobs: unknown name 'weight'"),
     (["--knobs", ""], "--knobs is empty"),
     (["--knobs", "mass", "--grid", "delay=0:1"], "--grid sets delay, not in --knobs"),
     (["--grid", "mass=1.2:2"], "nominal level"),
     (["--grid", "mass=1:-1"], "level -1 of mass is not a valid task"),
     (["--grid", "speed=1:0"], "level 0 of speed is not a valid task"),
     (["--entries", "mpc-nonsense"], "unknown entry 'mpc-nonsense'"),
-    (["--entries", "zero,zero"], "--entries names one twice"),
+    (["--entries", "zero,zero"], "--entries names an item twice"),
     (["--threshold", "0"], "--threshold must be finite and > 0"),
     (["--threshold", "nan"], "--threshold must be finite and > 0"),
     (["--episodes", "0"], "--episodes"),
@@ -236,6 +236,7 @@ def _numbers(out: Path) -> dict:
     return study
 
 
+@pytest.mark.slow
 def test_a_study_killed_mid_run_resumes_to_the_same_numbers(tmp_path):
     whole = _run(tmp_path / "whole")
     assert whole.wait(timeout=600) == 0, whole.stderr.read().decode()

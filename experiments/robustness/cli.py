@@ -10,8 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import campaign
-from experiments.cli import int_at_least
+from experiments import campaign, cli
 from experiments.leaderboard.entries import (
     BUILTIN,
     agent_summary,
@@ -61,47 +60,38 @@ def _threshold(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``python -m experiments.robustness``."""
+    """The argument parser of ``python -m experiments.robustness`` (``docs/cli.md``)."""
     parser = argparse.ArgumentParser(prog="python -m experiments.robustness",
                                      description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=DEFAULT_OUT,
-                        help=f"output folder (default {DEFAULT_OUT}); its runs/ holds the "
-                             "episode records a rerun resumes from")
-    parser.add_argument("--agents", type=Path, default=Path("results/agents"))
-    parser.add_argument("--board", type=Path, default=Path("results/leaderboard.json"),
+    cli.add_out(parser, DEFAULT_OUT, help=f"output folder (default <repository>/{DEFAULT_OUT});"
+                " its runs/ holds the episode records a rerun resumes from")
+    parser.add_argument("--agents", type=Path, default=cli.repo_path("results/agents"),
+                        help="folder of the committed agents (default <repository>/"
+                             "results/agents)")
+    parser.add_argument("--board", type=Path, default=cli.repo_path("results/leaderboard.json"),
                         help="committed board whose best agent per learned family a default "
                              "study includes")
-    parser.add_argument("--entries", default=None,
-                        help="comma-separated built-in or agent names (default: "
-                             "experiments.robustness.grid.CONTROLLERS and the best committed "
-                             "agent of each learned family)")
-    parser.add_argument("--knobs", default=",".join(KNOBS),
-                        help=f"comma-separated, of {', '.join(KNOBS)} (default: all)")
+    cli.add_entries(parser, None, help="comma-separated built-in or agent names (default: "
+                    "experiments.robustness.grid.CONTROLLERS and the best committed agent of "
+                    "each learned family)")
+    cli.add_list(parser, "--knobs", list(KNOBS), choices=list(KNOBS),
+                 help=f"comma-separated, of {', '.join(KNOBS)} (default: all)")
     parser.add_argument("--grid", default="",
                         help="levels replacing the default ones: knob=l1:l2:...;knob=... "
                              "(each must include the knob's nominal level)")
-    parser.add_argument("--episodes", type=int_at_least("--episodes"), default=EPISODES,
-                        help=f"noise seeds per level of a built-in entry (default {EPISODES})")
-    parser.add_argument("--episodes-per-run", type=int_at_least("--episodes-per-run"),
+    cli.add_episodes(parser, EPISODES,
+                     help=f"noise seeds per level of a built-in entry (default {EPISODES})")
+    parser.add_argument("--episodes-per-run", type=cli.int_at_least("--episodes-per-run"),
                         default=EPISODES_PER_RUN,
                         help="noise seeds per level of each committed run of an agent "
                              f"(default {EPISODES_PER_RUN})")
     parser.add_argument("--threshold", type=_threshold, default=THRESHOLD,
                         help=f"scaled true RMSE of the summary's tolerated ranges (default "
                              f"{THRESHOLD:g})")
-    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True)
-    campaign.add_backend_arguments(parser, workers=1)
+    cli.add_progress(parser)
+    cli.add_execution(parser, workers=1)
     return parser
-
-
-def _names(parser, flag: str, text: str) -> list[str]:
-    names = [n for n in text.split(",") if n]
-    if not names:
-        parser.error(f"{flag} is empty")
-    if len(set(names)) != len(names):
-        parser.error(f"{flag} names one twice: {text!r}")
-    return names
 
 
 def _check_levels(parser, levels: dict[str, tuple[float, ...]]) -> None:
@@ -121,17 +111,13 @@ def parse(argv=None) -> dict:
     argument)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    execution = campaign.backend_options(parser, args)
-    for flag, path in (("--out", args.out), ("--agents", args.agents)):
-        if path.exists() and not path.is_dir():
-            parser.error(f"{flag} {path} exists and is not a directory")
-    for name in ("robustness.json", "robustness.md"):
-        if (args.out / name).is_dir():
-            parser.error(f"--out {args.out}: {args.out / name} is a directory")
-    knobs = _names(parser, "--knobs", args.knobs)
-    for k in knobs:
-        if k not in KNOBS:
-            parser.error(f"unknown knob {k!r}; choose from {', '.join(KNOBS)}")
+    execution = cli.execution_options(parser, args)
+    cli.check_out_folder(parser, args.out, ["robustness.json", "robustness.md"])
+    if args.agents.exists() and not args.agents.is_dir():
+        parser.error(f"--agents {args.agents} exists and is not a directory")
+    knobs = args.knobs
+    if not knobs:
+        parser.error("--knobs is empty")
     try:
         override = parse_grid(args.grid)
     except ValueError as exc:
@@ -145,13 +131,15 @@ def parse(argv=None) -> dict:
     if args.entries is None:
         entries = default_entries(committed_best(args.board), agents)
     else:
-        entries = _names(parser, "--entries", args.entries)
+        entries = args.entries
+        if not entries:
+            parser.error("--entries is empty")
         for e in entries:
             if not is_builtin(e) and e not in agents:
                 parser.error(f"unknown entry {e!r}; known: {', '.join([*BUILTIN, *agents])}")
         entries = [canonical(e) if is_builtin(e) else e for e in entries]
         if len(set(entries)) != len(entries):
-            parser.error(f"--entries names an entry twice: {args.entries!r}")
+            parser.error(f"--entries names an entry twice: {','.join(args.entries)}")
     used = {e: runs for e, runs in agents.items() if e in entries}
     for name, runs in used.items():
         agent_summary(name, runs)  # runs of one folder that disagree fail here
@@ -164,6 +152,7 @@ def parse(argv=None) -> dict:
 def main(argv=None) -> int:
     """Run the study; returns the exit status."""
     s = parse(argv)
+    cli.announce_compilation()
     jobs = build_jobs(s["entries"], s["grid"], s["episodes"], s["agents"],
                       s["episodes_per_run"])
     runs_dir = s["out"] / "runs"
@@ -191,5 +180,5 @@ def main(argv=None) -> int:
                      "workers": s["execution"].get("workers"), "jobs": len(jobs)}
     md, paths = write_study(study, s["out"])
     print(md)
-    print("wrote " + ", ".join(str(p.resolve()) for p in paths), file=sys.stderr)
+    cli.report_outputs(paths)
     return 0

@@ -124,7 +124,7 @@ def plot_knob(study: dict, name: str):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    k = study["knobs"][name]
+    knob = study["knobs"][name]
     fig, ax = plt.subplots(figsize=(8, 6.2))
     # Several entries share a family's colour: line style and marker tell them apart.
     styles = ("-", "--", ":", "-.")
@@ -144,10 +144,10 @@ def plot_knob(study: dict, name: str):
         if bad.any():
             ax.plot(levels[bad], mean[bad], "x", ms=9, mew=2, color=colour)
     ax.axhline(study["threshold"], color="k", lw=0.8, ls="--")
-    ax.axvline(k["nominal"], color="k", lw=0.5, alpha=0.4)
+    ax.axvline(knob["nominal"], color="k", lw=0.5, alpha=0.4)
     ax.set_yscale("log")
-    unit = f" [{k['unit']}]" if k["unit"] else ""
-    ax.set_xlabel(f"{k['label']}{unit}")
+    unit = f" [{knob['unit']}]" if knob["unit"] else ""
+    ax.set_xlabel(f"{knob['label']}{unit}")
     ax.set_ylabel("scaled true RMSE (log)")
     ax.set_title(f"knob {name}: x = a level with failed episodes; dashed = threshold")
     ax.grid(alpha=0.3, which="both")
