@@ -410,11 +410,12 @@ def test_optimal_point_lies_in_the_set_and_costs_least(backend):
             # ... and that of an independent solver of the same QP over xi.
             Z, z0 = d.problem.Z, d.problem.z0
             m = G.shape[1]
-            def cost(xi, Z=Z, z0=z0, c=c, G=G):
-                return np.sum((z0 - Z @ (c + G @ xi)) ** 2)
-
-            exact = minimize(cost, np.zeros(m),
-                             method="trust-constr", bounds=Bounds(-np.ones(m), np.ones(m)),
+            ZG, res0 = Z @ G, z0 - Z @ c
+            exact = minimize(lambda xi, ZG=ZG, r=res0: np.sum((r - ZG @ xi) ** 2),
+                             np.zeros(m), method="trust-constr",
+                             jac=lambda xi, ZG=ZG, r=res0: -2 * ZG.T @ (r - ZG @ xi),
+                             hess=lambda xi, ZG=ZG: 2 * ZG.T @ ZG,
+                             bounds=Bounds(-np.ones(m), np.ones(m)),
                              constraints=[LinearConstraint(A, b, b)],
                              options={"maxiter": 3000, "gtol": 1e-14, "xtol": 1e-14})
             assert d.cost <= exact.fun * (1 + 1e-4)

@@ -209,14 +209,14 @@ def _probe_policies(parser, specs: list[str], options: str, track: str,
     import functools
 
     from experiments.leaderboard.entries import ProbeJob, probe_user_policy
-    from experiments.leaderboard.records import _init_worker
+    from experiments.leaderboard.records import init_worker
 
     # On this machine whatever the backend (a local worker process; no Ray instance for it).
     sources = {}
     jobs = [ProbeJob(spec, options, track) for spec in specs]
     for job, outcome in campaign.run(jobs, probe_user_policy, isolate=True, timeout=timeout,
                                      max_retries=0, setup=functools.partial(
-                                         _init_worker, list(sys.path))):
+                                         init_worker, list(sys.path))):
         if isinstance(outcome, campaign.JobError):
             raise PolicyError(f"--policy {job.spec!r}: building and stepping it once in a "
                               f"worker failed: {outcome.error}")
