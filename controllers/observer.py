@@ -78,7 +78,10 @@ class ObserverLayout:
     ``(p_t, v_t)`` is the point estimate (the box centre, eq. 19; with the sound filter the
     paper filter's centre clipped into the sound box, as ``MPCPolicy(filter="sound")``),
     ``p_t^-`` the predicted pose before the data update (``y_t`` itself at a reset) and
-    ``y_t`` the measured pose.  *Exact* bounds follow from the wrapped observation's bounds:
+    ``y_t`` the measured pose.  The boxes' velocity intervals are kept within ``± FEATURE_LIMIT
+    velocity_scale`` (10 m/s, 10 m/s, 30 rad/s): no speed of this machine comes near it, but
+    resets on measurement outliers far outside the noise bound can carry them there, and a
+    linearisation at such a speed would blow them up to overflow.  *Exact* bounds follow from the wrapped observation's bounds:
     the posterior pose interval lies in the measurement strip ``y_t ± r``, so
     ``|w - p| <= |w|max + |y|max + r`` and a pose half-width is at most ``r``.  *Clipped*
     features are limited to ``± FEATURE_LIMIT``.
@@ -229,6 +232,19 @@ def _observe_rows(consts, Ts, torque_limit, obs, starts, lo, hi, slo, shi, A, B,
                 status = s2 if s2 != _kernels.FILTER_OK else status
             if status != _kernels.FILTER_OK:
                 events[i, 0] += 1
+            # Beyond FEATURE_LIMIT scale units a velocity is no state of this machine (the
+            # references peak at ~1 unit), only the trace of resets on measurements far outside
+            # the noise bound (outliers): left alone, those velocity intervals feed a
+            # linearisation at an absurd speed, which widens them further, to overflow.
+            for k in range(POSE_DIM):
+                limit = FEATURE_LIMIT * velocity_scale[k]
+                for box_lo, box_hi in ((lo, hi), (slo, shi)):
+                    vlo = max(box_lo[i, POSE_DIM + k], -limit)
+                    vhi = min(box_hi[i, POSE_DIM + k], limit)
+                    if vlo > vhi:  # wholly beyond the limit: all of it
+                        vlo, vhi = -limit, limit
+                    box_lo[i, POSE_DIM + k] = vlo
+                    box_hi[i, POSE_DIM + k] = vhi
         for k in range(_STATE):
             point[k] = 0.5 * (lo[i, k] + hi[i, k])
             if sound:

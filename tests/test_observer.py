@@ -173,6 +173,31 @@ def test_every_observation_lies_in_the_space_and_clips_are_counted(kwargs):
     assert features[layout.slices["innovation"]][0] == pytest.approx(FEATURE_LIMIT, rel=1e-6)
 
 
+def test_outliers_far_beyond_the_noise_bound_leave_every_feature_finite():
+    # A 10 r outlier in 3 % of the steps: every one resets the box and widens its velocity
+    # interval; without the velocity limit, the linearisation at the widened box's centre
+    # blew the intervals up to overflow at step 452 of this episode (NaN features into the
+    # committed agent's network, found by the robustness study).
+    from controllers.agents import load_agent
+    from experiments.cli import REPO_ROOT
+
+    env = gym.make("PKMTrack-v0", outlier_probability=0.03, outlier_size=10.0)
+    policy = load_agent(REPO_ROOT / "results/agents/ppo-filtered-sound/"
+                        "PKMTrackRandomFiltered-v0_1", env)
+    observer = policy.features
+    obs, _ = env.reset(seed=40001)
+    done, t = False, 0
+    while not done:
+        action, _ = policy.predict(obs, episode_start=np.array([t == 0]), deterministic=True)
+        assert np.isfinite(action).all()
+        obs, _, term, trunc, _ = env.step(action)
+        done, t = term or trunc, t + 1
+    assert t > 452 and observer.inconsistencies[0] >= 10
+    limit = FEATURE_LIMIT * np.asarray(observer.layout.velocity_scale)
+    for box in (observer._hi, observer._shi):  # noqa: SLF001 - the boxes under test
+        assert np.all(np.abs(box[0, 3:]) <= limit)
+
+
 def test_sound_observer_holds_the_true_state_on_the_heavier_machine():
     """The sound box contains the true state (privileged check) on the +20 % machine."""
     env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
