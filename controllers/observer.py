@@ -81,10 +81,10 @@ class ObserverLayout:
     ``y_t`` the measured pose.  The boxes' velocity intervals are kept within ``± FEATURE_LIMIT
     velocity_scale`` (10 m/s, 10 m/s, 30 rad/s): no speed of this machine comes near it, but
     resets on measurement outliers far outside the noise bound can carry them there, and a
-    linearisation at such a speed would blow them up to overflow.  *Exact* bounds follow from the wrapped observation's bounds:
-    the posterior pose interval lies in the measurement strip ``y_t ± r``, so
-    ``|w - p| <= |w|max + |y|max + r`` and a pose half-width is at most ``r``.  *Clipped*
-    features are limited to ``± FEATURE_LIMIT``.
+    linearisation at such a speed would blow them up to overflow.  *Exact* bounds follow from
+    the wrapped observation's bounds: the posterior pose interval lies in the measurement
+    strip ``y_t ± r``, so ``|w - p| <= |w|max + |y|max + r`` and a pose half-width is at most
+    ``r``.  *Clipped* features are limited to ``± FEATURE_LIMIT``.
     """
 
     preview: int

@@ -194,7 +194,7 @@ def test_outliers_far_beyond_the_noise_bound_leave_every_feature_finite():
         done, t = term or trunc, t + 1
     assert t > 452 and observer.inconsistencies[0] >= 10
     limit = FEATURE_LIMIT * np.asarray(observer.layout.velocity_scale)
-    for box in (observer._hi, observer._shi):  # noqa: SLF001 - the boxes under test
+    for box in (observer._hi, observer._shi):  # the boxes under test (internal state)
         assert np.all(np.abs(box[0, 3:]) <= limit)
 
 
