@@ -67,7 +67,7 @@ KNOBS: dict[str, Knob] = {k.name: k for k in (
     Knob("noise", "process and measurement noise bounds (× rho, r)", "×",
          (0.5, 1.0, 2.0, 4.0), 1.0),
     Knob("outliers", f"outlier probability per step (size {OUTLIER_SIZE:g} r)", "",
-         (0.0, 0.01, 0.03, 0.1), 0.0),
+         (0.0, 0.001, 0.003, 0.01, 0.03, 0.1), 0.0),
     Knob("speed", "reference speed (× the paper's path)", "×", (0.5, 1.0, 1.5, 2.0), 1.0),
     Knob("delay", "measurement delay", "periods", (0.0, 1.0, 2.0, 3.0), 0.0),
 )}
