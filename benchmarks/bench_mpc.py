@@ -11,7 +11,7 @@ tight loop, so "rest" = step - model update is an upper estimate of the controll
 and, on the same problems, the exact box selection by ``controllers.mpc.bvls`` beside
 ``scipy.optimize.lsq_linear(method="bvls")``.
 Targets: full step at most 100 µs, goal 50 µs; the torque-constrained step at most 2x the
-unconstrained one (last table).
+unconstrained one; the constrained-zonotope filter update at most 100 µs (last tables).
 """
 
 from __future__ import annotations
@@ -100,6 +100,7 @@ def main(argv=None) -> int:
                 line += f"{ours:>10.0f}{scipy_:>15.0f}"
             print(line, flush=True)
     constrained_section(args.steps)
+    zonotope_section(args.steps)
     return 0
 
 
@@ -126,6 +127,43 @@ def constrained_section(steps: int) -> None:
             t = 1e6 * np.array(times)
             print(f"{algorithm:<12}{str(constraints):<13}{np.median(t):>10.0f}{t.mean():>9.0f}"
                   f"{np.percentile(t, 90):>7.0f}{100 * np.mean(active):>7.0f}%", flush=True)
+
+
+def zonotope_section(steps: int) -> None:
+    """One update (time and data) of the constrained-zonotope filter, the set of
+    ``MPCPolicy(filter="zonotope")``, on the data of a reference-MPC episode on every track's
+    machine; the model of each step is the LSU model at the filter's point estimate, as in the
+    policy (timed apart)."""
+    from controllers.model_error import model_error_bound
+    from controllers.policies import prior_box
+    from controllers.zonotope import ConstrainedZonotopeFilter
+
+    print(f"\n{'machine':<22}{'median µs':>10}{'mean µs':>9}{'p90':>7}{'generators':>12}"
+          f"   (ConstrainedZonotopeFilter.update, default budget)")
+    for label, kwargs in (("nominal", {}), ("mass_mismatch=1.2", {"mass_mismatch": 1.2})):
+        env = gym.make("PKMTrack-v0", **kwargs)
+        model = env.unwrapped.nominal_model
+        policy = MPCPolicy.from_env(env)
+        obs, _ = env.reset(seed=0)
+        y, _, _ = model.split(obs)
+        lower, upper = prior_box(y, model.r, policy.velocity_bound)
+        zf = ConstrainedZonotopeFilter(model.rho, model.r, lower, upper,
+                                       model_error_bound(model), velocity_recovery=1 / model.Ts)
+        times, sizes = [], []
+        for k in range(steps):
+            action, _ = policy.predict(obs, episode_start=np.array([k == 0]))
+            A, B = model.discretize(zf.center)
+            obs, _, terminated, truncated, _ = env.step(action)
+            y, _, prev = model.split(obs)
+            tic = time.perf_counter()
+            zf.update(A, B, prev * model.torque_limit, y)
+            times.append(time.perf_counter() - tic)
+            sizes.append(zf.n_generators)
+            if terminated or truncated:
+                break
+        t = 1e6 * np.array(times)
+        print(f"{label:<22}{np.median(t):>10.1f}{t.mean():>9.1f}{np.percentile(t, 90):>7.0f}"
+              f"{np.mean(sizes):>12.1f}", flush=True)
 
 
 if __name__ == "__main__":
