@@ -2,7 +2,7 @@
 - - - algo
     - ppo
   - - conf_file
-    - /work/wt-sac/experiments/hyperparams/ppo.yml
+    - /work/wt-train6/experiments/hyperparams/ppo.yml
   - - device
     - cpu
   - - env
