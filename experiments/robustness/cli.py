@@ -176,8 +176,10 @@ def main(argv=None) -> int:
     study = summarize_study(jobs, result.records, s["grid"], families(s["entries"], s["agents"]),
                             s["threshold"])
     study["episodes"], study["episodes_per_run"] = s["episodes"], s["episodes_per_run"]
+    # The time is this invocation's: a resumed study reads most episodes back.
     study["meta"] = {**metadata(), "wall_time_s": time.perf_counter() - tic,
-                     "workers": s["execution"].get("workers"), "jobs": len(jobs)}
+                     "workers": s["execution"].get("workers"), "jobs": len(jobs),
+                     "episodes_run": result.ran, "episodes_read_back": result.resumed}
     md, paths = write_study(study, s["out"])
     print(md)
     cli.report_outputs(paths)

@@ -105,10 +105,12 @@ def format_markdown(study: dict) -> str:
              f"{study.get('episodes', '?')} noise seeds per level; agents: every committed "
              f"run × {study.get('episodes_per_run', '?')} seeds (intervals over runs).", ""]
     if meta:
+        ran = (f"; this run: {meta['episodes_run']} episodes in {meta['wall_time_s']:.0f} s "
+               f"with {meta.get('workers')} worker(s), {meta['episodes_read_back']} read back "
+               "from its records" if "episodes_run" in meta else "")
         lines += [f"Commit `{meta.get('git_commit', '?')[:12]}`"
                   + (" (dirty)" if meta.get("git_dirty") else "")
-                  + (f", {meta['wall_time_s']:.0f} s with {meta.get('workers')} workers"
-                     if "wall_time_s" in meta else "") + ".", ""]
+                  + f", {meta.get('jobs', '?')} episodes{ran}.", ""]
     lines += _answers(study) + _summary_table(study)
     for name in study["knobs"]:
         lines += _knob_table(study, name)
