@@ -33,8 +33,6 @@ the other jobs go on.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
 import math
 import os
 import signal
@@ -45,14 +43,18 @@ import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
 from typing import Any, Protocol
 
+from experiments.ray_local import CONNECT_TIMEOUT_S, check_address, reap_local_ray_with_driver
+from experiments.stores import JsonStore, MemoryStore, PathStore, Store, key_path, set_aside
 from experiments.threads import THREAD_VARS, one_thread_default
 
-__all__ = ["BACKENDS", "CampaignFailed", "CampaignResult", "JobError", "JsonStore",
-           "MemoryStore", "Store", "add_backend_arguments", "backend_options", "chunk_size_for",
-           "key_path", "run", "run_campaign"]
+# The stores (experiments.stores) and the address check (experiments.ray_local) are
+# re-exported: campaign.JsonStore, campaign.check_address stay where callers found them.
+__all__ = ["BACKENDS", "CONNECT_TIMEOUT_S", "CampaignFailed", "CampaignResult", "JobError",
+           "JsonStore", "MemoryStore", "PathStore", "Store", "add_backend_arguments",
+           "backend_options", "check_address", "chunk_size_for", "key_path", "run",
+           "run_campaign", "set_aside"]
 
 BACKENDS = ("local", "ray")
 #: Largest automatic chunk: bounds the work a killed driver loses to ``workers × 8`` jobs
@@ -277,91 +279,6 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int,
             conn.close()
 
 
-#: The reaper of a local Ray instance (:func:`_reap_local_ray_with_driver`): a process of its
-#: own that records the driver's descendants while the driver lives, then kills them.
-_REAPER = r"""
-import os, signal, sys, time
-driver = int(sys.argv[1])
-me = os.getpid()
-def stat(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return int(fields[1]), fields[19]  # parent pid, start time
-    except (OSError, IndexError, ValueError):
-        return None
-def descendants():
-    table = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit() and int(entry) != me:
-            info = stat(int(entry))
-            if info is not None:
-                table[int(entry)] = info
-    found, frontier = {}, {driver}
-    while frontier:
-        frontier = {p for p, (ppid, _) in table.items() if ppid in frontier and p not in found}
-        found.update({p: table[p][1] for p in frontier})
-    return found
-born = stat(driver)
-seen = {}
-while born is not None and stat(driver) is not None and stat(driver)[1] == born[1]:
-    seen.update(descendants())
-    time.sleep(1.0)
-time.sleep(1.0)  # a driver that exited normally has stopped Ray by now
-for _ in range(3):
-    for pid, started in list(seen.items()):
-        info = stat(pid)
-        if info is not None and info[1] == started:  # the same process, not a reused pid
-            try:
-                os.kill(pid, signal.SIGKILL)
-            except OSError:
-                pass
-    time.sleep(0.5)
-"""
-
-
-def _reap_local_ray_with_driver() -> None:
-    """Make the local Ray instance that this driver just started die with it, even by
-    ``kill -9``: Ray's GCS and raylet notice a dead driver, but its dashboard and
-    runtime-env agents (children of the raylet, renamed ``ray::DashboardAgent`` …) did not.
-    A small reaper process (its own session, so that a Ctrl-C of the driver's terminal does
-    not stop it) records the driver's descendants every second while the driver lives and
-    kills those still alive once it is gone.  Linux only (it reads ``/proc``)."""
-    if not sys.platform.startswith("linux") or not Path("/proc/self/stat").exists():
-        return
-    import subprocess
-
-    subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid())],
-                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                     stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
-
-
-#: Seconds to wait for a TCP connection to an explicit Ray ``--address`` before giving up.
-CONNECT_TIMEOUT_S = 5.0
-
-
-def check_address(address: str | None, timeout: float = CONNECT_TIMEOUT_S) -> None:
-    """Raise ``ConnectionError`` if nothing accepts a TCP connection at a ``host:port`` or
-    ``ray://host:port`` address within ``timeout`` seconds (``ray.init`` would wait for
-    minutes); ``None`` and ``"auto"`` are left to Ray."""
-    if address is None or address in ("auto", "local"):
-        return
-    import socket
-
-    target = address.removeprefix("ray://").rstrip("/")
-    host, sep, port = target.rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConnectionError(f"Ray address {address!r}: expected host:port, "
-                              "ray://host:port or auto")
-    try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
-            pass
-    except OSError as exc:
-        raise ConnectionError(f"no Ray cluster answers at {address} ({exc}); start one with "
-                              "`ray start --head`, or drop --address for a local instance"
-                              ) from None
-
-
 def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | None,
              num_cpus_per_job: float, memory_per_job: int | None, max_retries: int,
              runtime_env: dict | None, timeout: float | None = None
@@ -381,7 +298,7 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
             cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
             ray.init(address="local", num_cpus=int(math.ceil(cpus)), include_dashboard=False,
                      runtime_env=runtime_env)
-            _reap_local_ray_with_driver()
+            reap_local_ray_with_driver()
         else:
             # Workers of `ray start` inherit that shell's environment, not ours, and import
             # numpy before any job runs: the thread variables go in the runtime env.
@@ -529,119 +446,6 @@ class _closing:
 
 
 # ----------------------------------------------------------------------------- driver
-class Store(Protocol):
-    """Where the driver keeps records: ``load`` returns ``None`` for a missing record and
-    raises ``ValueError`` for an unreadable one; ``save`` must be atomic; ``set_aside`` moves
-    an invalid record out of the way (nothing is deleted) and returns where it went."""
-
-    def load(self, job) -> Any | None: ...
-
-    def save(self, job, record) -> None: ...
-
-    def set_aside(self, job) -> str: ...
-
-    def discard_partial(self, job) -> None: ...
-
-    def where(self, job) -> str: ...
-
-
-def set_aside(path: Path) -> Path:
-    """Rename ``path`` (file or directory) to ``<name>.invalid`` (``.invalid-1``, ... if
-    taken) beside it; returns the new path."""
-    aside, k = path.with_name(path.name + ".invalid"), 1
-    while aside.exists():
-        aside, k = path.with_name(f"{path.name}.invalid-{k}"), k + 1
-    os.replace(path, aside)
-    return aside
-
-
-def key_path(key: str) -> PurePosixPath:
-    """The relative path of a job's record: the key's ``/``-separated segments, escaped so
-    that every key stays inside the store and two keys never share a path (``%`` -> ``%25``;
-    an empty segment -> ``%``; ``.`` and ``..`` -> ``%2E``, ``%2E%2E``).  Plain keys such as
-    ``mpc-positional-set-point/paper/run-20000`` map to themselves."""
-    if not isinstance(key, str) or not key:
-        raise ValueError(f"a job key must be a non-empty string, got {key!r}")
-    special = {"": "%", ".": "%2E", "..": "%2E%2E"}
-    parts = [segment.replace("%", "%25") for segment in key.split("/")]
-    return PurePosixPath(*(special.get(part, part) for part in parts))
-
-
-class PathStore:
-    """A store with one file or folder per job below ``root`` (subclasses say which:
-    :meth:`path`, :meth:`load`, :meth:`save`, :meth:`discard_partial`)."""
-
-    def __init__(self, root: str | Path):
-        self.root = Path(root)
-
-    def path(self, job) -> Path:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def where(self, job) -> str:
-        return str(self.path(job))
-
-    def set_aside(self, job) -> str:
-        return str(set_aside(self.path(job)))
-
-
-class JsonStore(PathStore):
-    """One JSON file per job, ``<root>/<key>.json``, written atomically."""
-
-    def path(self, job) -> Path:
-        return self.root / f"{key_path(job.key)}.json"
-
-    def load(self, job):
-        path = self.path(job)
-        if not path.exists():
-            return None
-        if not path.is_file():
-            raise ValueError(f"{path} is not a file")
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
-            raise ValueError(f"{path} is not readable JSON: {exc}") from exc
-        if record is None:
-            raise ValueError(f"{path} holds null")
-        return record
-
-    def save(self, job, record) -> None:
-        from experiments.io import write_json_atomic
-
-        write_json_atomic(self.path(job), record)
-
-    def discard_partial(self, job) -> None:
-        """Delete the temporaries a killed writer left for this job's record (the
-        ``.<name>.*.tmp`` files of :func:`experiments.io.write_json_atomic`): never a record."""
-        path = self.path(job)
-        if path.parent.is_dir():
-            for tmp in path.parent.glob(f".{path.name}.*.tmp"):
-                with contextlib.suppress(FileNotFoundError):
-                    tmp.unlink()
-
-
-class MemoryStore:
-    """Records in a dict (nothing survives the process): for studies that print only."""
-
-    def __init__(self):
-        self.records: dict[str, Any] = {}
-
-    def where(self, job) -> str:
-        return f"memory:{job.key}"
-
-    def load(self, job):
-        return self.records.get(job.key)
-
-    def save(self, job, record) -> None:
-        self.records[job.key] = record
-
-    def set_aside(self, job) -> str:
-        self.records.pop(job.key, None)
-        return "nowhere (memory)"
-
-    def discard_partial(self, job) -> None:
-        """Nothing is half-written in memory."""
-
-
 @dataclass
 class CampaignResult:
     """What a campaign produced: every valid record by key, and the jobs without one."""

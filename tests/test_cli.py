@@ -24,7 +24,7 @@ HEAVY = ("torch", "stable_baselines3", "ray", "matplotlib", "scipy.stats", "rl_z
 LIBRARIES = ("experiments.campaign", "experiments.evaluation", "experiments.io",
              "experiments.provenance", "experiments.stats", "experiments.threads",
              "experiments.cli", "experiments.leaderboard.records",
-             "experiments.leaderboard.entries")
+             "experiments.leaderboard.entries", "experiments.stores", "experiments.ray_local")
 
 HELP_PROBE = """
 import runpy, sys, time
