@@ -208,6 +208,15 @@ def test_overall_is_the_iqm_of_per_run_scores_over_tracks():
     assert overall["task-space-pd"]["family"] == "classical"
     md = leaderboard.format_markdown(board)
     assert "## Overall (IQM of the score over tracks)" in md
+    assert "## Entries" not in md  # a board without descriptions has no such section
+    board["meta"] = {"descriptions": {"ppo": "PPO (ppo, trained on X)", REFERENCE: "the ref",
+                                      "task-space-pd": "a PD"}}
+    md = leaderboard.format_markdown(board)
+    entries = md[md.index("## Entries"):].splitlines()
+    # By family in the legend's order: MPC, classical, model-free RL.
+    assert entries[4:7] == [f"| {REFERENCE} | MPC | the ref |",
+                            "| task-space-pd | classical | a PD |",
+                            "| ppo | model-free RL | PPO (ppo, trained on X) |"]
 
 
 def test_overall_leaves_out_an_entry_missing_from_a_track():
@@ -263,7 +272,8 @@ def test_every_folder_with_runs_is_an_agent_with_its_family(agent_folders):
         assert leaderboard.family_of(name, found) == family, name
         info = leaderboard.agent_summary(name, found[name])
         assert info == {"algo": meta["algo"], "observation": meta["observation"],
-                        "timesteps": [300_000], "seeds": 2, "family": family}
+                        "timesteps": [300_000], "seeds": 2, "family": family,
+                        "env_id": None, "env_kwargs": {}, "framework": "torch"}
         text = leaderboard.description(name, found)
         assert meta["algo"] in text and meta["observation"] in text
         assert "3e5 steps × 2 seeds" in text
@@ -300,6 +310,37 @@ def test_runs_of_one_folder_must_share_the_configuration(tmp_path):
     found = leaderboard.discover_agents(tmp_path)
     with pytest.raises(ValueError, match="observation"):
         leaderboard.agent_summary("ppo", found["ppo"])
+
+
+def test_an_agent_says_what_it_was_trained_on(tmp_path):
+    for k in (1, 2):
+        write_run(tmp_path / "crossq-filtered-sound", k, algo="crossq", observation="filtered",
+                  env_id="PKMTrackRandomFiltered-v0", env_kwargs={"filter": "sound"},
+                  framework="jax", timesteps=60_000)
+        write_run(tmp_path / "ppo-heavy", k, algo="ppo", observation="tracking_error",
+                  env_id="PKMTrackError-v0", env_kwargs={"mass_mismatch": 1.2},
+                  timesteps=60_000)
+    found = leaderboard.discover_agents(tmp_path)
+    text = leaderboard.description("crossq-filtered-sound", found)
+    assert "jax" in text
+    assert ("trained on PKMTrackRandomFiltered-v0 (filter=sound): random references, the "
+            "nominal machine (no randomised masses)") in text
+    heavy = leaderboard.description("ppo-heavy", found)
+    assert "the paper's reference, a machine changed by mass_mismatch" in heavy
+    assert "torch" in heavy  # a run that does not record its framework trained with torch
+
+
+@pytest.mark.parametrize("field, values", [("env_id", ["PKMTrackRandomError-v0",
+                                                       "PKMTrackError-v0"]),
+                                           ("env_kwargs", [{}, {"filter": "sound"}]),
+                                           ("framework", ["torch", "jax"])])
+def test_runs_of_one_folder_must_share_their_training(field, values, tmp_path):
+    for k, value in enumerate(values, 1):
+        write_run(tmp_path / "sac", k, algo="sac", observation="tracking_error",
+                  **{field: value})
+    found = leaderboard.discover_agents(tmp_path)
+    with pytest.raises(ValueError, match=field):
+        leaderboard.agent_summary("sac", found["sac"])
 
 
 def test_the_command_line_ranks_every_agent_folder(agent_folders, tmp_path):

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from controllers import registry
+from pkm_env.knobs import KNOBS
 
 #: Tracks: environment id, keyword arguments, first evaluation seed.  Training uses seeds
 #: 0-2 (plus their sub-environment offsets) and evaluates at 900 000+: disjoint from these.
@@ -135,25 +136,55 @@ def agent_family(meta: dict) -> str:
 
 def agent_summary(name: str, runs: list[Path]) -> dict:
     """What the runs of one agent folder are: ``{"algo", "observation", "timesteps", "seeds",
-    "family"}`` from their metadata.  A folder without metadata is read by its name
+    "family", "env_id", "env_kwargs", "framework"}`` from their metadata (``env_id`` and
+    ``env_kwargs``: what it was trained on).  A folder without metadata is read by its name
     (``AGENT_NAMES``' folders: ``residual`` is residual RL).
 
-    Raises ``ValueError`` if the runs disagree on ``algo`` or ``observation``: one row of the
-    board aggregates the training seeds of one configuration."""
+    Raises ``ValueError`` if the runs disagree on ``algo``, ``observation``, the training
+    environment or the framework: one row of the board aggregates the training seeds of one
+    configuration."""
     metas = [run_metadata(run) for run in runs]
     fallback = name if name in AGENT_NAMES else None
-    algos = {m.get("algo", fallback) for m in metas}
-    observations = {m.get("observation") for m in metas}
-    if len(algos) > 1 or len(observations) > 1:
-        raise ValueError(f"agent folder {name!r}: its runs differ in algo "
-                         f"{sorted(map(str, algos))} or observation "
-                         f"{sorted(map(str, observations))}; one folder holds the training "
-                         "seeds of one configuration")
-    (algo,), (observation,) = algos, observations
+    fields = {
+        "algo": {m.get("algo", fallback) for m in metas},
+        "observation": {m.get("observation") for m in metas},
+        "env_id": {m.get("env_id") for m in metas},
+        # Runs written before these fields were recorded trained with neither.
+        "env_kwargs": {json.dumps(m.get("env_kwargs") or {}, sort_keys=True) for m in metas},
+        "framework": {m.get("framework", "torch") if m else None for m in metas},
+    }
+    for field, values in fields.items():
+        if len(values) > 1:
+            raise ValueError(f"agent folder {name!r}: its runs differ in {field} "
+                             f"{sorted(map(str, values))}; one folder holds the training "
+                             "seeds of one configuration")
+    (algo,), (observation,), (env_id,), (env_kwargs,), (framework,) = fields.values()
     return {"algo": algo, "observation": observation,
             "timesteps": sorted({m["timesteps"] for m in metas if "timesteps" in m}),
             "seeds": len(runs), "family": agent_family({"algo": algo,
-                                                        "observation": observation})}
+                                                        "observation": observation}),
+            "env_id": env_id, "env_kwargs": json.loads(env_kwargs), "framework": framework}
+
+
+#: Training-environment arguments that change the simulated machine or its measurement
+#: (``PKMTrackEnv``'s model-mismatch and robustness knobs): an agent trained with none of
+#: them met only the nominal machine.
+MACHINE_ARGUMENTS = ("robot_params", "mass_mismatch", *KNOBS)
+
+
+def training_conditions(info: dict) -> str:
+    """What an agent of :func:`agent_summary` was trained on, e.g. ``PKMTrackRandomFiltered-v0
+    (filter=sound): random references, the nominal machine``."""
+    env_id, kwargs = info.get("env_id"), info.get("env_kwargs") or {}
+    if not env_id:
+        return "training environment not recorded"
+    args = ", ".join(f"{k}={v}" for k, v in sorted(kwargs.items()))
+    text = f"{env_id}" + (f" ({args})" if args else "")
+    references = "random references" if "Random" in env_id else "the paper's reference"
+    changed = sorted(set(kwargs) & set(MACHINE_ARGUMENTS))
+    machine = (f"a machine changed by {', '.join(changed)}" if changed
+               else "the nominal machine (no randomised masses)")
+    return f"{text}: {references}, {machine}"
 
 
 def _steps(n: int) -> str:
@@ -166,14 +197,18 @@ def _steps(n: int) -> str:
 
 def describe_agent(name: str, info: dict) -> str:
     """One line on an agent from :func:`agent_summary`, e.g. ``PPO (ppo, tracking_error
-    observation, 2e6 steps × 3 seeds)``."""
+    observation, 2e6 steps × 5 seeds, torch; trained on PKMTrackRandomError-v0: random
+    references, the nominal machine (no randomised masses))``."""
     parts = [info["algo"] or "unknown algo"]
     if info["observation"]:
         parts.append(f"{info['observation']} observation")
     steps = "/".join(_steps(n) for n in info["timesteps"]) or "?"
     seeds = info["seeds"]
     parts.append(f"{steps} steps × {seeds} seed{'s' if seeds != 1 else ''}")
-    return f"{AGENT_NAMES.get(name, name)} ({', '.join(parts)})"
+    if info.get("framework"):
+        parts.append(info["framework"])
+    trained = f"; trained on {training_conditions(info)}" if info.get("env_id") else ""
+    return f"{AGENT_NAMES.get(name, name)} ({', '.join(parts)}{trained})"
 
 
 def description(entry: str, agents: dict[str, list[Path]] | None = None) -> str:

@@ -125,8 +125,31 @@ def _overall_table(board: dict) -> list[str]:
     return [*lines, ""]
 
 
+def _entries_table(board: dict) -> list[str]:
+    """The closing section: what every entry is, by family; for an agent, what it was
+    trained on (environment, its arguments, the machine) and its budget."""
+    descriptions = board.get("meta", {}).get("descriptions") or {}
+    if not descriptions:
+        return []
+    families = {}
+    for track in tracks_of(board):
+        families.update({name: s.get("family") or family(name)
+                         for name, s in rows_of(board, track).items()})
+    order = {f: k for k, f in enumerate(FAMILY_ORDER)}
+
+    def key(name):
+        fam = families.get(name) or family(name)
+        return order.get(fam, len(order)), name
+
+    lines = ["## Entries", "", "| entry | family | what it is |", "|---|---|---|"]
+    lines += [f"| {name} | {families.get(name) or family(name)} | {descriptions[name]} |"
+              for name in sorted(descriptions, key=key)]
+    return [*lines, ""]
+
+
 def format_markdown(board: dict) -> str:
-    """``leaderboard.md``: the legend, the overall table, then one table per track."""
+    """``leaderboard.md``: the legend, the overall table, one table per track, then what
+    every entry is."""
     lines = ["# PKMTrack leaderboard", "", *_legend(board)]
     if board.get("reference"):
         lines += [f"Rows marked *{COMMITTED}* are copied from the committed board, not "
@@ -134,6 +157,7 @@ def format_markdown(board: dict) -> str:
     lines += _overall_table(board)
     for track in tracks_of(board):
         lines += _track_table(board, track)
+    lines += _entries_table(board)
     return "\n".join(lines)
 
 
