@@ -17,6 +17,9 @@ a finite final evaluation) and written atomically:
 * with ``--grid``: ``<out>/<point>/<algo>/<env>_<seed + 1>/`` for every grid point,
   ``<point>`` naming its values (``batch_size=64,learning_rate=0.0003``).
 
+Each run is stored as soon as it is done (one run per task unless ``--chunk-size`` says
+otherwise): a sweep killed after hours loses at most the runs in progress.
+
 ``<out>/sweep.json`` lists every run's hyperparameter overrides and final evaluation.  A rerun
 of the same command skips complete runs; an existing run made with other settings is an
 error unless ``--overwrite`` is given, which moves it aside to ``<run>.invalid`` (an
@@ -297,6 +300,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     env_kwargs = observation_kwargs(parser, args)
     execution = cli.execution_options(parser, args)
+    # A run is minutes to hours of work, and a chunk's results are stored when all of its
+    # runs are done: one run per task, not the episode campaigns' automatic chunks.
+    if execution["chunk_size"] is None:
+        execution["chunk_size"] = 1
     if args.timesteps is not None and args.timesteps < 1:
         parser.error(f"--timesteps must be >= 1, got {args.timesteps}")
     if args.eval_freq < 1:

@@ -176,3 +176,26 @@ def test_a_cold_kernel_cache_is_announced(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("NUMBA_DISABLE_JIT", "1")
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "empty"))
     assert not cli.cold_kernel_cache()  # nothing compiles without the JIT
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("extra, chunk", [([], 1), (["--chunk-size", "3"], 3)])
+def test_a_sweep_stores_every_run_as_soon_as_it_is_done(extra, chunk, monkeypatch, tmp_path):
+    """A training run is minutes to hours: one run per task by default (a chunk's results
+    are stored only when all of its runs are done), unless --chunk-size says otherwise."""
+    from experiments import campaign, sweep
+
+    seen = {}
+
+    def stop(jobs, *args, **kwargs):
+        seen.update(kwargs, jobs=len(jobs))
+        raise _Stop
+
+    monkeypatch.setattr(campaign, "run_campaign", stop)
+    with pytest.raises(_Stop):
+        sweep.main(["--algo", "sac", "--seeds", "0-4", "--out", str(tmp_path), "--no-progress",
+                    *extra])
+    assert seen["jobs"] == 5 and seen["chunk_size"] == chunk
