@@ -12,8 +12,11 @@
 # - buffer_size 3e5 = the campaign budget; net_arch 64x64 (Zoo: 400x300), as for SAC: TD3
 #   learns at 229 steps/s here with 64x64, 115 steps/s with 256x256.
 # - normalize observations only; no frame_stack key (see ppo.yml).
+# - n_timesteps 2e5 (0.2: 3e5): the 0.2 runs' curves were flat from 2e5 steps (final eval
+#   on the paper reference, mean of mm, mm, mrad: 0.66 at 2e5, 0.70 and 0.71 at 2.5e5 and
+#   3e5, seed 0), and 5 seeds of 2e5 fit a session on two cores.
 default: &default
-  n_timesteps: !!float 3e5
+  n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
   normalize: "dict(norm_obs=True, norm_reward=False)"
   noise_type: 'normal'
