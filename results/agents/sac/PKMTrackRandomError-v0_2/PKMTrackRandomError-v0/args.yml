@@ -2,7 +2,7 @@
 - - - algo
     - sac
   - - conf_file
-    - /work/wt-sac/experiments/hyperparams/sac.yml
+    - /work/wt/experiments/hyperparams/sac.yml
   - - device
     - cpu
   - - env
