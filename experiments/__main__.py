@@ -3,7 +3,7 @@
 import sys
 
 COMMANDS = ("leaderboard", "table1", "figures", "containment", "kalman_tuning",
-            "machine_study", "train", "sweep", "learning_curves")
+            "machine_study", "train", "sweep", "learning_curves", "robustness", "zoo")
 
 if __name__ == "__main__":
     print("experiments is a package of commands; run one of: "

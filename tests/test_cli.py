@@ -199,3 +199,33 @@ def test_a_sweep_stores_every_run_as_soon_as_it_is_done(extra, chunk, monkeypatc
         sweep.main(["--algo", "sac", "--seeds", "0-4", "--out", str(tmp_path), "--no-progress",
                     *extra])
     assert seen["jobs"] == 5 and seen["chunk_size"] == chunk
+
+
+def test_the_zoo_command_names_what_is_wrong(capsys):
+    from experiments import zoo
+
+    assert zoo.main(["--help"]) == 0
+    assert capsys.readouterr().out.startswith("usage: python -m experiments.zoo {train,enjoy}")
+    for argv, said in (([], "got nothing"), (["fly"], "got 'fly'")):
+        assert zoo.main(argv) == 2
+        err = capsys.readouterr().err
+        assert "must be train or enjoy" in err and said in err
+
+
+@pytest.mark.slow  # imports jax
+def test_the_zoo_command_gives_rl_zoo_sbx_classes():
+    pytest.importorskip("sbx")
+    import rl_zoo3
+    import sbx
+
+    from experiments import zoo
+
+    saved = dict(rl_zoo3.ALGOS)
+    try:
+        table = zoo.use_sbx()
+        assert table is rl_zoo3.ALGOS
+        assert table["sac"] is sbx.SAC and table["crossq"] is sbx.CrossQ
+        assert table["ppo"] is saved["ppo"]  # PPO stays stable-baselines3's
+    finally:
+        rl_zoo3.ALGOS.clear()
+        rl_zoo3.ALGOS.update(saved)

@@ -142,3 +142,23 @@ def test_residual_on_the_reference_trains_and_loads(tmp_path):
     assert mpc.increment_from == "planned" and mpc.algorithm == "incremental"
     first = episode_metrics(run_episode(env, agent, EVAL_SEED))
     assert first["return"] == pytest.approx(meta["final_eval"]["mean_return"], rel=1e-9)
+
+
+def test_rl_zoo_trains_and_enjoys_sbx_runs_through_experiments_zoo(tmp_path):
+    """`python -m experiments.zoo` is RL Zoo with sbx's classes: it trains an sbx SAC with our
+    file and replays it, and replays the committed sbx SAC, which plain RL Zoo cannot load."""
+    logs = tmp_path / "logs"
+    text = _run("experiments.zoo", "train", "--algo", "sac", "--env", ERROR, "--gym-packages",
+                "pkm_env", "-n", "300", "-f", str(logs), "--seed", "0", "--eval-freq", "-1",
+                "--hyperparams", "learning_starts:100",
+                "--conf-file", str(REPO / "experiments/hyperparams/sac.yml"), cwd=REPO)
+    assert "Normalization activated" in text
+    run = logs / "sac" / f"{ERROR}_1"
+    import sbx
+
+    assert isinstance(sbx.SAC.load(run / f"{ERROR}.zip"), sbx.SAC)
+    for folder in (logs, REPO / "results" / "agents"):
+        out = _run("experiments.zoo", "enjoy", "--algo", "sac", "--env", ERROR,
+                   "--gym-packages", "pkm_env", "-f", str(folder), "--exp-id", "1",
+                   "--no-render", "-n", "50", "--deterministic", cwd=REPO)
+        assert "Loading" in out

@@ -103,6 +103,7 @@ PLAN = [
     (r"^python -m experiments\.robustness",
      lambda a, t: _out(a, t) + ["--knobs", "mass", "--grid", "mass=1:1.2", "--entries", "zero",
                                 "--episodes", "1", "--no-progress"], False),
+    (r"^python -m experiments\.zoo enjoy ", lambda a, t: _set(a, "-n", "50"), True),
     # rl_zoo3.train then rl_zoo3.enjoy on its run: test_rl_zoo_train_then_enjoy below.
     (r"^OMP_NUM_THREADS=1 python -m rl_zoo3\.(train|enjoy) ", "run by "
      "test_the_readme_rl_zoo_train_then_enjoy", False),
