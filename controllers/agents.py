@@ -67,7 +67,9 @@ def algorithm_class(algo: str, framework: str = "torch"):
         if algo not in JAX_ALGORITHMS:
             raise ValueError(f"algo {algo!r} has no sbx (JAX) implementation; framework 'jax' "
                              f"takes one of {sorted(JAX_ALGORITHMS)}")
-        # One XLA thread, as one torch thread: small networks, one training per core.
+        # Asks XLA for one thread, as one torch thread (small networks, one training per
+        # core).  JAX 0.10's CPU client still starts one pool thread per core, which spin
+        # beside a second training: pin each such run to its core (taskset -c k).
         os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
                                            "intra_op_parallelism_threads=1")
         try:
