@@ -1,0 +1,23 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - crossq
+  - - conf_file
+    - /work/wt/experiments/hyperparams/crossq.yml
+  - - device
+    - cpu
+  - - env
+    - PKMTrackRandomFiltered-v0
+  - - env_kwargs
+    - filter: sound
+  - - gym_packages
+    - - pkm_env
+  - - hyperparams
+    - null
+  - - n_timesteps
+    - 60000
+  - - seed
+    - 4
+  - - trained_with
+    - experiments.train
+  - - vec_env
+    - pkm_env.sb3.NativeVecEnv

@@ -1,0 +1,25 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 300000
+  - - ent_coef
+    - auto
+  - - gamma
+    - 0.9
+  - - gradient_steps
+    - 8
+  - - learning_rate
+    - 0.0003
+  - - learning_starts
+    - 10000
+  - - n_timesteps
+    - 60000
+  - - normalize
+    - dict(norm_obs=True, norm_reward=False)
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(net_arch=dict(pi=[64, 64], qf=[256, 256]))
+  - - train_freq
+    - 8
