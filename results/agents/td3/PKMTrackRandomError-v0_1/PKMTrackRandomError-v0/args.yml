@@ -2,7 +2,7 @@
 - - - algo
     - td3
   - - conf_file
-    - /work/wt-td3/experiments/hyperparams/td3.yml
+    - /work/wt2/experiments/hyperparams/td3.yml
   - - device
     - cpu
   - - env
@@ -14,7 +14,7 @@
   - - hyperparams
     - null
   - - n_timesteps
-    - 300000
+    - 200000
   - - seed
     - 0
   - - trained_with

@@ -12,7 +12,7 @@
   - - learning_starts
     - 10000
   - - n_timesteps
-    - 300000
+    - 200000
   - - noise_std
     - 0.05
   - - noise_type
