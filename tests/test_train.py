@@ -410,7 +410,8 @@ def test_committed_agents_load_in_every_tool():
 
     env = gym.make(EVAL_ID)
     found = discover_agents(REPO / "results" / "agents")
-    assert {"ppo", "sac", "td3", "residual-ref", "ppo-filtered-sound", "ppo-lstm"} <= set(found)
+    assert {"ppo", "sac", "residual-ref", "ppo-filtered-sound", "ppo-lstm",
+            "crossq-filtered-sound"} <= set(found)
     assert all(len(runs) >= 5 for runs in found.values()), found  # five seeds or more
     for runs in found.values():
         for run in runs:

@@ -14,7 +14,9 @@
 # - normalize observations only; no frame_stack key (see ppo.yml).
 # - n_timesteps 2e5 (0.2: 3e5): the 0.2 runs' curves were flat from 2e5 steps (final eval
 #   on the paper reference, mean of mm, mm, mrad: 0.66 at 2e5, 0.70 and 0.71 at 2.5e5 and
-#   3e5, seed 0), and 5 seeds of 2e5 fit a session on two cores.
+#   3e5, seed 0).  A 2e5-step seed of the retrain took 25 min here (beside a second
+#   training) and reached scaled 0.122 on the paper reference (SAC 0.094-0.107): TD3 is
+#   not on the 0.3 board, which keeps entries with five seeds or more.
 default: &default
   n_timesteps: !!float 2e5
   policy: 'MlpPolicy'
