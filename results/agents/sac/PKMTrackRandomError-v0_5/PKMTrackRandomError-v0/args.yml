@@ -1,0 +1,23 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - sac
+  - - conf_file
+    - /work/wt/experiments/hyperparams/sac.yml
+  - - device
+    - cpu
+  - - env
+    - PKMTrackRandomError-v0
+  - - env_kwargs
+    - null
+  - - gym_packages
+    - - pkm_env
+  - - hyperparams
+    - null
+  - - n_timesteps
+    - 300000
+  - - seed
+    - 4
+  - - trained_with
+    - experiments.train
+  - - vec_env
+    - pkm_env.sb3.NativeVecEnv

@@ -1,0 +1,29 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 300000
+  - - ent_coef
+    - auto
+  - - gamma
+    - 0.9
+  - - gradient_steps
+    - 8
+  - - learning_rate
+    - 0.0003
+  - - learning_starts
+    - 10000
+  - - n_timesteps
+    - 300000
+  - - normalize
+    - dict(norm_obs=True, norm_reward=False)
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(log_std_init=-3, net_arch=[64, 64])
+  - - tau
+    - 0.02
+  - - train_freq
+    - 8
+  - - use_sde
+    - true
