@@ -262,6 +262,11 @@ def check(committed: dict, committed_md: str | None, jobs: list[EpisodeJob],
         return [*diffs, f"the committed episodes cannot be summarised: {exc!r}"]
     if "reference" in committed:  # copied rows of a --policy board: shown, not recomputed
         board["reference"] = committed["reference"]
+    # What each entry is (the Markdown's last section) is metadata, not a number of the
+    # episodes: the committed descriptions are rendered as they are.
+    descriptions = committed.get("meta", {}).get("descriptions")
+    if descriptions:
+        board["meta"] = {"descriptions": descriptions}
     add_scores(board, score_anchors_of(committed, list(committed["tracks"])))
     return diffs + _summary_diffs(committed, committed_md, board, rtol)
 
