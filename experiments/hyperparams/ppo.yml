@@ -13,10 +13,10 @@
 # - net_arch 64x64 (Zoo Reacher: 256x256) keeps the CPU update fast.
 # - no frame_stack key: RL Zoo would apply it as VecFrameStack outside VecNormalize; the
 #   *Error-v0 ids stack inside the env (`--env-kwargs frame_stack:8` to change it).
-# Searched (experiments/hyperparams/search/ppo_lr_gamma.yml, 2e5 steps, seed 0, final mean
-# true RMSE on the paper reference; table in results/agents/README.md): lr 3e-4 / 1e-3 x
-# gamma 0.9 / 0.95 gave 0.552 / 0.823 (gamma 0.9) and 0.613 / 0.946 mm (gamma 0.95); the
-# first PPO campaign (lr 1e-3, gamma 0.95) plateaued at ~0.9 from ~3e5 steps to 2e6.
+# Searched (experiments/hyperparams/search/ppo_lr_gamma.yml, 2e5 steps, seed 0, final
+# scaled true RMSE on the paper reference, rerun in 0.3; table in results/agents/README.md):
+# lr 3e-4 / 1e-3 gave 0.0901 / 0.1215 at gamma 0.9 and 0.0927 / 0.1221 at gamma 0.95; the
+# first PPO campaign (lr 1e-3, gamma 0.95) plateaued from ~3e5 steps to 2e6.
 default: &default
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'

@@ -12,12 +12,12 @@
 #   learns at 156 steps/s with 64x64 and 68 steps/s with 256x256; 3e5 steps x 3 seeds must
 #   fit a session.  PPO reached 0.4 mm with 64x64 (ppo.yml).
 # - no frame_stack key (see ppo.yml).
-# Searched (experiments/hyperparams/search/sac_*.yml, 3e4 steps, final mean true RMSE on the
-# paper reference in mm; table in results/agents/README.md):
-#   lr 3e-4 / 7.3e-4 / 1.5e-3 at gamma 0.9: 1.04 / 1.57 / 1.61; gamma 0.95: 2.76 / 1.89 /
-#   1.97; gamma 0.98: 3.10 / 2.49 / 6.43 (seed 0).  gamma 0.8 (lr 3e-4, seed 1): 2.20 against
-#   1.36 for gamma 0.9 on the same seed.  256x256 at the winner: 3.57 (seed 0) and 2x slower.
-#   Winner: lr 3e-4, gamma 0.9, 64x64.
+# Searched (experiments/hyperparams/search/sac_*.yml, 3e4 steps, seed 0, final scaled true
+# RMSE on the paper reference, rerun in 0.3; table in results/agents/README.md): lr 3e-4 /
+# 7.3e-4 / 1.5e-3 at gamma 0.9: 0.231 / 0.241 / 0.190; gamma 0.95: 0.282 / 0.456 / 0.277;
+# gamma 0.98, lr 3e-4: 0.533.  gamma 0.9 is best at every lr; lr 1.5e-3 edges 3e-4 on one seed
+# (0.2's search, then in a mean of mm and mrad, preferred 3e-4): lr 3e-4 kept until a search
+# over several seeds decides.  256x256 (0.2's search): worse and 2x slower.
 default: &default
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
