@@ -10,7 +10,7 @@
 #   the replay buffer stores the stacked, un-normalised observation: RL Zoo's own order).
 # - net_arch 64x64 (Zoo: 400x300): measured here (benchmarks/bench_sb3.py, one thread) SAC
 #   learns at 156 steps/s with 64x64 and 68 steps/s with 256x256; 3e5 steps x 3 seeds must
-#   fit a session.  PPO reached 0.4 mm with 64x64 (ppo.yml).
+#   fit a session.  PPO learns with 64x64 too (ppo.yml).
 # - no frame_stack key (see ppo.yml).
 # Searched (experiments/hyperparams/search/sac_*.yml, 3e4 steps, seed 0, final scaled true
 # RMSE on the paper reference, rerun in 0.3; table in results/agents/README.md): lr 3e-4 /
