@@ -455,8 +455,22 @@ def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
+def _action_cost(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (np.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"--action-cost must be a finite number >= 0, got "
+                                         f"{text!r}")
+    return value
+
+
 def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
     """The learner-side options shared by ``train`` and ``sweep``."""
+    parser.add_argument("--action-cost", type=_action_cost, default=None,
+                        help="the training reward's effort weight (env argument action_cost; "
+                             "default the env's 0.1); evaluations rank by RMSE either way")
     parser.add_argument("--frame-stack", type=int_at_least("--frame-stack", 1), default=None,
                         help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
     parser.add_argument("--observer-filter", choices=OBSERVER_FILTERS, default=None,
@@ -466,7 +480,8 @@ def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def observation_kwargs(parser: argparse.ArgumentParser, args) -> dict | None:
-    """``env_kwargs`` of ``--frame-stack`` / ``--observer-filter`` (checked against --env)."""
+    """``env_kwargs`` of ``--frame-stack`` / ``--observer-filter`` (checked against --env) and
+    ``--action-cost``."""
     if args.frame_stack is not None and args.env not in ERROR_IDS:
         parser.error(f"--frame-stack needs one of {sorted(ERROR_IDS)}, got --env {args.env}")
     if args.observer_filter is not None and args.env not in FILTERED_IDS:
@@ -477,6 +492,8 @@ def observation_kwargs(parser: argparse.ArgumentParser, args) -> dict | None:
         kwargs["frame_stack"] = args.frame_stack
     if args.observer_filter is not None:
         kwargs["filter"] = args.observer_filter
+    if args.action_cost is not None:
+        kwargs["action_cost"] = args.action_cost
     return kwargs or None
 
 
