@@ -201,6 +201,30 @@ def test_a_sweep_stores_every_run_as_soon_as_it_is_done(extra, chunk, monkeypatc
     assert seen["jobs"] == 5 and seen["chunk_size"] == chunk
 
 
+def test_the_training_reward_weight_reaches_the_runs_env_and_bad_ones_are_refused(
+        monkeypatch, tmp_path, capsys):
+    """--action-cost is the env argument action_cost of every run (recorded in its
+    env_kwargs, so the board names it); a negative or non-finite weight is a usage error."""
+    from experiments import campaign, sweep
+
+    seen = {}
+
+    def stop(jobs, *args, **kwargs):
+        seen["kwargs"] = {dict(job.env_kwargs)["action_cost"] for job in jobs}
+        raise _Stop
+
+    monkeypatch.setattr(campaign, "run_campaign", stop)
+    with pytest.raises(_Stop):
+        sweep.main(["--algo", "ppo", "--env", "PKMTrackRandomFiltered-v0", "--action-cost",
+                    "0.01", "--seeds", "0-1", "--out", str(tmp_path), "--no-progress"])
+    assert seen["kwargs"] == {0.01}
+    for bad in ("-1", "nan", "inf", "abc"):
+        with pytest.raises(SystemExit):
+            sweep.main(["--algo", "ppo", "--action-cost", bad, "--out", str(tmp_path)])
+        assert f"--action-cost must be a finite number >= 0, got {bad!r}" in \
+            capsys.readouterr().err
+
+
 def test_the_zoo_command_names_what_is_wrong(capsys):
     from experiments import zoo
 

@@ -17,6 +17,10 @@
 # scaled true RMSE on the paper reference, rerun in 0.3; table in results/agents/README.md):
 # lr 3e-4 / 1e-3 gave 0.0901 / 0.1215 at gamma 0.9 and 0.0927 / 0.1221 at gamma 0.95; the
 # first PPO campaign (lr 1e-3, gamma 0.95) plateaued from ~3e5 steps to 2e6.
+# Also tried (seed 0, 2e6 steps; 10 leaderboard episodes per track, scaled RMSE paper /
+# heldout / mismatch; the committed seed 0: 0.0795 / 0.0837 / 0.0741): a tenth of the reward's
+# effort weight (experiments.train --action-cost 0.01) 0.0833 / 0.0865 / 0.0799, and 16 frames
+# (--frame-stack 16) 0.0978 / 0.1133 / 0.0919.  Neither kept.
 default: &default
   n_timesteps: !!float 2e6
   policy: 'MlpPolicy'
@@ -42,6 +46,9 @@ PKMTrackRandomError-v0: *default
 # trusts the nominal model); with the sound filter (--env-kwargs filter:"'sound'", the entry on
 # the board) 0.025 / 0.027 / 0.063 on paper / heldout / mismatch at 6e5 steps (one seed,
 # 5 episodes each), still improving (0.026 at 3.5e5, 0.023 at 5.9e5 in training evaluations).
+# Also tried with the sound filter (seed 0, 1.2e6 steps, 10 leaderboard episodes per track;
+# the committed seed 0: 0.0211 / 0.0217 / 0.0650): --action-cost 0.01 0.0241 / 0.0279 /
+# 0.0630, and 256x256 networks (RL Zoo's Reacher size) 0.0263 / 0.0297 / 0.0716.  Neither kept.
 estimator: &estimator
   <<: *default
   n_timesteps: !!float 1.2e6

@@ -12,12 +12,14 @@
 #   learns at 156 steps/s with 64x64 and 68 steps/s with 256x256; 3e5 steps x 3 seeds must
 #   fit a session.  PPO learns with 64x64 too (ppo.yml).
 # - no frame_stack key (see ppo.yml).
-# Searched (experiments/hyperparams/search/sac_*.yml, 3e4 steps, seed 0, final scaled true
-# RMSE on the paper reference, rerun in 0.3; table in results/agents/README.md): lr 3e-4 /
-# 7.3e-4 / 1.5e-3 at gamma 0.9: 0.231 / 0.241 / 0.190; gamma 0.95: 0.282 / 0.456 / 0.277;
-# gamma 0.98, lr 3e-4: 0.533.  gamma 0.9 is best at every lr; lr 1.5e-3 edges 3e-4 on one seed
-# (0.2's search, then in a mean of mm and mrad, preferred 3e-4): lr 3e-4 kept until a search
-# over several seeds decides.  256x256 (0.2's search): worse and 2x slower.
+# Searched (experiments/hyperparams/search/sac_*.yml, 3e4 steps, final scaled true RMSE on the
+# paper reference, rerun in 0.3; table in results/agents/README.md), seed 0: lr 3e-4 / 7.3e-4 /
+# 1.5e-3 at gamma 0.9: 0.231 / 0.241 / 0.190; gamma 0.95: 0.282 / 0.456 / 0.277; gamma 0.98:
+# 0.533 / 0.562 / 0.676; 256x256 at gamma 0.9, lr 3e-4: 1.341 (and 2x slower).  Seed 1, lr 3e-4:
+# gamma 0.8 / 0.9: 0.966 / 0.209.  gamma 0.9 is best at every lr.  lr 1.5e-3 beats 3e-4 on
+# seed 0 by 18 % (0.190 / 0.231), more than the two seeds of lr 3e-4 differ (10 %: 0.231 /
+# 0.209), so it may be better; lr 3e-4 (0.2's choice) is kept because the committed 5-seed
+# campaign used it, until a search over several seeds at the full budget decides.
 default: &default
   n_timesteps: !!float 3e5
   policy: 'MlpPolicy'
