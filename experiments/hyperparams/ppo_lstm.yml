@@ -7,8 +7,13 @@
 # (experiments.train: --frame-stack 1).  Values: ppo.yml's (n_envs 8, n_steps 512, gamma 0.9,
 # lr 3e-4, log_std_init -2), with a CPU-sized recurrent core: one 64-unit LSTM shared by actor
 # and critic (sb3-contrib's default 256-unit LSTMs, one each, ran ~10x slower here: ~45 against
-# ~450 steps/s) and a 64-unit head each.  No gSDE: its noise matrix is resampled per rollout
-# step, which the recurrent rollout buffer does not replay faithfully.
+# ~450 steps/s) and a 64-unit head each.  gSDE as in ppo.yml (sde_sample_freq 4): an action's
+# log-probability under gSDE does not depend on the sampled noise matrix, so the recurrent
+# buffer replays it exactly.  Without gSDE (the first campaign: Gaussian noise, log_std_init -2)
+# five seeds at 5e5 steps ended at scaled RMSE 0.30 on the paper track and failed 95 % of the
+# random references; PPO itself without gSDE is as slow (seed 0, 2e5 steps: 0.35 against 0.090
+# with gSDE; with log_std_init -3 / -4: 1.03 / 1.14), and 4 frames instead of one did not help
+# the LSTM (seed 1, 5e5 steps: 0.31).
 default: &default
   n_timesteps: !!float 5e5
   policy: 'MlpLstmPolicy'
@@ -22,6 +27,8 @@ default: &default
   ent_coef: 0.0
   learning_rate: !!float 3e-4
   clip_range: 0.2
+  use_sde: True
+  sde_sample_freq: 4
   policy_kwargs: "dict(log_std_init=-2, lstm_hidden_size=64, shared_lstm=True, enable_critic_lstm=False, net_arch=dict(pi=[64], vf=[64]))"
 PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default
