@@ -2,7 +2,7 @@
 - - - algo
     - ppo_lstm
   - - conf_file
-    - /work/wt-train5/experiments/hyperparams/ppo_lstm.yml
+    - /work/wt4/experiments/hyperparams/ppo_lstm.yml
   - - device
     - cpu
   - - env

@@ -26,3 +26,7 @@
   - - policy_kwargs
     - dict(log_std_init=-2, lstm_hidden_size=64, shared_lstm=True, enable_critic_lstm=False,
       net_arch=dict(pi=[64], vf=[64]))
+  - - sde_sample_freq
+    - 4
+  - - use_sde
+    - true
