@@ -1,0 +1,23 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - ppo_lstm
+  - - conf_file
+    - /work/wt4/experiments/hyperparams/ppo_lstm.yml
+  - - device
+    - cpu
+  - - env
+    - PKMTrackRandomError-v0
+  - - env_kwargs
+    - frame_stack: 1
+  - - gym_packages
+    - - pkm_env
+  - - hyperparams
+    - null
+  - - n_timesteps
+    - 500000
+  - - seed
+    - 4
+  - - trained_with
+    - experiments.train
+  - - vec_env
+    - pkm_env.sb3.NativeVecEnv

@@ -1,0 +1,32 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 512
+  - - clip_range
+    - 0.2
+  - - ent_coef
+    - 0.0
+  - - gae_lambda
+    - 0.95
+  - - gamma
+    - 0.9
+  - - learning_rate
+    - 0.0003
+  - - n_envs
+    - 8
+  - - n_epochs
+    - 10
+  - - n_steps
+    - 512
+  - - n_timesteps
+    - 500000
+  - - normalize
+    - dict(norm_obs=True, norm_reward=False)
+  - - policy
+    - MlpLstmPolicy
+  - - policy_kwargs
+    - dict(log_std_init=-2, lstm_hidden_size=64, shared_lstm=True, enable_critic_lstm=False,
+      net_arch=dict(pi=[64], vf=[64]))
+  - - sde_sample_freq
+    - 4
+  - - use_sde
+    - true
