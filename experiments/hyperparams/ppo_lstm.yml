@@ -15,7 +15,7 @@
 # with gSDE; with log_std_init -3 / -4: 1.03 / 1.14), and 4 frames instead of one did not help
 # the LSTM (seed 1, 5e5 steps: 0.31).  With gSDE (be2c052, seeds 0-4, 5e5 steps, 22-40 min
 # each beside other runs) the final training evaluations are 0.101 / 0.126 / 0.112 / 0.105 /
-# 0.096, with no failed episode (results/agents/README.md).
+# 0.096; on the board one heldout episode of 100 terminates (results/agents/README.md).
 default: &default
   n_timesteps: !!float 5e5
   policy: 'MlpLstmPolicy'
