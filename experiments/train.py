@@ -89,6 +89,8 @@ DEFAULT_ENV = "PKMTrackRandomError-v0"
 EVAL_SEED = 900_000
 #: Keys of a hyperparameter entry that configure the run, not the SB3 constructor.
 RUN_KEYS = ("n_timesteps", "n_envs", "normalize", "residual_scale")
+# Keys RL Zoo reads as "lin_<value>" schedules (rl_zoo3 ExperimentManager._preprocess_schedules).
+SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 
 
 def load_hyperparams(algo: str, env_id: str, directory: Path = HYPERPARAMS) -> dict:
@@ -124,9 +126,24 @@ def normalize_kwargs(hp: dict) -> dict | None:
     return dict(value)
 
 
+def _linear_schedule(key: str, text: str):
+    """RL Zoo's ``lin_<value>``: ``value`` at the start, decaying linearly to 0 at the end."""
+    from stable_baselines3.common.utils import LinearSchedule
+
+    kind, _, value = text.partition("_")
+    try:
+        start = float(value)
+    except ValueError:
+        start = float("nan")
+    if kind != "lin" or not np.isfinite(start) or start <= 0:
+        raise ValueError(f"{key} must be a number or 'lin_<positive number>', got {text!r}")
+    return LinearSchedule(start, 0.0, 1.0)
+
+
 def sb3_kwargs(hp: dict) -> dict:
     """The SB3 constructor arguments of a hyperparameter entry (RL Zoo's conversions:
-    ``policy_kwargs`` evaluated, ``noise_type``/``noise_std`` as action noise).  A
+    ``policy_kwargs`` evaluated, ``lin_<value>`` schedules for ``SCHEDULE_KEYS``,
+    ``noise_type``/``noise_std`` as action noise).  A
     ``frame_stack`` entry is refused: RL Zoo applies it as ``VecFrameStack`` *outside*
     ``VecNormalize``, which breaks the off-policy replay buffer; stack inside the env
     (``PKMTrackError-v0``'s ``frame_stack`` argument) instead."""
@@ -134,6 +151,9 @@ def sb3_kwargs(hp: dict) -> dict:
         raise ValueError("hyperparameter frame_stack is not supported: the *Error-v0 ids stack "
                          "frames inside the environment (env_kwargs frame_stack)")
     kwargs = {k: v for k, v in hp.items() if k not in RUN_KEYS}
+    for key in SCHEDULE_KEYS:
+        if isinstance(kwargs.get(key), str):
+            kwargs[key] = _linear_schedule(key, kwargs[key])
     if "policy_kwargs" in kwargs:
         kwargs["policy_kwargs"] = _zoo_value(kwargs["policy_kwargs"])
     noise_type, noise_std = kwargs.pop("noise_type", None), kwargs.pop("noise_std", None)

@@ -29,7 +29,7 @@ import pkm_env  # noqa: F401  (registers the environments)
 from controllers.agents import RESIDUAL_MPC, AgentPolicy, load_agent
 from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
-from experiments.train import EVAL_SEED, load_hyperparams, train
+from experiments.train import EVAL_SEED, load_hyperparams, sb3_kwargs, train
 
 REPO = Path(__file__).resolve().parents[1]
 ENV_ID = "PKMTrackRandomError-v0"  # the training env of the campaign
@@ -145,6 +145,18 @@ def test_frame_stack_hyperparameter_is_refused(tmp_path):
     with pytest.raises(ValueError, match="frame_stack"):
         _train("sac", tmp_path, 10, hyperparams={"frame_stack": 4})
     assert not list(tmp_path.iterdir())
+
+
+def test_rl_zoo_linear_schedules_decay_to_zero_and_bad_ones_are_refused():
+    kwargs = sb3_kwargs({"learning_rate": "lin_3e-4", "clip_range": "lin_0.2", "gamma": 0.9})
+    lr, clip = kwargs["learning_rate"], kwargs["clip_range"]
+    # SB3 calls a schedule with the fraction of training remaining: 1 at the start, 0 at the end.
+    assert [lr(f) for f in (1.0, 0.5, 0.0)] == pytest.approx([3e-4, 1.5e-4, 0.0])
+    assert clip(0.25) == pytest.approx(0.05) and kwargs["gamma"] == 0.9
+    assert pickle.loads(pickle.dumps(lr))(0.5) == pytest.approx(1.5e-4)  # saved with the model
+    for text in ("exp_3e-4", "lin_", "lin_x", "lin_-1", "lin_nan"):
+        with pytest.raises(ValueError, match=f"learning_rate must be .*{re.escape(text)}"):
+            sb3_kwargs({"learning_rate": text})
 
 
 def test_unknown_algorithm(tmp_path):
