@@ -73,6 +73,7 @@ from experiments.cli import int_at_least
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
 from experiments.provenance import metadata as provenance
+from pkm_env import DEFAULT_ERROR_SCALE
 from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS, TrackingErrorFeatures
 
 __all__ = ["ALGOS", "DEFAULT_ENV", "EVAL_SEED", "train", "load_hyperparams", "sb3_kwargs",
@@ -262,9 +263,10 @@ class _CurveCallback:
                 for k in range(self.episodes)]
         returns = [r["return"] for r in runs]
         # Per axis in its own unit, and the board's headline metric: the mean over axes of
-        # RMSE / error_scale (nothing averages mm with mrad).
+        # RMSE / the default error_scale (nothing averages mm with mrad), whatever scale
+        # this run's reward was given.
         rmse = np.mean([r["rmse_true"] for r in runs], axis=0)
-        scale = np.asarray(self.eval_env.unwrapped.error_scale, dtype=np.float64)
+        scale = np.asarray(DEFAULT_ERROR_SCALE, dtype=np.float64)
         self.rows.append({
             "timesteps": timesteps,
             "mean_return": float(np.mean(returns)),
