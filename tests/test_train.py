@@ -25,7 +25,7 @@ import pytest
 import yaml
 from _agents import sb3_episode_returns
 
-import pkm_env  # noqa: F401  (registers the environments)
+import pkm_env  # also registers the environments
 from controllers.agents import RESIDUAL_MPC, AgentPolicy, load_agent
 from controllers.policies import MPCPolicy
 from experiments.evaluation import episode_metrics, run_episode
@@ -139,6 +139,19 @@ def test_off_policy_run_directories(sac_run, sac_unstacked_run, td3_run):
 def test_residual_run_directory(residual_run):
     meta = check_run_dir(residual_run, "residual", 200, frame_stack=4)
     assert meta["residual_scale"] == 0.05 and meta["mpc"] == RESIDUAL_MPC
+
+
+def test_the_curve_keeps_the_boards_scale_when_the_reward_is_rescaled(tmp_path):
+    """A run trained with a tighter reward scale (env argument error_scale) still reports the
+    board's metric: RMSE / the default error_scale, not RMSE / its own reward scale."""
+    run = _train("sac", tmp_path, 300, hyperparams={"learning_starts": 100},
+                 env_kwargs={"error_scale": [1e-3, 1e-3, 2e-3]})
+    with (run / "learning_curve.csv").open() as fh:
+        row = list(csv.DictReader(fh))[-1]
+    per_axis = np.array([float(row[f"rmse_true_{k}"]) for k in ("x_mm", "y_mm", "phi_mrad")])
+    board = np.mean(per_axis / (1e3 * np.asarray(pkm_env.DEFAULT_ERROR_SCALE)))
+    assert float(row["rmse_true_scaled"]) == pytest.approx(board, rel=1e-6)
+    assert float(row["rmse_true_scaled"]) < np.mean(per_axis / np.array([1.0, 1.0, 2.0]))
 
 
 def test_frame_stack_hyperparameter_is_refused(tmp_path):
