@@ -488,11 +488,28 @@ def _action_cost(text: str) -> float:
     return value
 
 
+def _error_scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"--error-scale takes three finite numbers > 0 (x, y "
+                                         f"[m], phi [rad]), got {text!r}")
+    return value
+
+
 def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
     """The learner-side options shared by ``train`` and ``sweep``."""
     parser.add_argument("--action-cost", type=_action_cost, default=None,
                         help="the training reward's effort weight (env argument action_cost; "
                              "default the env's 0.1); evaluations rank by RMSE either way")
+    parser.add_argument("--error-scale", type=_error_scale, nargs=3, default=None,
+                        metavar=("X", "Y", "PHI"),
+                        help="the training reward's error scale in m, m, rad (env argument "
+                             "error_scale, also the unit of the tracking-error features; "
+                             "default the env's 5e-3 5e-3 1e-2); evaluations rank by the "
+                             "board's scale either way")
     parser.add_argument("--frame-stack", type=int_at_least("--frame-stack", 1), default=None,
                         help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
     parser.add_argument("--observer-filter", choices=OBSERVER_FILTERS, default=None,
@@ -502,8 +519,8 @@ def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def observation_kwargs(parser: argparse.ArgumentParser, args) -> dict | None:
-    """``env_kwargs`` of ``--frame-stack`` / ``--observer-filter`` (checked against --env) and
-    ``--action-cost``."""
+    """``env_kwargs`` of ``--frame-stack`` / ``--observer-filter`` (checked against --env),
+    ``--action-cost`` and ``--error-scale``."""
     if args.frame_stack is not None and args.env not in ERROR_IDS:
         parser.error(f"--frame-stack needs one of {sorted(ERROR_IDS)}, got --env {args.env}")
     if args.observer_filter is not None and args.env not in FILTERED_IDS:
@@ -516,6 +533,8 @@ def observation_kwargs(parser: argparse.ArgumentParser, args) -> dict | None:
         kwargs["filter"] = args.observer_filter
     if args.action_cost is not None:
         kwargs["action_cost"] = args.action_cost
+    if args.error_scale is not None:
+        kwargs["error_scale"] = list(args.error_scale)
     return kwargs or None
 
 

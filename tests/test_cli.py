@@ -225,6 +225,35 @@ def test_the_training_reward_weight_reaches_the_runs_env_and_bad_ones_are_refuse
             capsys.readouterr().err
 
 
+def test_the_training_reward_scale_reaches_the_runs_env_and_bad_ones_are_refused(
+        monkeypatch, tmp_path, capsys):
+    """--error-scale X Y PHI is the env argument error_scale of every run (recorded in its
+    env_kwargs); a value that is not a finite positive number is a usage error."""
+    from experiments import campaign, sweep
+
+    seen = {}
+
+    def stop(jobs, *args, **kwargs):
+        seen["kwargs"] = {tuple(dict(job.env_kwargs)["error_scale"]) for job in jobs}
+        raise _Stop
+
+    monkeypatch.setattr(campaign, "run_campaign", stop)
+    with pytest.raises(_Stop):
+        sweep.main(["--algo", "ppo", "--env", "PKMTrackRandomFiltered-v0", "--error-scale",
+                    "1e-3", "1e-3", "2e-3", "--seeds", "0-1", "--out", str(tmp_path),
+                    "--no-progress"])
+    assert seen["kwargs"] == {(1e-3, 1e-3, 2e-3)}
+    for bad in ("0", "-0.001", "nan", "inf", "abc"):
+        with pytest.raises(SystemExit):
+            sweep.main(["--algo", "ppo", "--error-scale", "1e-3", bad, "2e-3",
+                        "--out", str(tmp_path)])
+        assert f"--error-scale takes three finite numbers > 0 (x, y [m], phi [rad]), got " \
+               f"{bad!r}" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.main(["--algo", "ppo", "--error-scale", "1e-3", "--out", str(tmp_path)])
+    assert "--error-scale: expected 3 arguments" in capsys.readouterr().err
+
+
 def test_the_zoo_command_names_what_is_wrong(capsys):
     from experiments import zoo
 

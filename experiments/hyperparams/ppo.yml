@@ -41,16 +41,22 @@ PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default
 # The estimator-fed observation (PKMTrackFiltered-v0 / PKMTrackRandomFiltered-v0: the MPC's set
 # filter as an observer, controllers/observer.py; no frame stack, the filter is the memory):
-# the same values, 1.2e6 steps.  With the paper filter (filter="set", 6e5 steps, 6 seeds) it
-# reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine (the observer
+# the same values, 2.4e6 steps (below).  With the paper filter (filter="set", 6e5 steps,
+# 6 seeds) it reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine (the observer
 # trusts the nominal model); with the sound filter (--env-kwargs filter:"'sound'", the entry on
 # the board) 0.025 / 0.027 / 0.063 on paper / heldout / mismatch at 6e5 steps (one seed,
 # 5 episodes each), still improving (0.026 at 3.5e5, 0.023 at 5.9e5 in training evaluations).
 # Also tried with the sound filter (seed 0, 1.2e6 steps, 10 leaderboard episodes per track;
 # the committed seed 0: 0.0211 / 0.0217 / 0.0650): --action-cost 0.01 0.0241 / 0.0279 /
-# 0.0630, and 256x256 networks (RL Zoo's Reacher size) 0.0263 / 0.0297 / 0.0716.  Neither kept.
+# 0.0630, 256x256 networks (RL Zoo's Reacher size) 0.0263 / 0.0297 / 0.0716, RL Zoo's
+# linearly decaying learning rate (search/ppo_filtered_lr_schedule.yml) lin_3e-4 0.0234 /
+# 0.0265 / 0.0598 and lin_1e-3 0.0229 / 0.0249 / 0.0682; none kept.  A tighter reward scale
+# (--error-scale, the env's error_scale: 2.5x 0.0219 / 0.0240 / 0.0653, 5x, 1 mm / 1 mm /
+# 2 mrad, 0.0211 / 0.0220 / 0.0593) keeps the reward's slope where this learner's errors are
+# (0.1 mm is 0.02 units of 5 mm: 1 / (1 + c) is flat there); the board's entry trains with 5x
+# (`--error-scale 1e-3 1e-3 2e-3`) and twice the steps, as its curve still fell at 1.2e6.
 estimator: &estimator
   <<: *default
-  n_timesteps: !!float 1.2e6
+  n_timesteps: !!float 2.4e6
 PKMTrackFiltered-v0: *estimator
 PKMTrackRandomFiltered-v0: *estimator
