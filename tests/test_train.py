@@ -445,9 +445,14 @@ def test_committed_agents_load_in_every_tool():
             meta = json.loads((run / "metadata.json").read_text())
             assert meta["git_dirty"] is False and "dirty" not in meta["git_commit"], run
             agent = load_agent(run, env)
-            ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
             if meta["algo"] in RESIDUAL_BASES:  # the residual agent needs its MPC
                 continue
+            # evaluate_policy sums the run's own training reward (--action-cost, --error-scale):
+            # the same episode, scored as it was trained.
+            reward = {k: v for k, v in (meta.get("env_kwargs") or {}).items()
+                      if k in ("action_cost", "error_scale")}
+            with gym.make(EVAL_ID, **reward) as run_env:
+                ours = episode_metrics(run_episode(run_env, agent, EVAL_SEED))["return"]
             assert sb3_episode_returns(run, meta["algo"], env_id, [EVAL_SEED],
                                        meta.get("framework", "torch"),
                                        meta.get("env_kwargs")) == \
