@@ -41,9 +41,9 @@ PKMTrackError-v0: *default
 PKMTrackRandomError-v0: *default
 # The estimator-fed observation (PKMTrackFiltered-v0 / PKMTrackRandomFiltered-v0: the MPC's set
 # filter as an observer, controllers/observer.py; no frame stack, the filter is the memory):
-# the same values, 2.4e6 steps (below).  With the paper filter (filter="set", 6e5 steps,
-# 6 seeds) it reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine (the observer
-# trusts the nominal model); with the sound filter (--env-kwargs filter:"'sound'", the entry on
+# the same values, 1e6 steps (below).  With the paper filter (filter="set", 6e5 steps,
+# 6 seeds) it reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine
+# (the observer trusts the nominal model); with the sound filter (--env-kwargs filter:"'sound'", the entry on
 # the board) 0.025 / 0.027 / 0.063 on paper / heldout / mismatch at 6e5 steps (one seed,
 # 5 episodes each), still improving (0.026 at 3.5e5, 0.023 at 5.9e5 in training evaluations).
 # Also tried with the sound filter (seed 0, 1.2e6 steps, 10 leaderboard episodes per track;
@@ -54,9 +54,11 @@ PKMTrackRandomError-v0: *default
 # (--error-scale, the env's error_scale: 2.5x 0.0219 / 0.0240 / 0.0653, 5x, 1 mm / 1 mm /
 # 2 mrad, 0.0211 / 0.0220 / 0.0593) keeps the reward's slope where this learner's errors are
 # (0.1 mm is 0.02 units of 5 mm: 1 / (1 + c) is flat there); the board's entry trains with 5x
-# (`--error-scale 1e-3 1e-3 2e-3`) and twice the steps, as its curve still fell at 1.2e6.
+# (`--error-scale 1e-3 1e-3 2e-3`).  Twice the steps is worse (2.4e6, 2d67735, seeds 0-3,
+# mean of the four curves over +-5e4 steps: 0.0226 / 0.0218 / 0.0233 / 0.0231 / 0.0267 at
+# 8e5 / 1e6 / 1.2e6 / 1.6e6 / 2.4e6; three of the four rise after 1.6e6), so 1e6 it is.
 estimator: &estimator
   <<: *default
-  n_timesteps: !!float 2.4e6
+  n_timesteps: !!float 1e6
 PKMTrackFiltered-v0: *estimator
 PKMTrackRandomFiltered-v0: *estimator
