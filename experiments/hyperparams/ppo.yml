@@ -43,9 +43,10 @@ PKMTrackRandomError-v0: *default
 # filter as an observer, controllers/observer.py; no frame stack, the filter is the memory):
 # the same values, 1e6 steps (below).  With the paper filter (filter="set", 6e5 steps,
 # 6 seeds) it reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine
-# (the observer trusts the nominal model); with the sound filter (--env-kwargs filter:"'sound'", the entry on
-# the board) 0.025 / 0.027 / 0.063 on paper / heldout / mismatch at 6e5 steps (one seed,
-# 5 episodes each), still improving (0.026 at 3.5e5, 0.023 at 5.9e5 in training evaluations).
+# (the observer trusts the nominal model); with the sound filter (--env-kwargs
+# filter:"'sound'", the entry on the board) 0.025 / 0.027 / 0.063 on paper / heldout /
+# mismatch at 6e5 steps (one seed, 5 episodes each), still improving (0.026 at 3.5e5, 0.023
+# at 5.9e5 in training evaluations).
 # Also tried with the sound filter (seed 0, 1.2e6 steps, 10 leaderboard episodes per track;
 # the committed seed 0: 0.0211 / 0.0217 / 0.0650): --action-cost 0.01 0.0241 / 0.0279 /
 # 0.0630, 256x256 networks (RL Zoo's Reacher size) 0.0263 / 0.0297 / 0.0716, RL Zoo's

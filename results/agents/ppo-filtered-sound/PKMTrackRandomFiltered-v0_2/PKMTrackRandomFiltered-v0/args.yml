@@ -2,19 +2,23 @@
 - - - algo
     - ppo
   - - conf_file
-    - /work/wt-train3/experiments/hyperparams/ppo.yml
+    - /work/wt9/experiments/hyperparams/ppo.yml
   - - device
     - cpu
   - - env
     - PKMTrackRandomFiltered-v0
   - - env_kwargs
-    - filter: sound
+    - error_scale:
+      - 0.001
+      - 0.001
+      - 0.002
+      filter: sound
   - - gym_packages
     - - pkm_env
   - - hyperparams
     - null
   - - n_timesteps
-    - 1200000
+    - 1000000
   - - seed
     - 1
   - - trained_with
