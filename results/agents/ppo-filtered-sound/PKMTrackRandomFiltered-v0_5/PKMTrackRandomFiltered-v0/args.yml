@@ -1,0 +1,27 @@
+!!python/object/apply:collections.OrderedDict
+- - - algo
+    - ppo
+  - - conf_file
+    - /work/wt9/experiments/hyperparams/ppo.yml
+  - - device
+    - cpu
+  - - env
+    - PKMTrackRandomFiltered-v0
+  - - env_kwargs
+    - error_scale:
+      - 0.001
+      - 0.001
+      - 0.002
+      filter: sound
+  - - gym_packages
+    - - pkm_env
+  - - hyperparams
+    - null
+  - - n_timesteps
+    - 1000000
+  - - seed
+    - 4
+  - - trained_with
+    - experiments.train
+  - - vec_env
+    - pkm_env.sb3.NativeVecEnv

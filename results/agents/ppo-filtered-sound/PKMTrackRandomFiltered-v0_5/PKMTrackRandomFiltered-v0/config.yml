@@ -1,0 +1,31 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 128
+  - - clip_range
+    - 0.2
+  - - ent_coef
+    - 0.0
+  - - gae_lambda
+    - 0.95
+  - - gamma
+    - 0.9
+  - - learning_rate
+    - 0.0003
+  - - n_envs
+    - 8
+  - - n_epochs
+    - 10
+  - - n_steps
+    - 512
+  - - n_timesteps
+    - 1000000
+  - - normalize
+    - dict(norm_obs=True, norm_reward=False)
+  - - policy
+    - MlpPolicy
+  - - policy_kwargs
+    - dict(log_std_init=-2, net_arch=dict(pi=[64, 64], vf=[64, 64]))
+  - - sde_sample_freq
+    - 4
+  - - use_sde
+    - true
