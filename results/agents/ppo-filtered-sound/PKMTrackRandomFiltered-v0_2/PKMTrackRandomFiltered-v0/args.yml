@@ -2,23 +2,19 @@
 - - - algo
     - ppo
   - - conf_file
-    - /work/wt9/experiments/hyperparams/ppo.yml
+    - /work/wt-train3/experiments/hyperparams/ppo.yml
   - - device
     - cpu
   - - env
     - PKMTrackRandomFiltered-v0
   - - env_kwargs
-    - error_scale:
-      - 0.001
-      - 0.001
-      - 0.002
-      filter: sound
+    - filter: sound
   - - gym_packages
     - - pkm_env
   - - hyperparams
     - null
   - - n_timesteps
-    - 1000000
+    - 1200000
   - - seed
     - 1
   - - trained_with

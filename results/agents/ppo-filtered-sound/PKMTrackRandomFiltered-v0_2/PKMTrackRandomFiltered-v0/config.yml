@@ -18,7 +18,7 @@
   - - n_steps
     - 512
   - - n_timesteps
-    - 1000000
+    - 1200000
   - - normalize
     - dict(norm_obs=True, norm_reward=False)
   - - policy
