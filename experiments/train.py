@@ -90,7 +90,7 @@ DEFAULT_ENV = "PKMTrackRandomError-v0"
 EVAL_SEED = 900_000
 #: Keys of a hyperparameter entry that configure the run, not the SB3 constructor.
 RUN_KEYS = ("n_timesteps", "n_envs", "normalize", "residual_scale")
-# Keys RL Zoo reads as "lin_<value>" schedules (rl_zoo3 ExperimentManager._preprocess_schedules).
+#: Keys RL Zoo reads as ``lin_<value>`` schedules (``ExperimentManager._preprocess_schedules``).
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 
 
