@@ -32,6 +32,7 @@ This module imports nothing heavy (``--help`` of every command prints in well un
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import sys
@@ -43,7 +44,8 @@ from experiments.nocli import no_command_line
 __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
            "add_list", "add_out", "add_progress", "add_removed", "add_seeds", "add_tracks",
            "announce_compilation", "check_out_folder", "cold_kernel_cache", "execution_options",
-           "int_at_least", "no_command_line", "parse_seeds", "repo_path", "report_outputs"]
+           "finite_number", "int_at_least", "no_command_line", "parse_seeds", "repo_path",
+           "report_outputs"]
 
 #: The repository root (the folder holding ``experiments/``): default outputs and inputs
 #: (``results/...``) resolve against it, wherever the command is run from.
@@ -65,6 +67,23 @@ def int_at_least(name: str, minimum: int = 1) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
         if value < minimum:
             raise argparse.ArgumentTypeError(f"{name} must be >= {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def finite_number(error: str, minimum: float = 0.0, strict: bool = False
+                  ) -> Callable[[str], float]:
+    """An ``argparse`` type: a finite number ``>= minimum`` (``> minimum`` if ``strict``);
+    anything else is refused with ``"<error>, got '<text>'"``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not (math.isfinite(value) and (value > minimum if strict else value >= minimum)):
+            raise argparse.ArgumentTypeError(f"{error}, got {text!r}")
         return value
 
     return parse

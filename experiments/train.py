@@ -69,7 +69,7 @@ from controllers.agents import (
 )
 from controllers.observer import FILTERED_IDS, OBSERVER_FILTERS
 from controllers.policies import MPCPolicy
-from experiments.cli import int_at_least
+from experiments.cli import finite_number, int_at_least
 from experiments.evaluation import episode_metrics, run_episode
 from experiments.io import write_json_atomic
 from experiments.provenance import metadata as provenance
@@ -477,34 +477,15 @@ def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
-def _action_cost(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (np.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"--action-cost must be a finite number >= 0, got "
-                                         f"{text!r}")
-    return value
-
-
-def _error_scale(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"--error-scale takes three finite numbers > 0 (x, y "
-                                         f"[m], phi [rad]), got {text!r}")
-    return value
-
-
 def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
     """The learner-side options shared by ``train`` and ``sweep``."""
-    parser.add_argument("--action-cost", type=_action_cost, default=None,
+    parser.add_argument("--action-cost", default=None,
+                        type=finite_number("--action-cost must be a finite number >= 0"),
                         help="the training reward's effort weight (env argument action_cost; "
                              "default the env's 0.1); evaluations rank by RMSE either way")
-    parser.add_argument("--error-scale", type=_error_scale, nargs=3, default=None,
+    parser.add_argument("--error-scale", nargs=3, default=None, type=finite_number(
+                            "--error-scale takes three finite numbers > 0 (x, y [m], phi [rad])",
+                            strict=True),
                         metavar=("X", "Y", "PHI"),
                         help="the training reward's error scale in m, m, rad (env argument "
                              "error_scale, also the unit of the tracking-error features; "
