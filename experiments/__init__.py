@@ -7,3 +7,6 @@ layout of the packages and the job of each module: ``docs/architecture.md``.
 from experiments.threads import one_thread_default as _one_thread_default
 
 _one_thread_default()
+
+# After the thread default: pkm_env imports numpy.
+from pkm_env import __version__ as __version__  # noqa: E402  (the one version source)

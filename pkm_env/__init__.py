@@ -10,7 +10,9 @@ with the tracking-error observation and a frame stack (:mod:`pkm_env.wrappers`;
 ``gymnasium.make("PKMTrackFiltered-v0", filter="sound")`` runs the sound filter).
 """
 
-__version__ = "0.1.0"
+#: The release: the project's one version source (pyproject.toml reads it; ``controllers`` and
+#: ``experiments`` re-export it; CHANGELOG.md has a section per release).
+__version__ = "0.3.0"
 
 from gymnasium.envs.registration import register
 
