@@ -21,7 +21,7 @@ from pkm_env import kernels_task as kt
 from pkm_env.kernels_machine import LANES, in_workspace_one
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
-from pkm_env.render import render_machine
+from pkm_env.render import render_frame
 from pkm_env.robot import PKMRobot
 from pkm_env.trajectories import paper_reference, random_reference, validate_reference
 
@@ -371,9 +371,11 @@ class TrackingTask:
         return self.knobs.shown_outlier(self._all if idx is None else idx, self._istate)
 
     def render(self, i: int) -> np.ndarray:
-        """RGB frame of copy ``i``: the machine, the current reference point and the path."""
-        return render_machine(self.plant, self.state[i, :POSE_DIM], self.refs[i, self.t[i]],
-                              self.refs[i, : self.length[i]])
+        """RGB frame of copy ``i`` (:func:`pkm_env.render.render_frame`): the machine, the
+        current reference point and the path, beside the zoom on the platform with the time
+        and the current error.  It reads the state only: rendering never changes an episode."""
+        return render_frame(self.plant, self.state[i, :POSE_DIM], self.refs[i, self.t[i]],
+                            self.refs[i, : self.length[i]], time=float(self.t[i] * self.config.Ts))
 
     # -------------------------------------------------------------- dynamics
     def check_action(self, action, shape) -> np.ndarray:

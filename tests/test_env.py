@@ -748,12 +748,12 @@ def test_render_rgb_array():
     env.reset(seed=0)
     img = env.render()
     assert isinstance(img, np.ndarray)
-    assert img.dtype == np.uint8 and img.shape == (400, 400, 3)
+    assert img.dtype == np.uint8 and img.shape == (400, 800, 3)  # the machine, the zoom
     colours = np.unique(img.reshape(-1, 3), axis=0)
     assert len(colours) >= 5
 
-    def tcp_pixel(image):  # centre of the red tool-centre-point disc
-        rows, cols = np.nonzero(np.all(image == (220, 30, 30), axis=-1))
+    def tcp_pixel(image):  # centre of the red tool-centre-point disc of the machine view
+        rows, cols = np.nonzero(np.all(image[:, :400] == (220, 30, 30), axis=-1))
         return np.array([cols.mean(), rows.mean()])
 
     def expected_pixel(pose):  # the view spans the frame with a 10 % margin, y up

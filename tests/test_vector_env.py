@@ -368,7 +368,7 @@ def test_vector_render():
     frames = vec.render()
     assert len(frames) == 2
     for frame in frames:
-        assert frame.dtype == np.uint8 and frame.shape == (400, 400, 3)
+        assert frame.dtype == np.uint8 and frame.shape == (400, 800, 3)
     assert gym.make_vec("PKMTrack-v0", num_envs=2).render() is None
 
 
@@ -391,7 +391,7 @@ def test_vector_frame_is_the_single_env_frame(env_id):
     # The path is drawn: the frame differs from the machine alone.
     task = single.unwrapped._task
     bare = render_machine(task.plant, task.state[0, :3], task.refs[0, task.t[0]])
-    assert (frame != bare).any()
+    assert (frame[:, :400] != bare).any()
 
 
 def test_vector_info_keys_match_single_env():
