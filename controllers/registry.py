@@ -29,13 +29,17 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["FAMILIES", "PolicySpec", "register", "spec", "canonical_name", "make", "entries",
-           "names", "aliases"]
+__all__ = ["FAMILIES", "ORACLE", "PolicySpec", "register", "spec", "canonical_name", "make",
+           "entries", "is_oracle", "names", "aliases"]
 
 #: Families of policies: the MPC variants, classical controllers, the floors (zero and
 #: random torque), and the kinds of learned agent.
+#: ``oracle``: privileged entries fed the simulator's true state (:mod:`controllers.oracle`),
+#: each track's floor, never ranked.
 FAMILIES = ("mpc", "classical", "floor", "model-free RL", "RL with memory", "RL with estimator",
-            "residual RL")
+            "residual RL", "oracle")
+#: The family whose entries the evaluation hands the true state (and only those).
+ORACLE = "oracle"
 
 #: A registered name or alias: lower-case words joined by ``-`` (digits and ``.`` allowed).
 _NAME = re.compile(r"[a-z0-9][a-z0-9.]*(-[a-z0-9.]+)*")
@@ -130,6 +134,15 @@ def entries(family: str | None = None) -> tuple[PolicySpec, ...]:
     return tuple(s for s in _SPECS.values() if family in (None, s.family))
 
 
+def is_oracle(name: str) -> bool:
+    """Whether ``name`` is a registered entry of the privileged :data:`ORACLE` family (any
+    other name, registered or not, is not)."""
+    try:
+        return spec(name).family == ORACLE
+    except ValueError:
+        return False
+
+
 def names() -> tuple[str, ...]:
     """The canonical names, in registration order."""
     return tuple(_SPECS)
@@ -162,6 +175,17 @@ def _baseline(cls_name: str, **settings) -> Callable:
         # The random floor draws from the episode's seed; nothing else takes one.
         own = {"seed": seed} if cls_name == "RandomPolicy" else {}
         return cls.from_env(env, **{**settings, **own, **kwargs})
+
+    return factory
+
+
+def _oracle(true_model: bool) -> Callable:
+    def factory(env, seed, **kwargs):
+        from controllers.oracle import OracleMPCPolicy, true_model_of
+        from controllers.policies import nominal_model_of
+
+        model = true_model_of(env) if true_model else nominal_model_of(env)
+        return OracleMPCPolicy(model, seed=seed, **kwargs)
 
     return factory
 
@@ -242,6 +266,12 @@ def _register_builtins() -> None:
     _register_mpc("incremental", "set", "point", "the reference with its set filter's outlier "
                   "gate: the first of a run of inconsistent measurements set aside", None,
                   outlier_gate=True)
+    register("oracle-mpc-incremental-constrained", _oracle(False), family=ORACLE,
+             description="privileged floor: the constrained reference fed the true state "
+             "instead of its filter's estimate (nominal model)")
+    register("oracle-mpc-incremental-constrained-true-model", _oracle(True), family=ORACLE,
+             description="privileged floor: the constrained reference fed the true state and "
+             "the simulated machine's true masses")
     register("computed-torque", _baseline("ComputedTorquePolicy"), family="classical",
              description="computed-torque control + Kalman filter, Q = diag(rho²/3)")
     register("computed-torque-tuned", _baseline("ComputedTorquePolicy", process_scale="tuned"),

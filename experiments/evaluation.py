@@ -10,7 +10,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "progress_bar"]
+__all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "phase_metrics", "progress_bar",
+           "SETTLING_STEPS", "SETTLING_BAND", "PHASE_FIELDS", "error_norm"]
+
+#: Steps of the *transient* (0.5 s at Ts = 10 ms): the tracking phase is every later step.
+#: The env starts at rest up to ±2 mm, ±2 mm, ±5 mrad off the reference and one period at
+#: the torque limit moves the platform ~0.2 mm, so the initial offset dominates the first
+#: steps of every policy.  Measured on the board's seeds (``docs/leaderboard.md``, "The
+#: tracking phase"): the privileged oracle is at its noise floor after ~5 steps, the
+#: reference MPC's median error settles into its band within 10-30 steps and by step 50
+#: every model-based entry has left its transient; what follows is tracking.
+SETTLING_STEPS = 50
+#: The settling band on the scaled true error norm ``sqrt(mean_i (e_i / error_scale_i)^2)``
+#: (0.1 ≈ 0.5 mm, 0.5 mm, 1 mrad at the default scale).  A policy has *settled* at the first
+#: step after which its error norm never leaves the band again.  Chosen from the board's
+#: seeds (``docs/leaderboard.md``, "The tracking phase"; ``python -m experiments.error_time``
+#: tabulates the alternatives): 0.1 is ~10x the reference MPC's tracking-phase level on
+#: ``paper`` and below a typical initial offset; a tighter band (0.05) is left again by
+#: every estimate-fed MPC late in most ``heldout`` episodes, so its "settling" measures rare
+#: excursions, not the transient; a wider one (0.2) is met by the initial offset of many
+#: episodes.  At 0.1 the oracle settles in 2 steps, the reference in 2-7 on ``paper`` and
+#: ``heldout``, while an entry that drifts out later (the positional MPC on ``heldout``, the
+#: filters fed the wrong masses on ``mismatch``) settles only near the end.
+SETTLING_BAND = 0.1
+#: The per-episode fields :func:`phase_metrics` returns.
+PHASE_FIELDS = ("rmse_tracking", "rmse_transient", "settling_step")
 
 
 @dataclass
@@ -26,24 +50,62 @@ class EpisodeRecord:
     cost: np.ndarray  # (T,) MPC cost J_t, NaN for policies without one
     termination: str  # "" if the episode ran to the end of the reference
     inconsistencies: int  # set-filter empty intersections (0 for other policies)
+    #: Steps of a complete episode (the env's ``spec.max_episode_steps``), 0 if unknown.
+    steps: int = 0
+    #: The env's ``max_tracking_error`` (3,) [m, m, rad]: the largest error a step of an
+    #: episode that did not fail can have; what :func:`phase_metrics` counts after a failure.
+    failure_error: np.ndarray | None = None
+    #: The env's ``error_scale`` (3,) [m, m, rad] (the reward's and the board's scale).
+    error_scale: np.ndarray | None = None
+
+
+def _true_state(info: dict) -> np.ndarray:
+    """The simulator's state (6,) from an ``info`` of ``reset`` or ``step``."""
+    return np.concatenate([info["true_pose"], info["true_velocity"]]).astype(float)
+
+
+def _episode_constants(env) -> dict:
+    """``steps``, ``failure_error`` and ``error_scale`` of an :class:`EpisodeRecord` from a
+    (possibly wrapped) ``PKMTrack`` environment; what an unknown env lacks stays unset."""
+    base = getattr(env, "unwrapped", env)
+    spec = getattr(env, "spec", None)
+    steps = getattr(spec, "max_episode_steps", None) if spec is not None else None
+    out: dict = {"steps": int(steps) if isinstance(steps, int) else 0}
+    for name in ("failure_error", "error_scale"):
+        value = getattr(base, "max_tracking_error" if name == "failure_error" else name, None)
+        out[name] = None if value is None else np.array(value, dtype=float)
+    return out
 
 
 def run_episode(env, policy, seed: int, options: dict | None = None,
-                callback: Callable[[int, object], None] | None = None) -> EpisodeRecord:
+                callback: Callable[[int, object], None] | None = None, *,
+                true_state: bool = False) -> EpisodeRecord:
     """Roll out ``policy`` (anything with stable-baselines3's ``predict``) on ``env``.
 
     ``callback(step, diagnostics)``, if given, is called after each ``predict`` and before
     the ``env.step`` that applies it (``step`` = 0, 1, …; ``diagnostics`` is the policy's
     ``diagnostics()`` — e.g. :class:`controllers.mpc.MPCStep` — or None for policies without
     one).  The figures use it to look at the MPC's cost over the set estimate.
+
+    ``true_state=True`` is the evaluation side's privilege for an *oracle*
+    (:class:`controllers.oracle.OracleMPCPolicy`, the leaderboard's ``oracle`` family, and
+    nothing else): before each ``predict`` the loop hands the simulator's state from the
+    ``info`` of ``reset``/``step`` to ``policy.set_true_state(x)``.  The policy never sees
+    ``info`` otherwise, and the leaderboard sets this flag for the registry's ``oracle``
+    entries only (never for an agent or a user's ``--policy``).
     """
-    obs, _ = env.reset(seed=seed, options=options)
+    if true_state and not callable(getattr(policy, "set_true_state", None)):
+        raise ValueError(f"true_state=True needs a policy with set_true_state (an oracle), "
+                         f"got {type(policy).__name__}")
+    obs, info = env.reset(seed=seed, options=options)
     rows: dict[str, list] = {k: [] for k in ("meas", "true", "torque", "action", "reward",
                                              "compute", "cost")}
     diagnostics = getattr(policy, "diagnostics", None)
     start = True
     termination = ""
     while True:
+        if true_state:
+            policy.set_true_state(_true_state(info))
         tic = time.perf_counter()
         action, _ = policy.predict(obs, state=None, episode_start=np.array([start]),
                                    deterministic=True)
@@ -73,6 +135,7 @@ def run_episode(env, policy, seed: int, options: dict | None = None,
         cost=np.array(rows["cost"], dtype=float),
         termination=termination,
         inconsistencies=int(getattr(diag, "inconsistencies", 0)) if diag is not None else 0,
+        **_episode_constants(env),
     )
 
 
@@ -93,6 +156,60 @@ def episode_metrics(rec: EpisodeRecord) -> dict:
         "mean_cost": float(np.nanmean(rec.cost)) if np.any(np.isfinite(rec.cost)) else None,
         "median_compute": float(np.median(rec.compute)),
         "inconsistencies": rec.inconsistencies,
+    }
+
+
+def error_norm(error, error_scale) -> np.ndarray:
+    """(T,) the scaled error norm ``sqrt(mean_i (e_i / s_i)^2)`` of errors (T, 3) [m, m,
+    rad] with the per-axis scale ``s`` (3,): the per-step quantity the settling band and
+    ``experiments.error_time`` use."""
+    scaled = np.asarray(error, dtype=float).reshape(-1, 3) / np.asarray(error_scale, float)
+    return np.sqrt(np.mean(scaled**2, axis=1))
+
+
+def _phase_rmse(error: np.ndarray, length: int, fill: np.ndarray) -> list[float]:
+    """Per-axis RMSE over ``length`` steps of which ``error`` (k, 3) ran; the steps a failed
+    episode did not run count as ``fill`` (3,)."""
+    missing = length - len(error)
+    total = np.sum(error**2, axis=0) + missing * fill**2
+    return np.sqrt(total / length).tolist()
+
+
+def phase_metrics(rec: EpisodeRecord, settling_steps: int = SETTLING_STEPS,
+                  band=SETTLING_BAND) -> dict:
+    """The episode split at ``settling_steps``: the true RMSE of the transient (steps 1 …
+    ``settling_steps``) and of the tracking phase (every later step of a complete episode),
+    per axis [m, m, rad], and the settling step.
+
+    A failed (terminated) episode counts every step it did not run as an error of
+    ``rec.failure_error`` on every axis — the env's ``max_tracking_error``, the largest error
+    a step of an episode that goes on can have — so a failure never scores better than
+    finishing from the same state could: finishing adds at most that error per step.  An
+    episode that fails within the transient has the tracking-phase RMSE ``failure_error``.
+
+    ``settling_step`` is the first step ``k`` (0 = already at the start) after which the
+    scaled error norm ``sqrt(mean_i (e_i / error_scale_i)^2)`` stays within ``band`` to the
+    end of the episode; None (JSON null) for an episode that failed or is outside the band at
+    its last step.
+
+    Needs ``rec.steps``, ``rec.failure_error`` and ``rec.error_scale`` (set by
+    :func:`run_episode` from the env); raises ``ValueError`` without them.
+    """
+    if rec.steps <= settling_steps or rec.failure_error is None or rec.error_scale is None:
+        raise ValueError(f"phase_metrics needs the episode's steps (> settling_steps="
+                         f"{settling_steps}), failure_error and error_scale; got steps="
+                         f"{rec.steps}, failure_error={rec.failure_error}, error_scale="
+                         f"{rec.error_scale}")
+    err = np.asarray(rec.true_error, dtype=float)
+    fill = np.asarray(rec.failure_error, dtype=float)
+    failed = rec.termination != ""
+    outside = np.flatnonzero(error_norm(err, rec.error_scale) > band)
+    last = int(outside[-1]) + 1 if len(outside) else 0
+    settled = None if failed or last == len(err) else last
+    return {
+        "rmse_transient": _phase_rmse(err[:settling_steps], settling_steps, fill),
+        "rmse_tracking": _phase_rmse(err[settling_steps:], rec.steps - settling_steps, fill),
+        "settling_step": settled,
     }
 
 

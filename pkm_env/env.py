@@ -82,8 +82,10 @@ class PKMTrackEnv(gym.Env):
     ``true_pose`` (3,), ``true_velocity`` (3,), ``tracking_error`` (3,) = true pose minus
     ``reference`` (3,) = ``w_t``, ``torque`` (4,) applied [N·m], ``clipped`` (bool),
     ``clip_count`` (int, this episode), ``step`` (int), and ``termination`` (str) when the
-    episode ended early.  With ``outlier_probability > 0`` (only then), ``outlier`` (bool):
-    whether the measured pose of the observation is an outlier — also in ``reset``'s info.
+    episode ended early.  ``reset``'s info holds ``step`` (0), ``true_pose`` and
+    ``true_velocity`` (the initial state).  With ``outlier_probability > 0`` (only then),
+    ``outlier`` (bool): whether the measured pose of the observation is an outlier — also in
+    ``reset``'s info.
 
     ## Arguments
     ``gymnasium.make("PKMTrack-v0", reference="paper", preview=10, Ts=0.01, rho=1e-6,
@@ -138,8 +140,8 @@ class PKMTrackEnv(gym.Env):
     >>> import pkm_env  # registers the environments
     >>> env = gym.make("PKMTrack-v0")
     >>> obs, info = env.reset(seed=0)
-    >>> obs.shape, info
-    ((37,), {'step': 0})
+    >>> obs.shape, info["step"], sorted(info)
+    ((37,), 0, ['step', 'true_pose', 'true_velocity'])
     >>> obs, reward, terminated, truncated, info = env.step(np.zeros(4, dtype=np.float32))
     >>> info["step"], terminated, truncated, 0.0 < reward <= 1.0
     (1, False, False, True)
@@ -163,6 +165,9 @@ class PKMTrackEnv(gym.Env):
       of its reference, step 700 by default as before, and ``spec.max_episode_steps`` reports
       that length (a non-default ``Ts`` now runs its reference to the end instead of being cut
       at step 700).
+    * v0: ``reset``'s info carries the initial ``true_pose`` and ``true_velocity`` (privileged,
+      as every step's info already did: the leaderboard's oracle rows start from it); the
+      property ``max_tracking_error``.  No number changes.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
@@ -201,6 +206,12 @@ class PKMTrackEnv(gym.Env):
         """Per-axis scale of the reward's tracking error, (3,) [m, m, rad] (read-only)."""
         return self._task.config.error_scale
 
+    @property
+    def max_tracking_error(self) -> np.ndarray:
+        """Per-axis true error beyond which an episode terminates, (3,) [m, m, rad]
+        (read-only): the largest error a step of an episode that goes on can have."""
+        return self._task.config.max_tracking_error
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = validation.seed(seed)
         # check_reset validates the options, on a copy of the generator: a rejected reset
@@ -216,7 +227,9 @@ class PKMTrackEnv(gym.Env):
         self._np_random = trial
         self._task.apply_reset(0, trial, ref, pose)
         self._started = True
-        info = {"step": 0}
+        state = self._task.state[0]
+        info = {"step": 0, "true_pose": state[:POSE_DIM].copy(),
+                "true_velocity": state[POSE_DIM:].copy()}
         if self._task.knobs.reports_outliers:
             info["outlier"] = bool(self._task.shown_outlier(_COPY_0)[0])
         return self._task.observe(_COPY_0)[0], info

@@ -66,7 +66,7 @@ def replay_single(env_id: str, seed: int, actions: np.ndarray, **kwargs) -> dict
     under ``actions`` (one row per step)."""
     env = gym.make(env_id, **kwargs)
     obs, info = env.reset(seed=seed)
-    assert info == {"step": 0}, info
+    assert info["step"] == 0, info
     out = {"obs": [obs], "reward": [], "terminated": [], "truncated": [], "termination": []}
     for key in INFO_ARRAYS + INFO_SCALARS:
         out[key] = []

@@ -26,10 +26,14 @@ AXES = np.array([0.5, 1.0, 1.5])
 
 
 def episode(variant: str, seed: int, scaled: float, ret: float = 500.0) -> dict:
-    """An episode record (``EPISODE_FIELDS``) whose scaled true RMSE is ``scaled``."""
+    """An episode record (``EPISODE_FIELDS``) whose scaled tracking-phase RMSE is ``scaled``."""
     rmse = (scaled * AXES * SCALE).tolist()
+    # The tracking phase (the headline) is the value itself; the whole episode, with its
+    # transient, is worse.
     return {"job": f"x/paper/{variant or 'run'}-{seed}", "variant": variant, "seed": seed,
-            "rmse_true": rmse, "rmse_measured": rmse, "return": ret, "max_abs_u": 0.5,
+            "rmse_tracking": rmse, "rmse_true": (1.5 * np.array(rmse)).tolist(),
+            "rmse_transient": (4 * np.array(rmse)).tolist(), "settling_step": 10,
+            "rmse_measured": rmse, "return": ret, "max_abs_u": 0.5,
             "tv_u": 1.0, "saturation": 0.0, "length": 700, "failed": False, "containment": [],
             "median_compute": 1e-5}
 
@@ -60,10 +64,10 @@ def test_the_interval_of_an_agent_is_scipys_bootstrap_over_its_seeds():
     s = leaderboard.summarize(agent_episodes(values, returns), learned=True)
     per_seed = values.mean(axis=1)
     assert s["n"] == 8 and s["unit"] == "training run" and s["episodes"] == 160
-    np.testing.assert_allclose(s["rmse_true_scaled_per_run"], per_seed, rtol=1e-12)
-    assert s["rmse_true_scaled"] == pytest.approx(per_seed.mean(), rel=1e-12)
+    np.testing.assert_allclose(s["rmse_tracking_scaled_per_run"], per_seed, rtol=1e-12)
+    assert s["rmse_tracking_scaled"] == pytest.approx(per_seed.mean(), rel=1e-12)
     for (lo, hi), data, statistic in (
-            (s["rmse_true_scaled_ci"], per_seed, np.mean),
+            (s["rmse_tracking_scaled_ci"], per_seed, np.mean),
             (s["return_iqm_ci"], returns.mean(axis=1), lambda x: trim_mean(x, 0.25))):
         ref = sps.bootstrap((data,), statistic, n_resamples=20_000, method="percentile",
                             vectorized=False, random_state=np.random.default_rng(3))
@@ -82,7 +86,7 @@ def test_the_interval_is_not_narrower_than_the_spread_between_seeds():
     s = leaderboard.summarize(agent_episodes(values), learned=True)
     per_seed = values.mean(axis=1)
     spread = per_seed.max() - per_seed.min()
-    lo, hi = s["rmse_true_scaled_ci"]
+    lo, hi = s["rmse_tracking_scaled_ci"]
     assert hi - lo >= 0.99 * spread
     assert lo == pytest.approx(per_seed.min(), rel=1e-12)
     assert hi == pytest.approx(per_seed.max(), rel=1e-12)
@@ -97,15 +101,15 @@ def test_a_controllers_runs_are_its_noise_seeds():
     ref = sps.bootstrap((values,), np.mean, n_resamples=20_000, method="percentile",
                         random_state=np.random.default_rng(5)).confidence_interval
     width = ref.high - ref.low
-    assert s["rmse_true_scaled_ci"][0] == pytest.approx(ref.low, abs=0.15 * width)
-    assert s["rmse_true_scaled_ci"][1] == pytest.approx(ref.high, abs=0.15 * width)
+    assert s["rmse_tracking_scaled_ci"][0] == pytest.approx(ref.low, abs=0.15 * width)
+    assert s["rmse_tracking_scaled_ci"][1] == pytest.approx(ref.high, abs=0.15 * width)
 
 
 def test_an_agent_with_one_run_has_an_interval_of_one_run():
     """One training seed: n = 1, and nothing to resample (not the episodes' noise)."""
     values = seed_values([0.1], episodes=5)
     s = leaderboard.summarize(agent_episodes(values), learned=True)
-    assert s["n"] == 1 and s["rmse_true_scaled_ci"] == [s["rmse_true_scaled"]] * 2
+    assert s["n"] == 1 and s["rmse_tracking_scaled_ci"] == [s["rmse_tracking_scaled"]] * 2
 
 
 def test_runs_evaluated_on_different_seeds_are_refused():
@@ -147,15 +151,15 @@ def test_sorting_by_score_is_the_rank_order(levels, reference, on_board):
         values[REFERENCE] = reference * rng.uniform(0.8, 1.2, 3)
     board = board_of(values)
     leaderboard.add_scores(board, {"paper": {"entry": REFERENCE,
-                                             "rmse_true_scaled": reference}})
+                                             "rmse_tracking_scaled": reference}})
     rows = board["tracks"]["paper"]
     by_score = sorted(rows, key=lambda e: (-rows[e]["score"], e))
     assert by_score == leaderboard.rank_order(rows)
     for s in rows.values():
         lo, hi = s["score_ci"]
         assert lo <= s["score"] <= hi
-    anchor = board["score_anchors"]["paper"]["rmse_true_scaled"]
-    assert anchor == (rows[REFERENCE]["rmse_true_scaled"] if on_board else reference)
+    anchor = board["score_anchors"]["paper"]["rmse_tracking_scaled"]
+    assert anchor == (rows[REFERENCE]["rmse_tracking_scaled"] if on_board else reference)
     if on_board:
         assert rows[REFERENCE]["score"] == 100.0
 
@@ -168,14 +172,19 @@ def test_without_an_anchor_there_is_no_score():
     assert "| – |" in leaderboard.format_markdown(board)
 
 
-def test_an_anchor_of_a_schema_1_board_is_not_used():
-    """A committed board of schema 1 stores D4RL anchors (returns): not a scaled RMSE."""
+def test_an_anchor_of_an_older_schema_is_not_used():
+    """A committed board of schema 1 stores D4RL anchors (returns), one of schema 2 the
+    whole-episode RMSE: neither is this version's headline."""
     old = {"tracks": {"paper": {}}, "score_anchors": {"paper": {"zero": 90.0,
                                                                 "reference": 697.0}}}
     assert leaderboard.score_anchors_of(old, ["paper"]) == {}
     old["tracks"]["paper"]["mpc-incremental-point"] = {"rmse_true_scaled": 0.02}
-    assert leaderboard.score_anchors_of(old, ["paper"]) == {
-        "paper": {"entry": "mpc-incremental-point", "rmse_true_scaled": 0.02}}
+    old["schema"] = 2
+    assert leaderboard.score_anchors_of(old, ["paper"]) == {}
+    new = {"schema": leaderboard.SCHEMA,
+           "tracks": {"paper": {"mpc-incremental-point": {"rmse_tracking_scaled": 0.02}}}}
+    assert leaderboard.score_anchors_of(new, ["paper"]) == {
+        "paper": {"entry": "mpc-incremental-point", "rmse_tracking_scaled": 0.02}}
 
 
 # ----------------------------------------------------------------------------- overall
@@ -188,7 +197,7 @@ def test_overall_is_the_iqm_of_per_run_scores_over_tracks():
     for entry, eps in board["episodes"]["heldout"].items():
         if entry == REFERENCE:
             for ep in eps:
-                ep["rmse_true"] = (np.array(ep["rmse_true"]) / 2).tolist()
+                ep["rmse_tracking"] = (np.array(ep["rmse_tracking"]) / 2).tolist()
         board["tracks"]["heldout"][entry] = leaderboard.summarize(
             eps, family=board["tracks"]["heldout"][entry]["family"], learned=entry == "ppo")
     leaderboard.add_scores(board)
@@ -196,8 +205,9 @@ def test_overall_is_the_iqm_of_per_run_scores_over_tracks():
     assert set(overall) == set(values)
     for entry in values:
         rows = [board["tracks"][t][entry] for t in ("paper", "heldout")]
-        refs = [board["tracks"][t][REFERENCE]["rmse_true_scaled"] for t in ("paper", "heldout")]
-        scores = np.column_stack([100 * r / np.array(s["rmse_true_scaled_per_run"])
+        refs = [board["tracks"][t][REFERENCE]["rmse_tracking_scaled"]
+                for t in ("paper", "heldout")]
+        scores = np.column_stack([100 * r / np.array(s["rmse_tracking_scaled_per_run"])
                                   for r, s in zip(refs, rows, strict=True)])
         assert scores.shape == ((3, 2) if entry == "ppo" else (6, 2))
         assert overall[entry]["iqm"] == pytest.approx(trim_mean(scores.ravel(), 0.25), rel=1e-12)

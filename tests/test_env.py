@@ -85,7 +85,11 @@ def test_reset_and_step_return_types():
     env = gym.make("PKMTrack-v0")
     obs, info = env.reset(seed=0)
     assert obs.dtype == np.float32 and obs in env.observation_space
-    assert info == {"step": 0}
+    assert set(info) == {"step", "true_pose", "true_velocity"} and info["step"] == 0
+    # The initial state (privileged, for evaluation): at rest, the pose off the reference's
+    # first pose by at most the initial offset.
+    assert np.all(info["true_velocity"] == 0)
+    assert np.all(np.abs(info["true_pose"] - paper_reference(0.01)[0]) <= [2e-3, 2e-3, 5e-3])
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert type(reward) is float and type(terminated) is bool and type(truncated) is bool
     assert obs in env.observation_space

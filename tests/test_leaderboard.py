@@ -28,7 +28,9 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 #: Per-entry summary fields that do not depend on timing.
 DETERMINISTIC_SUMMARY = ("family", "episodes", "n", "unit", "variants", "rmse_true_mm",
                          "rmse_true_scaled", "rmse_true_scaled_ci", "rmse_true_scaled_per_run",
-                         "rmse_true_scaled_per_variant", "score", "score_ci",
+                         "rmse_true_scaled_per_variant", "rmse_tracking_scaled",
+                         "rmse_tracking_scaled_ci", "rmse_transient_scaled", "settling_time_s",
+                         "score", "score_ci", "gap_closed",
                          "rmse_measured_mm", "return_iqm", "return_iqm_ci", "return_mean",
                          "max_abs_u", "tv_u", "saturation", "failure_rate")
 
@@ -161,22 +163,28 @@ def test_json_structure(board):
         assert s["median_compute_us"] > 0
     assert paper["random"]["failure_rate"] == 1.0
     assert paper[REFERENCE]["failure_rate"] == 0.0
-    # The score of the ranking metric: 100 x the reference's scaled RMSE / the entry's.
+    # The score of the ranking metric: 100 x the reference's scaled tracking-phase RMSE /
+    # the entry's; the whole-episode RMSE stays a column.
     scale = np.array([5e-3, 5e-3, 1e-2])  # the env's documented default error_scale
-    scaled = {e: np.mean([np.mean(np.array(r["rmse_true"]) / scale)
+    scaled = {e: np.mean([np.mean(np.array(r["rmse_tracking"]) / scale)
                           for r in board["episodes"]["paper"][e]]) for e in paper}
+    whole = {e: np.mean([np.mean(np.array(r["rmse_true"]) / scale)
+                         for r in board["episodes"]["paper"][e]]) for e in paper}
     assert paper[REFERENCE]["score"] == 100.0
     for name, s in paper.items():
+        assert s["rmse_true_scaled"] == pytest.approx(whole[name], rel=1e-12)
         assert s["score"] == pytest.approx(100 * scaled[REFERENCE] / scaled[name], rel=1e-12)
-        lo, hi = s["rmse_true_scaled_ci"]
+        lo, hi = s["rmse_tracking_scaled_ci"]
         assert s["score_ci"] == pytest.approx([100 * scaled[REFERENCE] / hi,
                                                100 * scaled[REFERENCE] / lo], rel=1e-12)
+    # The floors fail every episode: their tracking phase counts the bound after the end.
+    assert paper["zero"]["rmse_tracking_scaled"] > 1.0
     assert board["score_anchors"] == {"paper": {"entry": REFERENCE,
-                                                "rmse_true_scaled": paper[REFERENCE][
-                                                    "rmse_true_scaled"]}}
+                                                "rmse_tracking_scaled": paper[REFERENCE][
+                                                    "rmse_tracking_scaled"]}}
     assert {e: s["family"] for e, s in paper.items()} == {"zero": "floor", "random": "floor",
                                                           REFERENCE: "MPC"}
-    assert board["schema"] == leaderboard.SCHEMA == 2
+    assert board["schema"] == leaderboard.SCHEMA == 3
     assert max(paper[REFERENCE]["rmse_true_mm"]) < 1.0
     meta = board["meta"]
     assert {"python", "numpy", "gymnasium", "pkm_track"} <= set(meta["versions"])
@@ -232,7 +240,7 @@ def markdown_sections(md: str) -> dict[str, list[list[str]]]:
     return sections
 
 
-def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
+def test_markdown_is_sorted_by_the_tracking_phase_rmse(board, board_dir):
     md = (board_dir / "leaderboard.md").read_text()
     rows = markdown_sections(md)["Track `paper`"]
     names = [row[1] for row in rows]
@@ -240,7 +248,7 @@ def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
     paper = board["tracks"]["paper"]
     assert sorted(names) == sorted(ENTRIES)
     assert ranks == list(range(1, len(ENTRIES) + 1))
-    means = [paper[n]["rmse_true_scaled"] for n in names]
+    means = [paper[n]["rmse_tracking_scaled"] for n in names]
     assert means == sorted(means)
     assert names[0] == REFERENCE
     # The family column, the score falling with the rank, n shown.
@@ -252,7 +260,7 @@ def test_markdown_is_sorted_by_mean_true_rmse(board, board_dir):
     scores = [float(row[score].split(" [")[0]) for row in rows]
     assert scores == sorted(scores, reverse=True) and scores[0] == 100.0
     assert [int(row[n]) for row in rows] == [EPISODES] * len(ENTRIES)
-    assert "*score* = 100 × (scaled RMSE of" in md
+    assert "*score* = 100 × (tracking of" in md
 
 
 def test_markdown_has_the_overall_section(board, board_dir):

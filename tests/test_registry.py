@@ -56,13 +56,15 @@ def dummy_factory(env, seed, **kwargs):
 def test_every_entry_builds_a_policy_that_predicts(name):
     env = gym.make("PKMTrack-v0")
     policy = registry.make(name, env, seed=0)
-    obs, _ = env.reset(seed=0)
+    obs, info = env.reset(seed=0)
     for k in range(3):
+        if registry.is_oracle(name):  # what run_episode(..., true_state=True) hands it
+            policy.set_true_state(np.concatenate([info["true_pose"], info["true_velocity"]]))
         action, state = policy.predict(obs, episode_start=np.array([k == 0]))
         assert state is None
         assert action.shape == (4,) and np.all(np.isfinite(action)), name
         assert np.all(np.abs(action) <= 1.0), name
-        obs, *_ = env.step(action)
+        obs, _, _, _, info = env.step(action)
 
 
 def test_mpc_entries_follow_the_naming_grammar_and_the_policy_name():
@@ -142,7 +144,7 @@ def test_register_validates_its_arguments(scratch_registry, change, message):
 
 def test_families_are_from_the_allowed_set():
     assert registry.FAMILIES == ("mpc", "classical", "floor", "model-free RL", "RL with memory",
-                                 "RL with estimator", "residual RL")
+                                 "RL with estimator", "residual RL", "oracle")
     assert all(spec.family in registry.FAMILIES for spec in registry.entries())
     assert [s.name for s in registry.entries("floor")] == ["zero", "random"]
     assert [s.name for s in registry.entries("classical")] == [

@@ -185,13 +185,16 @@ def _episode_diffs(jobs: list[EpisodeJob], stored: dict[str, dict], recomputed: 
             continue
         new = recomputed[job.key]
         for key in DETERMINISTIC:
+            if old.get(key) is None and new.get(key) is None:  # e.g. an unsettled episode
+                continue
             try:
-                a, b = np.asarray(old.get(key), dtype=float), np.asarray(new[key], dtype=float)
+                a, b = np.asarray(old.get(key), dtype=float), np.asarray(new.get(key), dtype=float)
                 same = a.shape == b.shape and np.allclose(a, b, rtol=rtol, atol=1e-12)
             except (TypeError, ValueError):
                 same = False
             if not same:
-                diffs.append(f"{job.key}: {key} committed {old.get(key)} recomputed {new[key]}")
+                diffs.append(f"{job.key}: {key} committed {old.get(key)} recomputed "
+                             f"{new.get(key)}")
     return diffs
 
 
@@ -203,9 +206,10 @@ def schema_problem(committed: dict) -> str | None:
         return None
     found = "no 'schema' field (schema 1)" if schema is None else f"schema {schema!r}"
     return (f"schema: the committed board has {found}, this version writes schema {SCHEMA} "
-            "(intervals over runs with n, the score of the scaled RMSE, families, the "
-            "overall section): its summaries and Markdown cannot agree; its episodes are "
-            "compared below; regenerate it (python -m experiments.leaderboard --out results)")
+            "(ranked by the scaled tracking-phase RMSE, with the oracle floors, the "
+            "transient, the settling time and the gap closed): its summaries and Markdown "
+            "cannot agree, and its episodes lack the tracking-phase fields; regenerate it "
+            "(python -m experiments.leaderboard --out results)")
 
 
 def _summary_diffs(committed: dict, committed_md: str | None, board: dict,
@@ -215,7 +219,7 @@ def _summary_diffs(committed: dict, committed_md: str | None, board: dict,
     diffs: list[str] = []
     _compare("tracks", committed["tracks"], board["tracks"], rtol, diffs)
     _compare("episodes", committed["episodes"], board["episodes"], rtol, diffs)
-    for section in ("score_anchors", "overall"):
+    for section in ("score_anchors", "pairs", "overall"):
         _compare(section, committed.get(section), board[section], rtol, diffs)
     if committed_md is None:
         diffs.append("leaderboard.md: missing")

@@ -34,7 +34,7 @@ from experiments.leaderboard.entries import (
 from experiments.leaderboard.jobs import build_jobs
 from experiments.leaderboard.records import EpisodeJob
 from experiments.leaderboard.report import write_board
-from experiments.leaderboard.summary import add_scores, assemble, score_anchors_of
+from experiments.leaderboard.summary import SCHEMA, add_scores, assemble, score_anchors_of
 from experiments.provenance import metadata
 
 #: The files of a board in ``--out``.
@@ -304,6 +304,12 @@ def _read_committed(path: Path) -> dict:
         committed = json.loads(path.read_text())
         if not isinstance(committed, dict):
             raise ValueError("not a JSON object")
+        if committed.get("schema") != SCHEMA:
+            raise ValueError(f"written by an older version (schema {committed.get('schema')}; "
+                             f"this version writes schema {SCHEMA}, ranked by the "
+                             "tracking-phase RMSE): its rows are not mixed with new ones; "
+                             "regenerate it with python -m experiments.leaderboard --out "
+                             "results")
         return committed
     except FileNotFoundError:
         return {}
@@ -317,8 +323,8 @@ def _committed_reference(committed: dict, tracks: list[str], entries: list[str])
     the reference's canonical name (a board before the naming grammar has the old one)."""
     if REFERENCE in entries:
         return {}
-    required = {"rmse_true_scaled", "rmse_true_scaled_ci", "rmse_true_mm", "return_iqm",
-                "return_mean"}
+    required = {"rmse_tracking_scaled", "rmse_tracking_scaled_ci", "rmse_true_scaled",
+                "rmse_true_mm", "return_iqm", "return_mean"}
     rows = {}
     for t in tracks:
         section = committed.get("tracks", {}).get(t, {})

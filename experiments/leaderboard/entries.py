@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import importlib.util
 import inspect
 import json
 import re
@@ -33,11 +34,13 @@ REFERENCE = "mpc-incremental-set-point"
 
 #: The labels of the registry's families on the board (Markdown, figure legend); the learned
 #: families (``controllers.registry.FAMILIES``) keep their names.
-FAMILY_LABELS = {"mpc": "MPC", "classical": "classical", "floor": "floor"}
+FAMILY_LABELS = {"mpc": "MPC", "classical": "classical", "floor": "floor", "oracle": "oracle"}
+#: The family of the privileged rows (the true state; each track's floor, never ranked).
+ORACLE_FAMILY = "oracle"
 #: The family of a user's ``--policy`` entry.
 USER_FAMILY = "user"
 #: Every family a board can show, in the legend's order.
-FAMILY_ORDER = ("MPC", "classical", "floor", "model-free RL", "RL with memory",
+FAMILY_ORDER = (ORACLE_FAMILY, "MPC", "classical", "floor", "model-free RL", "RL with memory",
                 "RL with estimator", "residual RL", USER_FAMILY)
 #: ``algo`` of the agents that learn a correction of an MPC (``experiments.train``).
 RESIDUAL_ALGOS = ("residual", "residual_ref")
@@ -64,6 +67,14 @@ def canonical(entry: str) -> str:
 def is_builtin(entry: str) -> bool:
     """Whether ``entry`` is a built-in entry under its canonical name or an alias."""
     return canonical(entry) in BUILTIN
+
+
+def is_oracle(entry: str) -> bool:
+    """Whether ``entry`` is one of the registry's privileged ``oracle`` entries — the only
+    entries whose episodes the board runs with the true state
+    (:func:`experiments.evaluation.run_episode`'s ``true_state``).  An agent or a user's
+    ``--policy`` never is, whatever its name or methods."""
+    return is_builtin(entry) and registry.is_oracle(canonical(entry))
 
 
 def same_entry(a: str, b: str) -> bool:
@@ -284,6 +295,71 @@ def user_modules(modules=None) -> list[Path]:
     return sorted(found)
 
 
+#: What a ``--policy`` may be, for the messages that refuse one.
+POLICY_FORMS = ("package.module:factory, path/to/file.py:factory, or a path to an SB3 model "
+                "file or training run")
+
+
+def split_policy_spec(spec: str) -> tuple[str, str]:
+    """``(module or file, factory name)`` of a factory spec: ``package.module:factory`` or
+    ``path/to/file.py:factory`` (a file's path may hold ``:``, so the last one splits it);
+    ``ValueError`` naming the forms otherwise."""
+    where, sep, attr = spec.rpartition(":") if ".py:" in spec else spec.partition(":")
+    if not sep or not where or not attr or not attr.isidentifier():
+        raise ValueError(f"--policy {spec!r}: expected {POLICY_FORMS}")
+    return where, attr
+
+
+def _module_from_file(path: Path):
+    """Import a policy file as a module of its own name (``pkm_user_<stem>_<hash>``: two
+    files of one name never collide), its folder on ``sys.path`` first for its sibling
+    modules, as ``python path/to/file.py`` would have it.  Importing it again returns the
+    module already imported."""
+    path = path.resolve()
+    stem = re.sub(r"\W", "_", path.stem)
+    name = f"pkm_user_{stem}_{hashlib.sha256(str(path).encode()).hexdigest()[:8]}"
+    if name in sys.modules:
+        return sys.modules[name]
+    if str(path.parent) not in sys.path:
+        sys.path.insert(0, str(path.parent))
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # before running it: dataclasses and pickle look it up
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+
+
+def import_factory(spec: str):
+    """``(module, factory)`` of a factory spec (:func:`split_policy_spec`), imported in this
+    process; ``ValueError`` with the form, the folder and the cause for a spec that cannot
+    be imported or whose factory is missing or not callable.  Anything the user's module
+    raises while it is imported propagates (it is their error, with their traceback)."""
+    where, attr = split_policy_spec(spec)
+    if where.endswith(".py"):
+        path = Path(where)
+        if not path.is_file():
+            raise ValueError(f"--policy {spec!r}: no file {path.resolve()}")
+        module = _module_from_file(path)
+    else:
+        try:
+            module = importlib.import_module(where)
+        except ModuleNotFoundError as exc:
+            raise ValueError(
+                f"--policy {spec!r}: cannot import it ({exc}): a module must be importable "
+                f"from the working directory {Path.cwd()} or PYTHONPATH; a file elsewhere is "
+                f"given by its path, path/to/file.py:{attr}") from None
+    factory = getattr(module, attr, None)
+    if factory is None:
+        raise ValueError(f"--policy {spec!r}: {where} has no {attr}")
+    if not callable(factory):
+        raise ValueError(f"--policy {spec!r}: {attr} is not callable")
+    return module, factory
+
+
 def _user_source_files(spec: str) -> list[Path]:
     """The files a user policy's cache depends on: every file of a run directory, the model
     file, or the factory's source file and the user modules its module imports (for the
@@ -293,14 +369,13 @@ def _user_source_files(spec: str) -> list[Path]:
         return sorted(p for p in path.rglob("*") if p.is_file())
     if path.exists():
         return [path]
-    module_name, _, attr = spec.partition(":")
-    module = importlib.import_module(module_name)
-    factory = getattr(module, attr)
+    module, factory = import_factory(spec)
+    attr = split_policy_spec(spec)[1]
     try:
         source = inspect.getsourcefile(inspect.unwrap(factory))
     except TypeError:  # not a function or class (e.g. a functools.partial)
         source = None
-    source = source or getattr(sys.modules[module_name], "__file__", None)
+    source = source or getattr(module, "__file__", None)
     if source is None:
         raise ValueError(f"--policy {spec!r}: cannot find the source file of {attr}")
     # The user modules the factory's module refers to (its helpers), one level deep.
@@ -350,16 +425,12 @@ def probe_user_policy(job: ProbeJob) -> dict:
 
     spec = job.spec
     if not Path(spec).exists():
-        module_name, sep, attr = spec.partition(":")
-        if not sep or not module_name or not attr:
-            return {"usage": f"--policy {spec!r}: expected package.module:factory or a "
-                             "model path"}
         try:
-            factory = getattr(importlib.import_module(module_name), attr)
-        except (ImportError, AttributeError) as exc:
+            import_factory(spec)
+        except ValueError as exc:
+            return {"usage": str(exc)}
+        except ImportError as exc:  # the user's module imports something missing
             return {"usage": f"--policy {spec!r}: cannot import it ({exc})"}
-        if not callable(factory):
-            return {"usage": f"--policy {spec!r}: {attr} is not callable"}
     env_id, env_kwargs, seed = TRACKS[job.track]
     with gym.make(env_id, **env_kwargs) as env:
         try:
@@ -382,9 +453,18 @@ def probe_user_policy(job: ProbeJob) -> dict:
     return {"sources": [str(p) for p in sources]}
 
 
+#: Policy objects handed over in this process (:func:`experiments.leaderboard.api.evaluate`),
+#: by their spec ``in-process:<name>``: loading that spec returns the object itself, so that
+#: its episodes run through the board's own :func:`~experiments.leaderboard.records.run_job`.
+IN_PROCESS: dict[str, object] = {}
+
+
 def load_user_policy(spec: str, env, kwargs: dict | None = None):
-    """``package.module:factory`` (called as ``factory(env, **kwargs)``) or a path to an SB3
-    model or run; ``ValueError`` if it cannot be loaded or has no ``predict``."""
+    """``package.module:factory`` or ``path/to/file.py:factory`` (called as
+    ``factory(env, **kwargs)``) or a path to an SB3 model or run; ``ValueError`` if it
+    cannot be loaded or has no ``predict``.  A spec of :data:`IN_PROCESS` is its object."""
+    if spec in IN_PROCESS:
+        return IN_PROCESS[spec]
     path = Path(spec)
     if path.exists():
         from controllers.agents import AgentPolicy, load_agent
@@ -399,10 +479,7 @@ def load_user_policy(spec: str, env, kwargs: dict | None = None):
             except Exception:  # noqa: BLE001 - try the next algorithm class
                 continue
         raise ValueError(f"{path} is not a stable-baselines3 model this leaderboard can load")
-    module_name, sep, attr = spec.partition(":")
-    if not sep:
-        raise ValueError(f"--policy {spec!r}: expected package.module:factory or a model path")
-    factory = getattr(importlib.import_module(module_name), attr)
+    _, factory = import_factory(spec)
     policy = factory(env, **(kwargs or {}))
     if not callable(getattr(policy, "predict", None)):
         raise ValueError(f"--policy {spec!r}: the factory returned an object without predict")

@@ -18,13 +18,14 @@ import gymnasium as gym
 
 import pkm_env  # noqa: F401  (registers the environments)
 from experiments import campaign
-from experiments.evaluation import episode_metrics, run_episode
+from experiments.evaluation import PHASE_FIELDS, episode_metrics, phase_metrics, run_episode
 from experiments.io import write_text_atomic
 from experiments.leaderboard.entries import (
     TRACKS,
     USER,
     agent_digest,
     is_builtin,
+    is_oracle,
     make_policy,
 )
 from experiments.threads import one_thread_default
@@ -61,7 +62,9 @@ class EpisodeJob:
 RECORD_FIELDS = frozenset({"job", "entry", "track", "variant", "seed", "rmse_measured",
                            "rmse_true", "max_abs_u", "tv_u", "saturation", "return", "length",
                            "failed", "termination", "mean_cost", "median_compute",
-                           "inconsistencies", "containment"})
+                           "inconsistencies", "containment", *PHASE_FIELDS})
+#: The fields a record written before the tracking-phase metric (pkm-track 0.3) lacks.
+PHASE_ERA = "the tracking-phase metric (rmse_tracking, rmse_transient, settling_step)"
 
 #: ``containment`` of a record: the share of steps with each state component (x, y, φ, ẋ, ẏ,
 #: φ̇) inside the box the policy's filter reports, then the share with the whole state inside
@@ -69,8 +72,8 @@ RECORD_FIELDS = frozenset({"job", "entry", "track", "variant", "seed", "rmse_mea
 CONTAINMENT_LENGTH = 7
 
 #: Metrics that do not depend on timing; ``--check`` compares these.
-DETERMINISTIC = ("rmse_true", "rmse_measured", "return", "max_abs_u", "tv_u", "saturation",
-                 "length", "failed", "containment")
+DETERMINISTIC = ("rmse_true", "rmse_measured", *PHASE_FIELDS, "return", "max_abs_u", "tv_u",
+                 "saturation", "length", "failed", "containment")
 #: Per-episode fields kept in the JSON's ``episodes`` section: enough to recompute every
 #: summary number from the JSON alone (``--check`` does).
 EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
@@ -101,6 +104,9 @@ def _schema_problem(job: EpisodeJob, record) -> str | None:
     if not isinstance(record, dict):
         return f"must be a JSON object, got {type(record).__name__}"
     missing = sorted(RECORD_FIELDS - set(record))
+    if set(PHASE_FIELDS) <= set(missing):
+        return (f"was written before {PHASE_ERA}: old records are not mixed with new ones; "
+                "re-run it")
     if missing:
         return f"lacks field(s) {', '.join(missing)}"
     extra = sorted(set(record) - RECORD_FIELDS)
@@ -117,7 +123,7 @@ def _schema_problem(job: EpisodeJob, record) -> str | None:
 
 def _metrics_problem(record: dict) -> str | None:
     """RMSEs, torques, TV, compute time and saturation."""
-    for field in ("rmse_true", "rmse_measured"):
+    for field in ("rmse_true", "rmse_measured", "rmse_tracking", "rmse_transient"):
         v = record[field]
         if (not isinstance(v, list) or len(v) != 3
                 or not all(_is_real(x) and x >= 0 for x in v)):
@@ -143,6 +149,11 @@ def _episode_problem(record: dict, track: str) -> str | None:
         return f"termination {record['termination']!r} contradicts failed={record['failed']}"
     if not record["failed"] and length != steps:
         return f"length {length} < {steps} steps, yet the episode did not fail"
+    settled = record["settling_step"]
+    if settled is not None and (record["failed"] or not _is_int(settled)
+                                or not 0 <= settled < length):
+        return (f"settling_step must be null for a failed episode, else null or an integer "
+                f"in [0, length={length}), got {settled!r}")
     ret = record["return"]
     if not _is_real(ret) or not 0 <= ret <= length:
         return f"return must be in [0, length={length}], got {ret!r}"
@@ -217,9 +228,12 @@ def run_job(job: EpisodeJob, agent_dir: str) -> dict:
     env = gym.make(env_id, **kwargs)
     policy = make_policy(job, env, Path(agent_dir))
     share: list[float] = []
-    if isinstance(policy, MPCPolicy):  # a filter box to hold against the true state
+    if is_oracle(job.entry):  # the one place the true state is handed to a policy
+        rec = run_episode(env, policy, seed=job.seed, true_state=True)
+        metrics = {**episode_metrics(rec), **phase_metrics(rec)}
+    elif isinstance(policy, MPCPolicy):  # a filter box to hold against the true state
         episode = containment_episode(env, policy, seed=job.seed)
-        metrics = episode_metrics(episode["record"])
+        metrics = {**episode_metrics(episode["record"]), **phase_metrics(episode["record"])}
         if len(episode["inside"]):
             fractions = containment_fractions(episode["inside"])
             # The whole state: exact membership in the filter's set where it has a test (a
@@ -228,7 +242,8 @@ def run_job(job: EpisodeJob, agent_dir: str) -> dict:
                 else float(episode["in_set"].mean())
             share = [*fractions["state_per_axis"], whole]
     else:
-        metrics = episode_metrics(run_episode(env, policy, seed=job.seed))
+        rec = run_episode(env, policy, seed=job.seed)
+        metrics = {**episode_metrics(rec), **phase_metrics(rec)}
     record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
               "variant": job.variant, **metrics, "containment": share}
     env.close()

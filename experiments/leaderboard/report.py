@@ -1,6 +1,6 @@
-"""The board as Markdown (the overall aggregate, then one table per track, ranked by the
-scaled true RMSE, whose score says the same) and as a figure; writing ``leaderboard.json``,
-``.md`` and ``.png`` together."""
+"""The board as Markdown (the overall aggregate, then one table per track with its floors,
+ranked by the scaled tracking-phase RMSE, whose score says the same) and as a figure;
+writing ``leaderboard.json``, ``.md`` and ``.png`` together."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.evaluation import SETTLING_BAND, SETTLING_STEPS
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.entries import (
     FAMILY_ORDER,
@@ -21,16 +22,22 @@ from experiments.leaderboard.entries import (
 from experiments.leaderboard.summary import (
     COMMITTED,
     ERROR_SCALE,
+    HEADLINE,
+    TS,
+    floor_order,
     rank_order,
+    row_order,
     rows_of,
     tracks_of,
 )
 
-#: The table's columns, after the rank and the entry (the scaled RMSE stays the first number:
-#: the rank's metric).
-_COLUMNS = ("family", "scaled [95 % CI]", "score [95 % CI]", "n", "per seed",
-            "true RMSE x, y, φ", "measured RMSE x, y, φ", "return IQM [95 % CI]", "max abs(u)",
-            "TV(u)", "saturation", "in box", "failures", "compute [µs]", "episodes")
+#: The table's columns, after the rank and the entry (the headline, the scaled tracking-phase
+#: RMSE, stays the first number: the rank's metric).
+_COLUMNS = ("family", "tracking [95 % CI]", "score [95 % CI]", "gap closed",
+            "whole episode [95 % CI]", "transient", "settling [s]", "n", "per seed",
+            "tracking RMSE x, y, φ", "true RMSE x, y, φ", "measured RMSE x, y, φ",
+            "return IQM [95 % CI]", "max abs(u)", "TV(u)", "saturation", "in box", "failures",
+            "compute [µs]", "episodes")
 
 
 def reference_label(board: dict) -> str:
@@ -47,24 +54,39 @@ def reference_label(board: dict) -> str:
 def _legend(board: dict) -> list[str]:
     """The paragraph under the title: what every column means."""
     ref = reference_label(board)
+    scale = ", ".join(f"{1e3 * s:g}" for s in ERROR_SCALE)
     return [
-        "Produced by `python -m experiments.leaderboard`.  Rows are ranked by the *scaled* "
-        "true RMSE, the mean over the axes of RMSE / error_scale "
-        f"(error_scale = {', '.join(f'{1e3 * s:g}' for s in ERROR_SCALE)} mm, mm, mrad, "
-        "the env's reward scale); *score* = 100 × (scaled RMSE of "
-        f"`{ref}` on the track) / (the entry's scaled RMSE): 100 = `{ref}`, higher is "
-        "better, the same order as the rank.  Intervals are 95 % percentile-bootstrap "
+        "Produced by `python -m experiments.leaderboard`.  Rows are ranked by the *scaled "
+        "tracking-phase* true RMSE (*tracking*): the true RMSE over the steps after the first "
+        f"{SETTLING_STEPS} ({SETTLING_STEPS * TS:g} s, the transient from the initial offset), "
+        f"the mean over the axes of RMSE / error_scale (error_scale = {scale} mm, mm, mrad, the "
+        "env's reward scale).  A failed episode counts every step it did not run as an error "
+        "of max_tracking_error on every axis.  *score* = 100 × (tracking of "
+        f"`{ref}` on the track) / (the entry's tracking): 100 = `{ref}`, higher is better, the "
+        "same order as the rank.  The **floor** rows (family *oracle*) are privileged: the "
+        "constrained reference MPC fed the simulator's true state instead of an estimate (and, "
+        "`-true-model`, the simulated masses); they are never ranked.  *gap closed* = (tracking "
+        "of the reference − the entry's) / (the reference's − the floor's): 0 = the reference, "
+        "1 = the floor.  *whole episode* = the scaled true RMSE over all steps (the headline "
+        f"before pkm-track 0.3); *transient* = the same over the first {SETTLING_STEPS} steps; "
+        "*settling* = the median over episodes of the time after which the true error stays "
+        f"within the band {SETTLING_BAND:g} of the scaled error norm, sqrt(mean over axes of "
+        "(error / error_scale)²), to the end (– if the median episode never does).  "
+        "Intervals are 95 % percentile-bootstrap "
         "intervals over *n* runs, rliable's unit: an agent's runs are its training seeds "
         "(each scored by the mean over its evaluation episodes; per seed = those means), a "
         "controller's are its noise seeds (one episode each); the score's interval is the "
-        "RMSE's, mapped.  *Overall* = the IQM over runs × tracks of the per-run scores, with "
-        "rliable's stratified bootstrap (runs resampled within each track), for the entries "
-        "on every track.  True RMSE per axis in mm, mm, mrad; measured RMSE is paper "
-        "eq. (40); return IQM = the IQM of the runs' mean returns; max |u| and TV(u) in N·m; "
-        "saturation = share of steps with a drive at its limit; in box = share of steps with "
-        "the whole true state inside the filter's box (MPC entries; privileged evaluation, "
-        "`experiments.containment`; for a Kalman filter the box of the uniform density with "
-        "its variances); episodes = evaluation episodes summarised.", ""]
+        "tracking interval, mapped.  *Overall* = the IQM over runs × tracks of the per-run "
+        "scores, with rliable's stratified bootstrap (runs resampled within each track), for "
+        "the ranked entries on every track.  RMSE per axis in mm, mm, mrad; measured RMSE is "
+        "paper eq. (40); return IQM = the IQM of the runs' mean returns; max |u| and TV(u) in "
+        "N·m; saturation = share of steps with a drive at its limit; in box = share of steps "
+        "with the whole true state inside the filter's box (MPC entries; privileged "
+        "evaluation, `experiments.containment`; for a Kalman filter the box of the uniform "
+        "density with its variances); episodes = evaluation episodes summarised.  Under each "
+        "track, *neighbours in rank* gives the paired difference of the tracking RMSE between "
+        "controllers next to each other (per noise seed): an interval holding 0 means the "
+        "board cannot order them.", ""]
 
 
 def _fmt_ci(value, ci, digits: int) -> str:
@@ -76,17 +98,28 @@ def _fmt_ci(value, ci, digits: int) -> str:
     return f"{value:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
 
 
-def _row(rank: int, name: str, s: dict) -> str:
-    """One line of a track's table (a row copied from an older board may lack fields)."""
-    per_seed = s.get("rmse_true_scaled_per_variant", {})
+def _fmt_sig(value, ci) -> str:
+    """``value [lo, hi]`` to 3 significant digits (a floor is 100x below the others)."""
+    return f"{value:.3g} [{ci[0]:.3g}, {ci[1]:.3g}]"
+
+
+def _row(rank, name: str, s: dict) -> str:
+    """One line of a track's table (``rank``: a number, or ``floor`` for an oracle)."""
+    per_seed = s.get("rmse_tracking_scaled_per_variant", {})
     seeds = " / ".join(f"{v:.4f}" for v in per_seed.values()) if len(per_seed) > 1 else "–"
     box = s.get("containment")
     in_box = "–" if box is None else f"{100 * box[-1]:.1f} %"
+    gap = s.get("gap_closed")
+    settling = s.get("settling_time_s")
     cells = [
         str(rank), name, s.get("family") or family(name),
+        _fmt_sig(s["rmse_tracking_scaled"], s["rmse_tracking_scaled_ci"]),
+        _fmt_ci(s.get("score"), s.get("score_ci"), 1),
+        "–" if gap is None else f"{100 * gap:.0f} %",
         _fmt_ci(s["rmse_true_scaled"], s["rmse_true_scaled_ci"], 4),
-        _fmt_ci(s.get("score"), s.get("score_ci"), 1), str(s.get("n", "–")), seeds,
-        _fmt3(s["rmse_true_mm"]), _fmt3(s["rmse_measured_mm"]),
+        f"{s['rmse_transient_scaled']:.4f}", "–" if settling is None else f"{settling:.2f}",
+        str(s.get("n", "–")), seeds,
+        _fmt3(s["rmse_tracking_mm"]), _fmt3(s["rmse_true_mm"]), _fmt3(s["rmse_measured_mm"]),
         _fmt_ci(s["return_iqm"], s["return_iqm_ci"], 1), f"{s['max_abs_u']:.3g}",
         f"{s['tv_u']:.3g}", f"{100 * s['saturation']:.0f} %", in_box,
         f"{100 * s['failure_rate']:.0f} %", f"{s['median_compute_us']:.0f}",
@@ -95,8 +128,22 @@ def _row(rank: int, name: str, s: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _pairs_table(board: dict, track: str) -> list[str]:
+    """Neighbours in rank on one track: the paired tracking difference and its interval."""
+    pairs = board.get("pairs", {}).get(track) or []
+    if not pairs:
+        return []
+    lines = ["Neighbours in rank (controllers, paired over the noise seeds): tracking of the "
+             "better minus the worse, 95 % interval; *ordered* if the interval excludes 0.", "",
+             "| better | worse | difference [95 % CI] | ordered |", "|---|---|---|---|"]
+    lines += [f"| {p['better']} | {p['worse']} | {_fmt_sig(p['difference'], p['ci'])} | "
+              f"{'yes' if p['ci'][1] < 0 else 'no'} |" for p in pairs]
+    return [*lines, ""]
+
+
 def _track_table(board: dict, track: str) -> list[str]:
-    """The section of one track: its settings and its entries ranked by scaled RMSE."""
+    """The section of one track: its settings, its floors, its entries ranked by the
+    headline, and the paired differences of neighbours in rank."""
     entries = rows_of(board, track)
     env_id, kwargs, seed0 = TRACKS[track]
     settings = "".join(f", {k}={v}" for k, v in kwargs.items())
@@ -104,9 +151,10 @@ def _track_table(board: dict, track: str) -> list[str]:
              f"`{env_id}`{settings}; evaluation seeds from {seed0}.", "",
              "| # | entry | " + " | ".join(_COLUMNS) + " |",
              "|---" * (len(_COLUMNS) + 2) + "|"]
+    lines += [_row("floor", name, entries[name]) for name in floor_order(entries)]
     lines += [_row(rank, name, entries[name])
               for rank, name in enumerate(rank_order(entries), 1)]
-    return [*lines, ""]
+    return [*lines, "", *_pairs_table(board, track)]
 
 
 def _overall_table(board: dict) -> list[str]:
@@ -167,7 +215,7 @@ def _fmt3(v) -> str:
 
 #: Colours of the figure, one per family of entries (:data:`~experiments.leaderboard.
 #: entries.FAMILY_ORDER`).
-FAMILIES = dict(zip(FAMILY_ORDER, ("C0", "C2", "0.5", "C3", "C1", "C5", "C4", "C6"),
+FAMILIES = dict(zip(FAMILY_ORDER, ("k", "C0", "C2", "0.5", "C3", "C1", "C5", "C4", "C6"),
                     strict=True))
 
 
@@ -185,38 +233,45 @@ def _family_of_row(name: str, summary: dict) -> str:
 
 
 def plot(board: dict):
-    """The board as a matplotlib figure (one panel per track, rows in rank order, one colour
-    per family with a legend, the 95 % intervals as bars); the caller saves it."""
+    """The board as a matplotlib figure: one panel per track, the headline of every ranked
+    entry with its 95 % interval, one colour per family with a legend, the rows in one order
+    on every panel (:func:`~experiments.leaderboard.summary.row_order`), each track's floor
+    (the oracle) as a dashed line; the caller saves it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tracks = tracks_of(board)
-    rows = max(len(rows_of(board, t)) for t in tracks)
-    fig, axes = plt.subplots(1, len(tracks), figsize=(5 * len(tracks), 0.35 * rows + 1.5),
-                             squeeze=False)
+    order = row_order(board)[::-1]  # best at the top
+    fig, axes = plt.subplots(1, len(tracks), figsize=(4.2 * len(tracks) + 2.8,
+                                                      0.3 * len(order) + 1.8),
+                             squeeze=False, sharey=True)
     handles: dict = {}
+    y = np.arange(len(order))
     for ax, track in zip(axes[0], tracks, strict=True):
         entries = rows_of(board, track)
-        order = rank_order(entries)[::-1]
-        means = np.array([entries[e]["rmse_true_scaled"] for e in order])
-        ci = np.array([entries[e]["rmse_true_scaled_ci"] for e in order])
-        y = np.arange(len(order))
         for k, name in enumerate(order):
-            fam = _family_of_row(name, entries[name])
-            handles[fam] = ax.errorbar(
-                means[k], y[k], xerr=[[means[k] - ci[k, 0]], [ci[k, 1] - means[k]]], fmt="o",
-                capsize=3, color=FAMILIES[fam])
-        ax.set_yticks(y, order, fontsize=8)
+            if name not in entries:
+                continue
+            s = entries[name]
+            mean, (lo, hi) = s[HEADLINE], s[HEADLINE + "_ci"]
+            fam = _family_of_row(name, s)
+            handles[fam] = ax.errorbar(mean, y[k], xerr=[[mean - lo], [hi - mean]], fmt="o",
+                                       capsize=3, color=FAMILIES[fam])
+        for name in floor_order(entries)[:1]:
+            handles["oracle"] = ax.axvline(entries[name][HEADLINE], color=FAMILIES["oracle"],
+                                           linestyle="--", linewidth=1)
         ax.set_xscale("log")
-        ax.set_xlabel("scaled true RMSE: mean over axes of RMSE / error_scale (log)")
+        ax.set_xlabel("scaled tracking-phase true RMSE (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
+    axes[0][0].set_yticks(y, order, fontsize=8)
     names = [f for f in FAMILIES if f in handles]
-    fig.legend([handles[f] for f in names], names, loc="lower center", ncol=len(names),
+    labels = ["oracle (floor, true state)" if f == "oracle" else f for f in names]
+    fig.legend([handles[f] for f in names], labels, loc="lower center", ncol=len(names),
                fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.3 / fig.get_figheight(), 1, 1))
+    fig.tight_layout(rect=(0, 0.35 / fig.get_figheight(), 1, 1))
     return fig
 
 

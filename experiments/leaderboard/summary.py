@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from experiments.leaderboard.entries import (
+    ORACLE_FAMILY,
     REFERENCE,
     TRACKS,
     USER,
@@ -24,6 +25,7 @@ from experiments.leaderboard.entries import (
 from experiments.leaderboard.records import EPISODE_FIELDS, EpisodeJob
 from experiments.stats import iqm, stratified_bootstrap
 from pkm_env import DEFAULT_ERROR_SCALE
+from pkm_env.task import TaskConfig
 
 #: Per-axis scale of the headline metric: the env's default ``error_scale`` (x, y [m], φ [rad]),
 #: the same scale its reward uses.  The mean over axes of RMSE_i / ERROR_SCALE_i is
@@ -33,8 +35,18 @@ ERROR_SCALE = DEFAULT_ERROR_SCALE
 COMMITTED = "(committed)"
 #: Version of the board's JSON.  1 (no ``schema`` field): intervals over episodes within
 #: seeds, the D4RL score of the return.  2: intervals over runs with their ``n``, the score
-#: of the scaled RMSE, families, the ``overall`` section.
-SCHEMA = 2
+#: of the scaled RMSE, families, the ``overall`` section.  3: the rank and the score by the
+#: tracking-phase RMSE (:func:`experiments.evaluation.phase_metrics`), the transient and the
+#: settling time, the privileged ``oracle`` rows as each track's ``floors`` (never ranked),
+#: each entry's ``gap_closed``, the paired differences of neighbours in rank (``pairs``).
+SCHEMA = 3
+#: The headline metric of a summary: the scaled tracking-phase true RMSE.
+HEADLINE = "rmse_tracking_scaled"
+#: The oracle whose headline is a track's floor: the reference's own (constrained) MPC fed
+#: the true state, with the nominal model every other entry has.
+FLOOR = "oracle-mpc-incremental-constrained"
+#: The sample period of every track [s] (the env's default ``Ts``): settling steps to seconds.
+TS = TaskConfig().Ts
 #: ``unit`` of a summary: what its ``n`` counts and its intervals resample.
 RUN_UNITS = {True: "training run", False: "episode"}
 
@@ -83,23 +95,24 @@ def summarize(episodes: list[dict], *, family: str | None = None,
         raise ValueError("episodes: none to summarize")
     variants = sorted({r["variant"] for r in episodes})
     learned = len(variants) > 1 if learned is None else bool(learned)
-    true = np.array([r["rmse_true"] for r in episodes])  # (episodes, 3) [m, m, rad]
-    per_episode = (true / np.asarray(ERROR_SCALE)).mean(axis=1)  # dimensionless
-    scaled = run_means(episodes, per_episode, learned)  # (n,)
     returns = np.array([r["return"] for r in episodes], dtype=float)
     per_run_return = run_means(episodes, returns, learned)
-    per_variant = run_means(episodes, per_episode, learned=True)  # (variants,)
+    settled = np.array([np.inf if r["settling_step"] is None else r["settling_step"]
+                        for r in episodes], dtype=float)
+    median_settling = float(np.median(settled))
     return {
         "family": family if family is not None else "",
         "episodes": len(episodes),
-        "n": len(scaled),
+        "n": len(run_means(episodes, returns, learned)),
         "unit": RUN_UNITS[learned],
         "variants": variants,
-        "rmse_true_mm": (1e3 * true.mean(axis=0)).tolist(),
-        "rmse_true_scaled": float(scaled.mean()),
-        "rmse_true_scaled_ci": list(stratified_bootstrap(scaled, np.mean)),
-        "rmse_true_scaled_per_run": scaled.tolist(),
-        "rmse_true_scaled_per_variant": dict(zip(variants, per_variant.tolist(), strict=True)),
+        **_scaled_columns(episodes, "rmse_tracking", learned, variants),
+        **_scaled_columns(episodes, "rmse_true", learned, variants),
+        "rmse_transient_scaled": float(_scaled(episodes, "rmse_transient").mean()),
+        # The median over episodes; one that never settled counts as never (None: the
+        # median episode did not settle).
+        "settling_time_s": TS * median_settling if np.isfinite(median_settling) else None,
+        "settled": float(np.mean(np.isfinite(settled))),
         "rmse_measured_mm": (1e3 * np.array([r["rmse_measured"] for r in episodes])
                              .mean(axis=0)).tolist(),
         "return_iqm": iqm(per_run_return),
@@ -116,6 +129,27 @@ def summarize(episodes: list[dict], *, family: str | None = None,
     }
 
 
+def _scaled(episodes: list[dict], field: str) -> np.ndarray:
+    """(episodes,) the mean over axes of ``field`` (3,) / :data:`ERROR_SCALE`."""
+    return (np.array([r[field] for r in episodes]) / np.asarray(ERROR_SCALE)).mean(axis=1)
+
+
+def _scaled_columns(episodes: list[dict], field: str, learned: bool, variants: list) -> dict:
+    """``<field>_mm`` (the per-axis mean [mm, mm, mrad]), ``<field>_scaled`` (the mean over
+    runs of the scaled value), its ``_ci`` (percentile bootstrap over the runs), ``_per_run``
+    and ``_per_variant``."""
+    per_episode = _scaled(episodes, field)
+    scaled = run_means(episodes, per_episode, learned)  # (n,)
+    per_variant = run_means(episodes, per_episode, learned=True)  # (variants,)
+    return {
+        f"{field}_mm": (1e3 * np.array([r[field] for r in episodes]).mean(axis=0)).tolist(),
+        f"{field}_scaled": float(scaled.mean()),
+        f"{field}_scaled_ci": list(stratified_bootstrap(scaled, np.mean)),
+        f"{field}_scaled_per_run": scaled.tolist(),
+        f"{field}_scaled_per_variant": dict(zip(variants, per_variant.tolist(), strict=True)),
+    }
+
+
 def tracks_of(board: dict) -> list[str]:
     """The board's tracks in :data:`TRACKS` order (a JSON file returns its keys sorted)."""
     return [t for t in TRACKS if t in board["tracks"]]
@@ -129,9 +163,34 @@ def rows_of(board: dict, track: str) -> dict:
     return rows
 
 
+def is_floor(summary: dict) -> bool:
+    """Whether a summary is a privileged ``oracle`` row (a floor, never ranked)."""
+    return summary.get("family") == ORACLE_FAMILY
+
+
 def rank_order(rows: dict) -> list[str]:
-    """The names of ``rows`` in rank order: by scaled true RMSE, then by name."""
-    return sorted(rows, key=lambda e: (rows[e]["rmse_true_scaled"], e))
+    """The names of the ranked ``rows`` (every row but the oracles') in rank order: by the
+    headline, the scaled tracking-phase RMSE, then by name."""
+    return sorted((e for e in rows if not is_floor(rows[e])),
+                  key=lambda e: (rows[e][HEADLINE], e))
+
+
+def row_order(board: dict) -> list[str]:
+    """Every ranked entry of the board in one order for all tracks (the figure's rows): by
+    the overall IQM (best first), then the entries missing from it by their best rank on any
+    track."""
+    ranks: dict[str, int] = {}
+    for track in tracks_of(board):
+        for k, name in enumerate(rank_order(rows_of(board, track))):
+            ranks[name] = min(k, ranks.get(name, k))
+    scores = board.get("overall") or {}
+    return sorted(ranks, key=lambda e: (e not in scores, -scores.get(e, {}).get("iqm", 0.0),
+                                        ranks[e], e))
+
+
+def floor_order(rows: dict) -> list[str]:
+    """The names of the oracle rows of ``rows``, best first."""
+    return sorted((e for e in rows if is_floor(rows[e])), key=lambda e: (rows[e][HEADLINE], e))
 
 
 # ----------------------------------------------------------------------------- the score
@@ -139,9 +198,14 @@ def _anchor(rows: dict) -> dict | None:
     """``{"entry", "rmse_true_scaled"}`` of the reference row among ``rows`` (under its name
     or an alias), or None."""
     name = find_entry(rows, REFERENCE)
-    if name is None:
+    if name is None or HEADLINE not in rows[name]:
         return None
-    return {"entry": name, "rmse_true_scaled": rows[name]["rmse_true_scaled"]}
+    anchor = {"entry": name, HEADLINE: rows[name][HEADLINE]}
+    floors = floor_order(rows)
+    if floors:  # the reference's own MPC fed the true state: the first oracle registered
+        floor = next((f for f in floors if f == FLOOR), floors[0])
+        anchor["floor"] = {"entry": floor, HEADLINE: rows[floor][HEADLINE]}
+    return anchor
 
 
 def score_of(reference: float, scaled: float) -> float | None:
@@ -151,16 +215,26 @@ def score_of(reference: float, scaled: float) -> float | None:
     return float(100.0 * (reference / scaled)) if scaled > 0 else None
 
 
+def gap_closed(reference: float, floor: float, scaled: float) -> float | None:
+    """The share of the reference-to-floor gap an entry's headline ``scaled`` closes:
+    ``(reference - scaled) / (reference - floor)`` — 0 at the reference, 1 at the oracle's
+    floor, negative behind the reference (None without a gap)."""
+    gap = reference - floor
+    return float((reference - scaled) / gap) if gap > 0 else None
+
+
 def _score(summary: dict, anchor: dict | None) -> None:
-    """Set ``score`` and ``score_ci`` of one summary (the RMSE interval mapped through
-    :func:`score_of`, which reverses it)."""
-    if anchor is None:
-        summary["score"], summary["score_ci"] = None, None
+    """Set ``score`` and ``score_ci`` of one summary (the headline's interval mapped through
+    :func:`score_of`, which reverses it) and its ``gap_closed``."""
+    summary["score"], summary["score_ci"], summary["gap_closed"] = None, None, None
+    if anchor is None or is_floor(summary):  # a floor is not scored: it is not ranked
         return
-    ref = anchor["rmse_true_scaled"]
-    lo, hi = summary["rmse_true_scaled_ci"]
-    summary["score"] = score_of(ref, summary["rmse_true_scaled"])
+    ref = anchor[HEADLINE]
+    lo, hi = summary[HEADLINE + "_ci"]
+    summary["score"] = score_of(ref, summary[HEADLINE])
     summary["score_ci"] = [score_of(ref, hi), score_of(ref, lo)]
+    if "floor" in anchor and not is_floor(summary):
+        summary["gap_closed"] = gap_closed(ref, anchor["floor"][HEADLINE], summary[HEADLINE])
 
 
 def add_scores(board: dict, anchors: dict | None = None) -> None:
@@ -175,24 +249,30 @@ def add_scores(board: dict, anchors: dict | None = None) -> None:
     score is None.
     """
     board["score_anchors"] = {}
+    board["pairs"] = {}
     for track in board["tracks"]:
-        anchor = _anchor(rows_of(board, track)) or (anchors or {}).get(track)
+        rows = rows_of(board, track)
+        anchor = _anchor(rows) or (anchors or {}).get(track)
         if anchor is not None:
             board["score_anchors"][track] = anchor
-        for summary in rows_of(board, track).values():
+        for summary in rows.values():
             _score(summary, anchor)
+        board["pairs"][track] = neighbour_pairs(board, track)
     board["overall"] = overall(board)
 
 
 def score_anchors_of(board: dict, tracks) -> dict:
-    """``{track: {"entry", "rmse_true_scaled"}}`` of a (committed) board, where known: its
-    reference row's scaled RMSE (any schema has it), else its stored anchor of schema 2."""
+    """``{track: {"entry", HEADLINE, "floor"}}`` of a (committed) board of this
+    :data:`SCHEMA`, where known: its reference row's headline and its floor, else its stored
+    anchor (a ``--policy`` board's)."""
     anchors = {}
+    if board.get("schema") != SCHEMA:
+        return anchors
     for track in tracks:
         section = board.get("tracks", {}).get(track, {})
         anchor = _anchor(section) if isinstance(section, dict) else None
         stored = board.get("score_anchors", {}).get(track)
-        if anchor is None and isinstance(stored, dict) and "rmse_true_scaled" in stored:
+        if anchor is None and isinstance(stored, dict) and HEADLINE in stored:
             anchor = stored  # a --policy board: the anchor it took from its committed board
         if anchor is not None:
             anchors[track] = anchor
@@ -229,21 +309,49 @@ def overall(board: dict) -> dict:
     if not tracks or any(t not in board.get("score_anchors", {}) for t in tracks):
         return {}
     rows = {t: rows_of(board, t) for t in tracks}
-    references = [board["score_anchors"][t]["rmse_true_scaled"] for t in tracks]
+    references = [board["score_anchors"][t][HEADLINE] for t in tracks]
     out = {}
+    per_run = HEADLINE + "_per_run"
     for name in rows[tracks[0]]:
         summaries = [rows[t].get(name) for t in tracks]
-        if any(s is None or "rmse_true_scaled_per_run" not in s for s in summaries):
+        if any(s is None or per_run not in s or is_floor(s) for s in summaries):
             continue
         try:
-            scores = overall_matrix([s["rmse_true_scaled_per_run"] for s in summaries],
-                                    references)
+            scores = overall_matrix([s[per_run] for s in summaries], references)
         except ValueError:
             continue
         out[name] = {"family": summaries[0].get("family", ""), "iqm": iqm(scores),
                      "iqm_ci": list(stratified_bootstrap(scores, iqm)),
                      "n": int(scores.shape[0]), "tracks": tracks}
     return out
+
+
+# ----------------------------------------------------------------------------- pairs
+def neighbour_pairs(board: dict, track: str) -> list[dict]:
+    """The paired difference of the headline between each two neighbours in rank on
+    ``track`` whose runs are the same noise seeds (controllers: one episode per seed; a
+    learned entry's runs are training seeds, not paired): ``better - worse`` per seed, its
+    mean and its 95 % percentile bootstrap interval over the seeds.  An interval that holds 0
+    says the board cannot order the two."""
+    rows = board["tracks"][track]
+    episodes = board.get("episodes", {}).get(track, {})
+    paired = [e for e in rank_order(rows) if rows[e].get("unit") == RUN_UNITS[False]
+              and e in episodes]
+    out = []
+    for better, worse in zip(paired, paired[1:], strict=False):
+        a, b = (dict(zip(*_seed_values(episodes[e]), strict=True)) for e in (better, worse))
+        seeds = sorted(set(a) & set(b))
+        if len(seeds) < 2:
+            continue
+        diff = np.array([a[k] - b[k] for k in seeds])
+        out.append({"better": better, "worse": worse, "difference": float(diff.mean()),
+                    "ci": list(stratified_bootstrap(diff, np.mean)), "n": len(seeds)})
+    return out
+
+
+def _seed_values(episodes: list[dict]) -> tuple[list[int], list[float]]:
+    """(seeds, the scaled tracking-phase RMSE of each) of a controller's episodes."""
+    return [r["seed"] for r in episodes], _scaled(episodes, "rmse_tracking").tolist()
 
 
 # ----------------------------------------------------------------------------- the board

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.report import FAMILIES
-from experiments.robustness.study import curve, level_text
+from experiments.robustness.study import METRIC, curve, level_text
 
 
 def _range(r: list[float] | None, unit: str) -> str:
@@ -50,15 +50,17 @@ def _answers(study: dict) -> list[str]:
                                            else "") + ")"
                  for fam, row in delay["families"].items()]
         lines.append("* **What a one-step delay costs each family** (its best entry at delay 1, "
-                     "scaled RMSE ratio to no delay): " + "; ".join(parts) + ".")
+                     "ratio of the scaled tracking-phase RMSE to no delay): "
+                     + "; ".join(parts) + ".")
     return lines + [""]
 
 
 def _summary_table(study: dict) -> list[str]:
     knobs = list(study["knobs"])
     lines = ["## Tolerated ranges", "",
-             f"Levels around the nominal one over which an entry stays at or below scaled "
-             f"true RMSE {study['threshold']:g} with no failed episode.", "",
+             f"Levels around the nominal one over which an entry stays at or below the scaled "
+             f"tracking-phase true RMSE {study['threshold']:g} (the board's headline) with no "
+             "failed episode.", "",
              "| entry | family | " + " | ".join(knobs) + " |",
              "|---|---|" + "---|" * len(knobs)]
     for entry, fam in study["families"].items():
@@ -73,7 +75,7 @@ def _knob_table(study: dict, name: str) -> list[str]:
     levels = [level_text(v) for v in k["levels"]]
     unit = f" [{k['unit']}]" if k["unit"] and k["unit"] != "×" else ""
     lines = [f"## Knob `{name}`: {k['label']}{unit}", "",
-             "Scaled true RMSE [95 % CI over runs]; `F` failed episodes, `R` filter "
+             "Scaled tracking-phase true RMSE [95 % CI over runs]; `F` failed episodes, `R` filter "
              "recoveries per episode.", "",
              "| entry | " + " | ".join(levels) + " |", "|---|" + "---|" * len(levels)]
     for entry in study["families"]:
@@ -83,8 +85,8 @@ def _knob_table(study: dict, name: str) -> list[str]:
             if s is None:
                 row.append("–")
                 continue
-            text = (f"{s['rmse_true_scaled']:.4f} [{s['rmse_true_scaled_ci'][0]:.4f}, "
-                    f"{s['rmse_true_scaled_ci'][1]:.4f}]")
+            text = (f"{s[METRIC]:.4f} [{s[METRIC + '_ci'][0]:.4f}, "
+                    f"{s[METRIC + '_ci'][1]:.4f}]")
             if s["failures"]:
                 text += f" F{s['failures']}/{s['episodes']}"
             if s["recoveries"]:
@@ -100,8 +102,9 @@ def format_markdown(study: dict) -> str:
     lines = ["# PKMTrack robustness study", "",
              f"Produced by `python -m experiments.robustness` on `{study['env_id']}` (the "
              "paper's reference); every knob changes the simulated machine or measurement "
-             "only, never the nominal model the policies use.  Scaled true RMSE: the mean "
-             "over axes of RMSE / error_scale, as on the leaderboard.  Controllers: "
+             "only, never the nominal model the policies use.  Scaled tracking-phase true RMSE "
+             "(the leaderboard's headline): the mean over axes of RMSE / error_scale over the "
+             "steps after the transient.  Controllers: "
              f"{study.get('episodes', '?')} noise seeds per level; agents: every committed "
              f"run × {study.get('episodes_per_run', '?')} seeds (intervals over runs).", ""]
     if meta:
@@ -118,9 +121,9 @@ def format_markdown(study: dict) -> str:
 
 
 def plot_knob(study: dict, name: str):
-    """One knob: scaled true RMSE against the level (log axis), one line per entry in its
-    family's colour with its 95 % interval, failed levels marked ``x``; the threshold
-    dashed.  The caller saves the figure."""
+    """One knob: the scaled tracking-phase true RMSE against the level (log axis), one line
+    per entry in its family's colour with its 95 % interval, failed levels marked ``x``; the
+    threshold dashed.  The caller saves the figure."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,7 +153,7 @@ def plot_knob(study: dict, name: str):
     ax.set_yscale("log")
     unit = f" [{knob['unit']}]" if knob["unit"] else ""
     ax.set_xlabel(f"{knob['label']}{unit}")
-    ax.set_ylabel("scaled true RMSE (log)")
+    ax.set_ylabel("scaled tracking-phase true RMSE (log)")
     ax.set_title(f"knob {name}: x = a level with failed episodes; dashed = threshold")
     ax.grid(alpha=0.3, which="both")
     fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7,

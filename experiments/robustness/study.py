@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.evaluation import PHASE_FIELDS
 from experiments.leaderboard.entries import (
     REFERENCE,
     agent_summary,
@@ -23,21 +24,25 @@ from experiments.leaderboard.entries import (
     is_builtin,
     make_policy,
 )
-from experiments.leaderboard.summary import summarize
+from experiments.leaderboard.records import PHASE_ERA
+from experiments.leaderboard.summary import HEADLINE, summarize
 from experiments.robustness.grid import CONTROLLERS, KNOBS, LEARNED_FAMILIES, SEED0, Knob
 
 #: The environment of every episode (the paper's reference, Table 1's track).
 ENV_ID = "PKMTrack-v0"
 #: The knob name of the shared nominal episodes.
 NOMINAL = "nominal"
-#: Version of ``robustness.json``.
-SCHEMA = 1
+#: Version of ``robustness.json``.  2: every curve, tolerated range and answer on the
+#: board's headline, the scaled tracking-phase RMSE (schema 1: the whole-episode RMSE).
+SCHEMA = 2
+#: The metric of the curves, the tolerated ranges and the answers: the board's headline.
+METRIC = HEADLINE
 
 #: Fields of a record (one episode), exactly these.
 RECORD_FIELDS = frozenset({"job", "entry", "variant", "knob", "level", "seed", "rmse_true",
                            "rmse_measured", "return", "length", "failed", "termination",
                            "max_abs_u", "tv_u", "saturation", "mean_cost",
-                           "median_compute", "inconsistencies", "containment"})
+                           "median_compute", "inconsistencies", "containment", *PHASE_FIELDS})
 
 
 def level_text(level: float) -> str:
@@ -97,12 +102,13 @@ def run_job(job: StudyJob, agent_dir: str) -> dict:
     import gymnasium as gym
 
     import pkm_env  # noqa: F401  (registers the environments)
-    from experiments.evaluation import episode_metrics, run_episode
+    from experiments.evaluation import episode_metrics, phase_metrics, run_episode
 
     env = gym.make(ENV_ID, **job.env_kwargs())
     try:
         policy = make_policy(job, env, Path(agent_dir))
-        metrics = episode_metrics(run_episode(env, policy, seed=job.seed))
+        rec = run_episode(env, policy, seed=job.seed)
+        metrics = {**episode_metrics(rec), **phase_metrics(rec)}
     finally:
         env.close()
     return {"job": job.key, "entry": job.entry, "variant": job.variant, "knob": job.knob,
@@ -113,6 +119,9 @@ def validate_record(job: StudyJob, record) -> None:
     """Raise ``ValueError`` unless ``record`` is a complete, finite record of ``job``."""
     if not isinstance(record, dict):
         raise ValueError("not a JSON object")
+    if not set(PHASE_FIELDS) & set(record):
+        raise ValueError(f"written before {PHASE_ERA}: old records are not mixed with new "
+                         "ones; re-running it")
     if set(record) != RECORD_FIELDS:
         missing, extra = RECORD_FIELDS - set(record), set(record) - RECORD_FIELDS
         raise ValueError("not a record of the robustness study: "
@@ -123,7 +132,7 @@ def validate_record(job: StudyJob, record) -> None:
     for name, want in same.items():
         if record[name] != want:
             raise ValueError(f"{name} is {record[name]!r}, not {want!r}")
-    for name in ("rmse_true", "rmse_measured"):
+    for name in ("rmse_true", "rmse_measured", "rmse_tracking", "rmse_transient"):
         values = record[name]
         if not (isinstance(values, list) and len(values) == 3
                 and all(isinstance(v, int | float) and math.isfinite(v) and v >= 0
@@ -212,14 +221,14 @@ def summarize_study(jobs: list[StudyJob], records: dict[str, dict],
 
 def curve(study: dict, knob: str, entry: str) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                        np.ndarray]:
-    """(levels, mean scaled RMSE, 95 % intervals (k, 2), failures) of one entry on one
+    """(levels, mean :data:`METRIC`, 95 % intervals (k, 2), failures) of one entry on one
     knob, over the levels where it ran."""
     k = study["knobs"][knob]
     rows = [(float(v), k["cells"][level_text(v)][entry]) for v in k["levels"]
             if entry in k["cells"][level_text(v)]]
     return (np.array([v for v, _ in rows]),
-            np.array([s["rmse_true_scaled"] for _, s in rows]),
-            np.array([s["rmse_true_scaled_ci"] for _, s in rows]).reshape(-1, 2),
+            np.array([s[METRIC] for _, s in rows]),
+            np.array([s[METRIC + "_ci"] for _, s in rows]).reshape(-1, 2),
             np.array([s["failures"] for _, s in rows]))
 
 
@@ -288,9 +297,8 @@ def answers(study: dict) -> dict:
             cell0 = knobs["delay"]["cells"][level_text(knobs["delay"]["nominal"])].get(entry)
             cell1 = knobs["delay"]["cells"][level_text(1.0)].get(entry)
             if cell0 and cell1:
-                per_entry[entry] = {"nominal": cell0["rmse_true_scaled"],
-                                    "delay_1": cell1["rmse_true_scaled"],
-                                    "ratio": cell1["rmse_true_scaled"] / cell0["rmse_true_scaled"],
+                per_entry[entry] = {"nominal": cell0[METRIC], "delay_1": cell1[METRIC],
+                                    "ratio": cell1[METRIC] / cell0[METRIC],
                                     "failures": cell1["failures"]}
         per_family: dict = {}
         for entry, row in per_entry.items():
