@@ -33,6 +33,7 @@ the other jobs go on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import signal
@@ -45,13 +46,19 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from experiments.ray_local import CONNECT_TIMEOUT_S, check_address, reap_local_ray_with_driver
+from experiments.ray_local import (
+    CONNECT_TIMEOUT_S,
+    address_problem,
+    check_address,
+    reap_local_ray_with_driver,
+)
 from experiments.stores import JsonStore, MemoryStore, PathStore, Store, key_path, set_aside
 from experiments.threads import THREAD_VARS, one_thread_default
 
 # The stores (experiments.stores) and the address check (experiments.ray_local) are
 # re-exported: campaign.JsonStore, campaign.check_address stay where callers found them.
-__all__ = ["BACKENDS", "CONNECT_TIMEOUT_S", "CampaignFailed", "CampaignResult", "JobError",
+__all__ = ["BACKENDS", "CONNECT_TIMEOUT_S", "CampaignFailed", "CampaignInterrupted",
+           "CampaignResult", "JobError",
            "JsonStore", "MemoryStore", "PathStore", "Store", "add_backend_arguments",
            "backend_options", "check_address", "chunk_size_for", "key_path", "run",
            "run_campaign", "set_aside"]
@@ -120,6 +127,21 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """Ignore Ctrl-C in this block (main thread only: elsewhere signals cannot be set).  A
+    worker spawned inside inherits it while it imports, so a Ctrl-C that reaches the whole
+    process group prints no traceback of its own; the driver handles it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _worker_main(conn, parent_pid: int, fn: Callable, setup: Callable | None) -> None:
@@ -192,7 +214,8 @@ def _run_local(chunks, fn, setup, workers: int, max_retries: int,
         ours, theirs = ctx.Pipe()
         proc = ctx.Process(target=_worker_main, args=(theirs, os.getpid(), fn, setup),
                            daemon=True, name="campaign-worker")
-        proc.start()
+        with _sigint_ignored():
+            proc.start()
         theirs.close()
         pool[ours] = [proc, None]
 
@@ -472,6 +495,16 @@ class CampaignFailed(RuntimeError):
                          f"runs only these):\n{lines}")
 
 
+class CampaignInterrupted(SystemExit):
+    """Ctrl-C stopped a campaign: its workers were stopped and every valid record returned
+    before is kept (``kept`` of ``total``; a rerun resumes from them).  A ``SystemExit``
+    with status 130, the shell's for an interrupt: a command ends without a traceback."""
+
+    def __init__(self, kept: int, total: int):
+        super().__init__(130)
+        self.kept, self.total = kept, total
+
+
 def run_campaign(jobs: Iterable, fn: Callable, store: Store,
                  validate: Callable[[Any, Any], None] | None = None, *,
                  progress: bool = False, progress_label: str = "jobs",
@@ -518,8 +551,9 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
             result.records[job.key] = keep(job, record)
             result.resumed += 1
     bar = progress_bar(len(todo), progress_label, progress)
+    stream = run(todo, fn, **run_options)
     try:
-        for job, outcome in run(todo, fn, **run_options):
+        for job, outcome in stream:
             result.ran += 1
             bar.update(1)
             if isinstance(outcome, JobError):
@@ -535,7 +569,16 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
                 continue
             store.save(job, outcome)
             result.records[job.key] = keep(job, outcome)
+    except KeyboardInterrupt:
+        with _sigint_ignored():  # a second Ctrl-C must not break the shutdown
+            stream.close()  # stops the workers (local pool, Ray tasks)
+            bar.close()
+        where = f" in {store.root}" if isinstance(store, PathStore) else " (in memory only)"
+        log(f"interrupted: {len(result.records)} of {len(jobs)} records kept{where}; "
+            "rerun the same command to resume from them")
+        raise CampaignInterrupted(len(result.records), len(jobs)) from None
     finally:
+        stream.close()
         bar.close()
     return result
 
@@ -602,10 +645,9 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     options: dict[str, Any] = {"backend": args.backend, "workers": workers,
                                "chunk_size": args.chunk_size, "max_retries": args.max_retries}
     if args.backend == "ray":
-        try:
-            check_address(args.address)  # seconds, where ray.init would wait for minutes
-        except ConnectionError as exc:
-            parser.error(f"--address {args.address}: {exc}")
+        problem = address_problem(args.address)  # seconds, where ray.init could hang
+        if problem:
+            parser.error(problem)
         options["address"] = args.address
         options["num_cpus_per_job"] = args.num_cpus_per_job or 1.0
         if args.memory_per_job is not None:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from experiments.nocli import no_command_line
 
-__all__ = ["CONNECT_TIMEOUT_S", "check_address", "reap_local_ray_with_driver"]
+__all__ = ["CONNECT_TIMEOUT_S", "address_problem", "check_address", "reap_local_ray_with_driver"]
 
 #: The reaper of a local Ray instance (:func:`reap_local_ray_with_driver`): a process of its
 #: own that records the driver's descendants while the driver lives, then kills them.
@@ -70,30 +70,109 @@ def reap_local_ray_with_driver() -> None:
                      stderr=subprocess.DEVNULL, start_new_session=True, close_fds=True)
 
 
-#: Seconds to wait for a TCP connection to an explicit Ray ``--address`` before giving up.
+#: Seconds an explicit Ray address has to accept a connection and answer the handshake
+#: (:func:`check_address`); read at each call.
 CONNECT_TIMEOUT_S = 5.0
+#: HTTP/2's client connection preface and an empty SETTINGS frame (RFC 9113, section 3.4).
+#: Ray's GCS (``host:6379``) and its client server (``ray://host:10001``) are gRPC servers:
+#: they answer with a SETTINGS frame of their own, anything else does not.
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+_H2_SETTINGS = 4  # frame type (RFC 9113, section 6.5)
+_H2_FRAME_HEADER = 9  # bytes
+_HINT = "start one with `ray start --head`, or drop --address for a local instance"
 
 
-def check_address(address: str | None, timeout: float = CONNECT_TIMEOUT_S) -> None:
-    """Raise ``ConnectionError`` if nothing accepts a TCP connection at a ``host:port`` or
-    ``ray://host:port`` address within ``timeout`` seconds (``ray.init`` would wait for
-    minutes); ``None`` and ``"auto"`` are left to Ray."""
-    if address is None or address in ("auto", "local"):
-        return
-    import socket
-
+def _host_port(address: str) -> tuple[str, int]:
+    """``host:port``, ``ray://host:port`` or ``[v6]:port`` -> (host, port)."""
     target = address.removeprefix("ray://").rstrip("/")
     host, sep, port = target.rpartition(":")
-    if not sep or not port.isdigit():
-        raise ConnectionError(f"Ray address {address!r}: expected host:port, "
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 2**16:
+        raise ConnectionError(f"Ray address {address!r}: expected host:port (port 1-65535), "
                               "ray://host:port or auto")
+    return host, int(port)
+
+
+def _answers_grpc(sock, deadline: float) -> bool:
+    """Whether the server on ``sock`` answers HTTP/2's preface with a SETTINGS frame before
+    ``deadline`` (``time.monotonic()``)."""
+    import time
+
+    sock.sendall(_H2_PREFACE)
+    head = b""
+    while len(head) < _H2_FRAME_HEADER:
+        sock.settimeout(max(deadline - time.monotonic(), 1e-3))
+        chunk = sock.recv(_H2_FRAME_HEADER - len(head))
+        if not chunk:  # closed on us
+            return False
+        head += chunk
+    return head[3] == _H2_SETTINGS
+
+
+def _auto_address() -> str:
+    """What ``ray.init(address="auto")`` joins (``RAY_ADDRESS``, the cluster ``ray start``
+    recorded, a running GCS), found by Ray itself; ``ConnectionError`` if there is none."""
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
-            pass
-    except OSError as exc:
-        raise ConnectionError(f"no Ray cluster answers at {address} ({exc}); start one with "
-                              "`ray start --head`, or drop --address for a local instance"
-                              ) from None
+        from ray._private.services import canonicalize_bootstrap_address_or_die
+    except ImportError:  # no Ray, or one that moved it: ray.init will say
+        return "auto"
+    try:
+        return canonicalize_bootstrap_address_or_die("auto")
+    except (ConnectionError, ValueError) as exc:
+        raise ConnectionError(f"no running Ray cluster found ({exc}); {_HINT}") from None
+
+
+def check_address(address: str | None, timeout: float | None = None) -> None:
+    """Raise ``ConnectionError`` unless a Ray cluster answers at ``address`` (``host:port``,
+    ``ray://host:port``, or ``auto``, resolved as Ray does) within ``timeout`` seconds
+    (default :data:`CONNECT_TIMEOUT_S`): nothing listening, a port that does not connect in
+    time, and a listener that is not Ray (no gRPC handshake) are told apart.  ``ray.init``
+    would wait for minutes, or forever.  ``None`` and ``"local"`` (a new local instance)
+    pass."""
+    import socket
+    import time
+
+    if address is None or address == "local":
+        return
+    timeout = CONNECT_TIMEOUT_S if timeout is None else timeout
+    target = _auto_address() if address == "auto" else address
+    if target == "auto":
+        return
+    host, port = _host_port(target)
+    deadline = time.monotonic() + timeout
+    try:
+        sock = socket.create_connection((host, port), timeout=timeout)
+    except (OSError, ValueError) as exc:  # refused, unreachable, timed out, a bad name
+        raise ConnectionError(f"no Ray cluster answers at {target} ({exc}); {_HINT}") from None
+    with sock:
+        try:
+            ray = _answers_grpc(sock, deadline)
+        except OSError:
+            ray = False
+    if not ray:
+        raise ConnectionError(
+            f"something listens at {target} but is not a Ray cluster (no gRPC handshake "
+            f"within {timeout:g} s); Ray's GCS listens on host:6379, its client server on "
+            "ray://host:10001 (not the dashboard's port)")
+
+
+def address_problem(address: str | None) -> str | None:
+    """What is wrong with the Ray cluster a ``--backend ray`` command would join — its
+    ``--address``, else ``RAY_ADDRESS`` — as an error naming where the address came from;
+    None if it answers (or a new local instance will be started)."""
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        return "--backend ray needs Ray (pip install 'pkm-track[dist]')"
+    source = f"--address {address}"
+    if address is None:
+        address = os.environ.get("RAY_ADDRESS") or None
+        source = f"RAY_ADDRESS={address}"
+    try:
+        check_address(address)
+    except ConnectionError as exc:
+        return f"{source}: {exc}"
+    return None
 
 
 if __name__ == "__main__":

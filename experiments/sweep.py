@@ -206,9 +206,14 @@ def _point_name(overrides: tuple[tuple[str, Any], ...]) -> str:
     return re.sub(r"[^A-Za-z0-9._=,+-]", "_", text)
 
 
-def load_grid(path: Path, algo: str) -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
-    """The grid points of a YAML grid file: ``[(name, ((key, value), ...)), ...]``."""
+def load_grid(path: Path, algo: str, env_id: str = "PKMTrackRandomError-v0"
+              ) -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
+    """The grid points of a YAML grid file: ``[(name, ((key, value), ...)), ...]``.  Every
+    point, over the hyperparameter file's entry of ``env_id``, is checked here
+    (:func:`experiments.train.check_hyperparameters`), not by its job minutes later."""
     import yaml
+
+    from experiments.train import check_hyperparameters, load_hyperparams
 
     try:
         table = yaml.safe_load(Path(path).read_text())
@@ -229,6 +234,12 @@ def load_grid(path: Path, algo: str) -> list[tuple[str, tuple[tuple[str, Any], .
     named = [(_point_name(p), p) for p in points]
     if len({n for n, _ in named}) != len(named):
         raise ValueError(f"--grid {path}: two grid points have the same name (repeated value?)")
+    base = load_hyperparams(algo, env_id)
+    for name, point in named:
+        try:
+            check_hyperparameters({**base, **dict(point)})
+        except ValueError as exc:
+            raise ValueError(f"--grid {path}: point {name}: {exc}") from None
     return named
 
 
@@ -313,7 +324,7 @@ def main(argv=None) -> int:
     cli.check_out_folder(parser, args.out, ["sweep.json"])
     seeds = args.seeds
     try:
-        grid = load_grid(args.grid, args.algo) if args.grid is not None else None
+        grid = load_grid(args.grid, args.algo, args.env) if args.grid is not None else None
     except ValueError as exc:
         parser.error(str(exc))
     import gymnasium as gym

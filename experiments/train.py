@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -77,7 +78,8 @@ from pkm_env import DEFAULT_ERROR_SCALE
 from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS, TrackingErrorFeatures
 
 __all__ = ["ALGOS", "DEFAULT_ENV", "EVAL_SEED", "train", "load_hyperparams", "sb3_kwargs",
-           "normalize_kwargs", "make_env", "check_arguments", "run_directory", "run_name",
+           "normalize_kwargs", "make_env", "check_arguments", "check_hyperparameters",
+           "run_directory", "run_name",
            "base_id", "observation_kind", "frame_stack_of", "add_observation_arguments",
            "observation_kwargs", "default_out", "main"]
 
@@ -92,6 +94,10 @@ EVAL_SEED = 900_000
 RUN_KEYS = ("n_timesteps", "n_envs", "normalize", "residual_scale")
 #: Keys RL Zoo reads as ``lin_<value>`` schedules (``ExperimentManager._preprocess_schedules``).
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
+#: Smallest component of a training reward's ``error_scale`` [m, m, rad]: a nanometre, a
+#: millionth of the measurement-noise bound.  Nothing smaller means anything, and towards the
+#: subnormal range the features ``(w - y) / error_scale`` overflow float32: NaN tensors.
+MIN_ERROR_SCALE = 1e-9
 
 
 def load_hyperparams(algo: str, env_id: str, directory: Path = HYPERPARAMS) -> dict:
@@ -139,6 +145,84 @@ def _linear_schedule(key: str, text: str):
     if kind != "lin" or not np.isfinite(start) or start <= 0:
         raise ValueError(f"{key} must be a number or 'lin_<positive number>', got {text!r}")
     return LinearSchedule(start, 0.0, 1.0)
+
+
+#: Hyperparameters that are whole numbers, and their least value (``gradient_steps=-1``:
+#: as many as environment steps; ``sde_sample_freq=-1``: only at the start of a rollout).
+INTEGERS = {"batch_size": 1, "n_steps": 1, "n_epochs": 1, "buffer_size": 1, "n_envs": 1,
+            "learning_starts": 0, "gradient_steps": -1, "sde_sample_freq": -1,
+            "policy_delay": 1, "target_update_interval": 1, "top_quantiles_to_drop_per_net": 0}
+#: Hyperparameters that are finite numbers in ``(low, high)`` (``low`` excluded when
+#: ``open``); the schedule keys may also be ``lin_<value>``, ``ent_coef`` ``auto[_<value>]``.
+NUMBERS = {"learning_rate": (0.0, math.inf, True), "clip_range": (0.0, math.inf, True),
+           "clip_range_vf": (0.0, math.inf, True), "max_grad_norm": (0.0, math.inf, True),
+           "residual_scale": (0.0, math.inf, True), "n_timesteps": (1.0, math.inf, False),
+           "gamma": (0.0, 1.0, False), "gae_lambda": (0.0, 1.0, False),
+           "tau": (0.0, 1.0, False), "ent_coef": (0.0, math.inf, False),
+           "vf_coef": (0.0, math.inf, False), "noise_std": (0.0, math.inf, False),
+           "target_policy_noise": (0.0, math.inf, False),
+           "target_noise_clip": (0.0, math.inf, False)}
+
+
+def _number_text(value) -> bool:
+    try:
+        float(value)
+    except ValueError:
+        return False
+    return True
+
+
+def _value_problem(key: str, value) -> str | None:
+    """What is wrong with one hyperparameter's value (:data:`INTEGERS`, :data:`NUMBERS`, a
+    number written as text), None if nothing."""
+    if isinstance(value, str):
+        if _number_text(value):
+            return (f"is the string {value!r}, not a number (YAML reads 1e-3 without a dot, "
+                    "and anything quoted, as text: write 1.0e-3 or !!float 1e-3)")
+        allowed = (key in SCHEDULE_KEYS and value.startswith("lin_")) or (
+            key == "ent_coef" and (value == "auto" or value.startswith("auto_")))
+        if key in INTEGERS or (key in NUMBERS and not allowed):
+            return f"must be a number, got {value!r}"
+        return None
+    if key in INTEGERS and (isinstance(value, bool) or not isinstance(value, int)
+                            or value < INTEGERS[key]):
+        return f"must be an integer >= {INTEGERS[key]}, got {value!r}"
+    if key in NUMBERS and not (key == "clip_range_vf" and value is None):
+        low, high, open_low = NUMBERS[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or not (
+                math.isfinite(value) and (low < value if open_low else low <= value)
+                and value <= high):
+            bound = (f"{'>' if open_low else '>='} {low:g}" if high == math.inf
+                     else f"in [{low:g}, {high:g}]")
+            return f"must be a finite number {bound}, got {value!r}"
+    return None
+
+
+def check_hyperparameters(hp: dict) -> None:
+    """Validate a hyperparameter entry (after overrides) before anything is built:
+    ``ValueError`` naming the key for a value out of range, a number written as text, a bad
+    ``lin_`` schedule, ``policy_kwargs``/``normalize`` expressions that do not evaluate, an
+    unknown ``noise_type`` or a ``frame_stack`` (:func:`sb3_kwargs`)."""
+    for key, value in hp.items():
+        problem = _value_problem(key, value)
+        if problem:
+            raise ValueError(f"hyperparameter {key} {problem}")
+    train_freq = hp.get("train_freq", 1)
+    if isinstance(train_freq, list | tuple) and len(train_freq) == 2 \
+            and train_freq[1] in ("step", "episode"):
+        train_freq = train_freq[0]
+    if isinstance(train_freq, bool) or not isinstance(train_freq, int) or train_freq < 1:
+        raise ValueError(f"hyperparameter train_freq must be an integer >= 1 or [n, 'step' | "
+                         f"'episode'], got {hp['train_freq']!r}")
+    try:
+        kwargs = sb3_kwargs(hp)
+        normalize_kwargs(hp)
+    except (NameError, SyntaxError, TypeError, AttributeError) as exc:
+        raise ValueError(f"hyperparameters policy_kwargs / normalize do not evaluate: "
+                         f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(kwargs.get("policy_kwargs", {}), dict):
+        raise ValueError(f"hyperparameter policy_kwargs must be a dict expression, got "
+                         f"{hp['policy_kwargs']!r}")
 
 
 def sb3_kwargs(hp: dict) -> dict:
@@ -348,6 +432,7 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
     eval_episodes = _positive_int(eval_episodes, "eval_episodes")
     if env_kwargs is not None and not isinstance(env_kwargs, dict):
         raise ValueError(f"env_kwargs must be a dict, got {env_kwargs!r}")
+    _check_error_scale((env_kwargs or {}).get("error_scale"))
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out {out} exists and is not a directory")
@@ -356,6 +441,18 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
         raise ValueError(f"run directory {run_dir} exists; pass overwrite=True (--overwrite) "
                          "to replace it, or choose another out")
     return timesteps, eval_freq, eval_episodes
+
+
+def _check_error_scale(scale) -> None:
+    """``ValueError`` for an ``error_scale`` with a component below :data:`MIN_ERROR_SCALE`
+    (its shape and type are the environment's to check)."""
+    try:
+        values = np.asarray(scale, dtype=np.float64)
+    except (TypeError, ValueError):
+        return
+    if scale is not None and not np.all(values >= MIN_ERROR_SCALE):  # NaN fails too
+        raise ValueError(f"env_kwargs error_scale must be finite numbers >= "
+                         f"{MIN_ERROR_SCALE:g} (m, m, rad), got {scale!r}")
 
 
 def _yaml_dump(path: Path, data: dict) -> None:
@@ -388,6 +485,7 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     if timesteps is None:  # RL Zoo writes it as a float (!!float 3e5)
         timesteps = _positive_int(int(float(hp["n_timesteps"])), "n_timesteps of the yml")
     cls = algorithm_class(algo, framework)  # ValueError if sbx is missing or has no algo
+    check_hyperparameters(hp)
     kwargs = sb3_kwargs(hp)  # validates before anything is built
     # The tree the run is trained from: a commit made while it trains must not be credited.
     started_from = provenance()
@@ -477,15 +575,26 @@ def _replace_directory(staging: Path, run_dir: Path, overwrite: bool) -> None:
             shutil.rmtree(old, ignore_errors=True)
 
 
+_positive_scale = finite_number("--error-scale takes three finite numbers > 0 (x, y [m], "
+                                "phi [rad])", strict=True)
+
+
+def _error_scale(text: str) -> float:
+    """``--error-scale``'s type: a finite number of at least :data:`MIN_ERROR_SCALE`."""
+    value = _positive_scale(text)
+    if value < MIN_ERROR_SCALE:
+        raise argparse.ArgumentTypeError(f"--error-scale {text} is below {MIN_ERROR_SCALE:g}, "
+                                         "the smallest error scale (m, rad) it takes")
+    return value
+
+
 def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
     """The learner-side options shared by ``train`` and ``sweep``."""
     parser.add_argument("--action-cost", default=None,
                         type=finite_number("--action-cost must be a finite number >= 0"),
                         help="the training reward's effort weight (env argument action_cost; "
                              "default the env's 0.1); evaluations rank by RMSE either way")
-    parser.add_argument("--error-scale", nargs=3, default=None, type=finite_number(
-                            "--error-scale takes three finite numbers > 0 (x, y [m], phi [rad])",
-                            strict=True),
+    parser.add_argument("--error-scale", nargs=3, default=None, type=_error_scale,
                         metavar=("X", "Y", "PHI"),
                         help="the training reward's error scale in m, m, rad (env argument "
                              "error_scale, also the unit of the tracking-error features; "

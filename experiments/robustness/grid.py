@@ -10,6 +10,7 @@ default task, the same episodes for every knob (run once, shared).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 #: Radius of gyration of a payload about the TCP [m]: the payload's inertia is
@@ -104,10 +105,14 @@ def parse_grid(text: str) -> dict[str, tuple[float, ...]]:
             raise ValueError(f"--grid: {part!r} is not knob=level:level:... with a knob of "
                              f"{', '.join(KNOBS)}")
         try:
-            levels = tuple(sorted({float(v) for v in values.split(":") if v.strip()}))
+            # + 0.0: -0 is the level 0 (one key, one cell), not a level of its own.
+            levels = tuple(sorted({float(v) + 0.0 for v in values.split(":") if v.strip()}))
         except ValueError:
             raise ValueError(f"--grid: the levels of {name} must be numbers, got "
                              f"{values!r}") from None
+        if not all(math.isfinite(v) for v in levels):
+            raise ValueError(f"--grid: the levels of {name} must be finite numbers, got "
+                             f"{values!r}")
         if KNOBS[name].nominal not in levels:
             raise ValueError(f"--grid: the levels of {name} must include its nominal level "
                              f"{KNOBS[name].nominal:g}, got {values!r}")
