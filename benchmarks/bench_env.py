@@ -6,7 +6,7 @@ of the native batched vector environment (``gymnasium.make_vec``) at several siz
 prints each as a ratio to ``Pendulum-v1`` (the best of the repeats, and their spread)::
 
     python benchmarks/bench_env.py --steps 20000
-    python benchmarks/bench_env.py --sizes 256 1024 --threads 1 2   # also num_threads=2
+    python benchmarks/bench_env.py --sizes 256,1024 --threads 1,2   # also num_threads=2
 
 Targets: single >= 0.3x Pendulum (aim 0.6x); vector at 256 copies >= 4x (aim 10x).
 The compiled kernels are loaded (``pkm_env.kernels.warmup()``) before any timing.
@@ -27,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env  # registers the environments
+from experiments import cli
 from pkm_env import kernels
 
 TARGETS = {"single": (0.3, 0.6), "vector-256": (4.0, 10.0)}
@@ -71,21 +72,32 @@ def vector_rate(env_id: str, num_envs: int, steps: int, seed: int = 0,
     return calls * num_envs / elapsed, calls * num_envs / cpu
 
 
+def _positive_int(flag: str):
+    """A comma list's item: a positive integer (``ValueError`` naming ``flag``)."""
+
+    def convert(text: str) -> int:
+        if not text.isdigit() or int(text) < 1:
+            raise ValueError(f"{flag}: {text!r} is not a positive integer")
+        return int(text)
+
+    return convert
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20000,
+    parser.add_argument("--steps", type=cli.int_at_least("--steps"), default=20000,
                         help="environment-steps per measurement (default 20000)")
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 256, 1024],
-                        help="vector environment sizes (default 1 16 256 1024)")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1],
-                        help="num_threads of the vector environment (default 1); more than "
-                             "one only for sizes above one block of lanes")
-    parser.add_argument("--repeats", type=int, default=3,
+    cli.add_list(parser, "--sizes", ["1", "16", "256", "1024"],
+                 convert=_positive_int("--sizes"), metavar="N,N",
+                 help="vector environment sizes, comma-separated")
+    cli.add_list(parser, "--threads", ["1"], convert=_positive_int("--threads"), metavar="N,N",
+                 help="num_threads of the vector environment, comma-separated; more than "
+                      "one only for sizes above one block of lanes")
+    parser.add_argument("--repeats", type=cli.int_at_least("--repeats"), default=3,
                         help="repetitions per measurement; the best is reported (default 3)")
     parser.add_argument("--env-id", default="PKMTrack-v0")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.repeats < 1 or any(n < 1 for n in args.sizes + args.threads):
-        parser.error("--steps, --repeats, --sizes and --threads must be positive")
+    sizes, thread_counts = [int(n) for n in args.sizes], [int(n) for n in args.threads]
 
     kernels.warmup()
 
@@ -99,8 +111,8 @@ def main(argv=None) -> None:
     rows = [("Pendulum-v1 (make)", pendulum, None)]
     single = best(single_rate, args.env_id, args.steps)
     rows.append((f"{args.env_id} (make)", single, TARGETS["single"]))
-    for n in args.sizes:
-        for threads in args.threads:
+    for n in sizes:
+        for threads in thread_counts:
             if threads > 1 and n <= kernels.LANES:
                 continue
             rate = best(vector_rate, args.env_id, n, args.steps, 0, threads)

@@ -620,36 +620,31 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
     keyword arguments of :func:`run`."""
     ray_only = {"--address": args.address, "--num-cpus-per-job": args.num_cpus_per_job,
                 "--memory-per-job": args.memory_per_job}
-    if args.backend == "local":
-        given = [flag for flag, value in ray_only.items() if value is not None]
-        if given:
-            parser.error(f"{', '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to "
-                         "--backend ray only")
-    if args.workers is not None and args.workers < 1:
-        parser.error(f"--workers must be >= 1, got {args.workers}")
+    given = [flag for flag, value in ray_only.items() if value is not None]
+    if args.backend == "local" and given:
+        parser.error(f"{', '.join(given)} appl{'y' if len(given) > 1 else 'ies'} to "
+                     "--backend ray only")
+    for flag, value, least in (("--workers", args.workers, 1),
+                               ("--chunk-size", args.chunk_size, 1),
+                               ("--max-retries", args.max_retries, 0)):
+        if value is not None and value < least:
+            parser.error(f"{flag} must be >= {least}, got {value}")
+    # Ray counts resources in units of 1e-4 and memory in bytes: smaller values round to 0.
+    for flag, value, least, unit in (
+            ("--num-cpus-per-job", args.num_cpus_per_job, MIN_CPUS_PER_JOB, ""),
+            ("--memory-per-job", args.memory_per_job, MIN_MEMORY_PER_JOB, " MiB")):
+        if value is not None and not (math.isfinite(value) and least <= value):
+            parser.error(f"{flag} must be a finite number >= {least}{unit}, got {value}")
     workers = args.workers
     if workers is None and args.backend == "local":
         workers = getattr(args, "local_workers_default", 1)
-    # Ray counts resources in units of 1e-4 and memory in bytes: smaller values round to 0.
-    cpus, memory = args.num_cpus_per_job, args.memory_per_job
-    if cpus is not None and not (math.isfinite(cpus) and MIN_CPUS_PER_JOB <= cpus):
-        parser.error(f"--num-cpus-per-job must be a finite number >= {MIN_CPUS_PER_JOB}, "
-                     f"got {cpus}")
-    if memory is not None and not (math.isfinite(memory) and MIN_MEMORY_PER_JOB <= memory):
-        parser.error(f"--memory-per-job must be a finite number >= {MIN_MEMORY_PER_JOB} MiB, "
-                     f"got {memory}")
-    if args.chunk_size is not None and args.chunk_size < 1:
-        parser.error(f"--chunk-size must be >= 1, got {args.chunk_size}")
-    if args.max_retries < 0:
-        parser.error(f"--max-retries must be >= 0, got {args.max_retries}")
     options: dict[str, Any] = {"backend": args.backend, "workers": workers,
                                "chunk_size": args.chunk_size, "max_retries": args.max_retries}
     if args.backend == "ray":
         problem = address_problem(args.address)  # seconds, where ray.init could hang
         if problem:
             parser.error(problem)
-        options["address"] = args.address
-        options["num_cpus_per_job"] = args.num_cpus_per_job or 1.0
+        options.update(address=args.address, num_cpus_per_job=args.num_cpus_per_job or 1.0)
         if args.memory_per_job is not None:
             options["memory_per_job"] = int(args.memory_per_job * 2**20)
     return options

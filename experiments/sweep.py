@@ -295,12 +295,12 @@ def main(argv=None) -> int:
     parser.add_argument("--env", default="PKMTrackRandomError-v0")
     cli.add_seeds(parser, "0-2", count_flag=None, help="training seeds, e.g. 0-9 or 0,3,5 "
                                                         "(default 0-2)")
-    parser.add_argument("--timesteps", type=int, default=None,
+    parser.add_argument("--timesteps", type=cli.int_at_least("--timesteps"), default=None,
                         help="default: n_timesteps of the hyperparameter file")
     parser.add_argument("--grid", type=Path, default=None,
                         help="YAML: hyperparameter name -> list of values (Cartesian product)")
-    parser.add_argument("--eval-freq", type=int, default=10_000)
-    parser.add_argument("--eval-episodes", type=int, default=2)
+    parser.add_argument("--eval-freq", type=cli.int_at_least("--eval-freq"), default=10_000)
+    parser.add_argument("--eval-episodes", type=cli.int_at_least("--eval-episodes"), default=2)
     cli.add_out(parser, "sweeps", help="root of <algo>/<env>_<seed + 1>/ and sweep.json")
     parser.add_argument("--overwrite", action="store_true",
                         help="re-run existing runs made with other settings (moved aside to "
@@ -315,12 +315,6 @@ def main(argv=None) -> int:
     # runs are done: one run per task, not the episode campaigns' automatic chunks.
     if execution["chunk_size"] is None:
         execution["chunk_size"] = 1
-    if args.timesteps is not None and args.timesteps < 1:
-        parser.error(f"--timesteps must be >= 1, got {args.timesteps}")
-    if args.eval_freq < 1:
-        parser.error(f"--eval-freq must be >= 1, got {args.eval_freq}")
-    if args.eval_episodes < 1:
-        parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
     cli.check_out_folder(parser, args.out, ["sweep.json"])
     seeds = args.seeds
     try:

@@ -437,3 +437,19 @@ def test_ctrl_c_of_a_local_pool_exits_130_without_a_traceback(when, tmp_path):
     assert proc.returncode == 130, err
     assert "Traceback" not in err, err
     assert f"interrupted: {kept} of 40 records kept in {out}; rerun the same command" in err
+
+
+# ----------------------------------------------------------------------------- the house
+def test_the_benchmark_lists_are_comma_lists(capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_env", ROOT / "benchmarks/bench_env.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    for argv, message in ((["--sizes", "1", "16"], "--sizes takes one comma-separated list, "
+                                                   "e.g. --sizes 1,16"),
+                          (["--threads", "0,2"], "--threads: '0' is not a positive integer"),
+                          (["--steps", "0"], "--steps must be >= 1, got 0")):
+        with pytest.raises(SystemExit) as exc:
+            bench.main(argv)
+        assert exc.value.code == 2 and message in capsys.readouterr().err
