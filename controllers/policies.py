@@ -121,6 +121,35 @@ class Policy(Protocol):
     :mod:`controllers.agents` and an SB3 model itself all satisfy it, so evaluation code takes
     a ``Policy`` and never asks which kind it got (``isinstance(obj, Policy)`` checks that the
     method exists, not its signature).
+
+    The contract every caller in this project keeps (``experiments.evaluation.run_episode``,
+    the leaderboard, ``experiments.leaderboard.evaluate``, SB3's ``evaluate_policy``):
+
+    * **The reset signal is ``episode_start``**, nothing else: it is ``np.array([True])`` with
+      the first observation of every episode (the one ``reset`` returned) and
+      ``np.array([False])`` with every later one.  A policy with memory (a filter, a frame
+      stack, a velocity estimate) clears it there; it is never told that an episode ended.
+    * **``state`` is always None** from the project's callers (``run_episode``, the
+      leaderboard, ``evaluate``): a policy keeps its memory in the object and returns None
+      as its state (SB3's ``evaluate_policy`` passes back whatever ``predict`` returned:
+      None again).
+    * **One object serves many episodes**: evaluation builds a policy once and reuses it, so
+      only ``episode_start`` may reset it — never the constructor alone, never the number of
+      calls.  ``deterministic`` is True throughout evaluation.
+    * ``run_episode`` and the leaderboard pass one env's observation, shape ``(obs_dim,)``,
+      float32; SB3's ``evaluate_policy`` and a vector env pass ``(n_envs, obs_dim)`` with one
+      ``episode_start`` per row.  The action returned has the matching shape ``(4,)`` or
+      ``(n_envs, 4)``, finite, in ``[-1, 1]`` (the env clips and counts saturation).
+
+    What the leaderboard's worker does with a ``--policy`` factory (``module:factory`` or
+    ``path/to/file.py:factory``): in a worker process (never the driver), it calls
+    ``factory(env, **kwargs)`` with the track's environment (``env.unwrapped.nominal_model``
+    holds the model a model-based policy may use; nothing privileged), steps it once on that
+    track's first seed to check it, then for every episode builds a fresh object, calls
+    ``predict(obs, state=None, episode_start=np.array([start]), deterministic=True)`` each
+    step and applies ``np.asarray(action, np.float32)``; an exception, a crash or an episode
+    past ``--episode-timeout`` fails that episode only.  The worker passes the observation
+    only: no ``info``, no true state.  ``examples/pd_policy.py`` is a complete example.
     """
 
     def predict(

@@ -404,7 +404,7 @@ def test_policy_board_copies_the_reference_of_an_old_board_under_its_new_name(
                              str(old / "leaderboard.json")]) == 0
     board = json.loads((out / "leaderboard.json").read_text())
     row = json.loads((old / "leaderboard.json").read_text())["tracks"]["paper"][OLD_REFERENCE]
-    assert board["reference"] == {"paper": {REFERENCE: row}}
+    assert board["reference"]["paper"][REFERENCE] == row  # beside the nearest entries
     assert board["score_anchors"]["paper"]["rmse_true_scaled"] == row["rmse_true_scaled"]
     assert board["reference"]["paper"][REFERENCE]["score"] == 100.0
 
@@ -478,6 +478,7 @@ def test_policy_board_holds_the_user_and_the_committed_reference(
     default output is results/user/<name>/ of the repository (issue 18: not of the working
     directory); the committed board is not touched."""
     from experiments import cli
+    from experiments.leaderboard import user_board
 
     name, _ = user_module
     committed = {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()}
@@ -490,7 +491,7 @@ def test_policy_board_holds_the_user_and_the_committed_reference(
     spec = f"{name}:make"
     assert leaderboard.main(["--policy", spec, "--agents", str(agents_dir), "--tracks", "paper",
                              "--episodes", "1", "--no-progress"]) == 0
-    out = root / "results" / "user" / f"{name}-make"
+    out = root / "results" / "user" / user_board.output_name([spec])  # never collides
     printed = capsys.readouterr()
     assert f"wrote {out / 'leaderboard.json'}" in printed.out
     assert _episodes_run(printed.err) == 1 and not list(work.iterdir())
@@ -499,7 +500,9 @@ def test_policy_board_holds_the_user_and_the_committed_reference(
     assert {k.split("/")[0] for k in board["episodes"]["paper"]} == {f"user:{spec}"}
     reference = json.loads((board_dir / "leaderboard.json").read_text())["tracks"]["paper"][
         REFERENCE]
-    assert board["reference"] == {"paper": {REFERENCE: reference}}
+    # The committed reference, and the committed entries ranked next to the user's row.
+    assert board["reference"]["paper"][REFERENCE] == reference
+    assert set(board["reference"]) == {"paper"} and len(board["reference"]["paper"]) > 1
     md = (out / "leaderboard.md").read_text()
     assert f"{REFERENCE} (committed)" in md and f"user:{spec}" in md
     assert {p.name: p.read_bytes() for p in board_dir.iterdir() if p.is_file()} == committed

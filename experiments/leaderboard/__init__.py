@@ -9,7 +9,11 @@ Ranks every built-in policy (:mod:`controllers.registry`) and every committed ag
     python -m experiments.leaderboard --workers 2 --out results  # the committed board
     python -m experiments.leaderboard --backend ray --address auto   # on a Ray cluster
     python -m experiments.leaderboard --policy mypkg.mymodule:make_policy --tracks paper
+    python -m experiments.leaderboard --policy examples/pd_policy.py:make_policy
     python -m experiments.leaderboard --check
+
+In a Python session, :func:`evaluate` runs a policy on a track's episodes exactly as the board
+does (:mod:`~experiments.leaderboard.api`).
 
 Modules: :mod:`~experiments.leaderboard.entries` (tracks, entries, agents, user policies),
 :mod:`~experiments.leaderboard.records` (episode jobs, records, the runner, resuming),
@@ -17,10 +21,12 @@ Modules: :mod:`~experiments.leaderboard.entries` (tracks, entries, agents, user 
 :mod:`~experiments.leaderboard.report` (Markdown, figure, writing the board),
 :mod:`~experiments.leaderboard.jobs` (the episodes of a board),
 :mod:`~experiments.leaderboard.check` (``--check``), :mod:`~experiments.leaderboard.cli`
-(the command line).
+(the command line), :mod:`~experiments.leaderboard.user_board` (a ``--policy`` board's
+folder, nearest entries and the check that it left results/ alone).
 """
 
 from experiments.evaluation import episode_metrics
+from experiments.leaderboard.api import Evaluation, board_seeds, evaluate
 from experiments.leaderboard.check import (
     MAX_DIFFS,
     check,
@@ -102,8 +108,9 @@ _load_user_policy = load_user_policy
 __all__ = [
     "AGENT_NAMES", "BUILTIN", "COMMITTED", "CONTAINMENT_LENGTH", "DETERMINISTIC",
     "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE", "FAMILIES", "FAMILY_LABELS", "FAMILY_ORDER",
-    "MAX_DIFFS", "RECORD_FIELDS", "REFERENCE", "SCHEMA", "TRACKS", "EpisodeJob", "Job",
-    "add_scores", "agent_digest", "agent_family", "agent_summary", "assemble", "build_jobs",
+    "MAX_DIFFS", "RECORD_FIELDS", "REFERENCE", "SCHEMA", "TRACKS", "EpisodeJob", "Evaluation",
+    "Job", "add_scores", "agent_digest", "agent_family", "agent_summary", "assemble",
+    "board_seeds", "build_jobs", "evaluate",
     "canonical", "check", "committed_jobs", "compare_markdown", "describe_agent",
     "description", "discover_agents", "episode_metrics", "episode_steps", "family",
     "family_of", "find_entry", "forget_retrained_agents", "forget_user_records",

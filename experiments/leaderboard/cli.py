@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -15,6 +14,7 @@ from pathlib import Path
 from experiments import campaign, cli
 from experiments.cli import int_at_least
 from experiments.leaderboard import records as episode_records
+from experiments.leaderboard import user_board
 from experiments.leaderboard.check import run_check
 from experiments.leaderboard.entries import (
     BUILTIN,
@@ -75,6 +75,7 @@ class Settings:
     execution: dict = field(default_factory=dict)  # experiments.campaign.run options
     episode_timeout: float | None = None  # --episode-timeout (None: the default)
     policy_sources: dict = field(default_factory=dict)  # --policy -> files of its digest
+    protected: dict = field(default_factory=dict)  # user_board.snapshot of results/ (--policy)
 
     @property
     def runs_dir(self) -> Path:
@@ -112,8 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_removed(parser, "--seeds", "the board's evaluation seeds are fixed per track; "
                                        "give their count with --episodes N")
     parser.add_argument("--policy", action="append", default=[],
-                        help="package.module:factory (called as factory(env, **kwargs)) or a "
-                             "path to an SB3 model file or training run; may be repeated")
+                        help="package.module:factory or path/to/file.py:factory (called as "
+                             "factory(env, **kwargs)), or a path to an SB3 model file or "
+                             "training run; may be repeated (examples/README.md)")
     parser.add_argument("--policy-kwargs", default="{}",
                         help="JSON object of keyword arguments for the --policy factories")
     parser.add_argument("--fresh", action="store_true",
@@ -159,15 +161,57 @@ def _default_out(args) -> Path:
     if args.check:
         return cli.repo_path("results")
     if args.policy:
-        return cli.repo_path("results/user") / _user_name(args.policy)
+        try:  # as _policy_options writes them when valid (parse refuses them otherwise)
+            kwargs = json.loads(args.policy_kwargs)
+            options = json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
+        except ValueError:
+            options = args.policy_kwargs
+        return cli.repo_path("results/user") / user_board.output_name(args.policy, options)
     return cli.repo_path("results/user/leaderboard")
 
 
-def _user_name(specs: list[str]) -> str:
-    """A folder name for a user's board: the specs with path separators replaced."""
-    name = "+".join(re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(s).name if Path(s).exists() else s)
-                    .strip("-") for s in specs)
-    return name[:120] or "policy"
+def _refuse_policy_check(parser, args) -> None:
+    """``--check`` recomputes committed rows: the ``--policy`` options have no meaning there
+    and are refused rather than ignored."""
+    given = [flag for flag, on in (("--policy", args.policy), ("--fresh", args.fresh),
+                                   ("--policy-kwargs", args.policy_kwargs.strip() != "{}"))
+             if on]
+    if args.check and given:
+        parser.error(f"--check recomputes entries of the committed board and compares them; "
+                     f"it does not take {', '.join(given)} (make the --policy board without "
+                     "--check)")
+
+
+def _refuse_smaller_board(parser, out: Path, planned: int) -> None:
+    """A ``--policy`` run never replaces a board of more episodes in ``out``."""
+    held = user_board.board_episodes(out / "leaderboard.json")
+    if held is not None and held > planned:
+        parser.error(f"--out {out} holds a board of {held} episodes; this run makes {planned} "
+                     "and would replace it: give --episodes and --tracks that cover it, "
+                     "another --out, or delete that board first")
+
+
+def _protected(out: Path) -> dict[str, str]:
+    """The snapshot of results/ a ``--policy`` run must leave as it found it (its --out and
+    results/user/, the scratch space of every run, excepted)."""
+    root = cli.repo_path("results")
+    return {"root": str(root),
+            "files": user_board.snapshot(root, [out, cli.repo_path("results/user")])}
+
+
+def _report_tampering(settings: Settings) -> bool:
+    """Whether the ``--policy`` run changed files under results/ it must not touch (each
+    then named on stderr)."""
+    if not settings.protected:
+        return False
+    root = Path(settings.protected["root"])
+    after = user_board.snapshot(root, [settings.out, cli.repo_path("results/user")])
+    changed = user_board.changes(settings.protected["files"], after)
+    if changed:
+        print(f"the --policy run changed {len(changed)} file(s) under {root} that no policy "
+              "may touch (its board is not a fair entry): " + "; ".join(changed[:20])
+              + (" ..." if len(changed) > 20 else ""), file=sys.stderr)
+    return bool(changed)
 
 
 def _entries(parser, args, agents: dict) -> list[str]:
@@ -236,6 +280,7 @@ def parse(argv=None) -> Settings:
     args = parser.parse_args(argv)
     execution = campaign.backend_options(parser, args)
     tracks = list(args.tracks)
+    _refuse_policy_check(parser, args)
     args.out = args.out if args.out is not None else _default_out(args)
     for name in ("out", "agents"):
         path = getattr(args, name)
@@ -257,6 +302,11 @@ def parse(argv=None) -> Settings:
     if args.episode_timeout is not None and not args.policy:
         parser.error("--episode-timeout applies to --policy episodes only")
     timeout = args.episode_timeout or _default_episode_timeout()
+    protected = {}
+    if args.policy:
+        _refuse_smaller_board(parser, args.out, user_board.planned_episodes(
+            tracks, args.episodes, entries, agents, args.policy))
+        protected = _protected(args.out)  # before any user code runs, the probe's too
     # A --policy that cannot be loaded fails here, not once per job in workers.
     sources = _probe_policies(parser, args.policy, options, tracks[0], timeout)
     return Settings(out=args.out, agent_dir=args.agents, tracks=tracks, entries=entries,
@@ -266,7 +316,8 @@ def parse(argv=None) -> Settings:
                     committed=args.committed, check=args.check,
                     check_episodes=args.check_episodes, rtol=args.rtol, fresh=args.fresh,
                     progress=args.progress, execution=execution,
-                    episode_timeout=args.episode_timeout, policy_sources=sources)
+                    episode_timeout=args.episode_timeout, policy_sources=sources,
+                    protected=protected)
 
 
 # ----------------------------------------------------------------------------- run
@@ -367,6 +418,10 @@ def _board(settings: Settings, jobs: list[EpisodeJob], records: dict[str, dict],
     if users:
         board["meta"]["user_policies"] = users
         reference = _committed_reference(committed, settings.tracks, settings.entries)
+        # The committed entries ranked next to the user's row: where it stands.
+        for track, rows in user_board.nearest_committed(committed, board,
+                                                        settings.tracks).items():
+            reference.setdefault(track, {}).update(rows)
         if reference:
             board["reference"] = reference
             board["meta"]["reference_from"] = str(settings.committed)
@@ -396,12 +451,13 @@ def main(argv=None) -> int:
     tic = time.perf_counter()
     records = _run(settings, jobs)
     if records is None:
+        _report_tampering(settings)
         return 1
     board = _board(settings, jobs, records, time.perf_counter() - tic)
     print(write_board(board, settings.out))
     cli.report_outputs(settings.out / name for name in BOARD_FILES
                        if (settings.out / name).is_file())
-    return 0
+    return 1 if _report_tampering(settings) else 0
 
 
 if __name__ == "__main__":
