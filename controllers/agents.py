@@ -290,6 +290,9 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     ``normalize`` not a boolean, and for a residual agent ``residual_scale`` missing or
     outside (0, 1] and ``mpc`` not an object of valid ``MPCPolicy`` arguments.
     """
+    if env is not None and not isinstance(getattr(env, "observation_space", None), spaces.Box):
+        raise ValueError(f"env must be a PKMTrack environment (a Gymnasium env with a Box "
+                         f"observation space) or None, got {type(env).__name__}")
     run_dir = Path(run_dir)
     meta_path = run_dir / "metadata.json"
     if not meta_path.is_file():
@@ -328,9 +331,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
         raise bad("frame_stack", "must be a positive integer")
     if not isinstance(meta.get("normalize", False), bool):
         raise bad("normalize", "must be true or false")
-    framework = meta.get("framework", "torch")
-    if framework not in FRAMEWORKS:
-        raise bad("framework", f"must be one of {FRAMEWORKS}")
+    framework = _framework(meta, algo, model_path, bad)
     residual_scale = mpc_kwargs = None
     if algo in RESIDUAL_BASES:
         residual_scale = meta.get("residual_scale")
@@ -380,6 +381,50 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
     return AgentPolicy(model, mean, var, clip_obs, epsilon, residual,
                        frame_stack=frame_stack, name=name, features=features,
                        padding="reset" if zoo else "zero")
+
+
+#: The policy modules' algorithm part (``stable_baselines3.<part>.policies``) of the classes
+#: whose policy module does not carry their name (the others: the class name lower-cased).
+_POLICY_MODULE_PARTS = {"PPO": "common", "RecurrentPPO": "common.recurrent"}
+
+
+def _saved_policy(model_path: Path) -> tuple[str, str] | None:
+    """``(package, algorithm part)`` of the policy module a saved model's ``data`` names
+    (``sbx.sac.policies`` -> ``("sbx", "sac")``); None if it does not say (the loader itself
+    reports a corrupt zip)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(model_path) as archive:
+            module = json.loads(archive.read("data"))["policy_class"]["__module__"]
+        package, part = module.removesuffix(".policies").split(".", 1)
+    except Exception:  # noqa: BLE001 - any unreadable entry: no evidence either way
+        return None
+    return package, part
+
+
+def _framework(meta: dict, algo: str, model_path: Path, bad) -> str:
+    """The run's framework: the metadata's (``torch`` if absent and the model does not say),
+    checked against the policy class the saved model holds, as its ``algo``."""
+    saved = _saved_policy(model_path)
+    default = "jax" if saved is not None and saved[0] == "sbx" else "torch"
+    framework = meta.get("framework", default)
+    if framework not in FRAMEWORKS:
+        raise bad("framework", f"must be one of {FRAMEWORKS}")
+    if saved is None:
+        return framework
+    if framework == "jax":
+        expected = ("sbx", JAX_ALGORITHMS.get(algo, algo).lower())
+    else:
+        package, name = ALGORITHMS[algo]
+        expected = (package, _POLICY_MODULE_PARTS.get(name, name.lower()))
+    if (saved[0] == "sbx") != (expected[0] == "sbx"):
+        raise bad("framework", f"does not match the model {model_path.name}, an "
+                  f"{'sbx (jax)' if saved[0] == 'sbx' else 'SB3 (torch)'} model")
+    if saved != expected:
+        raise bad("algo", f"does not match the model {model_path.name}, whose policy is "
+                  f"{saved[0]}.{saved[1]}'s")
+    return framework
 
 
 def _zoo_loader():

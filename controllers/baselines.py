@@ -18,10 +18,10 @@ from __future__ import annotations
 import numpy as np
 
 from controllers.kalman import KalmanFilter, process_scale_pair
-from controllers.policies import BasePolicy, prior_box
+from controllers.policies import BasePolicy, prior_box, workspace_state
 from pkm_env.lsu import discretize
 from pkm_env.nominal import NominalModel
-from pkm_env.robot import N_DRIVES, PKMRobot
+from pkm_env.robot import N_DRIVES, PKMRobot, UnassemblableError
 from pkm_env.validation import non_negative, positive
 
 __all__ = ["ComputedTorquePolicy", "TaskSpacePDPolicy", "ZeroPolicy", "RandomPolicy",
@@ -99,7 +99,15 @@ class ComputedTorquePolicy(BasePolicy):
             kf.time_update(*row["model"], prev_action * limit)
             kf.data_update(y)
         x = kf.center
-        row["model"] = discretize(self.robot, x, Ts)
+        try:
+            row["model"] = discretize(self.robot, x, Ts)
+            usable = np.isfinite(row["model"][0]).all()
+        except UnassemblableError:  # the estimate of a measurement far outside the bound
+            usable = False
+        if not usable:
+            x = workspace_state(self.model, x)
+            row["model"] = discretize(self.robot, x, Ts)
+            self.projections += 1
         # Reference at t+1 and its derivatives from the preview (w_t kept from the last step).
         w0, w1, w2 = row["w_now"], preview[0], preview[1]
         v_ref = (w2 - w0) / (2 * Ts)
@@ -173,7 +181,11 @@ class TaskSpacePDPolicy(BasePolicy):
         row["y_prev"] = y.copy()
         v_ref = (preview[1] - preview[0]) / Ts if len(preview) > 1 else np.zeros(3)
         accel = self.kp * (preview[0] - y) + self.kd * (v_ref - row["velocity"])
-        g = self.robot.g(y)
+        try:
+            g = self.robot.g(y)
+        except UnassemblableError:  # a measurement far outside the noise bound
+            g = self.robot.g(workspace_state(self.model, np.concatenate([y, np.zeros(3)]))[:3])
+            self.projections += 1
         torque = g.T @ np.linalg.solve(g @ g.T, accel)
         return np.clip(torque / self.model.torque_limit, -1.0, 1.0)
 
@@ -191,13 +203,20 @@ class ZeroPolicy(BasePolicy):
 
 
 class RandomPolicy(BasePolicy):
-    """Uniform random actions in [-1, 1]^4 from a seeded generator (restarted per episode)."""
+    """Uniform random actions in [-1, 1]^4 from a seeded generator (restarted per episode).
+
+    ``seed`` is a non-negative integer: ``None`` (fresh entropy) is refused, as every policy
+    of the benchmark acts reproducibly."""
 
     name = "random"
 
     def __init__(self, model: NominalModel, seed: int = 0) -> None:
         super().__init__(model)
-        self.seed = seed
+        if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) \
+                or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer (None would make the "
+                             f"actions unreproducible), got {seed!r:.80}")
+        self.seed = int(seed)
 
     def _new_row(self, obs):
         return np.random.default_rng(self.seed)

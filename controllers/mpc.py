@@ -198,6 +198,13 @@ def block_penalty(Q, N):
 #: 6.3, 8, 10, 20 tried): 8 is the smallest of them that halves TV(u) (2387 -> 899 N·m on
 #: seeds 30000-30007, scaled RMSE 0.053); 20 costs 9 % of RMSE there.
 SMOOTH_DU_SCALE = 8.0
+#: Most outputs or inputs of the weights' presets (``MPCWeights.paper(ny, nu)``): far above
+#: any machine's (3 and 4 here), far below a size whose identity matrices exhaust memory.
+MAX_PRESET_DIM = 1000
+
+
+def _preset_dims(ny, nu) -> tuple[int, int]:
+    return (positive_int(ny, "ny", MAX_PRESET_DIM), positive_int(nu, "nu", MAX_PRESET_DIM))
 
 
 @dataclass(frozen=True, eq=False)
@@ -227,6 +234,9 @@ class MPCWeights:
             arr = square_matrix(getattr(self, name), name).copy()
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        if min(self.q_yw.shape[0], self.q_u.shape[0]) == 0:
+            raise ValueError(f"q_yw and q_u must not be empty, got shapes {self.q_yw.shape} and "
+                             f"{self.q_u.shape}")
         if self.q_u.shape != self.q_du.shape:
             raise ValueError(
                 f"q_u and q_du must have the same shape, got {self.q_u.shape}, {self.q_du.shape}"
@@ -234,7 +244,9 @@ class MPCWeights:
 
     @classmethod
     def paper(cls, ny: int = 3, nu: int = 4) -> MPCWeights:
-        """The paper's weights (Sec. 5.1): ``Q_yw = I``, ``Q_u = 1e-2 I``, ``Q_du = 2.5e-5 I``."""
+        """The paper's weights (Sec. 5.1): ``Q_yw = I``, ``Q_u = 1e-2 I``, ``Q_du = 2.5e-5 I``;
+        ``ny`` and ``nu`` positive integers up to :data:`MAX_PRESET_DIM`."""
+        ny, nu = _preset_dims(ny, nu)
         return cls(np.eye(ny), 1e-2 * np.eye(nu), 2.5e-5 * np.eye(nu))
 
     @classmethod

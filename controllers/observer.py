@@ -31,10 +31,11 @@ from numba import njit
 
 from controllers import kernels as _kernels
 from controllers.set_filter import ROUNDING_GUARD
+from controllers.zonotope import FLOAT32_ROUNDING
 from pkm_env import kernels as _machine
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
-from pkm_env.task import round_up_float32
+from pkm_env.task import check_observation, observation_limits, round_up_float32
 from pkm_env.validation import choice, finite_array, rows
 from pkm_env.wrappers import reset_mask_of
 
@@ -149,7 +150,10 @@ class ObserverLayout:
         s = self.slices
         high[s["preview_error"]] = ((preview_max + pose_max) / self.error_scale).ravel()
         high[s["pose"]] = pose_max / self.workspace_box
-        high[s["pose_half_width"]] = 1.0
+        # At most r after a data update; the prior's r + FLOAT32_ROUNDING |y| (prior_box).
+        r = np.asarray(self.r, dtype=np.float64)
+        high[s["pose_half_width"]] = 1.0 + FLOAT32_ROUNDING * np.divide(
+            src[:POSE_DIM], r, out=np.zeros(POSE_DIM), where=r > 0)
         high[self.clipped] = FEATURE_LIMIT
         high[s["previous_action"]] = 1.0
         # 1e-6 relative margin: the features are float64 arithmetic on the bounded inputs.
@@ -208,9 +212,10 @@ def _observe_rows(consts, Ts, torque_limit, obs, starts, lo, hi, slo, shi, A, B,
         for k in range(N_DRIVES):
             u[k] = obs[i, a0 + k] * torque_limit
         if starts[i]:
-            for k in range(POSE_DIM):  # prior box, eq. (14): the first measurement ± r
-                lo[i, k] = y[k] - r[k]
-                hi[i, k] = y[k] + r[k]
+            for k in range(POSE_DIM):  # prior box, eq. (14): the first measurement ± r,
+                half = r[k] + FLOAT32_ROUNDING * abs(y[k])  # widened as prior_box widens it
+                lo[i, k] = y[k] - half
+                hi[i, k] = y[k] + half
                 lo[i, POSE_DIM + k] = -velocity_bound[k]
                 hi[i, POSE_DIM + k] = velocity_bound[k]
                 prior[k] = y[k]
@@ -289,6 +294,9 @@ class FilterObserver:
     restarts every row.  ``inconsistencies`` (n,) counts each row's empty intersections (the
     filter's recovery, ``UniformSetFilter``'s notes), ``fallbacks`` (n,) its model updates at
     a fallback point, ``clip_count`` (n,) its clipped features; all three restart with the row.
+    An observation that no ``PKMTrack`` environment gives (not finite, a pose beyond
+    ``pkm_env.task.MEASUREMENT_LIMIT``, a preview beyond the workspace's bounds, a previous
+    action outside [-1, 1]) raises ``ValueError`` before any row changes.
     """
 
     #: The observer keeps per-row state: callers pass ``starts``.
@@ -321,6 +329,7 @@ class FilterObserver:
         self._r = np.asarray(model.r, dtype=np.float64)
         self._consts = np.ascontiguousarray(model.kernel_constants, dtype=np.float64)
         self._clipped = layout.clipped
+        self._high = observation_limits(model)
         self._allocate(0)
 
     def _allocate(self, n: int) -> None:
@@ -365,6 +374,7 @@ class FilterObserver:
         obs = rows(observation, "observation", self.layout.source_dim)
         single = obs.ndim == 1
         batch = np.ascontiguousarray(obs[None] if single else obs, dtype=np.float64)
+        check_observation(self.model, batch, self._high)  # before any row changes
         n = batch.shape[0]
         if starts is None:
             starts = np.zeros(n, dtype=bool)
@@ -387,6 +397,7 @@ class FilterObserver:
             raise ValueError(f"restart needs {self.n} observation rows and row indices below "
                              f"{self.n}, got shapes {obs.shape} and {index.shape}")
         batch = np.ascontiguousarray(obs[index], dtype=np.float64)
+        check_observation(self.model, batch, self._high)
         return self._run(batch, np.ones(index.size, dtype=bool), index)
 
     def _run(self, batch, starts, rows_) -> np.ndarray:

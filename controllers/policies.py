@@ -36,10 +36,11 @@ from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter, process_scale_
 from controllers.model_error import model_error_bound
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
 from controllers.set_filter import SoundSetFilter, UniformSetFilter
-from controllers.zonotope import ConstrainedZonotopeFilter
+from controllers.zonotope import FLOAT32_ROUNDING, ConstrainedZonotopeFilter
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.nominal import NominalModel
-from pkm_env.robot import N_DRIVES, PKMRobot
+from pkm_env.robot import N_DRIVES, PKMRobot, UnassemblableError
+from pkm_env.task import check_observation, observation_limits
 from pkm_env.validation import choice, real_array, rows
 
 _C = np.ascontiguousarray(OUTPUT_MATRIX, dtype=np.float64)
@@ -110,7 +111,7 @@ def _kernel_args(mpc: SquareRootMPC, selection: str):
 
 
 __all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "FILTERS", "INCREMENT_BASES",
-           "ZONOTOPE_SELECTIONS", "nominal_model_of", "prior_box"]
+           "ZONOTOPE_SELECTIONS", "nominal_model_of", "prior_box", "workspace_state"]
 
 
 @runtime_checkable
@@ -198,15 +199,47 @@ ZONOTOPE_SELECTIONS = ("optimal", "center")
 
 
 def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
-    """Prior state box of the filters (eq. 14): pose ``y ± r``, velocity ``± velocity_bound``.
+    """Prior state box of the filters (eq. 14): pose ``y ± (r + 2^-24 |y|)``, velocity
+    ``± velocity_bound``.
 
-    The first measurement proves the pose lies within ``y ± r``; the velocity bound is the
-    policy's assumption about how fast the machine may move when it takes over.
+    The first measurement proves the pose lies within ``y ± r`` before PKMTrack rounds it to
+    float32; the pose half-width adds half a float32 ulp (``FLOAT32_ROUNDING |y|``), as the
+    zonotope filter's data update does, so that the box holds the true pose of the observed
+    measurement.  The velocity bound is the policy's assumption about how fast the machine
+    may move when it takes over.
     """
     y = np.asarray(y, dtype=float)
-    half = np.concatenate([np.asarray(r, dtype=float), velocity_bound])
+    pose = np.asarray(r, dtype=float) + FLOAT32_ROUNDING * np.abs(y)
+    half = np.concatenate([pose, velocity_bound])
     center = np.concatenate([y, np.zeros(3)])
     return center - half, center + half
+
+
+def workspace_state(model: NominalModel, state) -> np.ndarray:
+    """The machine at rest at the usable pose nearest ``state`` (6,): its pose clipped into
+    ``model.workspace_box``, then, if that pose is still not usable (an elbow near its
+    singularity), pulled along the line to the home pose ``(0, 0, 0)`` to the last usable
+    pose (bisection); velocity zero.  Where a model-based policy linearises when its estimate
+    is a state the model cannot take (a pose the machine cannot assemble, an absurd velocity:
+    the box of a measurement far outside the noise bound)."""
+    out = np.zeros(6)
+    box = model.workspace_box
+    pose = np.minimum(np.maximum(np.asarray(state, dtype=float)[:3], -box), box)
+    if not model.in_workspace(pose):
+        inside, outside = 0.0, 1.0  # fractions of the way from home to the clipped pose
+        for _ in range(_PROJECTION_BISECTIONS):
+            middle = 0.5 * (inside + outside)
+            if model.in_workspace(middle * pose):
+                inside = middle
+            else:
+                outside = middle
+        pose = inside * pose
+    out[:3] = pose
+    return out
+
+
+#: Halvings of the segment from home to a pose of :func:`workspace_state` (to 1e-12 of it).
+_PROJECTION_BISECTIONS = 40
 
 
 def nominal_model_of(env) -> NominalModel:
@@ -231,6 +264,11 @@ class BasePolicy:
     def __init__(self, model: NominalModel) -> None:
         self.model = model
         self._rows: dict[int, object] = {}
+        self._high = observation_limits(model)
+        #: Control steps since construction or :meth:`reset` whose model was taken at a pose
+        #: moved into the workspace (:func:`workspace_state`): the estimate was a pose the
+        #: machine cannot take.
+        self.projections = 0
 
     @classmethod
     def from_env(cls, env, **kwargs):
@@ -240,6 +278,7 @@ class BasePolicy:
     def reset(self) -> None:
         """Forget every episode in progress."""
         self._rows.clear()
+        self.projections = 0
 
     def predict(
         self,
@@ -248,8 +287,18 @@ class BasePolicy:
         episode_start: np.ndarray | None = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, tuple | None]:
-        """The :class:`Policy` protocol; each observation row keeps its own estimator."""
-        obs = rows(observation, "observation", self.model.obs_dim)
+        """The :class:`Policy` protocol; each observation row keeps its own estimator.
+
+        Every row is checked before any estimator changes: a ``ValueError`` naming the part
+        if it is not finite, a measured pose beyond ``MEASUREMENT_LIMIT``, a preview beyond
+        the workspace's bounds or a previous action outside [-1, 1] (no ``PKMTrack``
+        observation is); a refused observation leaves the policy as it was."""
+        obs = real_array(observation, "observation")
+        # One test of the bounds also proves every entry finite (NaN fails it).
+        if not (obs.ndim in (1, 2) and obs.shape[-1] == self._high.shape[0]
+                and (np.abs(obs) <= self._high).all()):
+            obs = rows(observation, "observation", self.model.obs_dim)  # shape, finite
+            check_observation(self.model, np.atleast_2d(obs), self._high)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         starts = _episode_starts(episode_start, len(batch))
@@ -284,6 +333,9 @@ class MPCDiagnostics:
     #: Exact membership of a state (6,) in the filter's set now (the constrained zonotope by
     #: its LP test, a box by its bounds); None for the Kalman filters.  Privileged evaluation.
     contains: Callable[[np.ndarray], bool] | None = field(default=None, repr=False)
+    #: Model updates so far taken at the estimate's pose moved into the workspace
+    #: (:func:`workspace_state`), the estimate being a pose the machine cannot take.
+    projections: int = 0
 
 
 @dataclass
@@ -296,6 +348,7 @@ class _MPCRow:
     # (point, cost, torque, solve_time, step) of the last step; MPCDiagnostics is built from it
     # (and the estimator's box) only when asked for, off the control path.
     last: tuple | None = None
+    projections: int = 0  # model updates at a pose moved into the workspace
     _diagnostics: MPCDiagnostics | None = None
 
     def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
@@ -310,7 +363,7 @@ class _MPCRow:
                 torque=torque, saturated=bool(np.any(np.abs(torque) > torque_limit)),
                 solve_time=solve_time, inconsistencies=getattr(est, "inconsistencies", 0),
                 problem=step, constraint_active=active,
-                contains=getattr(est, "contains", None),
+                contains=getattr(est, "contains", None), projections=self.projections,
             )
         return self._diagnostics
 
@@ -384,6 +437,13 @@ class MPCPolicy(BasePolicy):
         ``outlier_gate``; a second in a row resets the box as the paper's filter does).
         Default False: the paper's filter.  Adds the suffix ``-gated`` to ``name``; the
         weights of ``MPCWeights.smooth()`` add ``-smooth``.
+
+    An observation no ``PKMTrack`` environment gives is refused before any estimator changes
+    (``BasePolicy.predict``); every other one gives an action.  When the estimate is a pose
+    the machine cannot take (the box of a measurement far outside the noise bound: an
+    outlier), the model update is taken at that pose moved into the workspace
+    (:func:`workspace_state`), counted in ``MPCDiagnostics.projections`` and
+    :attr:`projections`.
 
     ``name`` is ``mpc-<algorithm>-<filter>-<estimate or selection>`` (e.g.
     ``mpc-incremental-set-point`` for the defaults), the name of the same configuration in
@@ -557,10 +617,39 @@ class MPCPolicy(BasePolicy):
                 est.time_update(row.model[0], row.model[1], u_prev)
                 est.data_update(y)
         center = est.center
-        if self._model_discretizes:
-            A, B = self.model.discretize(center)
-        else:
-            A, B = discretize(self.robot, center, self.model.Ts)
+        A, B = self._discretize(center)
+        projected = A is None  # e.g. the box of a measurement far outside the bound
+        if projected:
+            A, B = self._discretize(workspace_state(self.model, center))
+        try:
+            step, point, cost, torque, active = self._solve(row, A, B, preview, y, u_base,
+                                                            center, compiled)
+        except ValueError:  # the model at an absurd velocity: rank deficient or overflowed
+            if projected:
+                raise
+            projected = True
+            A, B = self._discretize(workspace_state(self.model, center))
+            step, point, cost, torque, active = self._solve(row, A, B, preview, y, u_base,
+                                                            center, compiled)
+        if projected:
+            row.projections += 1
+            self.projections += 1
+        action = np.minimum(np.maximum(torque / limit, -1.0), 1.0)  # np.clip: 2 µs of wrapper
+        row.model = (A, B)
+        # As the observation records it (float32), so that "planned" equals "applied" when
+        # nothing changes the action on its way to the machine.
+        row.own_action = action.astype(np.float32).astype(np.float64)
+        row.x_prev = np.asarray(point, dtype=float)
+        row.first = False
+        row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step, active)
+        row._diagnostics = None
+        return action
+
+    def _solve(self, row, A, B, preview, y, u_base, center, compiled):
+        """``(step, point, cost, torque, constraint active)`` of the MPC at the model
+        ``(A, B)``: the compiled step where it covers the configuration, else numpy's."""
+        est = row.estimator
+        zonotope = isinstance(est, ConstrainedZonotopeFilter)
         solved = None
         if compiled:
             solved = self._compiled_step(A, B, preview, y, row.x_prev, u_base, est)
@@ -583,16 +672,19 @@ class MPCPolicy(BasePolicy):
         if self.constraints == "torque":
             torque, active = self._constrained_torque(A, B, preview, y, row.x_prev, u_base,
                                                       point, torque, plan)
-        action = np.minimum(np.maximum(torque / limit, -1.0), 1.0)  # np.clip: 2 µs of wrapper
-        row.model = (A, B)
-        # As the observation records it (float32), so that "planned" equals "applied" when
-        # nothing changes the action on its way to the machine.
-        row.own_action = action.astype(np.float32).astype(np.float64)
-        row.x_prev = np.asarray(point, dtype=float)
-        row.first = False
-        row.last = (row.x_prev, cost, torque, time.perf_counter() - start, step, active)
-        row._diagnostics = None
-        return action
+        return step, point, cost, torque, active
+
+    def _discretize(self, state):
+        """The model update ``(A, B)`` (eq. 3-8) at ``state``; ``(None, None)`` if its pose
+        cannot be assembled."""
+        try:
+            if self._model_discretizes:
+                A, B = self.model.discretize(state)
+            else:
+                A, B = discretize(self.robot, state, self.model.Ts)
+        except UnassemblableError:
+            return None, None
+        return A, B  # if not finite (an absurd velocity), the MPC step refuses it
 
     def _constrained_torque(self, A, B, preview, y, x_prev, u_base, point, torque, plan):
         """``(torque, active)``: the first torque of the plan within the torque limit

@@ -39,6 +39,7 @@ import sys
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from controllers import COMPILED_MODULES
 from experiments.nocli import no_command_line
 
 __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
@@ -295,10 +296,9 @@ def execution_options(parser, args) -> dict:
 
 
 # ----------------------------------------------------------------------------- numba cache
-#: The modules whose compiled kernels numba caches on disk (``cache=True``).
-KERNEL_MODULES = ("pkm_env/kernels_machine.py", "pkm_env/kernels_lsu.py",
-                  "pkm_env/kernels_task.py", "controllers/kernels.py",
-                  "controllers/kernels_bvls.py", "controllers/constrained.py")
+#: The source files whose compiled kernels numba caches on disk (``cache=True``): those of
+#: ``controllers.COMPILED_MODULES``, the one list (the warm-up's too).
+KERNEL_MODULES = tuple(name.replace(".", "/") + ".py" for name in COMPILED_MODULES)
 
 
 def cold_kernel_cache() -> bool:

@@ -21,6 +21,11 @@ from gymnasium.envs.registration import register
 #: at this step by default, and ``env.spec.max_episode_steps`` reports the configured
 #: reference's length (``speed=0.5`` gives 1400).
 EPISODE_STEPS = 700
+#: The modules of this package with compiled kernels (numba, ``cache=True``), by import name:
+#: what :func:`pkm_env.kernels_warmup.warmup` compiles.  ``controllers.COMPILED_MODULES``
+#: extends it with the controllers' (one list for the warm-up and the cold-cache notice;
+#: a test checks it against the ``@njit`` sites of the source).
+COMPILED_MODULES = ("pkm_env.kernels_machine", "pkm_env.kernels_lsu", "pkm_env.kernels_task")
 #: Default per-axis scale of the reward's tracking error (x, y [m], phi [rad]): 5 mm, 5 mm,
 #: 10 mrad.  Studies that normalise errors "as the reward does" read it from here.
 DEFAULT_ERROR_SCALE = (5e-3, 5e-3, 1e-2)

@@ -90,7 +90,7 @@ def array_speed_error(speed: float) -> str:
 
 
 def _wrench(value, profile: str) -> np.ndarray:
-    arr = np.array(validation.real_array(value, "wrench"))
+    arr = np.array(validation.numbers_array(value, "wrench"))  # as every knob: no bools
     if arr.ndim == 0:
         arr = np.full(POSE_DIM, float(arr))
     if arr.shape != (POSE_DIM,):

@@ -26,7 +26,8 @@ from pkm_env.robot import PKMRobot
 from pkm_env.trajectories import paper_reference, random_reference, validate_reference
 
 __all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "RESET_OPTIONS", "DEFAULT_ERROR_SCALE",
-           "observation_bounds", "round_up_float32", "copy_generator"]
+           "observation_bounds", "observation_limits", "check_observation", "round_up_float32",
+           "copy_generator", "MEASUREMENT_LIMIT"]
 
 #: Reasons an episode can end early, as reported in ``info["termination"]``.
 TERMINATIONS = ("workspace", "singularity", "tracking_error")
@@ -39,6 +40,13 @@ MAX_REFERENCE_SAMPLES = 10_000_000
 MAX_SUBSTEPS = 10_000
 
 _NO_NOISE = np.zeros((1, STATE_DIM + POSE_DIM))
+
+#: Largest measured pose [m, m, rad] a configuration may produce: ``TaskConfig`` refuses noise
+#: bounds (``r``, ``rho``, ``noise_scale``, ``outlier_size``) that would let
+#: ``observation_space`` reach beyond it, and a policy may refuse an observation beyond it
+#: (:func:`observation_limits`).  A measurement 100 m off on a 1 m machine says nothing; far
+#: beyond, float32 observations overflow to infinity (``noise_scale=1e300``).
+MEASUREMENT_LIMIT = 100.0
 
 #: ``reset(options=...)`` keys of both environments (the vector one adds ``reset_mask``),
 #: validated in one place: :meth:`TrackingTask.check_reset`.
@@ -103,6 +111,12 @@ class TaskConfig:
         self.action_cost = validation.non_negative(self.action_cost, "action_cost")
         self.mass_mismatch = validation.positive(self.mass_mismatch, "mass_mismatch")
         knobs.check(self)
+        reach = float(_pose_bound(self).max())
+        if not reach <= MEASUREMENT_LIMIT:
+            raise ValueError(
+                f"noise_scale = {self.noise_scale:g}, outlier_size = {self.outlier_size:g} "
+                f"(with r and rho) let measured poses reach {reach:.3g} m or rad, beyond "
+                f"MEASUREMENT_LIMIT = {MEASUREMENT_LIMIT:g}")
         if isinstance(self.reference, str):
             if self.reference not in ("paper", "random"):
                 raise ValueError(
@@ -160,19 +174,58 @@ def observation_bounds(config: TaskConfig) -> np.ndarray:
     * Reference preview: every reference lies in the usable workspace, inside ``(a, a, pi)``.
     * Previous action: [-1, 1].
     """
+    pose = _pose_bound(config)
+    preview = _preview_bound(config.robot_params)
+    return round_up_float32(
+        np.concatenate([pose, np.tile(preview, config.preview), np.ones(N_DRIVES)]))
+
+
+def _pose_bound(config: TaskConfig) -> np.ndarray:
+    """The measured pose's bound of :func:`observation_bounds`, float64 (3,)."""
     p = config.robot_params
     reach = p.proximal_length + p.distal_length + math.sqrt(2.0) * p.platform_half_size
     noise = config.noise_scale * (config.rho[:POSE_DIM] + config.r)
     if config.outlier_probability > 0:
         noise = noise + config.outlier_size * config.r
-    pose = np.array([
+    return np.array([
         max(p.frame_half_size, reach - p.frame_half_size + noise[0]),
         max(p.frame_half_size, reach - p.frame_half_size + noise[1]),
         max(math.pi, p.workspace_max_rotation + math.pi / 2 + noise[2]),
     ])
-    preview = np.array([p.frame_half_size, p.frame_half_size, math.pi])
-    return round_up_float32(
-        np.concatenate([pose, np.tile(preview, config.preview), np.ones(N_DRIVES)]))
+
+
+def _preview_bound(params: RobotParams) -> np.ndarray:
+    """Every reference lies in the usable workspace, inside ``(a, a, pi)``."""
+    return np.array([params.frame_half_size, params.frame_half_size, math.pi])
+
+
+def observation_limits(nominal: NominalModel) -> np.ndarray:
+    """Bounds (float64 (obs_dim,), lower = minus this) of every observation of every
+    configuration whose nominal model is ``nominal``, whatever its knobs: the measured pose
+    within :data:`MEASUREMENT_LIMIT`, preview and previous action as
+    :func:`observation_bounds` gives them (what a policy may refuse beyond)."""
+    pose = np.full(POSE_DIM, MEASUREMENT_LIMIT)
+    preview = np.tile(_preview_bound(nominal.robot_params), nominal.preview)
+    high = round_up_float32(np.concatenate([pose, preview, np.ones(N_DRIVES)]))
+    return high.astype(np.float64)
+
+
+def check_observation(nominal: NominalModel, batch: np.ndarray, high: np.ndarray) -> None:
+    """``ValueError`` naming the part unless every row of the finite ``batch`` (n, obs_dim)
+    lies within ``high`` = :func:`observation_limits` ``(nominal)`` (a few µs: what a
+    stateful policy checks before any of its estimators changes)."""
+    if (np.abs(batch) <= high).all():
+        return
+    s = nominal.slices
+    where = {"measured_pose": f"beyond ±MEASUREMENT_LIMIT = {MEASUREMENT_LIMIT:g} m or rad",
+             "reference_preview": "beyond the workspace's bounds (a, a, pi)",
+             "previous_action": "outside [-1, 1]"}
+    for name, why in where.items():
+        beyond = ~(np.abs(batch[:, s[name]]) <= high[s[name]])
+        if beyond.any():
+            row = int(np.argmax(beyond.any(axis=1)))
+            raise ValueError(f"observation: {name.replace('_', ' ')} {why} (row {row}: "
+                             f"{batch[row, s[name]]}); no PKMTrack observation is")
 
 
 def round_up_float32(high) -> np.ndarray:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pkm_env.robot import PKMRobot
-from pkm_env.validation import period
+from pkm_env.validation import numbers_array, period
 
 __all__ = [
     "PaperReference",
@@ -156,10 +156,9 @@ def validate_reference(robot: PKMRobot, reference, preview: int) -> np.ndarray:
     """
     if isinstance(reference, (str, bytes, dict)) or reference is None:
         raise ValueError(f"reference must be an array of shape (T, 3), got {reference!r}")
-    try:
-        ref = np.array(reference, dtype=float)  # a copy: the caller may change theirs later
-    except (TypeError, ValueError, OverflowError) as err:
-        raise ValueError(f"reference must be an array of finite numbers: {err}") from err
+    # Strings, Decimals, complex numbers and bools refused, not converted; a copy: the caller
+    # may change theirs later.
+    ref = np.array(numbers_array(reference, "reference"))
     if ref.ndim != 2 or ref.shape[1] != 3:
         raise ValueError(f"reference must have shape (T, 3), got {ref.shape}")
     if not np.all(np.isfinite(ref)):

@@ -21,6 +21,7 @@ __all__ = [
     "fixed_array",
     "bound",
     "real_array",
+    "numbers_array",
     "finite_array",
     "square_matrix",
     "rows",
@@ -171,6 +172,16 @@ def real_array(value, name: str) -> np.ndarray:
             f"{name} must be an array of real numbers, got {value!r:.80} (dtype {arr.dtype})"
         )
     return arr.astype(np.float64, copy=False)
+
+
+def numbers_array(value, name: str) -> np.ndarray:
+    """:func:`real_array` that also refuses bools anywhere in ``value`` (``True`` is no
+    quantity: numpy would read it as 1)."""
+    if not (isinstance(value, np.ndarray) and value.dtype.kind in "iuf") and any(
+            isinstance(v, (bool, np.bool_)) for v in np.ravel(np.asarray(value, dtype=object))):
+        raise ValueError(f"{name} must be an array of real numbers, not of bools, got "
+                         f"{value!r:.80}")
+    return real_array(value, name)
 
 
 def _check_shape(arr: np.ndarray, name: str, shape: tuple) -> None:
