@@ -134,6 +134,12 @@ class PKMTrackVectorEnv(VectorEnv):
         return self._task.config.error_scale
 
     @property
+    def max_tracking_error(self) -> np.ndarray:
+        """Per-axis true error beyond which a copy's episode terminates, (3,) [m, m, rad]
+        (see ``PKMTrackEnv.max_tracking_error``; read-only)."""
+        return self._task.config.max_tracking_error
+
+    @property
     def np_random_generators(self) -> list[np.random.Generator]:
         return list(self._rngs)
 
@@ -175,7 +181,10 @@ class PKMTrackVectorEnv(VectorEnv):
             self._task.apply_reset(i, rng, ref, pose)
         self._autoreset[mask] = False
         self._started = True
-        info = {"step": np.where(mask, 0, self._task.t), "_step": mask.copy()}
+        state = self._task.state
+        info = {"step": np.where(mask, 0, self._task.t), "_step": mask.copy(),
+                "true_pose": state[:, :3].copy(), "_true_pose": mask.copy(),
+                "true_velocity": state[:, 3:].copy(), "_true_velocity": mask.copy()}
         if self._task.knobs.reports_outliers:
             info["outlier"] = self._task.shown_outlier()
             info["_outlier"] = mask.copy()

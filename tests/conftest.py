@@ -20,13 +20,28 @@ class CountingRunJob:
         return self._real(job, *args, **kwargs)
 
 
+class CountingRunBatch:
+    """Stands in for ``experiments.leaderboard.records.run_batch`` and adds the keys of the
+    episodes each batch ran to the same list."""
+
+    def __init__(self, real, ran: list[str]):
+        self.ran = ran
+        self._real = real
+
+    def __call__(self, batch, *args, **kwargs):
+        self.ran.extend(job.key for job in batch.keep)
+        return self._real(batch, *args, **kwargs)
+
+
 @pytest.fixture
 def counting(monkeypatch):
-    """The leaderboard's job runner, counting the jobs it runs (``counting.ran``)."""
+    """The leaderboard's job runners, counting the episodes they run (``counting.ran``):
+    one at a time (a user's policy, an oracle) or in batches (every other entry)."""
     from experiments.leaderboard import records
 
     counter = CountingRunJob(records.run_job)
     monkeypatch.setattr(records, "run_job", counter)  # where run_jobs looks it up
+    monkeypatch.setattr(records, "run_batch", CountingRunBatch(records.run_batch, counter.ran))
     return counter
 
 

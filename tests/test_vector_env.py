@@ -400,6 +400,9 @@ def test_vector_info_keys_match_single_env():
     _, v_info = vec.reset(seed=0)
     _, s_info = single.reset(seed=0)
     assert set(s_info) <= set(v_info)
+    for key in ("true_pose", "true_velocity"):  # the initial state, copy 0 = seed 0
+        np.testing.assert_array_equal(v_info[key][0], s_info[key])
+        assert v_info["_" + key].all()
     _, _, _, _, v_info = vec.step(np.zeros((2, 4)))
     _, _, _, _, s_info = single.step(np.zeros(4))
     assert set(s_info) - {"termination"} <= set(v_info)

@@ -218,36 +218,46 @@ def read_record(path: Path, job: EpisodeJob) -> dict | None:
         return None
 
 
+def make_record(job: EpisodeJob, rec, inside=None) -> dict:
+    """The record of ``job`` from its :class:`~experiments.evaluation.EpisodeRecord` and, for
+    a policy with a filter box, ``inside = {"inside": (T-1, 6) bool, "in_set": (T-1,) bool
+    or None}`` (the box against the true state; :func:`experiments.containment.
+    containment_episode`)."""
+    share: list[float] = []
+    if inside is not None and len(inside["inside"]):
+        from experiments.containment import containment_fractions
+
+        fractions = containment_fractions(inside["inside"])
+        # The whole state: exact membership in the filter's set where it has a test (a
+        # constrained zonotope by LP; for a box the same as its bounds), else the box.
+        whole = fractions["state"] if inside["in_set"] is None \
+            else float(inside["in_set"].mean())
+        share = [*fractions["state_per_axis"], whole]
+    return {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
+            "variant": job.variant, **episode_metrics(rec), **phase_metrics(rec),
+            "containment": share}
+
+
 def run_job(job: EpisodeJob, agent_dir: str) -> dict:
     """Run one episode (in a worker) and return its record; the driver validates and writes
-    it (no filesystem is shared with the workers)."""
+    it (no filesystem is shared with the workers).  An oracle is handed the true state
+    (:func:`~experiments.leaderboard.entries.is_oracle`: the registry's ``oracle`` entries
+    and nothing else)."""
     env_id, kwargs, _ = TRACKS[job.track]
     from controllers.policies import MPCPolicy
-    from experiments.containment import containment_episode, containment_fractions
+    from experiments.containment import containment_episode
 
     env = gym.make(env_id, **kwargs)
-    policy = make_policy(job, env, Path(agent_dir))
-    share: list[float] = []
-    if is_oracle(job.entry):  # the one place the true state is handed to a policy
-        rec = run_episode(env, policy, seed=job.seed, true_state=True)
-        metrics = {**episode_metrics(rec), **phase_metrics(rec)}
-    elif isinstance(policy, MPCPolicy):  # a filter box to hold against the true state
-        episode = containment_episode(env, policy, seed=job.seed)
-        metrics = {**episode_metrics(episode["record"]), **phase_metrics(episode["record"])}
-        if len(episode["inside"]):
-            fractions = containment_fractions(episode["inside"])
-            # The whole state: exact membership in the filter's set where it has a test (a
-            # constrained zonotope by LP; for a box the same as its bounds), else the box.
-            whole = fractions["state"] if episode["in_set"] is None \
-                else float(episode["in_set"].mean())
-            share = [*fractions["state_per_axis"], whole]
-    else:
-        rec = run_episode(env, policy, seed=job.seed)
-        metrics = {**episode_metrics(rec), **phase_metrics(rec)}
-    record = {"job": job.key, "entry": job.entry, "track": job.track, "seed": job.seed,
-              "variant": job.variant, **metrics, "containment": share}
-    env.close()
-    return record
+    try:
+        policy = make_policy(job, env, Path(agent_dir))
+        if is_oracle(job.entry):  # the one place the true state is handed to a policy
+            return make_record(job, run_episode(env, policy, seed=job.seed, true_state=True))
+        if isinstance(policy, MPCPolicy):  # a filter box to hold against the true state
+            episode = containment_episode(env, policy, seed=job.seed)
+            return make_record(job, episode["record"], episode)
+        return make_record(job, run_episode(env, policy, seed=job.seed))
+    finally:
+        env.close()
 
 
 def init_worker(paths: list[str]) -> None:
@@ -277,18 +287,170 @@ def run_jobs(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: Path, workers: i
     Raises :class:`experiments.campaign.CampaignFailed` naming the jobs that failed, after
     every other job was written.  The counts of episodes run and read back go to stderr.
     """
-    if any(job.entry.startswith(USER) for job in jobs):
-        options.setdefault("isolate", True)
-        options.setdefault("timeout", episode_timeout or EPISODE_TIMEOUT_S)
-    result = campaign.run_campaign(
-        jobs, functools.partial(run_job, agent_dir=str(agent_dir)),
-        campaign.JsonStore(runs_dir), validate or validate_record, workers=workers,
-        setup=functools.partial(init_worker, list(sys.path)), progress=progress,
-        progress_label="episodes", **options)
-    print(f"{result.ran} episode(s) run, {result.resumed} read back from {runs_dir}",
-          file=sys.stderr)
-    result.raise_on_failure()
-    return result.records
+    validate = validate or validate_record
+    one_by_one = [j for j in jobs if j.entry.startswith(USER) or is_oracle(j.entry)]
+    records, ran, resumed, failures = {}, 0, 0, {}
+    if len(one_by_one) < len(jobs):  # built-in controllers and agents: a batch per entry
+        plan = plan_batches(jobs, runs_dir, validate)
+        records.update(plan.stored)
+        resumed += len(plan.stored)
+        result = campaign.run_campaign(
+            plan.batches, functools.partial(run_batch, agent_dir=str(agent_dir)),
+            BatchStore(runs_dir), batch_validator(validate), workers=workers,
+            setup=functools.partial(init_worker, list(sys.path)), progress=progress,
+            progress_label="episode batches", keep=lambda job, record: record,
+            **options)
+        for batch_records in result.records.values():
+            records.update(batch_records)
+        ran += sum(len(b.keep) for b in plan.batches if b.key in result.records)
+        failures.update(result.failures)
+    if one_by_one:
+        if any(job.entry.startswith(USER) for job in one_by_one):
+            options.setdefault("isolate", True)
+            options.setdefault("timeout", episode_timeout or EPISODE_TIMEOUT_S)
+        result = campaign.run_campaign(
+            one_by_one, functools.partial(run_job, agent_dir=str(agent_dir)),
+            campaign.JsonStore(runs_dir), validate, workers=workers,
+            setup=functools.partial(init_worker, list(sys.path)), progress=progress,
+            progress_label="episodes", **options)
+        records.update(result.records)
+        ran, resumed = ran + result.ran, resumed + result.resumed
+        failures.update(result.failures)
+    print(f"{ran} episode(s) run, {resumed} read back from {runs_dir}", file=sys.stderr)
+    if failures:
+        raise campaign.CampaignFailed(failures)
+    return records
+
+
+# ----------------------------------------------------------------------------- batches
+# An entry's episodes as batches: one vector environment and one batched ``predict`` per step
+# for the evaluation seeds of an entry (experiments.batched.run_episodes), while the store
+# keeps one record per episode.  Which episodes share a batch is fixed so that a record never
+# depends on what else was asked for: a built-in controller keeps one estimator per row, so
+# any grouping gives the records of single episodes bit for bit and a batch holds just the
+# episodes without a record; a learned agent evaluates its rows in one network pass, whose
+# float32 rounding may depend on the batch, so its batches are the aligned blocks of BLOCK
+# seeds from the track's first evaluation seed, always run whole (a record asked for alone,
+# e.g. by --check, is computed in the same block as on the full board) and only the episodes
+# asked for are kept.
+#: Seeds of an agent's batch: the board's evaluation episodes per track.
+BLOCK = 20
+
+
+@dataclass(frozen=True)
+class BatchJob:
+    """The episodes of one entry, variant and track run as one batch on ``seeds``; the
+    records of ``keep`` (a subset of the seeds' jobs) are what it returns."""
+
+    entry: str
+    variant: str
+    track: str
+    seeds: tuple[int, ...]
+    keep: tuple[EpisodeJob, ...] = ()
+
+    @property
+    def key(self) -> str:
+        return (f"{self.entry}/{self.track}/{self.variant or 'run'}-batch-"
+                f"{self.seeds[0]}-{len(self.seeds)}")
+
+
+@dataclass
+class Plan:
+    """The batches to run and the valid records already stored, by job key."""
+
+    batches: list[BatchJob]
+    stored: dict[str, dict]
+
+
+def _block(job: EpisodeJob) -> tuple[int, ...]:
+    seed0 = TRACKS[job.track][2]
+    start = seed0 + (job.seed - seed0) // BLOCK * BLOCK
+    return tuple(range(start, start + BLOCK))
+
+
+def plan_batches(jobs: list[EpisodeJob], runs_dir: Path, validate: Callable) -> Plan:
+    """The batches of the built-in and agent ``jobs`` (a user's ``--policy`` and the oracles
+    run one by one) without a valid record under ``runs_dir``; an invalid record is moved
+    aside and run again (:func:`read_record`)."""
+    store = campaign.JsonStore(runs_dir)
+    stored, groups = {}, {}
+    for job in jobs:
+        if job.entry.startswith(USER) or is_oracle(job.entry):
+            continue
+        record = read_record(store.path(job), job)
+        if record is not None:
+            try:
+                validate(job, record)
+            except ValueError:
+                record = None
+        if record is not None:
+            stored[job.key] = record
+            continue
+        seeds = () if is_builtin(job.entry) else _block(job)
+        groups.setdefault((job.entry, job.variant, job.track, seeds), []).append(job)
+    batches = []
+    for (entry, variant, track, seeds), members in groups.items():
+        members.sort(key=lambda j: j.seed)
+        if seeds:  # an agent: its whole block
+            batches.append(BatchJob(entry, variant, track, seeds, tuple(members)))
+        else:  # a controller: the missing episodes, at most BLOCK to a batch
+            for k in range(0, len(members), BLOCK):
+                part = tuple(members[k:k + BLOCK])
+                batches.append(BatchJob(entry, variant, track, tuple(j.seed for j in part),
+                                        part))
+    return Plan(batches, stored)
+
+
+def run_batch(batch: BatchJob, agent_dir: str) -> dict[str, dict]:
+    """Run one batch (in a worker); the records of its ``keep`` jobs by key."""
+    from controllers.policies import MPCPolicy
+    from experiments.batched import run_episodes
+
+    env_id, kwargs, _ = TRACKS[batch.track]
+    first = EpisodeJob(batch.entry, batch.variant, batch.track, batch.seeds[0])
+    with gym.make(env_id, **kwargs) as env:
+        policy = make_policy(first, env, Path(agent_dir))
+    boxes = isinstance(policy, MPCPolicy)
+    recs, inside = run_episodes(env_id, kwargs, policy, list(batch.seeds), containment=boxes)
+    by_seed = dict(zip(batch.seeds, zip(recs, inside, strict=True), strict=True))
+    return {job.key: make_record(job, *by_seed[job.seed]) for job in batch.keep}
+
+
+class BatchStore:
+    """A batch's records in the one-file-per-episode store: never read back whole (what is
+    stored was found by :func:`plan_batches`), each record written atomically as it comes."""
+
+    def __init__(self, root: Path) -> None:
+        self._episodes = campaign.JsonStore(root)
+
+    def load(self, batch: BatchJob):
+        return None
+
+    def save(self, batch: BatchJob, records: dict[str, dict]) -> None:
+        for job in batch.keep:
+            self._episodes.save(job, records[job.key])
+
+    def set_aside(self, batch: BatchJob) -> str:  # pragma: no cover - load never fails
+        return ""
+
+    def discard_partial(self, batch: BatchJob) -> None:
+        for job in batch.keep:
+            self._episodes.discard_partial(job)
+
+    def where(self, batch: BatchJob) -> str:
+        return str(self._episodes.root / batch.key)
+
+
+def batch_validator(validate: Callable) -> Callable:
+    """``validate(job, record)`` of one episode, applied to every record of a batch."""
+
+    def check(batch: BatchJob, records) -> None:
+        if not isinstance(records, dict) or set(records) != {j.key for j in batch.keep}:
+            raise ValueError(f"batch {batch.key}: not the records of its episodes")
+        for job in batch.keep:
+            validate(job, records[job.key])
+
+    return check
 
 
 # ----------------------------------------------------------------------------- resume
