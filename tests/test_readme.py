@@ -1,9 +1,10 @@
-"""The README's commands, executed (issue 18): every shell command of README.md — its
-fenced ``bash`` blocks and the ``python -m ...`` commands quoted in its text — is either run
+"""The README's commands, executed (issue 18): every shell command of README.md and of the
+documentation pages ``docs/*.md`` (where the README's long sections moved, issue 29) — their
+fenced ``bash`` blocks and the ``python -m ...`` commands quoted in their text — is either run
 here with a tiny budget (the cheap ones in the quick suite, the expensive ones under ``-m
 slow``) or listed with the reason it is not (an install, a cluster, a benchmark).  A new
-command in the README fails :func:`test_every_readme_command_is_planned` until it is added to
-:data:`PLAN`."""
+command fails :func:`test_every_readme_command_is_planned` until it is added to :data:`PLAN`.
+Their Python blocks are run by ``tests/test_snippets.py``."""
 
 from __future__ import annotations
 
@@ -19,12 +20,15 @@ import pytest
 from experiments.cli import REPO_ROOT
 
 README = REPO_ROOT / "README.md"
+#: The pages whose commands are run too: the README's, then the site's.
+PAGES = [README, *sorted((REPO_ROOT / "docs").glob("*.md"))]
 
 
 def readme_commands() -> list[str]:
-    """Every shell command of the README, once, in order: the lines of its ``bash`` blocks
-    (continuations joined, comments dropped) and the inline code spans that are commands."""
-    text = README.read_text()
+    """Every shell command of the README and the docs pages, once, in order: the lines of
+    their ``bash`` blocks (continuations joined, comments dropped) and the inline code spans
+    that are commands."""
+    text = "\n".join(page.read_text() for page in PAGES)
     commands = []
     for block in re.findall(r"```bash\n(.*?)```", text, re.S):
         for line in re.sub(r"\\\n\s*", " ", block).splitlines():
@@ -107,6 +111,26 @@ PLAN = [
     # rl_zoo3.train then rl_zoo3.enjoy on its run: test_rl_zoo_train_then_enjoy below.
     (r"^OMP_NUM_THREADS=1 python -m rl_zoo3\.(train|enjoy) ", "run by "
      "test_the_readme_rl_zoo_train_then_enjoy", False),
+    # The docs pages' own commands.
+    (r"^OPENBLAS_NUM_THREADS=1 python benchmarks/", "a benchmark: timings, never a test",
+     False),
+    (r"<[a-z ]+>|\bSPEC\b| \.\.\.$", "a synopsis (a placeholder), not a command", False),
+    (r"--address \d", "needs a Ray cluster at that address", False),
+    (r"^python -m experiments\.train$", "the command's name in prose (its full form is run)",
+     False),
+    (r"^python -m experiments\.table1 --backend ray --workers 2$",
+     lambda a, t: [*a, *TINY_TABLE], True),
+    (r"^python -m experiments\.leaderboard\.web$", lambda a, t: _out(a, t), False),
+    (r"^python -m experiments\.containment --episodes 10$",
+     lambda a, t: _set(_out(a, t), "--episodes", "1") + ["--tracks", "paper", "--algorithms",
+                                                       "positional", "--filters", "set",
+                                                       "--no-progress"], False),
+    (r"^python -m experiments\.kalman_tuning --workers 2$",
+     lambda a, t: _out(a, t) + ["--policies", "computed-torque", "--pose-exponents", "0",
+                                "--velocity-exponents", "0", "--seeds", "100-100",
+                                "--no-refine", "--no-progress"], True),
+    (r"^python -m experiments\.leaderboard --policy my_pd\.py:make_policy ",
+     "run by test_the_own_policy_page_puts_its_policy_on_the_board", False),
 ]
 
 
@@ -161,3 +185,17 @@ def test_the_readme_rl_zoo_train_then_enjoy(tmp_path):
     done = _run([*argv, "-n", "50"], REPO_ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "render_mode" not in done.stderr
+
+
+@pytest.mark.slow
+def test_the_own_policy_page_puts_its_policy_on_the_board(tmp_path):
+    """docs/own-policy.md: its example policy, saved as the page says, goes on the board
+    with the page's command (one episode)."""
+    page = (REPO_ROOT / "docs" / "own-policy.md").read_text()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", page, re.S) if "make_policy" in b)
+    (tmp_path / "my_pd.py").write_text(block.split("\nenv = gym.make")[0])
+    command = next(c for c in COMMANDS if "my_pd.py:make_policy" in c)
+    argv = _set(_out(_argv(command), tmp_path), "--episodes", "1") + ["--no-progress"]
+    done = _run(argv, tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"wrote {tmp_path / 'out'}" in done.stdout, done.stdout[-2000:]
