@@ -91,7 +91,9 @@ validation:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
-  - The environment: environment.md
+  - The environment:
+      - The environment: environment.md
+      - Pictures and videos: video.md
   - Policies and estimators: policies.md
   - Writing your own policy: own-policy.md
   - Leaderboard:

@@ -129,6 +129,7 @@ PLAN = [
      lambda a, t: _out(a, t) + ["--policies", "computed-torque", "--pose-exponents", "0",
                                 "--velocity-exponents", "0", "--seeds", "100-100",
                                 "--no-refine", "--no-progress"], True),
+    (r"^python -m experiments\.video ", lambda a, t: _set(_out(a, t), "--steps", "8"), True),
     (r"^python -m experiments\.leaderboard --policy my_pd\.py:make_policy ",
      "run by test_the_own_policy_page_puts_its_policy_on_the_board", False),
 ]

@@ -168,6 +168,20 @@ def test_a_new_field_becomes_a_column_and_rankless_rows_are_floors():
     assert "50.0 %" in html and "Floors (privileged, unranked)" in html
 
 
+def test_a_board_without_ranks_keeps_its_oracle_rows_apart():
+    """Schema 3 as written today: no rank field, the oracle rows among the track's rows;
+    the ranked ones in score order, the oracle ones as floors."""
+    board = copy.deepcopy(committed_board())
+    rows = board["tracks"]["heldout"]
+    oracle = min(rows, key=lambda e: rows[e]["rmse_true_scaled"])
+    rows[oracle]["family"] = "oracle"
+    cells = parse(web.fragment(board))
+    ranked, floors = expected_order(rows)
+    assert floors == [oracle] and oracle not in ranked
+    assert cells.orders[("heldout", "ranked")] == ranked
+    assert cells.orders[("heldout", "floors")] == [oracle]
+
+
 def test_the_command_writes_a_standalone_page(tmp_path, capsys):
     out = tmp_path / "board"
     assert web.main(["--out", str(out)]) == 0

@@ -183,7 +183,8 @@ def _sections(board: dict) -> list[tuple[str, dict, dict]]:
     if board.get("overall"):
         sections.append(("overall", *_ordered(board["overall"], lambda r: -r["iqm"])))
     for track in tracks_of(board):
-        rows = {**board.get("floors", {}).get(track, {}), **board["tracks"][track]}
+        floors = (board.get("floors") or {}).get(track)  # a board that keeps them apart
+        rows = {**(floors if isinstance(floors, dict) else {}), **board["tracks"][track]}
         sections.append((track, *_ordered(rows, _best_score)))
     return sections
 
