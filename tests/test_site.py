@@ -273,7 +273,7 @@ CELLS = """() => Array.from(document.querySelectorAll('table.pkm-board-table')).
 @pytest.mark.slow
 @pytest.mark.parametrize("path", ["board.html", "index.html", "results.html",
                                   "robustness-results.html", "environment.html",
-                                  "api/controllers.html"])
+                                  "api/controllers.html", "video.html"])
 def test_a_page_loads_offline_without_errors_and_every_image_loads(site, browser, path):
     page, seen = open_page(browser, f"{site}/{path}")
     try:
