@@ -405,7 +405,7 @@ def test_policy_board_copies_the_reference_of_an_old_board_under_its_new_name(
     board = json.loads((out / "leaderboard.json").read_text())
     row = json.loads((old / "leaderboard.json").read_text())["tracks"]["paper"][OLD_REFERENCE]
     assert board["reference"]["paper"][REFERENCE] == row  # beside the nearest entries
-    assert board["score_anchors"]["paper"]["rmse_true_scaled"] == row["rmse_true_scaled"]
+    assert board["score_anchors"]["paper"]["rmse_tracking_scaled"] == row["rmse_tracking_scaled"]
     assert board["reference"]["paper"][REFERENCE]["score"] == 100.0
 
 
