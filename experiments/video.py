@@ -60,6 +60,7 @@ class Settings:
     steps: int | None
     every: int
     format: str
+    progress: bool
     agent_dir: Path
     path: Path  # the file to write
 
@@ -94,6 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
                                           "frames per second of the 100 Hz episode)")
     parser.add_argument("--format", choices=list(FORMATS), default="gif")
     cli.add_out(parser, "results/user/video")
+    cli.add_progress(parser)
     return parser
 
 
@@ -169,33 +171,39 @@ def parse(argv=None) -> Settings:
     cli.check_out_folder(parser, args.out, [f"{stem}.{args.format}"])
     return Settings(entry=entry, variant=variant, options=options, track=args.track,
                     seed=seed, steps=args.steps, every=args.every,
-                    format=args.format, agent_dir=args.agents,
+                    format=args.format, progress=args.progress, agent_dir=args.agents,
                     path=args.out / f"{stem}.{args.format}")
 
 
 # ----------------------------------------------------------------------------- record
 def record_episode(env, policy, seed: int, *, steps: int | None = None,
-                   every: int = DEFAULT_EVERY):
+                   every: int = DEFAULT_EVERY, progress: bool = False):
     """Run one episode of ``policy`` on ``env`` (made with ``render_mode="rgb_array"``) with
     :func:`experiments.evaluation.run_episode` and draw every ``every``-th state with
     ``env.render()``, the last one too; returns ``(frames, record)``.  ``steps``: stop after
-    that many steps.  Drawing reads the state only: the episode is the one run without
-    frames."""
+    that many steps; ``progress``: a bar of the steps on stderr.  Drawing reads the state
+    only: the episode is the one run without frames."""
     import gymnasium as gym
 
-    from experiments.evaluation import run_episode
+    from experiments.evaluation import progress_bar, run_episode
 
     if getattr(env, "render_mode", None) != "rgb_array":
         raise ValueError(f"env must be made with render_mode='rgb_array', got "
                          f"{getattr(env, 'render_mode', None)!r}")
     frames: list[np.ndarray] = []
+    length = getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
+    bar = progress_bar(min(steps or length or 0, length or steps or 0), "steps", progress)
 
     def callback(step: int, _diagnostics) -> None:
         if step % every == 0:  # the state the policy acts on at this step
             frames.append(env.render())
+        bar.update()
 
     rollout = env if steps is None else gym.wrappers.TimeLimit(env, max_episode_steps=steps)
-    record = run_episode(rollout, policy, seed=seed, callback=callback)
+    try:
+        record = run_episode(rollout, policy, seed=seed, callback=callback)
+    finally:
+        bar.close()
     if len(record.reward) % every == 0:
         frames.append(env.render())  # the last state
     return frames, record
@@ -253,7 +261,7 @@ def main(argv=None) -> int:
     cli.announce_compilation()
     policy = make_policy(job, env, settings.agent_dir)
     frames, record = record_episode(env, policy, settings.seed, steps=settings.steps,
-                                    every=settings.every)
+                                    every=settings.every, progress=settings.progress)
     env.close()
     fps = env.metadata["render_fps"] / settings.every
     write_video(frames, settings.path, fps, settings.format)

@@ -17,7 +17,7 @@ from experiments import cli
 
 REPO = cli.REPO_ROOT
 COMMANDS = ("leaderboard", "table1", "figures", "containment", "kalman_tuning",
-            "machine_study", "train", "sweep", "learning_curves", "robustness")
+            "machine_study", "train", "sweep", "learning_curves", "robustness", "video")
 #: What a ``--help`` must not import (seconds each): the learners, Ray, plotting, scipy.stats.
 HEAVY = ("torch", "stable_baselines3", "ray", "matplotlib", "scipy.stats", "rl_zoo3", "jax",
          "sbx")
@@ -262,7 +262,7 @@ def test_the_zoo_command_names_what_is_wrong(capsys):
     for argv, said in (([], "got nothing"), (["fly"], "got 'fly'")):
         assert zoo.main(argv) == 2
         err = capsys.readouterr().err
-        assert "must be train or enjoy" in err and said in err
+        assert "must be train, enjoy" in err and said in err
 
 
 @pytest.mark.slow  # imports jax
