@@ -17,8 +17,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from controllers.kalman import KalmanFilter, process_scale_pair
-from controllers.policies import BasePolicy, prior_box, workspace_state
+from controllers.estimators import (
+    INITIAL_VELOCITY_BOUND,
+    Estimator,
+    KalmanEstimator,
+    check_estimator,
+    check_started,
+)
+from controllers.kalman import process_scale_pair
+from controllers.policies import BasePolicy, workspace_state
 from pkm_env.lsu import discretize
 from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, PKMRobot, UnassemblableError
@@ -32,6 +39,8 @@ __all__ = ["ComputedTorquePolicy", "TaskSpacePDPolicy", "ZeroPolicy", "RandomPol
 #: log-grid search of ``experiments/kalman_tuning.py`` on the ``paper`` track, training seeds
 #: 100-104 (``docs/tuning.md`` has the table).
 TUNED_CT_PROCESS_SCALE = (10.0, 1000.0)
+#: The textbook filter's ``(s_pose, s_vel)``: ``Q = diag(rho^2 / 3)`` as it is.
+_TEXTBOOK_SCALE = (1.0, 1.0)
 
 
 class ComputedTorquePolicy(BasePolicy):
@@ -54,29 +63,47 @@ class ComputedTorquePolicy(BasePolicy):
     process_scale : ``(s_pose, s_vel)`` inflation of the filter's ``Q = diag(rho^2 / 3)``
         (``KalmanFilter.from_box``); ``(1, 1)`` is the textbook filter, ``"tuned"`` means
         :data:`TUNED_CT_PROCESS_SCALE`.
+    estimator : any :class:`~controllers.estimators.Estimator` instead of the Kalman filter
+        (then without ``initial_velocity_bound``/``process_scale``, which build that filter);
+        the feedback acts on its ``point``, the name is ``computed-torque-<its name>``.
     """
 
     def __init__(self, model: NominalModel, natural_frequency: float = 25.0,
-                 damping: float = 1.0, initial_velocity_bound: float = 1e-3,
-                 process_scale=(1.0, 1.0)) -> None:
+                 damping: float = 1.0, initial_velocity_bound=INITIAL_VELOCITY_BOUND,
+                 process_scale=_TEXTBOOK_SCALE, estimator: Estimator | None = None) -> None:
         super().__init__(model)
         natural_frequency = positive(natural_frequency, "natural_frequency")
         damping = positive(damping, "damping")
-        if isinstance(process_scale, str):
-            if process_scale != "tuned":
-                raise ValueError(f"process_scale must be 'tuned' or a pair of positive "
-                                 f"numbers, got {process_scale!r}")
-            process_scale = TUNED_CT_PROCESS_SCALE
-        self.process_scale = process_scale_pair(process_scale)
+        if estimator is None:
+            if isinstance(process_scale, str):
+                if process_scale != "tuned":
+                    raise ValueError(f"process_scale must be 'tuned' or a pair of positive "
+                                     f"numbers, got {process_scale!r}")
+                process_scale = TUNED_CT_PROCESS_SCALE
+            # Checked here, not at the first predict: a bad argument fails where it is given.
+            estimator = KalmanEstimator(model, process_scale, initial_velocity_bound)
+            self.process_scale = estimator.process_scale
+        else:
+            if initial_velocity_bound is not INITIAL_VELOCITY_BOUND \
+                    or process_scale is not _TEXTBOOK_SCALE:
+                raise ValueError("initial_velocity_bound and process_scale build the Kalman "
+                                 "filter; with estimator= give them to the estimator object")
+            check_estimator(estimator)
+            self.process_scale = None
+        self.estimator = estimator
         self.kp = natural_frequency**2
         self.kd = 2.0 * damping * natural_frequency
         self.robot = PKMRobot(model.robot_params)
-        # Checked here, not at the first predict: a bad bound fails where it is given.
-        self.velocity_bound = np.full(3, non_negative(initial_velocity_bound,
-                                                      "initial_velocity_bound"))
+
+    @property
+    def velocity_bound(self) -> np.ndarray | None:
+        """The estimator's prior velocity half-width (3,), if it has one."""
+        return getattr(self.estimator, "velocity_bound", None)
 
     @property
     def name(self) -> str:
+        if self.process_scale is None:
+            return f"computed-torque-{self.estimator.name}"
         if self.process_scale == (1.0, 1.0):
             return "computed-torque"
         if self.process_scale == process_scale_pair(TUNED_CT_PROCESS_SCALE):
@@ -85,20 +112,18 @@ class ComputedTorquePolicy(BasePolicy):
 
     def _new_row(self, obs):
         y, preview, _ = self.model.split(obs)
-        lower, upper = prior_box(y, self.model.r, self.velocity_bound)
-        kf = KalmanFilter.from_box(self.model.rho, self.model.r, lower, upper,
-                                   process_scale=self.process_scale)
-        return {"kf": kf,
-                "model": None, "w_now": preview[0]}
+        estimator = self.estimator.start(y)
+        check_started(estimator)
+        # "kf": the row's estimator (the Kalman filter unless another was given).
+        return {"kf": estimator, "model": None, "w_now": preview[0]}
 
     def _act(self, row, obs):
         y, preview, prev_action = self.model.split(obs)
         Ts, limit = self.model.Ts, self.model.torque_limit
-        kf = row["kf"]
+        est = row["kf"]
         if row["model"] is not None:
-            kf.time_update(*row["model"], prev_action * limit)
-            kf.data_update(y)
-        x = kf.center
+            est.update(*row["model"], prev_action * limit, y)
+        x = est.point
         try:
             row["model"] = discretize(self.robot, x, Ts)
             usable = np.isfinite(row["model"][0]).all()

@@ -50,10 +50,11 @@ INITIAL_VELOCITY_BOUND = 1e-3
 #: ``Q = diag(rho^2 / 3)`` and with ``Q`` inflated by ``TUNED_PROCESS_SCALE``, and the
 #: constrained-zonotope filter with the widened rho.
 FILTERS = ("set", "sound", "kalman", "kalman-tuned", "zonotope")
-#: Selection kinds in a box (``controllers.mpc.parse_strategy``; ``grid:k``, ``random:m``).
-BOX_SELECTIONS = ("center", "vertices", "optimal", "grid", "random")
+#: Selection kinds in a box (``controllers.mpc.parse_strategy``; ``grid:k``, ``random:m``); the
+#: first, the paper's "properly selected points", is the default.
+BOX_SELECTIONS = ("vertices", "center", "optimal", "grid", "random")
 #: Selections in a constrained zonotope: points of the set itself (a hull's vertices, grid or
-#: random points need not be).
+#: random points need not be); the first is the default.
 ZONOTOPE_SELECTIONS = ("optimal", "center")
 #: Members every estimator has (before and after ``start``) and those of a started one.
 _PROTOTYPE_MEMBERS = ("name", "start", "update")
@@ -97,7 +98,7 @@ class Estimator(Protocol):
       a point of the set chosen by the cost of the MPC problem ``step``
       (:class:`controllers.mpc.MPCStep`) — what ``MPCPolicy(estimate="set")`` uses;
       ``selections`` lists the selection kinds it takes (the part of ``selection`` before
-      ``:``).  Absent: the estimator gives a point estimate only.
+      ``:``), the default first.  Absent: the estimator gives a point estimate only.
     * ``kernel_box(selection) -> (lower, upper, strategy, refine) | None``: the compiled fast
       path.  ``MPCPolicy`` runs its compiled step (:func:`controllers.kernels.mpc_step`) on
       the box ``lower``/``upper`` (6,) with the kernel strategy code (``kernels.CENTER``,
@@ -254,11 +255,11 @@ class _FilterEstimator:
 
     @property
     def inconsistencies(self) -> int:
-        return 0 if self.filter is None else self.filter.inconsistencies
+        return getattr(self.filter, "inconsistencies", 0)
 
     @property
     def rejections(self) -> int:
-        return 0 if self.filter is None else getattr(self.filter, "rejections", 0)
+        return getattr(self.filter, "rejections", 0)
 
     def __getattr__(self, attr):
         # Only reached for names the estimator lacks; never for the private ones (copy and

@@ -30,13 +30,14 @@ from gymnasium.vector.utils import batch_space
 from numba import njit
 
 from controllers import kernels as _kernels
+from controllers.estimators import INITIAL_VELOCITY_BOUND, check_estimator, from_name
 from controllers.set_filter import ROUNDING_GUARD
 from controllers.zonotope import FLOAT32_ROUNDING
 from pkm_env import kernels as _machine
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.task import check_observation, observation_limits, round_up_float32
-from pkm_env.validation import choice, finite_array, rows
+from pkm_env.validation import choice, rows
 from pkm_env.wrappers import reset_mask_of
 
 __all__ = ["ObserverLayout", "FilterObserver", "FilteredObservation",
@@ -46,7 +47,8 @@ __all__ = ["ObserverLayout", "FilterObserver", "FilteredObservation",
 #: The registered estimator-fed ids and the raw-observation id each wraps.
 FILTERED_IDS = {"PKMTrackFiltered-v0": "PKMTrack-v0",
                 "PKMTrackRandomFiltered-v0": "PKMTrackRandom-v0"}
-#: Estimators the observer can run (those of ``MPCPolicy(filter=...)`` with a box).
+#: Estimator names the observer takes as a shorthand (those of ``MPCPolicy(filter=...)`` with
+#: a box); any :class:`~controllers.estimators.Estimator` object is taken too.
 OBSERVER_FILTERS = ("set", "sound")
 #: Scale of the velocity features [m/s, m/s, rad/s]: about the peak platform speed of the
 #: paper and random references (0.10-0.19 m/s, 0.23-0.46 rad/s), so they are O(1).
@@ -55,9 +57,6 @@ VELOCITY_SCALE = (0.1, 0.1, 0.3)
 #: guarantee (a wrong model can carry them anywhere); beyond this many scale units they are
 #: clipped, and every clip is counted (``FilterObserver.clip_count``, ``info``).
 FEATURE_LIMIT = 100.0
-#: Half-width of the prior velocity box [m/s, m/s, rad/s]: ``MPCPolicy``'s default.
-INITIAL_VELOCITY_BOUND = 1e-3
-
 _STATE = 2 * POSE_DIM
 
 
@@ -283,10 +282,15 @@ class FilterObserver:
         The environment's public nominal model (``env.unwrapped.nominal_model``).
     layout : ObserverLayout
         Scales and bounds (``ObserverLayout.from_env(env)``).
-    filter : ``"set"`` (the paper's filter, eq. 15-17) or ``"sound"`` (``rho`` widened by
-        :func:`controllers.model_error.model_error_bound`, as ``MPCPolicy(filter="sound")``).
+    filter : ``"set"`` (the paper's filter, eq. 15-17), ``"sound"`` (``rho`` widened by
+        :func:`controllers.model_error.model_error_bound`, as ``MPCPolicy(filter="sound")``)
+        or any :class:`~controllers.estimators.Estimator` prototype (one started per row).
+        The box filters' (``compiled_boxes``) run in one compiled call for every row; any
+        other estimator in a loop over rows through the protocol (its box's velocity
+        intervals are not limited to ``FEATURE_LIMIT``, only the features are; the
+        innovation is ``y_t`` less the pose of ``A x + B u`` at its last point).
     initial_velocity_bound : float or (3,), half-width of the prior velocity box [m/s, m/s,
-        rad/s].
+        rad/s] of the named filters (an object has its own).
 
     Calling the observer with raw observations ``(n, obs_dim)`` (or one ``(obs_dim,)``) and
     ``starts`` (n,) booleans — the rows whose episode begins with this observation — returns
@@ -311,21 +315,27 @@ class FilterObserver:
         if layout.source_dim != model.obs_dim:
             raise ValueError(f"layout is for observations of length {layout.source_dim}, the "
                              f"model's are {model.obs_dim}")
-        self.filter = choice(filter, OBSERVER_FILTERS, "filter")
-        bound = finite_array(initial_velocity_bound, "initial_velocity_bound",
-                             non_negative=True)
-        if bound.shape not in ((), (1,), (POSE_DIM,)):
-            raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
-                             f"{bound.shape}")
-        self.velocity_bound = np.broadcast_to(bound, (POSE_DIM,)).astype(np.float64)
+        if isinstance(filter, str):
+            self.filter = choice(filter, OBSERVER_FILTERS, "filter")
+            self.estimator = from_name(filter, model,
+                                       initial_velocity_bound=initial_velocity_bound)
+        else:
+            if initial_velocity_bound is not INITIAL_VELOCITY_BOUND:
+                raise ValueError("initial_velocity_bound builds a named filter; with an "
+                                 "estimator object give it to the object")
+            check_estimator(filter, "filter")
+            self.estimator = filter
+            self.filter = filter.name + getattr(filter, "name_suffix", "")
+        self.velocity_bound = getattr(self.estimator, "velocity_bound", None)
         self.model, self.layout = model, layout
-        rho = np.asarray(model.rho, dtype=np.float64)
-        self._rho_g = rho * (1.0 + ROUNDING_GUARD)
-        self._srho_g = self._rho_g
-        if self.filter == "sound":
-            from controllers.model_error import model_error_bound
-
-            self._srho_g = (rho + model_error_bound(model)) * (1.0 + ROUNDING_GUARD)
+        compiled = getattr(self.estimator, "compiled_boxes", None)
+        boxes = compiled() if callable(compiled) else None
+        #: Whether every row runs in the compiled kernel (else the protocol loop).
+        self.compiled = boxes is not None
+        if self.compiled:
+            self._rho_g = boxes[0]
+            self._sound = boxes[1] is not None
+            self._srho_g = boxes[1] if self._sound else self._rho_g
         self._r = np.asarray(model.r, dtype=np.float64)
         self._consts = np.ascontiguousarray(model.kernel_constants, dtype=np.float64)
         self._clipped = layout.clipped
@@ -342,6 +352,7 @@ class FilterObserver:
         self._B = np.zeros((n, _STATE, N_DRIVES))
         self._events = np.zeros((n, 2), dtype=np.int64)
         self.clip_count = np.zeros(n, dtype=np.int64)
+        self._rows: list = [None] * n  # the protocol loop's started estimators
 
     @property
     def dim(self) -> int:
@@ -364,11 +375,15 @@ class FilterObserver:
     @property
     def lower(self) -> np.ndarray:
         """The box each row's point lies in (the sound box with ``filter="sound"``), (n, 6)."""
-        return (self._slo if self.filter == "sound" else self._lo).copy()
+        if not self.compiled:
+            return np.array([est.lower for est in self._rows]).reshape(self.n, _STATE)
+        return (self._slo if self._sound else self._lo).copy()
 
     @property
     def upper(self) -> np.ndarray:
-        return (self._shi if self.filter == "sound" else self._hi).copy()
+        if not self.compiled:
+            return np.array([est.upper for est in self._rows]).reshape(self.n, _STATE)
+        return (self._shi if self._sound else self._hi).copy()
 
     def __call__(self, observation, starts=None) -> np.ndarray:
         obs = rows(observation, "observation", self.layout.source_dim)
@@ -411,10 +426,16 @@ class FilterObserver:
         clips[starts] = 0
         out = np.empty((batch.shape[0], self.layout.dim))
         lay = self.layout
-        _observe_rows(self._consts, float(self.model.Ts), float(self.model.torque_limit), batch,
-                      starts, *state[:6], self._r, self._rho_g, self._srho_g,
-                      1.0 / self.model.Ts, self.velocity_bound, self.filter == "sound",
-                      lay.error_scale, lay.workspace_box, lay.velocity_scale, out, state[6])
+        if self.compiled:
+            _observe_rows(self._consts, float(self.model.Ts), float(self.model.torque_limit),
+                          batch, starts, *state[:6], self._r, self._rho_g, self._srho_g,
+                          1.0 / self.model.Ts, self.velocity_bound, self._sound,
+                          lay.error_scale, lay.workspace_box, lay.velocity_scale, out, state[6])
+        else:
+            index = np.arange(self.n)[rows_]
+            for k, i in enumerate(index):
+                self._observe_row(i, batch[k], starts[k], state[4][k], state[5][k], out[k],
+                                  state[6][k])
         if not every:
             for target, value in zip(arrays, state, strict=True):
                 target[rows_] = value
@@ -427,6 +448,35 @@ class FilterObserver:
             out[:, self._clipped] = np.clip(unbounded, -FEATURE_LIMIT, FEATURE_LIMIT)
         self.clip_count[rows_] = clips
         return out.astype(np.float32)
+
+
+    def _observe_row(self, i, obs, start, A, B, out, events) -> None:
+        """One row's step through the :class:`~controllers.estimators.Estimator` protocol
+        (the features of :func:`_observe_rows`; ``A``/``B``: the row's last model)."""
+        y = obs[:POSE_DIM].copy()
+        u = obs[self.layout.source_dim - N_DRIVES:] * self.model.torque_limit
+        if start:
+            self._rows[i] = est = self.estimator.start(y)
+            prior = y
+        else:
+            est = self._rows[i]
+            prior = (A @ est.point + B @ u)[:POSE_DIM]
+            est.update(A, B, u, y)
+        events[0] = getattr(est, "inconsistencies", 0)
+        point = np.array(est.point, dtype=np.float64)
+        if _discretize_or_hold(self._consts, point, float(self.model.Ts), A, B) != 0:
+            events[1] += 1
+        lay, e = self.layout, POSE_DIM * self.layout.preview
+        preview = obs[POSE_DIM:POSE_DIM * (1 + lay.preview)].reshape(-1, POSE_DIM)
+        half = 0.5 * (np.asarray(est.upper, dtype=float) - np.asarray(est.lower, dtype=float))
+        out[:e] = ((preview - point[:POSE_DIM]) / lay.error_scale).ravel()
+        out[e:e + 3] = point[:POSE_DIM] / lay.workspace_box
+        out[e + 3:e + 6] = point[POSE_DIM:] / lay.velocity_scale
+        out[e + 6:e + 9] = np.divide(half[:POSE_DIM], self._r, out=np.zeros(POSE_DIM),
+                                     where=self._r > 0)
+        out[e + 9:e + 12] = half[POSE_DIM:] / lay.velocity_scale
+        out[e + 12:e + 15] = (y - prior) / lay.error_scale
+        out[e + 15:] = obs[self.layout.source_dim - N_DRIVES:]
 
 
 def _observer_for(env, estimator: str) -> FilterObserver:

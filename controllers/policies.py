@@ -32,11 +32,17 @@ from controllers.constrained import (
     constrained_plan,
     constrained_plan_reference,
 )
-from controllers.kalman import TUNED_PROCESS_SCALE, KalmanFilter, process_scale_pair
-from controllers.model_error import model_error_bound
+from controllers.estimators import (
+    FILTERS,
+    INITIAL_VELOCITY_BOUND,
+    ZONOTOPE_SELECTIONS,
+    Estimator,
+    check_estimator,
+    check_started,
+    from_name,
+    prior_box,
+)
 from controllers.mpc import MPCStep, MPCWeights, SquareRootMPC, horizon, parse_strategy
-from controllers.set_filter import SoundSetFilter, UniformSetFilter
-from controllers.zonotope import FLOAT32_ROUNDING, ConstrainedZonotopeFilter
 from pkm_env.lsu import OUTPUT_MATRIX, discretize
 from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, PKMRobot, UnassemblableError
@@ -110,6 +116,15 @@ def _kernel_args(mpc: SquareRootMPC, selection: str):
             np.ascontiguousarray(np.diag(q_in), dtype=np.float64), strategies[selection])
 
 
+def _kernel_box(estimator, selection: str):
+    """The estimator's compiled fast path for ``selection`` (``Estimator.kernel_box``), or
+    None if it has none."""
+    kernel_box = getattr(estimator, "kernel_box", None)
+    return None if kernel_box is None else kernel_box(selection)
+
+
+# FILTERS, ZONOTOPE_SELECTIONS and prior_box live in controllers.estimators (kept here for
+# the callers that import them from this module).
 __all__ = ["Policy", "BasePolicy", "MPCPolicy", "MPCDiagnostics", "FILTERS", "INCREMENT_BASES",
            "ZONOTOPE_SELECTIONS", "nominal_model_of", "prior_box", "workspace_state"]
 
@@ -187,32 +202,6 @@ class Policy(Protocol):
 #: What the incremental MPC increments (eq. 39): ``"applied"``, the previous action in the
 #: observation (what the machine received), or ``"planned"``, the policy's own last output.
 INCREMENT_BASES = ("applied", "planned")
-
-#: State estimators of ``MPCPolicy``: the paper's set filter, the set filter with rho widened
-#: by the model-error bound (``controllers.model_error``), the Kalman filter with the textbook
-#: ``Q = diag(rho^2 / 3)`` and with ``Q`` inflated by ``controllers.kalman.TUNED_PROCESS_SCALE``,
-#: and the constrained-zonotope filter with the same widened rho (``controllers.zonotope``).
-FILTERS = ("set", "sound", "kalman", "kalman-tuned", "zonotope")
-#: Selections of the set estimate for ``filter="zonotope"``: points of the set itself (the
-#: hull's vertices, grid or random points need not be).
-ZONOTOPE_SELECTIONS = ("optimal", "center")
-
-
-def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
-    """Prior state box of the filters (eq. 14): pose ``y ± (r + 2^-24 |y|)``, velocity
-    ``± velocity_bound``.
-
-    The first measurement proves the pose lies within ``y ± r`` before PKMTrack rounds it to
-    float32; the pose half-width adds half a float32 ulp (``FLOAT32_ROUNDING |y|``), as the
-    zonotope filter's data update does, so that the box holds the true pose of the observed
-    measurement.  The velocity bound is the policy's assumption about how fast the machine
-    may move when it takes over.
-    """
-    y = np.asarray(y, dtype=float)
-    pose = np.asarray(r, dtype=float) + FLOAT32_ROUNDING * np.abs(y)
-    half = np.concatenate([pose, velocity_bound])
-    center = np.concatenate([y, np.zeros(3)])
-    return center - half, center + half
 
 
 def workspace_state(model: NominalModel, state) -> np.ndarray:
@@ -393,7 +382,16 @@ class MPCPolicy(BasePolicy):
     N : prediction horizon (at most the observation's preview length).
     weights : ``MPCWeights`` (default: the paper's ``Q_yw = I``, ``Q_u = 1e-2 I``,
         ``Q_du = 2.5e-5 I``).
-    filter : one of :data:`FILTERS`: ``"set"`` (the paper's uniform filter, eq. 15–17),
+    estimator : the state estimator, any :class:`controllers.estimators.Estimator` prototype
+        (one ``start``-ed per observation row and episode): the loop is ``start(y)`` at an
+        episode's first observation, then each step ``update(A, B, u, y)`` with the model of
+        the last step, ``point`` (linearisation and prediction), the MPC.  ``estimate="set"``
+        needs one with ``select`` (and a ``selection`` of its ``selections``, the first the
+        default); its ``kernel_box`` lets the compiled step run.  None (default): the one
+        ``filter`` names.
+    filter : the shorthand for ``estimator`` (:func:`controllers.estimators.from_name`, with
+        ``initial_velocity_bound``, ``process_scale``, ``outlier_gate``; refused beside an
+        ``estimator``), one of :data:`FILTERS`: ``"set"`` (the paper's uniform filter, eq. 15–17),
         ``"sound"`` (``SoundSetFilter``: the box of the set filter with ``rho`` widened by
         ``model_error_bound(model)``, so that it holds the true state of the nonlinear
         machine, and the paper filter's centre clipped into it as the point), ``"kalman"``
@@ -404,8 +402,9 @@ class MPCPolicy(BasePolicy):
         intervals shrink; the point is the paper filter's centre clipped into its
         interval hull, and ``estimate="set"`` takes ``selection="optimal"`` (the default
         for it: the cheapest point of the set) or ``"center"``).
-    initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s]; the
-        prior pose box is the first measurement ``± r`` (what that measurement proves).
+    initial_velocity_bound : half-width of the prior velocity box [m/s, m/s, rad/s] (default
+        :data:`controllers.estimators.INITIAL_VELOCITY_BOUND`); the prior pose box is the first
+        measurement ``± r`` (what that measurement proves).
     seed : seed of the generator used by ``random:m`` selection.
     incremental_form : ``"model"`` (default) or ``"printed"``: how the incremental algorithm
         forms its free response (see :class:`controllers.mpc.SquareRootMPC`); ``"printed"``
@@ -445,7 +444,7 @@ class MPCPolicy(BasePolicy):
     (:func:`workspace_state`), counted in ``MPCDiagnostics.projections`` and
     :attr:`projections`.
 
-    ``name`` is ``mpc-<algorithm>-<filter>-<estimate or selection>`` (e.g.
+    ``name`` is ``mpc-<algorithm>-<estimator name>-<estimate or selection>`` (e.g.
     ``mpc-incremental-set-point`` for the defaults), the name of the same configuration in
     :mod:`controllers.registry`.
     """
@@ -459,7 +458,7 @@ class MPCPolicy(BasePolicy):
         N: int = 10,
         weights: MPCWeights | None = None,
         filter: str = "set",  # noqa: A002 - the paper's word; a keyword argument only
-        initial_velocity_bound: float | np.ndarray = 1e-3,
+        initial_velocity_bound: float | np.ndarray = INITIAL_VELOCITY_BOUND,
         seed: int = 0,
         incremental_form: str = "model",
         backend: str = "auto",
@@ -467,52 +466,20 @@ class MPCPolicy(BasePolicy):
         constraints: str | None = None,
         process_scale=None,
         outlier_gate: bool = False,
+        estimator: Estimator | None = None,
     ) -> None:
         _check_arguments(model, algorithm, estimate, selection, N, weights, filter,
                          incremental_form, backend, seed)
         super().__init__(model)
         choice(algorithm, ("positional", "incremental"), "algorithm")
         choice(estimate, ("point", "set"), "estimate")
-        choice(filter, FILTERS, "filter")
         if int(N) != N or not 1 <= N <= model.preview:
             raise ValueError(f"N must be an integer in [1, preview={model.preview}], got {N}")
         if estimate == "point":
             if selection not in (None, "center"):
                 raise ValueError("selection applies to estimate='set' only")
             selection = "center"
-        elif selection is None:
-            selection = "optimal" if filter == "zonotope" else "vertices"
-        if filter == "sound" and estimate == "set":
-            raise ValueError(
-                "filter='sound' takes estimate='point': the sound box's velocity intervals "
-                "carry no information (docs/model.md, section 10), so a point chosen in it by "
-                "cost is a wishful estimate (episodes fail)"
-            )
-        if filter == "zonotope" and selection not in ZONOTOPE_SELECTIONS:
-            raise ValueError(
-                f"filter='zonotope' with estimate='set' takes selection 'optimal' or 'center' "
-                f"(points of the set), got selection={selection!r:.80}"
-            )
-        if filter.startswith("kalman") and estimate == "set":
-            raise ValueError("the Kalman filter gives a point estimate; use estimate='point'")
-        if process_scale is not None:
-            if not filter.startswith("kalman"):
-                raise ValueError(f"process_scale applies to filter='kalman' or 'kalman-tuned' "
-                                 f"only, got filter={filter!r}")
-            process_scale = process_scale_pair(process_scale)
-        elif filter.startswith("kalman"):
-            process_scale = process_scale_pair(
-                TUNED_PROCESS_SCALE if filter == "kalman-tuned" else (1, 1))
-        if not isinstance(outlier_gate, bool | np.bool_):
-            raise ValueError(f"outlier_gate must be a bool, got {outlier_gate!r:.80}")
-        if outlier_gate and filter not in ("set", "sound"):
-            raise ValueError(f"outlier_gate applies to filter='set' or 'sound' only, got "
-                             f"filter={filter!r}")
-        self.outlier_gate = bool(outlier_gate)
-        self.process_scale = process_scale
-        self.algorithm, self.estimate, self.selection, self.filter = (
-            algorithm, estimate, selection, filter
-        )
+        self.algorithm, self.estimate = algorithm, estimate
         self.N = int(N)
         self.weights = MPCWeights.paper() if weights is None else weights
         if (self.weights.ny, self.weights.nu) != (3, N_DRIVES):
@@ -525,42 +492,78 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"constraints must be one of {CONSTRAINTS}, got {constraints!r:.80}")
         self.constraints = constraints
         self.backend = choice(backend, ("auto", "numpy"), "backend")
-        self._kernel_args = _kernel_args(self.mpc, self.selection) if backend == "auto" else None
+        self.estimator = self._estimator(estimator, filter, selection, initial_velocity_bound,
+                                         outlier_gate, process_scale)
+        if estimate == "set":
+            selection = self._set_selection(selection)
+        self.selection = selection
+        self._kernel_args = _kernel_args(self.mpc, selection) if backend == "auto" else None
+        if estimator is None and filter == "set":  # the shorthand: compiled where the step is
+            self.estimator.compiled = self._kernel_args is not None
         self.robot = PKMRobot(model.robot_params)
         # Model update (eq. 3-8): the nominal model's compiled one-state path where it exists
         # (pkm_env.nominal.NominalModel.discretize), else pkm_env.lsu.discretize.
         self._model_discretizes = callable(getattr(model, "discretize", None))
-        bound = real_array(initial_velocity_bound, "initial_velocity_bound")
-        if bound.shape not in ((), (1,), (3,)):
-            raise ValueError(f"initial_velocity_bound must be a scalar or have shape (3,), got "
-                             f"{bound.shape}")
-        self.velocity_bound = np.broadcast_to(bound, (3,)).copy()
-        if not np.all(np.isfinite(self.velocity_bound)) or np.any(self.velocity_bound < 0):
-            raise ValueError("initial_velocity_bound must be finite and non-negative")
-        # Validate the strategy name now rather than at the first step, without drawing from
-        # the generator (a fresh policy and a reset one must act alike).
-        try:
-            parse_strategy(self.selection, 6)
-        except ValueError as exc:
-            raise ValueError(f"selection: {exc}") from None
         self.rng = np.random.default_rng(seed)
         self._seed = seed
 
+    def _estimator(self, estimator, filter, selection, velocity_bound, outlier_gate,  # noqa: A002
+                   process_scale) -> Estimator:
+        """The estimator prototype: ``estimator`` itself (checked), else the one the
+        shorthand ``filter`` names (:func:`controllers.estimators.from_name`)."""
+        if estimator is None:
+            self.filter = choice(filter, FILTERS, "filter")
+            return from_name(filter, self.model, initial_velocity_bound=velocity_bound,
+                             outlier_gate=outlier_gate, process_scale=process_scale)
+        given = {"filter": filter != "set", "outlier_gate": outlier_gate is not False,
+                 "process_scale": process_scale is not None,
+                 "initial_velocity_bound": velocity_bound is not INITIAL_VELOCITY_BOUND}
+        for name, passed in given.items():
+            if passed:
+                raise ValueError(f"{name} builds the estimator from a filter name; with "
+                                 f"estimator= give it to the estimator object")
+        check_estimator(estimator)
+        self.filter = None
+        return estimator
+
+    def _set_selection(self, selection: str | None) -> str:
+        """``selection`` of ``estimate="set"`` (None: the estimator's first, its default),
+        checked against the estimator's ``selections`` and the strategy grammar."""
+        kinds = getattr(self.estimator, "selections", ())
+        if not kinds or not callable(getattr(self.estimator, "select", None)):
+            raise ValueError(f"estimate='set' needs an estimator with a set to select a point "
+                             f"in (selections, select); {self.estimator.name!r} gives a point "
+                             f"estimate only: use estimate='point'")
+        if selection is None:
+            selection = kinds[0]
+        if not isinstance(selection, str) or selection.split(":")[0] not in kinds:
+            raise ValueError(f"selection must be one of the {self.estimator.name!r} "
+                             f"estimator's {', '.join(kinds)}, got {selection!r:.80}")
+        # Validate the strategy's arguments now rather than at the first step, without
+        # drawing from the generator (a fresh policy and a reset one must act alike).
+        try:
+            parse_strategy(selection, 6)
+        except ValueError as exc:
+            raise ValueError(f"selection: {exc}") from None
+        return selection
+
+    @property
+    def velocity_bound(self) -> np.ndarray | None:
+        """The estimator's prior velocity half-width (3,) [m/s, m/s, rad/s], if it has one."""
+        return getattr(self.estimator, "velocity_bound", None)
+
     @property
     def name(self) -> str:
-        """``mpc-<algorithm>-<filter>-<estimate or selection>``, e.g.
-        ``mpc-incremental-set-point`` or ``mpc-positional-set-vertices``."""
+        """``mpc-<algorithm>-<estimator>-<estimate or selection>``, e.g.
+        ``mpc-incremental-set-point`` or ``mpc-positional-set-vertices`` (``<estimator>`` is
+        the estimator's ``name``; its ``name_suffix`` ends the name)."""
         printed = self.algorithm == "incremental" and self.incremental_form == "printed"
         algorithm = self.algorithm + ("-printed" if printed else "")
-        filter = self.filter
-        default = TUNED_PROCESS_SCALE if filter == "kalman-tuned" else (1, 1)
-        if self.process_scale is not None and self.process_scale != process_scale_pair(default):
-            filter += "-q{:g},{:g}".format(*self.process_scale)
         estimate = self.selection if self.estimate == "set" else "point"
         limited = "-constrained" if self.constraints else ""
         smooth = "-smooth" if self.weights.is_preset("smooth") else ""
-        gated = "-gated" if self.outlier_gate else ""
-        return f"mpc-{algorithm}-{filter}-{estimate}{limited}{smooth}{gated}"
+        suffix = getattr(self.estimator, "name_suffix", "")
+        return f"mpc-{algorithm}-{self.estimator.name}-{estimate}{limited}{smooth}{suffix}"
 
     def reset(self) -> None:
         super().reset()
@@ -575,62 +578,38 @@ class MPCPolicy(BasePolicy):
 
     def _new_row(self, obs: np.ndarray) -> _MPCRow:
         y, _, _ = self.model.split(obs)
-        lower, upper = prior_box(y, self.model.r, self.velocity_bound)
-        if self.filter == "set":
-            estimator = UniformSetFilter(
-                self.model.rho, self.model.r, lower, upper,
-                velocity_recovery=1.0 / self.model.Ts, outlier_gate=self.outlier_gate,
-            )
-        elif self.filter == "sound":
-            estimator = SoundSetFilter(
-                self.model.rho, self.model.r, lower, upper, model_error_bound(self.model),
-                velocity_recovery=1.0 / self.model.Ts, outlier_gate=self.outlier_gate,
-            )
-        elif self.filter == "zonotope":
-            estimator = ConstrainedZonotopeFilter(
-                self.model.rho, self.model.r, lower, upper, model_error_bound(self.model),
-                velocity_recovery=1.0 / self.model.Ts,
-            )
-        else:
-            estimator = KalmanFilter.from_box(
-                self.model.rho, self.model.r, lower, upper, process_scale=self.process_scale,
-            )
-        return _MPCRow(estimator=estimator, x_prev=0.5 * (lower + upper))
+        estimator = self.estimator.start(y)
+        if self.filter is None:  # a given object: check what its start returned, once a row
+            check_started(estimator)
+        return _MPCRow(estimator=estimator, x_prev=np.array(estimator.point, dtype=float))
 
     def _act(self, row: _MPCRow, obs: np.ndarray) -> np.ndarray:
         start = time.perf_counter()
         y, preview, prev_action = self.model.split(obs)
         limit = self.model.torque_limit
-        u_prev = prev_action * limit  # what the machine received: the filter's input
+        u_prev = prev_action * limit  # what the machine received: the estimator's input
         # The incremental MPC's u_{t-1} (eq. 39): the applied torque, or its own last output
         # (a correction added after it is then not integrated away as a disturbance).
         u_base = u_prev if self.increment_from == "applied" or row.first \
             else row.own_action * limit
         est = row.estimator
-        zonotope = isinstance(est, ConstrainedZonotopeFilter)
-        compiled = self._kernel_args is not None and (
-            zonotope or isinstance(est, UniformSetFilter) and est.uses_closed_form)
         if not row.first:
-            if compiled or zonotope:  # one compiled call (the same updates in sequence)
-                est.update(row.model[0], row.model[1], u_prev, y)
-            else:
-                est.time_update(row.model[0], row.model[1], u_prev)
-                est.data_update(y)
-        center = est.center
+            est.update(row.model[0], row.model[1], u_prev, y)
+        center = est.point
         A, B = self._discretize(center)
         projected = A is None  # e.g. the box of a measurement far outside the bound
         if projected:
             A, B = self._discretize(workspace_state(self.model, center))
         try:
             step, point, cost, torque, active = self._solve(row, A, B, preview, y, u_base,
-                                                            center, compiled)
+                                                            center)
         except ValueError:  # the model at an absurd velocity: rank deficient or overflowed
             if projected:
                 raise
             projected = True
             A, B = self._discretize(workspace_state(self.model, center))
             step, point, cost, torque, active = self._solve(row, A, B, preview, y, u_base,
-                                                            center, compiled)
+                                                            center)
         if projected:
             row.projections += 1
             self.projections += 1
@@ -645,25 +624,23 @@ class MPCPolicy(BasePolicy):
         row._diagnostics = None
         return action
 
-    def _solve(self, row, A, B, preview, y, u_base, center, compiled):
+    def _solve(self, row, A, B, preview, y, u_base, center):
         """``(step, point, cost, torque, constraint active)`` of the MPC at the model
-        ``(A, B)``: the compiled step where it covers the configuration, else numpy's."""
+        ``(A, B)``: the compiled step where the policy's kernel and the estimator's
+        ``kernel_box`` cover the configuration, else numpy's."""
         est = row.estimator
-        zonotope = isinstance(est, ConstrainedZonotopeFilter)
         solved = None
-        if compiled:
-            solved = self._compiled_step(A, B, preview, y, row.x_prev, u_base, est)
+        fast = None if self._kernel_args is None else _kernel_box(est, self.selection)
+        if fast is not None:
+            solved = self._compiled_step(A, B, preview, y, row.x_prev, u_base, est, fast)
         if solved is None:
             step = self.mpc.setup(
                 A, B, OUTPUT_MATRIX, preview[: self.N], y=y, x_prev=row.x_prev, u_prev=u_base
             )
-            if self.estimate == "point" or self.selection == "center" and zonotope:
+            if self.estimate == "point":
                 point, cost = center, float(step.cost(center))
-            elif zonotope:
-                point = est.optimal_point(step.Z, step.z0)
-                cost = float(step.cost(point))
             else:
-                point, cost = step.select(est.lower, est.upper, self.selection, self.rng)
+                point, cost = est.select(step, self.selection, self.rng)
             torque = step.control(point)
             plan = step.sequence(point) if self.constraints else None
         else:
@@ -709,14 +686,11 @@ class MPCPolicy(BasePolicy):
             return torque, False
         return plan[0].copy(), True
 
-    def _compiled_step(self, A, B, preview, y, x_prev, u_prev, est):
-        """MPC and selection in one compiled call; None if the numpy path must take over."""
-        mode, qy, lam, strategy = self._kernel_args
-        lo, hi = est.lower, est.upper
-        zonotope = isinstance(est, ConstrainedZonotopeFilter)
-        if zonotope:  # its point estimate (the centre of a one-point box) here; the optimal
-            strategy = _kernels.CENTER  # point of the set below
-            lo = hi = est.center
+    def _compiled_step(self, A, B, preview, y, x_prev, u_prev, est, fast):
+        """MPC and selection in one compiled call on the estimator's ``kernel_box``
+        ``fast = (lower, upper, strategy, refine)``; None if the numpy path must take over."""
+        mode, qy, lam, _ = self._kernel_args
+        lo, hi, strategy, refine = fast
         f64 = np.float64
         out = _kernels.MPCStepResult._make(_kernels.mpc_step(
             np.ascontiguousarray(A, dtype=f64), np.ascontiguousarray(B, dtype=f64), _C,
@@ -731,16 +705,13 @@ class MPCPolicy(BasePolicy):
         step = functools.partial(_compiled_problem, self.mpc.algorithm, self.N, out.z0, out.Z,
                                  out.KT, out.beta, out.top, lam, u_prev if incremental else None)
         point, cost, torque, plan = out.point, out.cost, out.torque, out.plan
-        if zonotope and self.selection == "optimal":
+        if refine or out.status == _kernels.STATUS_BVLS_FALLBACK:
             step = step()
-            point = est.optimal_point(out.Z, out.z0)
-            cost = step.cost(point)
-            torque = step.control(point)
-            plan = step.sequence(point)
-        elif out.status == _kernels.STATUS_BVLS_FALLBACK:  # the minimum-norm BVLS decides
-            step = step()
-            point = _bvls(out.Z, out.z0, lo, hi)
-            cost = step.cost(point)
+            if refine:  # the estimator's own point of its set (e.g. the zonotope's optimum)
+                point, cost = est.select(step, self.selection, self.rng)
+            else:  # the minimum-norm BVLS decides
+                point = _bvls(out.Z, out.z0, lo, hi)
+                cost = step.cost(point)
             torque = step.control(point)
             plan = step.sequence(point)
         return step, point, float(cost), torque, plan
