@@ -437,3 +437,14 @@ def test_the_committed_board_checks_or_says_it_is_of_an_older_schema():
         assert diffs[0].startswith("schema: the committed board has")
         assert not any("committed episodes" in d or "recomputed [" in d for d in diffs)
         assert all(len(d) < 400 for d in diffs)  # no section dumped whole
+
+
+def test_a_model_card_does_not_change_the_digest_of_a_run(tmp_path):
+    """``experiments.zoo cards`` writes README.md into run folders: the records stay valid;
+    any other file's change makes them stale."""
+    run = write_run(tmp_path / "agents" / "ppo", algo="ppo")
+    before = leaderboard.agent_digest(run)
+    (run / "README.md").write_text("# model card")
+    assert leaderboard.agent_digest(run) == before
+    (run / "model.zip").write_bytes(b"weights")
+    assert leaderboard.agent_digest(run) != before

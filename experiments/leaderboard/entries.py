@@ -248,11 +248,18 @@ def family_of(entry: str, agents: dict[str, list[Path]] | None = None) -> str:
     return agent_family({"algo": entry if entry in AGENT_NAMES else None})
 
 
+#: The files of a run folder that are about the run, not part of it (its model card,
+#: ``python -m experiments.zoo cards``): writing one never makes the board re-run the agent.
+RUN_DOCUMENTS = ("README.md",)
+
+
 def agent_digest(run_dir: Path) -> str:
-    """12 hex digits of SHA-256 over every file of an agent's run directory (names and bytes):
-    what its cached records were computed from."""
+    """12 hex digits of SHA-256 over every file of an agent's run directory (names and bytes)
+    but its :data:`RUN_DOCUMENTS`: what its cached records were computed from."""
     h = hashlib.sha256()
-    for path in sorted(p for p in Path(run_dir).rglob("*") if p.is_file()):
+    files = (p for p in Path(run_dir).rglob("*")
+             if p.is_file() and p.relative_to(run_dir).as_posix() not in RUN_DOCUMENTS)
+    for path in sorted(files):
         h.update(path.relative_to(run_dir).as_posix().encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:12]
 
