@@ -11,7 +11,9 @@ tight loop, so "rest" = step - model update is an upper estimate of the controll
 and, on the same problems, the exact box selection by ``controllers.mpc.bvls`` beside
 ``scipy.optimize.lsq_linear(method="bvls")``.
 Targets: full step at most 100 µs, goal 50 µs; the torque-constrained step at most 2x the
-unconstrained one; the constrained-zonotope filter update at most 100 µs (last tables).
+unconstrained one; the constrained-zonotope filter update at most 100 µs; the moving-horizon
+estimator's step (``controllers.mhe``, one LP per step) at most 5 ms, beside the set
+filter's in the same run (last tables).
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ def main(argv=None) -> int:
             print(line, flush=True)
     constrained_section(args.steps)
     zonotope_section(args.steps)
+    mhe_section(args.steps)
     return 0
 
 
@@ -164,6 +167,35 @@ def zonotope_section(steps: int) -> None:
         t = 1e6 * np.array(times)
         print(f"{label:<22}{np.median(t):>10.1f}{t.mean():>9.1f}{np.percentile(t, 90):>7.0f}"
               f"{np.mean(sizes):>12.1f}", flush=True)
+
+
+def mhe_section(steps: int, windows=(100, 200, 300, 450)) -> None:
+    """The whole control step (``predict``) of the incremental MPC fed the set filter and
+    fed the moving-horizon estimator (:mod:`controllers.mhe`) of each window length, on one
+    ``paper`` episode."""
+    from controllers.mhe import DEFAULT_WINDOW, MovingHorizonEstimator
+
+    env = gym.make("PKMTrack-v0")
+    model = env.unwrapped.nominal_model
+    print(f"\n{'estimator':<22}{'median µs':>10}{'mean µs':>9}{'p90':>7}"
+          f"   (incremental MPC, paper, seed 0)")
+    for window in (None, *windows):
+        estimator = None if window is None else MovingHorizonEstimator(model, window)
+        policy = MPCPolicy.from_env(env, estimator=estimator)
+        obs, _ = env.reset(seed=0)
+        times = []
+        for k in range(steps):
+            tic = time.perf_counter()
+            action, _ = policy.predict(obs, episode_start=np.array([k == 0]))
+            times.append(time.perf_counter() - tic)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        t = 1e6 * np.array(times)
+        label = "set" if window is None else f"mhe W={window}" + (
+            " (default)" if window == DEFAULT_WINDOW else "")
+        print(f"{label:<22}{np.median(t):>10.0f}{t.mean():>9.0f}{np.percentile(t, 90):>7.0f}",
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -190,6 +190,19 @@ def _oracle(true_model: bool) -> Callable:
     return factory
 
 
+def _mhe(constraints: str | None) -> Callable:
+    """The incremental MPC fed :class:`controllers.mhe.MovingHorizonEstimator`'s point."""
+    def factory(env, seed, **kwargs):
+        from controllers.mhe import MovingHorizonEstimator
+        from controllers.policies import MPCPolicy, nominal_model_of
+
+        estimator = MovingHorizonEstimator(nominal_model_of(env))
+        return MPCPolicy.from_env(env, seed=seed, estimator=estimator, constraints=constraints,
+                                  **kwargs)
+
+    return factory
+
+
 def _register_mpc(algorithm: str, estimator: str, estimate: str, description: str,
                   old: str | None, incremental_form: str = "model",
                   constraints: str | None = None, outlier_gate: bool = False,
@@ -282,6 +295,11 @@ def _register_builtins() -> None:
              description="zero torque (floor)")
     register("random", _baseline("RandomPolicy"), family="floor",
              description="uniform random actions (floor)")
+    for constraints, limited in ((None, ""), ("torque", "-constrained")):
+        register(f"mpc-incremental-mhe-point{limited}", _mhe(constraints), family="mpc",
+                 description=("the " + ("constrained " if constraints else "") + "reference "
+                              "fed a minimax moving-horizon estimate (300 measurements, one LP"
+                              " per step, controllers.mhe)"))
 
 
 _register_builtins()
