@@ -9,4 +9,4 @@ from pkm_env import __version__ as __version__  # the one version source
 COMPILED_MODULES = _ENV_COMPILED + (
     "controllers.kernels", "controllers.kernels_bvls", "controllers.constrained",
     "controllers.zonotope", "controllers.zonotope_reduction", "controllers.zonotope_hull",
-    "controllers.observer")
+    "controllers.observer", "controllers.mhe")

@@ -1,6 +1,7 @@
 """JIT hygiene: compile (or load from numba's on-disk cache) every kernel of
 :data:`controllers.COMPILED_MODULES` — the environment's, the control step's, the constrained
-QP's, the constrained zonotope's and the observer's — before forking workers.
+QP's, the constrained zonotope's, the moving-horizon estimator's and the observer's — before
+forking workers.
 
 A module of its own because it drives the policies and the observer, which import the
 kernels: kept beside them, it would close an import cycle.
@@ -12,6 +13,7 @@ import numpy as np
 
 from controllers import kernels
 from controllers.constrained import constrained_plan
+from controllers.mhe import MovingHorizonEstimator
 from controllers.observer import OBSERVER_FILTERS, FilterObserver, ObserverLayout
 from controllers.policies import MPCPolicy
 from pkm_env.env import PKMTrackEnv
@@ -38,7 +40,8 @@ def warmup(with_vector: bool = True) -> None:
     obs, _ = env.reset(seed=0)
     model = env.nominal_model
     policies = [MPCPolicy(model, filter="zonotope", estimate="set"),
-                MPCPolicy(model, filter="zonotope")]
+                MPCPolicy(model, filter="zonotope"),
+                MPCPolicy(model, estimator=MovingHorizonEstimator(model))]
     observers = [FilterObserver(model, ObserverLayout.from_env(env), name)
                  for name in OBSERVER_FILTERS]
     for step in range(_STEPS):
