@@ -48,13 +48,16 @@ _NAME = re.compile(r"[a-z0-9][a-z0-9.]*(-[a-z0-9.]+)*")
 @dataclass(frozen=True)
 class PolicySpec:
     """A registered policy: its canonical ``name``, ``factory(env, seed, **kwargs)``, one of
-    :data:`FAMILIES`, a one-line ``description`` and the older names it answers to."""
+    :data:`FAMILIES`, a one-line ``description``, the older names it answers to, and whether
+    the default leaderboard runs it (``board``; False: a research entry, run when named with
+    ``--entries``)."""
 
     name: str
     factory: Callable
     family: str
     description: str
     aliases: tuple[str, ...] = ()
+    board: bool = True
 
     def make(self, env, seed: int = 0, **kwargs):
         """The policy for ``env`` (a ``PKMTrack`` environment, possibly wrapped): see
@@ -67,8 +70,9 @@ _NAMES: dict[str, str] = {}  # every name and alias -> canonical name
 
 
 def register(name: str, factory: Callable, *, family: str, description: str,
-             aliases=()) -> PolicySpec:
-    """Register ``factory(env, seed, **kwargs)`` under ``name`` (and ``aliases``).
+             aliases=(), board: bool = True) -> PolicySpec:
+    """Register ``factory(env, seed, **kwargs)`` under ``name`` (and ``aliases``);
+    ``board=False`` keeps it off the default leaderboard (a research entry).
 
     Raises ``ValueError`` if a name is malformed or already taken (as a name or an alias), if
     ``family`` is not one of :data:`FAMILIES`, or if ``factory`` is not callable.
@@ -90,7 +94,9 @@ def register(name: str, factory: Callable, *, family: str, description: str,
         raise ValueError(f"factory must be callable, got {type(factory).__name__}")
     if not isinstance(description, str) or not description:
         raise ValueError(f"description must be a non-empty string, got {description!r}")
-    entry = PolicySpec(name, factory, family, description, aliases)
+    if not isinstance(board, bool):
+        raise ValueError(f"board must be True or False, got {board!r}")
+    entry = PolicySpec(name, factory, family, description, aliases, board)
     _SPECS[name] = entry
     _NAMES.update({value: name for value in (name, *aliases)})
     return entry
@@ -206,7 +212,7 @@ def _mhe(constraints: str | None) -> Callable:
 def _register_mpc(algorithm: str, estimator: str, estimate: str, description: str,
                   old: str | None, incremental_form: str = "model",
                   constraints: str | None = None, outlier_gate: bool = False,
-                  smooth: bool = False) -> None:
+                  smooth: bool = False, board: bool = True) -> None:
     """One MPC entry: ``estimate`` is ``"point"`` or a selection of the set estimate;
     ``constraints="torque"`` adds the suffix ``-constrained``, ``smooth`` (the weights of
     ``MPCWeights.smooth()``) ``-smooth``, ``outlier_gate`` ``-gated``."""
@@ -225,7 +231,8 @@ def _register_mpc(algorithm: str, estimator: str, estimate: str, description: st
     limited = ("-constrained" if constraints else "") + ("-smooth" if smooth else "") + (
         "-gated" if outlier_gate else "")
     register(f"mpc-{algorithm}{form}-{estimator}-{estimate}{limited}", _mpc(**settings),
-             family="mpc", description=description, aliases=() if old is None else (old,))
+             family="mpc", description=description, aliases=() if old is None else (old,),
+             board=board)
 
 
 def _register_builtins() -> None:
@@ -264,11 +271,18 @@ def _register_builtins() -> None:
     ]
     for algorithm, filter, description, old in filters:
         _register_mpc(algorithm, filter, "point", description, old)
+    # Research entries (off the default board): the constrained zonotope is sound and far
+    # tighter in velocity than the sound box, but its point is the paper filter's centre
+    # clipped into its hull, which gave the sound box's scores to four digits on every track
+    # of the 0.3 board (per episode within 0.6 %) at ~20x its time per episode, and the
+    # cheapest point of the set scores 0.51 (docs/model.md, section 12).
     _register_mpc("incremental", "zonotope", "point", "incremental MPC, sound constrained-"
                   "zonotope filter (rho + model-error bound), the paper filter's centre "
-                  "clipped into its hull", None)
+                  "clipped into its hull (research: off the default board)", None,
+                  board=False)
     _register_mpc("incremental", "zonotope", "optimal", "incremental MPC, sound constrained-"
-                  "zonotope filter, the cheapest point of the set (BVLS)", None)
+                  "zonotope filter, the cheapest point of the set (BVLS; research: off the "
+                  "default board)", None, board=False)
     for algorithm, what in (("incremental", "the reference"), ("positional", "Exp. 1")):
         _register_mpc(algorithm, "set", "point", f"{what} with every planned torque of the "
                       "horizon within the torque limit (exact box QP, no clip)", None,

@@ -178,3 +178,20 @@ def test_the_registry_imports_nothing_from_experiments():
             "env = gym.make('PKMTrack-v0'); [registry.make(n, env) for n in registry.names()]; "
             "assert not [m for m in sys.modules if m.split('.')[0] == 'experiments'], 'imported'")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
+
+
+def test_research_entries_are_off_the_default_board_but_can_be_named():
+    """The constrained-zonotope entries are research entries (issue 27: their point gave the
+    sound box's scores): registered and runnable, not on the default board."""
+    from experiments import leaderboard
+
+    research = [s.name for s in registry.entries() if not s.board]
+    assert research == ["mpc-incremental-zonotope-point", "mpc-incremental-zonotope-optimal"]
+    settings = leaderboard.parse(["--tracks", "paper", "--agents", "/nonexistent-agents"])
+    assert not set(research) & set(settings.entries)
+    assert set(settings.entries) == set(leaderboard.DEFAULT_BUILTIN)
+    named = leaderboard.parse(["--entries", research[0], "--agents", "/nonexistent-agents"])
+    assert named.entries == [research[0]]
+    with pytest.raises(ValueError, match="board must be"):
+        registry.register("x-test", lambda env, seed: None, family="mpc", description="x",
+                          board="no")

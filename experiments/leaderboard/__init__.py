@@ -39,6 +39,7 @@ from experiments.leaderboard.cli import main, parse
 from experiments.leaderboard.entries import (
     AGENT_NAMES,
     BUILTIN,
+    DEFAULT_BUILTIN,
     EPISODES,
     FAMILY_LABELS,
     FAMILY_ORDER,
@@ -106,7 +107,7 @@ Job = EpisodeJob
 _load_user_policy = load_user_policy
 
 __all__ = [
-    "AGENT_NAMES", "BUILTIN", "COMMITTED", "CONTAINMENT_LENGTH", "DETERMINISTIC",
+    "AGENT_NAMES", "BUILTIN", "COMMITTED", "DEFAULT_BUILTIN", "CONTAINMENT_LENGTH", "DETERMINISTIC",
     "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE", "FAMILIES", "FAMILY_LABELS", "FAMILY_ORDER",
     "MAX_DIFFS", "RECORD_FIELDS", "REFERENCE", "SCHEMA", "TRACKS", "EpisodeJob", "Evaluation",
     "Job", "add_scores", "agent_digest", "agent_family", "agent_summary", "assemble",

@@ -18,6 +18,7 @@ from experiments.leaderboard import user_board
 from experiments.leaderboard.check import run_check
 from experiments.leaderboard.entries import (
     BUILTIN,
+    DEFAULT_BUILTIN,
     EPISODES,
     REFERENCE,
     TRACKS,
@@ -217,7 +218,7 @@ def _report_tampering(settings: Settings) -> bool:
 def _entries(parser, args, agents: dict) -> list[str]:
     """``--entries`` as canonical names (an old name of a built-in entry is its alias)."""
     if args.entries is None:
-        return [] if args.policy else list(BUILTIN) + list(agents)
+        return [] if args.policy else list(DEFAULT_BUILTIN) + list(agents)
     entries = list(args.entries)
     for e in entries:
         if not is_builtin(e) and e not in agents:

@@ -42,6 +42,8 @@ USER_FAMILY = "user"
 #: Every family a board can show, in the legend's order.
 FAMILY_ORDER = (ORACLE_FAMILY, "MPC", "classical", "floor", "model-free RL", "RL with memory",
                 "RL with estimator", "residual RL", USER_FAMILY)
+#: The families of learned agents (an agent's family comes from its runs' metadata).
+LEARNED_FAMILIES = ("model-free RL", "RL with memory", "RL with estimator", "residual RL")
 #: ``algo`` of the agents that learn a correction of an MPC (``experiments.train``).
 RESIDUAL_ALGOS = ("residual", "residual_ref")
 #: ``algo`` of the agents with a recurrent policy.
@@ -50,6 +52,9 @@ MEMORY_ALGOS = ("ppo_lstm",)
 #: Built-in entries, the registry's: canonical name -> (description, factory(env, seed)).
 #: Old names are aliases (:func:`canonical`); this view holds the canonical names only.
 BUILTIN = {s.name: (s.description, s.factory) for s in registry.entries()}
+#: The built-in entries of the default board: the registry's but its research entries
+#: (``PolicySpec.board``), which run when ``--entries`` names them.
+DEFAULT_BUILTIN = tuple(s.name for s in registry.entries() if s.board)
 
 #: The prefix of a user's ``--policy`` entry (``user:<spec>``).
 USER = "user:"

@@ -14,6 +14,7 @@ from experiments.evaluation import SETTLING_BAND, SETTLING_STEPS
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.entries import (
     FAMILY_ORDER,
+    LEARNED_FAMILIES,
     REFERENCE,
     TRACKS,
     family_of,
@@ -206,6 +207,38 @@ def format_markdown(board: dict) -> str:
     for track in tracks_of(board):
         lines += _track_table(board, track)
     lines += _entries_table(board)
+    return "\n".join(lines)
+
+
+#: Entries the headline table always shows (when on the board) beside the top of the rank.
+HEADLINE_ALWAYS = (REFERENCE, "mpc-positional-set-point")
+
+
+def headline_table(board: dict, top: int = 8) -> str:
+    """The README's headline: per track the scaled tracking-phase RMSE of the floor (the
+    oracle), of the ``top`` entries of the overall rank, of the reference and Exp. 1 and of
+    the best learned entry (each ``value (#rank)``), and their overall IQM; Markdown."""
+    tracks = tracks_of(board)
+    overall = board.get("overall") or {}
+    order = sorted(overall, key=lambda e: (-overall[e]["iqm"], e))
+    learned = [e for e in order if overall[e]["family"] in LEARNED_FAMILIES]
+    shown = list(dict.fromkeys([*order[:top], *[e for e in HEADLINE_ALWAYS if e in overall],
+                                *learned[:1]]))
+    ranks = {t: {e: k for k, e in enumerate(rank_order(rows_of(board, t)), 1)} for t in tracks}
+    lines = ["| entry | family | " + " | ".join(f"`{t}`" for t in tracks) + " | overall IQM |",
+             "|---|---|" + "---|" * len(tracks) + "---|"]
+    floors = [floor_order(rows_of(board, t)) for t in tracks]
+    if all(floors):
+        name = floors[0][0]
+        cells = [f"{rows_of(board, t)[name][HEADLINE]:.2g}" for t in tracks]
+        lines.append(f"| *floor: {name}* | oracle | " + " | ".join(cells) + " | – |")
+    for name in shown:
+        cells = []
+        for t in tracks:
+            row = rows_of(board, t).get(name)
+            cells.append("–" if row is None else f"{row[HEADLINE]:.4f} (#{ranks[t][name]})")
+        lines.append(f"| {name} | {overall[name]['family']} | " + " | ".join(cells)
+                     + f" | {overall[name]['iqm']:.1f} |")
     return "\n".join(lines)
 
 

@@ -83,7 +83,6 @@ CONTROLLERS = (
     "mpc-incremental-set-point-gated",
     "mpc-positional-set-point",
     "mpc-incremental-sound-point",
-    "mpc-incremental-zonotope-point",
     "mpc-incremental-kalman-tuned-point",
     "computed-torque-tuned",
     "task-space-pd",
