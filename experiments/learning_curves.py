@@ -7,10 +7,13 @@ Every run directory under ``--agents`` — the folders the leaderboard ranks, wh
 names (:func:`experiments.leaderboard.discover_agents`) — holds ``learning_curve.csv``: the
 periodic deterministic evaluation :mod:`experiments.train` makes on the paper reference
 (``PKMTrack-v0``, evaluation seeds 900 000+).  Per folder, this plots the **mean over
-training seeds** of the board's headline metric, the scaled true RMSE (the mean over the axes
-of RMSE / error_scale, column ``rmse_true_scaled``), against environment steps, with a 95 %
+training seeds** of the scaled true RMSE over the whole episode (the mean over the axes of
+RMSE / error_scale, column ``rmse_true_scaled``: what the runs logged while they trained;
+the board's headline since 0.3, the tracking phase, would need the runs' checkpoints, which
+are not kept), against environment steps, with a 95 %
 bootstrap interval over the seeds (the runs are the resampling unit, as on the board).
-Horizontal lines give the same metric on the leaderboard's ``paper`` track (``--board``):
+Horizontal lines give the same whole-episode metric on the leaderboard's ``paper`` track
+(``--board``):
 the reference MPC, the paper's Exp. 1 MPC (positional, point estimate) with 1.5× of it (the
 target for pure learners) and the best classical controller.
 
@@ -54,8 +57,9 @@ STEPS, RMSE = "timesteps", "rmse_true_scaled"
 LEGACY_RMSE = "mean_rmse_true_mm"
 #: The combined figure and the JSON (an agent folder may not take these names).
 COMBINED = "learning_curves"
-#: The y axis of every figure.
-Y_LABEL = "scaled true RMSE: mean over x, y, φ of RMSE / error_scale"
+#: The y axis of every figure (the training evaluations log the whole-episode RMSE: the
+#: board's tracking-phase headline is not in the runs' logs).
+Y_LABEL = "scaled true RMSE (whole episode): mean over x, y, φ of RMSE / error_scale"
 
 
 class LegacyCurve(ValueError):
@@ -153,7 +157,7 @@ def _figure(curves: dict[str, dict], lines: dict[str, float], title: str):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = plt.subplots(figsize=(7, 4.2 + 0.16 * (len(curves) + len(lines))))
     for k, (name, c) in enumerate(curves.items()):
         n = len(c["per_run"])
         ax.plot(c["timesteps"], c["mean"], color=f"C{k}", lw=1.6,
@@ -167,7 +171,9 @@ def _figure(curves: dict[str, dict], lines: dict[str, float], title: str):
     ax.set_ylabel(Y_LABEL, fontsize=8)
     ax.set_title(title)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7, loc="upper right")
+    # Below the axes, never over a curve (the curves span the whole plot).
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2,
+              frameon=False)
     fig.tight_layout()
     return fig
 

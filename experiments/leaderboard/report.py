@@ -217,7 +217,8 @@ HEADLINE_ALWAYS = (REFERENCE, "mpc-positional-set-point")
 def headline_table(board: dict, top: int = 8) -> str:
     """The README's headline: per track the scaled tracking-phase RMSE of the floor (the
     oracle), of the ``top`` entries of the overall rank, of the reference and Exp. 1 and of
-    the best learned entry (each ``value (#rank)``), and their overall IQM; Markdown."""
+    the best learned entry (each ``value (#rank, gap closed)``), and their overall IQM;
+    Markdown."""
     tracks = tracks_of(board)
     overall = board.get("overall") or {}
     order = sorted(overall, key=lambda e: (-overall[e]["iqm"], e))
@@ -236,7 +237,10 @@ def headline_table(board: dict, top: int = 8) -> str:
         cells = []
         for t in tracks:
             row = rows_of(board, t).get(name)
-            cells.append("–" if row is None else f"{row[HEADLINE]:.4f} (#{ranks[t][name]})")
+            gap = None if row is None else row.get("gap_closed")
+            closed = "" if gap is None else f", {100 * gap:+.0f} %"
+            cells.append("–" if row is None else
+                         f"{row[HEADLINE]:.4f} (#{ranks[t][name]}{closed})")
         lines.append(f"| {name} | {overall[name]['family']} | " + " | ".join(cells)
                      + f" | {overall[name]['iqm']:.1f} |")
     return "\n".join(lines)

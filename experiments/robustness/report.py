@@ -7,6 +7,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.report import FAMILIES
 from experiments.robustness.study import METRIC, curve, level_text
@@ -120,6 +122,17 @@ def format_markdown(study: dict) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+def shade(colour, k: int, n: int) -> tuple[float, float, float]:
+    """The ``k``-th of ``n`` shades of a family's ``colour``, from darker to lighter (one
+    colour per entry, the family still readable)."""
+    from matplotlib.colors import to_rgb
+
+    rgb = np.asarray(to_rgb(colour))
+    t = 0.0 if n < 2 else -0.5 + k / (n - 1)  # -0.5 (dark) ... 0.5 (light)
+    mixed = rgb * (1 + t) if t < 0 else rgb + (1 - rgb) * t
+    return tuple(float(c) for c in np.clip(mixed, 0, 1))
+
+
 def plot_knob(study: dict, name: str):
     """One knob: the scaled tracking-phase true RMSE against the level (log axis), one line
     per entry in its family's colour with its 95 % interval, failed levels marked ``x``; the
@@ -135,13 +148,15 @@ def plot_knob(study: dict, name: str):
     styles = ("-", "--", ":", "-.")
     markers = ("o", "s", "^", "D", "v", "P", "*")
     seen: dict[str, int] = {}
+    members = {fam: sum(f == fam for f in study["families"].values())
+               for fam in study["families"].values()}
     for entry, fam in study["families"].items():
         levels, mean, ci, failures = curve(study, name, entry)
         if not len(levels):
             continue
-        colour = FAMILIES.get(fam, "grey")
         k = seen.get(fam, 0)
         seen[fam] = k + 1
+        colour = shade(FAMILIES.get(fam, "grey"), k, members[fam])
         ax.plot(levels, mean, styles[k % len(styles)], marker=markers[k % len(markers)], ms=4,
                 color=colour, label=f"{entry} ({fam})")
         ax.fill_between(levels, ci[:, 0], ci[:, 1], color=colour, alpha=0.12, lw=0)
