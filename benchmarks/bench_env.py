@@ -9,7 +9,7 @@ prints each as a ratio to ``Pendulum-v1`` (the best of the repeats, and their sp
     python benchmarks/bench_env.py --sizes 256,1024 --threads 1,2   # also num_threads=2
 
 Targets: single >= 0.3x Pendulum (aim 0.6x); vector at 256 copies >= 4x (aim 10x).
-The compiled kernels are loaded (``pkm_env.kernels.warmup()``) before any timing.
+The compiled kernels are loaded (``pkm_env.kernels_warmup.warmup()``) before any timing.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import numpy as np
 
 import pkm_env  # registers the environments
 from experiments import cli
-from pkm_env import kernels
+from pkm_env.kernels_machine import LANES
+from pkm_env.kernels_warmup import warmup
 
 TARGETS = {"single": (0.3, 0.6), "vector-256": (4.0, 10.0)}
 
@@ -99,7 +100,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     sizes, thread_counts = [int(n) for n in args.sizes], [int(n) for n in args.threads]
 
-    kernels.warmup()
+    warmup()
 
     def best(fn, *a) -> tuple[float, float, float]:
         """Best wall and CPU rates of the repeats, and the spread of the wall rates."""
@@ -113,7 +114,7 @@ def main(argv=None) -> None:
     rows.append((f"{args.env_id} (make)", single, TARGETS["single"]))
     for n in sizes:
         for threads in thread_counts:
-            if threads > 1 and n <= kernels.LANES:
+            if threads > 1 and n <= LANES:
                 continue
             rate = best(vector_rate, args.env_id, n, args.steps, 0, threads)
             name = f"{args.env_id} (make_vec, {n}" + (f", {threads} thr.)" if threads > 1 else ")")

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import gymnasium as gym
 
 import pkm_env  # noqa: F401  (registers the environments)
-from pkm_env import kernels
+from pkm_env.kernels_warmup import warmup
 
 TARGET_US = 15.0
 #: (label, env id, keyword arguments)
@@ -74,7 +74,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     if args.steps < 100 or args.repeats < 1 or args.num_envs < 1:
         parser.error("--steps >= 100, --repeats >= 1 and --num-envs >= 1")
-    kernels.warmup()
+    warmup()
     for _, env_id, kwargs in CASES:  # compile and load everything once, untimed
         single_us(env_id, kwargs, 200)
         vector_us(env_id, kwargs, args.num_envs, 200)

@@ -3,10 +3,10 @@
 Prints microseconds per RK4 control period (``PKMRobot.step`` at the default substeps) and per
 ``discretize`` call (``A_t, B_t`` at one state), for one state and per state of a batch, through
 the validated Python wrappers and as direct calls of the compiled kernels
-(``pkm_env.kernels.rk4_into``, ``discretize_one``: what compiled callers pay); then the JIT
-costs, each in a fresh interpreter: ``import pkm_env``, the cold compile of every kernel
-(``pkm_env.kernels.warmup()`` with an empty numba cache) and the warm-cache load (the same
-with the cache just written)::
+(``pkm_env.kernels_machine.rk4_into``, ``kernels_lsu.discretize_one``: what compiled callers
+pay); then the JIT costs, each in a fresh interpreter: ``import pkm_env``, the cold compile of
+every kernel (``pkm_env.kernels_warmup.warmup()`` with an empty numba cache) and the warm-cache
+load (the same with the cache just written)::
 
     python benchmarks/bench_robot.py --repeat 7 [--blas-threads 1] [--no-jit]
     python benchmarks/bench_robot.py --integration-error   # RK4 against DOP853 (docs/model.md)
@@ -68,8 +68,8 @@ import time
 start = time.perf_counter()
 import pkm_env
 imported = time.perf_counter()
-from pkm_env import kernels
-kernels.warmup()
+from pkm_env.kernels_warmup import warmup
+warmup()
 print(imported - start, time.perf_counter() - imported)
 """
 
@@ -151,11 +151,13 @@ def main(argv=None) -> None:
     # Imported here so that --blas-threads takes effect before BLAS starts its threads.
     import numpy as np
 
-    from pkm_env import kernels
+    from pkm_env.kernels_lsu import discretize_one
+    from pkm_env.kernels_machine import rk4_into
+    from pkm_env.kernels_warmup import warmup
     from pkm_env.lsu import discretize
     from pkm_env.robot import PKMRobot
 
-    kernels.warmup()
+    warmup()
     robot = PKMRobot()
     consts = robot.kernel_constants
     out = np.empty(6)
@@ -173,11 +175,11 @@ def main(argv=None) -> None:
         ("discretize (A_t, B_t)", f"batch {args.batch}",
          _time(lambda: discretize(robot, batch, args.ts), args.repeat, args.min_time),
          args.batch),
-        ("kernels.rk4_into", "1 state",
-         _time(lambda: kernels.rk4_into(consts, one, torque[0], args.ts, 1, out), args.repeat,
+        ("kernels_machine.rk4_into", "1 state",
+         _time(lambda: rk4_into(consts, one, torque[0], args.ts, 1, out), args.repeat,
                args.min_time), 1),
-        ("kernels.discretize_one", "1 state",
-         _time(lambda: kernels.discretize_one(consts, one, args.ts), args.repeat,
+        ("kernels_lsu.discretize_one", "1 state",
+         _time(lambda: discretize_one(consts, one, args.ts), args.repeat,
                args.min_time), 1),
     ]
     blas = ", ".join(f"{name}={os.environ.get(name, 'unset')}" for name in THREAD_VARS)

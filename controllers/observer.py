@@ -33,7 +33,7 @@ from controllers import kernels as _kernels
 from controllers.estimators import INITIAL_VELOCITY_BOUND, check_estimator, from_name
 from controllers.set_filter import ROUNDING_GUARD
 from controllers.zonotope import FLOAT32_ROUNDING
-from pkm_env import kernels as _machine
+from pkm_env import kernels_lsu, kernels_machine
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
 from pkm_env.task import check_observation, observation_limits, round_up_float32
@@ -172,11 +172,11 @@ class ObserverLayout:
 def _discretize_or_hold(consts, point, Ts, A, B):  # pragma: no cover - compiled
     """``(A, B)`` at ``point``; at the measured pose at rest if ``point`` cannot be
     assembled; else the identity (hold) and zero input.  Returns 0, 1 or 2 accordingly."""
-    if _machine.discretize_into(consts, point, Ts, A, B) == _machine.OK:
+    if kernels_lsu.discretize_into(consts, point, Ts, A, B) == kernels_machine.OK:
         return 0
     rest = point.copy()
     rest[3:] = 0.0
-    if _machine.discretize_into(consts, rest, Ts, A, B) == _machine.OK:
+    if kernels_lsu.discretize_into(consts, rest, Ts, A, B) == kernels_machine.OK:
         return 1
     A[:] = 0.0
     for k in range(A.shape[0]):

@@ -16,11 +16,8 @@ __version__ = "0.3.0"
 
 from gymnasium.envs.registration import register
 
-#: Steps of the default 7 s reference at the default Ts = 10 ms.  The registrations set no
-#: time limit (``max_episode_steps``): every episode truncates at the end of its reference,
-#: at this step by default, and ``env.spec.max_episode_steps`` reports the configured
-#: reference's length (``speed=0.5`` gives 1400).
-EPISODE_STEPS = 700
+# The registrations set no time limit (``max_episode_steps``): every episode truncates at the
+# end of its reference (700 steps of the default 7 s reference at Ts = 10 ms).
 #: The modules of this package with compiled kernels (numba, ``cache=True``), by import name:
 #: what :func:`pkm_env.kernels_warmup.warmup` compiles.  ``controllers.COMPILED_MODULES``
 #: extends it with the controllers' (one list for the warm-up and the cold-cache notice;

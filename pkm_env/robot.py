@@ -19,7 +19,7 @@ with ``M = sum_k J_k^T m_k J_k`` over every body velocity ``v_k = J_k(y) y_d``, 
 velocity-product term ``c = sum_k J_k^T m_k (dJ_k/dt) y_d`` written out analytically (no
 finite differences), and viscous drive friction ``D = J_theta^T diag(b) J_theta``.
 
-The equations are implemented once, in the compiled kernels of :mod:`pkm_env.kernels`;
+The equations are implemented once, in the compiled kernels of :mod:`pkm_env.kernels_machine`;
 ``PKMRobot`` validates arguments and converts shapes.  Every function accepts leading batch
 dimensions: poses ``(..., 3)``, velocities ``(..., 3)``,
 torques ``(..., 4)``, states ``(..., 6)``.  Units are SI throughout (m, rad, s, kg, N·m).
@@ -78,8 +78,8 @@ class PKMRobot:
     """Kinematics and dynamics of the 4-RRR machine described by ``params``.
 
     Every method validates its arguments (``ValueError`` naming the argument), converts them
-    to contiguous float64 and calls the compiled kernels of :mod:`pkm_env.kernels`, which
-    hold the one implementation of the equations.
+    to contiguous float64 and calls the compiled kernels of :mod:`pkm_env.kernels_machine`,
+    which hold the one implementation of the equations.
     """
 
     params: RobotParams = field(default_factory=RobotParams)
@@ -91,7 +91,7 @@ class PKMRobot:
 
     @property
     def kernel_constants(self) -> np.ndarray:
-        """Read-only float64 parameter vector taken by the :mod:`pkm_env.kernels` functions."""
+        """Read-only float64 parameter vector (layout: :mod:`pkm_env.kernels_machine`)."""
         return self._consts
 
     # ------------------------------------------------------------------ kinematics

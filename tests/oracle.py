@@ -1,11 +1,11 @@
 """Independent oracle: the machine's dynamics in numpy matrix form (tests only).
 
 This is the batched numpy derivation that ``pkm_env`` used before its compiled kernels
-(``pkm_env.kernels``): body Jacobians stacked as a mass-weighted matrix ``S`` so that
-``M = S^T S``, the velocity-product term as ``S^T (dS/dt) v``, ``numpy.linalg.solve`` (LU)
-instead of the kernels' Cholesky, the linear-like decomposition by whole-array quotients and
-the zero-order hold by ``scipy.linalg.expm`` of the block matrix.  The kernels are tested
-against it; it is never imported by the package.
+(``pkm_env.kernels_machine``, ``kernels_lsu``): body Jacobians stacked as a mass-weighted
+matrix ``S`` so that ``M = S^T S``, the velocity-product term as ``S^T (dS/dt) v``,
+``numpy.linalg.solve`` (LU) instead of the kernels' Cholesky, the linear-like decomposition by
+whole-array quotients and the zero-order hold by ``scipy.linalg.expm`` of the block matrix.
+The kernels are tested against it; it is never imported by the package.
 """
 
 from __future__ import annotations

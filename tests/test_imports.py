@@ -95,7 +95,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_walk_sees_every_package_and_its_imports():
     graph = _graph(top_level_only=True)
-    assert {"pkm_env.env", "pkm_env.kernels", "controllers.kernels", "experiments.campaign"} \
+    assert {"pkm_env.env", "pkm_env.kernels_task", "controllers.kernels", "experiments.campaign"} \
         <= set(graph)
     assert "pkm_env.task" in graph["pkm_env.env"]
     assert "pkm_env.env" in _graph(top_level_only=False)["pkm_env.wrappers"]  # in a function

@@ -338,7 +338,7 @@ def test_zoh_with_scaling_and_squaring_matches_a_40_digit_reference(scale):
     # A generic a1 of large norm exercises the squaring phase; mpmath gives the exact value.
     import mpmath
 
-    from pkm_env.kernels import zoh_into
+    from pkm_env.kernels_lsu import zoh_into
 
     rng = np.random.default_rng(int(scale))
     a1, g, ts = rng.standard_normal((3, 3)) * scale, rng.standard_normal((3, 4)), 0.01
@@ -371,7 +371,7 @@ def test_decomposition_agrees_with_the_numpy_oracle(pose, vel):
 
 
 def test_discretize_one_equals_the_python_wrapper():
-    from pkm_env.kernels import discretize_one
+    from pkm_env.kernels_lsu import discretize_one
 
     state = np.array([0.01, -0.02, 0.05, 0.1, 0.0, -0.2])
     a_t, b_t = discretize_one(ROBOT.kernel_constants, state, 0.01)
@@ -435,7 +435,7 @@ def test_discretize_one_is_callable_from_compiled_code():
     # The controllers call it inside their own @njit functions.
     from numba import njit
 
-    from pkm_env.kernels import discretize_one
+    from pkm_env.kernels_lsu import discretize_one
 
     @njit
     def predicted(consts, state, u, ts):
@@ -449,10 +449,12 @@ def test_discretize_one_is_callable_from_compiled_code():
 
 
 def test_warmup_compiles_what_the_package_calls():
-    from pkm_env import kernels
+    from pkm_env import kernels_lsu, kernels_machine, kernels_task
+    from pkm_env.kernels_warmup import warmup
 
-    kernels.warmup()
-    for kernel in (kernels.rk4_batch, kernels.discretize_batch, kernels.discretize_one,
-                   kernels.task_step, kernels.task_step_drawn, kernels.task_reset,
-                   kernels.in_workspace_batch, kernels.kinematics_batch):
+    warmup()
+    for kernel in (kernels_machine.rk4_batch, kernels_lsu.discretize_batch,
+                   kernels_lsu.discretize_one, kernels_task.task_step,
+                   kernels_task.task_step_drawn, kernels_task.task_reset,
+                   kernels_machine.in_workspace_batch, kernels_machine.kinematics_batch):
         assert kernel.signatures, kernel

@@ -574,7 +574,7 @@ def test_lanes_compute_each_state_as_it_computes_alone():
     # The batch kernels integrate LANES states per pass in SIMD lanes: a state's numbers (bit
     # for bit) and status must not depend on its neighbours or on its place in a block, also
     # next to states that fail (out of reach, or jumping out within the period).
-    from pkm_env import kernels
+    from pkm_env import kernels_machine as kernels
 
     rng = np.random.default_rng(4)
     n = 2 * kernels.LANES + 7

@@ -178,7 +178,7 @@ def test_vector_equals_single_envs_with_knobs_across_autoreset(case):
 
 def test_vector_blocks_of_lanes_equal_single_envs_with_knobs():
     # More copies than a block of lanes: the knobs' per-lane load in the vectorised loops.
-    from pkm_env.kernels import LANES
+    from pkm_env.kernels_machine import LANES
 
     n = LANES + 3
     kwargs = {"robot_params": RobotParams(torque_limit=5.0), "reference": short_reference(30),
@@ -440,7 +440,7 @@ def test_threads_give_the_numbers_of_one_thread(knobs):
     # deep copy (without its threads) continues the same.
     import copy
 
-    from pkm_env.kernels import LANES
+    from pkm_env.kernels_machine import LANES
 
     n = 2 * LANES + 5
     kwargs = {"reference": short_reference(30), "robot_params": RobotParams(torque_limit=5.0)}
