@@ -13,20 +13,29 @@ import numpy as np
 from controllers import kernels
 from pkm_env.validation import box, finite_array
 
-__all__ = ["bvls"]
+__all__ = ["bvls", "bvls_unchecked", "bvls_fallback"]
 
 
-def _bvls(Z, z0, lo, hi):
-    """Exact minimiser of ``||z0 - Z x||`` on ``lo <= x <= hi`` (inputs already validated)."""
+def bvls_unchecked(Z, z0, lo, hi):
+    """:func:`bvls` for callers that have validated ``Z``, ``z0`` and the box ``lo <= hi``.
+
+    The compiled active set, with :func:`bvls_fallback` when it hits its iteration cap.
+    """
     f64 = np.float64
     x, ok = kernels.bvls_box(np.ascontiguousarray(Z, f64), np.ascontiguousarray(z0, f64),
                              np.ascontiguousarray(lo, f64), np.ascontiguousarray(hi, f64), True)
     if not ok:  # pragma: no cover - cycling safety net (iteration cap), never seen in the tests
-        x = _bvls_fallback(Z, z0, lo, hi)
+        x = bvls_fallback(Z, z0, lo, hi)
     return x
 
 
-def _bvls_fallback(Z, z0, lo, hi):  # pragma: no cover - safety net for cycling
+# The compiled method's former name, until controllers.policies imports the public one.
+_bvls = bvls_unchecked
+
+
+def bvls_fallback(Z, z0, lo, hi):  # pragma: no cover - safety net for cycling
+    """``scipy.optimize.lsq_linear``'s BVLS on the free axes: the safety net of the compiled
+    active set (validated inputs; axes with ``lo == hi`` fixed)."""
     from scipy.optimize import lsq_linear
 
     fixed = lo == hi
@@ -66,4 +75,4 @@ def bvls(Z, z0, lower, upper):
     m, n = Z.shape
     z0 = finite_array(z0, "z0", (m,))
     lo, hi = box(lower, upper, n)
-    return _bvls(Z, z0, lo, hi)
+    return bvls_unchecked(Z, z0, lo, hi)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import blas, lapack
 
-from controllers.bvls import _bvls, bvls
+from controllers.bvls import bvls, bvls_unchecked
 from controllers.selection import STRATEGIES, costs, parse_strategy, select_point
 from pkm_env.validation import box, choice, finite_array, positive_int, real_array, square_matrix
 
@@ -366,7 +366,7 @@ class MPCStep:
     def optimal_point(self, lower, upper):
         """Point of the box ``[lower, upper]`` (eq. 18) minimising ``||c_z||``, shape (nx,)."""
         lo, hi = box(lower, upper, self.nx)
-        return _bvls(self.Z, self.z0, lo, hi)
+        return bvls_unchecked(self.Z, self.z0, lo, hi)
 
     def select(self, lower, upper, strategy="optimal", rng=None):
         """Choose the point estimate from the box by a strategy (Sec. 4.3).

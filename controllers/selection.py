@@ -12,7 +12,7 @@ import functools
 
 import numpy as np
 
-from controllers.bvls import _bvls
+from controllers.bvls import bvls_unchecked
 
 __all__ = ["STRATEGIES", "parse_strategy", "select_point", "costs"]
 
@@ -105,7 +105,7 @@ def select_point(Z, z0, lo, hi, strategy, rng=None, ZT=None):
     name, count = parse_strategy(strategy)
     nx = Z.shape[1]
     if name == "optimal":
-        x = _bvls(Z, z0, lo, hi)
+        x = bvls_unchecked(Z, z0, lo, hi)
         r = z0 - np.dot(Z, x)
         return x, float(np.dot(r, r))
     c = 0.5 * (lo + hi)

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 from scipy.optimize import linprog
 
-from controllers import kernels as _kernels
+from controllers.bvls import bvls_unchecked
 from controllers.set_filter import UniformSetFilter
 from controllers.zonotope_hull import GUARD
 from controllers.zonotope_hull import hull as _hull
@@ -294,16 +294,6 @@ def lp_contains(c, G, A, b, x, tol: float = 1e-9) -> bool:
     raise RuntimeError(f"linprog failed in the membership test: {res.message}")
 
 
-def _bvls(M: np.ndarray, v: np.ndarray, ones: np.ndarray) -> np.ndarray:
-    """``argmin ||M xi - v||`` on ``|xi| <= 1``: the compiled BVLS, or its fallback."""
-    xi, ok = _kernels.bvls_box(M, v, -ones, ones, True)
-    if not ok:  # pragma: no cover - cycling safety net of the BVLS
-        from controllers.bvls import _bvls_fallback
-
-        xi = _bvls_fallback(M, v, -ones, ones)
-    return xi
-
-
 # ------------------------------------------------------------------------------ the filter
 class ConstrainedZonotopeFilter:
     """Sound set-membership filter with a constrained-zonotope set, ``C = [I 0]``.
@@ -544,7 +534,7 @@ class ConstrainedZonotopeFilter:
         rhs = z0 - Z @ c
         ones = np.ones(G.shape[1])
         if not A.shape[0]:
-            return c + G @ _bvls(np.ascontiguousarray(ZG), np.ascontiguousarray(rhs), ones)
+            return c + G @ bvls_unchecked(ZG, rhs, -ones, ones)
         # min ||ZG xi - rhs||^2 + w^2 ||A xi - (b - mu)||^2 on the box, mu += A xi - b: the
         # method of multipliers, each step one BVLS; at convergence A xi = b and xi is the
         # constrained minimiser (KKT of the penalised problem with mu as the multiplier).
@@ -553,7 +543,7 @@ class ConstrainedZonotopeFilter:
         mu = np.zeros(A.shape[0])
         for _ in range(_MULTIPLIER_STEPS):
             v = np.ascontiguousarray(np.concatenate([weight * (b - mu), rhs]))
-            xi = _bvls(M, v, ones)
+            xi = bvls_unchecked(M, v, -ones, ones)
             residual = A @ xi - b
             if np.abs(residual).max() <= _EQUALITY_TOL:
                 break

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from pkm_env.kernels_machine import FRICTION, OK, _cholesky3, _dynamics, _solve3
+from pkm_env.kernels_machine import FRICTION, OK, cholesky3, dynamics, solve3
 
 __all__ = [
     "TINY_VELOCITY",
@@ -61,18 +61,18 @@ def decomposition_into(consts, pose, vel, a1, g):
     forces = np.empty((nv, 3))
     mass = np.empty(6)
     jac = np.empty((4, 3))
-    status = _dynamics(
+    status = dynamics(
         consts, pose[0], pose[1], pose[2], vels, np.zeros(4), consts[FRICTION], mass, jac,
         forces,
     )
     if status != OK:
         return status
-    chol = _cholesky3(mass)
+    chol = cholesky3(mass)
     f = np.empty((nv + 1, 3))
     for v in range(nv):
-        f[v, 0], f[v, 1], f[v, 2] = _solve3(chol, forces[v, 0], forces[v, 1], forces[v, 2])
+        f[v, 0], f[v, 1], f[v, 2] = solve3(chol, forces[v, 0], forces[v, 1], forces[v, 2])
     for k in range(4):
-        g[0, k], g[1, k], g[2, k] = _solve3(chol, jac[k, 0], jac[k, 1], jac[k, 2])
+        g[0, k], g[1, k], g[2, k] = solve3(chol, jac[k, 0], jac[k, 1], jac[k, 2])
     # f(a_{j+1}) for j = 0, 1, 2 are rows 1, 2 and f(0) = 0 (row 3 of the zero velocity).
     f_next = np.zeros((3, 3))
     for i in range(3):
@@ -89,7 +89,7 @@ def decomposition_into(consts, pose, vel, a1, g):
                 d0 += b * jac[k, 0] * jac[k, j]
                 d1 += b * jac[k, 1] * jac[k, j]
                 d2 += b * jac[k, 2] * jac[k, j]
-            l0, l1, l2 = _solve3(chol, d0, d1, d2)
+            l0, l1, l2 = solve3(chol, d0, d1, d2)
             lin = (-l0, -l1, -l2)
             for i in range(3):
                 quad_unit = f[6 + j, i] - lin[i]

@@ -37,6 +37,10 @@ __all__ = [
     "nominal_load",
     "rk4_lanes",
     "min_singularity_lanes",
+    # the one-pose dynamics and its 3x3 solve, which the LSU kernels build on
+    "dynamics",
+    "cholesky3",
+    "solve3",
 ]
 
 # ---------------------------------------------------------------- parameter vector layout
@@ -296,7 +300,7 @@ def _arm_force(inertia, friction, geometry, rows, vx, vy, w, torque):
 
 
 @njit(cache=True)
-def _dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
+def dynamics(consts, x, y, phi, vels, torque, friction, mass, jac, forces):
     """Mass matrix, actuator Jacobian and generalised forces of one pose.
 
     Writes ``mass`` (6,) = (m00, m11, m22, m01, m02, m12) of ``M(y)``, ``jac`` (4, 3) =
@@ -365,14 +369,14 @@ def _cholesky_of(m00, m11, m22, m01, m02, m12):
 
 
 @njit(cache=True)
-def _cholesky3(m):
+def cholesky3(m):
     """Cholesky factor of the SPD 3x3 (m00, m11, m22, m01, m02, m12)."""
     return _cholesky_of(m[0], m[1], m[2], m[3], m[4], m[5])
 
 
 @njit(cache=True, error_model="numpy")
-def _solve3(chol, f0, f1, f2):
-    """Solve ``L L^T a = f`` for the factor of :func:`_cholesky3`."""
+def solve3(chol, f0, f1, f2):
+    """Solve ``L L^T a = f`` for the factor of :func:`cholesky3`."""
     l00, l10, l20, l11, l21, l22 = chol
     z0 = f0 / l00
     z1 = (f1 - l10 * z0) / l11
@@ -384,11 +388,11 @@ def _solve3(chol, f0, f1, f2):
 
 @njit(cache=True)
 def terms_batch(consts, poses, vels, friction, mass, jac, forces):
-    """``_dynamics`` over a batch: poses (n, 3), vels (n, k, 3) at zero torque; mass (n, 6),
+    """``dynamics`` over a batch: poses (n, 3), vels (n, k, 3) at zero torque; mass (n, 6),
     jac (n, 4, 3), forces (n, k, 3).  Returns the first unassemblable index or -1."""
     zero = np.zeros(4)
     for n in range(poses.shape[0]):
-        status = _dynamics(
+        status = dynamics(
             consts, poses[n, 0], poses[n, 1], poses[n, 2], vels[n], zero, friction, mass[n],
             jac[n], forces[n],
         )
@@ -407,20 +411,20 @@ def drift_and_input_batch(consts, poses, vels, drift, g):
     zero = np.zeros(4)
     friction = consts[FRICTION]
     for n in range(poses.shape[0]):
-        status = _dynamics(
+        status = dynamics(
             consts, poses[n, 0], poses[n, 1], poses[n, 2], vels[n], zero, friction, mass, jac,
             drift[n],
         )
         if status != OK:
             return n
-        chol = _cholesky3(mass)
+        chol = cholesky3(mass)
         for v in range(vels.shape[1]):
-            a0, a1, a2 = _solve3(chol, drift[n, v, 0], drift[n, v, 1], drift[n, v, 2])
+            a0, a1, a2 = solve3(chol, drift[n, v, 0], drift[n, v, 1], drift[n, v, 2])
             drift[n, v, 0] = a0
             drift[n, v, 1] = a1
             drift[n, v, 2] = a2
         for k in range(4):  # columns of M^-1 J^T
-            a0, a1, a2 = _solve3(chol, jac[k, 0], jac[k, 1], jac[k, 2])
+            a0, a1, a2 = solve3(chol, jac[k, 0], jac[k, 1], jac[k, 2])
             g[n, 0, k] = a0
             g[n, 1, k] = a1
             g[n, 2, k] = a2
@@ -522,7 +526,7 @@ def _acceleration_lanes(consts, xs, inputs, acc, bad, scratch):
     for lane in range(lanes):
         chol = _cholesky_of(scratch[2, lane], scratch[3, lane], scratch[4, lane],
                             scratch[5, lane], scratch[6, lane], scratch[7, lane])
-        a0, a1, a2 = _solve3(chol, scratch[8, lane], scratch[9, lane], scratch[10, lane])
+        a0, a1, a2 = solve3(chol, scratch[8, lane], scratch[9, lane], scratch[10, lane])
         fine = bad[lane] == 0.0
         acc[0, lane] = a0 if fine else 0.0
         acc[1, lane] = a1 if fine else 0.0

@@ -21,7 +21,7 @@ import numpy as np
 from experiments import campaign
 from experiments.leaderboard import records as episode_records
 from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin
-from experiments.leaderboard.records import DETERMINISTIC, EPISODE_FIELDS, EpisodeJob, _is_int
+from experiments.leaderboard.records import DETERMINISTIC, EPISODE_FIELDS, EpisodeJob, is_int
 from experiments.leaderboard.report import format_markdown
 from experiments.leaderboard.summary import SCHEMA, add_scores, assemble, score_anchors_of
 
@@ -98,7 +98,7 @@ def committed_jobs(committed: dict) -> tuple[list[EpisodeJob], list[str]]:
         committed.get("meta"), dict) else None
     if not isinstance(tracks, dict) or not isinstance(episodes, dict) or not tracks:
         return [], ["the committed file has no 'tracks' and 'episodes' sections"]
-    if not _is_int(n) or n < 1:
+    if not is_int(n) or n < 1:
         return [], [f"the committed meta.episodes_per_seed is {n!r}, not a positive integer"]
     jobs: list[EpisodeJob] = []
     problems: list[str] = []

@@ -91,7 +91,8 @@ def episode_steps(track: str) -> int:
         env.close()
 
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
+    """Whether a value read from JSON is an integer (``True`` and ``False`` are not)."""
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -116,7 +117,7 @@ def _schema_problem(job: EpisodeJob, record) -> str | None:
                         ("variant", job.variant)):
         if record[field] != want:
             return f"{field} is {record[field]!r}, expected {want!r}"
-    if not _is_int(record["seed"]) or record["seed"] != job.seed:
+    if not is_int(record["seed"]) or record["seed"] != job.seed:
         return f"seed is {record['seed']!r}, expected {job.seed}"
     return None
 
@@ -140,7 +141,7 @@ def _episode_problem(record: dict, track: str) -> str | None:
     """Length, termination and return of an episode on ``track``."""
     steps = episode_steps(track)
     length = record["length"]
-    if not _is_int(length) or not 1 <= length <= steps:
+    if not is_int(length) or not 1 <= length <= steps:
         return f"length must be an integer in [1, {steps}], got {length!r}"
     if not isinstance(record["failed"], bool):
         return f"failed must be true or false, got {record['failed']!r}"
@@ -150,7 +151,7 @@ def _episode_problem(record: dict, track: str) -> str | None:
     if not record["failed"] and length != steps:
         return f"length {length} < {steps} steps, yet the episode did not fail"
     settled = record["settling_step"]
-    if settled is not None and (record["failed"] or not _is_int(settled)
+    if settled is not None and (record["failed"] or not is_int(settled)
                                 or not 0 <= settled < length):
         return (f"settling_step must be null for a failed episode, else null or an integer "
                 f"in [0, length={length}), got {settled!r}")
@@ -165,7 +166,7 @@ def _diagnostics_problem(record: dict) -> str | None:
     cost = record["mean_cost"]
     if cost is not None and (not _is_real(cost) or cost < 0):
         return f"mean_cost must be null or finite and >= 0, got {cost!r}"
-    if not _is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
+    if not is_int(record["inconsistencies"]) or record["inconsistencies"] < 0:
         return f"inconsistencies must be an integer >= 0, got {record['inconsistencies']!r}"
     share = record["containment"]
     if (not isinstance(share, list) or len(share) not in (0, CONTAINMENT_LENGTH)
