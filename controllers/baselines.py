@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from controllers.delay import compensate
 from controllers.estimators import (
     INITIAL_VELOCITY_BOUND,
     Estimator,
@@ -90,7 +91,8 @@ class ComputedTorquePolicy(BasePolicy):
                                  "filter; with estimator= give them to the estimator object")
             check_estimator(estimator)
             self.process_scale = None
-        self.estimator = estimator
+        # A declared sensor latency: the feedback acts on the current state's estimate.
+        self.estimator = compensate(estimator, model)
         self.kp = natural_frequency**2
         self.kd = 2.0 * damping * natural_frequency
         self.robot = PKMRobot(model.robot_params)

@@ -32,6 +32,7 @@ from controllers.constrained import (
     constrained_plan,
     constrained_plan_reference,
 )
+from controllers.delay import compensate
 from controllers.estimators import (
     FILTERS,
     INITIAL_VELOCITY_BOUND,
@@ -500,6 +501,10 @@ class MPCPolicy(BasePolicy):
         self._kernel_args = _kernel_args(self.mpc, selection) if backend == "auto" else None
         if estimator is None and filter == "set":  # the shorthand: compiled where the step is
             self.estimator.compiled = self._kernel_args is not None
+        if model.delay:  # a declared sensor latency: estimate the current state (§17)
+            self.estimator = compensate(self.estimator, model)
+            if estimate == "set":  # the selections of the predicted set
+                self._set_selection(selection)
         self.robot = PKMRobot(model.robot_params)
         # Model update (eq. 3-8): the nominal model's compiled one-state path where it exists
         # (pkm_env.nominal.NominalModel.discretize), else pkm_env.lsu.discretize.

@@ -127,7 +127,12 @@ class PKMTrackEnv(gym.Env):
       ``k Ts speed``, the episode ``7 / speed`` s long; an array reference needs ``speed=1``.
     * ``delay=0`` (an integer in [0, 100] periods): the observed pose is the measurement of
       ``delay`` periods earlier (the episode's first until then); preview, previous action,
-      reward and termination are not delayed.
+      reward and termination are not delayed.  Undeclared by default: ``nominal_model``
+      does not know it (``nominal_model.delay == 0``), a robustness knob like the others.
+    * ``declare_delay=False`` (bool; no knob, since it changes ``nominal_model``): True
+      declares the sensor latency, ``nominal_model.delay == delay``, as a real sensor's
+      datasheet would; the model-based policies of ``controllers`` then compensate it
+      (``docs/model.md`` section 17).  The simulation is the same either way.
 
     The nominal model for model-based policies is ``env.unwrapped.nominal_model``.
     Invalid arguments of the constructor, ``reset`` and ``step`` raise ``ValueError`` naming
@@ -168,6 +173,8 @@ class PKMTrackEnv(gym.Env):
     * v0: ``reset``'s info carries the initial ``true_pose`` and ``true_velocity`` (privileged,
       as every step's info already did: the leaderboard's oracle rows start from it); the
       property ``max_tracking_error``.  No number changes.
+    * v0: ``declare_delay`` and ``nominal_model.delay`` (the declared sensor latency; default
+      undeclared, 0).  No number changes.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}

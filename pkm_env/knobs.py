@@ -30,8 +30,9 @@ from pkm_env import kernels_task as kt
 from pkm_env import validation
 from pkm_env.params import POSE_DIM, RobotParams
 
-__all__ = ["KNOBS", "WRENCH_PROFILES", "MAX_SPEED", "MAX_DELAY", "check", "plant_params",
-           "reference_period", "wrench_mode", "pack", "array_speed_error", "KnobState"]
+__all__ = ["KNOBS", "WRENCH_PROFILES", "MAX_SPEED", "MAX_DELAY", "check", "delay_periods",
+           "plant_params", "reference_period", "wrench_mode", "pack", "array_speed_error",
+           "KnobState"]
 
 #: The knob arguments of ``TaskConfig``, in the order of its fields.
 KNOBS = ("friction_mismatch", "payload_mass", "payload_inertia", "payload_time", "wrench",
@@ -79,7 +80,10 @@ def check(config) -> None:
         raise ValueError(f"speed must be at most {MAX_SPEED:g}, got {c.speed}")
     if c.speed != 1.0 and not isinstance(c.reference, str):
         raise ValueError(array_speed_error(c.speed))
-    c.delay = _delay(c.delay)
+    c.delay = delay_periods(c.delay)
+    if not isinstance(c.declare_delay, bool | np.bool_):
+        raise ValueError(f"declare_delay must be a bool, got {c.declare_delay!r:.80}")
+    c.declare_delay = bool(c.declare_delay)
 
 
 def array_speed_error(speed: float) -> str:
@@ -105,11 +109,13 @@ def _wrench(value, profile: str) -> np.ndarray:
     return arr
 
 
-def _delay(value) -> int:
+def delay_periods(value, name: str = "delay") -> int:
+    """A measurement delay [periods] as an int in ``[0, MAX_DELAY]``; ``ValueError`` naming
+    ``name`` for a bool, a non-integer (``1.0`` too) or a value outside the range."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"delay must be an integer number of periods, got {value!r}")
+        raise ValueError(f"{name} must be an integer number of periods, got {value!r:.80}")
     if not 0 <= value <= MAX_DELAY:
-        raise ValueError(f"delay must lie in [0, {MAX_DELAY}] periods, got {value}")
+        raise ValueError(f"{name} must lie in [0, {MAX_DELAY}] periods, got {value}")
     return int(value)
 
 

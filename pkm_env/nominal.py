@@ -9,6 +9,7 @@ import numpy as np
 
 from pkm_env import kernels_lsu
 from pkm_env.kernels_machine import OK
+from pkm_env.knobs import delay_periods
 from pkm_env.params import N_DRIVES, POSE_DIM, STATE_DIM, RobotParams
 from pkm_env.robot import PKMRobot, UnassemblableError
 from pkm_env.validation import fixed_array
@@ -27,6 +28,13 @@ class NominalModel:
     rho : (6,) process-noise bound [m, m, rad, m/s, m/s, rad/s] (paper eq. 7).
     r : (3,) measurement-noise bound [m, m, rad] (paper eq. 8).
     preview : number of future reference samples ``H`` in the observation.
+    delay : the declared sensor latency [periods], an int in ``[0, MAX_DELAY]``
+        (:data:`pkm_env.knobs.MAX_DELAY`): the measured pose of an observation at step ``t``
+        is the measurement of step ``t - delay`` (of step 0 before that), while its preview
+        and previous action are current.  Default 0 (no latency).  ``PKMTrack-v0`` declares
+        its ``delay`` here with ``declare_delay=True``; an undeclared one is a robustness
+        knob and leaves this 0.  The model-based policies compensate a declared delay
+        (:class:`controllers.delay.DelayCompensated`, ``docs/model.md`` section 17).
 
     Besides the observation layout it offers the nominal dynamics and the constraints a
     model-based policy needs: :meth:`discretize` (the LSU model's ``A_t``, ``B_t`` at a state
@@ -38,8 +46,10 @@ class NominalModel:
     rho: np.ndarray
     r: np.ndarray
     preview: int
+    delay: int = 0
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "delay", delay_periods(self.delay))
         for name in ("rho", "r"):
             value = np.array(getattr(self, name), dtype=float)
             value.setflags(write=False)

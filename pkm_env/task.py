@@ -59,6 +59,7 @@ class TaskConfig:
 
     The fields after ``substeps`` are the robustness knobs (:mod:`pkm_env.knobs`, units in
     ``PKMTrackEnv``'s docstring): they change the simulated machine and measurement only.
+    The last, ``declare_delay``, is no knob: it writes ``delay`` into the nominal model.
     """
 
     reference: str | np.ndarray = "paper"
@@ -86,6 +87,7 @@ class TaskConfig:
     outlier_size: float = 10.0
     speed: float = 1.0
     delay: int = 0
+    declare_delay: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.robot_params, RobotParams):
@@ -254,7 +256,7 @@ class TrackingTask:
         self.threads = threads  # for steps of more copies than a block of lanes
         self.nominal = NominalModel(
             config.robot_params, float(config.Ts), config.rho.copy(), config.r.copy(),
-            config.preview,
+            config.preview, config.delay if config.declare_delay else 0,
         )
         self.plant = PKMRobot(knobs.plant_params(config))
         self._consts = self.plant.kernel_constants

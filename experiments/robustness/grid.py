@@ -3,7 +3,10 @@
 Each knob breaks one assumption of the paper's method on the *simulated* machine only (the
 nominal model every policy knows stays the paper's): the masses, the friction, a payload
 picked up mid-episode, an external wrench, the noise bounds, measurement outliers beyond
-the bound, the speed of the reference and a measurement delay.  A level of a knob is a set
+the bound, the speed of the reference and a measurement delay.  One more is no broken
+assumption but a task setting: ``declared_delay``, a measurement delay the nominal model
+declares (``PKMTrack-v0``'s ``declare_delay``), which the model-based policies compensate
+(``docs/model.md`` section 17).  A level of a knob is a set
 of ``PKMTrack-v0`` keyword arguments (:meth:`Knob.env_kwargs`); its nominal level is the
 default task, the same episodes for every knob (run once, shared).
 """
@@ -55,6 +58,7 @@ _KWARGS = {
     "outliers": lambda v: {"outlier_probability": v, "outlier_size": OUTLIER_SIZE},
     "speed": lambda v: {"speed": v},
     "delay": lambda v: {"delay": int(v)},
+    "declared_delay": lambda v: {"delay": int(v), "declare_delay": True},
 }
 
 #: The default grid: every knob with its levels (the nominal one included).
@@ -71,6 +75,8 @@ KNOBS: dict[str, Knob] = {k.name: k for k in (
          (0.0, 0.001, 0.003, 0.01, 0.03, 0.1), 0.0),
     Knob("speed", "reference speed (× the paper's path)", "×", (0.5, 1.0, 1.5, 2.0), 1.0),
     Knob("delay", "measurement delay", "periods", (0.0, 1.0, 2.0, 3.0), 0.0),
+    Knob("declared_delay", "measurement delay declared by the nominal model", "periods",
+         (0.0, 1.0, 2.0, 3.0), 0.0),
 )}
 
 #: The built-in entries of a default study: the reference, the constrained reference, the
@@ -115,8 +121,8 @@ def parse_grid(text: str) -> dict[str, tuple[float, ...]]:
         if KNOBS[name].nominal not in levels:
             raise ValueError(f"--grid: the levels of {name} must include its nominal level "
                              f"{KNOBS[name].nominal:g}, got {values!r}")
-        if name == "delay" and any(v != int(v) for v in levels):
-            raise ValueError(f"--grid: delay levels are whole periods, got {values!r}")
+        if name in ("delay", "declared_delay") and any(v != int(v) for v in levels):
+            raise ValueError(f"--grid: {name} levels are whole periods, got {values!r}")
         if name in grid:
             raise ValueError(f"--grid names {name} twice")
         grid[name] = levels
