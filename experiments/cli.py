@@ -41,6 +41,7 @@ from pathlib import Path
 
 from controllers import COMPILED_MODULES
 from experiments.nocli import no_command_line
+from experiments.tracks import TRACKS
 
 __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
            "add_list", "add_out", "add_progress", "add_removed", "add_seeds", "add_tracks",
@@ -51,8 +52,8 @@ __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execu
 #: The repository root (the folder holding ``experiments/``): default outputs and inputs
 #: (``results/...``) resolve against it, wherever the command is run from.
 REPO_ROOT = Path(__file__).resolve().parents[1]
-#: The tracks of every command, named as on the leaderboard.
-TRACK_NAMES = ("paper", "heldout", "mismatch")
+#: The tracks of every command, named as on the leaderboard (:mod:`experiments.tracks`).
+TRACK_NAMES = tuple(TRACKS)
 #: Former names of tracks: refused with the current one.
 OLD_TRACK_NAMES = {"random": "heldout"}
 

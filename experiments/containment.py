@@ -24,17 +24,14 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env  # noqa: F401  (registers the environments)
+from experiments.tracks import TRACKS as _BOARD_TRACKS
 from pkm_env.robot import POSE_DIM
 
 __all__ = ["TrueStateRecorder", "containment_episode", "containment_fractions",
            "summarize_containment", "TRACKS", "main"]
 
-#: The three tracks of the study: (env id, env kwargs).
-TRACKS = {
-    "paper": ("PKMTrack-v0", {}),
-    "heldout": ("PKMTrackRandom-v0", {}),  # called "random" before the CLI convention
-    "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}),
-}
+#: The three tracks of the study, the board's (:mod:`experiments.tracks`): (env id, env kwargs).
+TRACKS = {name: (env_id, kwargs) for name, (env_id, kwargs, _) in _BOARD_TRACKS.items()}
 
 AXES = ("x", "y", "phi", "x_dot", "y_dot", "phi_dot")
 

@@ -222,7 +222,7 @@ def main(argv=None) -> int:
                      "evaluates from there")
     cli.check_out_folder(parser, args.out, ("kalman_tuning.json", "kalman_tuning.md"))
     if args.out.resolve() == (cli.REPO_ROOT / "results").resolve():
-        parser.error("--out must not be results/ itself (committed results belong to the lead)")
+        parser.error("--out must not be results/ itself (it holds the committed results)")
     cli.announce_compilation()
     tic = time.perf_counter()
     results = {name: search(name, args.pose_exponents, args.velocity_exponents, args.seeds,

@@ -1,6 +1,6 @@
 """Provenance of a result: package versions, the git commit and whether the tree was dirty,
 the machine.  Written into every JSON the studies produce, so a number can be traced to the
-code that made it (the lead regenerates committed results only from a clean commit)."""
+code that made it (committed results are regenerated only from a clean commit)."""
 
 from __future__ import annotations
 

@@ -147,7 +147,7 @@ def test_the_generated_tables_hold_exactly_the_boards_numbers():
 
 
 def test_a_new_field_becomes_a_column_and_rankless_rows_are_floors():
-    """The lead's next board (a rank field, a new headline, an oracle floor, a gap-closed
+    """The next board (a rank field, a new headline, an oracle floor, a gap-closed
     share) needs no change of the generator."""
     board = copy.deepcopy(committed_board())
     rows = board["tracks"]["paper"]

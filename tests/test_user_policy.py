@@ -30,7 +30,7 @@ from experiments.leaderboard.entries import (
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "pd_policy.py"
 SPEC = f"{EXAMPLE}:make_policy"
-#: The board's ranking metric (the lead may rename it; both spellings are looked up).
+#: The board's ranking metric (a release may rename it; both spellings are looked up).
 HEADLINE = getattr(board_summary, "HEADLINE", "rmse_true_scaled")
 
 

@@ -13,15 +13,9 @@ import sys
 from pathlib import Path
 
 from controllers import registry
+from experiments.tracks import TRACKS
 from pkm_env.knobs import KNOBS
 
-#: Tracks: environment id, keyword arguments, first evaluation seed.  Training uses seeds
-#: 0-2 (plus their sub-environment offsets) and evaluates at 900 000+: disjoint from these.
-TRACKS = {
-    "paper": ("PKMTrack-v0", {}, 20_000),
-    "heldout": ("PKMTrackRandom-v0", {}, 10_000),
-    "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}, 30_000),
-}
 #: Episodes per track and seed of a full board.
 EPISODES = 20
 #: Labels of the committed agents of the first campaign (folders of ``--agents``); any other
