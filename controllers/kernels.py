@@ -38,7 +38,8 @@ STATUS_OK, STATUS_BVLS_FALLBACK, STATUS_NOT_FINITE = 0, 1, 2
 #: Status codes of :func:`filter_update`: the measurement is consistent with the predicted
 #: box; the intersection was empty (resolved as the numpy filter does, the box updated);
 #: ``A``, ``B`` or ``u`` is not finite or the time update overflowed (nothing changed);
-#: ``y`` is not finite (nothing changed).
+#: ``y`` is not finite (nothing changed).  The constrained-zonotope update
+#: (:mod:`controllers.zonotope`) returns the same codes.
 FILTER_OK, FILTER_INCONSISTENT, FILTER_BAD_MODEL, FILTER_BAD_MEASUREMENT = 0, 1, 2, 3
 
 

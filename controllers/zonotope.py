@@ -33,6 +33,12 @@ from numba import njit
 from scipy.optimize import linprog
 
 from controllers.bvls import bvls_unchecked
+from controllers.kernels import (  # the set filters' status codes, the box filter's too
+    FILTER_BAD_MEASUREMENT,
+    FILTER_BAD_MODEL,
+    FILTER_INCONSISTENT,
+    FILTER_OK,
+)
 from controllers.set_filter import UniformSetFilter
 from controllers.zonotope_hull import GUARD
 from controllers.zonotope_hull import hull as _hull
@@ -61,9 +67,6 @@ _MULTIPLIER_STEPS = 60
 _EQUALITY_TOL = 1e-11
 _HIGHS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 
-#: Status codes of the compiled update: consistent; empty intersection, set re-initialised;
-#: non-finite model/input or overflow (nothing changed); non-finite measurement (unchanged).
-OK, INCONSISTENT, BAD_MODEL, BAD_MEASUREMENT = 0, 1, 2, 3
 
 
 # ------------------------------------------------------------------------------ elementary
@@ -100,10 +103,10 @@ def _time_update(c, G, A, At, Bt, u, w):  # pragma: no cover - compiled
         Gn[i, m + i] = w[i] * (1.0 + GUARD) + GUARD * e
         total += e + abs(s)
     if not math.isfinite(total):
-        return BAD_MODEL, c, G, A
+        return FILTER_BAD_MODEL, c, G, A
     An = np.zeros((p, m + n))
     An[:, :m] = A
-    return OK, cn, Gn, An
+    return FILTER_OK, cn, Gn, An
 
 
 @njit(cache=True)
@@ -158,7 +161,7 @@ def _data_update(c, G, A, b, y, r, rel, m_budget, p_budget, vrec, scale):  # pra
     ny = y.shape[0]
     for i in range(ny):
         if not math.isfinite(y[i]):
-            return BAD_MEASUREMENT, c, G, A, b, np.zeros(n), np.zeros(n)
+            return FILTER_BAD_MEASUREMENT, c, G, A, b, np.zeros(n), np.zeros(n)
     pc, pG, pA, pb = c, G, A, b
     empty, c, G, A, b = _reduce(c, G, A, b, m_budget - ny, p_budget - ny, scale)
     rg = _strip(c, y, r, rel)
@@ -168,7 +171,7 @@ def _data_update(c, G, A, b, y, r, rel, m_budget, p_budget, vrec, scale):  # pra
         if not empty:
             empty, lo, hi = _hull(c, G2, A2, b2)
             if not empty:
-                return OK, c, G2, A2, b2, lo, hi
+                return FILTER_OK, c, G2, A2, b2, lo, hi
     # Empty: the measurement strip times the predicted velocity interval, widened.
     pe, plo, phi = _hull(pc, pG, pA, pb)
     if pe:  # pragma: no cover - the prediction of a non-empty set is never empty
@@ -187,7 +190,7 @@ def _data_update(c, G, A, b, y, r, rel, m_budget, p_budget, vrec, scale):  # pra
     c, G = _box_set(lo, hi)
     A0, b0 = np.zeros((0, G.shape[1])), np.zeros(0)
     _, lo, hi = _hull(c, G, A0, b0)  # the box, outward-rounded
-    return INCONSISTENT, c, G, A0, b0, lo, hi
+    return FILTER_INCONSISTENT, c, G, A0, b0, lo, hi
 
 
 @njit(cache=True)
@@ -214,7 +217,7 @@ def _update(c, G, A, b, At, Bt, u, w, y, r, rel, m_budget, p_budget, vrec,
             scale):  # pragma: no cover - compiled
     """Time update then data update; ``(status, c, G, A, b, lower, upper, extent)``."""
     status, c1, G1, A1 = _time_update(c, G, A, At, Bt, u, w)
-    if status != OK:
+    if status != FILTER_OK:
         n = c.shape[0]
         return status, c, G, A, b, np.zeros(n), np.zeros(n), scale
     status, c, G, A, b, lo, hi = _data_update(c1, G1, A1, b, y, r, rel, m_budget, p_budget,
@@ -461,8 +464,8 @@ class ConstrainedZonotopeFilter:
 
     @staticmethod
     def _reject(status, A, B, u, y):
-        """The ValueError of a kernel status other than OK/INCONSISTENT (nothing changed)."""
-        if status == BAD_MEASUREMENT:
+        """The ValueError of a status other than FILTER_OK/_INCONSISTENT (nothing changed)."""
+        if status == FILTER_BAD_MEASUREMENT:
             raise ValueError("y must be finite")
         for name, arr in (("A", A), ("B", B), ("u", u)):
             if not np.isfinite(arr).all():
@@ -474,7 +477,7 @@ class ConstrainedZonotopeFilter:
         (``c+ = A c + B u``, ``G+ = [A G, diag(w)]``, widened by the rounding guard)."""
         A, B, u = self._model_args(A, B, u)
         status, c, G, Ac = _time_update(self._c, self._G, self._A, A, B, u, self._w)
-        if status != OK:
+        if status != FILTER_OK:
             self._reject(status, A, B, u, None)
         self._c, self._G, self._A = c, G, Ac
         self._hull_cache = None
@@ -487,7 +490,7 @@ class ConstrainedZonotopeFilter:
         status, c, G, A, b, lo, hi = _data_update(self._c, self._G, self._A, self._b, y,
                                                   self._r, self._rel, self._mmax, self._pmax,
                                                   self._vrec, self._scale)
-        if status > INCONSISTENT:
+        if status > FILTER_INCONSISTENT:
             self._reject(status, None, None, None, y)
         self._store(status, c, G, A, b, lo, hi, _extent(lo, hi, self._w))
         self._paper.data_update(y)
@@ -499,13 +502,13 @@ class ConstrainedZonotopeFilter:
         y = self._measurement(y)
         out = _update(self._c, self._G, self._A, self._b, A, B, u, self._w, y, self._r,
                       self._rel, self._mmax, self._pmax, self._vrec, self._scale)
-        if out[0] > INCONSISTENT:
+        if out[0] > FILTER_INCONSISTENT:
             self._reject(out[0], A, B, u, y)
         self._store(*out)
         self._paper.update(A, B, u, y)
 
     def _store(self, status, c, G, A, b, lo, hi, extent):
-        if status == INCONSISTENT:
+        if status == FILTER_INCONSISTENT:
             self.inconsistencies += 1
         self._c, self._G, self._A, self._b = c, G, A, b
         self._hull_cache = (lo, hi)
