@@ -196,7 +196,9 @@ def test_check_fails_on_an_entry_it_cannot_recompute(board_copy, agents_dir, cap
 BAD_BOARD_ARGS = [
     ["--episodes", "0"], ["--episodes", "-3"], ["--episodes", "2.5"], ["--episodes", "x"],
     ["--workers", "0"], ["--workers", "-1"], ["--rtol", "nan"], ["--rtol", "-1"],
-    ["--rtol", "inf"], ["--tracks", ","], ["--tracks", "paper,moon"],
+    ["--rtol", "inf"], ["--rtol", "x"], ["--episode-timeout", "0"],
+    ["--episode-timeout", "nan"], ["--episode-timeout", "x"], ["--tracks", ","],
+    ["--tracks", "paper,moon"],
     ["--tracks", "paper,paper"], ["--entries", ","], ["--entries", "zero,zero"],
     ["--entries", "zero,nope"], ["--policy", "no_such_module_xyz:make"],
     ["--policy", "json:no_such_factory"], ["--policy", "json:__doc__"],

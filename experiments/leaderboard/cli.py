@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -84,16 +83,6 @@ class Settings:
 
 
 # ----------------------------------------------------------------------------- parse
-def _tolerance(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--rtol must be a number, got {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"--rtol must be finite and >= 0, got {text}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``python -m experiments.leaderboard``."""
     parser = argparse.ArgumentParser(prog="python -m experiments.leaderboard",
@@ -121,7 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="JSON object of keyword arguments for the --policy factories")
     parser.add_argument("--fresh", action="store_true",
                         help="re-run the --policy episodes even if cached records exist")
-    parser.add_argument("--episode-timeout", type=_seconds, default=None, metavar="S",
+    parser.add_argument("--episode-timeout", type=cli.finite_number(
+                            "--episode-timeout must be a finite number of seconds > 0",
+                            strict=True), default=None, metavar="S",
                         help="seconds an episode of a --policy may take before its worker is "
                              f"killed and the episode reported failed (default "
                              f"{_default_episode_timeout():g})")
@@ -132,7 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--check", action="store_true",
                         help="recompute a subset and compare with <out>/leaderboard.json")
     parser.add_argument("--check-episodes", type=int_at_least("--check-episodes"), default=1)
-    parser.add_argument("--rtol", type=_tolerance, default=1e-7)
+    parser.add_argument("--rtol", type=cli.finite_number("--rtol must be a finite number >= 0"),
+                        default=1e-7)
     cli.add_progress(parser)
     cli.add_execution(parser, workers=1)
     return parser
@@ -142,18 +134,6 @@ def _default_episode_timeout() -> float:
     from experiments.leaderboard.records import EPISODE_TIMEOUT_S
 
     return EPISODE_TIMEOUT_S
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--episode-timeout must be a number of seconds, "
-                                         f"got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"--episode-timeout must be finite and > 0, got "
-                                         f"{text}")
-    return value
 
 
 def _default_out(args) -> Path:
