@@ -79,6 +79,10 @@ class DelayCompensated:
     (e.g. ``velocity_bound``).
     """
 
+    #: No batched compiled filter (``controllers.observer``): it would run the wrapped
+    #: estimator's boxes without the delay; the protocol loop runs this wrapper instead.
+    compiled_boxes = None
+
     def __init__(self, estimator, model: NominalModel, delay: int | None = None) -> None:
         check_estimator(estimator)
         if isinstance(estimator, DelayCompensated):

@@ -234,6 +234,8 @@ def test_policies_wrap_their_estimator_when_and_only_when_a_delay_is_declared():
     own = DelayCompensated(SetEstimator(model), model, delay=1)
     assert MPCPolicy(model, estimator=own).estimator is own
     assert compensate(own, model) is own
+    # Capabilities that would bypass the delay are not read from the wrapped estimator.
+    assert own.compiled_boxes is None and SetEstimator(model).compiled_boxes() is not None
 
 
 def test_set_estimates_select_in_the_predicted_box():
