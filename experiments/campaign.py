@@ -648,9 +648,3 @@ def backend_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -
         if args.memory_per_job is not None:
             options["memory_per_job"] = int(args.memory_per_job * 2**20)
     return options
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.campaign")

@@ -327,8 +327,3 @@ def announce_compilation() -> None:
     """One stderr line when numba's cache is cold: the first run sits at 0 % otherwise."""
     if cold_kernel_cache():
         print("compiling kernels, once per machine, ~20 s", file=sys.stderr, flush=True)
-
-
-# ----------------------------------------------------------------------------- libraries
-if __name__ == "__main__":
-    no_command_line("experiments.cli")

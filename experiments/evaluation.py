@@ -231,9 +231,3 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
             pass
 
     return _Silent()
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.evaluation")

@@ -101,9 +101,3 @@ def save_figure_atomic(fig, path: str | Path, **savefig_kwargs) -> None:
     fmt = savefig_kwargs.pop("format", None) or path.suffix.lstrip(".") or None
     with atomic_outputs(path) as (tmp,):
         fig.savefig(tmp, format=fmt, **savefig_kwargs)
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.io")

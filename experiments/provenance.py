@@ -66,9 +66,3 @@ def metadata() -> dict:
     """``{"versions", "git_commit", "git_dirty", "machine"}`` for a result file."""
     return {"versions": versions(), "git_commit": git_commit(), "git_dirty": git_dirty(),
             "machine": machine()}
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.provenance")

@@ -7,8 +7,6 @@ import os
 import sys
 from pathlib import Path
 
-from experiments.nocli import no_command_line
-
 __all__ = ["CONNECT_TIMEOUT_S", "address_problem", "check_address", "reap_local_ray_with_driver"]
 
 #: The reaper of a local Ray instance (:func:`reap_local_ray_with_driver`): a process of its
@@ -173,7 +171,3 @@ def address_problem(address: str | None) -> str | None:
     except ConnectionError as exc:
         return f"{source}: {exc}"
     return None
-
-
-if __name__ == "__main__":
-    no_command_line("experiments.ray_local")

@@ -104,9 +104,3 @@ def stratified_bootstrap(scores, statistic: Callable[[np.ndarray], float] = np.m
     alpha = 100.0 * (1.0 - confidence) / 2.0
     lo, hi = np.percentile(stats, [alpha, 100.0 - alpha])
     return float(lo), float(hi)
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.stats")

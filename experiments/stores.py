@@ -9,8 +9,6 @@ import os
 from pathlib import Path, PurePosixPath
 from typing import Any, Protocol
 
-from experiments.nocli import no_command_line
-
 __all__ = ["Store", "PathStore", "JsonStore", "MemoryStore", "key_path", "set_aside"]
 
 
@@ -125,7 +123,3 @@ class MemoryStore:
 
     def discard_partial(self, job) -> None:
         """Nothing is half-written in memory."""
-
-
-if __name__ == "__main__":
-    no_command_line("experiments.stores")

@@ -16,9 +16,3 @@ def one_thread_default() -> None:
     """Ask for one thread per process, unless the user chose otherwise."""
     for var in THREAD_VARS:
         os.environ.setdefault(var, "1")
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.threads")

@@ -10,6 +10,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -24,7 +25,8 @@ HEAVY = ("torch", "stable_baselines3", "ray", "matplotlib", "scipy.stats", "rl_z
 LIBRARIES = ("experiments.campaign", "experiments.evaluation", "experiments.io",
              "experiments.provenance", "experiments.stats", "experiments.threads",
              "experiments.cli", "experiments.leaderboard.records",
-             "experiments.leaderboard.entries", "experiments.stores", "experiments.ray_local")
+             "experiments.leaderboard.entries", "experiments.stores", "experiments.ray_local",
+             "experiments.robustness.study", "experiments.batched", "experiments.tracks")
 
 HELP_PROBE = """
 import runpy, sys, time
@@ -65,6 +67,18 @@ def test_a_library_module_says_it_has_no_command_line(module):
     done = _python("-W", "ignore::RuntimeWarning", "-m", module, "--help")  # runpy's warning
     assert done.returncode == 2 and done.stdout == ""
     assert done.stderr.count("\n") == 1 and "has no command line" in done.stderr, done.stderr
+    package = module.rsplit(".", 1)[0]
+    if package != "experiments":  # a subpackage's module points at the subpackage's command
+        assert f"run python -m {package}" in done.stderr, done.stderr
+
+
+def test_no_library_module_carries_a_guard_of_its_own():
+    """The package says what a library module is (experiments.nocli.refuse_library_main): a
+    module's ``__main__`` block is what makes it a command, and only commands have one."""
+    root = Path(__file__).resolve().parents[1] / "experiments"
+    guarded = [str(p.relative_to(root)) for p in root.rglob("*.py")
+               if "no_command_line(" in p.read_text() and p.name != "nocli.py"]
+    assert not guarded, guarded
 
 
 def _parser_error(capsys, main, *argv) -> str:

@@ -150,9 +150,3 @@ def _read_board(committed) -> dict:
     except ValueError as exc:
         raise ValueError(f"committed {path}: not a board's JSON ({exc})") from None
     return board if isinstance(board, dict) else {}
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.api")

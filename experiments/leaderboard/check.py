@@ -374,9 +374,3 @@ def run_check(json_path: Path, *, tracks: list[str], entries: list[str] | None,
     print(f"--check passed: {len(jobs)} episodes agree with {json_path}, and every summary "
           f"number of {json_path.name} and {md_path.name} agrees with its episodes")
     return 0
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.check", "python -m experiments.leaderboard")

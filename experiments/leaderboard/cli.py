@@ -439,9 +439,3 @@ def main(argv=None) -> int:
     cli.report_outputs(settings.out / name for name in BOARD_FILES
                        if (settings.out / name).is_file())
     return 1 if _report_tampering(settings) else 0
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.cli", "python -m experiments.leaderboard")

@@ -504,9 +504,3 @@ def make_policy(job, env, agent_dir: Path):
     from controllers.agents import load_agent
 
     return load_agent(agent_dir / job.entry / job.variant, env)
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.entries", "python -m experiments.leaderboard")

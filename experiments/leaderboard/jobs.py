@@ -32,9 +32,3 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int,
         for spec, options, digest in users:
             jobs += [EpisodeJob(f"{USER}{spec}", digest, track, s, options) for s in seeds]
     return jobs
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.jobs", "python -m experiments.leaderboard")

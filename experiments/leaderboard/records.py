@@ -494,9 +494,3 @@ def forget_user_records(jobs: list[EpisodeJob], runs_dir: Path) -> int:
                 path.unlink()
                 deleted += 1
     return deleted
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.records", "python -m experiments.leaderboard")

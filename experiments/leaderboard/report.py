@@ -334,9 +334,3 @@ def write_board(board: dict, out: Path) -> str:
             finally:
                 plt.close(fig)
     return md
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.report", "python -m experiments.leaderboard")

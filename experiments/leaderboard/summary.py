@@ -381,9 +381,3 @@ def assemble(jobs: list[EpisodeJob], records: dict[str, dict],
             "tracks": {t: {e: summary(e, rs) for e, rs in es.items()}
                        for t, es in episodes.items()},
             "episodes": episodes}
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.summary", "python -m experiments.leaderboard")

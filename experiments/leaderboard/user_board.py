@@ -135,9 +135,3 @@ def changes(before: dict[str, str], after: dict[str, str]) -> list[str]:
     out += [f"{p} (added)" for p in sorted(set(after) - set(before))]
     out += [f"{p} (deleted)" for p in sorted(set(before) - set(after))]
     return out
-
-
-if __name__ == "__main__":
-    from experiments.nocli import no_command_line
-
-    no_command_line("experiments.leaderboard.user_board", "python -m experiments.leaderboard")
