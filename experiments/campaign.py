@@ -11,10 +11,11 @@ reports failed jobs by key without aborting the others.
 
 Backends:
 
-* ``"local"`` (default): ``workers`` spawned processes on this machine (in-process when
-  ``workers == 1``).  Workers exit when the driver dies, even by ``kill -9``: Linux's parent
-  death signal, a thread that watches the parent pid, and end-of-file on their pipe.  A worker
-  that dies is replaced and its chunk re-run up to ``max_retries`` times.  Ray is not imported.
+* ``"local"`` (default, :mod:`experiments.pool`): ``workers`` spawned processes on this
+  machine (in-process when ``workers == 1``).  Workers exit when the driver dies, even by
+  ``kill -9``: Linux's parent death signal, a thread that watches the parent pid, and
+  end-of-file on their pipe.  A worker that dies is replaced and its chunk re-run up to
+  ``max_retries`` times.  Ray is not imported.
 * ``"ray"``: ``ray.init(address=address)``; ``address="auto"`` joins a cluster started with
   ``ray start --head``; ``address=None`` uses ``RAY_ADDRESS`` if set (``ray job submit``
   sets it), else starts a new local instance with ``workers`` CPUs and stops it at the end.
@@ -33,19 +34,23 @@ the other jobs go on.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import os
-import signal
 import sys
-import threading
 import time
-import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from experiments.pool import (
+    JobError,
+    chunk_failed,
+    run_chunk,
+    run_inline,
+    run_local,
+    sigint_ignored,
+)
 from experiments.ray_local import (
     CONNECT_TIMEOUT_S,
     address_problem,
@@ -55,8 +60,9 @@ from experiments.ray_local import (
 from experiments.stores import JsonStore, MemoryStore, PathStore, Store, key_path, set_aside
 from experiments.threads import THREAD_VARS, one_thread_default
 
-# The stores (experiments.stores) and the address check (experiments.ray_local) are
-# re-exported: campaign.JsonStore, campaign.check_address stay where callers found them.
+# The stores (experiments.stores), the address check (experiments.ray_local) and JobError
+# (experiments.pool, the local backend) are re-exported: campaign.JsonStore,
+# campaign.check_address, campaign.JobError stay where callers found them.
 __all__ = ["BACKENDS", "CONNECT_TIMEOUT_S", "CampaignFailed", "CampaignInterrupted",
            "CampaignResult", "JobError",
            "JsonStore", "MemoryStore", "PathStore", "Store", "add_backend_arguments",
@@ -69,8 +75,6 @@ BACKENDS = ("local", "ray")
 MAX_AUTO_CHUNK = 8
 #: Chunks per worker the automatic chunk size aims at, for load balancing at the end.
 CHUNKS_PER_WORKER = 4
-#: Seconds between two checks of the parent pid in a local worker.
-PARENT_POLL_S = 0.2
 
 
 class Job(Protocol):
@@ -78,94 +82,6 @@ class Job(Protocol):
 
     @property
     def key(self) -> str: ...
-
-
-@dataclass(frozen=True)
-class JobError:
-    """A job without a result: it raised, or its worker died more than ``max_retries`` times."""
-
-    key: str
-    error: str  # "ExceptionType: message"
-    traceback: str = ""
-
-    def __str__(self) -> str:
-        return f"{self.key}: {self.error}"
-
-
-# ----------------------------------------------------------------------------- workers
-def _run_chunk(fn: Callable, chunk: list, setup: Callable | None) -> list:
-    """Run a chunk of jobs in a worker: one result or :class:`JobError` per job, in order."""
-    if setup is not None:
-        setup()
-    out = []
-    for job in chunk:
-        try:
-            out.append(fn(job))
-        except (Exception, SystemExit) as exc:  # noqa: BLE001 - reported by key at the driver
-            # SystemExit too: a job calling sys.exit() fails that job, not the campaign.
-            out.append(JobError(job.key, f"{type(exc).__name__}: {exc}",
-                                traceback.format_exc()))
-    return out
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this process exit when ``parent_pid`` (the driver) dies, however it dies."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            pr_set_pdeathsig = 1
-            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL))
-        except (OSError, AttributeError):  # no prctl: the watcher thread below suffices
-            pass
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        os._exit(1)
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(PARENT_POLL_S)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-@contextlib.contextmanager
-def _sigint_ignored():
-    """Ignore Ctrl-C in this block (main thread only: elsewhere signals cannot be set).  A
-    worker spawned inside inherits it while it imports, so a Ctrl-C that reaches the whole
-    process group prints no traceback of its own; the driver handles it."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _worker_main(conn, parent_pid: int, fn: Callable, setup: Callable | None) -> None:
-    """A local worker: receive ``(index, chunk)``, send ``(index, results)``; stop on ``None``
-    or when the driver's end of the pipe closes."""
-    _die_with_parent(parent_pid)
-    # Ctrl-C reaches the whole process group: the driver handles it and stops the workers.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    while True:
-        try:
-            message = conn.recv()
-        except (EOFError, OSError):
-            return
-        if message is None:
-            return
-        index, chunk = message
-        results = _run_chunk(fn, chunk, setup)
-        try:
-            conn.send((index, results))
-        except (EOFError, OSError, BrokenPipeError):
-            return
-        except Exception as exc:  # noqa: BLE001 - an unpicklable result
-            conn.send((index, [JobError(job.key, f"result cannot be sent to the driver: {exc}")
-                               for job in chunk]))
 
 
 # ----------------------------------------------------------------------------- backends
@@ -181,125 +97,74 @@ def _chunks(jobs: list, size: int) -> list[list]:
     return [jobs[i:i + size] for i in range(0, len(jobs), size)]
 
 
-def _lost(chunk: list, reason: str) -> list[JobError]:
-    return [JobError(job.key, reason) for job in chunk]
-
-
-def _run_inline(chunks, fn, setup) -> Iterator[tuple[list, list]]:
-    for chunk in chunks:
-        yield chunk, _run_chunk(fn, chunk, setup)
-
-
-def _answered(conn) -> bool:
-    """Whether a worker's result waits on its pipe (a worker that answered just in time is
-    not timed out)."""
-    try:
-        return conn.poll()
-    except (EOFError, OSError):
+def _ray_connect(ray, address: str | None, workers: int | None, num_cpus_per_job: float,
+                 runtime_env: dict | None) -> bool:
+    """Join or start Ray unless this process already has; whether this call did (and must
+    shut it down)."""
+    if address is None and os.environ.get("RAY_ADDRESS"):
+        address = os.environ["RAY_ADDRESS"]  # set by `ray job submit`, or by the user
+    if ray.is_initialized():
         return False
+    check_address(address)
+    if address is None:
+        # A new local instance ("local": not a cluster that `ray start` left running on
+        # this machine, which ray.init() would join), inheriting this environment: one
+        # BLAS thread per job.
+        one_thread_default()
+        cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
+        ray.init(address="local", num_cpus=int(math.ceil(cpus)), include_dashboard=False,
+                 runtime_env=runtime_env)
+        reap_local_ray_with_driver()
+    else:
+        # Workers of `ray start` inherit that shell's environment, not ours, and import
+        # numpy before any job runs: the thread variables go in the runtime env.
+        env = dict(runtime_env or {})
+        env["env_vars"] = {**{v: os.environ.get(v, "1") for v in THREAD_VARS},
+                           **env.get("env_vars", {})}
+        ray.init(address=address, runtime_env=env)
+    return True
 
 
-def _run_local(chunks, fn, setup, workers: int, max_retries: int,
-               timeout: float | None = None) -> Iterator[tuple[list, list]]:
-    import multiprocessing
-    from multiprocessing.connection import wait
-
-    ctx = multiprocessing.get_context("spawn")  # fork is unsafe beside threads (torch, BLAS)
+def _ray_stream(ray, task, shared: tuple, chunks: list, depth: int, timeout: float | None,
+                max_retries: int) -> Iterator[tuple[list, list]]:
+    """Keep ``depth`` chunks in flight as Ray tasks; yield each chunk's results as it ends
+    (a task past its time limit cancelled, its jobs failed)."""
     queue = deque(range(len(chunks)))
-    attempts = [0] * len(chunks)
-    pool: dict = {}  # connection -> [process, index of the chunk it runs or None]
-    deadline: dict = {}  # connection -> time by which its chunk must be done (timeout)
-
-    def start() -> None:
-        ours, theirs = ctx.Pipe()
-        proc = ctx.Process(target=_worker_main, args=(theirs, os.getpid(), fn, setup),
-                           daemon=True, name="campaign-worker")
-        with _sigint_ignored():
-            proc.start()
-        theirs.close()
-        pool[ours] = [proc, None]
-
+    inflight: dict = {}
+    deadline: dict = {}
     try:
-        for _ in range(min(workers, len(chunks))):
-            start()
-        while queue or any(i is not None for _, i in pool.values()):
-            for conn, slot in pool.items():
-                if slot[1] is None and queue:
-                    slot[1] = queue.popleft()
-                    if timeout is not None:
-                        deadline[conn] = time.monotonic() + timeout * len(chunks[slot[1]])
-                    try:
-                        conn.send((slot[1], chunks[slot[1]]))
-                    except OSError:  # died meanwhile: its sentinel reports it below
-                        pass
-            sentinels = {slot[0].sentinel: conn for conn, slot in pool.items()}
-            busy = {c: t for c, t in deadline.items() if c in pool and pool[c][1] is not None}
-            wait_s = None if not busy else max(0.0, min(busy.values()) - time.monotonic())
-            ready_list = wait([*pool, *sentinels], timeout=wait_s)
-            now = time.monotonic()
-            expired = [c for c, t in busy.items() if t <= now and not _answered(c)]
-            if expired:
-                # A chunk ran out of time: kill its worker, fail its jobs (no retry: a job that
-                # hangs would hang again), replace the worker.
-                for conn in expired:
-                    proc, index = pool.pop(conn)
-                    deadline.pop(conn, None)
-                    proc.kill()
-                    proc.join()
-                    conn.close()
-                    yield chunks[index], _lost(
-                        chunks[index], f"timed out: no result within {timeout:g} s per job; "
-                        "its worker was killed")
-                    if queue and len(pool) < workers:
-                        start()
+        while queue or inflight:
+            while queue and len(inflight) < depth:
+                index = queue.popleft()
+                ref = task.remote(shared[0], chunks[index], shared[1])
+                inflight[ref] = index
+                if timeout is not None:
+                    deadline[ref] = time.monotonic() + timeout * len(chunks[index])
+            wait_s = None if not deadline else max(
+                0.0, min(deadline.values()) - time.monotonic())
+            done, _ = ray.wait(list(inflight), num_returns=1, timeout=wait_s)
+            if not done:
+                now = time.monotonic()
+                for ref in [r for r, t in deadline.items() if t <= now]:
+                    index = inflight.pop(ref)
+                    deadline.pop(ref)
+                    ray.cancel(ref, force=True)
+                    yield chunks[index], chunk_failed(
+                        chunks[index], f"timed out: no result within {timeout:g} s per "
+                        "job; its task was cancelled")
                 continue
-            for ready in ready_list:
-                conn = sentinels.get(ready, ready)
-                if conn not in pool:
-                    continue  # already handled through its other handle
-                message = None
+            for ref in done:
+                index = inflight.pop(ref)
+                deadline.pop(ref, None)
                 try:
-                    if conn.poll():
-                        message = conn.recv()
-                except (EOFError, OSError):  # end of file: the worker is gone
-                    pass
-                if message is not None:
-                    pool[conn][1] = None
-                    deadline.pop(conn, None)
-                    yield chunks[message[0]], message[1]
-                    if ready is conn:
-                        continue
-                # The worker died (its sentinel fired, or its pipe closed): replace it and
-                # re-run the chunk it was running, or give up on that chunk.
-                proc, index = pool.pop(conn)
-                deadline.pop(conn, None)
-                proc.join(timeout=5.0)
-                if proc.is_alive():
-                    proc.kill()
-                    proc.join()
-                conn.close()
-                if index is not None:
-                    attempts[index] += 1
-                    if attempts[index] > max_retries:
-                        yield chunks[index], _lost(
-                            chunks[index], f"worker died {attempts[index]} times "
-                            f"(exit code {proc.exitcode}); max_retries={max_retries}")
-                    else:
-                        queue.appendleft(index)
-                if queue and len(pool) < workers:
-                    start()
+                    results = ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    results = chunk_failed(chunks[index], f"{type(exc).__name__} after "
+                                           f"max_retries={max_retries}: {str(exc)[:500]}")
+                yield chunks[index], results
     finally:
-        for conn in pool:
-            try:
-                conn.send(None)
-            except (OSError, ValueError):
-                pass
-        for conn, (proc, _) in pool.items():
-            proc.join(timeout=2.0)
-            if proc.is_alive():
-                proc.kill()
-                proc.join()
-            conn.close()
+        for ref in inflight:
+            ray.cancel(ref, force=True)
 
 
 def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | None,
@@ -308,28 +173,7 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
              ) -> Iterator[tuple[list, list]]:
     import ray
 
-    started = False
-    if address is None and os.environ.get("RAY_ADDRESS"):
-        address = os.environ["RAY_ADDRESS"]  # set by `ray job submit`, or by the user
-    if not ray.is_initialized():
-        check_address(address)
-        if address is None:
-            # A new local instance ("local": not a cluster that `ray start` left running on
-            # this machine, which ray.init() would join), inheriting this environment: one
-            # BLAS thread per job.
-            one_thread_default()
-            cpus = (os.cpu_count() or 1) if workers is None else workers * num_cpus_per_job
-            ray.init(address="local", num_cpus=int(math.ceil(cpus)), include_dashboard=False,
-                     runtime_env=runtime_env)
-            reap_local_ray_with_driver()
-        else:
-            # Workers of `ray start` inherit that shell's environment, not ours, and import
-            # numpy before any job runs: the thread variables go in the runtime env.
-            env = dict(runtime_env or {})
-            env["env_vars"] = {**{v: os.environ.get(v, "1") for v in THREAD_VARS},
-                               **env.get("env_vars", {})}
-            ray.init(address=address, runtime_env=env)
-        started = True
+    started = _ray_connect(ray, address, workers, num_cpus_per_job, runtime_env)
     try:
         if workers is None:
             cpus = ray.cluster_resources().get("CPU", 1.0)
@@ -338,50 +182,39 @@ def _run_ray(jobs, chunk_size, fn, setup, workers: int | None, address: str | No
         options: dict[str, Any] = {"num_cpus": num_cpus_per_job, "max_retries": max_retries}
         if memory_per_job is not None:
             options["memory"] = memory_per_job
-        task = ray.remote(_run_chunk).options(**options)
+        task = ray.remote(run_chunk).options(**options)
         shared = (ray.put(fn), None if setup is None else ray.put(setup))
-        queue = deque(range(len(chunks)))
-        inflight: dict = {}
-        deadline: dict = {}
         # Two chunks per worker in flight, so that none idles while the driver writes records;
         # with a time limit one, so that a task starts when it is submitted.
         depth = 2 * workers if timeout is None else workers
-        try:
-            while queue or inflight:
-                while queue and len(inflight) < depth:
-                    index = queue.popleft()
-                    ref = task.remote(shared[0], chunks[index], shared[1])
-                    inflight[ref] = index
-                    if timeout is not None:
-                        deadline[ref] = time.monotonic() + timeout * len(chunks[index])
-                wait_s = None if not deadline else max(
-                    0.0, min(deadline.values()) - time.monotonic())
-                done, _ = ray.wait(list(inflight), num_returns=1, timeout=wait_s)
-                if not done:
-                    now = time.monotonic()
-                    for ref in [r for r, t in deadline.items() if t <= now]:
-                        index = inflight.pop(ref)
-                        deadline.pop(ref)
-                        ray.cancel(ref, force=True)
-                        yield chunks[index], _lost(
-                            chunks[index], f"timed out: no result within {timeout:g} s per "
-                            "job; its task was cancelled")
-                    continue
-                for ref in done:
-                    index = inflight.pop(ref)
-                    deadline.pop(ref, None)
-                    try:
-                        results = ray.get(ref)
-                    except ray.exceptions.RayError as exc:
-                        results = _lost(chunks[index], f"{type(exc).__name__} after "
-                                        f"max_retries={max_retries}: {str(exc)[:500]}")
-                    yield chunks[index], results
-        finally:
-            for ref in inflight:
-                ray.cancel(ref, force=True)
+        yield from _ray_stream(ray, task, shared, chunks, depth, timeout, max_retries)
     finally:
         if started:
             ray.shutdown()
+
+
+def _check_run_arguments(backend, workers, chunk_size, max_retries, num_cpus_per_job,
+                         memory_per_job, address, runtime_env, timeout) -> None:
+    """The ValueError of :func:`run` naming its first bad argument."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
+    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+    if not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
+    if not num_cpus_per_job > 0:
+        raise ValueError(f"num_cpus_per_job must be > 0, got {num_cpus_per_job!r}")
+    if memory_per_job is not None and not memory_per_job > 0:
+        raise ValueError(f"memory_per_job must be > 0 bytes, got {memory_per_job!r}")
+    if backend == "local" and (address is not None or num_cpus_per_job != 1.0
+                               or memory_per_job is not None or runtime_env is not None):
+        raise ValueError("address, num_cpus_per_job, memory_per_job and runtime_env apply to "
+                         "the 'ray' backend only")
+    if timeout is not None and not (isinstance(timeout, int | float) and timeout > 0
+                                    and math.isfinite(timeout)):
+        raise ValueError(f"timeout must be a finite number of seconds > 0, got {timeout!r}")
 
 
 def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | None = 1,
@@ -417,25 +250,8 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
             retried).  Implies ``isolate`` and one job per chunk unless ``chunk_size`` is set.
     """
     jobs = list(jobs)
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ValueError(f"workers must be a positive integer or None, got {workers!r}")
-    if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
-    if not isinstance(max_retries, int) or max_retries < 0:
-        raise ValueError(f"max_retries must be an integer >= 0, got {max_retries!r}")
-    if not num_cpus_per_job > 0:
-        raise ValueError(f"num_cpus_per_job must be > 0, got {num_cpus_per_job!r}")
-    if memory_per_job is not None and not memory_per_job > 0:
-        raise ValueError(f"memory_per_job must be > 0 bytes, got {memory_per_job!r}")
-    if backend == "local" and (address is not None or num_cpus_per_job != 1.0
-                               or memory_per_job is not None or runtime_env is not None):
-        raise ValueError("address, num_cpus_per_job, memory_per_job and runtime_env apply to "
-                         "the 'ray' backend only")
-    if timeout is not None and not (isinstance(timeout, int | float) and timeout > 0
-                                    and math.isfinite(timeout)):
-        raise ValueError(f"timeout must be a finite number of seconds > 0, got {timeout!r}")
+    _check_run_arguments(backend, workers, chunk_size, max_retries, num_cpus_per_job,
+                         memory_per_job, address, runtime_env, timeout)
     if backend == "local" and workers is None:
         workers = os.cpu_count() or 1
     if not jobs:
@@ -448,8 +264,8 @@ def run(jobs: Iterable, fn: Callable, backend: str = "local", workers: int | Non
     else:
         chunks = _chunks(jobs, chunk_size_for(len(jobs), workers, chunk_size))
         inline = workers == 1 and not isolate and timeout is None
-        stream = (_run_inline(chunks, fn, setup) if inline
-                  else _run_local(chunks, fn, setup, workers, max_retries, timeout))
+        stream = (run_inline(chunks, fn, setup) if inline
+                  else run_local(chunks, fn, setup, workers, max_retries, timeout))
     with _closing(stream):
         for chunk, results in stream:
             yield from zip(chunk, results, strict=True)
@@ -570,7 +386,7 @@ def run_campaign(jobs: Iterable, fn: Callable, store: Store,
             store.save(job, outcome)
             result.records[job.key] = keep(job, outcome)
     except KeyboardInterrupt:
-        with _sigint_ignored():  # a second Ctrl-C must not break the shutdown
+        with sigint_ignored():  # a second Ctrl-C must not break the shutdown
             stream.close()  # stops the workers (local pool, Ray tasks)
             bar.close()
         where = f" in {store.root}" if isinstance(store, PathStore) else " (in memory only)"
