@@ -106,6 +106,12 @@ class Estimator(Protocol):
       ``None`` (or absent): the numpy step.
     * ``name_suffix`` (str, default ""): appended to the end of a policy's name (the outlier
       gate's ``-gated``).
+    * ``prediction_model`` (:class:`~pkm_env.nominal.NominalModel` or None, default None) of
+      a started estimator: the model it estimates with, e.g. the nominal one with adapted
+      masses (:class:`controllers.adaptive.MassScaleEstimator`, offset-free estimation).
+      ``MPCPolicy`` re-linearises with its ``discretize`` instead of its own model's, read
+      each step after ``update``, so that the MPC predicts with it and the next ``update``
+      gets its ``A``, ``B``; None: the policy's model.  Asked once per row (``hasattr``).
     """
 
     name: str

@@ -339,6 +339,8 @@ class _MPCRow:
     # (and the estimator's box) only when asked for, off the control path.
     last: tuple | None = None
     projections: int = 0  # model updates at a pose moved into the workspace
+    #: Whether the estimator has ``prediction_model`` (asked once a row: absent is the rule).
+    adapts: bool = False
     _diagnostics: MPCDiagnostics | None = None
 
     def diagnostics(self, torque_limit: float) -> MPCDiagnostics | None:
@@ -586,7 +588,8 @@ class MPCPolicy(BasePolicy):
         estimator = self.estimator.start(y)
         if self.filter is None:  # a given object: check what its start returned, once a row
             check_started(estimator)
-        return _MPCRow(estimator=estimator, x_prev=np.array(estimator.point, dtype=float))
+        return _MPCRow(estimator=estimator, x_prev=np.array(estimator.point, dtype=float),
+                       adapts=hasattr(estimator, "prediction_model"))
 
     def _act(self, row: _MPCRow, obs: np.ndarray) -> np.ndarray:
         start = time.perf_counter()
@@ -601,10 +604,13 @@ class MPCPolicy(BasePolicy):
         if not row.first:
             est.update(row.model[0], row.model[1], u_prev, y)
         center = est.point
-        A, B = self._discretize(center)
+        # Offset-free estimation: the estimator's adapted model, if it has one, is what the
+        # MPC predicts with and what the next time update uses (Estimator.prediction_model).
+        model = self._prediction_model(est) if row.adapts else None
+        A, B = self._discretize(center, model)
         projected = A is None  # e.g. the box of a measurement far outside the bound
         if projected:
-            A, B = self._discretize(workspace_state(self.model, center))
+            A, B = self._discretize(workspace_state(self.model, center), model)
         try:
             step, point, cost, torque, active = self._solve(row, A, B, preview, y, u_base,
                                                             center)
@@ -612,7 +618,7 @@ class MPCPolicy(BasePolicy):
             if projected:
                 raise
             projected = True
-            A, B = self._discretize(workspace_state(self.model, center))
+            A, B = self._discretize(workspace_state(self.model, center), model)
             step, point, cost, torque, active = self._solve(row, A, B, preview, y, u_base,
                                                             center)
         if projected:
@@ -656,11 +662,23 @@ class MPCPolicy(BasePolicy):
                                                       point, torque, plan)
         return step, point, cost, torque, active
 
-    def _discretize(self, state):
-        """The model update ``(A, B)`` (eq. 3-8) at ``state``; ``(None, None)`` if its pose
-        cannot be assembled."""
+    @staticmethod
+    def _prediction_model(est) -> NominalModel | None:
+        """The started estimator's ``prediction_model`` (None: the policy's own model);
+        ``ValueError`` if it is neither None nor a :class:`NominalModel`."""
+        model = est.prediction_model
+        if model is not None and not isinstance(model, NominalModel):
+            raise ValueError(f"estimator.prediction_model must be a NominalModel or None, got "
+                             f"{type(model).__name__}")
+        return model
+
+    def _discretize(self, state, model: NominalModel | None = None):
+        """The model update ``(A, B)`` (eq. 3-8) at ``state`` of ``model`` (None: the
+        policy's); ``(None, None)`` if its pose cannot be assembled."""
         try:
-            if self._model_discretizes:
+            if model is not None:
+                A, B = model.discretize(state)
+            elif self._model_discretizes:
                 A, B = self.model.discretize(state)
             else:
                 A, B = discretize(self.robot, state, self.model.Ts)

@@ -209,6 +209,20 @@ def _mhe(constraints: str | None) -> Callable:
     return factory
 
 
+def _adaptive(constraints: str | None) -> Callable:
+    """The incremental MPC fed :class:`controllers.adaptive.MassScaleEstimator`: the set
+    filter and the MPC on the nominal model with its masses scaled by the estimate."""
+    def factory(env, seed, **kwargs):
+        from controllers.adaptive import MassScaleEstimator
+        from controllers.policies import MPCPolicy, nominal_model_of
+
+        estimator = MassScaleEstimator(nominal_model_of(env))
+        return MPCPolicy.from_env(env, seed=seed, estimator=estimator, constraints=constraints,
+                                  **kwargs)
+
+    return factory
+
+
 def _register_mpc(algorithm: str, estimator: str, estimate: str, description: str,
                   old: str | None, incremental_form: str = "model",
                   constraints: str | None = None, outlier_gate: bool = False,
@@ -314,6 +328,12 @@ def _register_builtins() -> None:
                  description=("the " + ("constrained " if constraints else "") + "reference "
                               "fed a minimax moving-horizon estimate (300 measurements, one LP"
                               " per step, controllers.mhe)"))
+    for constraints, limited in ((None, ""), ("torque", "-constrained")):
+        register(f"mpc-incremental-adaptive-point{limited}", _adaptive(constraints),
+                 family="mpc", description=("the " + ("constrained " if constraints else "")
+                                            + "reference on the nominal model with its masses"
+                                            " scaled by a windowed least-squares estimate "
+                                            "(offset-free, controllers.adaptive)"))
 
 
 _register_builtins()

@@ -35,7 +35,7 @@ OLD_NAMES = {
     "mpc-incremental-kalman-tuned": "mpc-incremental-kalman-tuned-point",
 }
 MPC_NAME = re.compile(r"mpc-(positional|incremental(-printed)?)-"
-                      r"(set|sound|kalman|kalman-tuned|zonotope|mhe)"
+                      r"(set|sound|kalman|kalman-tuned|zonotope|mhe|adaptive)"
                       r"-(point|vertices|optimal|center|grid:\d+|random:\d+)(-constrained)?(-smooth)?(-gated)?")
 
 
@@ -70,7 +70,7 @@ def test_every_entry_builds_a_policy_that_predicts(name):
 def test_mpc_entries_follow_the_naming_grammar_and_the_policy_name():
     env = gym.make("PKMTrack-v0")
     mpc = registry.entries("mpc")
-    assert len(mpc) == 21  # + the two MHE entries (controllers/mhe.py)
+    assert len(mpc) == 23  # + the two MHE and the two adaptive entries
     for spec in mpc:
         assert MPC_NAME.fullmatch(spec.name), spec.name
         assert registry.make(spec.name, env).name == spec.name
