@@ -132,6 +132,11 @@ def validate_record(job: StudyJob, record) -> None:
     for name, want in same.items():
         if record[name] != want:
             raise ValueError(f"{name} is {record[name]!r}, not {want!r}")
+    _check_metrics(record)
+
+
+def _check_metrics(record: dict) -> None:
+    """Raise ``ValueError`` unless a record's metrics have their types and ranges."""
     for name in ("rmse_true", "rmse_measured", "rmse_tracking", "rmse_transient"):
         values = record[name]
         if not (isinstance(values, list) and len(values) == 3
@@ -265,48 +270,65 @@ def answers(study: dict) -> dict:
     does not contain the knob or the entries)."""
     fams, knobs = study["families"], study["knobs"]
     out: dict = {}
-    learned = [e for e, f in fams.items() if f in LEARNED_FAMILIES]
     if "mass" in knobs and REFERENCE in fams:
-        levels, ref, ref_ci, _ = curve(study, "mass", REFERENCE)
-        first = None
-        for lvl in levels[levels >= knobs["mass"]["nominal"]]:
-            i = int(np.flatnonzero(levels == lvl)[0])
-            for entry in learned:
-                lv, mean, ci, fail = curve(study, "mass", entry)
-                j = np.flatnonzero(lv == lvl)
-                if len(j) and fail[j[0]] == 0 and mean[j[0]] < ref[i]:
-                    first = first or {"level": float(lvl), "entries": []}
-                    first["entries"].append({"entry": entry, "scaled": float(mean[j[0]]),
-                                             "ci": ci[j[0]].tolist(),
-                                             "reference": float(ref[i]),
-                                             "reference_ci": ref_ci[i].tolist(),
-                                             "separated": bool(ci[j[0], 1] < ref_ci[i, 0])})
-            if first:
-                break
-        out["mass_learned_beats_reference"] = first
+        out["mass_learned_beats_reference"] = _mass_answer(study)
     if "outliers" in knobs and REFERENCE in fams:
-        levels, scaled, _, _ = curve(study, "outliers", REFERENCE)
-        base = scaled[levels == knobs["outliers"]["nominal"]][0]
-        doubled = [float(v) for v, s in zip(levels, scaled, strict=True) if s <= 2 * base]
-        out["outliers_reference_doubles"] = {
-            "nominal": float(base), "largest_rate_below_double": max(doubled),
-            "interpolated_rate": _crossing(levels, scaled, 2 * base)}
+        out["outliers_reference_doubles"] = _outliers_answer(study)
     if "delay" in knobs and 1.0 in knobs["delay"]["levels"]:
-        per_entry = {}
-        for entry in fams:
-            cell0 = knobs["delay"]["cells"][level_text(knobs["delay"]["nominal"])].get(entry)
-            cell1 = knobs["delay"]["cells"][level_text(1.0)].get(entry)
-            if cell0 and cell1:
-                per_entry[entry] = {"nominal": cell0[METRIC], "delay_1": cell1[METRIC],
-                                    "ratio": cell1[METRIC] / cell0[METRIC],
-                                    "failures": cell1["failures"]}
-        per_family: dict = {}
-        for entry, row in per_entry.items():
-            fam = fams[entry]
-            if fam not in per_family or row["delay_1"] < per_family[fam]["delay_1"]:
-                per_family[fam] = {"entry": entry, **row}  # the family's best at delay 1
-        out["delay_1_cost"] = {"entries": per_entry, "families": per_family}
+        out["delay_1_cost"] = _delay_answer(study)
     return out
+
+
+def _mass_answer(study: dict) -> dict | None:
+    """The first mass level above nominal at which a learned entry, failing no episode,
+    scores better than the reference, and those entries; None if none does."""
+    fams, knobs = study["families"], study["knobs"]
+    learned = [e for e, f in fams.items() if f in LEARNED_FAMILIES]
+    levels, ref, ref_ci, _ = curve(study, "mass", REFERENCE)
+    first = None
+    for lvl in levels[levels >= knobs["mass"]["nominal"]]:
+        i = int(np.flatnonzero(levels == lvl)[0])
+        for entry in learned:
+            lv, mean, ci, fail = curve(study, "mass", entry)
+            j = np.flatnonzero(lv == lvl)
+            if len(j) and fail[j[0]] == 0 and mean[j[0]] < ref[i]:
+                first = first or {"level": float(lvl), "entries": []}
+                first["entries"].append({"entry": entry, "scaled": float(mean[j[0]]),
+                                         "ci": ci[j[0]].tolist(),
+                                         "reference": float(ref[i]),
+                                         "reference_ci": ref_ci[i].tolist(),
+                                         "separated": bool(ci[j[0], 1] < ref_ci[i, 0])})
+        if first:
+            break
+    return first
+
+
+def _outliers_answer(study: dict) -> dict:
+    """The outlier rate at which the reference's score doubles."""
+    levels, scaled, _, _ = curve(study, "outliers", REFERENCE)
+    base = scaled[levels == study["knobs"]["outliers"]["nominal"]][0]
+    doubled = [float(v) for v, s in zip(levels, scaled, strict=True) if s <= 2 * base]
+    return {"nominal": float(base), "largest_rate_below_double": max(doubled),
+            "interpolated_rate": _crossing(levels, scaled, 2 * base)}
+
+
+def _delay_answer(study: dict) -> dict:
+    """What one step of delay costs each entry, and each family's best entry at delay 1."""
+    fams, delay = study["families"], study["knobs"]["delay"]
+    per_entry = {}
+    for entry in fams:
+        cell0 = delay["cells"][level_text(delay["nominal"])].get(entry)
+        cell1 = delay["cells"][level_text(1.0)].get(entry)
+        if cell0 and cell1:
+            per_entry[entry] = {"nominal": cell0[METRIC], "delay_1": cell1[METRIC],
+                                "ratio": cell1[METRIC] / cell0[METRIC],
+                                "failures": cell1["failures"]}
+    per_family: dict = {}
+    for entry, row in per_entry.items():
+        fam = fams[entry]
+        if fam not in per_family or row["delay_1"] < per_family[fam]["delay_1"]:
+            per_family[fam] = {"entry": entry, **row}  # the family's best at delay 1
+    return {"entries": per_entry, "families": per_family}
 
 
 def committed_best(board_path: Path) -> dict:
