@@ -128,6 +128,11 @@ def check_run(job: TrainJob, record) -> None:
         meta = json.loads(files["metadata.json"])
     except ValueError as exc:
         raise ValueError(f"run {job.key}: metadata.json is not JSON: {exc}") from exc
+    _check_metadata(job, meta)
+
+
+def _check_metadata(job: TrainJob, meta: dict) -> None:
+    """``ValueError`` unless a run's ``metadata.json`` says it is this job's, complete."""
     expected = {"algo": job.algo, "env_id": job.env_id, "seed": job.seed,
                 "env_kwargs": dict(job.env_kwargs),
                 "framework": job.framework}
