@@ -89,6 +89,8 @@ CONTROLLERS = (
     "mpc-incremental-set-point-gated",
     "mpc-positional-set-point",
     "mpc-incremental-sound-point",
+    "mpc-incremental-adaptive-point-constrained",
+    "mpc-incremental-mhe-point-constrained",
     "mpc-incremental-kalman-tuned-point",
     "computed-torque-tuned",
     "task-space-pd",
