@@ -28,6 +28,24 @@ def _modules() -> dict[str, Path]:
         "*.py"))}
 
 
+def _project_module(target: str, modules: dict) -> str:
+    """The longest project module that the dotted name starts with ("" if none)."""
+    while target and target not in modules:
+        target = target.rpartition(".")[0]
+    return target
+
+
+def _from_targets(node: ast.ImportFrom, package: str, modules: dict) -> list[str]:
+    """What ``from <base> import <names>`` in ``package`` names: the base, resolved when
+    relative, or its submodule for every name that is one."""
+    base = node.module or ""
+    if node.level:
+        anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+        base = ".".join(anchor + ([base] if base else []))
+    return [f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules else base
+            for alias in node.names]
+
+
 def _imports(name: str, path: Path, modules: dict, top_level_only: bool) -> set[str]:
     """Project modules that ``name`` imports: at module level (including under ``if`` and
     ``try``), or anywhere with ``top_level_only=False``."""
@@ -36,11 +54,9 @@ def _imports(name: str, path: Path, modules: dict, top_level_only: bool) -> set[
     found: set[str] = set()
 
     def add(target: str) -> None:
-        # The longest project module that the dotted name starts with.
-        while target and target not in modules:
-            target = target.rpartition(".")[0]
-        if target and target != name:
-            found.add(target)
+        module = _project_module(target, modules)
+        if module and module != name:
+            found.add(module)
 
     def visit(node: ast.AST) -> None:
         for child in ast.iter_child_nodes(node):
@@ -48,12 +64,8 @@ def _imports(name: str, path: Path, modules: dict, top_level_only: bool) -> set[
                 for alias in child.names:
                     add(alias.name)
             elif isinstance(child, ast.ImportFrom):
-                base = child.module or ""
-                if child.level:
-                    anchor = package.split(".")[: len(package.split(".")) - child.level + 1]
-                    base = ".".join(anchor + ([base] if base else []))
-                for alias in child.names:  # ``from pkg import sub`` imports the submodule
-                    add(f"{base}.{alias.name}" if f"{base}.{alias.name}" in modules else base)
+                for target in _from_targets(child, package, modules):
+                    add(target)
             elif top_level_only and isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef,
                                                        ast.Lambda)):
                 continue  # runs only when called, not at import
