@@ -502,6 +502,24 @@ class SquareRootMPC:
         stacked, rhs, inputs, u_prev = self.stack(A, B, C, W, y=y, x_prev=x_prev, u_prev=u_prev)
         return self.factor(stacked, rhs, inputs, u_prev)
 
+    def _previous(self, y, x_prev, u_prev, nx: int):
+        """``(y, x_prev, u_prev)`` validated for the algorithm: the incremental one needs
+        ``u_prev`` (and the printed form ``y`` and ``x_prev`` too); the positional one none."""
+        if self.algorithm != "incremental":
+            return y, x_prev, None
+        missing = [n for n, v in (("y", y), ("x_prev", x_prev), ("u_prev", u_prev))
+                   if n in self.needs and v is None]
+        if missing:
+            raise ValueError(
+                f"the incremental algorithm ({self.incremental_form} form) needs "
+                + ", ".join(self.needs) + "; missing " + ", ".join(missing)
+            )
+        u_prev = finite_array(u_prev, "u_prev", (self._nu,))
+        if self.incremental_form == "printed":
+            y = finite_array(y, "y", (self._ny,))
+            x_prev = finite_array(x_prev, "x_prev", (nx,))
+        return y, x_prev, u_prev
+
     def stack(self, A, B, C, W, *, y=None, x_prev=None, u_prev=None):
         """The stacked system of eq. (33)/(35): ``(A_s, [b0 Bx], inputs, u_prev)``.
 
@@ -528,20 +546,7 @@ class SquareRootMPC:
         inputs = [("A", A), ("B", B), ("C", C), ("W", W)]
         algorithm = self.algorithm
         printed = algorithm == "incremental" and self.incremental_form == "printed"
-        if algorithm == "incremental":
-            missing = [n for n, v in (("y", y), ("x_prev", x_prev), ("u_prev", u_prev))
-                       if n in self.needs and v is None]
-            if missing:
-                raise ValueError(
-                    f"the incremental algorithm ({self.incremental_form} form) needs "
-                    + ", ".join(self.needs) + "; missing " + ", ".join(missing)
-                )
-            u_prev = finite_array(u_prev, "u_prev", (nu,))
-            if printed:
-                y = finite_array(y, "y", (ny,))
-                x_prev = finite_array(x_prev, "x_prev", (nx,))
-        else:
-            u_prev = None
+        y, x_prev, u_prev = self._previous(y, x_prev, u_prev, nx)
         H = _output_powers(A, C, N)
         markov = np.matmul(H[:N], B)  # C A^j B, j = 0..N-1
         if algorithm == "positional":
