@@ -265,7 +265,7 @@ class AgentPolicy:
         return self._stack.copy()
 
 
-def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
+def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:  # noqa: C901 - exception: one reader per run format is issue 28 "Agents"
     """Load a run written by ``experiments.train`` as a policy on the raw observation.
 
     Two formats:

@@ -45,7 +45,7 @@ PLAN_INACTIVE, PLAN_ACTIVE, PLAN_FAILED = 0, 1, 2
 
 
 @njit(cache=True)
-def _solve_free(P, rhs, free):  # pragma: no cover - compiled
+def _solve_free(P, rhs, free):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``x_F = P_FF^-1 rhs_F`` by Cholesky; zeros elsewhere.  Returns ``(x, ok)``."""
     n = P.shape[0]
     idx = np.empty(n, dtype=np.int64)
@@ -82,7 +82,7 @@ def _solve_free(P, rhs, free):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def box_qp(P, q, lo, hi, x0):  # pragma: no cover - compiled
+def box_qp(P, q, lo, hi, x0):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``argmin 1/2 x' P x - q' x`` on ``lo <= x <= hi`` (``P`` symmetric positive definite).
 
     Primal active set from ``clip(x0, lo, hi)``: each iteration minimises over the free
@@ -155,7 +155,7 @@ def box_qp(P, q, lo, hi, x0):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _quadratic(blk, rhs, qy, lam, point, mode, u_prev):  # pragma: no cover - compiled
+def _quadratic(blk, rhs, qy, lam, point, mode, u_prev):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``(P, q)`` of the step's cost in the decision (``U``, or ``dU`` for the incremental
     modes): ``P = G~' G~ + Lam^2``, ``q = G~' b(point)`` with ``G~ = Q_YW G``."""
     N, ny, nu = blk.shape
@@ -190,7 +190,7 @@ def _quadratic(blk, rhs, qy, lam, point, mode, u_prev):  # pragma: no cover - co
 
 
 @njit(cache=True)
-def constrained_plan(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, point,
+def constrained_plan(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, point,  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
                      limit):  # pragma: no cover - compiled
     """The torque plan (N, nu) of the constrained step at ``point``; ``(status, plan)``.
 

@@ -61,7 +61,7 @@ class MPCStepResult(NamedTuple):
 
 # ---------------------------------------------------------------------------- filter
 @njit(cache=True)
-def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cover - compiled
+def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Time update (eq. 15-16) and closed-form data update (eq. 17, ``C = [I 0]``) in place.
 
     Same arithmetic as ``UniformSetFilter.time_update`` / ``data_update`` (centre/radius form
@@ -194,7 +194,7 @@ def _sumsq(r):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy):  # pragma: no cover - compiled
+def prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Markov blocks and right-hand side of the step's least squares (eq. 20 / 25, 31 / 34).
 
     Returns ``(blk, rhs)``: ``blk`` (N, ny, nu) the blocks ``C A^j B`` (cumulated for the
@@ -258,7 +258,7 @@ def prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy):  # pragma: no co
 
 
 @njit(cache=True)
-def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,
+def mpc_step(A, B, C, W, y, x_prev, u_prev, mode, qy, lam, lo, hi,  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
              strategy):  # pragma: no cover - compiled
     """One square-root MPC step with diagonal weights and its point selection.
 

@@ -70,7 +70,7 @@ def _gather(M, rhs, free, nf):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _lstsq_free(M, rhs, free, min_norm):  # pragma: no cover - compiled
+def _lstsq_free(M, rhs, free, min_norm):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Least squares ``min ||rhs - M[:, free] d||``; returns (d (k,) zero off ``free``, ok).
 
     Householder QR; a rank-deficient ``M[:, free]`` (a diagonal of R below 1e-12 of the
@@ -117,7 +117,7 @@ def _lstsq_free(M, rhs, free, min_norm):  # pragma: no cover - compiled
 
 # ---------------------------------------------------------------------------- BVLS
 @njit(cache=True)
-def bvls_box(Z, z0, lo, hi, min_norm=False):  # pragma: no cover - compiled
+def bvls_box(Z, z0, lo, hi, min_norm=False):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``argmin ||z0 - Z x||`` on ``lo <= x <= hi``; returns ``(x, ok)``.
 
     Lawson-Hanson BVLS (active set, Lawson & Hanson 1995, ch. 23) on the problem compressed to
@@ -208,7 +208,7 @@ def residual(M, v, s):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi,
+def _active_set(M, v, lo, hi, colnorm, s, at_lo, at_hi,  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
                 min_norm):  # pragma: no cover - compiled
     """Lawson-Hanson iterations from the unconstrained solution ``s`` (clipped here)."""
     k = M.shape[1]

@@ -99,7 +99,7 @@ def _factor(G, work, k, Q, R):
 
 
 @njit(cache=True)
-def minimax_lp(a, b, q, z, work, n_work, max_iter):
+def minimax_lp(a, b, q, z, work, n_work, max_iter):  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``min s`` over ``z = (xi, s)`` (7,) s.t. ``|a_j xi - b_j| <= s + q_j`` for every row.
 
     ``a`` (m, 6), ``b`` (m,), ``q`` (m,) >= 0.  Constraint ``c`` is row ``c // 2`` with sign

@@ -186,7 +186,7 @@ def _discretize_or_hold(consts, point, Ts, A, B):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _observe_rows(consts, Ts, torque_limit, obs, starts, lo, hi, slo, shi, A, B, r, rho_g,
+def _observe_rows(consts, Ts, torque_limit, obs, starts, lo, hi, slo, shi, A, B, r, rho_g,  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
                   srho_g, vrec, velocity_bound, sound, error_scale, workspace_box,
                   velocity_scale, out, events):  # pragma: no cover - compiled
     """One observer step for every row of ``obs`` (n, 3 (1 + H) + 4), in place.

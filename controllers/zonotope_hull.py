@@ -97,7 +97,7 @@ def _eligible(x, a, below):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _dual_simplex(A, b, cost, basis, isbasic, Binv, xs, maxit):  # pragma: no cover - compiled
+def _dual_simplex(A, b, cost, basis, isbasic, Binv, xs, maxit):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``min cost.xi`` s.t. ``A xi = b``, ``-1 <= xi <= 1`` by the bounded dual simplex.
 
     Columns ``m .. m+p-1`` are artificial unit columns fixed at 0 (the start basis; they make
@@ -256,7 +256,7 @@ def _dual_simplex(A, b, cost, basis, isbasic, Binv, xs, maxit):  # pragma: no co
 
 
 @njit(cache=True)
-def _crash(A, basis, isbasic, Binv):  # pragma: no cover - compiled
+def _crash(A, basis, isbasic, Binv):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Start basis of structural columns: Gaussian elimination with complete pivoting picks
     ``p`` well-conditioned columns of ``A``; ``B^-1`` by Gauss-Jordan.  Leaves the artificial
     basis in place if ``A`` is numerically rank deficient."""
@@ -324,7 +324,7 @@ def _crash(A, basis, isbasic, Binv):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def hull(c, G, A, b, crash=True):  # pragma: no cover - compiled
+def hull(c, G, A, b, crash=True):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``(empty, lower, upper)``: the interval hull by 2 nx LPs (warm-started dual simplex);
     every face is a weak-duality bound, so the box contains the set."""
     n, m = G.shape

@@ -65,7 +65,7 @@ def _drop_columns(G, A, keep):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _tighten(c, G, A, b, sweeps):  # pragma: no cover - compiled
+def _tighten(c, G, A, b, sweeps):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Interval propagation of ``A xi = b`` on ``xi in [-1, 1]`` and rescaling of every
     variable to its implied range (exact: the range is implied), then removal of fixed and
     zero variables.  Returns ``(empty, c, G, A, b)``; works on copies."""
@@ -222,7 +222,7 @@ def _forward(L, X):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _hausdorff(Gw, A, r, piv_row):  # pragma: no cover - compiled
+def _hausdorff(Gw, A, r, piv_row):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Scott et al.'s estimate of the Hausdorff error of dropping ``|xi_j| <= 1``:
     ``min ||Gw x||^2 + ||x||^2`` s.t. ``A x = 0``, ``x_j = r_j`` (their eq. A.8), in closed
     form ``r_j^2 / q_j`` with ``q = diag(M^-1 - M^-1 A^T (A M^-1 A^T)^-1 A M^-1)``,
@@ -287,7 +287,7 @@ def _hausdorff(Gw, A, r, piv_row):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _eliminate(c, G, A, b, p_target, scale):  # pragma: no cover - compiled
+def _eliminate(c, G, A, b, p_target, scale):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Constraint elimination (Scott et al. 2016, section 4.2) down to ``p_target`` rows.
 
     Each round eliminates the variable of least estimated Hausdorff error
@@ -347,7 +347,7 @@ def _eliminate(c, G, A, b, p_target, scale):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _girard(G, A, m_target, scale):  # pragma: no cover - compiled
+def _girard(G, A, m_target, scale):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Girard's reduction of the lifted zonotope ``[G; A]`` to at most ``m_target`` columns:
     the generators with the smallest ``||g||_1 - ||g||_inf`` (rows weighted by the extent of
     the set and of the constraints) are replaced by their interval hull (one axis-aligned

@@ -33,7 +33,7 @@ _ZOH_THETA = 0.5
 
 
 @njit(cache=True)
-def decomposition_into(consts, pose, vel, a1, g):
+def decomposition_into(consts, pose, vel, a1, g):  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``a1(v, y)`` (3, 3) of eq. (4) and ``g(y)`` (3, 4) of one pose (3,), velocity (3,).
 
     Column ``j`` of ``a1`` is ``(f(a_j) - f(a_{j+1})) / v_j`` where ``a_j`` is ``v`` with the
@@ -117,7 +117,7 @@ def _matmul3(a, b, out):
 
 
 @njit(cache=True)
-def _phi_functions(a1, Ts, e, psi1, psi2):
+def _phi_functions(a1, Ts, e, psi1, psi2):  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """``e^{F Ts}``, ``Psi1 = int_0^Ts e^{F s} ds`` and ``Psi2 = int_0^Ts int_0^s e^{F r} dr ds``.
 
     Fixed-order Taylor with scaling and squaring: ``t0 = Ts / 2^s`` with ``|F| t0 <= 1/2``

@@ -401,7 +401,7 @@ def _wrench(packed, fstate, n, time, out):
 
 
 @njit(cache=True, error_model="numpy")  # its divisors are validated positive: no zero check
-def _settle(consts, packed, n, work, lane, sine, fstate, istate, refs, outs, j):
+def _settle(consts, packed, n, work, lane, sine, fstate, istate, refs, outs, j):  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Copy ``n`` (lane ``lane`` of ``work``, row ``j`` of ``outs``) after its period: take the
     noisy state unless ``sine`` is -inf (an unassemblable pose), advance ``t``, score, and
     write the outputs ``outs[j]``."""
