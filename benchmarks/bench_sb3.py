@@ -54,7 +54,7 @@ def bench_ppo(env_id: str, n: int, steps: int) -> dict:
     import stable_baselines3 as sb3
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from experiments.train import load_hyperparams, normalize_kwargs, sb3_kwargs
+    from experiments.hyperparameters import load_hyperparams, normalize_kwargs, sb3_kwargs
 
     out = {}
     for name, make in _venvs(env_id, n).items():
@@ -72,7 +72,8 @@ def bench_off_policy(algo: str, env_id: str, steps: int) -> float:
     ``experiments.train`` (native vector env; ``DummyVecEnv`` + MPC for ``residual``)."""
     import stable_baselines3 as sb3
 
-    from experiments.train import load_hyperparams, make_env, normalize_kwargs, sb3_kwargs
+    from experiments.hyperparameters import load_hyperparams, normalize_kwargs, sb3_kwargs
+    from experiments.train import make_env
 
     hp = load_hyperparams(algo, env_id)
     kwargs = sb3_kwargs(hp)

@@ -215,10 +215,10 @@ def load_grid(path: Path, algo: str, env_id: str = "PKMTrackRandomError-v0"
               ) -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
     """The grid points of a YAML grid file: ``[(name, ((key, value), ...)), ...]``.  Every
     point, over the hyperparameter file's entry of ``env_id``, is checked here
-    (:func:`experiments.train.check_hyperparameters`), not by its job minutes later."""
+    (:func:`experiments.hyperparameters.check_hyperparameters`), not by its job minutes later."""
     import yaml
 
-    from experiments.train import check_hyperparameters, load_hyperparams
+    from experiments.hyperparameters import check_hyperparameters, load_hyperparams
 
     try:
         table = yaml.safe_load(Path(path).read_text())
