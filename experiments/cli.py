@@ -46,7 +46,8 @@ from experiments.tracks import TRACKS
 __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
            "add_list", "add_out", "add_progress", "add_removed", "add_seeds", "add_tracks",
            "announce_compilation", "check_out_folder", "cold_kernel_cache", "execution_options",
-           "finite_number", "int_at_least", "no_command_line", "parse_seeds", "repo_path",
+           "finite_number", "int_at_least", "no_command_line", "parse_seeds",
+           "policy_kwargs_json", "repo_path",
            "report_outputs"]
 
 #: The repository root (the folder holding ``experiments/``): default outputs and inputs
@@ -234,6 +235,20 @@ def add_tracks(parser, default: Sequence[str] = TRACK_NAMES,
 def add_entries(parser, default: Sequence[str] | None = None, help: str | None = None) -> None:  # noqa: A002 - argparse's name
     """``--entries a,b`` (policy names of the registry; the command checks them)."""
     add_list(parser, "--entries", default, help=help or "comma-separated entries")
+
+
+def policy_kwargs_json(parser, text: str) -> str:
+    """``--policy-kwargs`` (a JSON object) as canonical JSON, ``""`` for none; anything else
+    is a ``parser.error`` naming the flag."""
+    import json
+
+    try:
+        kwargs = json.loads(text)
+    except ValueError as exc:
+        parser.error(f"--policy-kwargs is not JSON: {exc}")
+    if not isinstance(kwargs, dict):
+        parser.error(f"--policy-kwargs must be a JSON object, got {text!r}")
+    return json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import difflib
 import importlib.util
-import json
 import os
 import re
 import sys
@@ -135,16 +134,6 @@ def _entry(parser, args) -> tuple[str, str]:
     return args.entry, run
 
 
-def _options(parser, text: str) -> str:
-    try:
-        kwargs = json.loads(text)
-    except ValueError as exc:
-        parser.error(f"--policy-kwargs is not JSON: {exc}")
-    if not isinstance(kwargs, dict):
-        parser.error(f"--policy-kwargs must be a JSON object, got {text!r}")
-    return json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
-
-
 def parse(argv=None) -> Settings:
     """Parse and check every argument before any work (``SystemExit`` 2 naming the bad
     argument): the entry and run exist, the format's writer is installed, a GIF's frames
@@ -153,7 +142,7 @@ def parse(argv=None) -> Settings:
     args = parser.parse_args(argv)
     if args.policy is None and args.policy_kwargs.strip() != "{}":
         parser.error("--policy-kwargs applies to --policy only")
-    options = _options(parser, args.policy_kwargs)
+    options = cli.policy_kwargs_json(parser, args.policy_kwargs)
     if importlib.util.find_spec(FORMATS[args.format]) is None:
         need = "Pillow (pip install pillow, or the plot extra)" if args.format == "gif" \
             else "imageio and imageio-ffmpeg (pip install imageio imageio-ffmpeg)"

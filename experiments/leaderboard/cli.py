@@ -142,7 +142,7 @@ def _default_out(args) -> Path:
     if args.check:
         return cli.repo_path("results")
     if args.policy:
-        try:  # as _policy_options writes them when valid (parse refuses them otherwise)
+        try:  # as cli.policy_kwargs_json writes them when valid (parse refuses them otherwise)
             kwargs = json.loads(args.policy_kwargs)
             options = json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
         except ValueError:
@@ -210,17 +210,6 @@ def _entries(parser, args, agents: dict) -> list[str]:
     return entries
 
 
-def _policy_options(parser, text: str) -> str:
-    """``--policy-kwargs`` as canonical JSON ("" for none)."""
-    try:
-        kwargs = json.loads(text)
-    except ValueError as exc:
-        parser.error(f"--policy-kwargs is not JSON: {exc}")
-    if not isinstance(kwargs, dict):
-        parser.error(f"--policy-kwargs must be a JSON object, got {text!r}")
-    return json.dumps(kwargs, sort_keys=True, separators=(",", ":")) if kwargs else ""
-
-
 class PolicyError(ValueError):
     """A ``--policy`` that cannot be built or stepped (the command prints it, exit 2)."""
 
@@ -275,7 +264,7 @@ def parse(argv=None) -> Settings:
     entries = _entries(parser, args, agents)
     if not entries and not args.policy:
         parser.error("--entries is empty")
-    options = _policy_options(parser, args.policy_kwargs)
+    options = cli.policy_kwargs_json(parser, args.policy_kwargs)
     if args.policy and not args.check and (
             args.out.resolve() == args.committed.resolve().parent):
         parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
