@@ -61,21 +61,31 @@ def _pd_actions(env, name: str, seed: int, noise: float) -> np.ndarray:
     return np.array(actions)
 
 
+def _empty_record(obs, info_keys: tuple[str, ...]) -> dict[str, list]:
+    """An episode's record before its first step: the reset observation, empty columns."""
+    out = {"obs": [obs], "reward": [], "terminated": [], "truncated": [], "termination": []}
+    return {**out, **{key: [] for key in info_keys}}
+
+
+def _step_into(out: dict, env, action):
+    """Step ``env`` and append the observation, reward and flags to ``out``; the info."""
+    obs, reward, terminated, truncated, info = env.step(action)
+    out["obs"].append(obs)
+    out["reward"].append(reward)
+    out["terminated"].append(terminated)
+    out["truncated"].append(truncated)
+    return info
+
+
 def replay_single(env_id: str, seed: int, actions: np.ndarray, **kwargs) -> dict:
     """Observations, rewards, flags and infos of one episode of ``gym.make(env_id, **kwargs)``
     under ``actions`` (one row per step)."""
     env = gym.make(env_id, **kwargs)
     obs, info = env.reset(seed=seed)
     assert info["step"] == 0, info
-    out = {"obs": [obs], "reward": [], "terminated": [], "truncated": [], "termination": []}
-    for key in INFO_ARRAYS + INFO_SCALARS:
-        out[key] = []
+    out = _empty_record(obs, INFO_ARRAYS + INFO_SCALARS)
     for action in actions:
-        obs, reward, terminated, truncated, info = env.step(action)
-        out["obs"].append(obs)
-        out["reward"].append(reward)
-        out["terminated"].append(terminated)
-        out["truncated"].append(truncated)
+        info = _step_into(out, env, action)
         out["termination"].append(TERMINATIONS.index(info.get("termination", "")))
         for key in INFO_ARRAYS + INFO_SCALARS:
             out[key].append(info[key])
@@ -89,17 +99,10 @@ def replay_vector(env_id: str, seed: int, actions: np.ndarray, **kwargs) -> dict
     their masks."""
     env = gym.make_vec(env_id, num_envs=actions.shape[1], **kwargs)
     obs, info = env.reset(seed=seed)
-    out = {"obs": [obs], "reward": [], "terminated": [], "truncated": [], "termination": []}
     keys = INFO_ARRAYS + INFO_SCALARS
-    for key in keys:
-        out[key] = []
-        out["_" + key] = []
+    out = _empty_record(obs, keys + tuple("_" + key for key in keys))
     for action in actions:
-        obs, reward, terminated, truncated, info = env.step(action)
-        out["obs"].append(obs)
-        out["reward"].append(reward)
-        out["terminated"].append(terminated)
-        out["truncated"].append(truncated)
+        info = _step_into(out, env, action)
         out["termination"].append([TERMINATIONS.index(t or "") for t in info["termination"]])
         for key in keys:
             out[key].append(info[key])

@@ -233,19 +233,29 @@ def _wait_until(condition, deadline_s: float, what: str, poll_s: float = 0.01):
     return value
 
 
+def _start_board(argv: list[str]) -> subprocess.Popen:
+    """``python -m experiments.leaderboard argv`` as a subprocess, output discarded."""
+    return subprocess.Popen([sys.executable, "-m", "experiments.leaderboard", *argv],
+                            cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _gather(driver: subprocess.Popen, children: set[int]) -> None:
+    """Add the running driver's descendants to ``children``."""
+    assert driver.poll() is None, "the driver ended before writing a record"
+    children.update(_descendants(driver.pid))
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, tmp_path):
     out = tmp_path / "board"
     argv = ["--out", str(out), "--agents", str(agents), *BOARD_ARGS, "--workers", "2",
             "--chunk-size", "1"]
-    driver = subprocess.Popen([sys.executable, "-m", "experiments.leaderboard", *argv],
-                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    driver = _start_board(argv)
     runs = out / "leaderboard_runs"
     children: set[int] = set()
 
     def first_record() -> bool:
-        assert driver.poll() is None, "the driver ended before writing a record"
-        children.update(_descendants(driver.pid))
+        _gather(driver, children)
         return bool(list(runs.rglob("*.json")))
 
     # The workers are started before any job is sent: once a record exists, both are up.
@@ -445,14 +455,12 @@ def test_killed_ray_driver_takes_its_local_ray_instance_along(agents, tmp_path):
     argv = ["--out", str(out), "--agents", str(agents), "--tracks", "paper", "--entries",
             "zero,mpc-positional-set-point", "--episodes", "20", "--no-progress",
             "--backend", "ray", "--workers", "1", "--chunk-size", "1"]
-    driver = subprocess.Popen([sys.executable, "-m", "experiments.leaderboard", *argv],
-                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    driver = _start_board(argv)
     runs = out / "leaderboard_runs"
     children: set[int] = set()
 
     def agents_up() -> bool:
-        assert driver.poll() is None, "the driver ended before writing a record"
-        children.update(_descendants(driver.pid))
+        _gather(driver, children)
         names = set()
         for pid in children:
             try:

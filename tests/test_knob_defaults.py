@@ -65,19 +65,16 @@ def _check(recorded, name: str, got: dict) -> None:
     assert fields == set(got) | {"actions"}
 
 
-@pytest.mark.parametrize("knobs", [{}, DEFAULTS], ids=["no-arguments", "explicit-defaults"])
-@pytest.mark.parametrize("episode", rec.SINGLE, ids=[e[0] for e in rec.SINGLE])
-def test_single_env_reproduces_recorded_episode(recorded, episode, knobs):
-    name, env_id, seed, _, _ = episode
-    got = rec.replay_single(env_id, seed, recorded[f"{name}/actions"], **knobs)
-    _check(recorded, name, got)
+#: Every recorded episode with its replay: single environments, then vector ones.
+EPISODES = [(e, rec.replay_single) for e in rec.SINGLE] + [(e, rec.replay_vector)
+                                                          for e in rec.VECTOR]
 
 
 @pytest.mark.parametrize("knobs", [{}, DEFAULTS], ids=["no-arguments", "explicit-defaults"])
-@pytest.mark.parametrize("episode", rec.VECTOR, ids=[e[0] for e in rec.VECTOR])
-def test_vector_env_reproduces_recorded_episode(recorded, episode, knobs):
+@pytest.mark.parametrize(("episode", "replay"), EPISODES, ids=[e[0] for e, _ in EPISODES])
+def test_env_reproduces_recorded_episode(recorded, episode, replay, knobs):
     name, env_id, seed, _, _ = episode
-    got = rec.replay_vector(env_id, seed, recorded[f"{name}/actions"], **knobs)
+    got = replay(env_id, seed, recorded[f"{name}/actions"], **knobs)
     _check(recorded, name, got)
 
 
