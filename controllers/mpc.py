@@ -154,11 +154,8 @@ def incremental_predictions(A, B, C, N):
 
     Parameters
     ----------
-    A : array_like, shape (nx, nx)
-    B : array_like, shape (nx, nu)
-    C : array_like, shape (ny, nx)
-    N : int
-        Prediction horizon, ``N >= 1``.
+    A, B, C, N
+        As in :func:`positional_predictions`.
 
     Returns
     -------

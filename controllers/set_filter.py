@@ -21,7 +21,8 @@ from scipy.optimize import linprog
 from controllers import kernels as _kernels
 from pkm_env.validation import box, finite_array, non_negative, real_array
 
-__all__ = ["UniformSetFilter", "SoundSetFilter", "polytope_bounding_box"]
+__all__ = ["UniformSetFilter", "SoundSetFilter", "polytope_bounding_box",
+           "time_update_arguments"]
 
 _EPS = np.finfo(float).eps
 # Outward-rounding guard of the time update.  The interval image is exact in real arithmetic;
@@ -33,6 +34,22 @@ ROUNDING_GUARD = 32.0 * _EPS
 # normalised to the box and to the noise bound, so 1e-10 is a relative accuracy.
 _HIGHS_OPTIONS = {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10}
 _MAX_ENLARGE = 30
+
+
+def time_update_arguments(A, B, u, nx: int):
+    """``(A, B, u)`` of a set filter's time update as real arrays, shapes ``(nx, nx)``,
+    ``(nx, nu)`` and ``(nu,)`` checked (``ValueError`` naming the argument); finiteness is
+    the filter's to check."""
+    A = real_array(A, "A")
+    B = real_array(B, "B")
+    u = real_array(u, "u")
+    if A.shape != (nx, nx):
+        raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
+    if B.ndim != 2 or B.shape[0] != nx:
+        raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
+    if u.shape != (B.shape[1],):
+        raise ValueError(f"u must have shape ({B.shape[1]},), got {u.shape}")
+    return A, B, u
 
 
 def polytope_bounding_box(lower, upper, C, y, r):
@@ -289,16 +306,8 @@ class UniformSetFilter:
         ``rad' = |A| rad``, then widened by ``rho`` (eq. 15).  Eq. (16) prints ``B_i u``
         inside the sum over ``j``; it is a shift of the whole row and is added once.
         """
-        A = real_array(A, "A")
-        B = real_array(B, "B")
-        u = real_array(u, "u")
         nx = self._nx
-        if A.shape != (nx, nx):
-            raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
-        if B.ndim != 2 or B.shape[0] != nx:
-            raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
-        if u.shape != (B.shape[1],):
-            raise ValueError(f"u must have shape ({B.shape[1]},), got {u.shape}")
+        A, B, u = time_update_arguments(A, B, u, nx)
         lo = self._lo
         hi = self._hi
         # Packed form [A B] [2c; 2u] keeps the hot path at a handful of small numpy calls

@@ -39,7 +39,7 @@ from controllers.kernels import (  # the set filters' status codes, the box filt
     FILTER_INCONSISTENT,
     FILTER_OK,
 )
-from controllers.set_filter import UniformSetFilter
+from controllers.set_filter import UniformSetFilter, time_update_arguments
 from controllers.zonotope_hull import GUARD
 from controllers.zonotope_hull import hull as _hull
 from controllers.zonotope_reduction import normalise_rows as _normalise_rows
@@ -444,17 +444,8 @@ class ConstrainedZonotopeFilter:
     # ------------------------------------------------------------------ operations
     def _model_args(self, A, B, u):
         """Shapes checked; finiteness is checked by the kernels (then :meth:`_reject`)."""
-        nx = self._nx
-        A = np.ascontiguousarray(real_array(A, "A"))
-        B = np.ascontiguousarray(real_array(B, "B"))
-        u = np.ascontiguousarray(real_array(u, "u"))
-        if A.shape != (nx, nx):
-            raise ValueError(f"A must have shape ({nx}, {nx}), got {A.shape}")
-        if B.ndim != 2 or B.shape[0] != nx:
-            raise ValueError(f"B must have shape ({nx}, nu), got {B.shape}")
-        if u.shape != (B.shape[1],):
-            raise ValueError(f"u must have shape ({B.shape[1]},), got {u.shape}")
-        return A, B, u
+        A, B, u = time_update_arguments(A, B, u, self._nx)
+        return np.ascontiguousarray(A), np.ascontiguousarray(B), np.ascontiguousarray(u)
 
     def _measurement(self, y):
         y = np.ascontiguousarray(real_array(y, "y"))
