@@ -23,3 +23,6 @@
     - dict(net_arch=dict(pi=[64, 64], qf=[256, 256]))
   - - train_freq
     - 8
+  - - env_wrapper
+    - experiments.zoo.RequiresSbx:
+        algo: crossq

@@ -29,3 +29,6 @@
     - 8
   - - use_sde
     - true
+  - - env_wrapper
+    - experiments.zoo.RequiresSbx:
+        algo: residual_ref

@@ -27,3 +27,6 @@
     - 8
   - - use_sde
     - true
+  - - env_wrapper
+    - experiments.zoo.RequiresSbx:
+        algo: sac
