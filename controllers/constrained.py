@@ -45,7 +45,7 @@ PLAN_INACTIVE, PLAN_ACTIVE, PLAN_FAILED = 0, 1, 2
 
 
 @njit(cache=True)
-def _solve_free(P, rhs, free):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
+def _solve_free(P, rhs, free):  # pragma: no cover - compiled
     """``x_F = P_FF^-1 rhs_F`` by Cholesky; zeros elsewhere.  Returns ``(x, ok)``."""
     n = P.shape[0]
     idx = np.empty(n, dtype=np.int64)
@@ -66,12 +66,7 @@ def _solve_free(P, rhs, free):  # pragma: no cover - compiled  # noqa: C901 - @n
                 L[a, a] = math.sqrt(s)
             else:
                 L[a, b] = s / L[b, b]
-    z = np.empty(nf)
-    for a in range(nf):
-        s = rhs[idx[a]]
-        for k in range(a):
-            s -= L[a, k] * z[k]
-        z[a] = s / L[a, a]
+    z = _kernels.forward_substitution(L, rhs, idx, nf)
     out = np.zeros(n)
     for a in range(nf - 1, -1, -1):
         s = z[a]

@@ -23,7 +23,7 @@ __all__ = ["filter_update", "mpc_step", "prediction_system", "decision", "bvls_b
            "MPCStepResult",
            "POSITIONAL", "MODEL", "PRINTED", "CENTER", "VERTICES", "OPTIMAL", "STATUS_OK",
            "STATUS_BVLS_FALLBACK", "STATUS_NOT_FINITE", "FILTER_OK", "FILTER_INCONSISTENT",
-           "FILTER_BAD_MODEL", "FILTER_BAD_MEASUREMENT"]
+           "FILTER_BAD_MODEL", "FILTER_BAD_MEASUREMENT", "forward_substitution"]
 
 #: Algorithm codes of :func:`mpc_step`.
 POSITIONAL, MODEL, PRINTED = 0, 1, 2
@@ -120,6 +120,19 @@ def filter_update(lo, hi, A, B, u, y, r, rho_g, guard, vrec):  # pragma: no cove
     return status
 
 
+@njit(cache=True, inline="always")
+def forward_substitution(L, rhs, idx, n):  # pragma: no cover - compiled
+    """``z`` (n,) with ``L[:n, :n] z = rhs[idx[:n]]``, ``L`` lower triangular (a transposed
+    upper factor works too): the forward solve of the compiled QP and LP kernels."""
+    z = np.empty(n)
+    for a in range(n):
+        s = rhs[idx[a]]
+        for k in range(a):
+            s -= L[a, k] * z[k]
+        z[a] = s / L[a, a]
+    return z
+
+
 # ---------------------------------------------------------------------------- MPC
 # Reflector c of the factor of K = [H^T; I] in mpc_step is nonzero only in rows [c, top(c)) and
 # [nU, nU + c] of a column: dot products and updates run over those two ranges only.
@@ -193,6 +206,17 @@ def _sumsq(r):  # pragma: no cover - compiled
     return J
 
 
+@njit(cache=True, inline="always")
+def _product_into(X, Y, out):  # pragma: no cover - compiled
+    """``out = X @ Y`` by the textbook loop (the sums in order of the inner index)."""
+    for a in range(X.shape[0]):
+        for b in range(Y.shape[1]):
+            s = 0.0
+            for c in range(X.shape[1]):
+                s += X[a, c] * Y[c, b]
+            out[a, b] = s
+
+
 @njit(cache=True)
 def prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy):  # pragma: no cover - compiled  # noqa: C901 - @njit kernel, exempt (docs/kernels.md)
     """Markov blocks and right-hand side of the step's least squares (eq. 20 / 25, 31 / 34).
@@ -212,21 +236,11 @@ def prediction_system(A, B, C, W, y, x_prev, u_prev, mode, qy):  # pragma: no co
         for b in range(nx):
             Hp[0, a, b] = C[a, b]
     for j in range(N):
-        for a in range(ny):
-            for b in range(nx):
-                s = 0.0
-                for c in range(nx):
-                    s += Hp[j, a, c] * A[c, b]
-                Hp[j + 1, a, b] = s
+        _product_into(Hp[j], A, Hp[j + 1])
     # Markov blocks C A^j B (cumulated for the incremental algorithm)
     blk = np.empty((N, ny, nu))
     for j in range(N):
-        for a in range(ny):
-            for b in range(nu):
-                s = 0.0
-                for c in range(nx):
-                    s += Hp[j, a, c] * B[c, b]
-                blk[j, a, b] = s
+        _product_into(Hp[j], B, blk[j])
     if mode != POSITIONAL:
         for j in range(1, N):
             for a in range(ny):

@@ -126,12 +126,7 @@ def minimax_lp(a, b, q, z, work, n_work, max_iter):  # noqa: C901 - @njit kernel
     k = n_work
     if k == _NVAR and _factor(G, work, k, Q, R):
         # The vertex of the warm set: G_W z = h_W with G_W^T = Q R, so z = Q R^-T h_W.
-        w = np.empty(k)
-        for i in range(k):
-            acc = h[work[i]]
-            for j in range(i):
-                acc -= R[j, i] * w[j]
-            w[i] = acc / R[i, i]
+        w = _kernels.forward_substitution(R.T, h, work, k)
         vertex = Q @ w
         if np.max(G @ vertex - h) <= _TOL * (1.0 + np.max(np.abs(h))):
             z[:] = vertex

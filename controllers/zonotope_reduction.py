@@ -33,17 +33,24 @@ _MIN_PIVOT_RATIO = 1e-2  # elimination pivot at least this fraction of its row's
 
 
 @njit(cache=True)
+def _row_extent(A, i):  # pragma: no cover - compiled
+    """``(max_j |A[i, j]|, sum_j |A[i, j]|)`` of row ``i``."""
+    s = 0.0
+    t = 0.0
+    for j in range(A.shape[1]):
+        s = max(s, abs(A[i, j]))
+        t += abs(A[i, j])
+    return s, t
+
+
+@njit(cache=True)
 def normalise_rows(A, b):  # pragma: no cover - compiled
     """Rows scaled to unit max; numerically zero rows dropped (an outer approximation) unless
     they prove the set empty.  Returns ``(empty, A, b)``."""
     p, m = A.shape
     keep = np.ones(p, dtype=np.bool_)
     for i in range(p):
-        s = 0.0
-        t = 0.0
-        for j in range(m):
-            s = max(s, abs(A[i, j]))
-            t += abs(A[i, j])
+        s, t = _row_extent(A, i)
         if s <= 1e-12:
             if abs(b[i]) > t * (1.0 + GUARD) + 1e-12:
                 return True, A, b
@@ -167,11 +174,7 @@ def _excess(A, b):  # pragma: no cover - compiled
     piv_row = np.full(m, -1)
     piv_abs = np.zeros(m)
     for i in range(p):
-        amax = 0.0
-        tot = 0.0
-        for k in range(m):
-            amax = max(amax, abs(A[i, k]))
-            tot += abs(A[i, k])
+        amax, tot = _row_extent(A, i)
         for j in range(m):
             a = abs(A[i, j])
             if a == 0.0:
