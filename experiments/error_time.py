@@ -44,6 +44,7 @@ from experiments.leaderboard.entries import (
 )
 from experiments.leaderboard.records import EpisodeJob, init_worker
 from experiments.leaderboard.summary import ERROR_SCALE, FLOOR, SCHEMA
+from experiments.provenance import metadata
 
 __all__ = ["default_entries", "error_series", "summarize_series", "main"]
 
@@ -116,8 +117,9 @@ def summarize_series(records: list[dict]) -> dict:
             "settling_step": settling}
 
 
-def plot(series: dict, tracks: list[str]):
-    """One panel per track: median and 10-90 % band per entry, log scale."""
+def plot(series: dict, tracks: list[str], families: dict[str, str]):
+    """One panel per track: median and 10-90 % band per entry (labelled with its family),
+    log scale."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,7 +135,7 @@ def plot(series: dict, tracks: list[str]):
             ax.fill_between(t, s["q10"], s["q90"], color=colours[entry], alpha=0.15,
                             linewidth=0)
             ax.plot(t, s["median"], color=colours[entry], linewidth=1.2,
-                    label=f"{entry} ({family_of(entry)})")
+                    label=f"{entry} ({families[entry]})")
         ax.axvspan(1, SETTLING_STEPS, color="0.85", zorder=0)
         ax.text(SETTLING_STEPS / 2, 0.97, "transient", transform=ax.get_xaxis_transform(),
                 ha="center", va="top", fontsize=8, color="0.35")
@@ -199,11 +201,13 @@ def main(argv=None) -> int:
     series = {t: {e: summarize_series([result.records[j.key] for j in jobs
                                        if j.track == t and j.entry == e]) for e in entries}
               for t in args.tracks}
-    data = {"settling_steps": SETTLING_STEPS, "error_scale": list(ERROR_SCALE),
-            "entries": entries, "series": series,
+    families = {e: family_of(e, agents) for e in entries}
+    data = {"meta": metadata(), "settling_steps": SETTLING_STEPS,
+            "error_scale": list(ERROR_SCALE), "entries": entries, "families": families,
+            "series": series,
             "settling": {t: {e: s["settling_step"] for e, s in rows.items()}
                          for t, rows in series.items()}}
-    fig = plot(series, args.tracks)
+    fig = plot(series, args.tracks, families)
     paths = [args.out / "error_time.png", args.out / "error_time.json"]
     with atomic_outputs(*paths) as temps:
         save_figure_atomic(fig, temps[0], format="png", dpi=110)
