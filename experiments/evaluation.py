@@ -16,10 +16,10 @@ __all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "phase_metrics", "
 #: Steps of the *transient* (0.5 s at Ts = 10 ms): the tracking phase is every later step.
 #: The env starts at rest up to ±2 mm, ±2 mm, ±5 mrad off the reference and one period at
 #: the torque limit moves the platform ~0.2 mm, so the initial offset dominates the first
-#: steps of every policy.  Measured on the board's seeds (``docs/leaderboard.md``, "The
-#: tracking phase"): the privileged oracle is at its noise floor after ~5 steps, the
-#: reference MPC's median error settles into its band within 10-30 steps and by step 50
-#: every model-based entry has left its transient; what follows is tracking.
+#: steps of every policy.  Measured on the board's seeds (``python -m experiments.error_time``,
+#: ``docs/leaderboard.md``): the oracle reaches its floor by step 12, the median error of the
+#: reference MPC, residual RL and Exp. 1 is within 1.5x of its later level from step 7-15 on
+#: every track; 50 steps leave a margin of three.
 SETTLING_STEPS = 50
 #: The settling band on the scaled true error norm ``sqrt(mean_i (e_i / error_scale_i)^2)``
 #: (0.1 ≈ 0.5 mm, 0.5 mm, 1 mrad at the default scale).  A policy has *settled* at the first
@@ -29,7 +29,7 @@ SETTLING_STEPS = 50
 #: ``paper`` and below a typical initial offset; a tighter band (0.05) is left again by
 #: every estimate-fed MPC late in most ``heldout`` episodes, so its "settling" measures rare
 #: excursions, not the transient; a wider one (0.2) is met by the initial offset of many
-#: episodes.  At 0.1 the oracle settles in 2 steps, the reference in 2-7 on ``paper`` and
+#: episodes.  At 0.1 the oracle settles in 2 steps, the reference in 5-6 on ``paper`` and
 #: ``heldout``, while an entry that drifts out later (the positional MPC on ``heldout``, the
 #: filters fed the wrong masses on ``mismatch``) settles only near the end.
 SETTLING_BAND = 0.1
