@@ -16,6 +16,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pkm_env import DEFAULT_ERROR_SCALE
+from pkm_env.task import TaskConfig
+
 #: Radius of gyration of a payload about the TCP [m]: the payload's inertia is
 #: ``mass * PAYLOAD_GYRATION**2`` (the platform's own is 0.01 kg·m² for 0.9 kg: ~0.105 m).
 PAYLOAD_GYRATION = 0.1
@@ -23,9 +26,16 @@ PAYLOAD_GYRATION = 0.1
 WRENCH_ARM = 0.02
 #: Size of an outlier in multiples of the measurement-noise bound ``r``.
 OUTLIER_SIZE = 10.0
-#: Default threshold of the summary on the scaled true RMSE (0.1 = 0.5 mm, 0.5 mm, 1 mrad
-#: on every axis; the reference scores 0.018 on the paper's track, task-space PD 0.064).
-THRESHOLD = 0.1
+#: Default threshold of the tolerated ranges on the scaled tracking-phase true RMSE (the
+#: board's headline): the scaled RMS of the measurement noise itself — U(-r, r) has the
+#: standard deviation r / √3 per axis, and the mean over the axes of (r_i / √3) / error_scale_i
+#: is 0.0962 with the defaults (0.58 mm, 0.58 mm, 0.58 mrad).  A policy inside it tracks
+#: better than reading the sensor would.  0.1 before 0.3, on the whole-episode RMSE (where the
+#: initial offset weighed in); the 0.3 study's cells show no gap to put it in instead: their
+#: means spread evenly from 0.004 (the MHE, nominal) through 0.05-0.15 (most knobs at their
+#: second level) to 9 (failures), so the threshold is a physical line, not a valley.
+THRESHOLD = float(math.fsum(r / math.sqrt(3) / s for r, s in
+                            zip(TaskConfig().r, DEFAULT_ERROR_SCALE, strict=True)) / 3)
 #: First noise seed of the study's episodes: disjoint from training (0-999 999 offsets below
 #: 900 000) and from the leaderboard (10 000-30 999).
 SEED0 = 40_000
