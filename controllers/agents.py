@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from controllers.policies import MPCPolicy, _episode_starts, nominal_model_of
+from controllers.policies import MPCPolicy
+from controllers.policy_base import episode_starts, nominal_model_of
 from pkm_env.validation import rows
 
 __all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC", "ALGORITHMS",
@@ -212,7 +213,7 @@ class AgentPolicy:
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         # MPCPolicy's checks (a boolean or one per row), also before any state changes.
-        starts = _episode_starts(episode_start, len(batch))
+        starts = episode_starts(episode_start, len(batch))
         if self.residual is not None:
             mpc, scale = self.residual
             base, _ = mpc.predict(batch, episode_start=starts)

@@ -26,7 +26,7 @@ from controllers.estimators import (
     check_started,
 )
 from controllers.kalman import process_scale_pair
-from controllers.policies import BasePolicy, workspace_state
+from controllers.policy_base import BasePolicy, workspace_state
 from pkm_env.lsu import discretize
 from pkm_env.nominal import NominalModel
 from pkm_env.robot import N_DRIVES, PKMRobot, UnassemblableError

@@ -29,10 +29,6 @@ def bvls_unchecked(Z, z0, lo, hi):
     return x
 
 
-# The compiled method's former name, until controllers.policies imports the public one.
-_bvls = bvls_unchecked
-
-
 def bvls_fallback(Z, z0, lo, hi):  # pragma: no cover - safety net for cycling
     """``scipy.optimize.lsq_linear``'s BVLS on the free axes: the safety net of the compiled
     active set (validated inputs; axes with ``lo == hi`` fixed)."""

@@ -133,3 +133,20 @@ def test_each_layer_imports_only_the_layers_below(package):
            if name.split(".")[0] == package for target in targets
            if target.split(".")[0] in LAYERS[package]}
     assert not bad, sorted(bad)
+
+
+def test_no_module_imports_another_modules_private_names():
+    """Issue 28: ``_bvls``, ``_episode_starts``, ``_is_int``, ``_cholesky3`` … were imported
+    across modules.  A name another module needs is public (documented) or stays local."""
+    modules = _modules()
+    bad = []
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom):
+                source = _from_targets(node, package, modules)
+                bad += [(name, f"{src}.{alias.name}") for src, alias in zip(
+                    source, node.names, strict=True)
+                        if alias.name.startswith("_") and not alias.name.startswith("__")
+                        and _project_module(src, modules)]
+    assert not bad, bad
