@@ -393,14 +393,17 @@ def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, v
     if value == good[field] and type(value) is type(good[field]):
         return
     assert field in ("max_abs_u", "tv_u", "median_compute", "saturation", "return",
-                     "mean_cost", "rmse_true", "rmse_measured", "inconsistencies",
-                     "termination", "length", "containment")
+                     "mean_cost", "rmse_true", "rmse_measured", "rmse_tracking",
+                     "rmse_transient", "settling_step", "inconsistencies", "termination",
+                     "length", "containment")
     if field == "length":
         assert type(value) is int and good["return"] <= value <= 700
     elif field == "termination":
         assert isinstance(value, str) and value != ""
-    elif field in ("rmse_true", "rmse_measured"):
+    elif field in ("rmse_true", "rmse_measured", "rmse_tracking", "rmse_transient"):
         assert len(value) == 3 and all(math.isfinite(v) and v >= 0 for v in value)
+    elif field == "settling_step":
+        assert value is None or (type(value) is int and 0 <= value < good["length"])
     elif field == "mean_cost":
         assert value is None or (math.isfinite(value) and value >= 0)
     elif field == "inconsistencies":

@@ -88,6 +88,13 @@ def test_sbx_runs_are_marked_once_and_still_load(agents):
     sac, lstm = agents / "sac" / RUNS["sac"], agents / "ppo-lstm" / RUNS["ppo-lstm"]
     config = lstm / "PKMTrackRandomError-v0" / "config.yml"
     before = config.read_bytes()
+    # The committed sbx runs are marked already: marking again changes nothing.  A copy with
+    # the mark taken out is marked once.
+    sac_config = sac / "PKMTrackRandomError-v0" / "config.yml"
+    marked = sac_config.read_text()
+    assert not zoo.mark_sbx_run(sac) and sac_config.read_text() == marked
+    unmarked = marked[:marked.index("  - - env_wrapper")]
+    sac_config.write_text(unmarked)
     assert zoo.mark_sbx_run(sac) and not zoo.mark_sbx_run(sac)  # idempotent
     assert not zoo.mark_sbx_run(lstm) and config.read_bytes() == before  # torch: untouched
     assert "experiments.zoo.RequiresSbx" in (sac / "PKMTrackRandomError-v0" / "config.yml"

@@ -169,17 +169,17 @@ def test_a_new_field_becomes_a_column_and_rankless_rows_are_floors():
 
 
 def test_a_board_without_ranks_keeps_its_oracle_rows_apart():
-    """Schema 3 as written today: no rank field, the oracle rows among the track's rows;
-    the ranked ones in score order, the oracle ones as floors."""
+    """Schema 3 as written: no rank field, the oracle rows among the track's rows; the
+    ranked ones in score order, the oracle ones as floors."""
     board = copy.deepcopy(committed_board())
     rows = board["tracks"]["heldout"]
-    oracle = min(rows, key=lambda e: rows[e]["rmse_true_scaled"])
-    rows[oracle]["family"] = "oracle"
+    oracles = sorted(e for e in rows if rows[e]["family"] == "oracle")
+    assert oracles, "the committed board has oracle rows"
     cells = parse(web.fragment(board))
     ranked, floors = expected_order(rows)
-    assert floors == [oracle] and oracle not in ranked
+    assert sorted(floors) == oracles and not set(oracles) & set(ranked)
     assert cells.orders[("heldout", "ranked")] == ranked
-    assert cells.orders[("heldout", "floors")] == [oracle]
+    assert sorted(cells.orders[("heldout", "floors")]) == oracles
 
 
 def test_the_command_writes_a_standalone_page(tmp_path, capsys):

@@ -91,7 +91,9 @@ FILES = [p for p in markdown_files() if python_blocks(p.read_text())]
 def test_the_blocks_are_found():
     readme = python_blocks((REPO_ROOT / "README.md").read_text())
     assert len(readme) >= 2 and all(reason is None for _, _, reason in readme)
-    assert any("MPCWeights" in code for _, code, _ in readme)
+    assert any("MPCPolicy" in code for _, code, _ in readme)
+    api = python_blocks((REPO_ROOT / "docs" / "api" / "index.md").read_text())
+    assert any("MPCWeights" in code for _, code, _ in api)  # the Public API block moved
     indented = python_blocks("* item\n\n    ```python\n    x = 1\n    ```\n")
     assert indented == [(3, "x = 1\n", None)]
     marked = python_blocks("<!-- no-run: needs a GPU -->\n```python\nimport x\n```\n")
