@@ -411,6 +411,26 @@ def test_the_figure_has_one_colour_per_family(agent_folders):
         plt.close(fig)
 
 
+def test_a_narrow_board_figure_labels_1_2_5_and_no_minor_ticks():
+    """A --policy board spans less than a decade: its log axis is labelled at 1, 2 and 5 of
+    the decade (0.01, 0.02, 0.05), never with matplotlib's crowded minor labels."""
+    import matplotlib.pyplot as plt
+
+    board = board_of({REFERENCE: np.array([0.009, 0.0095]), "zero": np.array([0.06, 0.07])})
+    leaderboard.add_scores(board)
+    fig = leaderboard.plot(board)
+    try:
+        ax = fig.axes[0]
+        fig.canvas.draw()
+        lo, hi = ax.get_xlim()
+        shown = [t.get_text() for t in ax.get_xticklabels()
+                 if lo <= t.get_position()[0] <= hi]
+        assert {"0.01", "0.02", "0.05"} <= set(shown)
+        assert not any(t.get_text() for t in ax.get_xminorticklabels())
+    finally:
+        plt.close(fig)
+
+
 # ----------------------------------------------------------------------------- schema
 def test_the_committed_board_checks_or_says_it_is_of_an_older_schema():
     """``--check``'s comparison of the committed board with its own episodes (as if every

@@ -269,6 +269,19 @@ def _family_of_row(name: str, summary: dict) -> str:
     return fam if fam in FAMILIES else FAMILY_ORDER[-1]
 
 
+def _log_ticks(ax) -> None:
+    """Legible log ticks: a label at 1, 2 and 5 of each decade when the axis spans two decades
+    or less (a --policy board, a few rows close together), at the decades otherwise; never
+    the minor labels matplotlib crowds together."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    lo, hi = ax.get_xlim()
+    subs = (1.0, 2.0, 5.0) if np.log10(hi / lo) <= 2 else (1.0,)
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=subs))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x:g}"))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+
+
 def plot(board: dict):
     """The board as a matplotlib figure: one panel per track, the headline of every ranked
     entry with its 95 % interval, one colour per family with a legend, the rows in one order
@@ -300,6 +313,7 @@ def plot(board: dict):
             handles["oracle"] = ax.axvline(entries[name][HEADLINE], color=FAMILIES["oracle"],
                                            linestyle="--", linewidth=1)
         ax.set_xscale("log")
+        _log_ticks(ax)
         ax.set_xlabel("scaled tracking-phase true RMSE (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
