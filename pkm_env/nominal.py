@@ -102,7 +102,8 @@ class NominalModel:
 
     @property
     def kernel_constants(self) -> np.ndarray:
-        """The nominal machine's parameter vector for :mod:`pkm_env.kernels`."""
+        """The nominal machine's parameter vector for the compiled kernels
+        (:mod:`pkm_env.kernels_machine`, :mod:`pkm_env.kernels_lsu`)."""
         return self._robot.kernel_constants
 
     def discretize(self, state) -> tuple[np.ndarray, np.ndarray]:

@@ -44,8 +44,8 @@ an entry's name for what it is and where its numbers come from.  Intervals are 9
 bootstrap intervals over the *n* runs.  The rank is by the scaled *tracking-phase* true RMSE
 (the steps after the first 50); the score is 100 × the reference's / the entry's; the
 *oracle* rows, fed the true state, are each track's floor and are not ranked; *gap closed* is
-the share of the reference-to-floor gap an entry closes.  How the board is made: [How the board works](leaderboard.md); what it says:
-[Results and discussion](results.md).
+the share of the reference-to-floor gap an entry closes.  How the board is made:
+[How the board works](leaderboard.md); what it says: [Results and discussion](results.md).
 
 """
 
