@@ -26,16 +26,9 @@ __all__ = ["warmup"]
 _STEPS = 6
 
 
-def warmup(with_vector: bool = True) -> None:
-    """Compile (or load from the on-disk cache) every kernel with the packages' signatures.
-
-    Call once in a parent process before forking workers, so that they do not each compile
-    or load (a cold zonotope update took 21.7 s after the two partial warm-ups).
-    ``with_vector=False`` skips what only the vector environment uses
-    (:func:`pkm_env.kernels_warmup.warmup`).
-    """
-    _env_warmup(with_vector)
-    kernels.warmup()
+def _estimators() -> None:
+    """The zonotope, the moving-horizon estimator and the observers, stepped enough for every
+    kernel's signature (the zonotope's order reduction and exact membership included)."""
     env = PKMTrackEnv()
     obs, _ = env.reset(seed=0)
     model = env.nominal_model
@@ -52,6 +45,9 @@ def warmup(with_vector: bool = True) -> None:
         obs, *_ = env.step(np.zeros(4, dtype=np.float32))
     diagnostics = policies[0].diagnostics()
     diagnostics.contains(diagnostics.point)
+
+
+def _constrained_qp() -> None:
     nx, nu, ny, N = 6, 4, 3, 10
     B = np.zeros((nx, nu))
     B[ny:] = np.eye(ny, nu)
@@ -59,3 +55,26 @@ def warmup(with_vector: bool = True) -> None:
         constrained_plan(np.eye(nx), B, np.ascontiguousarray(np.eye(ny, nx)),
                          np.full((N, ny), 0.1), np.zeros(ny), np.zeros(nx), np.zeros(nu),
                          mode, np.ones(ny), np.full(nu, 1e-3), np.zeros(nx), 1e-3)
+
+
+def warmup(with_vector: bool = True, progress=None) -> None:
+    """Compile (or load from the on-disk cache) every kernel with the packages' signatures.
+
+    Call once in a parent process before forking workers, so that they do not each compile
+    or load (a cold zonotope update took 21.7 s after the two partial warm-ups).
+    ``with_vector=False`` skips what only the vector environment uses
+    (:func:`pkm_env.kernels_warmup.warmup`).  ``progress(done, total, name)``, if given, is
+    called after each of the :data:`STEPS` (what a cold-cache notice reports).
+    """
+    steps = [("the environment", lambda: _env_warmup(with_vector)),
+             ("the control step", kernels.warmup), ("the constrained QP", _constrained_qp),
+             ("the estimators and observers", _estimators)]
+    for done, (name, step) in enumerate(steps, 1):
+        step()
+        if progress is not None:
+            progress(done, len(steps), name)
+
+
+#: The warm-up's steps, in order (``warmup``'s ``progress`` names them).
+STEPS = ("the environment", "the control step", "the constrained QP",
+         "the estimators and observers")

@@ -36,6 +36,7 @@ import math
 import os
 import re
 import sys
+import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
@@ -45,7 +46,8 @@ from experiments.tracks import TRACKS
 
 __all__ = ["REPO_ROOT", "TRACK_NAMES", "add_entries", "add_episodes", "add_execution",
            "add_list", "add_out", "add_progress", "add_removed", "add_seeds", "add_tracks",
-           "announce_compilation", "check_out_folder", "cold_kernel_cache", "execution_options",
+           "announce_compilation", "check_out_folder", "cold_kernel_cache", "cold_modules",
+           "execution_options",
            "finite_number", "int_at_least", "no_command_line", "parse_seeds",
            "policy_kwargs_json", "repo_path",
            "report_outputs"]
@@ -323,22 +325,50 @@ def cold_kernel_cache() -> bool:
     ``stat`` calls, nothing is imported."""
     if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
         return False
+    return any(_cold(rel) for rel in KERNEL_MODULES)
+
+
+def _cold(rel: str) -> bool:
+    """Whether the module at ``rel`` (a :data:`KERNEL_MODULES` path) lacks an index file
+    (``*.nbi``) newer than its source in numba's cache."""
+    if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+        return False
+    source = REPO_ROOT / rel
+    if not source.is_file():
+        return False
     cache_dir = os.environ.get("NUMBA_CACHE_DIR")
-    for rel in KERNEL_MODULES:
-        source = REPO_ROOT / rel
-        if not source.is_file():
-            continue
-        where = [source.parent / "__pycache__"]
-        if cache_dir:
-            where = [p for p in Path(cache_dir).rglob("*") if p.is_dir()] + [Path(cache_dir)]
-        mtime = source.stat().st_mtime
-        if not any(index.stat().st_mtime >= mtime for folder in where
-                   for index in folder.glob(f"{source.stem}.*.nbi")):
-            return True
-    return False
+    where = [source.parent / "__pycache__"]
+    if cache_dir:
+        where = [p for p in Path(cache_dir).rglob("*") if p.is_dir()] + [Path(cache_dir)]
+    mtime = source.stat().st_mtime
+    return not any(index.stat().st_mtime >= mtime for folder in where
+                   for index in folder.glob(f"{source.stem}.*.nbi"))
 
 
-def announce_compilation() -> None:
-    """One stderr line when numba's cache is cold: the first run sits at 0 % otherwise."""
-    if cold_kernel_cache():
-        print("compiling kernels, once per machine, ~20 s", file=sys.stderr, flush=True)
+def cold_modules() -> list[str]:
+    """The :data:`KERNEL_MODULES` whose compiled kernels are not in numba's on-disk cache."""
+    return [rel for rel in KERNEL_MODULES if _cold(rel)]
+
+
+def announce_compilation(warmup=None) -> None:
+    """When numba's cache is cold (the first run would sit at 0 % otherwise): say how many
+    modules must compile, then compile them here, before any worker starts, with a line per
+    warm-up step and the seconds it took (``warmup(progress=...)``, default
+    :func:`controllers.kernels_warmup.warmup`), so that the workers load instead of each
+    compiling."""
+    cold = cold_modules()
+    if not cold:
+        return
+    print(f"compiling the kernels of {len(cold)} of {len(KERNEL_MODULES)} modules (once per "
+          "machine; numba caches them on disk)", file=sys.stderr, flush=True)
+    if warmup is None:
+        from controllers.kernels_warmup import warmup
+    tic = [time.perf_counter()]
+
+    def progress(done: int, total: int, name: str) -> None:
+        now = time.perf_counter()
+        print(f"  compiled {done}/{total}: {name} ({now - tic[0]:.0f} s)", file=sys.stderr,
+              flush=True)
+        tic[0] = now
+
+    warmup(progress=progress)

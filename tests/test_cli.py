@@ -177,8 +177,18 @@ def test_a_cold_kernel_cache_is_announced(tmp_path, monkeypatch, capsys):
     """The first run sat at 0/160 for a minute or two while numba compiled, silently."""
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     assert cli.cold_kernel_cache()
-    cli.announce_compilation()
-    assert capsys.readouterr().err == "compiling kernels, once per machine, ~20 s\n"
+    assert cli.cold_modules() == list(cli.KERNEL_MODULES)
+
+    def warmup(progress):  # the warm-up's steps, reported as they finish
+        for k, name in enumerate(("a", "b"), 1):
+            progress(k, 2, name)
+
+    cli.announce_compilation(warmup)
+    err = capsys.readouterr().err.splitlines()
+    n = len(cli.KERNEL_MODULES)
+    assert err[0] == f"compiling the kernels of {n} of {n} modules (once per machine; numba " \
+                     "caches them on disk)"
+    assert [line.split(" (")[0] for line in err[1:]] == ["  compiled 1/2: a", "  compiled 2/2: b"]
     # An index newer than each source: warm (what numba leaves after compiling).
     for rel in cli.KERNEL_MODULES:
         stem = rel.rsplit("/", 1)[1].removesuffix(".py")
