@@ -107,8 +107,12 @@ class OracleMPCPolicy(MPCPolicy):
         if obs.ndim != 1:
             raise ValueError("the oracle acts on one observation at a time (its true state "
                              f"is one state), got shape {obs.shape}")
-        self.estimator.take()
-        return super().predict(observation, state, episode_start, deterministic)
+        handed = self.estimator.take()
+        try:
+            return super().predict(observation, state, episode_start, deterministic)
+        except ValueError:  # a refused observation leaves the handed state for the retry
+            self.estimator.set(handed)
+            raise
 
 
 def true_model_of(env) -> NominalModel:

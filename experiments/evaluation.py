@@ -71,9 +71,10 @@ def _episode_constants(env) -> dict:
     spec = getattr(env, "spec", None)
     steps = getattr(spec, "max_episode_steps", None) if spec is not None else None
     out: dict = {"steps": int(steps) if isinstance(steps, int) else 0}
-    for name in ("failure_error", "error_scale"):
-        value = getattr(base, "max_tracking_error" if name == "failure_error" else name, None)
-        out[name] = None if value is None else np.array(value, dtype=float)
+    for field, attribute in (("failure_error", "max_tracking_error"),
+                             ("error_scale", "error_scale")):
+        value = getattr(base, attribute, None)
+        out[field] = None if value is None else np.array(value, dtype=float)
     return out
 
 

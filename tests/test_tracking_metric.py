@@ -135,6 +135,8 @@ def test_the_oracle_refuses_to_act_without_the_true_state():
     with pytest.raises(RuntimeError, match="true state"):  # plain run_episode hands none
         run_episode(env, oracle, seed=0)
     oracle.set_true_state(np.concatenate([info["true_pose"], info["true_velocity"]]))
+    with pytest.raises(ValueError, match="observation"):  # refused: the state stays handed
+        oracle.predict(np.full_like(obs, np.nan), episode_start=np.array([True]))
     action, _ = oracle.predict(obs, episode_start=np.array([True]))
     with pytest.raises(RuntimeError, match="true state"):  # one state serves one step
         oracle.predict(obs)
