@@ -1,4 +1,4 @@
-"""Throughput of ``PKMTrack-v0`` next to Gymnasium's ``Pendulum-v1`` in the same run.
+"""Throughput of ``PKMTrack-v1`` next to Gymnasium's ``Pendulum-v1`` in the same run.
 
 Measures steps per second of the single environment (``gymnasium.make``, with its default
 wrappers) under random actions from a seeded action space, and environment-steps per second
@@ -96,7 +96,7 @@ def main(argv=None) -> None:
                       "one only for sizes above one block of lanes")
     parser.add_argument("--repeats", type=cli.int_at_least("--repeats"), default=3,
                         help="repetitions per measurement; the best is reported (default 3)")
-    parser.add_argument("--env-id", default="PKMTrack-v0")
+    parser.add_argument("--env-id", default="PKMTrack-v1")
     args = parser.parse_args(argv)
     sizes, thread_counts = [int(n) for n in args.sizes], [int(n) for n in args.threads]
 

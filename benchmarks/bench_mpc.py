@@ -2,7 +2,7 @@
 
 One step = filter time and data update, model update (linear-like decomposition and exact
 discretisation), square-root MPC and point selection, i.e. one ``MPCPolicy.predict`` call on
-a ``PKMTrack-v0`` observation.  Prints the median (and 90th percentile) over an episode for
+a ``PKMTrack-v1`` observation.  Prints the median (and 90th percentile) over an episode for
 the selections ``center`` (point estimate), ``vertices`` and ``optimal``, both algorithms
 (incremental in the default model form) and both backends (``auto``: compiled kernels of
 ``controllers/kernels.py``; ``numpy``: the reference path), the model update alone (the
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     parser.add_argument("--solver-samples", type=int, default=50,
                         help="steps at which the box-selection solvers are compared")
     args = parser.parse_args(argv)
-    env = gym.make("PKMTrack-v0", robot_params=RobotParams(torque_limit=1e4))
+    env = gym.make("PKMTrack-v1", robot_params=RobotParams(torque_limit=1e4))
     nominal = env.unwrapped.nominal_model
     robot = PKMRobot(nominal.robot_params)
     # The model update the policy runs: the nominal model's own one-state path if it has one.
@@ -111,7 +111,7 @@ def constrained_section(steps: int) -> None:
     """The torque-constrained step (``constraints="torque"``) beside the unconstrained one
     on the heavier machine (mass_mismatch=1.2) at the default 1 N·m limit, where the limit
     binds in about half of the steps; both compiled."""
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
     print(f"\n{'algorithm':<12}{'constraints':<13}{'median µs':>10}{'mean µs':>9}{'p90':>7}"
           f"{'active':>8}   (mass_mismatch=1.2, torque limit 1 N·m)")
     for algorithm in ("incremental", "positional"):
@@ -144,7 +144,7 @@ def zonotope_section(steps: int) -> None:
     print(f"\n{'machine':<22}{'median µs':>10}{'mean µs':>9}{'p90':>7}{'generators':>12}"
           f"   (ConstrainedZonotopeFilter.update, default budget)")
     for label, kwargs in (("nominal", {}), ("mass_mismatch=1.2", {"mass_mismatch": 1.2})):
-        env = gym.make("PKMTrack-v0", **kwargs)
+        env = gym.make("PKMTrack-v1", **kwargs)
         model = env.unwrapped.nominal_model
         policy = MPCPolicy.from_env(env)
         obs, _ = env.reset(seed=0)
@@ -175,7 +175,7 @@ def mhe_section(steps: int, windows=(100, 200, 300, 450)) -> None:
     ``paper`` episode."""
     from controllers.mhe import DEFAULT_WINDOW, MovingHorizonEstimator
 
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     model = env.unwrapped.nominal_model
     print(f"\n{'estimator':<22}{'median µs':>10}{'mean µs':>9}{'p90':>7}"
           f"   (incremental MPC, paper, seed 0)")

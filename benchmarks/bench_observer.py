@@ -1,6 +1,6 @@
 """Cost per step of the estimator-fed observation (``controllers.observer``) beside the raw env.
 
-Times ``PKMTrack-v0`` and ``PKMTrackFiltered-v0`` (the paper's set filter, and
+Times ``PKMTrack-v1`` and ``PKMTrackFiltered-v1`` (the paper's set filter, and
 ``filter="sound"``) under the same seeded random actions, single (``gymnasium.make``) and as
 the native vector environment of PPO's 8 copies (``gymnasium.make_vec``), and prints the
 median over repeats of the CPU time per environment-step and the observer's share (filtered
@@ -30,8 +30,8 @@ from pkm_env.kernels_warmup import warmup
 
 TARGET_US = 15.0
 #: (label, env id, keyword arguments)
-CASES = [("raw", "PKMTrack-v0", {}), ("set filter", "PKMTrackFiltered-v0", {}),
-         ("sound filter", "PKMTrackFiltered-v0", {"filter": "sound"})]
+CASES = [("raw", "PKMTrack-v1", {}), ("set filter", "PKMTrackFiltered-v1", {}),
+         ("sound filter", "PKMTrackFiltered-v1", {"filter": "sound"})]
 
 
 def single_us(env_id: str, kwargs: dict, steps: int, seed: int = 0) -> float:

@@ -1,6 +1,6 @@
 """SB3 throughput on PKMTrack: the native-vector adapter against ``DummyVecEnv``.
 
-Measures, on the learners' environment (``PKMTrackRandomError-v0`` by default):
+Measures, on the learners' environment (``PKMTrackRandomError-v1`` by default):
 
 1. raw ``VecEnv`` stepping (random actions, no learning), ``NativeVecEnv`` vs ``DummyVecEnv``;
 2. SB3 PPO ``learn`` with each (steps/s, ``n_envs`` copies, PPO settings of
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="PKMTrackRandomError-v0")
+    parser.add_argument("--env", default="PKMTrackRandomError-v1")
     parser.add_argument("--n-envs", type=int, default=8)
     parser.add_argument("--step-steps", type=int, default=2000)
     parser.add_argument("--ppo-steps", type=int, default=20_000)

@@ -1,4 +1,4 @@
-"""Policies for PKMTrack-v0: the set filters, the MPC, the baselines and the learned agents."""
+"""Policies for PKMTrack-v1: the set filters, the MPC, the baselines and the learned agents."""
 
 from pkm_env import COMPILED_MODULES as _ENV_COMPILED
 from pkm_env import __version__ as __version__  # the one version source

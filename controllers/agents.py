@@ -273,7 +273,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:  # noqa: C901 - ex
 
     * RL Zoo's (``metadata.json`` says ``"format": "rl-zoo"``): ``<env_id>.zip``,
       ``<env_id>/vecnormalize.pkl`` (SB3's ``VecNormalize``), ``<env_id>/config.yml``; a
-      ``*Error-v0`` env id means the agent sees :class:`pkm_env.wrappers.TrackingErrorFeatures`
+      ``*Error-v1`` env id means the agent sees :class:`pkm_env.wrappers.TrackingErrorFeatures`
       of the raw observation, ``frame_stack`` frames as Gymnasium's ``FrameStackObservation``.
       The features are those of the training environment (``env_id``, ``env_kwargs``).
       A run of ``rl_zoo3.train`` itself (no ``metadata.json``) is read from its
@@ -314,7 +314,7 @@ def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:  # noqa: C901 - ex
                           f"got {meta.get(field, '<missing>')!r}")
 
     zoo = meta.get("format") == "rl-zoo"
-    env_id = meta.get("env_id", "PKMTrack-v0")
+    env_id = meta.get("env_id", "PKMTrack-v1")
     if zoo:
         if not isinstance(env_id, str) or meta.get("model") != f"{env_id}.zip":
             raise bad("model", "must be '<env_id>.zip' in the rl-zoo format")
@@ -469,12 +469,12 @@ def _zoo_metadata(run_dir: Path):
     if "frame_stack" in config:
         raise ValueError(f"RL Zoo run {args_path.parent}: config.yml has frame_stack "
                          "(VecFrameStack outside VecNormalize), which load_agent does not "
-                         "rebuild; train on a *Error-v0 id, which stacks inside the env")
+                         "rebuild; train on a *Error-v1 id, which stacks inside the env")
     from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS
 
     env_kwargs = args.get("env_kwargs") or {}
-    stack = int(env_kwargs.get("frame_stack", DEFAULT_FRAME_STACK)) if env_id in ERROR_IDS \
-        else 1
+    stack = int(env_kwargs.get("frame_stack", DEFAULT_FRAME_STACK)) \
+        if _evaluated_id(env_id) in ERROR_IDS else 1
     return args_path, {
         "format": "rl-zoo", "model": f"{env_id}.zip", "algo": args.get("algo"),
         "env_id": env_id, "env_kwargs": env_kwargs, "seed": args.get("seed"),
@@ -484,13 +484,14 @@ def _zoo_metadata(run_dir: Path):
 def observation_features(env_id: str, env_kwargs: dict | None = None):
     """What an agent trained on ``env_id`` sees, as a transform of the raw observation:
     ``None`` (a raw-observation id), :class:`pkm_env.wrappers.TrackingErrorFeatures`
-    (``*Error-v0``) or a fresh :class:`controllers.observer.FilterObserver` (``*Filtered-v0``,
+    (``*Error-v1``) or a fresh :class:`controllers.observer.FilterObserver` (``*Filtered-v1``,
     stateful: it takes ``episode_start``).  ``env_kwargs`` are the training env's; the
     wrapper's own (``frame_stack``, ``filter``) are not passed to the raw environment."""
     from controllers.observer import FILTERED_IDS, FilterObserver, ObserverLayout
     from pkm_env.wrappers import ERROR_IDS, TrackingErrorFeatures
 
     kwargs = dict(env_kwargs or {})
+    env_id = _evaluated_id(env_id)
     if env_id in ERROR_IDS:
         kwargs.pop("frame_stack", None)
         probe = gym.make(ERROR_IDS[env_id], **kwargs)
@@ -504,6 +505,17 @@ def observation_features(env_id: str, env_kwargs: dict | None = None):
         return None
     probe.close()
     return features
+
+
+def _evaluated_id(env_id):
+    """The id an agent trained on ``env_id`` is evaluated on: a deprecated pkm-track ``-v0``
+    id becomes its ``-v1`` (the same environment, :func:`pkm_env.current_id`); others stay."""
+    from pkm_env import current_id
+
+    try:
+        return current_id(env_id)
+    except ValueError:
+        return env_id
 
 
 def _features(meta: dict, meta_path: Path):
@@ -569,9 +581,9 @@ def _json_stats(path: Path, size: int):
 def _raw_observation_size(meta: dict, env, meta_path: Path) -> int:
     """Size of one observation of ``env``, else of the env the metadata names."""
     if env is None:
-        env_id, kwargs = meta.get("env_id", "PKMTrack-v0"), meta.get("env_kwargs") or {}
+        env_id, kwargs = meta.get("env_id", "PKMTrack-v1"), meta.get("env_kwargs") or {}
         try:
-            probe = gym.make(env_id, **kwargs)
+            probe = gym.make(_evaluated_id(env_id), **kwargs)
         except Exception as exc:  # any failure means the fields are bad
             raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
                              f"({env_id!r}, {kwargs!r}) do not make an environment: "

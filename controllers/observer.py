@@ -11,7 +11,7 @@ nominal model.
 * :class:`FilterObserver` — batched and stateful (one filter per row), plain arrays in and
   out; the same object serves a trained agent at evaluation (``controllers.agents``).
 * :class:`FilteredObservation` / :class:`FilteredObservationVector` — the Gymnasium
-  wrappers of ``PKMTrackFiltered-v0`` / ``PKMTrackRandomFiltered-v0`` (registered by
+  wrappers of ``PKMTrackFiltered-v1`` / ``PKMTrackRandomFiltered-v1`` (registered by
   ``pkm_env`` through a string entry point, so ``pkm_env`` never imports ``controllers``).
 
 Every row runs the same compiled kernel (:func:`_observe_rows`), so the vector wrapper is
@@ -45,8 +45,8 @@ __all__ = ["ObserverLayout", "FilterObserver", "FilteredObservation",
            "FILTERED_IDS", "OBSERVER_FILTERS", "VELOCITY_SCALE", "FEATURE_LIMIT"]
 
 #: The registered estimator-fed ids and the raw-observation id each wraps.
-FILTERED_IDS = {"PKMTrackFiltered-v0": "PKMTrack-v0",
-                "PKMTrackRandomFiltered-v0": "PKMTrackRandom-v0"}
+FILTERED_IDS = {"PKMTrackFiltered-v1": "PKMTrack-v1",
+                "PKMTrackRandomFiltered-v1": "PKMTrackRandom-v1"}
 #: Estimator names the observer takes as a shorthand (those of ``MPCPolicy(filter=...)`` with
 #: a box); any :class:`~controllers.estimators.Estimator` object is taken too.
 OBSERVER_FILTERS = ("set", "sound")
@@ -504,7 +504,7 @@ class FilteredObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     :class:`ObserverLayout`.  Every observation the wrapped environment can emit maps
     inside it.
 
-    Action space, rewards, starting state and episode end are those of ``PKMTrack-v0``;
+    Action space, rewards, starting state and episode end are those of ``PKMTrack-v1``;
     ``info`` adds ``observer_inconsistencies`` (empty intersections this episode: the filter
     recovered from a measurement its model did not predict), ``observer_fallbacks`` and
     ``observer_clip_count``.
@@ -589,7 +589,7 @@ class FilteredObservationVector(VectorWrapper):
 
 def make_filtered_env(filter: str = "set", **kwargs) -> gym.Env:  # noqa: A002 - public name
     """``FilteredObservation(PKMTrackEnv(**kwargs), filter)``: the entry point of
-    ``PKMTrackFiltered-v0`` / ``PKMTrackRandomFiltered-v0``."""
+    ``PKMTrackFiltered-v1`` / ``PKMTrackRandomFiltered-v1``."""
     from pkm_env.env import PKMTrackEnv
 
     return FilteredObservation(PKMTrackEnv(**kwargs), filter)
@@ -603,6 +603,6 @@ def make_filtered_vector_env(num_envs: int = 1, filter: str = "set", **kwargs) -
     return FilteredObservationVector(PKMTrackVectorEnv(num_envs=num_envs, **kwargs), filter)
 
 
-# As for the *Error-v0 ids (pkm_env.wrappers): gymnasium.make reads the entry point's render
-# modes, so render_mode="human" is honoured as for PKMTrack-v0.
+# As for the *Error-v1 ids (pkm_env.wrappers): gymnasium.make reads the entry point's render
+# modes, so render_mode="human" is honoured as for PKMTrack-v1.
 make_filtered_env.metadata = {"render_modes": ["rgb_array"]}

@@ -1,6 +1,6 @@
 """Policies with stable-baselines3's ``predict`` signature, built from the observation alone.
 
-Every policy here maps an observation of ``PKMTrack-v0`` (measured pose, reference preview,
+Every policy here maps an observation of ``PKMTrack-v1`` (measured pose, reference preview,
 previous action) to a normalised action, keeps whatever internal estimate it needs, and
 resets it when ``episode_start`` says a new episode began::
 

@@ -95,7 +95,7 @@ class Policy(Protocol):
         Parameters
         ----------
         observation : ndarray, shape (obs_dim,) or (n_envs, obs_dim)
-            Observation of ``PKMTrack-v0`` (one env) or of a vector env (one row per env).
+            Observation of ``PKMTrack-v1`` (one env) or of a vector env (one row per env).
         state : tuple, optional
             The last hidden state (recurrent policies); policies without one return it
             unchanged (``None``).

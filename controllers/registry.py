@@ -29,17 +29,12 @@ import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
-__all__ = ["FAMILIES", "ORACLE", "PolicySpec", "register", "spec", "canonical_name", "make",
+from controllers.families import ORACLE, REGISTRY_IDS
+
+__all__ = ["ORACLE", "PolicySpec", "register", "spec", "canonical_name", "make",
            "entries", "is_oracle", "names", "aliases"]
 
-#: Families of policies: the MPC variants, classical controllers, the floors (zero and
-#: random torque), and the kinds of learned agent.
-#: ``oracle``: privileged entries fed the simulator's true state (:mod:`controllers.oracle`),
-#: each track's floor, never ranked.
-FAMILIES = ("mpc", "classical", "floor", "model-free RL", "RL with memory", "RL with estimator",
-            "residual RL", "oracle")
-#: The family whose entries the evaluation hands the true state (and only those).
-ORACLE = "oracle"
+# The families (ids, labels, colours) are one table: controllers.families.
 
 #: A registered name or alias: lower-case words joined by ``-`` (digits and ``.`` allowed).
 _NAME = re.compile(r"[a-z0-9][a-z0-9.]*(-[a-z0-9.]+)*")
@@ -48,9 +43,9 @@ _NAME = re.compile(r"[a-z0-9][a-z0-9.]*(-[a-z0-9.]+)*")
 @dataclass(frozen=True)
 class PolicySpec:
     """A registered policy: its canonical ``name``, ``factory(env, seed, **kwargs)``, one of
-    :data:`FAMILIES`, a one-line ``description``, the older names it answers to, and whether
-    the default leaderboard runs it (``board``; False: a research entry, run when named with
-    ``--entries``)."""
+    :data:`controllers.families.REGISTRY_IDS`, a one-line ``description``, the older names it
+    answers to, and whether the default leaderboard runs it (``board``; False: a research
+    entry, run when named with ``--entries``)."""
 
     name: str
     factory: Callable
@@ -75,7 +70,8 @@ def register(name: str, factory: Callable, *, family: str, description: str,
     ``board=False`` keeps it off the default leaderboard (a research entry).
 
     Raises ``ValueError`` if a name is malformed or already taken (as a name or an alias), if
-    ``family`` is not one of :data:`FAMILIES`, or if ``factory`` is not callable.
+    ``family`` is not one of :data:`~controllers.families.REGISTRY_IDS`, or if ``factory`` is
+    not callable.
     """
     aliases = (aliases,) if isinstance(aliases, str) else tuple(aliases)
     for value in (name, *aliases):
@@ -88,8 +84,8 @@ def register(name: str, factory: Callable, *, family: str, description: str,
     if len(set(aliases)) != len(aliases) or name in aliases:
         raise ValueError(f"aliases of {name!r} must be distinct from it and from each other, "
                          f"got {aliases!r}")
-    if family not in FAMILIES:
-        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    if family not in REGISTRY_IDS:
+        raise ValueError(f"family must be one of {', '.join(REGISTRY_IDS)}, got {family!r}")
     if not callable(factory):
         raise ValueError(f"factory must be callable, got {type(factory).__name__}")
     if not isinstance(description, str) or not description:
@@ -135,8 +131,8 @@ def make(name: str, env, seed: int = 0, **kwargs):
 
 def entries(family: str | None = None) -> tuple[PolicySpec, ...]:
     """Every registered spec in registration order, or those of one ``family``."""
-    if family is not None and family not in FAMILIES:
-        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
+    if family is not None and family not in REGISTRY_IDS:
+        raise ValueError(f"family must be one of {', '.join(REGISTRY_IDS)}, got {family!r}")
     return tuple(s for s in _SPECS.values() if family in (None, s.family))
 
 

@@ -1,4 +1,4 @@
-"""Studies on PKMTrack-v0: Table 1 and the figures of the paper, agents, the leaderboard.
+"""Studies on PKMTrack-v1: Table 1 and the figures of the paper, agents, the leaderboard.
 
 Importing the package asks for one BLAS thread per process (:mod:`experiments.threads`).  The
 layout of the packages and the job of each module: ``docs/architecture.md``.

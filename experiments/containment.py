@@ -10,7 +10,7 @@ leaderboard.
 
 The CLI runs the study of ``docs/model.md`` ("Model-error bound"): positional and
 incremental point MPC with the paper's rho (``filter="set"``) and the sound filter
-(``filter="sound"``) on ``PKMTrack-v0``, ``PKMTrackRandom-v0`` and the +20 % mass track,
+(``filter="sound"``) on ``PKMTrack-v1``, ``PKMTrackRandom-v1`` and the +20 % mass track,
 printing containment per axis and the true RMSE (the price of the wider box).
 """
 
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
 
     seeds = args.seeds
     cli.announce_compilation()
-    bound = model_error_bound(nominal_model_of(gym.make("PKMTrack-v0")))
+    bound = model_error_bound(nominal_model_of(gym.make("PKMTrack-v1")))
     print("model-error bound (x, y, φ, ẋ, ẏ, φ̇):", ", ".join(f"{v:.3g}" for v in bound))
     rows = []
     tic = time.perf_counter()

@@ -50,7 +50,8 @@ class EpisodeRecord:
     cost: np.ndarray  # (T,) MPC cost J_t, NaN for policies without one
     termination: str  # "" if the episode ran to the end of the reference
     inconsistencies: int  # set-filter empty intersections (0 for other policies)
-    #: Steps of a complete episode (the env's ``spec.max_episode_steps``), 0 if unknown.
+    #: Steps of a complete episode (a ``TimeLimit``'s, else the env's ``episode_steps``), 0
+    #: if unknown.
     steps: int = 0
     #: The env's ``max_tracking_error`` (3,) [m, m, rad]: the largest error a step of an
     #: episode that did not fail can have; what :func:`phase_metrics` counts after a failure.
@@ -68,8 +69,10 @@ def _episode_constants(env) -> dict:
     """``steps``, ``failure_error`` and ``error_scale`` of an :class:`EpisodeRecord` from a
     (possibly wrapped) ``PKMTrack`` environment; what an unknown env lacks stays unset."""
     base = getattr(env, "unwrapped", env)
-    spec = getattr(env, "spec", None)
+    spec = getattr(env, "spec", None)  # a TimeLimit's limit, else the env's own length
     steps = getattr(spec, "max_episode_steps", None) if spec is not None else None
+    if not isinstance(steps, int):
+        steps = getattr(base, "episode_steps", None)
     out: dict = {"steps": int(steps) if isinstance(steps, int) else 0}
     for field, attribute in (("failure_error", "max_tracking_error"),
                              ("error_scale", "error_scale")):

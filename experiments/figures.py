@@ -35,7 +35,7 @@ _AXES = ("x [mm]", "y [mm]", "φ [mrad]")
 def _rollout(name: str, seed: int):
     """One episode of experiment ``name`` by :func:`experiments.evaluation.run_episode`, with
     the cost over the candidate points recorded at :data:`COST_TIMES`."""
-    env = gym.make("PKMTrack-v0", **env_kwargs())
+    env = gym.make("PKMTrack-v1", **env_kwargs())
     policy = make_policy(env, name)
     Ts = policy.model.Ts
     snapshot_steps = {int(round(t / Ts)) for t in COST_TIMES}

@@ -158,9 +158,9 @@ def sb3_kwargs(hp: dict) -> dict:
     ``noise_type``/``noise_std`` as action noise).  A
     ``frame_stack`` entry is refused: RL Zoo applies it as ``VecFrameStack`` *outside*
     ``VecNormalize``, which breaks the off-policy replay buffer; stack inside the env
-    (``PKMTrackError-v0``'s ``frame_stack`` argument) instead."""
+    (``PKMTrackError-v1``'s ``frame_stack`` argument) instead."""
     if "frame_stack" in hp:
-        raise ValueError("hyperparameter frame_stack is not supported: the *Error-v0 ids stack "
+        raise ValueError("hyperparameter frame_stack is not supported: the *Error-v1 ids stack "
                          "frames inside the environment (env_kwargs frame_stack)")
     kwargs = {k: v for k, v in hp.items() if k not in RUN_KEYS}
     for key in SCHEDULE_KEYS:

@@ -46,7 +46,7 @@ __all__ = ["POLICIES", "score", "search", "main"]
 #: Leaderboard evaluation seeds start here; training seeds must stay below.
 FIRST_EVALUATION_SEED = 10000
 
-#: Normalisation of the per-axis errors: ``PKMTrack-v0``'s default ``error_scale``
+#: Normalisation of the per-axis errors: ``PKMTrack-v1``'s default ``error_scale``
 #: (5 mm, 5 mm, 10 mrad), the scale of its reward.
 ERROR_SCALE = pkm_env.DEFAULT_ERROR_SCALE
 
@@ -67,7 +67,7 @@ def score(metrics: list[dict], error_scale) -> float:
 
 
 def _evaluate(policy_name: str, scale: tuple[float, float], seeds) -> dict:
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     policy = registry.make(policy_name, env, seed=0, process_scale=scale)
     metrics = [episode_metrics(run_episode(env, policy, seed=s)) for s in seeds]
     env.close()

@@ -6,7 +6,7 @@
 Every run directory under ``--agents`` — the folders the leaderboard ranks, whatever their
 names (:func:`experiments.leaderboard.discover_agents`) — holds ``learning_curve.csv``: the
 periodic deterministic evaluation :mod:`experiments.train` makes on the paper reference
-(``PKMTrack-v0``, evaluation seeds 900 000+).  Per folder, this plots the **mean over
+(``PKMTrack-v1``, evaluation seeds 900 000+).  Per folder, this plots the **mean over
 training seeds** of the scaled true RMSE over the whole episode (the mean over the axes of
 RMSE / error_scale, column ``rmse_true_scaled``: what the runs logged while they trained;
 the board's headline since 0.3, the tracking phase, would need the runs' checkpoints, which

@@ -81,7 +81,7 @@ def run_study_job(job: StudyJob) -> dict:
     """One episode of one variant (in a worker): its record."""
     params = variant_params(job.scale, job.platform_inertia)
     steps = int(round(DURATION / job.Ts))
-    env = gym.make("PKMTrack-v0", robot_params=params, Ts=job.Ts, max_episode_steps=steps)
+    env = gym.make("PKMTrack-v1", robot_params=params, Ts=job.Ts, max_episode_steps=steps)
     policy = MPCPolicy.from_env(env, algorithm=EXPERIMENTS[job.experiment],
                                 weights=MPCWeights.paper())
     metrics = episode_metrics(run_episode(env, policy, seed=job.seed))

@@ -211,7 +211,7 @@ def _point_name(overrides: tuple[tuple[str, Any], ...]) -> str:
     return re.sub(r"[^A-Za-z0-9._=,+-]", "_", text)
 
 
-def load_grid(path: Path, algo: str, env_id: str = "PKMTrackRandomError-v0"
+def load_grid(path: Path, algo: str, env_id: str = "PKMTrackRandomError-v1"
               ) -> list[tuple[str, tuple[tuple[str, Any], ...]]]:
     """The grid points of a YAML grid file: ``[(name, ((key, value), ...)), ...]``.  Every
     point, over the hyperparameter file's entry of ``env_id``, is checked here
@@ -297,7 +297,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m experiments.sweep",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--algo", choices=ALGOS, required=True)
-    parser.add_argument("--env", default="PKMTrackRandomError-v0")
+    parser.add_argument("--env", default="PKMTrackRandomError-v1")
     cli.add_seeds(parser, "0-2", count_flag=None, help="training seeds, e.g. 0-9 or 0,3,5 "
                                                         "(default 0-2)")
     parser.add_argument("--timesteps", type=cli.int_at_least("--timesteps"), default=None,

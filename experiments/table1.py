@@ -1,4 +1,4 @@
-"""Table 1 of the paper (Exp. 1–4), reproduced on ``PKMTrack-v0`` and set beside the paper.
+"""Table 1 of the paper (Exp. 1–4), reproduced on ``PKMTrack-v1`` and set beside the paper.
 
 ``python -m experiments.table1`` runs every experiment over ``--episodes`` noise seeds
 (default 20) on the ``paper`` reference with the paper's settings (section 5.1: rho = 1e-6,
@@ -138,7 +138,7 @@ class Table1Job:
 
 def _run(job: Table1Job) -> dict:
     name, seed = job.name, job.seed
-    env = gym.make("PKMTrack-v0", **env_kwargs())
+    env = gym.make("PKMTrack-v1", **env_kwargs())
     policy = make_policy(env, name, seed)
     episode = containment_episode(env, policy, seed=seed)
     metrics = episode_metrics(episode["record"])

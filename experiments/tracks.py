@@ -9,7 +9,7 @@ from __future__ import annotations
 __all__ = ["TRACKS"]
 
 TRACKS = {
-    "paper": ("PKMTrack-v0", {}, 20_000),
-    "heldout": ("PKMTrackRandom-v0", {}, 10_000),  # called "random" before the CLI convention
-    "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}, 30_000),
+    "paper": ("PKMTrack-v1", {}, 20_000),
+    "heldout": ("PKMTrackRandom-v1", {}, 10_000),  # called "random" before the CLI convention
+    "mismatch": ("PKMTrack-v1", {"mass_mismatch": 1.2}, 30_000),
 }

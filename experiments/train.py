@@ -1,6 +1,6 @@
 """Train a stable-baselines3 agent on PKMTrack: ``python -m experiments.train``.
 
-    OMP_NUM_THREADS=1 python -m experiments.train --algo sac --env PKMTrackRandomError-v0 \
+    OMP_NUM_THREADS=1 python -m experiments.train --algo sac --env PKMTrackRandomError-v1 \
         --seed 0 --timesteps 300000
 
 Algorithms (RL Zoo's names): ``ppo``, ``sac``, ``td3``; from sb3-contrib ``ppo_lstm``
@@ -10,7 +10,7 @@ taken from its own output, ``MPCPolicy(increment_from="planned")``).  ``--framew
 trains the off-policy ones with sbx.
 Hyperparameters come from ``experiments/hyperparams/<algo>.yml``
 in RL Zoo's format (the entry of the environment id, else ``default``); the same files train
-under RL Zoo unmodified.  The learners' ids ``PKMTrackError-v0`` / ``PKMTrackRandomError-v0``
+under RL Zoo unmodified.  The learners' ids ``PKMTrackError-v1`` / ``PKMTrackRandomError-v1``
 (:mod:`pkm_env.wrappers`) stack frames *inside* the environment and ``VecNormalize`` wraps
 the vector environment outside: the order SB3's off-policy replay buffer needs.  PPO, SAC and
 TD3 run on the native vector environment (:mod:`pkm_env.sb3`); the residual agent on SB3's
@@ -28,7 +28,7 @@ never lands on a committed agent; an existing run directory is replaced only wit
   --exp-id <seed + 1> --gym-packages pkm_env`` replays the agent (not the residual agent,
   whose MPC RL Zoo does not know),
 * ``learning_curve.csv`` and ``learning_curve.png`` — periodic deterministic evaluation on
-  the ``paper`` reference (PKMTrack-v0),
+  the ``paper`` reference (PKMTrack-v1),
 * ``metadata.json`` — versions, git commit, hyperparameters, seed, timesteps, wall time.
 
 ``SAC.load(run / f"{env_id}.zip")`` + ``VecNormalize.load(run / env_id / "vecnormalize.pkl",
@@ -92,7 +92,7 @@ __all__ = ["ALGOS", "DEFAULT_ENV", "EVAL_SEED", "train", "load_hyperparams", "sb
 ALGOS = tuple(ALGORITHMS)
 #: The training environment of the committed agents: random references (the evaluation's
 #: ``heldout`` family, other seeds), the learners' observation.
-DEFAULT_ENV = "PKMTrackRandomError-v0"
+DEFAULT_ENV = "PKMTrackRandomError-v1"
 #: Episodes of the periodic evaluation (deterministic, paper reference, fixed seeds).
 EVAL_SEED = 900_000
 #: Smallest component of a training reward's ``error_scale`` [m, m, rad]: a nanometre, a
@@ -102,7 +102,7 @@ MIN_ERROR_SCALE = 1e-9
 
 
 def base_id(env_id: str) -> str:
-    """The raw-observation id of ``env_id`` (``PKMTrackRandomError-v0``: ``PKMTrackRandom-v0``)."""
+    """The raw-observation id of ``env_id`` (``PKMTrackRandomError-v1``: ``PKMTrackRandom-v1``)."""
     return ERROR_IDS.get(env_id, FILTERED_IDS.get(env_id, env_id))
 
 
@@ -114,7 +114,7 @@ def observation_kind(env_id: str) -> str:
 
 
 def frame_stack_of(env_id: str, env_kwargs: dict | None) -> int:
-    """Frames the agent sees: the ``frame_stack`` argument of a *Error-v0 id, else 1."""
+    """Frames the agent sees: the ``frame_stack`` argument of a *Error-v1 id, else 1."""
     if env_id not in ERROR_IDS:
         return 1
     return int((env_kwargs or {}).get("frame_stack", DEFAULT_FRAME_STACK))
@@ -170,7 +170,7 @@ class _CurveCallback:
         self.callback = Callback()
         kwargs = {k: v for k, v in (env_kwargs or {}).items()
                   if k not in ("frame_stack", "filter")}
-        self.eval_env = gym.make("PKMTrack-v0", **kwargs)
+        self.eval_env = gym.make("PKMTrack-v1", **kwargs)
         self.algo, self.residual_scale = algo, residual_scale
         self.frame_stack = frame_stack_of(env_id, env_kwargs)
         self.features = observation_features(env_id, env_kwargs)
@@ -271,7 +271,7 @@ def check_arguments(algo, env_id, seed, timesteps, out, eval_freq, eval_episodes
                          f"estimator-fed id ({sorted(FILTERED_IDS)}), got {env_id!r}")
     entry = str(gym.spec(env_id).entry_point)
     if not entry.startswith(("pkm_env.", "controllers.observer:")):
-        raise ValueError(f"env_id must be a PKMTrack environment (PKMTrack*-v0), got "
+        raise ValueError(f"env_id must be a PKMTrack environment (PKMTrack*-v1), got "
                          f"{env_id!r} ({entry})")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) \
             or not 0 <= seed < 2**32:
@@ -318,8 +318,8 @@ def train(algo: str, env_id: str, seed: int, timesteps: int | None, out: Path,
     returns it.
 
     ``hyperparams`` override entries of the hyperparameter file (RL Zoo names and formats);
-    ``env_kwargs`` go to the environment (e.g. ``{"frame_stack": 8}`` for a *Error-v0 id,
-    ``{"filter": "sound"}`` for a *Filtered-v0 id).  ``framework="jax"`` trains with sbx
+    ``env_kwargs`` go to the environment (e.g. ``{"frame_stack": 8}`` for a *Error-v1 id,
+    ``{"filter": "sound"}`` for a *Filtered-v1 id).  ``framework="jax"`` trains with sbx
     (:data:`controllers.agents.JAX_ALGORITHMS`), several times faster off-policy on a CPU.
 
     Raises ``ValueError`` naming the argument — before any training — for an unknown
@@ -451,9 +451,9 @@ def add_observation_arguments(parser: argparse.ArgumentParser) -> None:
                              "default the env's 5e-3 5e-3 1e-2); evaluations rank by the "
                              "board's scale either way")
     parser.add_argument("--frame-stack", type=int_at_least("--frame-stack", 1), default=None,
-                        help=f"frames of a *Error-v0 env (default {DEFAULT_FRAME_STACK})")
+                        help=f"frames of a *Error-v1 env (default {DEFAULT_FRAME_STACK})")
     parser.add_argument("--observer-filter", choices=OBSERVER_FILTERS, default=None,
-                        help="the filter of a *Filtered-v0 env (default set)")
+                        help="the filter of a *Filtered-v1 env (default set)")
     parser.add_argument("--framework", choices=FRAMEWORKS, default="torch",
                         help="torch: stable-baselines3 / sb3-contrib (default); jax: sbx")
 

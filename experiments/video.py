@@ -180,7 +180,7 @@ def record_episode(env, policy, seed: int, *, steps: int | None = None,
         raise ValueError(f"env must be made with render_mode='rgb_array', got "
                          f"{getattr(env, 'render_mode', None)!r}")
     frames: list[np.ndarray] = []
-    length = getattr(env.spec, "max_episode_steps", None) if env.spec is not None else None
+    length = getattr(env.unwrapped, "episode_steps", None)
     bar = progress_bar(min(steps or length or 0, length or steps or 0), "steps", progress)
 
     def callback(step: int, _diagnostics) -> None:

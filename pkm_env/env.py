@@ -1,8 +1,6 @@
-"""``PKMTrack-v0``: track a platform-pose reference on a noisy parallel robot."""
+"""``PKMTrack-v1``: track a platform-pose reference on a noisy parallel robot."""
 
 from __future__ import annotations
-
-import dataclasses
 
 import gymnasium as gym
 import numpy as np
@@ -68,9 +66,11 @@ class PKMTrackEnv(gym.Env):
 
     ## Episode End
     * ``truncated``: the reference has ended (700 steps for the 7 s ``paper`` reference,
-      ``round(7 / (Ts speed))`` with ``speed``).  The registered ids add no ``TimeLimit``:
-      ``env.spec.max_episode_steps`` reports that length (``gymnasium.make(...,
-      max_episode_steps=N)`` still adds a limit of ``N``).
+      ``round(7 / (Ts speed))`` with ``speed``): ``env.unwrapped.episode_steps``.  The
+      registered ids add no ``TimeLimit`` (``spec.max_episode_steps`` is ``None``); the
+      environment ends the episode itself and refuses a further step.
+      ``gymnasium.make(..., max_episode_steps=N)`` adds Gymnasium's ``TimeLimit``, which
+      truncates at ``N`` but, as every Gymnasium ``TimeLimit``, does not refuse a step after.
     * ``terminated``: ``info["termination"]`` is ``"workspace"`` (the platform left
       ``|x|, |y| <= 0.15 m, |phi| <= 0.5 rad``, or the motion within the period reached a
       pose that cannot be assembled — then the state stays at the pose before the step),
@@ -88,7 +88,7 @@ class PKMTrackEnv(gym.Env):
     ``reset``'s info.
 
     ## Arguments
-    ``gymnasium.make("PKMTrack-v0", reference="paper", preview=10, Ts=0.01, rho=1e-6,
+    ``gymnasium.make("PKMTrack-v1", reference="paper", preview=10, Ts=0.01, rho=1e-6,
     r=1e-3, robot_params=RobotParams(), mass_mismatch=1.0, initial_offset=(2e-3, 2e-3, 5e-3),
     max_tracking_error=(0.03, 0.03, 0.15), error_scale=(5e-3, 5e-3, 1e-2), action_cost=0.1,
     substeps=1, render_mode=None)`` and the robustness knobs below.  ``reference`` is
@@ -97,7 +97,7 @@ class PKMTrackEnv(gym.Env):
     for one episode.
     ``mass_mismatch`` scales every mass and inertia of the *simulated* machine while
     ``nominal_model`` keeps the nominal ones (robustness tests).  ``substeps`` is the number
-    of RK4 steps per period.  ``PKMTrackRandom-v0`` is ``reference="random"``.
+    of RK4 steps per period.  ``PKMTrackRandom-v1`` is ``reference="random"``.
 
     Robustness knobs (``docs/model.md`` section 13 has the equations): like
     ``mass_mismatch`` they change only the simulated machine and measurement, never
@@ -143,7 +143,7 @@ class PKMTrackEnv(gym.Env):
     >>> import gymnasium as gym
     >>> import numpy as np
     >>> import pkm_env  # registers the environments
-    >>> env = gym.make("PKMTrack-v0")
+    >>> env = gym.make("PKMTrack-v1")
     >>> obs, info = env.reset(seed=0)
     >>> obs.shape, info["step"], sorted(info)
     ((37,), 0, ['step', 'true_pose', 'true_velocity'])
@@ -152,34 +152,32 @@ class PKMTrackEnv(gym.Env):
     (1, False, False, True)
 
     ## Version History
-    Still ``-v0``: nothing observable changed since pkm-track 0.1 but what is listed here, and
-    none of it changes the numbers of the default task.
-
-    * v0 (pkm-track 0.1): initial release.
-    * v0: the simulation runs in compiled kernels, one step kernel shared with the vector
+    * v1 (pkm-track 0.4): the changes below, filed as ``-v0`` in 0.2 and 0.3, under a new id;
+      and ``spec.max_episode_steps`` is ``None`` (no ``TimeLimit`` is registered; the
+      episode length is ``episode_steps``).  Simulation, observations and rewards of the
+      default task are those of v0 0.1, number for number.  ``-v0`` still resolves, with a
+      ``DeprecationWarning`` (``pkm_env.legacy``), and keeps its ``spec``.
+    * v1: the simulation runs in compiled kernels, one step kernel shared with the vector
       environment (same numbers).
-    * v0: the observation bounds widen with large noise bounds ``r``/``rho``, so that every
+    * v1: the observation bounds widen with large noise bounds ``r``/``rho``, so that every
       observation lies in ``observation_space`` (unchanged for the defaults).
-    * v0: a user-supplied reference is copied and frozen.
-    * v0: stepping after the episode ended raises ``RuntimeError``.
-    * v0: an arm exactly at a singular pose (zero elbow cross product) ends the episode as
+    * v1: a user-supplied reference is copied and frozen.
+    * v1: stepping after the episode ended raises ``RuntimeError``.
+    * v1: an arm exactly at a singular pose (zero elbow cross product) ends the episode as
       ``"workspace"`` instead of raising ``ZeroDivisionError``.
-    * v0: the robustness knobs ``friction_mismatch``, ``payload_*``, ``wrench*``,
-      ``noise_scale``, ``outlier_*``, ``speed``, ``delay`` (defaults: the same numbers).  The
-      registrations carry no ``TimeLimit`` any more: every episode still truncates at the end
-      of its reference, step 700 by default as before, and ``spec.max_episode_steps`` reports
-      that length (a non-default ``Ts`` now runs its reference to the end instead of being cut
-      at step 700).
-    * v0: ``reset``'s info carries the initial ``true_pose`` and ``true_velocity`` (privileged,
-      as every step's info already did: the leaderboard's oracle rows start from it); the
-      property ``max_tracking_error``.  No number changes.
-    * v0: ``declare_delay`` and ``nominal_model.delay`` (the declared sensor latency; default
-      undeclared, 0).  No number changes.
+    * v1: the robustness knobs ``friction_mismatch``, ``payload_*``, ``wrench*``,
+      ``noise_scale``, ``outlier_*``, ``speed``, ``delay`` (defaults: the same numbers); no
+      ``TimeLimit`` in the registration: every episode truncates at the end of its reference,
+      step 700 by default as before (a non-default ``Ts`` runs its reference to the end
+      instead of being cut at step 700).
+    * v1: ``reset``'s info carries the initial ``true_pose`` and ``true_velocity``
+      (privileged, as every step's info already did); the property ``max_tracking_error``.
+    * v1: ``declare_delay`` and ``nominal_model.delay`` (the declared sensor latency; default
+      undeclared, 0).
+    * v0 (pkm-track 0.1): initial release.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 100}
-
-    _spec = None  # what gymnasium.make sets as ``spec`` (see the property)
 
     def __init__(self, render_mode: str | None = None, **kwargs) -> None:
         self.render_mode = validation.render_mode(render_mode, self.metadata["render_modes"])
@@ -190,18 +188,11 @@ class PKMTrackEnv(gym.Env):
         self._started = False
 
     @property
-    def spec(self):
-        """The registration ``gymnasium.make`` gave, its ``max_episode_steps`` the steps of the
-        configured reference (700 by default) when no ``TimeLimit`` sets one: the task
-        truncates at the reference's end itself, so that ``speed`` sets the episode length."""
-        spec = self._spec
-        if spec is not None and spec.max_episode_steps is None:
-            spec = dataclasses.replace(spec, max_episode_steps=self._task.config.episode_steps)
-        return spec
-
-    @spec.setter
-    def spec(self, value) -> None:
-        self._spec = value
+    def episode_steps(self) -> int:
+        """Steps of a complete episode: the configured reference's (700 by default,
+        ``round(7 / (Ts speed))`` for a built-in reference), where the episode truncates.
+        The registrations add no ``TimeLimit``; ``spec.max_episode_steps`` is ``None``."""
+        return self._task.config.episode_steps
 
     @property
     def nominal_model(self) -> NominalModel:

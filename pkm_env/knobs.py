@@ -1,6 +1,6 @@
 """Robustness knobs: how the *simulated* machine and measurement may differ from the nominal.
 
-Each knob is an argument of :class:`pkm_env.task.TaskConfig` (so of ``PKMTrack-v0``, its
+Each knob is an argument of :class:`pkm_env.task.TaskConfig` (so of ``PKMTrack-v1``, its
 vector environment and every wrapper id that forwards keyword arguments); the nominal model
 a policy sees (``env.unwrapped.nominal_model``) never changes.  Their equations are in
 ``docs/model.md`` ("Robustness knobs").  At their defaults every knob is inactive and the

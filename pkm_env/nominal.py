@@ -31,7 +31,7 @@ class NominalModel:
     delay : the declared sensor latency [periods], an int in ``[0, MAX_DELAY]``
         (:data:`pkm_env.knobs.MAX_DELAY`): the measured pose of an observation at step ``t``
         is the measurement of step ``t - delay`` (of step 0 before that), while its preview
-        and previous action are current.  Default 0 (no latency).  ``PKMTrack-v0`` declares
+        and previous action are current.  Default 0 (no latency).  ``PKMTrack-v1`` declares
         its ``delay`` here with ``declare_delay=True``; an undeclared one is a robustness
         knob and leaves this 0.  The model-based policies compensate a declared delay
         (:class:`controllers.delay.DelayCompensated`, ``docs/model.md`` section 17).

@@ -1,7 +1,7 @@
 """stable-baselines3 ``VecEnv`` over the native vector environment (the ``rl`` extra).
 
     from pkm_env.sb3 import make_sb3_vec_env
-    venv = make_sb3_vec_env("PKMTrackRandomError-v0", n_envs=8, seed=0)
+    venv = make_sb3_vec_env("PKMTrackRandomError-v1", n_envs=8, seed=0)
     model = stable_baselines3.PPO("MlpPolicy", venv)
 
 ``gymnasium.make_vec(id, num_envs=n)`` steps all ``n`` machines in one compiled call;
@@ -12,7 +12,7 @@ the time limit), rewards are float32, infos a list of dicts.  Same seeds give th
 observations, rewards, dones and infos as SB3's ``DummyVecEnv`` of single environments
 (tested).  This module imports stable-baselines3; ``import pkm_env`` does not import it.
 
-Measured with ``benchmarks/bench_sb3.py`` (8 copies of ``PKMTrackRandomError-v0``, one
+Measured with ``benchmarks/bench_sb3.py`` (8 copies of ``PKMTrackRandomError-v1``, one
 thread): stepping 44 k steps/s against ``DummyVecEnv``'s 21 k; PPO ``learn`` 3.5 k against
 3.2 k steps/s (its gradient updates dominate).
 """

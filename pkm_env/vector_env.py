@@ -49,7 +49,7 @@ class PKMTrackVectorEnv(VectorEnv):
     >>> import gymnasium as gym
     >>> import numpy as np
     >>> import pkm_env  # registers the environments
-    >>> vec = gym.make_vec("PKMTrack-v0", num_envs=3)
+    >>> vec = gym.make_vec("PKMTrack-v1", num_envs=3)
     >>> type(vec).__name__
     'PKMTrackVectorEnv'
     >>> obs, info = vec.reset(seed=0)
@@ -60,18 +60,21 @@ class PKMTrackVectorEnv(VectorEnv):
     ((3,), [1, 1, 1], False)
 
     ## Version History
-    Still ``-v0`` (see :class:`~pkm_env.env.PKMTrackEnv`); changes since pkm-track 0.1:
+    v1 with the single environment (see :class:`~pkm_env.env.PKMTrackEnv`):
 
-    * v0 (pkm-track 0.1): initial release.
-    * v0: bit-identical to single environments seeded ``seed + i`` (the step kernel of the
+    * v1 (pkm-track 0.4): the changes below, filed as ``-v0`` in 0.2 and 0.3, under a new id;
+      ``episode_steps`` as the single environment's (``max_episode_steps`` stays: the time
+      limit this class applies itself).  ``-v0`` resolves with a ``DeprecationWarning``.
+    * v1: bit-identical to single environments seeded ``seed + i`` (the step kernel of the
       single environment, each copy drawing from its own generator).
-    * v0: ``render()`` draws the reference path in every frame, as the single environment.
-    * v0: the copies are integrated in SIMD lanes (the same numbers, ~3x the steps per
+    * v1: ``render()`` draws the reference path in every frame, as the single environment.
+    * v1: the copies are integrated in SIMD lanes (the same numbers, ~3x the steps per
       second) and the step's infos filled in one compiled call; ``num_threads``.
-    * v0: the robustness knobs of ``PKMTrackEnv`` (bit-identical to single environments for
+    * v1: the robustness knobs of ``PKMTrackEnv`` (bit-identical to single environments for
       every knob), ``outlier`` in the infos with outliers on; without an explicit
-      ``max_episode_steps`` (the registrations set none any more) ``max_episode_steps``
-      reports the configured reference's steps, where every copy truncates as before.
+      ``max_episode_steps`` (the registrations set none) ``max_episode_steps`` reports the
+      configured reference's steps, where every copy truncates as before.
+    * v0 (pkm-track 0.1): initial release.
     """
 
     metadata = {
@@ -117,6 +120,11 @@ class PKMTrackVectorEnv(VectorEnv):
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._typed_rngs = typed.List(self._rngs)
+
+    @property
+    def episode_steps(self) -> int:
+        """Steps of the configured reference (as ``PKMTrackEnv.episode_steps``)."""
+        return self._task.config.episode_steps
 
     @property
     def max_episode_steps(self) -> int:

@@ -6,7 +6,7 @@
 * :class:`TrackingErrorObservationVector` and :class:`FrameStackVector` — the same for the
   native vector environment, in batch.
 * :func:`make_tracking_error_env` / :func:`make_tracking_error_vector_env` — the entry
-  points of ``PKMTrackError-v0`` and ``PKMTrackRandomError-v0``: ``PKMTrack`` + the
+  points of ``PKMTrackError-v1`` and ``PKMTrackRandomError-v1``: ``PKMTrack`` + the
   transform + ``gymnasium.wrappers.FrameStackObservation`` (flattened), for velocity.
 
 Everything here is computed from the observation alone (measured pose, reference preview,
@@ -32,12 +32,12 @@ __all__ = ["TrackingErrorFeatures", "TrackingErrorObservation",
            "TrackingErrorObservationVector", "FrameStackVector", "make_tracking_error_env",
            "make_tracking_error_vector_env", "reset_mask_of", "DEFAULT_FRAME_STACK", "ERROR_IDS"]
 
-#: Frames the registered ``*Error-v0`` environments stack (40 ms at Ts = 10 ms): enough for
+#: Frames the registered ``*Error-v1`` environments stack (40 ms at Ts = 10 ms): enough for
 #: a learner to difference the noisy poses into a velocity.
 DEFAULT_FRAME_STACK = 4
 
 #: The registered learners' ids and the raw-observation id each wraps.
-ERROR_IDS = {"PKMTrackError-v0": "PKMTrack-v0", "PKMTrackRandomError-v0": "PKMTrackRandom-v0"}
+ERROR_IDS = {"PKMTrackError-v1": "PKMTrack-v1", "PKMTrackRandomError-v1": "PKMTrackRandom-v1"}
 
 
 def _round_up32(high: np.ndarray) -> np.ndarray:
@@ -145,7 +145,7 @@ class TrackingErrorObservation(gym.ObservationWrapper, gym.utils.RecordConstruct
     ``[3H+3:]`` the previous action.  Every observation the environment can emit maps
     inside the space (the bounds follow from the environment's ``observation_space``).
 
-    Action space, rewards, starting state and episode end are those of ``PKMTrack-v0``.
+    Action space, rewards, starting state and episode end are those of ``PKMTrack-v1``.
 
     ## Arguments
     ``env``: a ``PKMTrack`` environment (its unwrapped observation, not already wrapped).
@@ -246,7 +246,7 @@ def _check_stack(frame_stack) -> int:
 def make_tracking_error_env(frame_stack: int = DEFAULT_FRAME_STACK, **kwargs) -> gym.Env:
     """``PKMTrackEnv(**kwargs)`` + :class:`TrackingErrorObservation` + ``frame_stack``
     frames (``FrameStackObservation``, flattened to ``frame_stack * 37`` values, oldest
-    first).  The entry point of ``PKMTrackError-v0`` / ``PKMTrackRandomError-v0``;
+    first).  The entry point of ``PKMTrackError-v1`` / ``PKMTrackRandomError-v1``;
     ``gymnasium.make`` adds the time limit and the checkers outside."""
     from pkm_env.env import PKMTrackEnv
 
@@ -270,6 +270,6 @@ def make_tracking_error_vector_env(num_envs: int = 1, frame_stack: int = DEFAULT
 
 
 # gymnasium.make reads an entry point's ``metadata`` to decide how to honour a render mode the
-# environment lacks ("human" becomes "rgb_array" + HumanRendering, as for PKMTrack-v0); a
+# environment lacks ("human" becomes "rgb_array" + HumanRendering, as for PKMTrack-v1); a
 # function has none unless given one.
 make_tracking_error_env.metadata = {"render_modes": ["rgb_array"]}

@@ -24,16 +24,16 @@ import pkm_env  # noqa: F401  (registers the environments)
 #: Single-environment episodes: (name, env id, seed, action noise, use the PD controller).
 #: The noisy ones end early (terminated); the controlled ones truncate at step 700.
 SINGLE = (
-    ("paper_pd", "PKMTrack-v0", 0, 0.02, True),
-    ("paper_random", "PKMTrack-v0", 1, 1.0, False),
-    ("random_pd", "PKMTrackRandom-v0", 2, 0.02, True),
-    ("random_small", "PKMTrackRandom-v0", 3, 0.05, False),
+    ("paper_pd", "PKMTrack-v1", 0, 0.02, True),
+    ("paper_random", "PKMTrack-v1", 1, 1.0, False),
+    ("random_pd", "PKMTrackRandom-v1", 2, 0.02, True),
+    ("random_small", "PKMTrackRandom-v1", 3, 0.05, False),
 )
 #: Vector episodes: (name, env id, seed, steps, per-copy action noise); the large noise of
 #: copy 0 ends its episodes quickly, so the run covers autoresets.
 VECTOR = (
-    ("vector_paper", "PKMTrack-v0", 10, 400, (1.0, 0.05, 0.2)),
-    ("vector_random", "PKMTrackRandom-v0", 20, 250, (0.05, 1.0, 0.2)),
+    ("vector_paper", "PKMTrack-v1", 10, 400, (1.0, 0.05, 0.2)),
+    ("vector_random", "PKMTrackRandom-v1", 20, 250, (0.05, 1.0, 0.2)),
 )
 #: Info fields of a single environment's step, in the order recorded.
 INFO_ARRAYS = ("true_pose", "true_velocity", "tracking_error", "reference", "torque")

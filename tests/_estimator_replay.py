@@ -10,7 +10,7 @@ For every name of ``controllers.registry.names()`` and every case of :data:`CASE
 first :data:`STEPS` actions (float64 of the float32 the policy returned), true tracking errors
 and MPC costs, the episode's length, per-axis true RMSE, the filter's inconsistency count and a
 SHA-256 of the whole episode's actions; plus the features of the estimator-fed observation
-(``PKMTrackFiltered-v0``, both observer filters) under fixed actions.
+(``PKMTrackFiltered-v1``, both observer filters) under fixed actions.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def episode(name: str, kwargs: dict, seed: int) -> dict[str, np.ndarray]:
     from controllers import registry
     from experiments.evaluation import run_episode
 
-    env = gym.make("PKMTrack-v0", **kwargs)
+    env = gym.make("PKMTrack-v1", **kwargs)
     policy = registry.make(name, env, seed=seed)
     rec = run_episode(env, policy, seed, true_state=registry.is_oracle(name))
     env.close()
@@ -62,9 +62,9 @@ def episode(name: str, kwargs: dict, seed: int) -> dict[str, np.ndarray]:
 
 
 def observer_features(filter: str, seed: int, steps: int) -> np.ndarray:  # noqa: A002
-    """Features (steps + 1, dim) of ``PKMTrackFiltered-v0`` with ``filter`` under seeded
+    """Features (steps + 1, dim) of ``PKMTrackFiltered-v1`` with ``filter`` under seeded
     uniform actions."""
-    env = gym.make("PKMTrackFiltered-v0", filter=filter)
+    env = gym.make("PKMTrackFiltered-v1", filter=filter)
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     out = [obs]

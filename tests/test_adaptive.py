@@ -16,12 +16,12 @@ from controllers.estimators import KalmanEstimator, SetEstimator
 from controllers.policies import MPCPolicy, nominal_model_of
 from experiments.evaluation import run_episode
 
-MODEL = nominal_model_of(gym.make("PKMTrack-v0"))
+MODEL = nominal_model_of(gym.make("PKMTrack-v1"))
 
 
 def _episode(mass, seed, steps=700, **kwargs):
     """(scales (T,), truth inside the box (T,) bools, policy) of one constrained episode."""
-    env = gym.make("PKMTrack-v0", mass_mismatch=mass)
+    env = gym.make("PKMTrack-v1", mass_mismatch=mass)
     policy = MPCPolicy(MODEL, estimator=MassScaleEstimator(MODEL, **kwargs),
                        constraints="torque")
     obs, info = env.reset(seed=seed)
@@ -121,7 +121,7 @@ def test_the_prototype_is_not_changed_by_start():
 @pytest.mark.parametrize("name", ["mpc-incremental-adaptive-point",
                                   "mpc-incremental-adaptive-point-constrained"])
 def test_registry_entries_run_deterministic_episodes(name):
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
     records = []
     for _ in range(2):
         policy = registry.make(name, env, seed=0)

@@ -104,11 +104,11 @@ def test_make_rejects_bad_keywords_naming_them(bad):
         PKMTrackEnv(**{name: value})
     if name != "render_mode":  # gym.make handles render_mode itself ("human" is wrapped)
         with pytest.raises(ValueError, match=name):
-            gym.make("PKMTrack-v0", **{name: value})
+            gym.make("PKMTrack-v1", **{name: value})
     with pytest.raises(ValueError, match=name):
         PKMTrackVectorEnv(num_envs=2, **{name: value})
     # Nothing global was disturbed: a valid environment still does what a fresh one does.
-    _same(_rollout(gym.make("PKMTrack-v0"), 3), _rollout(PKMTrackEnv(), 3))
+    _same(_rollout(gym.make("PKMTrack-v1"), 3), _rollout(PKMTrackEnv(), 3))
 
 
 # ---------------------------------------------------------------------------- reset
@@ -134,12 +134,12 @@ BAD_OPTIONS = st.one_of(
 @SETTINGS
 @given(BAD_SEEDS, st.integers(0, 2**31))
 def test_reset_rejects_bad_seeds_and_then_behaves_as_fresh(seed, good):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     env.reset(seed=1)
     env.step(np.zeros(4, np.float32))
     with pytest.raises(ValueError, match="seed"):
         env.reset(seed=seed)
-    _same(_rollout(env, good), _rollout(gym.make("PKMTrack-v0"), good))
+    _same(_rollout(env, good), _rollout(gym.make("PKMTrack-v1"), good))
     vec, fresh = PKMTrackVectorEnv(num_envs=2), PKMTrackVectorEnv(num_envs=2)
     with pytest.raises(ValueError, match="seed"):
         vec.reset(seed=seed)
@@ -150,13 +150,13 @@ def test_reset_rejects_bad_seeds_and_then_behaves_as_fresh(seed, good):
 @given(BAD_OPTIONS, st.integers(0, 2**31))
 def test_reset_rejects_bad_options_and_then_behaves_as_fresh(bad, good):
     name, options = bad
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     # A first valid reset: Gymnasium's PassiveEnvChecker breaks (TypeError in its own data
     # reuse check) on the reset that follows a failed *first* reset.
     env.reset(seed=good + 1)
     with pytest.raises(ValueError, match=name):
         env.reset(seed=good, options=options)
-    _same(_rollout(env, good), _rollout(gym.make("PKMTrack-v0"), good))
+    _same(_rollout(env, good), _rollout(gym.make("PKMTrack-v1"), good))
 
 
 @FEW
@@ -190,7 +190,7 @@ BAD_ACTIONS = st.one_of(
 @SETTINGS
 @given(BAD_ACTIONS)
 def test_step_rejects_bad_actions_and_then_behaves_as_fresh(action):
-    env, twin = gym.make("PKMTrack-v0"), gym.make("PKMTrack-v0")
+    env, twin = gym.make("PKMTrack-v1"), gym.make("PKMTrack-v1")
     env.reset(seed=4)
     twin.reset(seed=4)
     env.step(np.full(4, 0.3, np.float32))
@@ -266,9 +266,9 @@ def test_lsu_predict_rejects_bad_arguments(which, value):
 def test_the_env_keeps_a_copy_of_the_callers_reference():
     # Issue 12 item 1: changing the array after make() changes nothing.
     ref = paper_reference(0.01)
-    env = gym.make("PKMTrack-v0", reference=ref)
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2, reference=ref)
-    clean_env = gym.make("PKMTrack-v0", reference=ref.copy())
+    env = gym.make("PKMTrack-v1", reference=ref)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2, reference=ref)
+    clean_env = gym.make("PKMTrack-v1", reference=ref.copy())
     ref[1:] = np.nan
     ref[:1] = 0.4  # and the first sample outside the workspace
     _same(_rollout(env, 2, 20), _rollout(clean_env, 2, 20))

@@ -471,7 +471,7 @@ def td3_model(models):
 
 
 def _observations(steps: int, seed: int = 0) -> list[np.ndarray]:
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=seed)
     out = [obs]
     for _ in range(steps - 1):
@@ -510,7 +510,7 @@ def test_agent_rejects_bad_observations_and_forgets_them(case, algo, models):
 
 
 def test_residual_agent_rejects_bad_observations_before_its_mpc_sees_them():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     model = untrained("residual", (OBS_DIM + 4) * FRAMES)
     obs = _observations(5)
 
@@ -545,7 +545,7 @@ def write_run(directory: Path, algo: str, **meta) -> Path:
     frames = meta.pop("_model_frames", FRAMES)
     obs = (OBS_DIM + (4 if algo == "residual" else 0)) * frames
     untrained(algo, obs).save(directory / "model.zip")
-    base = {"algo": algo, "env_id": "PKMTrack-v0", "seed": 0, "normalize": False,
+    base = {"algo": algo, "env_id": "PKMTrack-v1", "seed": 0, "normalize": False,
             "frame_stack": FRAMES, "env_kwargs": {}}
     if algo == "residual":
         base.update(residual_scale=0.05, mpc={"algorithm": "positional", "estimate": "point"})
@@ -560,7 +560,7 @@ def good_runs(tmp_path_factory):
 
 
 def test_good_metadata_loads_and_predicts(good_runs):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=0)
     for algo, run in good_runs.items():
         policy = load_agent(run, env)
@@ -598,7 +598,7 @@ def test_bad_metadata_field_gives_value_error_naming_file_and_field(algo, field,
         meta[field] = value
     (run / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"metadata\.json") as err:
-        load_agent(run, gym.make("PKMTrack-v0"))
+        load_agent(run, gym.make("PKMTrack-v1"))
     message = str(err.value)
     assert str(run / "metadata.json") in message and repr(field) in message, message
 
@@ -634,7 +634,7 @@ def test_train_cli_rejects_bad_arguments_before_training(extra, tmp_path, monkey
 ])
 def test_train_function_names_the_bad_argument(kwargs, name, tmp_path, monkeypatch):
     monkeypatch.setattr(train_mod, "make_env", _no_work)
-    args = {"algo": "sac", "env_id": "PKMTrack-v0", "seed": 0, "timesteps": 10,
+    args = {"algo": "sac", "env_id": "PKMTrack-v1", "seed": 0, "timesteps": 10,
             "out": tmp_path, "progress": False, **kwargs}
     with pytest.raises(ValueError, match=name):
         train_mod.train(**args)
@@ -643,16 +643,16 @@ def test_train_function_names_the_bad_argument(kwargs, name, tmp_path, monkeypat
 
 def test_an_existing_run_is_never_replaced_without_overwrite(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(train_mod, "make_env", _no_work)
-    existing = tmp_path / "sac" / "PKMTrackRandomError-v0_1"  # the CLI's default env, seed 0
+    existing = tmp_path / "sac" / "PKMTrackRandomError-v1_1"  # the CLI's default env, seed 0
     existing.mkdir(parents=True)
-    (existing / "PKMTrackRandomError-v0.zip").write_bytes(b"committed agent")
+    (existing / "PKMTrackRandomError-v1.zip").write_bytes(b"committed agent")
     with pytest.raises(SystemExit):
         train_mod.main(["--algo", "sac", "--out", str(tmp_path), "--timesteps", "10",
                         "--no-progress"])
     assert "--overwrite" in capsys.readouterr().err
     with pytest.raises(ValueError, match="overwrite"):
-        train_mod.train("sac", "PKMTrackRandomError-v0", 0, 10, tmp_path, progress=False)
-    assert (existing / "PKMTrackRandomError-v0.zip").read_bytes() == b"committed agent"
+        train_mod.train("sac", "PKMTrackRandomError-v1", 0, 10, tmp_path, progress=False)
+    assert (existing / "PKMTrackRandomError-v1.zip").read_bytes() == b"committed agent"
 
 
 def test_default_out_is_a_fresh_folder_outside_the_committed_agents():

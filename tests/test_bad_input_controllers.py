@@ -25,7 +25,7 @@ from controllers.set_filter import UniformSetFilter
 SETTINGS = settings(max_examples=25, deadline=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture])
 
-ENV = gym.make("PKMTrack-v0")
+ENV = gym.make("PKMTrack-v1")
 MODEL = nominal_model_of(ENV)
 OBS = [ENV.reset(seed=11)[0]]
 for _ in range(6):

@@ -48,7 +48,7 @@ def build(name: str, env):
 
 
 def make_env(**kwargs):
-    return gym.make("PKMTrack-v0", **kwargs)
+    return gym.make("PKMTrack-v1", **kwargs)
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -27,8 +27,8 @@ SERIES = ("true_error", "measured_error", "torque", "action", "reward", "cost")
                                   in registry.names() else "mpc-positional-set-vertices",
                                   "computed-torque", "zero"])
 def test_a_batch_gives_the_single_episodes_bit_for_bit(name):
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
-    recs, inside = run_episodes("PKMTrack-v0", {"mass_mismatch": 1.2},
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
+    recs, inside = run_episodes("PKMTrack-v1", {"mass_mismatch": 1.2},
                                 registry.make(name, env, 0), SEEDS,
                                 containment=name.startswith("mpc"))
     for seed, rec, box in zip(SEEDS, recs, inside, strict=True):

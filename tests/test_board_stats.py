@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from scipy import stats as sps
 from scipy.stats import trim_mean
 
+from controllers import families
 from experiments import leaderboard
 from experiments.leaderboard import REFERENCE, EpisodeJob
 from experiments.stats import iqm, stratified_bootstrap
@@ -297,8 +298,8 @@ def test_families_of_built_in_and_user_entries():
     assert leaderboard.family_of("zero") == "floor"
     assert leaderboard.family_of("user:pkg.mod:make") == "user"
     assert leaderboard.family(f"{REFERENCE} (committed)") == "MPC"
-    assert set(leaderboard.FAMILIES) == set(leaderboard.FAMILY_ORDER)
-    assert len(set(leaderboard.FAMILIES.values())) == len(leaderboard.FAMILIES)
+    assert len({f.colour for f in families.FAMILIES}) == len(families.FAMILIES)
+    assert len(set(families.LABELS)) == len(families.FAMILIES)
 
 
 def test_a_run_copied_one_level_too_high_is_an_error_in_any_folder(tmp_path):
@@ -325,23 +326,23 @@ def test_runs_of_one_folder_must_share_the_configuration(tmp_path):
 def test_an_agent_says_what_it_was_trained_on(tmp_path):
     for k in (1, 2):
         write_run(tmp_path / "crossq-filtered-sound", k, algo="crossq", observation="filtered",
-                  env_id="PKMTrackRandomFiltered-v0", env_kwargs={"filter": "sound"},
+                  env_id="PKMTrackRandomFiltered-v1", env_kwargs={"filter": "sound"},
                   framework="jax", timesteps=60_000)
         write_run(tmp_path / "ppo-heavy", k, algo="ppo", observation="tracking_error",
-                  env_id="PKMTrackError-v0", env_kwargs={"mass_mismatch": 1.2},
+                  env_id="PKMTrackError-v1", env_kwargs={"mass_mismatch": 1.2},
                   timesteps=60_000)
     found = leaderboard.discover_agents(tmp_path)
     text = leaderboard.description("crossq-filtered-sound", found)
     assert "jax" in text
-    assert ("trained on PKMTrackRandomFiltered-v0 (filter=sound): random references, the "
+    assert ("trained on PKMTrackRandomFiltered-v1 (filter=sound): random references, the "
             "nominal machine (no randomised masses)") in text
     heavy = leaderboard.description("ppo-heavy", found)
     assert "the paper's reference, a machine changed by mass_mismatch" in heavy
     assert "torch" in heavy  # a run that does not record its framework trained with torch
 
 
-@pytest.mark.parametrize("field, values", [("env_id", ["PKMTrackRandomError-v0",
-                                                       "PKMTrackError-v0"]),
+@pytest.mark.parametrize("field, values", [("env_id", ["PKMTrackRandomError-v1",
+                                                       "PKMTrackError-v1"]),
                                            ("env_kwargs", [{}, {"filter": "sound"}]),
                                            ("framework", ["torch", "jax"])])
 def test_runs_of_one_folder_must_share_their_training(field, values, tmp_path):

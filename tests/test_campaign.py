@@ -331,13 +331,13 @@ def test_records_are_validated_at_the_driver(tmp_path):
 
 
 def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
-    job = sweep.TrainJob("sac", "PKMTrack-v0", 0, 200, 10**9, 1)
-    meta = {"algo": "sac", "env_id": "PKMTrack-v0", "seed": 0, "timesteps": 200,
+    job = sweep.TrainJob("sac", "PKMTrack-v1", 0, 200, 10**9, 1)
+    meta = {"algo": "sac", "env_id": "PKMTrack-v1", "seed": 0, "timesteps": 200,
             "hyperparameters": {}, "final_eval": {"mean_return": 1.0}}
     zipped = io.BytesIO()
     with zipfile.ZipFile(zipped, "w") as z:
         z.writestr("policy.pth", b"weights")
-    files = {"PKMTrack-v0.zip": zipped.getvalue(), "metadata.json": json.dumps(meta).encode(),
+    files = {"PKMTrack-v1.zip": zipped.getvalue(), "metadata.json": json.dumps(meta).encode(),
              "learning_curve.csv": b"timesteps\n200\n"}
     sweep.check_run(job, {"key": job.key, "files": files})
     for change, message in (({"seed": 1}, "seed"), ({"timesteps": 100}, "timesteps"),
@@ -346,7 +346,7 @@ def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
         with pytest.raises(ValueError, match=message):
             sweep.check_run(job, {"key": job.key, "files": bad})
     with pytest.raises(ValueError, match="zip"):
-        sweep.check_run(job, {"key": job.key, "files": {**files, "PKMTrack-v0.zip": b"PK?"}})
+        sweep.check_run(job, {"key": job.key, "files": {**files, "PKMTrack-v1.zip": b"PK?"}})
     with pytest.raises(ValueError, match="leaves the run directory"):
         sweep.check_run(job, {"key": job.key, "files": {**files, "../x": b""}})
     # On disk: a run with other settings stops the sweep before any work.
@@ -354,8 +354,8 @@ def test_sweep_rejects_a_run_made_with_other_settings(tmp_path):
     store.save(job, {"key": job.key, "files": files})
     with pytest.raises(SystemExit):
         sweep.main([*SWEEP_ARGS, "--seeds", "0-0", "--timesteps", "300", "--out", str(tmp_path),
-                    "--env", "PKMTrack-v0"])
-    assert json.loads((tmp_path / "sac/PKMTrack-v0_1/metadata.json").read_text()) == meta
+                    "--env", "PKMTrack-v1"])
+    assert json.loads((tmp_path / "sac/PKMTrack-v1_1/metadata.json").read_text()) == meta
 
 
 # ----------------------------------------------------------------------------- arguments

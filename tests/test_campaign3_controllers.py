@@ -26,7 +26,7 @@ CONFIGURATIONS = {
 
 @pytest.fixture(scope="module")
 def env_obs():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=0)
     return env, obs
 
@@ -112,7 +112,7 @@ def test_workspace_state_is_a_usable_pose_at_rest(env_obs):
 def test_valid_outlier_observations_give_every_model_based_builtin_an_action():
     """Defect 2: outlier_probability=0.5, outlier_size=100 (10 cm), seed 40001: every
     model-based built-in raised UnassemblableError on the reset observation."""
-    env = gym.make("PKMTrack-v0", outlier_probability=0.5, outlier_size=100.0)
+    env = gym.make("PKMTrack-v1", outlier_probability=0.5, outlier_size=100.0)
     for make in (lambda: MPCPolicy.from_env(env), lambda: MPCPolicy.from_env(env, filter="sound"),
                  lambda: MPCPolicy.from_env(env, filter="kalman"),
                  lambda: MPCPolicy.from_env(env, constraints="torque"),
@@ -134,10 +134,10 @@ def test_noise_that_overflows_the_observation_is_refused():
     for kwargs in ({"noise_scale": 1e300}, {"outlier_size": 1e300, "outlier_probability": 0.1},
                    {"noise_scale": 2e5}):
         with pytest.raises(ValueError, match="MEASUREMENT_LIMIT"):
-            gym.make("PKMTrack-v0", **kwargs)
+            gym.make("PKMTrack-v1", **kwargs)
         with pytest.raises(ValueError, match="MEASUREMENT_LIMIT"):
-            gym.make_vec("PKMTrack-v0", num_envs=2, **kwargs)
-    env = gym.make("PKMTrack-v0", noise_scale=1e4)  # 10 m of noise: still finite, accepted
+            gym.make_vec("PKMTrack-v1", num_envs=2, **kwargs)
+    env = gym.make("PKMTrack-v1", noise_scale=1e4)  # 10 m of noise: still finite, accepted
     assert np.isfinite(env.observation_space.high).all()
 
 
@@ -272,11 +272,11 @@ def test_the_warmup_compiles_the_zonotope_the_constrained_qp_and_the_observer():
                    for f in vars(importlib.import_module(m)).values()
                    if isinstance(f, CPUDispatcher)]
     before = {f: len(f.signatures) for f in dispatchers}
-    env = gym.make("PKMTrackFiltered-v0", filter="sound")
+    env = gym.make("PKMTrackFiltered-v1", filter="sound")
     env.reset(seed=1)
     for _ in range(8):
         env.step(np.zeros(4, np.float32))
-    raw = gym.make("PKMTrack-v0")
+    raw = gym.make("PKMTrack-v1")
     obs, _ = raw.reset(seed=1)
     policies = [MPCPolicy.from_env(raw, filter="zonotope", estimate="set"),
                 MPCPolicy.from_env(raw, constraints="torque"),

@@ -323,9 +323,9 @@ def test_a_subnormal_error_scale_is_refused_by_the_parser_and_by_train(capsys, t
     assert exc.value.code == 2
     assert "--error-scale 1e-320 is below 1e-09" in capsys.readouterr().err
     with pytest.raises(ValueError, match="error_scale must be finite numbers >= 1e-09"):
-        train.check_arguments("ppo", "PKMTrackRandomError-v0", 0, 64, tmp_path, 10, 1, False,
+        train.check_arguments("ppo", "PKMTrackRandomError-v1", 0, 64, tmp_path, 10, 1, False,
                               {"error_scale": [1e-320, 1.0, 1.0]})
-    train.check_arguments("ppo", "PKMTrackRandomError-v0", 0, 64, tmp_path, 10, 1, False,
+    train.check_arguments("ppo", "PKMTrackRandomError-v1", 0, 64, tmp_path, 10, 1, False,
                           {"error_scale": [1e-9, 1.0, 1.0]})
     assert not list(tmp_path.iterdir())
 

@@ -239,7 +239,7 @@ def test_the_training_reward_weight_reaches_the_runs_env_and_bad_ones_are_refuse
 
     monkeypatch.setattr(campaign, "run_campaign", stop)
     with pytest.raises(_Stop):
-        sweep.main(["--algo", "ppo", "--env", "PKMTrackRandomFiltered-v0", "--action-cost",
+        sweep.main(["--algo", "ppo", "--env", "PKMTrackRandomFiltered-v1", "--action-cost",
                     "0.01", "--seeds", "0-1", "--out", str(tmp_path), "--no-progress"])
     assert seen["kwargs"] == {0.01}
     for bad in ("-1", "nan", "inf", "abc"):
@@ -263,7 +263,7 @@ def test_the_training_reward_scale_reaches_the_runs_env_and_bad_ones_are_refused
 
     monkeypatch.setattr(campaign, "run_campaign", stop)
     with pytest.raises(_Stop):
-        sweep.main(["--algo", "ppo", "--env", "PKMTrackRandomFiltered-v0", "--error-scale",
+        sweep.main(["--algo", "ppo", "--env", "PKMTrackRandomFiltered-v1", "--error-scale",
                     "1e-3", "1e-3", "2e-3", "--seeds", "0-1", "--out", str(tmp_path),
                     "--no-progress"])
     assert seen["kwargs"] == {(1e-3, 1e-3, 2e-3)}

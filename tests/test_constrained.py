@@ -60,7 +60,7 @@ def test_box_qp_matches_scipy_bvls_and_satisfies_kkt(seed):
 
 def _machine_problems(n_steps=60, seed=0):
     """Models, references and points along an MPC episode on the heavier machine."""
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
     policy = MPCPolicy.from_env(env)
     obs, _ = env.reset(seed=seed)
     model = env.unwrapped.nominal_model
@@ -129,7 +129,7 @@ def test_identical_to_the_unconstrained_mpc_when_no_bound_is_active(algorithm):
     from pkm_env.params import RobotParams
 
     def actions(constraints):
-        env = gym.make("PKMTrack-v0", robot_params=RobotParams(torque_limit=100.0))
+        env = gym.make("PKMTrack-v1", robot_params=RobotParams(torque_limit=100.0))
         policy = MPCPolicy.from_env(env, algorithm=algorithm, constraints=constraints)
         obs, _ = env.reset(seed=2)
         out = []
@@ -148,7 +148,7 @@ def test_applied_torque_is_the_planned_one(backend):
     """Where the unconstrained MPC clips (the heavier machine), the constrained one plans
     within the limit: no clip is left (on both paths; that they solve the same problem is
     the plan test above: the optimum is flat along some plans, so the plans may differ)."""
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
     limit = env.unwrapped.nominal_model.torque_limit
     policy = MPCPolicy.from_env(env, constraints="torque", backend=backend)
     obs, _ = env.reset(seed=0)
@@ -168,7 +168,7 @@ def test_applied_torque_is_the_planned_one(backend):
 
 
 def test_bad_constraints_argument_is_named():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     with pytest.raises(ValueError, match="constraints"):
         MPCPolicy.from_env(env, constraints="rate")
 
@@ -180,7 +180,7 @@ def test_smooth_weights_are_the_paper_s_with_a_larger_increment_weight():
     np.testing.assert_array_equal(smooth.q_du, 8.0 * paper.q_du)
     assert smooth.is_preset("smooth") and not smooth.is_preset("paper")
     assert paper.is_preset("paper")
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     assert MPCPolicy.from_env(env, constraints="torque", weights=smooth).name == \
         "mpc-incremental-set-point-constrained-smooth"
 
@@ -190,7 +190,7 @@ def test_smooth_constrained_mpc_varies_the_torque_less_under_mismatch():
     # resets make the torque chatter; the larger increment weight smooths it.
     tv = {}
     for name, weights in (("constrained", MPCWeights.paper()), ("smooth", MPCWeights.smooth())):
-        env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+        env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
         policy = MPCPolicy.from_env(env, constraints="torque", weights=weights)
         obs, _ = env.reset(seed=30000)
         torques = []

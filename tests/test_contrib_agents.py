@@ -27,8 +27,8 @@ pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
 ZOO_ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
-FILTERED = "PKMTrackRandomFiltered-v0"
-ERROR = "PKMTrackRandomError-v0"
+FILTERED = "PKMTrackRandomFiltered-v1"
+ERROR = "PKMTrackRandomError-v1"
 #: (algo, env id, extra RL Zoo arguments, steps)
 ZOO_CASES = [
     ("ppo_lstm", ERROR, ["--env-kwargs", "frame_stack:1"], 4096),
@@ -61,7 +61,7 @@ def test_rl_zoo_trains_and_enjoys_with_our_files(algo, env_id, extra, n, tmp_pat
                cwd=REPO)
     assert "Loading" in out
     # The Zoo's own run, read by load_agent on the raw observation, acts as under SB3.
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     agent = load_agent(run, env)
     ours = episode_metrics(run_episode(env, agent, EVAL_SEED))["return"]
     kwargs = {"frame_stack": 1} if algo == "ppo_lstm" else {}
@@ -78,7 +78,7 @@ def test_train_writes_runs_that_load_agent_replays(algo, env_id, kwargs, n, tmp_
     hyper = {"learning_starts": 100} if algo == "tqc" else None
     run = train(algo, env_id, seed=0, timesteps=n, out=tmp_path, eval_freq=10**9,
                 eval_episodes=1, progress=False, env_kwargs=kwargs, hyperparams=hyper)
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     agent = load_agent(run, env)
     assert agent.recurrent == (algo == "ppo_lstm")
     if env_id == FILTERED:
@@ -109,7 +109,7 @@ def test_planned_increment_is_the_applied_one_when_nothing_changes_the_action():
     from controllers.policies import MPCPolicy
 
     def actions(increment_from, correction):
-        env = gym.make("PKMTrack-v0")
+        env = gym.make("PKMTrack-v1")
         policy = MPCPolicy.from_env(env, increment_from=increment_from)
         obs, _ = env.reset(seed=1)
         out = []
@@ -126,7 +126,7 @@ def test_planned_increment_is_the_applied_one_when_nothing_changes_the_action():
     applied, planned = actions("applied", 0.02), actions("planned", 0.02)
     assert not np.array_equal(applied, planned)
     with pytest.raises(ValueError, match="increment_from"):
-        MPCPolicy.from_env(gym.make("PKMTrack-v0"), increment_from="measured")
+        MPCPolicy.from_env(gym.make("PKMTrack-v1"), increment_from="measured")
 
 
 def test_residual_on_the_reference_trains_and_loads(tmp_path):
@@ -136,7 +136,7 @@ def test_residual_on_the_reference_trains_and_loads(tmp_path):
                 eval_episodes=1, progress=False, hyperparams={"learning_starts": 100})
     meta = __import__("json").loads((run / "metadata.json").read_text())
     assert meta["mpc"] == REFERENCE_RESIDUAL_MPC
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     agent = load_agent(run, env)
     mpc, scale = agent.residual
     assert mpc.increment_from == "planned" and mpc.algorithm == "incremental"

@@ -244,7 +244,7 @@ def test_compiled_policy_tracks_the_numpy_policy(algorithm, form, estimate, sele
     """Same observations to both backends.  Each keeps its own filter and linearisation, so
     rounding differences (~1e-15) accumulate along the episode; 1e-9 bounds them over 40
     steps (the per-step agreement is tested above)."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     kw = dict(algorithm=algorithm, estimate=estimate, selection=selection,
               incremental_form=form)
     fast = MPCPolicy.from_env(env, **kw)
@@ -267,7 +267,7 @@ def test_compiled_policy_tracks_the_numpy_policy(algorithm, form, estimate, sele
 @pytest.mark.parametrize("status", [kernels.STATUS_BVLS_FALLBACK, kernels.STATUS_NOT_FINITE])
 def test_policy_falls_back_when_the_kernel_asks(monkeypatch, status):
     """BVLS needs the numpy solver, or the numpy path takes over: same actions as numpy."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     kw = dict(algorithm="incremental", estimate="set", selection="optimal")
     ref = MPCPolicy.from_env(env, backend="numpy", **kw)
     obs, _ = env.reset(seed=4)
@@ -300,7 +300,7 @@ def test_warmup_compiles_the_signatures_the_policy_uses():
     before = {f: len(f.signatures) for f in (kernels.mpc_step, kernels.filter_update,
                                              kernels.decision, kernels.bvls_box)}
     assert all(n >= 1 for n in before.values())
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=0)
     for kw in ({}, dict(algorithm="incremental", estimate="set", selection="optimal"),
                dict(algorithm="incremental", incremental_form="printed", estimate="set",

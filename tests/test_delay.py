@@ -1,5 +1,5 @@
 """A declared measurement delay (``docs/model.md`` section 17): ``NominalModel.delay``,
-``PKMTrack-v0``'s ``declare_delay`` and :class:`controllers.delay.DelayCompensated`.
+``PKMTrack-v1``'s ``declare_delay`` and :class:`controllers.delay.DelayCompensated`.
 
 The compensation is checked against an undelayed run shifted by ``d``: fed the delayed
 stream, the wrapped (lagged) estimator after the update of step ``t`` is, bit for bit, the
@@ -39,7 +39,7 @@ COST_FACTOR = 1.3
 
 
 def _model(**kwargs):
-    return gym.make("PKMTrack-v0", **kwargs).unwrapped.nominal_model
+    return gym.make("PKMTrack-v1", **kwargs).unwrapped.nominal_model
 
 
 def _snapshot(est):
@@ -130,8 +130,8 @@ def test_linear_plant_predicted_box_holds_the_state_when_the_lagged_box_does(d):
 # ------------------------------------------------------------------ the environment
 def _env_stream(d: int, actions, seed: int):
     """Measured poses, (A, B, u) at the true state and true states of an episode of
-    PKMTrack-v0 with ``delay=d`` (undeclared) driven by ``actions``."""
-    env = gym.make("PKMTrack-v0", delay=d)
+    PKMTrack-v1 with ``delay=d`` (undeclared) driven by ``actions``."""
+    env = gym.make("PKMTrack-v1", delay=d)
     model = env.unwrapped.nominal_model
     obs, info = env.reset(seed=seed)
     ys, triples = [obs[:3].astype(float)], []
@@ -150,7 +150,7 @@ def _env_stream(d: int, actions, seed: int):
 @pytest.fixture(scope="module")
 def mpc_actions():
     """The reference MPC's actions on the first 300 steps of a paper episode."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     policy = MPCPolicy.from_env(env)
     obs, _ = env.reset(seed=SEEDS[0])
     actions = []
@@ -198,14 +198,14 @@ def test_the_env_declares_its_delay_only_when_asked():
     assert _model(delay=2).delay == 0  # the robustness knob: undeclared
     assert _model(delay=2, declare_delay=True).delay == 2
     assert _model(declare_delay=True).delay == 0
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2, delay=3, declare_delay=True)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2, delay=3, declare_delay=True)
     assert vec.nominal_model.delay == 3
 
 
 def test_the_simulation_does_not_depend_on_the_declaration():
     runs = []
     for declare in (False, True):
-        env = gym.make("PKMTrack-v0", delay=2, declare_delay=declare)
+        env = gym.make("PKMTrack-v1", delay=2, declare_delay=declare)
         obs, _ = env.reset(seed=3)
         out = [obs]
         for _ in range(20):
@@ -217,10 +217,10 @@ def test_the_simulation_does_not_depend_on_the_declaration():
 
 def test_policies_wrap_their_estimator_when_and_only_when_a_delay_is_declared():
     for kwargs in ({}, {"delay": 1}):  # nothing declared: the estimator itself
-        env = gym.make("PKMTrack-v0", **kwargs)
+        env = gym.make("PKMTrack-v1", **kwargs)
         assert isinstance(MPCPolicy.from_env(env).estimator, SetEstimator)
         assert isinstance(ComputedTorquePolicy.from_env(env).estimator, KalmanEstimator)
-    env = gym.make("PKMTrack-v0", delay=2, declare_delay=True)
+    env = gym.make("PKMTrack-v1", delay=2, declare_delay=True)
     policy = MPCPolicy.from_env(env)
     assert isinstance(policy.estimator, DelayCompensated)
     assert policy.estimator.delay == 2 and policy.name == "mpc-incremental-set-point"
@@ -242,7 +242,7 @@ def test_set_estimates_select_in_the_predicted_box():
     model = _model(delay=2, declare_delay=True)
     policy = MPCPolicy(model, estimate="set", selection="vertices")
     assert policy.estimator.selections[0] == "vertices"
-    env = gym.make("PKMTrack-v0", delay=2, declare_delay=True)
+    env = gym.make("PKMTrack-v1", delay=2, declare_delay=True)
     rec = run_episode(env, policy, SEEDS[0])
     assert rec.termination == ""
     d = policy.diagnostics()
@@ -255,7 +255,7 @@ def test_set_estimates_select_in_the_predicted_box():
 def _score(env_kwargs, seeds=SEEDS, **policy_kwargs):
     """(whole-episode, tracking-phase) scaled true RMSE (failures filled as the board
     does) and the number of failed episodes of the reference MPC."""
-    env = gym.make("PKMTrack-v0", **env_kwargs)
+    env = gym.make("PKMTrack-v1", **env_kwargs)
     policy = MPCPolicy.from_env(env, **policy_kwargs)
     whole, tracking, failed = [], [], 0
     for seed in seeds:
@@ -300,13 +300,13 @@ def test_bad_delays_are_refused_naming_the_argument(bad):
     with pytest.raises(ValueError, match="delay"):
         DelayCompensated(SetEstimator(model), model, delay=bad)
     with pytest.raises(ValueError, match="delay"):
-        gym.make("PKMTrack-v0", delay=bad, declare_delay=True)
+        gym.make("PKMTrack-v1", delay=bad, declare_delay=True)
 
 
 def test_bad_wrapper_arguments_are_refused():
     model = _model()
     with pytest.raises(ValueError, match="declare_delay"):
-        gym.make("PKMTrack-v0", delay=1, declare_delay=1)
+        gym.make("PKMTrack-v1", delay=1, declare_delay=1)
     with pytest.raises(ValueError, match="estimator"):
         DelayCompensated(object(), model)
     with pytest.raises(ValueError, match="model"):

@@ -1,4 +1,4 @@
-"""Tests of the single Gymnasium environment ``PKMTrack-v0`` (``pkm_env.env``).
+"""Tests of the single Gymnasium environment ``PKMTrack-v1`` (``pkm_env.env``).
 
 Each test checks a documented property of the task -- API conformance, seeding, what the
 observation may contain, the noise bounds of paper eqs. (7)-(8), input validation, clipping,
@@ -63,7 +63,7 @@ def run_until_end(env, policy, max_steps: int = 2000):
 # ----------------------------------------------------------------------------- API checks
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackRandom-v1"])
 def test_env_checkers_pass(env_id):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -71,7 +71,7 @@ def test_env_checkers_pass(env_id):
         gym_check_env(env.unwrapped)
         sb3_check_env(gym.make(env_id), warn=True)
         gym_check_env(gym.make(env_id, render_mode="rgb_array").unwrapped)
-    assert env.spec.max_episode_steps == 700
+    assert env.spec.max_episode_steps is None and env.unwrapped.episode_steps == 700
     assert env.action_space == gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
     assert env.observation_space.shape == (37,) and env.observation_space.dtype == np.float32
 
@@ -82,7 +82,7 @@ def test_step_before_reset_raises():
 
 
 def test_reset_and_step_return_types():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, info = env.reset(seed=0)
     assert obs.dtype == np.float32 and obs in env.observation_space
     assert set(info) == {"step", "true_pose", "true_velocity"} and info["step"] == 0
@@ -131,7 +131,7 @@ def _traces_equal(t1, t2) -> bool:
     return True
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackRandom-v1"])
 def test_same_seed_same_episode_different_seed_differs(env_id):
     actions = np.random.default_rng(123).uniform(-0.3, 0.3, (100, 4)).astype(np.float32)
     a = _rollout(gym.make(env_id), 7, actions)
@@ -144,7 +144,7 @@ def test_same_seed_same_episode_different_seed_differs(env_id):
 
 
 def test_random_reference_depends_on_seed_only():
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     slc = env.unwrapped.nominal_model.slices["reference_preview"]
     p1 = env.reset(seed=1)[0][slc]
     p2 = env.reset(seed=2)[0][slc]
@@ -333,7 +333,7 @@ def test_bad_action_rejected_and_state_untouched(bad):
 
 
 def test_bad_action_rejected_through_wrappers():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         env.step(np.full(4, np.nan, dtype=np.float32))
@@ -518,7 +518,7 @@ def test_termination_singularity_with_raised_threshold():
 
 
 def test_truncated_at_end_of_custom_reference():
-    env = gym.make("PKMTrack-v0", reference=hold(n=30))
+    env = gym.make("PKMTrack-v1", reference=hold(n=30))
     env.reset(seed=0)
     for k in range(1, 30):
         _, reward, terminated, truncated, info = env.step(ZERO)
@@ -545,7 +545,7 @@ def _computed_torque(env, obs, prev_measured, kp=900.0, kd=60.0):
 
 
 def test_full_paper_episode_truncated_after_700_steps():
-    env = gym.make("PKMTrack-v0", r=0.0)
+    env = gym.make("PKMTrack-v1", r=0.0)
     obs, _ = env.reset(seed=0)
     prev = None
     rewards, errors = [], []
@@ -602,7 +602,7 @@ def test_reward_penalises_effort():
 
 
 def test_random_actions_rewards_in_range():
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     env.reset(seed=0)
     env.action_space.seed(0)
     ends = 0
@@ -748,7 +748,7 @@ def test_mass_mismatch_changes_dynamics_not_nominal_model():
 
 
 def test_render_rgb_array():
-    env = gym.make("PKMTrack-v0", render_mode="rgb_array")
+    env = gym.make("PKMTrack-v1", render_mode="rgb_array")
     env.reset(seed=0)
     img = env.render()
     assert isinstance(img, np.ndarray)

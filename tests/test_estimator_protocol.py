@@ -55,13 +55,13 @@ def test_observer_replays_its_recorded_features(filter_):
 
 
 # ----------------------------------------------------------------------------- the protocol
-ENV = gym.make("PKMTrack-v0")
+ENV = gym.make("PKMTrack-v1")
 MODEL = ENV.unwrapped.nominal_model
 
 
 def _trajectory(steps=40, seed=5):
     """(y0, [(A, B, u, y), ...]) along a reference-PD run of the nominal machine."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     policy = registry.make("task-space-pd", env)
     obs, _ = env.reset(seed=seed)
     y0, out = obs[:3].astype(float), []
@@ -133,7 +133,7 @@ def test_shorthand_and_object_give_the_same_episode():
         a = MPCPolicy(MODEL, filter=filter_)
         b = MPCPolicy(MODEL, estimator=estimators.from_name(filter_, MODEL))
         assert a.name == b.name
-        env = gym.make("PKMTrack-v0")
+        env = gym.make("PKMTrack-v1")
         obs, _ = env.reset(seed=3)
         for k in range(30):
             act_a = a.predict(obs, episode_start=np.array([k == 0]))[0]
@@ -170,7 +170,7 @@ def test_a_user_defined_estimator_drives_the_mpc():
     assert isinstance(prototype.start(Y0), estimators.Estimator)
     policy = MPCPolicy(MODEL, estimator=prototype, constraints="torque")
     assert policy.name == "mpc-incremental-lowpass-point-constrained"
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=4)
     errors = []
     for k in range(120):
@@ -256,7 +256,7 @@ def test_the_oracle_is_the_mpc_given_the_true_state():
     oracle = OracleMPCPolicy(MODEL)
     assert isinstance(oracle.estimator, TrueState)
     assert oracle.name == "oracle-mpc-incremental-constrained"
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, info = env.reset(seed=1)
     x = np.concatenate([info["true_pose"], info["true_velocity"]])
     oracle.set_true_state(x)

@@ -83,7 +83,7 @@ def test_the_tuned_mpc_is_the_positional_kalman_mpc_with_the_given_inflation():
 
     from controllers import registry
 
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=100)
     policy = registry.make(kalman_tuning.POLICIES[0], env, seed=0, process_scale=(1e2, 1e4))
     assert (policy.algorithm, policy.estimate, policy.filter) == ("positional", "point",

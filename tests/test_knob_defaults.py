@@ -1,7 +1,7 @@
 """The default environments reproduce the episodes recorded before the knobs.
 
-``tests/data/default_episodes.npz`` holds seeded episodes of ``PKMTrack-v0``,
-``PKMTrackRandom-v0`` and their vector environments (autoresets included), recorded by
+``tests/data/default_episodes.npz`` holds seeded episodes of ``PKMTrack-v1``,
+``PKMTrackRandom-v1`` and their vector environments (autoresets included), recorded by
 ``tests/_default_episodes.py`` at commit 75dccb9 (``main`` before the robustness knobs; the
 module's docstring says how).  Replaying their actions must give the same observations,
 rewards, flags and infos — with no argument, and with every robustness knob passed at its

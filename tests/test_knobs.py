@@ -143,9 +143,9 @@ def test_array_reference_at_reset_refused_with_speed_state_untouched():
     env.step(ZERO)  # the episode goes on
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0", "PKMTrackError-v0",
-                                    "PKMTrackRandomError-v0", "PKMTrackFiltered-v0",
-                                    "PKMTrackRandomFiltered-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackRandom-v1", "PKMTrackError-v1",
+                                    "PKMTrackRandomError-v1", "PKMTrackFiltered-v1",
+                                    "PKMTrackRandomFiltered-v1"])
 def test_every_registered_id_forwards_the_knobs(env_id):
     knobs = {"friction_mismatch": 0.5, "payload_mass": 0.2, "wrench": 0.05,
              "noise_scale": 1.5, "outlier_probability": 0.5, "speed": 2.0, "delay": 2}
@@ -163,7 +163,7 @@ def test_every_registered_id_forwards_the_knobs(env_id):
     vec.reset(seed=0)
     out = vec.step(vec.action_space.sample())
     assert out[4]["outlier"].shape == (2,)
-    assert env.spec.max_episode_steps == 350 and vec.unwrapped.max_episode_steps == 350
+    assert env.unwrapped.episode_steps == 350 and vec.unwrapped.max_episode_steps == 350
     with pytest.raises(ValueError, match="delay"):
         gym.make(env_id, delay=-1)
 
@@ -448,19 +448,19 @@ def test_outliers_occur_with_their_probability_and_are_reported():
 @pytest.mark.parametrize(("speed", "steps"), [(1.0, 700), (2.0, 350), (3.0, 233), (0.5, 1400),
                                               (10.0, 70)])
 def test_speed_sets_the_episode_length_and_the_time_limit(speed, steps):
-    env = gym.make("PKMTrack-v0", speed=speed, **LOOSE)
-    assert env.spec.max_episode_steps == steps
+    env = gym.make("PKMTrack-v1", speed=speed, **LOOSE)
+    assert env.unwrapped.episode_steps == steps and env.spec.max_episode_steps is None
     _, rewards, infos = run(env, np.zeros((5000, 4), np.float32))
     assert len(rewards) == steps and infos[-1]["step"] == steps
     assert "termination" not in infos[-1]
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2, speed=speed, **LOOSE)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2, speed=speed, **LOOSE)
     assert vec.unwrapped.max_episode_steps == steps
     vec.reset(seed=0)
     for k in range(1, steps + 1):
         _, _, terminated, truncated, _ = vec.step(np.zeros((2, 4), np.float32))
         assert not terminated.any() and truncated.all() == (k == steps), k
     # An explicit time limit still cuts the episode.
-    assert len(run(gym.make("PKMTrack-v0", speed=speed, max_episode_steps=20, **LOOSE),
+    assert len(run(gym.make("PKMTrack-v1", speed=speed, max_episode_steps=20, **LOOSE),
                    np.zeros((50, 4), np.float32))[1]) == 20
 
 

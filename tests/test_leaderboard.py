@@ -80,7 +80,7 @@ def deterministic_view(board: dict) -> dict:
 
 def zero_torque_oracle(seed: int) -> dict:
     """The ``zero`` entry's episode computed without ``experiments``: a bare Gymnasium loop."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     env.reset(seed=seed)
     errors, rewards = [], []
     while True:
@@ -99,7 +99,7 @@ def containment_oracle(seed: int) -> list[float]:
     true state of ``info`` against the box the policy reports for the next observation."""
     from controllers.policies import MPCPolicy
 
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     policy = MPCPolicy.from_env(env, seed=seed)
     obs, _ = env.reset(seed=seed)
     inside, state = [], None
@@ -605,7 +605,7 @@ def test_run_episode_callback_sees_every_step_before_it_is_applied():
     from controllers.policies import MPCPolicy
     from experiments.evaluation import run_episode
 
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     policy = MPCPolicy.from_env(env, algorithm="positional")  # never saturates: u = torque
     seen = []
     rec = run_episode(env, policy, seed=1, callback=lambda step, diag: seen.append(
@@ -622,7 +622,7 @@ def test_error_scale_is_the_envs_default():
     """The scaled RMSE divides by the env's default error_scale: an env given ERROR_SCALE
     explicitly pays exactly the default env's rewards, and one given another scale does not."""
     def rewards(**kwargs):
-        env = gym.make("PKMTrack-v0", **kwargs)
+        env = gym.make("PKMTrack-v1", **kwargs)
         env.reset(seed=4)
         out = []
         for _ in range(30):

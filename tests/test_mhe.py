@@ -30,7 +30,7 @@ def _drive(window: int, steps: int, seed: int = 20000, **kwargs):
     """Run the reference MPC on ``paper`` and feed its data to a MHE beside it; yields
     ``(mhe, true state, record)`` after every update, ``record`` the list of ``(linearisation
     point, u, y)`` of the updates so far."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     model = env.unwrapped.nominal_model
     policy = MPCPolicy.from_env(env)
     obs, info = env.reset(seed=seed)
@@ -121,7 +121,7 @@ def test_lp_equals_an_independent_trajectory_lp_on_recorded_windows():
     """At steps inside the first window (prior rows present) and after it slid past the
     first measurement, the MHE's point and s* equal those of the whole-trajectory LP (its
     own RK4 linearisation, equality-constrained, by scipy's HiGHS)."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     model = env.unwrapped.nominal_model
     y0 = model.split(env.reset(seed=20000)[0])[0]
     checked = 0
@@ -190,7 +190,7 @@ def test_default_rows_are_tight():
 
 @pytest.mark.parametrize("window", [0, 1, -3, 2.5, True, "300", np.nan, None])
 def test_bad_window_refused(window):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     with pytest.raises(ValueError, match="window"):
         MovingHorizonEstimator(env.unwrapped.nominal_model, window)
 
@@ -201,13 +201,13 @@ def test_bad_window_refused(window):
     ("process_bound", "sometimes"),
 ])
 def test_bad_bounds_refused(name, value):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     with pytest.raises(ValueError, match=name):
         MovingHorizonEstimator(env.unwrapped.nominal_model, **{name: value})
 
 
 def test_bad_update_refused_and_state_kept():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     model = env.unwrapped.nominal_model
     proto = MovingHorizonEstimator(model, 10)
     with pytest.raises(RuntimeError, match="start"):
@@ -225,7 +225,7 @@ def test_bad_update_refused_and_state_kept():
 
 
 def test_protocol_and_prototype_untouched():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     proto = MovingHorizonEstimator(env.unwrapped.nominal_model)
     check_estimator(proto)
     started = proto.start(np.array([0.01, 0.0, 0.0]))
@@ -239,7 +239,7 @@ def test_protocol_and_prototype_untouched():
 @pytest.mark.parametrize("name", ["mpc-incremental-mhe-point",
                                   "mpc-incremental-mhe-point-constrained"])
 def test_registry_entry_episode_is_deterministic(name):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     runs = []
     for _ in range(2):
         policy = registry.make(name, env, seed=20001)
@@ -256,7 +256,7 @@ def test_registry_entry_episode_is_deterministic(name):
 def test_rows_of_a_batch_are_independent_episodes():
     """The board's batched path: two observation rows through one policy act as two single
     episodes (each row its own started estimator)."""
-    envs = [gym.make("PKMTrack-v0") for _ in range(2)]
+    envs = [gym.make("PKMTrack-v1") for _ in range(2)]
     batch = registry.make("mpc-incremental-mhe-point", envs[0])
     obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, (20000, 20001), strict=True)]
     singles = [registry.make("mpc-incremental-mhe-point", envs[0]) for _ in range(2)]

@@ -99,7 +99,7 @@ def test_sbx_runs_are_marked_once_and_still_load(agents):
     assert not zoo.mark_sbx_run(lstm) and config.read_bytes() == before  # torch: untouched
     assert "experiments.zoo.RequiresSbx" in (sac / "PKMTrackRandomError-v0" / "config.yml"
                                              ).read_text()
-    load_agent(sac, gym.make("PKMTrack-v0"))  # the project's own reader ignores the mark
+    load_agent(sac, gym.make("PKMTrack-v1"))  # the project's own reader ignores the mark
 
 
 def test_requires_sbx_stops_plain_rl_zoo_and_passes_experiments_zoo(monkeypatch):
@@ -111,9 +111,9 @@ def test_requires_sbx_stops_plain_rl_zoo_and_passes_experiments_zoo(monkeypatch)
     monkeypatch.setattr(sys, "argv", ["enjoy.py", "--algo", "sac", "--exp-id", "1"])
     with pytest.raises(SystemExit, match="python -m experiments.zoo enjoy --algo sac "
                                          "--exp-id 1"):
-        zoo.RequiresSbx(gym.make("PKMTrack-v0"), algo="sac")
+        zoo.RequiresSbx(gym.make("PKMTrack-v1"), algo="sac")
     monkeypatch.setitem(rl_zoo3.ALGOS, "sac", zoo.algorithm_class("sac", "jax"))
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     assert zoo.RequiresSbx(env, algo="sac").env is env
 
 

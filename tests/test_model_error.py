@@ -30,7 +30,7 @@ from pkm_env.robot import PKMRobot
 
 @pytest.fixture(scope="module")
 def model():
-    return gym.make("PKMTrack-v0").unwrapped.nominal_model
+    return gym.make("PKMTrack-v1").unwrapped.nominal_model
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +91,7 @@ def test_bound_covers_the_closed_loop_residual_of_the_filter_model(model, bound)
     """What the filter actually needs: on the machine in closed loop, the true next state
     minus the filter's LSU prediction (linearised at the filter centre, with the applied
     torque) stays inside rho + bound."""
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     policy = MPCPolicy.from_env(env, filter="sound")
     obs, _ = env.reset(seed=3)
     x = None
@@ -224,7 +224,7 @@ def _direct_containment(policy, env, seed, steps):
 
 
 def test_sound_filter_contains_the_true_state_where_the_paper_rho_does_not():
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     # Seed 40001 of the containment study: the paper's rho loses phi_dot in > 10 % of steps.
     paper = _direct_containment(MPCPolicy.from_env(env, filter="set"), env, 40001, 700)
     sound = _direct_containment(MPCPolicy.from_env(env, filter="sound"), env, 40001, 700)
@@ -233,7 +233,7 @@ def test_sound_filter_contains_the_true_state_where_the_paper_rho_does_not():
 
 
 def test_containment_episode_matches_a_direct_count():
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     policy = MPCPolicy.from_env(env, filter="set")
     ep = containment_episode(env, policy, seed=40001)
     direct = _direct_containment(MPCPolicy.from_env(env, filter="set"), env, 40001, 700)
@@ -253,7 +253,7 @@ def test_containment_episode_matches_a_direct_count():
 def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
     """With the point estimate, filter="sound" linearises at and controls from the paper
     filter's centre whenever it lies in the sound box (always, on this run): same actions."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     paper = MPCPolicy.from_env(env, algorithm="positional")
     sound = MPCPolicy.from_env(env, algorithm="positional", filter="sound")
     obs, _ = env.reset(seed=5)
@@ -267,7 +267,7 @@ def test_sound_policy_acts_like_the_paper_filter_with_a_guaranteed_box():
 
 
 def test_sound_policy_name_and_validation():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     assert MPCPolicy.from_env(env, filter="sound").name == "mpc-incremental-sound-point"
     assert MPCPolicy.from_env(env).name == "mpc-incremental-set-point"  # the reference policy
     with pytest.raises(ValueError, match="sound"):

@@ -39,27 +39,27 @@ def test_ray_reservations_are_checked_by_the_parser(flag, value, capsys):
     assert flag in _backend_error(capsys, flag, value)
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrackError-v0", "PKMTrackRandomError-v0",
-                                    "PKMTrackFiltered-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrackError-v1", "PKMTrackRandomError-v1",
+                                    "PKMTrackFiltered-v1"])
 def test_human_render_mode_is_honoured_like_the_raw_env(env_id):
     """rl_zoo3.enjoy asks for "human": the raw id got Gymnasium's HumanRendering, the learner
     ids raised a ValueError."""
     with pytest.warns(UserWarning, match="HumanRendering"):
         env = gym.make(env_id, render_mode="human")
     assert type(env).__name__ == "HumanRendering"
-    assert gym.make("PKMTrack-v0", render_mode="rgb_array").render_mode == "rgb_array"
+    assert gym.make("PKMTrack-v1", render_mode="rgb_array").render_mode == "rgb_array"
 
 
 @pytest.fixture(scope="module")
 def ppo_run(tmp_path_factory):
-    return train("ppo", "PKMTrackRandomError-v0", seed=0, timesteps=4096,
+    return train("ppo", "PKMTrackRandomError-v1", seed=0, timesteps=4096,
                  out=tmp_path_factory.mktemp("runs"), eval_freq=10**9, eval_episodes=1,
                  progress=False)
 
 
 @pytest.mark.parametrize("episode_start", ["yes", [2], np.array([None]), [True, False, True]])
 def test_agent_episode_start_is_checked_like_the_mpc(episode_start, ppo_run):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     agent = load_agent(ppo_run, env)
     obs, _ = env.reset(seed=0)
     with pytest.raises(ValueError, match="episode_start"):
@@ -80,7 +80,7 @@ def _copy_run(run, tmp_path):
 def test_bad_normalisation_statistics_name_the_file_and_field(field, value, ppo_run,
                                                               tmp_path):
     run = _copy_run(ppo_run, tmp_path)
-    path = run / "PKMTrackRandomError-v0" / "vecnormalize.pkl"
+    path = run / "PKMTrackRandomError-v1" / "vecnormalize.pkl"
     norm = pickle.loads(path.read_bytes())
     if field == "clip_obs":
         norm.clip_obs = value
@@ -89,7 +89,7 @@ def test_bad_normalisation_statistics_name_the_file_and_field(field, value, ppo_
     norm.venv, norm.class_attributes, norm.returns = None, {}, None  # what pickling drops
     path.write_bytes(pickle.dumps(norm))
     with pytest.raises(ValueError, match=f"vecnormalize.pkl.*{field}"):
-        load_agent(run, gym.make("PKMTrack-v0"))
+        load_agent(run, gym.make("PKMTrack-v1"))
 
 
 @pytest.mark.parametrize("edit, field", [({"normalize": False}, "normalize"),
@@ -99,14 +99,14 @@ def test_contradictory_metadata_is_refused(edit, field, ppo_run, tmp_path):
     meta = json.loads((run / "metadata.json").read_text())
     (run / "metadata.json").write_text(json.dumps({**meta, **edit}))
     with pytest.raises(ValueError, match=field):
-        load_agent(run, gym.make("PKMTrack-v0"))
+        load_agent(run, gym.make("PKMTrack-v1"))
 
 
 @pytest.mark.parametrize("kwargs, name", [({"env_id": "CartPole-v1"}, "env_id"),
                                           ({"env_id": "Pendulum-v1"}, "env_id"),
                                           ({"seed": 2**32}, "seed")])
 def test_train_refuses_before_any_work(kwargs, name, tmp_path):
-    args = {"algo": "sac", "env_id": "PKMTrackRandomError-v0", "seed": 0, "timesteps": 10,
+    args = {"algo": "sac", "env_id": "PKMTrackRandomError-v1", "seed": 0, "timesteps": 10,
             "out": tmp_path, **kwargs}
     with pytest.raises(ValueError, match=name):
         train(**args, progress=False)
@@ -115,7 +115,7 @@ def test_train_refuses_before_any_work(kwargs, name, tmp_path):
 
 def test_a_bad_constructor_argument_fails_in_the_constructor():
     """A non-finite prior velocity bound used to fail only at the first predict."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     with pytest.raises(ValueError, match="initial_velocity_bound"):
         ComputedTorquePolicy.from_env(env, initial_velocity_bound=np.inf)
 
@@ -237,12 +237,12 @@ def test_the_digest_of_a_run_directory_covers_its_nested_files(tmp_path):
     <env_id>/vecnormalize.pkl reused stale records."""
     from experiments.leaderboard.entries import user_digest
 
-    run = tmp_path / "sac" / "PKMTrack-v0_1"
-    (run / "PKMTrack-v0").mkdir(parents=True)
-    (run / "PKMTrack-v0.zip").write_bytes(b"model")
-    (run / "PKMTrack-v0" / "vecnormalize.pkl").write_bytes(b"statistics")
+    run = tmp_path / "sac" / "PKMTrack-v1_1"
+    (run / "PKMTrack-v1").mkdir(parents=True)
+    (run / "PKMTrack-v1.zip").write_bytes(b"model")
+    (run / "PKMTrack-v1" / "vecnormalize.pkl").write_bytes(b"statistics")
     before = user_digest(str(run))
-    (run / "PKMTrack-v0" / "vecnormalize.pkl").write_bytes(b"other statistics")
+    (run / "PKMTrack-v1" / "vecnormalize.pkl").write_bytes(b"other statistics")
     assert user_digest(str(run)) != before
 
 

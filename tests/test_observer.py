@@ -1,4 +1,4 @@
-"""The set filter as an observer (controllers.observer, PKMTrack*Filtered-v0)."""
+"""The set filter as an observer (controllers.observer, PKMTrack*Filtered-v1)."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def _mpc_rollout(env_id, seed, steps, policy_kwargs=None, **env_kwargs):
 def test_observer_box_is_the_mpc_filter_box_bit_for_bit():
     """Fed the observations of an MPC episode, the observer's box and point are exactly those
     of the MPC's own filter (same filter kernel, same model update at the centre)."""
-    env, observations, boxes = _mpc_rollout("PKMTrack-v0", 3, 200)
+    env, observations, boxes = _mpc_rollout("PKMTrack-v1", 3, 200)
     observer = FilterObserver(env.unwrapped.nominal_model, ObserverLayout.from_env(env))
     for t, obs in enumerate(observations):
         observer(obs[None], np.array([t == 0]))
@@ -52,7 +52,7 @@ def test_sound_observer_matches_the_sound_filter_policy():
     """filter="sound": the box is the sound box and the point the paper filter's centre
     clipped into it, as MPCPolicy(filter="sound") computes them (its numpy path: equal to
     rounding)."""
-    env, observations, boxes = _mpc_rollout("PKMTrack-v0", 4, 150, {"filter": "sound"},
+    env, observations, boxes = _mpc_rollout("PKMTrack-v1", 4, 150, {"filter": "sound"},
                                             mass_mismatch=1.2)
     layout = ObserverLayout.from_env(env)
     observer = FilterObserver(env.unwrapped.nominal_model, layout, "sound")
@@ -69,7 +69,7 @@ def test_sound_observer_matches_the_sound_filter_policy():
 def test_features_follow_their_definitions():
     """Each feature recomputed from the filter box with numpy: preview error about the
     point, velocity, half-widths, innovation against the predicted pose, previous action."""
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     model = env.unwrapped.nominal_model
     layout = ObserverLayout.from_env(env)
     observer = FilterObserver(model, layout)
@@ -135,7 +135,7 @@ def test_vector_is_bit_identical_to_single_wrapped_envs(env_id):
 
 
 def test_vector_reset_mask_restarts_only_the_masked_rows():
-    venv = gym.make_vec("PKMTrackFiltered-v0", num_envs=3)
+    venv = gym.make_vec("PKMTrackFiltered-v1", num_envs=3)
     venv.reset(seed=0)
     for _ in range(5):
         obs, *_ = venv.step(np.zeros((3, 4), dtype=np.float32))
@@ -149,7 +149,7 @@ def test_vector_reset_mask_restarts_only_the_masked_rows():
 
 @pytest.mark.parametrize("kwargs", [{}, {"mass_mismatch": 1.3}, {"filter": "sound"}])
 def test_every_observation_lies_in_the_space_and_clips_are_counted(kwargs):
-    env = gym.make("PKMTrackRandomFiltered-v0", **kwargs)
+    env = gym.make("PKMTrackRandomFiltered-v1", **kwargs)
     space = env.observation_space
     rng = np.random.default_rng(2)
     for seed in range(2):
@@ -181,7 +181,7 @@ def test_outliers_far_beyond_the_noise_bound_leave_every_feature_finite():
     from controllers.agents import load_agent
     from experiments.cli import REPO_ROOT
 
-    env = gym.make("PKMTrack-v0", outlier_probability=0.03, outlier_size=10.0)
+    env = gym.make("PKMTrack-v1", outlier_probability=0.03, outlier_size=10.0)
     policy = load_agent(REPO_ROOT / "results/agents/ppo-filtered-sound/"
                         "PKMTrackRandomFiltered-v0_1", env)
     observer = policy.features
@@ -200,7 +200,7 @@ def test_outliers_far_beyond_the_noise_bound_leave_every_feature_finite():
 
 def test_sound_observer_holds_the_true_state_on_the_heavier_machine():
     """The sound box contains the true state (privileged check) on the +20 % machine."""
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
     model = env.unwrapped.nominal_model
     assert np.all(model_error_bound(model) > 0)
     policy = MPCPolicy.from_env(env, filter="sound")
@@ -221,7 +221,7 @@ def test_sound_observer_holds_the_true_state_on_the_heavier_machine():
 
 
 def test_bad_arguments_name_themselves():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     layout = ObserverLayout.from_env(env)
     model = env.unwrapped.nominal_model
     with pytest.raises(ValueError, match="filter"):
@@ -236,12 +236,12 @@ def test_bad_arguments_name_themselves():
     with pytest.raises(ValueError, match="observation"):
         observer(np.zeros((2, 5)))
     with pytest.raises(ValueError, match="filter"):
-        gym.make("PKMTrackFiltered-v0", filter="box")
+        gym.make("PKMTrackFiltered-v1", filter="box")
 
 
 def test_same_seed_same_numbers():
     def run():
-        env = gym.make("PKMTrackRandomFiltered-v0")
+        env = gym.make("PKMTrackRandomFiltered-v1")
         obs, _ = env.reset(seed=8)
         out = [obs]
         for _ in range(50):

@@ -31,7 +31,7 @@ COMBO_IDS = [f"{a}-{e}" for a, e, _ in COMBOS]
 
 
 def make_env(**kwargs):
-    return gym.make("PKMTrack-v0", **kwargs)
+    return gym.make("PKMTrack-v1", **kwargs)
 
 
 def policy_for(env, algorithm, estimate, selection, **kwargs):
@@ -384,7 +384,7 @@ def containment(policy, env, seed):
 
 @pytest.mark.parametrize("algorithm", ["positional", "incremental"])
 def test_filter_box_containment_on_the_nonlinear_machine(algorithm):
-    """How often the true state of PKMTrack-v0 lies in MPCPolicy's box (point estimate),
+    """How often the true state of PKMTrack-v1 lies in MPCPolicy's box (point estimate),
     checked against the same figure from an independent interval filter.
 
     The filter's model is the LSU linearisation at the box centre, so on the nonlinear machine

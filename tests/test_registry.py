@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 import pkm_env  # noqa: F401  (registers the environments)
-from controllers import registry
+from controllers import families, registry
 from controllers.baselines import RandomPolicy
 from controllers.policies import MPCPolicy
+from experiments import leaderboard
 
 REPO = Path(__file__).resolve().parents[1]
 #: The leaderboard's names before the naming grammar -> the names now (docs/leaderboard.md).
@@ -54,7 +55,7 @@ def dummy_factory(env, seed, **kwargs):
     pytest.param(n, marks=pytest.mark.slow) if "zonotope" in n else n  # ~30 s to compile
     for n in registry.names()])
 def test_every_entry_builds_a_policy_that_predicts(name):
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     policy = registry.make(name, env, seed=0)
     obs, info = env.reset(seed=0)
     for k in range(3):
@@ -68,7 +69,7 @@ def test_every_entry_builds_a_policy_that_predicts(name):
 
 
 def test_mpc_entries_follow_the_naming_grammar_and_the_policy_name():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     mpc = registry.entries("mpc")
     assert len(mpc) == 23  # + the two MHE and the two adaptive entries
     for spec in mpc:
@@ -90,7 +91,7 @@ def test_aliases_resolve_to_the_same_spec():
 
 
 def test_an_alias_builds_the_same_policy():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=3)
     old, new = registry.make("mpc-kalman", env), registry.make("mpc-positional-kalman-point", env)
     assert type(old) is type(new) and old.name == new.name
@@ -98,7 +99,7 @@ def test_an_alias_builds_the_same_policy():
 
 
 def test_unknown_name_lists_the_known_ones():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     for call in (lambda: registry.spec("no-such-policy"),
                  lambda: registry.make("no-such-policy", env),
                  lambda: registry.canonical_name(["unhashable"])):
@@ -143,9 +144,14 @@ def test_register_validates_its_arguments(scratch_registry, change, message):
 
 
 def test_families_are_from_the_allowed_set():
-    assert registry.FAMILIES == ("mpc", "classical", "floor", "model-free RL", "RL with memory",
-                                 "RL with estimator", "residual RL", "oracle")
-    assert all(spec.family in registry.FAMILIES for spec in registry.entries())
+    assert set(families.REGISTRY_IDS) == {"mpc", "classical", "floor", "model-free RL",
+                                          "RL with memory", "RL with estimator", "residual RL",
+                                          "oracle"}
+    assert all(spec.family in families.REGISTRY_IDS for spec in registry.entries())
+    # every board label of a registered entry is the table's, learned or not as it says
+    for spec in registry.entries():
+        fam = next(f for f in families.FAMILIES if f.id == spec.family)
+        assert leaderboard.family_of(spec.name) == fam.label
     assert [s.name for s in registry.entries("floor")] == ["zero", "random"]
     assert [s.name for s in registry.entries("classical")] == [
         "computed-torque", "computed-torque-tuned", "task-space-pd"]
@@ -154,7 +160,7 @@ def test_families_are_from_the_allowed_set():
 
 
 def test_the_seed_and_keyword_arguments_reach_the_policy():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     obs, _ = env.reset(seed=0)
     np.testing.assert_array_equal(registry.make("random", env, seed=5).predict(obs)[0],
                                   RandomPolicy.from_env(env, seed=5).predict(obs)[0])
@@ -175,7 +181,7 @@ def test_the_seed_and_keyword_arguments_reach_the_policy():
 def test_the_registry_imports_nothing_from_experiments():
     """Layering: pkm_env <- controllers <- experiments."""
     code = ("import sys, gymnasium as gym, pkm_env; from controllers import registry; "
-            "env = gym.make('PKMTrack-v0'); [registry.make(n, env) for n in registry.names()]; "
+            "env = gym.make('PKMTrack-v1'); [registry.make(n, env) for n in registry.names()]; "
             "assert not [m for m in sys.modules if m.split('.')[0] == 'experiments'], 'imported'")
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=300)
 

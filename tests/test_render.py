@@ -27,7 +27,7 @@ SIDE = 240  # pixels of the window
 
 @pytest.fixture(scope="module")
 def scene():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     env.reset(seed=0)
     task = env.unwrapped._task
     return task.plant, task.refs[0, 50].copy(), task.refs[0, : task.length[0]].copy()
@@ -45,7 +45,7 @@ def red_columns(frame) -> np.ndarray:
 
 
 def test_frame_shape_and_size():
-    env = gym.make("PKMTrack-v0", render_mode="rgb_array")
+    env = gym.make("PKMTrack-v1", render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.shape == (IMAGE_SIZE, 2 * IMAGE_SIZE, 3)
@@ -103,7 +103,7 @@ def test_render_frame_reads_its_arguments_only(scene):
         np.testing.assert_array_equal(before, after)
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackRandom-v1"])
 def test_rendering_never_changes_the_episode(env_id):
     """Same seed and actions, one env rendered after every reset and step: the same
     observations, rewards and infos."""

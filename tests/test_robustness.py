@@ -275,7 +275,7 @@ def test_filters_survive_outliers_and_count_their_recoveries(entry):
 
     from controllers import registry
 
-    env = gym.make("PKMTrack-v0", outlier_probability=0.2, outlier_size=10.0)
+    env = gym.make("PKMTrack-v1", outlier_probability=0.2, outlier_size=10.0)
     policy = registry.make(entry, env, 0)
     obs, _ = env.reset(seed=3)
     outliers = 0

@@ -67,7 +67,7 @@ def _lockstep(env_id, kwargs, n, seed, steps, rng):
     return counts
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackError-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackError-v1"])
 def test_native_vec_env_equals_dummy_vec_env(env_id):
     # Strong drives end some episodes early (terminated); the short reference truncates.
     kwargs = {"robot_params": RobotParams(torque_limit=5.0), "reference": short_reference()}
@@ -77,16 +77,16 @@ def test_native_vec_env_equals_dummy_vec_env(env_id):
 
 def test_native_vec_env_equals_dummy_vec_env_random_reference():
     kwargs = {"robot_params": RobotParams(torque_limit=4.0), "frame_stack": 3}
-    counts = _lockstep("PKMTrackRandomError-v0", kwargs, 3, 3, 200, np.random.default_rng(1))
+    counts = _lockstep("PKMTrackRandomError-v1", kwargs, 3, 3, 200, np.random.default_rng(1))
     assert counts["terminated"] >= 2, counts
 
 
 def test_make_sb3_vec_env_monitors_and_seeds():
-    venv = make_sb3_vec_env("PKMTrackError-v0", n_envs=2, seed=4,
+    venv = make_sb3_vec_env("PKMTrackError-v1", n_envs=2, seed=4,
                             env_kwargs={"reference": short_reference(13)})
     assert isinstance(venv, VecMonitor) and isinstance(venv.venv, NativeVecEnv)
     first = venv.reset()
-    again = make_sb3_vec_env("PKMTrackError-v0", n_envs=2, seed=4,
+    again = make_sb3_vec_env("PKMTrackError-v1", n_envs=2, seed=4,
                              env_kwargs={"reference": short_reference(13)})
     np.testing.assert_array_equal(first, again.reset())
     episodes = []
@@ -100,11 +100,11 @@ def test_make_sb3_vec_env_monitors_and_seeds():
 
 
 def test_reset_options_must_agree():
-    venv = NativeVecEnv(gym.make_vec("PKMTrack-v0", num_envs=2))
+    venv = NativeVecEnv(gym.make_vec("PKMTrack-v1", num_envs=2))
     venv.set_options([{"initial_offset": [0, 0, 0]}, {}])
     with pytest.raises(ValueError, match="same for every copy"):
         venv.reset()
-    dummy = DummyVecEnv([lambda: gym.make("PKMTrack-v0") for _ in range(2)])
+    dummy = DummyVecEnv([lambda: gym.make("PKMTrack-v1") for _ in range(2)])
     for env in (venv, dummy):
         env.seed(7)
         env.set_options({"initial_offset": [0.0, 0.0, 0.0]})
@@ -112,7 +112,7 @@ def test_reset_options_must_agree():
 
 
 def test_import_pkm_env_does_not_import_stable_baselines3():
-    code = "import sys, pkm_env, gymnasium; gymnasium.make('PKMTrackError-v0'); " \
+    code = "import sys, pkm_env, gymnasium; gymnasium.make('PKMTrackError-v1'); " \
            "print('stable_baselines3' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)

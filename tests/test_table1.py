@@ -48,7 +48,7 @@ def small_table():
 def _oracle_episode(algorithm, seed, **kwargs):
     """One episode of Table 1's setting by a plain loop over env.step (not run_episode, not
     containment_episode): measured and true RMSE, torque TV and max, containment per axis."""
-    env = gym.make("PKMTrack-v0", **env_kwargs())
+    env = gym.make("PKMTrack-v1", **env_kwargs())
     policy = MPCPolicy(env.unwrapped.nominal_model, algorithm=algorithm, N=10,
                        weights=MPCWeights.paper(), seed=seed, **kwargs)
     obs, _ = env.reset(seed=seed)
@@ -304,7 +304,7 @@ def test_printed_row_equals_the_printed_policy_and_default_is_model_form():
     runs = [_oracle_episode("incremental", seed, incremental_form="printed") for seed in (0, 1)]
     np.testing.assert_allclose(row["rmse_measured"], np.mean([r["meas"] for r in runs], 0),
                                rtol=1e-9)
-    env = gym.make("PKMTrack-v0", **env_kwargs())
+    env = gym.make("PKMTrack-v1", **env_kwargs())
     assert table1.make_policy(env, "Exp.3").incremental_form == "model"
 
 

@@ -110,7 +110,7 @@ def test_the_oracle_sits_at_the_process_noise_floor():
     """With the true state the tracking-phase error is the process noise's: each step adds
     U(-rho, rho) to the pose, std rho/sqrt(3) (1e-6 m, 1e-6 m, 1e-6 rad by default).  A
     state handed one step late or a wrong model would leave a far larger error."""
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     rec = run_episode(env, registry.make(ORACLE, env, 0), seed=20_000, true_state=True)
     rho = env.unwrapped.nominal_model.rho[:3]
     tracking = np.array(phase_metrics(rec)["rmse_tracking"])
@@ -119,7 +119,7 @@ def test_the_oracle_sits_at_the_process_noise_floor():
 
 
 def test_the_true_model_oracle_uses_the_simulated_masses():
-    env = gym.make("PKMTrack-v0", mass_mismatch=1.2)
+    env = gym.make("PKMTrack-v1", mass_mismatch=1.2)
     nominal = registry.make(ORACLE, env, 0).model.robot_params
     true = registry.make(ORACLE + "-true-model", env, 0).model.robot_params
     assert true.platform_mass == pytest.approx(1.2 * nominal.platform_mass)
@@ -127,7 +127,7 @@ def test_the_true_model_oracle_uses_the_simulated_masses():
 
 
 def test_the_oracle_refuses_to_act_without_the_true_state():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     oracle = registry.make(ORACLE, env, 0)
     obs, info = env.reset(seed=0)
     with pytest.raises(RuntimeError, match="true state"):
@@ -177,7 +177,7 @@ def test_no_entry_but_the_registrys_oracles_gets_the_true_state(tmp_path):
     assert rec["job"] == job.key and Spy.handed == []
     # The same policy run as if it were an oracle would be handed every state: the test can
     # see a handover when there is one.
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     steps = run_episode(env, Spy(), seed=0, true_state=True).reward.size
     assert len(Spy.handed) == steps > 0
     # An agent folder named like an oracle is refused (the registry's names are its own).

@@ -32,8 +32,8 @@ from experiments.evaluation import episode_metrics, run_episode
 from experiments.train import EVAL_SEED, load_hyperparams, sb3_kwargs, train
 
 REPO = Path(__file__).resolve().parents[1]
-ENV_ID = "PKMTrackRandomError-v0"  # the training env of the campaign
-EVAL_ID = "PKMTrack-v0"  # what the leaderboard feeds a loaded agent: the raw observation
+ENV_ID = "PKMTrackRandomError-v1"  # the training env of the campaign
+EVAL_ID = "PKMTrack-v1"  # what the leaderboard feeds a loaded agent: the raw observation
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 RUN_FILES = {f"{ENV_ID}.zip", f"{ENV_ID}/vecnormalize.pkl", f"{ENV_ID}/config.yml",
              f"{ENV_ID}/args.yml", "learning_curve.csv", "learning_curve.png", "metadata.json"}

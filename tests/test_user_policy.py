@@ -49,10 +49,10 @@ def test_file_spec_imports_from_any_working_directory(tmp_path, monkeypatch):
         "        import numpy as np\n"
         "        return np.zeros(4, np.float32) + 0 * helper.GAIN, None\n"
         "def build(env, **kw):\n    return P()\n")
-    policy = load_user_policy("pol/mine.py:build", gym.make("PKMTrack-v0"))
+    policy = load_user_policy("pol/mine.py:build", gym.make("PKMTrack-v1"))
     assert policy.predict(np.zeros(37))[0].shape == (4,)
     # Importing it again reuses the module (a second object, the same class).
-    again = load_user_policy("pol/mine.py:build", gym.make("PKMTrack-v0"))
+    again = load_user_policy("pol/mine.py:build", gym.make("PKMTrack-v1"))
     assert type(again) is type(policy)
 
 
@@ -92,7 +92,7 @@ def test_example_pd_resets_on_episode_start_and_is_the_builtin_pd():
     built-in task-space PD (the example re-writes it): the reset on ``episode_start`` is
     complete."""
     seeds = board_seeds("paper", 3)
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     spec = import_factory(SPEC)[1]
     reused = evaluate(spec(env), track="paper", seeds=seeds, name="pd")
     fresh = evaluate(SPEC, track="paper", seeds=seeds)
@@ -106,12 +106,12 @@ def test_example_pd_resets_on_episode_start_and_is_the_builtin_pd():
 
 def test_example_pd_takes_a_vector_env_batch():
     """SB3's evaluate_policy passes (n_envs, obs_dim): one row each, reset per row."""
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2)
-    policy = import_factory(SPEC)[1](gym.make("PKMTrack-v0"))
-    single = import_factory(SPEC)[1](gym.make("PKMTrack-v0"))
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2)
+    policy = import_factory(SPEC)[1](gym.make("PKMTrack-v1"))
+    single = import_factory(SPEC)[1](gym.make("PKMTrack-v1"))
     obs, _ = vec.reset(seed=[5, 6])
     start = np.array([True, True])
-    env1 = gym.make("PKMTrack-v0")
+    env1 = gym.make("PKMTrack-v1")
     obs1, _ = env1.reset(seed=6)
     for _ in range(5):
         action, state = policy.predict(obs, episode_start=start)

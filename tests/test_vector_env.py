@@ -28,13 +28,13 @@ def short_reference(n: int = 25) -> np.ndarray:
 
 
 def test_make_vec_returns_native_vector_env():
-    env = gym.make_vec("PKMTrack-v0", num_envs=4)
+    env = gym.make_vec("PKMTrack-v1", num_envs=4)
     assert isinstance(env.unwrapped, PKMTrackVectorEnv)
     assert env.num_envs == 4
     assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     assert env.unwrapped.max_episode_steps == 700
-    assert env.single_observation_space == gym.make("PKMTrack-v0").observation_space
-    assert env.single_action_space == gym.make("PKMTrack-v0").action_space
+    assert env.single_observation_space == gym.make("PKMTrack-v1").observation_space
+    assert env.single_action_space == gym.make("PKMTrack-v1").action_space
     assert env.observation_space.shape == (4, 37)
     assert env.action_space.shape == (4, 4)
     obs, info = env.reset(seed=0)
@@ -107,12 +107,12 @@ def _lockstep(vec, singles, seed, actions_fn, steps):
     return counts
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackRandom-v1"])
 def test_vector_equals_single_envs_across_autoreset(env_id):
     n = 4
     # Strong drives so that random actions end some episodes early.
     kwargs = {"robot_params": RobotParams(torque_limit=5.0)}
-    if env_id == "PKMTrack-v0":
+    if env_id == "PKMTrack-v1":
         kwargs["reference"] = short_reference()
     vec = gym.make_vec(env_id, num_envs=n, **kwargs)
     singles = [gym.make(env_id, **kwargs) for _ in range(n)]
@@ -126,7 +126,7 @@ def test_vector_equals_single_envs_across_autoreset(env_id):
     # The comparison covered every way through an episode.
     assert counts["autoreset"] >= 4
     assert counts["terminated"] >= 2
-    if env_id == "PKMTrack-v0":
+    if env_id == "PKMTrack-v1":
         assert counts["truncated"] >= 2
     vec.close()
 
@@ -158,9 +158,9 @@ def test_vector_equals_single_envs_with_knobs_across_autoreset(case):
     n = 3
     kwargs = {"robot_params": RobotParams(torque_limit=5.0), **KNOB_CASES[case]}
     if "speed" in kwargs:
-        env_id = "PKMTrackRandom-v0"
+        env_id = "PKMTrackRandom-v1"
     else:
-        env_id, kwargs["reference"] = "PKMTrack-v0", short_reference(40)
+        env_id, kwargs["reference"] = "PKMTrack-v1", short_reference(40)
     vec = gym.make_vec(env_id, num_envs=n, **kwargs)
     singles = [gym.make(env_id, **kwargs) for _ in range(n)]
     rng = np.random.default_rng(4)
@@ -183,8 +183,8 @@ def test_vector_blocks_of_lanes_equal_single_envs_with_knobs():
     n = LANES + 3
     kwargs = {"robot_params": RobotParams(torque_limit=5.0), "reference": short_reference(30),
               **{k: v for k, v in KNOB_CASES["all"].items() if k != "speed"}}
-    vec = gym.make_vec("PKMTrack-v0", num_envs=n, **kwargs)
-    singles = [gym.make("PKMTrack-v0", **kwargs) for _ in range(n)]
+    vec = gym.make_vec("PKMTrack-v1", num_envs=n, **kwargs)
+    singles = [gym.make("PKMTrack-v1", **kwargs) for _ in range(n)]
     rng = np.random.default_rng(5)
 
     def actions(_k):
@@ -201,8 +201,8 @@ def test_vector_is_bit_identical_to_single_envs_over_1000_steps():
     # NEXT_STEP autoresets, on the random-reference task with strong drives and noise.
     n = 3
     kwargs = {"robot_params": RobotParams(torque_limit=4.0), "rho": 1e-5, "r": 2e-3}
-    vec = gym.make_vec("PKMTrackRandom-v0", num_envs=n, **kwargs)
-    singles = [gym.make("PKMTrackRandom-v0", **kwargs) for _ in range(n)]
+    vec = gym.make_vec("PKMTrackRandom-v1", num_envs=n, **kwargs)
+    singles = [gym.make("PKMTrackRandom-v1", **kwargs) for _ in range(n)]
     rng = np.random.default_rng(1)
 
     def actions(_k):
@@ -218,8 +218,8 @@ def test_vector_is_bit_identical_to_single_envs_over_1000_steps():
 def test_vector_equals_single_envs_with_one_active_copy():
     # While copy 0 resets, the batched step has a single row (the one-machine code path).
     ref = short_reference(40)
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2, reference=ref)
-    singles = [gym.make("PKMTrack-v0", reference=ref) for _ in range(2)]
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2, reference=ref)
+    singles = [gym.make("PKMTrack-v1", reference=ref) for _ in range(2)]
     push = np.array([[1.0, 1.0, -1.0, -1.0], [0.0, 0.0, 0.0, 0.0]], dtype=np.float32)
     counts = _lockstep(vec, singles, 5, lambda _k: push, 45)
     assert counts["one_active"] >= 1
@@ -227,8 +227,8 @@ def test_vector_equals_single_envs_with_one_active_copy():
 
 
 def test_vector_bad_actions_rejected_state_untouched():
-    vec = gym.make_vec("PKMTrack-v0", num_envs=3)
-    twin = gym.make_vec("PKMTrack-v0", num_envs=3)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=3)
+    twin = gym.make_vec("PKMTrack-v1", num_envs=3)
     vec.reset(seed=1)
     twin.reset(seed=1)
     state = vec.unwrapped._task.state.copy()
@@ -305,8 +305,8 @@ def test_vector_render_before_reset_is_the_single_env_error():
 
 def test_vector_max_episode_steps_truncation():
     n, limit = 3, 5
-    vec = gym.make_vec("PKMTrack-v0", num_envs=n, max_episode_steps=limit)
-    single = gym.make("PKMTrack-v0", max_episode_steps=limit)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=n, max_episode_steps=limit)
+    single = gym.make("PKMTrack-v1", max_episode_steps=limit)
     obs, _ = vec.reset(seed=0)
     single.reset(seed=0)
     zero = np.zeros((n, 4), dtype=np.float32)
@@ -327,7 +327,7 @@ def test_vector_max_episode_steps_truncation():
 
 
 def test_vector_random_reference_per_copy():
-    vec = gym.make_vec("PKMTrackRandom-v0", num_envs=3)
+    vec = gym.make_vec("PKMTrackRandom-v1", num_envs=3)
     slc = vec.unwrapped.nominal_model.slices["reference_preview"]
     obs, _ = vec.reset(seed=0)
     previews = obs[:, slc]
@@ -344,7 +344,7 @@ def test_vector_random_reference_per_copy():
 
 def test_vector_reset_options_apply_to_every_copy():
     ref = short_reference(30)
-    vec = gym.make_vec("PKMTrack-v0", num_envs=3, r=0.0)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=3, r=0.0)
     obs, _ = vec.reset(seed=0, options={"reference": ref, "initial_offset": (1e-3, 0.0, 0.0)})
     np.testing.assert_allclose(obs[:, :3], np.tile([1e-3, 0.0, 0.0], (3, 1)), atol=1e-8)
     slc = vec.unwrapped.nominal_model.slices["reference_preview"]
@@ -354,25 +354,25 @@ def test_vector_reset_options_apply_to_every_copy():
 
 
 def test_vector_seed_list_and_independent_copies():
-    vec = gym.make_vec("PKMTrack-v0", num_envs=3)
+    vec = gym.make_vec("PKMTrack-v1", num_envs=3)
     obs_a, _ = vec.reset(seed=[4, 4, 7])
     np.testing.assert_array_equal(obs_a[0], obs_a[1])
     assert not np.array_equal(obs_a[0], obs_a[2])
-    single = gym.make("PKMTrack-v0")
+    single = gym.make("PKMTrack-v1")
     np.testing.assert_array_equal(single.reset(seed=7)[0], obs_a[2])
 
 
 def test_vector_render():
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2, render_mode="rgb_array")
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2, render_mode="rgb_array")
     vec.reset(seed=0)
     frames = vec.render()
     assert len(frames) == 2
     for frame in frames:
         assert frame.dtype == np.uint8 and frame.shape == (400, 800, 3)
-    assert gym.make_vec("PKMTrack-v0", num_envs=2).render() is None
+    assert gym.make_vec("PKMTrack-v1", num_envs=2).render() is None
 
 
-@pytest.mark.parametrize("env_id", ["PKMTrack-v0", "PKMTrackRandom-v0"])
+@pytest.mark.parametrize("env_id", ["PKMTrack-v1", "PKMTrackRandom-v1"])
 def test_vector_frame_is_the_single_env_frame(env_id):
     """Copy 0 of the vector env and a single env, same seed and actions: the same picture,
     reference path included."""
@@ -395,8 +395,8 @@ def test_vector_frame_is_the_single_env_frame(env_id):
 
 
 def test_vector_info_keys_match_single_env():
-    vec = gym.make_vec("PKMTrack-v0", num_envs=2)
-    single = gym.make("PKMTrack-v0")
+    vec = gym.make_vec("PKMTrack-v1", num_envs=2)
+    single = gym.make("PKMTrack-v1")
     _, v_info = vec.reset(seed=0)
     _, s_info = single.reset(seed=0)
     assert set(s_info) <= set(v_info)
@@ -446,8 +446,8 @@ def test_threads_give_the_numbers_of_one_thread(knobs):
     kwargs = {"reference": short_reference(30), "robot_params": RobotParams(torque_limit=5.0)}
     if knobs == "all":
         kwargs.update({k: v for k, v in KNOB_CASES["all"].items() if k != "speed"})
-    one = gym.make_vec("PKMTrack-v0", num_envs=n, **kwargs)
-    two = gym.make_vec("PKMTrack-v0", num_envs=n, num_threads=2, **kwargs)
+    one = gym.make_vec("PKMTrack-v1", num_envs=n, **kwargs)
+    two = gym.make_vec("PKMTrack-v1", num_envs=n, num_threads=2, **kwargs)
     assert two.unwrapped.num_threads == 2
     np.testing.assert_array_equal(one.reset(seed=3)[0], two.reset(seed=3)[0])
     rng = np.random.default_rng(0)

@@ -29,7 +29,7 @@ def test_a_short_gif_is_written_and_decodes(tmp_path, capsys):
         assert gif.size == (800, 400) and gif.info["duration"] == 40  # 25 fps, real time
         gif.seek(2)
         last = np.asarray(gif.convert("RGB"))
-    env = gym.make("PKMTrack-v0", render_mode="rgb_array")
+    env = gym.make("PKMTrack-v1", render_mode="rgb_array")
     frames, _ = video.record_episode(env, registry.make("zero", env), 20000, steps=8, every=4)
     # The GIF's 64-colour palette keeps every frame close to the frame drawn.
     assert np.mean(np.abs(last.astype(int) - frames[-1].astype(int))) < 3
@@ -50,16 +50,16 @@ def test_a_short_mp4_is_written_and_decodes(tmp_path):
 
 
 def test_drawing_frames_never_changes_the_episode():
-    env = gym.make("PKMTrack-v0", render_mode="rgb_array")
+    env = gym.make("PKMTrack-v1", render_mode="rgb_array")
     policy = registry.make("mpc-incremental-set-point", env)
     frames, drawn = video.record_episode(env, policy, 20001, steps=30, every=3)
-    plain = run_episode(gym.wrappers.TimeLimit(gym.make("PKMTrack-v0"), 30),
+    plain = run_episode(gym.wrappers.TimeLimit(gym.make("PKMTrack-v1"), 30),
                         registry.make("mpc-incremental-set-point", env), seed=20001)
     assert len(frames) == 11
     np.testing.assert_array_equal(drawn.true_error, plain.true_error)
     assert episode_metrics(drawn)["rmse_true"] == episode_metrics(plain)["rmse_true"]
     with pytest.raises(ValueError, match="render_mode"):
-        video.record_episode(gym.make("PKMTrack-v0"), policy, 0)
+        video.record_episode(gym.make("PKMTrack-v1"), policy, 0)
 
 
 @pytest.mark.parametrize("argv, match", [

@@ -21,7 +21,7 @@ from pkm_env.wrappers import (
     TrackingErrorObservationVector,
 )
 
-ERROR_IDS = ("PKMTrackError-v0", "PKMTrackRandomError-v0")
+ERROR_IDS = ("PKMTrackError-v1", "PKMTrackRandomError-v1")
 
 
 @pytest.mark.parametrize("env_id", ERROR_IDS)
@@ -31,7 +31,7 @@ def test_registered_ids_pass_gymnasiums_checker(env_id):
         warnings.filterwarnings("ignore", message=".*different from the unwrapped.*")
         check_env(env, skip_render_check=True)
     assert env.observation_space.shape == (4 * 37,)
-    assert env.action_space == gym.make("PKMTrack-v0").action_space
+    assert env.action_space == gym.make("PKMTrack-v1").action_space
     assert gym.make(env_id, frame_stack=1).observation_space.shape == (37,)
     assert gym.make(env_id, frame_stack=8).observation_space.shape == (8 * 37,)
     with pytest.raises(ValueError, match="frame_stack"):
@@ -40,8 +40,8 @@ def test_registered_ids_pass_gymnasiums_checker(env_id):
 
 def test_features_are_the_scaled_tracking_error():
     """Same seed: the wrapped observation is the raw one in error coordinates."""
-    raw = gym.make("PKMTrack-v0", error_scale=(2e-3, 4e-3, 1e-2))
-    wrapped = gym.make("PKMTrackError-v0", frame_stack=1, error_scale=(2e-3, 4e-3, 1e-2))
+    raw = gym.make("PKMTrack-v1", error_scale=(2e-3, 4e-3, 1e-2))
+    wrapped = gym.make("PKMTrackError-v1", frame_stack=1, error_scale=(2e-3, 4e-3, 1e-2))
     scale = np.array([2e-3, 4e-3, 1e-2])
     box = np.array([0.15, 0.15, 0.5])
     o, _ = raw.reset(seed=3)
@@ -60,8 +60,8 @@ def test_features_are_the_scaled_tracking_error():
 
 
 def test_frame_stack_is_oldest_first_and_pads_with_the_reset_frame():
-    single = gym.make("PKMTrackError-v0", frame_stack=1)
-    stacked = gym.make("PKMTrackError-v0", frame_stack=3)
+    single = gym.make("PKMTrackError-v1", frame_stack=1)
+    stacked = gym.make("PKMTrackError-v1", frame_stack=3)
     frames = [single.reset(seed=1)[0]]
     s, _ = stacked.reset(seed=1)
     np.testing.assert_array_equal(s, np.concatenate([frames[0]] * 3))
@@ -76,7 +76,7 @@ def test_wrapper_needs_a_pkmtrack_env():
     with pytest.raises(ValueError, match="PKMTrack"):
         TrackingErrorObservation(gym.make("CartPole-v1"))
     with pytest.raises(ValueError, match="length"):
-        TrackingErrorFeatures.from_env(gym.make("PKMTrack-v0"))(np.zeros(5))
+        TrackingErrorFeatures.from_env(gym.make("PKMTrack-v1"))(np.zeros(5))
 
 
 def _observations(env):
@@ -90,7 +90,7 @@ def _observations(env):
 @pytest.mark.parametrize("kwargs", [{}, {"r": 0.2, "rho": 0.05, "preview": 3,
                                         "error_scale": 1e-4}])
 def test_observation_space_contains_every_observation(kwargs):
-    env = gym.make("PKMTrack-v0", **kwargs)
+    env = gym.make("PKMTrack-v1", **kwargs)
     features = TrackingErrorFeatures.from_env(env)
     space = TrackingErrorObservation(env.unwrapped).observation_space
 
@@ -111,7 +111,7 @@ def test_observation_space_contains_every_observation(kwargs):
 
 
 def test_rollout_stays_inside_the_space_even_when_it_fails():
-    env = gym.make("PKMTrackRandomError-v0", robot_params=RobotParams(torque_limit=5.0))
+    env = gym.make("PKMTrackRandomError-v1", robot_params=RobotParams(torque_limit=5.0))
     rng = np.random.default_rng(2)
     ended = 0
     obs, _ = env.reset(seed=0)
@@ -128,10 +128,10 @@ def test_rollout_stays_inside_the_space_even_when_it_fails():
 def test_vector_version_equals_single_envs_across_autoreset():
     kwargs = {"robot_params": RobotParams(torque_limit=5.0), "frame_stack": 3}
     n = 3
-    vec = gym.make_vec("PKMTrackRandomError-v0", num_envs=n, **kwargs)
+    vec = gym.make_vec("PKMTrackRandomError-v1", num_envs=n, **kwargs)
     assert isinstance(vec, FrameStackVector)
     assert isinstance(vec.env, TrackingErrorObservationVector)
-    singles = [gym.make("PKMTrackRandomError-v0", **kwargs) for _ in range(n)]
+    singles = [gym.make("PKMTrackRandomError-v1", **kwargs) for _ in range(n)]
     assert vec.single_observation_space == singles[0].observation_space
     obs, _ = vec.reset(seed=5)
     for i, env in enumerate(singles):
@@ -155,14 +155,14 @@ def test_vector_version_equals_single_envs_across_autoreset():
 
 
 def test_reset_mask_resets_only_the_chosen_copies():
-    vec = gym.make_vec("PKMTrackError-v0", num_envs=3, frame_stack=2)
+    vec = gym.make_vec("PKMTrackError-v1", num_envs=3, frame_stack=2)
     obs, _ = vec.reset(seed=0)
     for _ in range(3):
         obs, *_ = vec.step(np.full((3, 4), 0.02, np.float32))
     mask = np.array([False, True, False])
     again, info = vec.reset(options={"reset_mask": mask})
     np.testing.assert_array_equal(again[~mask], obs[~mask])
-    single = gym.make("PKMTrackError-v0", frame_stack=2)
+    single = gym.make("PKMTrackError-v1", frame_stack=2)
     single.reset(seed=1)
     for _ in range(3):
         single.step(np.full(4, 0.02, np.float32))
@@ -171,13 +171,13 @@ def test_reset_mask_resets_only_the_chosen_copies():
     for bad in (np.array([True, False]), np.zeros(3, bool), [True, True, True]):
         with pytest.raises(ValueError, match="reset_mask"):
             vec.reset(options={"reset_mask": bad})
-    fresh = gym.make_vec("PKMTrack-v0", num_envs=2)
+    fresh = gym.make_vec("PKMTrack-v1", num_envs=2)
     with pytest.raises(ValueError, match="first reset"):
         fresh.reset(options={"reset_mask": np.array([True, False])})
 
 
 def test_model_based_policies_keep_the_raw_observation():
-    assert gym.make("PKMTrack-v0").observation_space.shape == (37,)
-    env = gym.make("PKMTrackError-v0")
+    assert gym.make("PKMTrack-v1").observation_space.shape == (37,)
+    env = gym.make("PKMTrackError-v1")
     assert env.unwrapped.observation_space.shape == (37,)
     assert env.unwrapped.nominal_model.preview == 10

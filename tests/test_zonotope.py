@@ -26,9 +26,9 @@ from controllers.zonotope import (
 )
 
 TRACKS = {
-    "paper": ("PKMTrack-v0", {}),
-    "random": ("PKMTrackRandom-v0", {}),
-    "mismatch": ("PKMTrack-v0", {"mass_mismatch": 1.2}),
+    "paper": ("PKMTrack-v1", {}),
+    "random": ("PKMTrackRandom-v1", {}),
+    "mismatch": ("PKMTrack-v1", {"mass_mismatch": 1.2}),
 }
 
 
@@ -376,7 +376,7 @@ def test_bad_update_arguments_raise_and_leave_the_set_unchanged():
 
 
 def test_policy_arguments_with_the_zonotope_filter():
-    env = gym.make("PKMTrack-v0")
+    env = gym.make("PKMTrack-v1")
     with pytest.raises(ValueError, match="selection"):
         MPCPolicy.from_env(env, filter="zonotope", estimate="set", selection="vertices")
     policy = MPCPolicy.from_env(env, filter="zonotope", estimate="set")
@@ -390,7 +390,7 @@ def test_policy_arguments_with_the_zonotope_filter():
 # ----------------------------------------------------------------------------- the policy
 @pytest.mark.parametrize("backend", ["auto", "numpy"])
 def test_optimal_point_lies_in_the_set_and_costs_least(backend):
-    env = gym.make("PKMTrackRandom-v0")
+    env = gym.make("PKMTrackRandom-v1")
     policy = MPCPolicy.from_env(env, filter="zonotope", estimate="set", backend=backend)
     obs, _ = env.reset(seed=3)
     rng = np.random.default_rng(8)
@@ -431,7 +431,7 @@ def test_board_containment_is_exact_membership_in_the_set():
 
     reference = paper_reference(0.01)[:120]
     for name in ("mpc-incremental-set-point", "mpc-incremental-zonotope-point"):
-        env = gym.make("PKMTrack-v0", reference=reference, mass_mismatch=1.2)
+        env = gym.make("PKMTrack-v1", reference=reference, mass_mismatch=1.2)
         episode = containment_episode(env, registry.make(name, env, 0), seed=0)
         hull = episode["inside"].all(axis=1)
         assert episode["in_set"] is not None and len(episode["in_set"]) == len(hull)

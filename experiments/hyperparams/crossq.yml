@@ -1,6 +1,6 @@
 # CrossQ (sb3-contrib: batch-normalised critics, no target network, a high update-to-data
 # ratio without the cost) on the estimator-fed observation.  RL Zoo format:
-#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo crossq --env PKMTrackRandomFiltered-v0 \
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo crossq --env PKMTrackRandomFiltered-v1 \
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/crossq.yml
 # Values: sac.yml's lr and gamma; CPU-sized networks (CrossQ's default critic of 2048 units
 # ran at ~4 steps/s here): 64x64 actor, 256x256 batch-normalised critic.
@@ -20,5 +20,5 @@ default: &default
   train_freq: 8
   gradient_steps: 8
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], qf=[256, 256]))"
-PKMTrackFiltered-v0: *default
-PKMTrackRandomFiltered-v0: *default
+PKMTrackFiltered-v1: *default
+PKMTrackRandomFiltered-v1: *default

@@ -1,6 +1,6 @@
-# PPO on the learners' observation (PKMTrackError-v0 / PKMTrackRandomError-v0: tracking error
+# PPO on the learners' observation (PKMTrackError-v1 / PKMTrackRandomError-v1: tracking error
 # in error_scale units, 4 frames stacked inside the env), RL Zoo format: train it unmodified with
-#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo ppo --env PKMTrackRandomError-v0 \
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo ppo --env PKMTrackRandomError-v1 \
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/ppo.yml
 # Start: RL Zoo's tuned ReacherBulletEnv-v0 (a two-link arm reaching a target, the Zoo's
 # closest task: n_envs 8, n_steps 512, normalize, gSDE with sde_sample_freq 4, log_std_init
@@ -12,7 +12,7 @@
 # - log_std_init -2: useful torques are a few per cent of the limit.
 # - net_arch 64x64 (Zoo Reacher: 256x256) keeps the CPU update fast.
 # - no frame_stack key: RL Zoo would apply it as VecFrameStack outside VecNormalize; the
-#   *Error-v0 ids stack inside the env (`--env-kwargs frame_stack:8` to change it).
+#   *Error-v1 ids stack inside the env (`--env-kwargs frame_stack:8` to change it).
 # Searched (experiments/hyperparams/search/ppo_lr_gamma.yml, 2e5 steps, seed 0, final
 # scaled true RMSE on the paper reference, rerun in 0.3; table in results/agents/README.md):
 # lr 3e-4 / 1e-3 gave 0.0901 / 0.1215 at gamma 0.9 and 0.0927 / 0.1221 at gamma 0.95; the
@@ -37,9 +37,9 @@ default: &default
   use_sde: True
   sde_sample_freq: 4
   policy_kwargs: "dict(log_std_init=-2, net_arch=dict(pi=[64, 64], vf=[64, 64]))"
-PKMTrackError-v0: *default
-PKMTrackRandomError-v0: *default
-# The estimator-fed observation (PKMTrackFiltered-v0 / PKMTrackRandomFiltered-v0: the MPC's set
+PKMTrackError-v1: *default
+PKMTrackRandomError-v1: *default
+# The estimator-fed observation (PKMTrackFiltered-v1 / PKMTrackRandomFiltered-v1: the MPC's set
 # filter as an observer, controllers/observer.py; no frame stack, the filter is the memory):
 # the same values, 1.2e6 steps (below).  With the paper filter (filter="set", 6e5 steps,
 # 6 seeds) it reaches scaled RMSE ~0.025 on the paper track but 0.18 on the heavier machine
@@ -63,5 +63,5 @@ PKMTrackRandomError-v0: *default
 estimator: &estimator
   <<: *default
   n_timesteps: !!float 1.2e6
-PKMTrackFiltered-v0: *estimator
-PKMTrackRandomFiltered-v0: *estimator
+PKMTrackFiltered-v1: *estimator
+PKMTrackRandomFiltered-v1: *estimator

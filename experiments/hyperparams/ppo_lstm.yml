@@ -1,7 +1,7 @@
 # RecurrentPPO (sb3-contrib) on the error observation with ONE frame: the LSTM is the memory
-# that the 4-frame stack of PKMTrackError-v0 stands in for (the standard answer to partial
+# that the 4-frame stack of PKMTrackError-v1 stands in for (the standard answer to partial
 # observability).  RL Zoo format; train it unmodified with
-#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo ppo_lstm --env PKMTrackRandomError-v0 \
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo ppo_lstm --env PKMTrackRandomError-v1 \
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/ppo_lstm.yml \
 #       --env-kwargs frame_stack:1
 # (experiments.train: --frame-stack 1).  Values: ppo.yml's (n_envs 8, n_steps 512, gamma 0.9,
@@ -32,5 +32,5 @@ default: &default
   use_sde: True
   sde_sample_freq: 4
   policy_kwargs: "dict(log_std_init=-2, lstm_hidden_size=64, shared_lstm=True, enable_critic_lstm=False, net_arch=dict(pi=[64], vf=[64]))"
-PKMTrackError-v0: *default
-PKMTrackRandomError-v0: *default
+PKMTrackError-v1: *default
+PKMTrackRandomError-v1: *default

@@ -1,6 +1,6 @@
 # Residual SAC: SAC learns a bounded correction on top of MPCPolicy's torque (positional,
 # point estimate).  For experiments.train only: RL Zoo knows neither the residual wrapper nor
-# residual_scale.  On a *Error-v0 id the agent sees the tracking-error features of the raw
+# residual_scale.  On a *Error-v1 id the agent sees the tracking-error features of the raw
 # observation followed by the MPC's action, frame_stack frames (inside the env), while the
 # MPC consumes the raw observation.  Settings of sac.yml, except: the residual is at most
 # residual_scale = 5 % of the torque limit; log_std_init -3 starts it near zero so early
@@ -23,5 +23,5 @@ default: &default
   use_sde: True
   policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64])"
   residual_scale: 0.05
-PKMTrackError-v0: *default
-PKMTrackRandomError-v0: *default
+PKMTrackError-v1: *default
+PKMTrackRandomError-v1: *default

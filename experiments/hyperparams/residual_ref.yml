@@ -20,5 +20,5 @@ default: &default
   use_sde: True
   policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64])"
   residual_scale: 0.05
-PKMTrackError-v0: *default
-PKMTrackRandomError-v0: *default
+PKMTrackError-v1: *default
+PKMTrackRandomError-v1: *default

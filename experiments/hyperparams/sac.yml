@@ -1,5 +1,5 @@
-# SAC on the learners' observation (PKMTrackError-v0 / PKMTrackRandomError-v0), RL Zoo format:
-#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo sac --env PKMTrackRandomError-v0 \
+# SAC on the learners' observation (PKMTrackError-v1 / PKMTrackRandomError-v1), RL Zoo format:
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo sac --env PKMTrackRandomError-v1 \
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/sac.yml
 # Start: RL Zoo's tuned ReacherBulletEnv-v0 (its pybullet defaults: lr 7.3e-4, batch 256,
 # ent_coef auto, tau 0.02, train_freq 8 / gradient_steps 8, learning_starts 1e4, gSDE with
@@ -35,5 +35,5 @@ default: &default
   gradient_steps: 8
   use_sde: True
   policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64])"
-PKMTrackError-v0: *default
-PKMTrackRandomError-v0: *default
+PKMTrackError-v1: *default
+PKMTrackRandomError-v1: *default

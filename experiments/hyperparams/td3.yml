@@ -1,5 +1,5 @@
-# TD3 on the learners' observation (PKMTrackError-v0 / PKMTrackRandomError-v0), RL Zoo format:
-#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo td3 --env PKMTrackRandomError-v0 \
+# TD3 on the learners' observation (PKMTrackError-v1 / PKMTrackRandomError-v1), RL Zoo format:
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo td3 --env PKMTrackRandomError-v1 \
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/td3.yml
 # Start: RL Zoo's tuned ReacherBulletEnv-v0 (its pybullet defaults: lr 7e-4, batch 256,
 # buffer 2e5, learning_starts 1e4, normal action noise, train_freq 1 / gradient_steps 1).
@@ -31,5 +31,5 @@ default: &default
   train_freq: 1
   gradient_steps: 1
   policy_kwargs: "dict(net_arch=[64, 64])"
-PKMTrackError-v0: *default
-PKMTrackRandomError-v0: *default
+PKMTrackError-v1: *default
+PKMTrackRandomError-v1: *default

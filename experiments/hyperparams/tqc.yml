@@ -1,7 +1,7 @@
 # TQC (sb3-contrib: truncated quantile critics, SAC's successor on continuous control) on the
-# estimator-fed observation (PKMTrackFiltered-v0 / PKMTrackRandomFiltered-v0,
+# estimator-fed observation (PKMTrackFiltered-v1 / PKMTrackRandomFiltered-v1,
 # controllers/observer.py).  RL Zoo format:
-#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo tqc --env PKMTrackRandomFiltered-v0 \
+#   OMP_NUM_THREADS=1 python -m rl_zoo3.train --algo tqc --env PKMTrackRandomFiltered-v1 \
 #       --gym-packages pkm_env --conf-file experiments/hyperparams/tqc.yml
 # Values: sac.yml's (the lr x gamma search there: lr 3e-4, gamma 0.9; 64x64 networks; one
 # gradient step per environment step, in blocks of 8), with TQC's defaults of 2 critics x 25
@@ -21,5 +21,5 @@ default: &default
   gradient_steps: 8
   top_quantiles_to_drop_per_net: 2
   policy_kwargs: "dict(log_std_init=-3, net_arch=[64, 64], n_critics=2, n_quantiles=25)"
-PKMTrackFiltered-v0: *default
-PKMTrackRandomFiltered-v0: *default
+PKMTrackFiltered-v1: *default
+PKMTrackRandomFiltered-v1: *default

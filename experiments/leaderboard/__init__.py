@@ -41,8 +41,6 @@ from experiments.leaderboard.entries import (
     BUILTIN,
     DEFAULT_BUILTIN,
     EPISODES,
-    FAMILY_LABELS,
-    FAMILY_ORDER,
     REFERENCE,
     TRACKS,
     agent_digest,
@@ -75,7 +73,6 @@ from experiments.leaderboard.records import (
     validate_record,
 )
 from experiments.leaderboard.report import (
-    FAMILIES,
     family,
     format_markdown,
     plot,
@@ -108,7 +105,7 @@ _load_user_policy = load_user_policy
 
 __all__ = [
     "AGENT_NAMES", "BUILTIN", "COMMITTED", "DEFAULT_BUILTIN", "CONTAINMENT_LENGTH", "DETERMINISTIC",
-    "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE", "FAMILIES", "FAMILY_LABELS", "FAMILY_ORDER",
+    "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE",
     "MAX_DIFFS", "RECORD_FIELDS", "REFERENCE", "SCHEMA", "TRACKS", "EpisodeJob", "Evaluation",
     "Job", "add_scores", "agent_digest", "agent_family", "agent_summary", "assemble",
     "board_seeds", "build_jobs", "evaluate",

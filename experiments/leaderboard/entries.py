@@ -12,7 +12,7 @@ import re
 import sys
 from pathlib import Path
 
-from controllers import registry
+from controllers import families, registry
 from experiments.tracks import TRACKS
 from pkm_env.knobs import KNOBS
 
@@ -26,18 +26,6 @@ AGENT_NAMES = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "residual": "residual S
 #: ``--policy`` board shows beside the user's entry.
 REFERENCE = "mpc-incremental-set-point"
 
-#: The labels of the registry's families on the board (Markdown, figure legend); the learned
-#: families (``controllers.registry.FAMILIES``) keep their names.
-FAMILY_LABELS = {"mpc": "MPC", "classical": "classical", "floor": "floor", "oracle": "oracle"}
-#: The family of the privileged rows (the true state; each track's floor, never ranked).
-ORACLE_FAMILY = "oracle"
-#: The family of a user's ``--policy`` entry.
-USER_FAMILY = "user"
-#: Every family a board can show, in the legend's order.
-FAMILY_ORDER = (ORACLE_FAMILY, "MPC", "classical", "floor", "model-free RL", "RL with memory",
-                "RL with estimator", "residual RL", USER_FAMILY)
-#: The families of learned agents (an agent's family comes from its runs' metadata).
-LEARNED_FAMILIES = ("model-free RL", "RL with memory", "RL with estimator", "residual RL")
 #: ``algo`` of the agents that learn a correction of an MPC (``experiments.train``).
 RESIDUAL_ALGOS = ("residual", "residual_ref")
 #: ``algo`` of the agents with a recurrent policy.
@@ -183,7 +171,7 @@ MACHINE_ARGUMENTS = ("robot_params", "mass_mismatch", *KNOBS)
 
 
 def training_conditions(info: dict) -> str:
-    """What an agent of :func:`agent_summary` was trained on, e.g. ``PKMTrackRandomFiltered-v0
+    """What an agent of :func:`agent_summary` was trained on, e.g. ``PKMTrackRandomFiltered-v1
     (filter=sound): random references, the nominal machine``."""
     env_id, kwargs = info.get("env_id"), info.get("env_kwargs") or {}
     if not env_id:
@@ -207,7 +195,7 @@ def _steps(n: int) -> str:
 
 def describe_agent(name: str, info: dict) -> str:
     """One line on an agent from :func:`agent_summary`, e.g. ``PPO (ppo, tracking_error
-    observation, 2e6 steps × 5 seeds, torch; trained on PKMTrackRandomError-v0: random
+    observation, 2e6 steps × 5 seeds, torch; trained on PKMTrackRandomError-v1: random
     references, the nominal machine (no randomised masses))``."""
     parts = [info["algo"] or "unknown algo"]
     if info["observation"]:
@@ -232,16 +220,16 @@ def description(entry: str, agents: dict[str, list[Path]] | None = None) -> str:
 
 
 def family_of(entry: str, agents: dict[str, list[Path]] | None = None) -> str:
-    """The family label of an entry (one of :data:`FAMILY_ORDER`): a built-in entry's from the
-    registry (:data:`FAMILY_LABELS`), a user's ``--policy`` is ``user``, an agent's from its
+    """The family label of an entry (one of :data:`controllers.families.LABELS`): a built-in
+    entry's from the registry, a user's ``--policy`` is ``user``, an agent's from its
     runs' metadata (``agents``: :func:`discover_agents`); an agent not in ``agents`` (a board
     read without its run folders) is taken for a model-free one unless its name says
     residual."""
     if is_builtin(entry):
         family = registry.spec(entry).family
-        return FAMILY_LABELS.get(family, family)
+        return families.label(family)
     if entry.startswith(USER):
-        return USER_FAMILY
+        return families.USER
     if agents and entry in agents:
         return agent_summary(entry, agents[entry])["family"]
     return agent_family({"algo": entry if entry in AGENT_NAMES else None})

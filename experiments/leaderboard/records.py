@@ -81,12 +81,12 @@ EPISODE_FIELDS = ("job", "variant", "seed", *DETERMINISTIC, "median_compute")
 
 @functools.cache
 def episode_steps(track: str) -> int:
-    """Steps of a complete episode on ``track`` (the env's ``spec.max_episode_steps``: the
-    length of its reference, since the registrations set no time limit)."""
+    """Steps of a complete episode on ``track`` (the env's ``episode_steps``: the length of
+    its reference, since the registrations set no time limit)."""
     env_id, kwargs, _ = TRACKS[track]
     env = gym.make(env_id, **kwargs)
     try:
-        return int(env.spec.max_episode_steps)
+        return int(env.unwrapped.episode_steps)
     finally:
         env.close()
 

@@ -10,11 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers import families as family_table
 from experiments.evaluation import SETTLING_BAND, SETTLING_STEPS
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.entries import (
-    FAMILY_ORDER,
-    LEARNED_FAMILIES,
     REFERENCE,
     TRACKS,
     family_of,
@@ -184,7 +183,7 @@ def _entries_table(board: dict) -> list[str]:
     for track in tracks_of(board):
         families.update({name: s.get("family") or family(name)
                          for name, s in rows_of(board, track).items()})
-    order = {f: k for k, f in enumerate(FAMILY_ORDER)}
+    order = {f: k for k, f in enumerate(family_table.LABELS)}
 
     def key(name):
         fam = families.get(name) or family(name)
@@ -222,7 +221,7 @@ def headline_table(board: dict, top: int = 8) -> str:
     tracks = tracks_of(board)
     overall = board.get("overall") or {}
     order = sorted(overall, key=lambda e: (-overall[e]["iqm"], e))
-    learned = [e for e in order if overall[e]["family"] in LEARNED_FAMILIES]
+    learned = [e for e in order if overall[e]["family"] in family_table.LEARNED]
     shown = list(dict.fromkeys([*order[:top], *[e for e in HEADLINE_ALWAYS if e in overall],
                                 *learned[:1]]))
     ranks = {t: {e: k for k, e in enumerate(rank_order(rows_of(board, t)), 1)} for t in tracks}
@@ -250,14 +249,8 @@ def _fmt3(v) -> str:
     return ", ".join(f"{x:.3f}" for x in v)
 
 
-#: Colours of the figure, one per family of entries (:data:`~experiments.leaderboard.
-#: entries.FAMILY_ORDER`).
-FAMILIES = dict(zip(FAMILY_ORDER, ("k", "C0", "C2", "0.5", "C3", "C1", "C5", "C4", "C6"),
-                    strict=True))
-
-
 def family(entry: str) -> str:
-    """The family label of an entry by its name (a key of :data:`FAMILIES`); a summary's
+    """The family label of an entry by its name (:data:`controllers.families.LABELS`); a summary's
     ``family`` field, read from an agent's metadata, takes precedence where present."""
     return family_of(entry.removesuffix(f" {COMMITTED}"))
 
@@ -266,7 +259,7 @@ def _family_of_row(name: str, summary: dict) -> str:
     """A row's family in the figure: the summary's, else by name; an unknown one (a newer
     board) is drawn as ``user``'s."""
     fam = summary.get("family") or family(name)
-    return fam if fam in FAMILIES else FAMILY_ORDER[-1]
+    return fam if fam in family_table.LABELS else family_table.USER
 
 
 def _log_ticks(ax) -> None:
@@ -308,17 +301,17 @@ def plot(board: dict):
             mean, (lo, hi) = s[HEADLINE], s[HEADLINE + "_ci"]
             fam = _family_of_row(name, s)
             handles[fam] = ax.errorbar(mean, y[k], xerr=[[mean - lo], [hi - mean]], fmt="o",
-                                       capsize=3, color=FAMILIES[fam])
+                                       capsize=3, color=family_table.colour(fam))
         for name in floor_order(entries)[:1]:
-            handles["oracle"] = ax.axvline(entries[name][HEADLINE], color=FAMILIES["oracle"],
-                                           linestyle="--", linewidth=1)
+            handles["oracle"] = ax.axvline(entries[name][HEADLINE], linestyle="--", linewidth=1,
+                                           color=family_table.colour(family_table.ORACLE))
         ax.set_xscale("log")
         _log_ticks(ax)
         ax.set_xlabel("scaled tracking-phase true RMSE (log)")
         ax.set_title(f"track {track}")
         ax.grid(alpha=0.3, which="both")
     axes[0][0].set_yticks(y, order, fontsize=8)
-    names = [f for f in FAMILIES if f in handles]
+    names = [f for f in family_table.LABELS if f in handles]
     labels = ["oracle (floor, true state)" if f == "oracle" else f for f in names]
     fig.legend([handles[f] for f in names], labels, loc="lower center", ncol=len(names),
                fontsize=8, frameon=False)

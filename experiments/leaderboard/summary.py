@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from controllers.families import UNRANKED
 from experiments.leaderboard.entries import (
-    ORACLE_FAMILY,
     REFERENCE,
     TRACKS,
     USER,
@@ -165,7 +165,7 @@ def rows_of(board: dict, track: str) -> dict:
 
 def is_floor(summary: dict) -> bool:
     """Whether a summary is a privileged ``oracle`` row (a floor, never ranked)."""
-    return summary.get("family") == ORACLE_FAMILY
+    return summary.get("family") in UNRANKED
 
 
 def rank_order(rows: dict) -> list[str]:

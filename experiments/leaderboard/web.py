@@ -32,6 +32,7 @@ import sys
 from collections.abc import Iterable
 from pathlib import Path
 
+from controllers import families
 from experiments import cli
 
 __all__ = ["ASSETS", "Column", "columns", "fmt", "fragment", "main", "page", "tables",
@@ -64,9 +65,6 @@ HIGHER_IS_BETTER = frozenset({"score", "iqm", "gap_closed", "return_iqm", "retur
 SHARES = frozenset({"saturation", "failure_rate", "settled", "gap_closed", "containment"})
 #: Per-axis fields (length 3, x, y, φ): one column per axis, in mm, mm, mrad.
 AXES = (("x", "mm"), ("y", "mm"), ("φ", "mrad"))
-#: Families of the privileged rows (the true state fed to a controller): a track's floors,
-#: never ranked (``experiments.leaderboard.entries``' oracle family).
-FLOOR_FAMILIES = frozenset({"oracle"})
 #: Fields of a row never shown as columns: lists per run or variant (in the details),
 #: intervals (shown with their value) and the row's bookkeeping.
 NOT_COLUMNS = frozenset({"variants", "tracks", "unit", "rank"})
@@ -154,12 +152,13 @@ def _attr(value) -> str:
 def _ordered(rows: dict, key) -> tuple[dict, dict]:
     """``(ranked, floors)`` of a table's rows, each in rank order.  With ``rank`` fields (the
     board's own order) the rows without one are the floors; a board without them ranks by
-    ``key`` (best first, ties by name) and its floors are the :data:`FLOOR_FAMILIES` rows."""
+    ``key`` (best first, ties by name) and its floors are the rows of the unranked families
+    (``controllers.families.UNRANKED``)."""
     if any("rank" in s for s in rows.values()):
         ranked = sorted((e for e in rows if rows[e].get("rank") is not None),
                         key=lambda e: (rows[e]["rank"], e))
     else:
-        ranked = sorted((e for e in rows if rows[e].get("family") not in FLOOR_FAMILIES),
+        ranked = sorted((e for e in rows if rows[e].get("family") not in families.UNRANKED),
                         key=lambda e: (key(rows[e]), e))
     score = {e: rows[e].get("score") for e in rows}
     floors = sorted((e for e in rows if e not in ranked),
@@ -314,11 +313,9 @@ def tables(board: dict) -> str:
 
 
 def _families(board: dict) -> list[str]:
-    from experiments.leaderboard.entries import FAMILY_ORDER
-
     found = {s.get("family") or "" for _, ranked, floors in _sections(board)
              for s in [*ranked.values(), *floors.values()]}
-    order = {f: i for i, f in enumerate(FAMILY_ORDER)}
+    order = {f: i for i, f in enumerate(families.LABELS)}
     return sorted(found - {""}, key=lambda f: (order.get(f, len(order)), f))
 
 

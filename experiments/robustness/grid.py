@@ -5,9 +5,9 @@ nominal model every policy knows stays the paper's): the masses, the friction, a
 picked up mid-episode, an external wrench, the noise bounds, measurement outliers beyond
 the bound, the speed of the reference and a measurement delay.  One more is no broken
 assumption but a task setting: ``declared_delay``, a measurement delay the nominal model
-declares (``PKMTrack-v0``'s ``declare_delay``), which the model-based policies compensate
+declares (``PKMTrack-v1``'s ``declare_delay``), which the model-based policies compensate
 (``docs/model.md`` section 17).  A level of a knob is a set
-of ``PKMTrack-v0`` keyword arguments (:meth:`Knob.env_kwargs`); its nominal level is the
+of ``PKMTrack-v1`` keyword arguments (:meth:`Knob.env_kwargs`); its nominal level is the
 default task, the same episodes for every knob (run once, shared).
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from controllers.families import LEARNED
 from pkm_env import DEFAULT_ERROR_SCALE
 from pkm_env.task import TaskConfig
 
@@ -53,7 +54,7 @@ class Knob:
     nominal: float
 
     def env_kwargs(self, level: float) -> dict:
-        """The ``PKMTrack-v0`` keyword arguments of ``level``; ``{}`` at the nominal level."""
+        """The ``PKMTrack-v1`` keyword arguments of ``level``; ``{}`` at the nominal level."""
         if level == self.nominal:
             return {}
         return _KWARGS[self.name](level)
@@ -106,8 +107,8 @@ CONTROLLERS = (
     "task-space-pd",
 )
 #: Families whose best committed agent (overall IQM on the committed board) a default study
-#: includes.
-LEARNED_FAMILIES = ("model-free RL", "RL with memory", "RL with estimator", "residual RL")
+#: includes: every learned one.
+LEARNED_FAMILIES = LEARNED
 
 
 def parse_grid(text: str) -> dict[str, tuple[float, ...]]:

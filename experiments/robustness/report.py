@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers import families
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
-from experiments.leaderboard.report import FAMILIES
 from experiments.robustness.study import METRIC, curve, level_text
 
 
@@ -156,7 +156,7 @@ def plot_knob(study: dict, name: str):
             continue
         k = seen.get(fam, 0)
         seen[fam] = k + 1
-        colour = shade(FAMILIES.get(fam, "grey"), k, members[fam])
+        colour = shade(families.colour(fam), k, members[fam])
         ax.plot(levels, mean, styles[k % len(styles)], marker=markers[k % len(markers)], ms=4,
                 color=colour, label=f"{entry} ({fam})")
         ax.fill_between(levels, ci[:, 0], ci[:, 1], color=colour, alpha=0.12, lw=0)

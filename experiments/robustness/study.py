@@ -29,7 +29,7 @@ from experiments.leaderboard.summary import HEADLINE, summarize
 from experiments.robustness.grid import CONTROLLERS, KNOBS, LEARNED_FAMILIES, SEED0, Knob
 
 #: The environment of every episode (the paper's reference, Table 1's track).
-ENV_ID = "PKMTrack-v0"
+ENV_ID = "PKMTrack-v1"
 #: The knob name of the shared nominal episodes.
 NOMINAL = "nominal"
 #: Version of ``robustness.json``.  2: every curve, tolerated range and answer on the
