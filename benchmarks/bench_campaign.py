@@ -32,9 +32,10 @@ def _noop(job) -> str:
     return job.key
 
 
-def episode_jobs(episodes: int, entries=tuple(leaderboard.BUILTIN)) -> list[leaderboard.Job]:
+def episode_jobs(episodes: int, entries=tuple(leaderboard.BUILTIN)) -> list[leaderboard.EpisodeJob]:
     seed0 = leaderboard.TRACKS["paper"][2]
-    return [leaderboard.Job(e, "", "paper", seed0 + k) for e in entries for k in range(episodes)]
+    return [leaderboard.board_job(e, "", "paper", seed0 + k) for e in entries
+            for k in range(episodes)]
 
 
 def episode_costs(agent_dir: Path) -> dict[str, float]:
@@ -43,8 +44,9 @@ def episode_costs(agent_dir: Path) -> dict[str, float]:
     wall time, so that other load on the machine does not inflate it."""
     seed = leaderboard.TRACKS["paper"][2]
     agents = leaderboard.discover_agents(agent_dir)
-    jobs = [leaderboard.Job(e, "", "paper", seed) for e in leaderboard.BUILTIN]
-    jobs += [leaderboard.Job(algo, runs[0].name, "paper", seed) for algo, runs in agents.items()]
+    jobs = [leaderboard.board_job(e, "", "paper", seed) for e in leaderboard.BUILTIN]
+    jobs += [leaderboard.board_job(algo, runs[0].name, "paper", seed)
+             for algo, runs in agents.items()]
     if agents:
         import stable_baselines3  # noqa: F401  (imported once per worker, not per episode)
     costs = {}
@@ -78,7 +80,7 @@ def main(argv=None) -> int:
 
     jobs = episode_jobs(args.episodes)
     fn = functools.partial(leaderboard.run_job, agent_dir="")
-    noop = [leaderboard.Job("noop", "", "paper", k) for k in range(args.noop_tasks)]
+    noop = [leaderboard.board_job("noop", "", "paper", k) for k in range(args.noop_tasks)]
     warm = episode_jobs(1, ("zero", "random", "mpc-positional-set-point"))
     timed(warm, fn, backend="local", workers=1)  # imports of the in-process run
     configs = [("local", 1), ("local", 2)]

@@ -1,22 +1,23 @@
 """Does the filter's box hold the true state?  ``python -m experiments.containment``.
 
-Privileged evaluation (the policy never sees it): after every ``env.step`` the true state
-``x_t = (info["true_pose"], info["true_velocity"])`` is compared with the box
-``[lower, upper]`` that the policy's filter reports for that step
-(``policy.diagnostics(0)`` after ``predict`` on the observation of ``x_t``).  The fractions of
-steps with each state component inside, with the whole pose inside and with the whole state
-inside are the *containment* figures of ``results/table1.md`` and of the MPC entries of the
-leaderboard.
+Privileged evaluation (the policy never sees it; :func:`experiments.evaluation.
+containment_episode` measures it): the fractions of steps with each state component inside
+the filter's box, with the whole pose inside and with the whole state inside are the
+*containment* of every record of :mod:`experiments.episodes`: the figures of
+``results/table1.md`` and of the MPC entries of the leaderboard.
 
 The CLI runs the study of ``docs/model.md`` ("Model-error bound"): positional and
 incremental point MPC with the paper's rho (``filter="set"``) and the sound filter
 (``filter="sound"``) on ``PKMTrack-v1``, ``PKMTrackRandom-v1`` and the +20 % mass track,
-printing containment per axis and the true RMSE (the price of the wider box).
+printing containment per axis and the true RMSE (the price of the wider box).  Its episodes
+are :class:`~experiments.episodes.EpisodeJob` s, one record each, pooled per configuration.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import sys
 import time
 
@@ -24,11 +25,11 @@ import gymnasium as gym
 import numpy as np
 
 import pkm_env  # noqa: F401  (registers the environments)
+from experiments import campaign, episodes
+from experiments.episodes import EpisodeJob
 from experiments.tracks import TRACKS as _BOARD_TRACKS
-from pkm_env.robot import POSE_DIM
 
-__all__ = ["TrueStateRecorder", "containment_episode", "containment_fractions",
-           "summarize_containment", "TRACKS", "main"]
+__all__ = ["study_job", "summarize_containment", "TRACKS", "main"]
 
 #: The three tracks of the study, the board's (:mod:`experiments.tracks`): (env id, env kwargs).
 TRACKS = {name: (env_id, kwargs) for name, (env_id, kwargs, _) in _BOARD_TRACKS.items()}
@@ -36,107 +37,39 @@ TRACKS = {name: (env_id, kwargs) for name, (env_id, kwargs, _) in _BOARD_TRACKS.
 AXES = ("x", "y", "phi", "x_dot", "y_dot", "phi_dot")
 
 
-class TrueStateRecorder(gym.Wrapper):
-    """Records the true state ``(info["true_pose"], info["true_velocity"])`` after each step."""
-
-    def __init__(self, env) -> None:
-        super().__init__(env)
-        self.states: list[np.ndarray] = []
-
-    def reset(self, **kwargs):
-        self.states = []
-        return self.env.reset(**kwargs)
-
-    def step(self, action):
-        out = self.env.step(action)
-        info = out[-1]
-        self.states.append(np.concatenate([info["true_pose"], info["true_velocity"]]))
-        return out
+def study_job(track: str, algorithm: str, filt: str, incremental_form: str | None,
+              seed: int) -> EpisodeJob:
+    """One episode of the study: the point MPC ``algorithm`` with filter ``filt`` (and
+    ``incremental_form``, None for the policy's default) on ``track``, noise seed ``seed``."""
+    env_id, kwargs = TRACKS[track]
+    options = {"algorithm": algorithm, "filter": filt}
+    if incremental_form is not None:
+        options["incremental_form"] = incremental_form
+    return EpisodeJob(f"mpc-{algorithm}-{filt}", "", env_id, kwargs, seed, track,
+                      json.dumps(options, sort_keys=True))
 
 
-def containment_episode(env, policy, seed: int, options: dict | None = None) -> dict:
-    """Run one episode (``experiments.evaluation.run_episode``) and compare the policy's box
-    with the true state at every step.
-
-    ``policy`` must have ``predict`` and ``diagnostics(row)`` returning an object with
-    ``lower`` and ``upper`` (6,) (``MPCPolicy``).  The box the policy reports after ``predict``
-    on the observation of ``x_t`` is compared with ``x_t`` for ``t = 1 … T-1`` (the prior box
-    of ``t = 0`` is not a filter output; after the last step nothing is predicted).  Returns
-    ``record`` (the ``EpisodeRecord``), ``inside (T-1, 6)`` bool, ``excess (T-1, 6)``
-    (distance outside the box, 0 inside), ``half_width (T-1, 6)``, ``true_error (T, 3)`` and
-    ``termination``.
-    """
-    from experiments.evaluation import run_episode
-
-    recorder = TrueStateRecorder(env)
-    boxes = []  # the box reported after each predict (copies: the filter updates in place)
-    in_set = []  # exact membership of the state in the filter's set, tested at the step
-
-    def record_box(step, diag):
-        boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
-        contains = getattr(diag, "contains", None)
-        if contains is not None:
-            # The recorder holds the state this observation measured (none yet at t = 0,
-            # whose prior set is not a filter output and is dropped below).
-            in_set.append(bool(contains(np.asarray(recorder.states[-1], dtype=float)))
-                          if recorder.states else True)
-
-    record = run_episode(recorder, policy, seed=seed, options=options, callback=record_box)
-    states = np.array(recorder.states[:-1])
-    lower = np.array([b[0] for b in boxes[1:]])
-    upper = np.array([b[1] for b in boxes[1:]])
-    return {
-        "record": record,
-        "in_set": np.array(in_set[1:], dtype=bool) if in_set else None,
-        "inside": (states >= lower) & (states <= upper),
-        "excess": np.maximum(lower - states, 0.0) + np.maximum(states - upper, 0.0),
-        "half_width": 0.5 * (upper - lower),
-        "true_error": record.true_error,
-        "termination": record.termination,
-    }
-
-
-def containment_fractions(inside: np.ndarray) -> dict:
-    """Per-axis, whole-pose and whole-state fractions of the steps in ``inside (T, 6)``."""
-    inside = np.asarray(inside, dtype=bool)
-    return {
-        "state_per_axis": inside.mean(axis=0).tolist(),
-        "pose": float(inside[:, :POSE_DIM].all(axis=1).mean()),
-        "state": float(inside.all(axis=1).mean()),
-    }
-
-
-def summarize_containment(episodes: list[dict]) -> dict:
-    """Containment over all steps of ``episodes`` (pooled), per axis and as a whole."""
-    inside = np.concatenate([e["inside"] for e in episodes])
-    excess = np.concatenate([e["excess"] for e in episodes])
-    half = np.concatenate([e["half_width"] for e in episodes])
-    err = [np.sqrt(np.mean(e["true_error"] ** 2, axis=0)) for e in episodes]
-    return {
-        "steps": int(len(inside)),
-        **containment_fractions(inside),
-        "max_excess": excess.max(axis=0).tolist(),
-        "median_half_width": np.median(half, axis=0).tolist(),
-        "rmse_true": np.mean(err, axis=0).tolist(),
-        "failures": int(sum(e["termination"] != "" for e in episodes)),
-    }
-
-
-def _study(track: str, algorithm: str, filt: str, seeds, incremental_form,
-           bar=None) -> dict:
+def _policy(job: EpisodeJob, env):
     from controllers.policies import MPCPolicy
 
-    env_id, kwargs = TRACKS["heldout" if track == "random" else track]
-    env = gym.make(env_id, **kwargs)
-    extra = {} if incremental_form is None else {"incremental_form": incremental_form}
-    policy = MPCPolicy.from_env(env, algorithm=algorithm, filter=filt, **extra)
-    episodes = []
-    for seed in seeds:
-        episodes.append(containment_episode(env, policy, seed))
-        if bar is not None:
-            bar.update(1)
-    env.close()
-    return summarize_containment(episodes)
+    return MPCPolicy.from_env(env, **json.loads(job.options))
+
+
+def summarize_containment(records: list[dict]) -> dict:
+    """Containment over all steps of the episodes ``records`` (pooled: each episode weighs
+    with its compared steps, ``length - 1``), per axis and as a whole; the mean true RMSE
+    and the failures."""
+    shares = np.array([r["containment"] for r in records], dtype=float)  # (n, 8)
+    steps = np.array([r["length"] - 1 for r in records], dtype=float)
+    pooled = (steps @ shares) / steps.sum()
+    return {
+        "steps": int(steps.sum()),
+        "state_per_axis": pooled[:6].tolist(),
+        "pose": float(pooled[6]),
+        "state": float(pooled[7]),
+        "rmse_true": np.mean([r["rmse_true"] for r in records], axis=0).tolist(),
+        "failures": int(sum(r["failed"] for r in records)),
+    }
 
 
 def _format(rows: list[dict]) -> str:
@@ -188,7 +121,6 @@ def main(argv=None) -> int:
     cli.check_out_folder(parser, args.out, ["containment.json"])
     from controllers.model_error import model_error_bound
     from controllers.policies import nominal_model_of
-    from experiments.evaluation import progress_bar
     from experiments.io import write_json_atomic
     from experiments.provenance import metadata
 
@@ -198,16 +130,18 @@ def main(argv=None) -> int:
     print("model-error bound (x, y, φ, ẋ, ẏ, φ̇):", ", ".join(f"{v:.3g}" for v in bound))
     rows = []
     tic = time.perf_counter()
-    configs = [(t, a, f) for t in args.tracks for a in args.algorithms for f in args.filters]
-    bar = progress_bar(len(configs) * len(seeds), "containment", args.progress)
-    try:
-        for track, algorithm, filt in configs:
-            form = args.incremental_form if algorithm == "incremental" else None
-            rows.append({"track": track, "algorithm": algorithm, "filter": filt,
-                         "incremental_form": form,
-                         "containment": _study(track, algorithm, filt, seeds, form, bar)})
-    finally:
-        bar.close()
+    configs = [(t, a, f, args.incremental_form if a == "incremental" else None)
+               for t in args.tracks for a in args.algorithms for f in args.filters]
+    jobs = {config: [study_job(*config, seed) for seed in seeds] for config in configs}
+    result = campaign.run_campaign([j for js in jobs.values() for j in js],
+                                   functools.partial(episodes.run_job, make_policy=_policy),
+                                   campaign.MemoryStore(), episodes.validate_record,
+                                   progress=args.progress, progress_label="containment")
+    result.raise_on_failure()
+    for (track, algorithm, filt, form), js in jobs.items():
+        rows.append({"track": track, "algorithm": algorithm, "filter": filt,
+                     "incremental_form": form, "containment": summarize_containment(
+                         [result.records[j.key] for j in js])})
     print(_format(rows))
     print(f"\n{len(rows)} configurations x {len(seeds)} seeds in "
           f"{time.perf_counter() - tic:.0f} s", file=sys.stderr)

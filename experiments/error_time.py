@@ -42,7 +42,7 @@ from experiments.leaderboard.entries import (
     is_oracle,
     make_policy,
 )
-from experiments.leaderboard.records import EpisodeJob, init_worker
+from experiments.leaderboard.records import EpisodeJob, board_job, init_worker
 from experiments.leaderboard.summary import ERROR_SCALE, FLOOR, SCHEMA
 from experiments.provenance import metadata
 
@@ -75,7 +75,7 @@ def error_series(job: EpisodeJob, agent_dir: str) -> dict:
 
     import pkm_env  # noqa: F401  (registers the environments)
 
-    env_id, kwargs, _ = TRACKS[job.track]
+    env_id, kwargs, _ = TRACKS[job.cell]
     with gym.make(env_id, **kwargs) as env:
         policy = make_policy(job, env, Path(agent_dir))
         rec = run_episode(env, policy, seed=job.seed, true_state=is_oracle(job.entry))
@@ -189,8 +189,8 @@ def main(argv=None) -> int:
         seed0 = TRACKS[track][2]
         for entry in entries:
             runs = agents.get(entry)
-            jobs += [EpisodeJob(entry, runs[k % len(runs)].name if runs else "", track,
-                                seed0 + k) for k in range(args.episodes)]
+            jobs += [board_job(entry, runs[k % len(runs)].name if runs else "", track,
+                               seed0 + k) for k in range(args.episodes)]
     cli.announce_compilation()
     result = campaign.run_campaign(
         jobs, functools.partial(error_series, agent_dir=str(args.agents)),
@@ -199,7 +199,7 @@ def main(argv=None) -> int:
         progress_label="episodes", **args.execution)
     result.raise_on_failure()
     series = {t: {e: summarize_series([result.records[j.key] for j in jobs
-                                       if j.track == t and j.entry == e]) for e in entries}
+                                       if j.cell == t and j.entry == e]) for e in entries}
               for t in args.tracks}
     families = {e: family_of(e, agents) for e in entries}
     data = {"meta": metadata(), "settling_steps": SETTLING_STEPS,

@@ -1,5 +1,6 @@
 """Run one policy for one episode and measure it: the one rollout of Table 1, the figures,
-training evaluations and the leaderboard."""
+training evaluations and the leaderboard; its metrics; and the privileged containment
+measurement (the filter's box against the true state at every step)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 
+from pkm_env.params import POSE_DIM
+
 __all__ = ["EpisodeRecord", "run_episode", "episode_metrics", "phase_metrics", "progress_bar",
-           "SETTLING_STEPS", "SETTLING_BAND", "PHASE_FIELDS", "error_norm"]
+           "SETTLING_STEPS", "SETTLING_BAND", "PHASE_FIELDS", "error_norm", "TrueStateRecorder",
+           "containment_episode", "containment_fractions"]
 
 #: Steps of the *transient* (0.5 s at Ts = 10 ms): the tracking phase is every later step.
 #: The env starts at rest up to ±2 mm, ±2 mm, ±5 mrad off the reference and one period at
@@ -235,3 +240,76 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
             pass
 
     return _Silent()
+
+
+# ----------------------------------------------------------------------------- containment
+# Privileged evaluation (the policy never sees it): after every ``env.step`` the true state
+# ``x_t = (info["true_pose"], info["true_velocity"])`` is compared with the box
+# ``[lower, upper]`` the policy's filter reports for that step (``policy.diagnostics(0)``
+# after ``predict`` on the observation of ``x_t``).
+class TrueStateRecorder(gym.Wrapper):
+    """Records the true state ``(info["true_pose"], info["true_velocity"])`` after each step."""
+
+    def __init__(self, env) -> None:
+        super().__init__(env)
+        self.states: list[np.ndarray] = []
+
+    def reset(self, **kwargs):
+        self.states = []
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        out = self.env.step(action)
+        info = out[-1]
+        self.states.append(np.concatenate([info["true_pose"], info["true_velocity"]]))
+        return out
+
+
+def containment_episode(env, policy, seed: int, options: dict | None = None) -> dict:
+    """Run one episode (``experiments.evaluation.run_episode``) and compare the policy's box
+    with the true state at every step.
+
+    ``policy`` must have ``predict`` and ``diagnostics(row)`` returning an object with
+    ``lower`` and ``upper`` (6,) (``MPCPolicy``).  The box the policy reports after ``predict``
+    on the observation of ``x_t`` is compared with ``x_t`` for ``t = 1 … T-1`` (the prior box
+    of ``t = 0`` is not a filter output; after the last step nothing is predicted).  Returns
+    ``record`` (the ``EpisodeRecord``), ``inside (T-1, 6)`` bool, ``excess (T-1, 6)``
+    (distance outside the box, 0 inside), ``half_width (T-1, 6)``, ``true_error (T, 3)`` and
+    ``termination``.
+    """
+    recorder = TrueStateRecorder(env)
+    boxes = []  # the box reported after each predict (copies: the filter updates in place)
+    in_set = []  # exact membership of the state in the filter's set, tested at the step
+
+    def record_box(step, diag):
+        boxes.append((np.array(diag.lower, dtype=float), np.array(diag.upper, dtype=float)))
+        contains = getattr(diag, "contains", None)
+        if contains is not None:
+            # The recorder holds the state this observation measured (none yet at t = 0,
+            # whose prior set is not a filter output and is dropped below).
+            in_set.append(bool(contains(np.asarray(recorder.states[-1], dtype=float)))
+                          if recorder.states else True)
+
+    record = run_episode(recorder, policy, seed=seed, options=options, callback=record_box)
+    states = np.array(recorder.states[:-1])
+    lower = np.array([b[0] for b in boxes[1:]])
+    upper = np.array([b[1] for b in boxes[1:]])
+    return {
+        "record": record,
+        "in_set": np.array(in_set[1:], dtype=bool) if in_set else None,
+        "inside": (states >= lower) & (states <= upper),
+        "excess": np.maximum(lower - states, 0.0) + np.maximum(states - upper, 0.0),
+        "half_width": 0.5 * (upper - lower),
+        "true_error": record.true_error,
+        "termination": record.termination,
+    }
+
+
+def containment_fractions(inside: np.ndarray) -> dict:
+    """Per-axis, whole-pose and whole-state fractions of the steps in ``inside (T, 6)``."""
+    inside = np.asarray(inside, dtype=bool)
+    return {
+        "state_per_axis": inside.mean(axis=0).tolist(),
+        "pose": float(inside[:, :POSE_DIM].all(axis=1).mean()),
+        "state": float(inside.all(axis=1).mean()),
+    }

@@ -16,22 +16,19 @@ Every (variant, experiment) episode is one job of :mod:`experiments.campaign`
 from __future__ import annotations
 
 import argparse
-import math
 import sys
-from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 
 import pkm_env  # noqa: F401
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
-from experiments import campaign
-from experiments.evaluation import episode_metrics, run_episode
+from experiments import campaign, episodes
+from experiments.episodes import EpisodeJob
 from experiments.table1 import PAPER_RMSE, UNCONSTRAINED_TORQUE
 from pkm_env.robot import RobotParams
 
-__all__ = ["StudyJob", "EXPERIMENTS", "VARIANTS", "build_jobs", "run_study_job", "check_record",
+__all__ = ["study_job", "EXPERIMENTS", "VARIANTS", "build_jobs", "run_study_job", "variant_name",
            "format_rows", "ratios", "variant_params", "main"]
 
 #: (mass scale of the default machine, platform inertia [kg·m²] or None, Ts [s]).
@@ -53,21 +50,10 @@ EXPERIMENTS = {"Exp.1": "positional", "Exp.3": "incremental"}
 DURATION = 7.0
 
 
-@dataclass(frozen=True)
-class StudyJob:
-    """One episode: machine variant, experiment, noise seed."""
-
-    scale: float
-    platform_inertia: float | None
-    Ts: float
-    experiment: str
-    seed: int
-
-    @property
-    def key(self) -> str:
-        inertia = "default" if self.platform_inertia is None else f"{self.platform_inertia:g}"
-        return (f"scale{self.scale:.6g}-inertia{inertia}-Ts{1e3 * self.Ts:g}ms/"
-                f"{self.experiment}/seed{self.seed}")
+def variant_name(scale: float, platform_inertia: float | None, Ts: float) -> str:
+    """A variant's cell in job keys: ``scale1-inertiadefault-Ts10ms``."""
+    inertia = "default" if platform_inertia is None else f"{platform_inertia:g}"
+    return f"scale{scale:.6g}-inertia{inertia}-Ts{1e3 * Ts:g}ms"
 
 
 def variant_params(scale: float, platform_inertia: float | None) -> RobotParams:
@@ -77,33 +63,26 @@ def variant_params(scale: float, platform_inertia: float | None) -> RobotParams:
     return params
 
 
-def run_study_job(job: StudyJob) -> dict:
-    """One episode of one variant (in a worker): its record."""
-    params = variant_params(job.scale, job.platform_inertia)
-    steps = int(round(DURATION / job.Ts))
-    env = gym.make("PKMTrack-v1", robot_params=params, Ts=job.Ts, max_episode_steps=steps)
-    policy = MPCPolicy.from_env(env, algorithm=EXPERIMENTS[job.experiment],
-                                weights=MPCWeights.paper())
-    metrics = episode_metrics(run_episode(env, policy, seed=job.seed))
-    env.close()
-    return {"key": job.key, "rmse_measured": metrics["rmse_measured"],
-            "failed": metrics["failed"], "length": metrics["length"]}
+def study_job(scale: float, platform_inertia: float | None, Ts: float, experiment: str,
+              seed: int) -> EpisodeJob:
+    """One episode (an :class:`~experiments.episodes.EpisodeJob`): machine variant,
+    experiment, noise seed.  The built-in reference lasts :data:`DURATION` at any ``Ts``."""
+    kwargs = {"robot_params": variant_params(scale, platform_inertia), "Ts": Ts}
+    return EpisodeJob(experiment, "", "PKMTrack-v1", kwargs, seed,
+                      variant_name(scale, platform_inertia, Ts))
 
 
-def check_record(job: StudyJob, record) -> None:
-    """The driver's check of a record: its key, three finite RMSE values, a failure flag."""
-    if not isinstance(record, dict) or record.get("key") != job.key:
-        raise ValueError(f"record of {job.key} is not this job's")
-    rmse = record.get("rmse_measured")
-    if not (isinstance(rmse, list) and len(rmse) == 3 and all(
-            isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in rmse)):
-        raise ValueError(f"record of {job.key}: rmse_measured must be 3 finite values >= 0")
-    if not isinstance(record.get("failed"), bool):
-        raise ValueError(f"record of {job.key}: failed must be true or false")
+def _policy(job: EpisodeJob, env) -> MPCPolicy:
+    return MPCPolicy.from_env(env, algorithm=EXPERIMENTS[job.entry], weights=MPCWeights.paper())
 
 
-def build_jobs(seed: int) -> list[StudyJob]:
-    return [StudyJob(scale, inertia, Ts, name, seed)
+def run_study_job(job: EpisodeJob) -> dict:
+    """One episode of one variant (in a worker): its record (:mod:`experiments.episodes`)."""
+    return episodes.run_job(job, _policy)
+
+
+def build_jobs(seed: int) -> list[EpisodeJob]:
+    return [study_job(scale, inertia, Ts, name, seed)
             for scale, inertia, Ts in VARIANTS for name in EXPERIMENTS]
 
 
@@ -111,24 +90,21 @@ def ratios(scale: float, platform_inertia: float | None, Ts: float, seed: int = 
     """Measured-RMSE ratios ours/paper of one variant, computed in this process."""
     out = {}
     for name in EXPERIMENTS:
-        record = run_study_job(StudyJob(scale, platform_inertia, Ts, name, seed))
+        record = run_study_job(study_job(scale, platform_inertia, Ts, name, seed))
         out[name] = np.array(record["rmse_measured"]) / np.array(PAPER_RMSE[name])
         out[name + " failed"] = record["failed"]
     return variant_params(scale, platform_inertia), out
 
 
-def format_rows(jobs: list[StudyJob], records: dict[str, dict]) -> list[str]:
+def format_rows(records: dict[str, dict], seed: int) -> list[str]:
+    """The Markdown table of the study's ``records`` (by job key) of noise seed ``seed``."""
     lines = ["| mass scale | platform mass [kg] | platform inertia [kg·m²] | Ts [ms] "
              "| Exp. 1 ratio x, y, φ | Exp. 3 ratio x, y, φ |", "|---|---|---|---|---|---|"]
-    by_variant: dict[tuple, dict[str, dict]] = {}
-    for job in jobs:
-        by_variant.setdefault((job.scale, job.platform_inertia, job.Ts), {})[job.experiment] = \
-            records[job.key]
-    for (scale, inertia, Ts), recs in by_variant.items():
+    for scale, inertia, Ts in VARIANTS:
         params = variant_params(scale, inertia)
         cells = []
         for name in EXPERIMENTS:
-            rec = recs[name]
+            rec = records[study_job(scale, inertia, Ts, name, seed).key]
             ratio = np.array(rec["rmse_measured"]) / np.array(PAPER_RMSE[name])
             cells.append(", ".join(f"{v:.2f}" for v in ratio)
                          + (" (failed)" if rec["failed"] else ""))
@@ -156,13 +132,13 @@ def main(argv=None) -> int:
     store = (campaign.MemoryStore() if args.out is None
              else campaign.JsonStore(args.out / "machine_study_runs"))
     cli.announce_compilation()
-    result = campaign.run_campaign(jobs, run_study_job, store, check_record,
+    result = campaign.run_campaign(jobs, run_study_job, store, episodes.validate_record,
                                    progress=args.progress, progress_label="episodes",
                                    **execution)
     if result.failures:
         print(campaign.CampaignFailed(result.failures), file=sys.stderr)
         return 1
-    print("\n".join(format_rows(jobs, result.records)))
+    print("\n".join(format_rows(result.records, args.seed)))
     if args.out is not None:
         cli.report_outputs([args.out / "machine_study_runs"])
     return 0

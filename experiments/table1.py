@@ -18,11 +18,11 @@ form of ``docs/model.md``); Exp. 3p and 4p the incremental MPC as printed
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import gymnasium as gym
@@ -31,14 +31,13 @@ import numpy as np
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers.mpc import MPCWeights
 from controllers.policies import MPCPolicy
-from experiments import campaign, cli
-from experiments.containment import containment_episode, containment_fractions
-from experiments.evaluation import episode_metrics
+from experiments import campaign, cli, episodes
+from experiments.episodes import EpisodeJob
 from experiments.io import atomic_outputs
 from experiments.provenance import metadata
 from pkm_env.robot import RobotParams
 
-__all__ = ["Experiment", "Table1Job", "EXPERIMENTS", "PAPER_RMSE", "PAPER_SETTINGS", "run_table",
+__all__ = ["Experiment", "table1_job", "EXPERIMENTS", "PAPER_RMSE", "PAPER_SETTINGS", "run_table",
            "summarize", "format_table", "claims", "band_summary", "implied_true_rmse",
            "make_policy", "env_kwargs", "paper_row", "main"]
 
@@ -123,40 +122,22 @@ def make_policy(env, name: str, seed: int = 0) -> MPCPolicy:
                               weights=MPCWeights.paper(), seed=seed)
 
 
-@dataclass(frozen=True)
-class Table1Job:
-    """One episode of Table 1: experiment ``name`` with noise seed ``seed`` (a campaign job,
-    ``experiments.campaign``)."""
-
-    name: str
-    seed: int
-
-    @property
-    def key(self) -> str:
-        return f"{self.name}/seed{self.seed}"
+def table1_job(name: str, seed: int) -> EpisodeJob:
+    """One episode of Table 1 (an :class:`~experiments.episodes.EpisodeJob`): experiment
+    ``name`` with noise seed ``seed`` on the study's environment (:func:`env_kwargs`)."""
+    return EpisodeJob(name, "", "PKMTrack-v1", env_kwargs(), seed, "table1")
 
 
-def _run(job: Table1Job) -> dict:
-    name, seed = job.name, job.seed
-    env = gym.make("PKMTrack-v1", **env_kwargs())
-    policy = make_policy(env, name, seed)
-    episode = containment_episode(env, policy, seed=seed)
-    metrics = episode_metrics(episode["record"])
-    metrics["containment"] = containment_fractions(episode["inside"])
-    metrics["incremental_form"] = (getattr(policy, "incremental_form", None)
-                                   if policy.algorithm == "incremental" else None)
-    env.close()
-    return metrics
+def _policy(job: EpisodeJob, env) -> MPCPolicy:
+    return make_policy(env, job.entry, job.seed)
 
 
-def _check(job: Table1Job, metrics) -> None:
-    """The driver's check of a returned episode (finite RMSE of three axes, a full episode)."""
-    if not isinstance(metrics, dict):
-        raise ValueError(f"{job.key}: not a metrics dict")
-    for key in ("rmse_measured", "rmse_true"):
-        values = np.asarray(metrics.get(key), dtype=float)
-        if values.shape != (3,) or not np.all(np.isfinite(values)):
-            raise ValueError(f"{job.key}: {key} must be 3 finite values, got {metrics.get(key)}")
+def _incremental_form(name: str) -> str | None:
+    """The incremental form experiment ``name`` predicts with (None for a positional MPC)."""
+    with gym.make("PKMTrack-v1", **env_kwargs()) as env:
+        policy = make_policy(env, name)
+    return getattr(policy, "incremental_form", None) if policy.algorithm == "incremental" \
+        else None
 
 
 def run_table(seeds: int | Sequence[int], workers: int = 1, names=tuple(EXPERIMENTS),
@@ -169,16 +150,19 @@ def run_table(seeds: int | Sequence[int], workers: int = 1, names=tuple(EXPERIME
     backend or the worker count.
     """
     seeds = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
-    jobs = [Table1Job(name, seed) for name in names for seed in seeds]
-    result = campaign.run_campaign(jobs, _run, campaign.MemoryStore(), _check, workers=workers,
+    jobs = [table1_job(name, seed) for name in names for seed in seeds]
+    result = campaign.run_campaign(jobs, functools.partial(episodes.run_job, make_policy=_policy),
+                                   campaign.MemoryStore(), episodes.validate_record,
+                                   workers=workers,
                                    progress=progress, progress_label="Table 1", **execution)
     result.raise_on_failure()
-    return {name: summarize(name, [result.records[Table1Job(name, s).key]
+    return {name: summarize(name, [result.records[table1_job(name, s).key]
                                    for s in seeds]) for name in names}
 
 
 def summarize(name: str, runs: list[dict]) -> dict:
-    """Mean and standard deviation over seeds, and the paper's values beside them."""
+    """Mean and standard deviation over seeds of the records ``runs`` of experiment ``name``
+    (:mod:`experiments.episodes`), and the paper's values beside them."""
 
     def stat(key):
         values = np.array([run[key] for run in runs], dtype=float)
@@ -187,12 +171,12 @@ def summarize(name: str, runs: list[dict]) -> dict:
     exp = EXPERIMENTS[name]
     meas, meas_std = stat("rmse_measured")
     true, true_std = stat("rmse_true")
-    cont = [run["containment"] for run in runs]
+    cont = np.array([run["containment"] for run in runs], dtype=float)  # (seeds, 8)
     out = {
         "algorithm": exp.algorithm,
         "estimate": exp.estimate,
         "selection": exp.selection or "center",
-        "incremental_form": runs[0]["incremental_form"],
+        "incremental_form": _incremental_form(name),
         "seeds": len(runs),
         "rmse_measured": meas,
         "rmse_measured_std": meas_std,
@@ -203,9 +187,9 @@ def summarize(name: str, runs: list[dict]) -> dict:
         "saturation": float(np.mean([r["saturation"] for r in runs])),
         "mean_cost": float(np.mean([r["mean_cost"] for r in runs])),
         "inconsistencies": float(np.mean([r["inconsistencies"] for r in runs])),
-        "containment": np.mean([c["state_per_axis"] for c in cont], axis=0).tolist(),
-        "containment_pose": float(np.mean([c["pose"] for c in cont])),
-        "containment_state": float(np.mean([c["state"] for c in cont])),
+        "containment": cont[:, :6].mean(axis=0).tolist(),
+        "containment_pose": float(cont[:, 6].mean()),
+        "containment_state": float(cont[:, 7].mean()),
         "median_solve_time": float(np.median([r["median_compute"] for r in runs])),
         "failures": int(sum(r["failed"] for r in runs)),
     }

@@ -241,12 +241,12 @@ def main(argv=None) -> int:
     import pkm_env  # noqa: F401  (registers the environments)
     from experiments.evaluation import episode_metrics
     from experiments.leaderboard.entries import TRACKS, make_policy
-    from experiments.leaderboard.records import EpisodeJob
+    from experiments.leaderboard.records import board_job
 
     env_id, kwargs, _ = TRACKS[settings.track]
     env = gym.make(env_id, render_mode="rgb_array", **kwargs)
-    job = EpisodeJob(settings.entry, settings.variant, settings.track, settings.seed,
-                     settings.options)
+    job = board_job(settings.entry, settings.variant, settings.track, settings.seed,
+                    settings.options)
     cli.announce_compilation()
     policy = make_policy(job, env, settings.agent_dir)
     frames, record = record_episode(env, policy, settings.seed, steps=settings.steps,

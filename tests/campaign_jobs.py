@@ -18,7 +18,7 @@ class FaultyEpisode:
     kills itself on the first attempt, recorded in ``marker``), ``"crash-always"``,
     ``"raise"`` (a deterministic exception), ``"nan"`` (returns a record with a NaN RMSE)."""
 
-    episode: leaderboard.Job
+    episode: leaderboard.EpisodeJob
     fault: str = ""
     marker: str = ""
 

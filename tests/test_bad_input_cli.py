@@ -25,7 +25,7 @@ from controllers.agents import AgentPolicy, load_agent
 from controllers.policies import MPCPolicy
 from experiments import leaderboard
 from experiments import train as train_mod
-from experiments.leaderboard import TRACKS, Job, validate_record
+from experiments.leaderboard import TRACKS, board_job, validate_record
 
 ENTRIES = ("zero", "random")  # the floors: an episode takes a fraction of a second
 EPISODES = 2
@@ -353,7 +353,7 @@ def test_invalid_record_is_reported_and_rerun(case, board_copy, board_dir, agent
     again = json.loads((board_copy / "leaderboard.json").read_text())
     original = json.loads((board_dir / "leaderboard.json").read_text())
     assert deterministic(again) == deterministic(original)  # the bad record never counted
-    assert validate_record(Job("zero", "", "paper", SEED0), json.loads(path.read_text()))
+    assert validate_record(board_job("zero", "", "paper", SEED0), json.loads(path.read_text()))
 
 
 @pytest.mark.parametrize("case", ["not json", "directory"])
@@ -364,14 +364,14 @@ def test_read_record_moves_an_invalid_record_aside(case, tmp_path, capsys):
         (path / "inside.txt").write_text("kept")
     else:
         path.write_text("{oops")
-    assert leaderboard.read_record(path, Job("zero", "", "paper", 1)) is None
+    assert leaderboard.read_record(path, board_job("zero", "", "paper", 1)) is None
     assert f"invalid record {path}" in capsys.readouterr().err
     aside = path.with_name(path.name + ".invalid")
     assert not path.exists() and aside.exists()  # kept for inspection, out of the way
     if case == "directory":
         assert (aside / "inside.txt").read_text() == "kept"
     path.write_text("{oops")
-    assert leaderboard.read_record(path, Job("zero", "", "paper", 1)) is None
+    assert leaderboard.read_record(path, board_job("zero", "", "paper", 1)) is None
     assert path.with_name(path.name + ".invalid-1").exists()  # never overwrites evidence
 
 
@@ -381,7 +381,7 @@ def test_read_record_moves_an_invalid_record_aside(case, tmp_path, capsys):
        | st.text(max_size=5) | st.lists(st.floats(), max_size=4))
 def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, value):
     _, good = _record(board_dir)
-    job = Job("zero", "", "paper", SEED0)
+    job = board_job("zero", "", "paper", SEED0)
     validate_record(job, good)
     bad = {**good, field: value}
     try:
@@ -419,8 +419,10 @@ def test_validate_record_rejects_any_change_of_type_or_range(board_dir, field, v
 
 def test_an_invalid_new_record_is_never_written(tmp_path, agents_dir, monkeypatch):
     """The records a run produces pass the same schema before they are written."""
-    real = leaderboard.records.episode_metrics
-    monkeypatch.setattr(leaderboard.records, "episode_metrics",
+    from experiments import episodes
+
+    real = episodes.episode_metrics
+    monkeypatch.setattr(episodes, "episode_metrics",
                         lambda rec: {**real(rec), "rmse_true": [math.nan, 0.0, 0.0]})
     out = tmp_path / "o"
     try:

@@ -12,8 +12,7 @@ import pytest
 import pkm_env  # noqa: F401  (registers the environments)
 from controllers import registry
 from experiments.batched import run_episodes
-from experiments.containment import containment_episode
-from experiments.evaluation import run_episode
+from experiments.evaluation import containment_episode, run_episode
 from experiments.leaderboard import records
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,7 +49,7 @@ def test_a_batch_gives_the_single_episodes_bit_for_bit(name):
 def test_batched_board_records_equal_the_unbatched_ones(tmp_path):
     """What the board stores: every field of a batched record but the timing equals the
     one-episode runner's (containment and the tracking-phase metrics included)."""
-    jobs = [records.EpisodeJob("mpc-incremental-set-point", "", "heldout", s)
+    jobs = [records.board_job("mpc-incremental-set-point", "", "heldout", s)
             for s in (10_000, 10_001)]
     batch = records.plan_batches(jobs, tmp_path / "runs", records.validate_record).batches
     assert len(batch) == 1 and batch[0].keep == tuple(jobs)
@@ -71,11 +70,11 @@ def test_an_agents_batch_is_its_block_and_close_to_single_episodes(tmp_path):
     the one of the whole block (so --check reproduces the board), and within float32
     rounding of the single-episode run."""
     run = sorted(p for p in AGENT.iterdir() if p.is_dir())[0]
-    job = records.EpisodeJob("ppo", run.name, "paper", 20_003)
+    job = records.board_job("ppo", run.name, "paper", 20_003)
     alone = records.plan_batches([job], tmp_path / "runs", records.validate_record).batches
     assert len(alone) == 1 and alone[0].seeds == tuple(range(20_000, 20_020))
     assert alone[0].keep == (job,)
-    block = [records.EpisodeJob("ppo", run.name, "paper", s) for s in alone[0].seeds]
+    block = [records.board_job("ppo", run.name, "paper", s) for s in alone[0].seeds]
     whole = records.plan_batches(block, tmp_path / "runs", records.validate_record).batches
     assert [b.seeds for b in whole] == [alone[0].seeds]
     agents = str(REPO / "results" / "agents")
@@ -90,7 +89,7 @@ def test_an_agents_batch_is_its_block_and_close_to_single_episodes(tmp_path):
 
 def test_stored_records_are_not_run_again(tmp_path):
     runs = tmp_path / "runs"
-    jobs = [records.EpisodeJob("zero", "", "paper", s) for s in (20_000, 20_001, 20_002)]
+    jobs = [records.board_job("zero", "", "paper", s) for s in (20_000, 20_001, 20_002)]
     done = records.run_job(jobs[1], str(tmp_path))
     from experiments import campaign
 

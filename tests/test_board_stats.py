@@ -16,7 +16,7 @@ from scipy.stats import trim_mean
 
 from controllers import families
 from experiments import leaderboard
-from experiments.leaderboard import REFERENCE, EpisodeJob
+from experiments.leaderboard import REFERENCE, board_job
 from experiments.stats import iqm, stratified_bootstrap
 
 REPO = Path(__file__).resolve().parents[1]
@@ -132,7 +132,7 @@ def board_of(values: dict[str, np.ndarray], tracks=("paper",)) -> dict:
             eps = (agent_episodes(v) if v.ndim == 2 else
                    [episode("", 20_000 + k, x) for k, x in enumerate(v)])
             for ep in eps:
-                job = EpisodeJob(entry, ep["variant"], track, ep["seed"])
+                job = board_job(entry, ep["variant"], track, ep["seed"])
                 jobs.append(job)
                 records[job.key] = {**ep, "job": job.key}
     return leaderboard.assemble(jobs, records, {e: "model-free RL" for e, v in values.items()
@@ -377,7 +377,7 @@ def test_a_retrained_agent_of_any_folder_is_evaluated_again(tmp_path):
     outside the first campaign's names too."""
     agents, runs = tmp_path / "agents", tmp_path / "runs"
     run = write_run(agents / "ppo-lstm", algo="ppo_lstm")
-    job = EpisodeJob("ppo-lstm", run.name, "paper", 20_000)
+    job = board_job("ppo-lstm", run.name, "paper", 20_000)
     record = runs / f"{job.key}.json"
 
     def cache():

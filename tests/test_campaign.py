@@ -87,8 +87,8 @@ def board_view(out: Path) -> dict:
             "episodes": without_timing(board["episodes"]), "records": records}
 
 
-def episodes(n: int, entry: str = "zero") -> list[leaderboard.Job]:
-    return [leaderboard.Job(entry, "", "paper", SEED0 + k) for k in range(n)]
+def episodes(n: int, entry: str = "zero") -> list[leaderboard.EpisodeJob]:
+    return [leaderboard.board_job(entry, "", "paper", SEED0 + k) for k in range(n)]
 
 
 def undisturbed(jobs) -> dict[str, dict]:
@@ -391,7 +391,7 @@ def test_bad_arguments_are_rejected(tmp_path, agents, capsys):
         campaign.run_campaign(episodes(1) * 2, leaderboard.run_job, campaign.MemoryStore())
     store = campaign.JsonStore(tmp_path / "runs")
     keys = ["a/b", "a//b", "/a/b", "../a", "a/./b", "a/%/b", "a/%25/b", "a/%2E/b"]
-    paths = [store.path(FaultyEpisode(leaderboard.Job(k, "", "paper", 1))) for k in keys]
+    paths = [store.path(FaultyEpisode(leaderboard.board_job(k, "", "paper", 1))) for k in keys]
     assert len(set(paths)) == len(keys)  # one record per key
     assert all(p.resolve().is_relative_to((tmp_path / "runs").resolve()) for p in paths)
     assert paths[0] == tmp_path / "runs" / "a" / "b" / "paper" / "run-1.json"
@@ -407,7 +407,7 @@ def test_chunk_size():
 def test_local_backend_does_not_import_ray():
     code = ("import functools, sys; "
             "from experiments import campaign, leaderboard, machine_study, sweep; "
-            "jobs = [leaderboard.Job('random', '', 'paper', s) for s in (20000, 20001)]; "
+            "jobs = [leaderboard.board_job('random', '', 'paper', s) for s in (20000, 20001)]; "
             "fn = functools.partial(leaderboard.run_job, agent_dir=''); "
             "out = list(campaign.run(jobs, fn, workers=2)); "
             "assert len(out) == 2 and not any(isinstance(r, campaign.JobError) "
@@ -428,8 +428,8 @@ def test_machine_study_resumes_from_its_records(tmp_path, monkeypatch, capsys):
     table = capsys.readouterr().out
     records = sorted((tmp_path / "machine_study_runs").rglob("*.json"))
     assert [p.relative_to(tmp_path / "machine_study_runs").as_posix() for p in records] == [
-        "scale1-inertiadefault-Ts10ms/Exp.1/seed0.json",
-        "scale1-inertiadefault-Ts10ms/Exp.3/seed0.json"]
+        "Exp.1/scale1-inertiadefault-Ts10ms/run-0.json",
+        "Exp.3/scale1-inertiadefault-Ts10ms/run-0.json"]
     stored = {p: p.read_bytes() for p in records}
     record = json.loads(records[0].read_text())
     ratio = [v / p for v, p in zip(record["rmse_measured"], machine_study.PAPER_RMSE["Exp.1"],

@@ -113,7 +113,8 @@ def containment_oracle(seed: int) -> list[float]:
         if terminated or truncated:
             break
     inside = np.array(inside)
-    return [*inside.mean(axis=0), float(inside.all(axis=1).mean())]
+    return [*inside.mean(axis=0), float(inside[:, :3].all(axis=1).mean()),
+            float(inside.all(axis=1).mean())]
 
 
 def test_containment_of_the_mpc_entry_is_the_independent_figure(board):

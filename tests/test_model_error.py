@@ -23,7 +23,9 @@ from controllers.model_error import (
 )
 from controllers.policies import MPCPolicy
 from controllers.set_filter import UniformSetFilter
-from experiments.containment import containment_episode, summarize_containment
+from experiments.containment import summarize_containment
+from experiments.episodes import EpisodeJob, make_record
+from experiments.evaluation import containment_episode
 from pkm_env.lsu import continuous_matrices
 from pkm_env.robot import PKMRobot
 
@@ -241,7 +243,9 @@ def test_containment_episode_matches_a_direct_count():
     assert ep["inside"].shape == (699, 6)
     np.testing.assert_allclose(ep["inside"].mean(axis=0), direct, rtol=0, atol=1e-12)
     assert ep["record"].true_error.shape == (700, 3)
-    summary = summarize_containment([ep])
+    record = make_record(EpisodeJob("mpc-positional-set", "", "PKMTrackRandom-v1", {}, 40001),
+                         ep["record"], ep)
+    summary = summarize_containment([record])
     assert summary["steps"] == 699
     np.testing.assert_allclose(summary["state_per_axis"], ep["inside"].mean(axis=0))
     assert summary["state"] <= min(summary["state_per_axis"]) <= 1.0

@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from experiments.episodes import RECORD_FIELDS
 from experiments.leaderboard.entries import REFERENCE
 from experiments.robustness import cli
 from experiments.robustness.grid import KNOBS, parse_grid
 from experiments.robustness.study import (
     NOMINAL,
-    RECORD_FIELDS,
     build_jobs,
+    cell_name,
     cells,
     summarize_study,
     validate_record,
@@ -59,6 +60,15 @@ def test_parse_grid_rejects(text, match):
         parse_grid(text)
 
 
+def _knob_level(job) -> tuple[str, float]:
+    """The (knob, level) of a study job, read back from its cell (``mass-1.2``)."""
+    if job.cell == NOMINAL:
+        return NOMINAL, 0.0
+    knob, level = job.cell.rsplit("-", 1)
+    assert cell_name(knob, float(level)) == job.cell
+    return knob, float(level)
+
+
 def test_jobs_share_the_nominal_episodes():
     grid = {"mass": (1.0, 1.2), "delay": (0.0, 1.0, 2.0)}
     assert cells(grid) == [(NOMINAL, 0.0), ("mass", 1.2), ("delay", 1.0), ("delay", 2.0)]
@@ -67,18 +77,19 @@ def test_jobs_share_the_nominal_episodes():
                       episodes_per_run=2)
     # 4 cells x (3 controller seeds + 2 runs x 2 seeds)
     assert len(jobs) == 4 * (3 + 4) == len({j.key for j in jobs})
-    assert sum(j.knob == NOMINAL for j in jobs) == 7
+    assert sum(j.cell == NOMINAL for j in jobs) == 7
     assert {j.seed for j in jobs if j.entry == "agent"} < {j.seed for j in jobs
                                                            if j.entry == REFERENCE}
-    delayed = next(j for j in jobs if j.knob == "delay" and j.level == 2.0)
-    assert delayed.env_kwargs() == {"delay": 2}
+    delayed = next(j for j in jobs if _knob_level(j) == ("delay", 2.0))
+    assert delayed.kwargs == {"delay": 2} and delayed.env_id == "PKMTrack-v1"
+    assert next(j for j in jobs if j.cell == NOMINAL).kwargs == {}
 
 
 # ----------------------------------------------------------------------------- summary
 def _record(job, scaled: float, failed: bool = False, recoveries: int = 0) -> dict:
     rec = {k: 0.0 for k in RECORD_FIELDS}
-    rec |= {"job": job.key, "entry": job.entry, "variant": job.variant, "knob": job.knob,
-            "level": job.level, "seed": job.seed,
+    rec |= {"job": job.key, "entry": job.entry, "variant": job.variant, "cell": job.cell,
+            "seed": job.seed,
             # The curves read the headline, the tracking phase; the whole episode (with its
             # transient) is worse and must not be what they show.
             "rmse_tracking": (scaled * np.asarray(DEFAULT_ERROR_SCALE)).tolist(),
@@ -110,10 +121,10 @@ def _synthetic_study():
                       episodes_per_run=2)
     records = {}
     for job in jobs:
-        value = NOMINAL_VALUE[job.entry] if job.knob == NOMINAL else TRUTH[
-            (job.knob, job.level, job.entry)]
-        failed = job.knob == "delay" and job.entry == "agent" and job.seed % 2 == 0
-        records[job.key] = _record(job, value, failed, recoveries=3 if job.knob != NOMINAL
+        knob, level = _knob_level(job)
+        value = NOMINAL_VALUE[job.entry] if knob == NOMINAL else TRUTH[(knob, level, job.entry)]
+        failed = knob == "delay" and job.entry == "agent" and job.seed % 2 == 0
+        records[job.key] = _record(job, value, failed, recoveries=3 if knob != NOMINAL
                                    else 0)
     fams = {REFERENCE: "MPC", "agent": "RL with estimator"}
     return summarize_study(jobs, records, grid, fams, threshold=0.1)
@@ -165,13 +176,13 @@ def test_validate_record_names_the_problem():
     job = build_jobs([REFERENCE], {"mass": (1.0, 1.2)}, 1, {}, 1)[1]
     good = _record(job, 0.02)
     validate_record(job, good)
-    with pytest.raises(ValueError, match="missing rmse_true"):
+    with pytest.raises(ValueError, match="lacks field.s. rmse_true"):
         validate_record(job, {k: v for k, v in good.items() if k != "rmse_true"})
-    with pytest.raises(ValueError, match="level is 1.5"):
-        validate_record(job, good | {"level": 1.5})
-    with pytest.raises(ValueError, match="rmse_true must be three finite"):
+    with pytest.raises(ValueError, match="cell is 'mass-1.5'"):
+        validate_record(job, good | {"cell": "mass-1.5"})
+    with pytest.raises(ValueError, match="rmse_true must be 3 finite"):
         validate_record(job, good | {"rmse_true": [0.0, float("nan"), 0.0]})
-    with pytest.raises(ValueError, match="failed must be a bool that agrees"):
+    with pytest.raises(ValueError, match="contradicts failed=True"):
         validate_record(job, good | {"failed": True})
 
 

@@ -172,7 +172,7 @@ def test_no_entry_but_the_registrys_oracles_gets_the_true_state(tmp_path):
                  ORACLE + "x"):
         assert not is_oracle(name), name
     Spy.handed.clear()
-    job = records.EpisodeJob("user:tests.test_tracking_metric:make_spy", "d", "paper", 20_000)
+    job = records.board_job("user:tests.test_tracking_metric:make_spy", "d", "paper", 20_000)
     rec = records.run_job(job, str(tmp_path))
     assert rec["job"] == job.key and Spy.handed == []
     # The same policy run as if it were an oracle would be handed every state: the test can
@@ -256,7 +256,7 @@ def test_check_catches_an_edited_tracking_phase_number(board_dir, tmp_path, caps
 
 def test_records_of_the_old_metric_are_refused_with_a_rerun_message(board_dir):
     """A record written before the tracking-phase metric is not mixed with new ones."""
-    job = records.EpisodeJob(REFERENCE, "", "paper", 20_000)
+    job = records.board_job(REFERENCE, "", "paper", 20_000)
     path = board_dir / "leaderboard_runs" / f"{job.key}.json"
     rec = json.loads(path.read_text())
     assert records.validate_record(job, rec) is rec
@@ -264,10 +264,15 @@ def test_records_of_the_old_metric_are_refused_with_a_rerun_message(board_dir):
         del rec[field]
     with pytest.raises(ValueError, match="before the tracking-phase metric.*re-run"):
         records.validate_record(job, rec)
+    from experiments import episodes, table1
     from experiments.robustness import study
 
-    with pytest.raises(ValueError, match="before the tracking-phase metric"):
-        study.validate_record(study.StudyJob(REFERENCE, "", "nominal", 0.0, 1), rec)
+    # One record schema for every study: the robustness study and Table 1 refuse it alike.
+    assert study.validate_record is episodes.validate_record is records.validate_record
+    for job in (study.study_job(REFERENCE, "", "nominal", 0.0, 1), table1.table1_job("Exp.3", 0)):
+        rec |= {"job": job.key, "cell": job.cell, "entry": job.entry, "seed": job.seed}
+        with pytest.raises(ValueError, match="before the tracking-phase metric"):
+            study.validate_record(job, rec)
 
 
 def test_a_committed_board_of_the_old_schema_is_refused(tmp_path, capsys):

@@ -358,10 +358,10 @@ def _zoo_train(tmp_path, algo, env_id, n, *extra):
 def test_rl_zoo_trains_on_the_environment(tmp_path):
     _, run = _zoo_train(tmp_path, "ppo", EVAL_ID, 2000)
     # A plain (unstacked, unnormalised) SB3 model: the leaderboard's --policy path loader.
-    from experiments.leaderboard import _load_user_policy
+    from experiments.leaderboard import load_user_policy
 
     env = gym.make(EVAL_ID)
-    policy = _load_user_policy(str(run / f"{EVAL_ID}.zip"), env)
+    policy = load_user_policy(str(run / f"{EVAL_ID}.zip"), env)
     _, actions = rollout(policy, env, seed=0, steps=5)
     assert actions.shape[1] == 4
     # The whole Zoo run directory too (raw observation, no normalisation, no stack).

@@ -426,7 +426,7 @@ def test_board_containment_is_exact_membership_in_the_set():
     box the same as its bounds, for the constrained zonotope the LP (never more than the
     hull)."""
     from controllers import registry
-    from experiments.containment import containment_episode
+    from experiments.evaluation import containment_episode
     from pkm_env.trajectories import paper_reference
 
     reference = paper_reference(0.01)[:120]

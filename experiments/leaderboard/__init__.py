@@ -64,9 +64,10 @@ from experiments.leaderboard.records import (
     EPISODE_FIELDS,
     RECORD_FIELDS,
     EpisodeJob,
-    episode_steps,
+    board_job,
     forget_retrained_agents,
     forget_user_records,
+    init_worker,
     read_record,
     run_job,
     run_jobs,
@@ -82,6 +83,7 @@ from experiments.leaderboard.report import (
 from experiments.leaderboard.summary import (
     COMMITTED,
     ERROR_SCALE,
+    HEADLINE,
     SCHEMA,
     add_scores,
     assemble,
@@ -97,20 +99,14 @@ from experiments.leaderboard.summary import (
     tracks_of,
 )
 
-#: The name of :class:`EpisodeJob` before the split (not :class:`experiments.campaign.Job`,
-#: the protocol every campaign job satisfies).
-Job = EpisodeJob
-#: Former private name, still imported by callers.
-_load_user_policy = load_user_policy
-
 __all__ = [
     "AGENT_NAMES", "BUILTIN", "COMMITTED", "DEFAULT_BUILTIN", "CONTAINMENT_LENGTH", "DETERMINISTIC",
-    "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE",
+    "EPISODES", "EPISODE_FIELDS", "ERROR_SCALE", "HEADLINE",
     "MAX_DIFFS", "RECORD_FIELDS", "REFERENCE", "SCHEMA", "TRACKS", "EpisodeJob", "Evaluation",
-    "Job", "add_scores", "agent_digest", "agent_family", "agent_summary", "assemble",
-    "board_seeds", "build_jobs", "evaluate",
+    "add_scores", "agent_digest", "agent_family", "agent_summary", "assemble",
+    "board_job", "board_seeds", "build_jobs", "evaluate", "init_worker",
     "canonical", "check", "committed_jobs", "compare_markdown", "describe_agent",
-    "description", "discover_agents", "episode_metrics", "episode_steps", "family",
+    "description", "discover_agents", "episode_metrics", "family",
     "family_of", "find_entry", "forget_retrained_agents", "forget_user_records",
     "format_markdown", "is_builtin", "load_user_policy", "main", "make_policy", "overall",
     "overall_matrix", "parse", "plot", "rank_order", "read_record", "reference_label",

@@ -33,7 +33,7 @@ from experiments.leaderboard.entries import (
     canonical,
     is_builtin,
 )
-from experiments.leaderboard.records import EpisodeJob, run_job, validate_record
+from experiments.leaderboard.records import board_job, run_job, validate_record
 from experiments.leaderboard.summary import add_scores, assemble, score_anchors_of
 
 __all__ = ["Evaluation", "board_seeds", "evaluate"]
@@ -94,7 +94,7 @@ def evaluate(policy, track: str = "paper", seeds: Iterable[int] | None = None, *
     """
     seeds = _checked_seeds(track, seeds)
     entry, handover = _entry_of(policy, name)
-    jobs = [EpisodeJob(entry, "", track, seed) for seed in seeds]
+    jobs = [board_job(entry, "", track, seed) for seed in seeds]
     agent_dir = str(cli.repo_path(AGENTS))
     try:
         if handover is not None:

@@ -21,7 +21,13 @@ import numpy as np
 from experiments import campaign
 from experiments.leaderboard import records as episode_records
 from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin
-from experiments.leaderboard.records import DETERMINISTIC, EPISODE_FIELDS, EpisodeJob, is_int
+from experiments.leaderboard.records import (
+    DETERMINISTIC,
+    EPISODE_FIELDS,
+    EpisodeJob,
+    board_job,
+    is_int,
+)
 from experiments.leaderboard.report import format_markdown
 from experiments.leaderboard.summary import SCHEMA, add_scores, assemble, score_anchors_of
 
@@ -136,7 +142,7 @@ def _track_jobs(committed: dict, track: str, n: int, problems: list[str]) -> lis
             problems.append(f"{entry}/{track}: summary without variants")
             continue
         options = (users.get(entry) or {}).get("options", "") if entry.startswith(USER) else ""
-        jobs += [EpisodeJob(entry, v, track, s, options) for v in variants
+        jobs += [board_job(entry, v, track, s, options) for v in variants
                  for s in range(seed0, seed0 + n)]
     return jobs
 def _stored_episodes(committed: dict) -> dict[str, dict]:
@@ -295,7 +301,7 @@ def _jobs_to_recompute(expected: list[EpisodeJob], tracks: list[str], entries: l
     Appends to ``problems`` the entries that cannot be recomputed here."""
     first: dict[tuple, list[EpisodeJob]] = {}
     for job in expected:
-        first.setdefault((job.entry, job.track, job.variant), []).append(job)
+        first.setdefault((job.entry, job.cell, job.variant), []).append(job)
     jobs = []
     for (entry, track, _), group in first.items():
         if track not in tracks or (entries is not None and canonical(entry) not in entries):

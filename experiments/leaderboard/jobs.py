@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin, user_digest
-from experiments.leaderboard.records import EpisodeJob
+from experiments.leaderboard.records import EpisodeJob, board_job
 
 
 def build_jobs(entries: list[str], tracks: list[str], episodes: int,
@@ -25,10 +25,10 @@ def build_jobs(entries: list[str], tracks: list[str], episodes: int,
         seeds = range(seed0, seed0 + episodes)
         for entry in entries:
             if is_builtin(entry):
-                jobs += [EpisodeJob(canonical(entry), "", track, s) for s in seeds]
+                jobs += [board_job(canonical(entry), "", track, s) for s in seeds]
             elif entry in agents:
-                jobs += [EpisodeJob(entry, run.name, track, s) for run in agents[entry]
+                jobs += [board_job(entry, run.name, track, s) for run in agents[entry]
                          for s in seeds]
         for spec, options, digest in users:
-            jobs += [EpisodeJob(f"{USER}{spec}", digest, track, s, options) for s in seeds]
+            jobs += [board_job(f"{USER}{spec}", digest, track, s, options) for s in seeds]
     return jobs

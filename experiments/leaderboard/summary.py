@@ -369,7 +369,7 @@ def assemble(jobs: list[EpisodeJob], records: dict[str, dict],
     episodes: dict = {}
     for job in jobs:
         rec = records[job.key]
-        episodes.setdefault(job.track, {}).setdefault(job.entry, []).append(
+        episodes.setdefault(job.cell, {}).setdefault(job.entry, []).append(
             {k: rec[k] for k in EPISODE_FIELDS})
     families = families or {}
 

@@ -228,7 +228,7 @@ def _details(board: dict, track: str, name: str, row: dict) -> str:
             items.append(("scaled RMSE per run", ", ".join(f"{v:.4f}" for v in per_run)))
         box = row.get("containment")
         if isinstance(box, list) and box:
-            labels = ("x", "y", "φ", "ẋ", "ẏ", "φ̇", "all")
+            labels = ("x", "y", "φ", "ẋ", "ẏ", "φ̇", "pose", "all")
             items.append(("in box per state", ", ".join(
                 f"{labels[i] if i < len(labels) else i} {100 * v:.1f} %"
                 for i, v in enumerate(box))))

@@ -17,7 +17,7 @@ filter tolerates before its RMSE doubles, and what a one-step delay costs each f
 """
 
 from experiments.robustness.grid import CONTROLLERS, KNOBS, THRESHOLD, Knob, parse_grid
-from experiments.robustness.study import StudyJob, build_jobs, summarize_study, tolerated
+from experiments.robustness.study import build_jobs, study_job, summarize_study, tolerated
 
-__all__ = ["KNOBS", "CONTROLLERS", "THRESHOLD", "Knob", "parse_grid", "StudyJob",
+__all__ = ["KNOBS", "CONTROLLERS", "THRESHOLD", "Knob", "parse_grid", "study_job",
            "build_jobs", "summarize_study", "tolerated"]

@@ -13,14 +13,15 @@ import time
 from pathlib import Path
 
 from experiments import campaign, cli
-from experiments.leaderboard.entries import (
+from experiments.leaderboard import (
     BUILTIN,
     agent_summary,
     canonical,
     discover_agents,
+    forget_retrained_agents,
+    init_worker,
     is_builtin,
 )
-from experiments.leaderboard.records import forget_retrained_agents, init_worker
 from experiments.provenance import metadata
 from experiments.robustness.grid import KNOBS, THRESHOLD, parse_grid
 from experiments.robustness.report import write_study

@@ -10,22 +10,22 @@ plus its failures and the set filter's recoveries.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import functools
 from pathlib import Path
 
 import numpy as np
 
-from experiments.evaluation import PHASE_FIELDS
-from experiments.leaderboard.entries import (
+from experiments import episodes
+from experiments.episodes import EpisodeJob
+from experiments.leaderboard import (
+    HEADLINE,
     REFERENCE,
     agent_summary,
     family_of,
     is_builtin,
     make_policy,
+    summarize,
 )
-from experiments.leaderboard.records import PHASE_ERA
-from experiments.leaderboard.summary import HEADLINE, summarize
 from experiments.robustness.grid import CONTROLLERS, KNOBS, LEARNED_FAMILIES, SEED0, Knob
 
 #: The environment of every episode (the paper's reference, Table 1's track).
@@ -38,39 +38,24 @@ SCHEMA = 2
 #: The metric of the curves, the tolerated ranges and the answers: the board's headline.
 METRIC = HEADLINE
 
-#: Fields of a record (one episode), exactly these.
-RECORD_FIELDS = frozenset({"job", "entry", "variant", "knob", "level", "seed", "rmse_true",
-                           "rmse_measured", "return", "length", "failed", "termination",
-                           "max_abs_u", "tv_u", "saturation", "mean_cost",
-                           "median_compute", "inconsistencies", "containment", *PHASE_FIELDS})
-
 
 def level_text(level: float) -> str:
     """A level as it appears in keys and tables (``1.2``, ``0.01``, ``2``)."""
     return f"{level:g}"
 
 
-@dataclass(frozen=True)
-class StudyJob:
-    """One episode: entry, variant (an agent's run folder, ``""`` for a built-in entry),
-    knob and level (``nominal``/0 for the shared default task), noise seed.  ``options`` is
-    what :func:`experiments.leaderboard.entries.make_policy` reads of a user policy (none
-    here)."""
+def cell_name(knob: str, level: float) -> str:
+    """The cell of a knob's level in job keys (``mass-1.2``; ``nominal`` for the shared
+    default task)."""
+    return NOMINAL if knob == NOMINAL else f"{knob}-{level_text(level)}"
 
-    entry: str
-    variant: str
-    knob: str
-    level: float
-    seed: int
-    options: str = ""
 
-    @property
-    def key(self) -> str:
-        cell = NOMINAL if self.knob == NOMINAL else f"{self.knob}-{level_text(self.level)}"
-        return f"{self.entry}/{cell}/{self.variant or 'run'}-{self.seed}"
-
-    def env_kwargs(self) -> dict:
-        return {} if self.knob == NOMINAL else KNOBS[self.knob].env_kwargs(self.level)
+def study_job(entry: str, variant: str, knob: str, level: float, seed: int) -> EpisodeJob:
+    """One episode of the study (an :class:`~experiments.episodes.EpisodeJob`): entry,
+    variant (an agent's run folder, ``""`` for a built-in entry), knob and level
+    (``nominal``/0 for the shared default task), noise seed."""
+    kwargs = {} if knob == NOMINAL else KNOBS[knob].env_kwargs(level)
+    return EpisodeJob(entry, variant, ENV_ID, kwargs, seed, cell_name(knob, level))
 
 
 def cells(grid: dict[str, tuple[float, ...]]) -> list[tuple[str, float]]:
@@ -83,75 +68,28 @@ def cells(grid: dict[str, tuple[float, ...]]) -> list[tuple[str, float]]:
 
 
 def build_jobs(entries: list[str], grid: dict[str, tuple[float, ...]], episodes: int,
-               agents: dict[str, list[Path]], episodes_per_run: int) -> list[StudyJob]:
+               agents: dict[str, list[Path]], episodes_per_run: int) -> list[EpisodeJob]:
     """Every episode: a built-in entry on ``episodes`` noise seeds per cell, each run of an
     agent on ``episodes_per_run`` of the same seeds."""
     jobs = []
     for knob, level in cells(grid):
         for entry in entries:
             if entry in agents:
-                jobs += [StudyJob(entry, run.name, knob, level, SEED0 + s)
+                jobs += [study_job(entry, run.name, knob, level, SEED0 + s)
                          for run in agents[entry] for s in range(episodes_per_run)]
             else:
-                jobs += [StudyJob(entry, "", knob, level, SEED0 + s) for s in range(episodes)]
+                jobs += [study_job(entry, "", knob, level, SEED0 + s)
+                         for s in range(episodes)]
     return jobs
 
 
-def run_job(job: StudyJob, agent_dir: str) -> dict:
-    """Run one episode (in a worker) and return its record."""
-    import gymnasium as gym
-
-    import pkm_env  # noqa: F401  (registers the environments)
-    from experiments.evaluation import episode_metrics, phase_metrics, run_episode
-
-    env = gym.make(ENV_ID, **job.env_kwargs())
-    try:
-        policy = make_policy(job, env, Path(agent_dir))
-        rec = run_episode(env, policy, seed=job.seed)
-        metrics = {**episode_metrics(rec), **phase_metrics(rec)}
-    finally:
-        env.close()
-    return {"job": job.key, "entry": job.entry, "variant": job.variant, "knob": job.knob,
-            "level": job.level, "seed": job.seed, **metrics, "containment": []}
+def run_job(job: EpisodeJob, agent_dir: str) -> dict:
+    """Run one episode (in a worker) and return its record (:mod:`experiments.episodes`)."""
+    return episodes.run_job(job, functools.partial(make_policy, agent_dir=Path(agent_dir)))
 
 
-def validate_record(job: StudyJob, record) -> None:
-    """Raise ``ValueError`` unless ``record`` is a complete, finite record of ``job``."""
-    if not isinstance(record, dict):
-        raise ValueError("not a JSON object")
-    if not set(PHASE_FIELDS) & set(record):
-        raise ValueError(f"written before {PHASE_ERA}: old records are not mixed with new "
-                         "ones; re-running it")
-    if set(record) != RECORD_FIELDS:
-        missing, extra = RECORD_FIELDS - set(record), set(record) - RECORD_FIELDS
-        raise ValueError("not a record of the robustness study: "
-                         + "; ".join(f"{what} {', '.join(sorted(names))}" for what, names in
-                                     (("missing", missing), ("unexpected", extra)) if names))
-    same = {"job": job.key, "entry": job.entry, "variant": job.variant, "knob": job.knob,
-            "level": job.level, "seed": job.seed}
-    for name, want in same.items():
-        if record[name] != want:
-            raise ValueError(f"{name} is {record[name]!r}, not {want!r}")
-    _check_metrics(record)
-
-
-def _check_metrics(record: dict) -> None:
-    """Raise ``ValueError`` unless a record's metrics have their types and ranges."""
-    for name in ("rmse_true", "rmse_measured", "rmse_tracking", "rmse_transient"):
-        values = record[name]
-        if not (isinstance(values, list) and len(values) == 3
-                and all(isinstance(v, int | float) and math.isfinite(v) and v >= 0
-                        for v in values)):
-            raise ValueError(f"{name} must be three finite non-negative numbers")
-    for name in ("return", "max_abs_u", "tv_u", "saturation", "median_compute"):
-        if not (isinstance(record[name], int | float) and math.isfinite(record[name])):
-            raise ValueError(f"{name} must be a finite number")
-    if not (isinstance(record["length"], int) and record["length"] >= 1):
-        raise ValueError("length must be a positive integer")
-    if not isinstance(record["failed"], bool) or record["failed"] != bool(record["termination"]):
-        raise ValueError("failed must be a bool that agrees with termination")
-    if not (isinstance(record["inconsistencies"], int) and record["inconsistencies"] >= 0):
-        raise ValueError("inconsistencies must be a non-negative integer")
+#: A record's validation: the one of every study.
+validate_record = episodes.validate_record
 
 
 # ----------------------------------------------------------------------------- entries
@@ -183,7 +121,7 @@ def families(entries: list[str], agents: dict[str, list[Path]]) -> dict[str, str
 
 
 # ----------------------------------------------------------------------------- summary
-def summarize_study(jobs: list[StudyJob], records: dict[str, dict],
+def summarize_study(jobs: list[EpisodeJob], records: dict[str, dict],
                     grid: dict[str, tuple[float, ...]], fams: dict[str, str],
                     threshold: float) -> dict:
     """``robustness.json`` of the records: per knob, level and entry a summary (the
@@ -191,8 +129,7 @@ def summarize_study(jobs: list[StudyJob], records: dict[str, dict],
     ``failures``), the tolerated range per entry and knob, and the report's answers."""
     by_cell: dict[tuple, list[dict]] = {}
     for job in jobs:
-        by_cell.setdefault((job.knob, job.level, job.entry), []).append(records[job.key])
-    nominal = {entry: rs for (knob, _, entry), rs in by_cell.items() if knob == NOMINAL}
+        by_cell.setdefault((job.cell, job.entry), []).append(records[job.key])
 
     def summary(entry: str, rs: list[dict]) -> dict:
         s = summarize(rs, family=fams[entry], learned=not is_builtin(entry))
@@ -208,8 +145,8 @@ def summarize_study(jobs: list[StudyJob], records: dict[str, dict],
         for level in levels:
             cell = {}
             for entry in fams:
-                rs = nominal.get(entry) if level == knob.nominal else by_cell.get(
-                    (name, level, entry))
+                cell_of = NOMINAL if level == knob.nominal else cell_name(name, level)
+                rs = by_cell.get((cell_of, entry))
                 if rs:
                     cell[entry] = summary(entry, rs)
             table[level_text(level)] = cell
@@ -343,6 +280,6 @@ def committed_best(board_path: Path) -> dict:
     return board if isinstance(board, dict) else {}
 
 
-__all__ = ["StudyJob", "build_jobs", "run_job", "validate_record", "summarize_study",
+__all__ = ["study_job", "cell_name", "build_jobs", "run_job", "validate_record", "summarize_study",
            "default_entries", "best_agents", "families", "tolerated", "answers", "curve",
            "cells", "level_text", "committed_best", "NOMINAL", "ENV_ID", "Knob"]
