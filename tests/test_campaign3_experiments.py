@@ -43,17 +43,18 @@ def test_a_level_that_is_not_finite_is_a_grid_error_naming_the_knob(levels, caps
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("grid", ["mass=1:1.0000001", "mass=1:1.2:1.2000001"])
+@pytest.mark.parametrize("grid", ["mass_mismatch=1:1.0000001", "mass_mismatch=1:1.2:1.2000001"])
 def test_levels_the_keys_would_merge_are_refused(grid, capsys, tmp_path):
-    err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero", "--knobs", "mass",
+    err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero", "--knobs",
+                       "mass_mismatch",
                        "--grid", grid)
-    assert "--grid: level 1." in err and "of mass has more significant digits" in err, err
+    assert "--grid: level 1." in err and "of mass_mismatch has more significant digits" in err, err
 
 
 def test_levels_with_their_own_keys_pass_and_minus_zero_is_zero(tmp_path):
-    s = cli.parse(["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass,delay",
-                   "--grid", "mass=1:1.23456;delay=-0:1"])
-    assert s["grid"] == {"mass": (1.0, 1.23456), "delay": (0.0, 1.0)}
+    s = cli.parse(["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass_mismatch,delay",
+                   "--grid", "mass_mismatch=1:1.23456;delay=-0:1"])
+    assert s["grid"] == {"mass_mismatch": (1.0, 1.23456), "delay": (0.0, 1.0)}
     assert str(s["grid"]["delay"][0]) == "0.0"  # not -0.0: one key, the nominal cell
     assert len({job.key for job in s["jobs"]}) == len(s["jobs"])
 
@@ -93,7 +94,8 @@ def test_runs_that_is_a_file_is_refused_before_any_work(capsys, tmp_path):
 def test_a_record_folder_that_is_a_file_is_refused_before_any_work(capsys, tmp_path):
     (tmp_path / "runs").mkdir()
     (tmp_path / "runs" / "zero").write_text("")
-    err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero", "--knobs", "mass")
+    err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero", "--knobs",
+                       "mass_mismatch")
     assert f"{tmp_path / 'runs' / 'zero'} (a folder of episode records) is a file" in err
 
 
@@ -102,7 +104,8 @@ def test_a_figure_that_is_a_directory_is_refused_before_any_work(capsys, tmp_pat
     err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero", "--knobs", "delay")
     assert f"--out: {tmp_path / 'robustness_delay.png'} is a directory" in err
     # A figure of a knob this study does not draw is no obstacle (once it may be replaced).
-    cli.parse(["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass", "--overwrite"])
+    cli.parse(["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass_mismatch",
+               "--overwrite"])
 
 
 def test_an_out_folder_that_is_not_writable_is_refused(capsys, tmp_path, monkeypatch):
@@ -135,25 +138,27 @@ def _study(out: Path, grid: dict, entries: list[str], figures=()) -> None:
 
 
 def test_a_study_with_another_grid_is_not_replaced_without_overwrite(capsys, tmp_path):
-    _study(tmp_path, {"mass": (1.0, 1.2), "delay": (0.0, 1.0)}, ["zero"], ["mass", "delay"])
-    args = ["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass", "--grid",
-            "mass=1:1.2"]
+    _study(tmp_path, {"mass_mismatch": (1.0, 1.2), "delay": (0.0, 1.0)}, ["zero"],
+           ["mass_mismatch", "delay"])
+    args = ["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass_mismatch", "--grid",
+            "mass_mismatch=1:1.2"]
     err = _parse_error(capsys, *args)
     assert f"--out {tmp_path} was made with another grid or other entries" in err
     assert "--overwrite" in err
     err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero,task-space-pd",
-                       "--knobs", "mass,delay", "--grid", "mass=1:1.2;delay=0:1")
+                       "--knobs", "mass_mismatch,delay", "--grid", "mass_mismatch=1:1.2;delay=0:1")
     assert "another grid or other entries" in err
-    assert cli.parse([*args, "--overwrite"])["grid"] == {"mass": (1.0, 1.2)}
+    assert cli.parse([*args, "--overwrite"])["grid"] == {"mass_mismatch": (1.0, 1.2)}
     # The same study again resumes (no --overwrite needed).
-    cli.parse(["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass,delay", "--grid",
-               "mass=1:1.2;delay=0:1"])
+    cli.parse(["--out", str(tmp_path), "--entries", "zero", "--knobs", "mass_mismatch,delay",
+               "--grid",
+               "mass_mismatch=1:1.2;delay=0:1"])
 
 
 def test_study_files_without_a_readable_study_are_not_replaced(capsys, tmp_path):
-    (tmp_path / "robustness_noise.png").write_bytes(b"png")
+    (tmp_path / "robustness_noise_scale.png").write_bytes(b"png")
     err = _parse_error(capsys, "--out", str(tmp_path), "--entries", "zero")
-    assert "holds study files but no readable robustness.json (robustness_noise.png)" in err
+    assert "holds study files but no readable robustness.json (robustness_noise_scale.png)" in err
 
 
 def test_the_committed_study_is_not_replaced_by_a_subset():
@@ -163,35 +168,37 @@ def test_the_committed_study_is_not_replaced_by_a_subset():
         pytest.skip("no committed study in this checkout")
     before = {p.name: p.stat().st_mtime_ns for p in committed.iterdir()}
     with pytest.raises(SystemExit) as exc:
-        cli.parse(["--out", str(committed), "--knobs", "mass", "--entries", "zero"])
+        cli.parse(["--out", str(committed), "--knobs", "mass_mismatch", "--entries", "zero"])
     assert exc.value.code == 2
     assert {p.name: p.stat().st_mtime_ns for p in committed.iterdir()} == before
 
 
 def test_remove_stale_figures_keeps_only_what_the_study_wrote(tmp_path):
-    for name in ("mass", "delay", "noise"):
+    for name in ("mass_mismatch", "delay", "noise_scale"):
         (tmp_path / f"robustness_{name}.png").write_bytes(b"png")
     (tmp_path / "robustness_mine.png").write_bytes(b"not a knob's")
-    removed = cli.remove_stale_figures(tmp_path, [tmp_path / "robustness_mass.png"])
-    assert sorted(p.name for p in removed) == ["robustness_delay.png", "robustness_noise.png"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["robustness_mass.png",
+    removed = cli.remove_stale_figures(tmp_path, [tmp_path / "robustness_mass_mismatch.png"])
+    assert sorted(p.name for p in removed) == ["robustness_delay.png", "robustness_noise_scale.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robustness_mass_mismatch.png",
                                                           "robustness_mine.png"]
 
 
 @pytest.mark.slow
 def test_a_replaced_study_leaves_no_stale_figure(tmp_path):
     out = tmp_path / "study"
-    _study(out, {"delay": (0.0, 1.0), "noise": (1.0, 2.0)}, ["zero"], ["delay", "noise"])
-    argv = ["--out", str(out), "--entries", "zero", "--knobs", "mass", "--grid", "mass=1:1.2",
+    _study(out, {"delay": (0.0, 1.0), "noise_scale": (1.0, 2.0)}, ["zero"],
+           ["delay", "noise_scale"])
+    argv = ["--out", str(out), "--entries", "zero", "--knobs", "mass_mismatch", "--grid",
+            "mass_mismatch=1:1.2",
             "--episodes", "1", "--no-progress", "--overwrite"]
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
     run = subprocess.run([sys.executable, "-m", "experiments.robustness", *argv], cwd=ROOT,
                          env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     study = json.loads((out / "robustness.json").read_text())
-    assert list(study["knobs"]) == ["mass"]
+    assert list(study["knobs"]) == ["mass_mismatch"]
     assert not (out / "robustness_delay.png").exists()
-    assert not (out / "robustness_noise.png").exists()
+    assert not (out / "robustness_noise_scale.png").exists()
     assert "removed" in run.stderr and "robustness_delay.png" in run.stderr
 
 
@@ -297,7 +304,7 @@ def test_a_ray_gcs_passes_the_handshake():
 @pytest.mark.slow
 @pytest.mark.parametrize("command", [
     ["experiments.leaderboard", "--entries", "zero", "--episodes", "1"],
-    ["experiments.robustness", "--entries", "zero", "--knobs", "mass"],
+    ["experiments.robustness", "--entries", "zero", "--knobs", "mass_mismatch"],
     ["experiments.sweep", "--algo", "ppo", "--seeds", "0-0", "--timesteps", "64"],
 ])
 def test_every_command_ends_on_a_listener_that_is_not_ray(command, silent_listener, tmp_path):

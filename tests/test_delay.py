@@ -28,7 +28,7 @@ from controllers.estimators import (
 )
 from controllers.policies import MPCPolicy
 from experiments.evaluation import phase_metrics, run_episode
-from experiments.robustness.grid import KNOBS, parse_grid
+from experiments.robustness.grid import GRID, parse_grid
 from pkm_env.knobs import MAX_DELAY
 from tests._systems import double_integrator
 
@@ -340,10 +340,10 @@ def test_a_refused_update_leaves_the_estimate_as_it_was(mpc_actions, steps_befor
 
 # ------------------------------------------------------------------ robustness study
 def test_the_robustness_study_has_a_declared_delay_knob():
-    knob = KNOBS["declared_delay"]
+    knob = GRID["declared_delay"]
     assert knob.env_kwargs(0.0) == {}
     assert knob.env_kwargs(2.0) == {"delay": 2, "declare_delay": True}
-    assert KNOBS["delay"].env_kwargs(2.0) == {"delay": 2}  # undeclared as before
+    assert GRID["delay"].env_kwargs(2.0) == {"delay": 2}  # undeclared as before
     assert parse_grid("declared_delay=0:3") == {"declared_delay": (0.0, 3.0)}
     with pytest.raises(ValueError, match="whole periods"):
         parse_grid("declared_delay=0:1.5")

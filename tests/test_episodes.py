@@ -45,7 +45,7 @@ def _builders():
     board = functools.partial(make_policy, agent_dir=None)
     return {
         "leaderboard": (board_job("zero", "", "mismatch", 30_000), board),
-        "robustness": (study.study_job("zero", "", "mass", 1.2, 40_000), board),
+        "robustness": (study.study_job("zero", "", "mass_mismatch", 1.2, 40_000), board),
         "table1": (table1.table1_job("Exp.3", 0), table1._policy),
         "machine study": (machine_study.study_job(1.0, None, 0.005, "Exp.3", 0),
                           machine_study._policy),

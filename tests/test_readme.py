@@ -105,7 +105,8 @@ PLAN = [
     (r"^python -m experiments\.learning_curves$", lambda a, t: _out(a, t) + ["--no-progress"],
      False),
     (r"^python -m experiments\.robustness",
-     lambda a, t: _out(a, t) + ["--knobs", "mass", "--grid", "mass=1:1.2", "--entries", "zero",
+     lambda a, t: _out(a, t) + ["--knobs", "mass_mismatch", "--grid", "mass_mismatch=1:1.2",
+                                "--entries", "zero",
                                 "--episodes", "1", "--no-progress"], False),
     (r"^python -m experiments\.zoo enjoy ", lambda a, t: _set(a, "-n", "50"), True),
     # rl_zoo3.train then rl_zoo3.enjoy on its run: test_rl_zoo_train_then_enjoy below.

@@ -16,7 +16,7 @@ import pytest
 from experiments.episodes import RECORD_FIELDS
 from experiments.leaderboard.entries import REFERENCE
 from experiments.robustness import cli
-from experiments.robustness.grid import KNOBS, parse_grid
+from experiments.robustness.grid import GRID, parse_grid
 from experiments.robustness.study import (
     NOMINAL,
     build_jobs,
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # ----------------------------------------------------------------------------- grid
 def test_every_knob_level_is_a_valid_task_and_the_nominal_one_is_the_default():
-    for knob in KNOBS.values():
+    for knob in GRID.values():
         assert knob.nominal in knob.levels
         assert knob.env_kwargs(knob.nominal) == {}
         assert list(knob.levels) == sorted(knob.levels)
@@ -43,17 +43,17 @@ def test_every_knob_level_is_a_valid_task_and_the_nominal_one_is_the_default():
 
 def test_parse_grid():
     assert parse_grid("") == {}
-    assert parse_grid("mass=1.5:1:1.2; delay=0:2") == {"mass": (1.0, 1.2, 1.5),
+    assert parse_grid("mass_mismatch=1.5:1:1.2; delay=0:2") == {"mass_mismatch": (1.0, 1.2, 1.5),
                                                        "delay": (0.0, 2.0)}
 
 
 @pytest.mark.parametrize(("text", "match"), [
     ("weight=1:2", "knob=level"),
-    ("mass", "knob=level"),
-    ("mass=1.2:1.5", "nominal level 1"),
-    ("mass=1:x", "must be numbers"),
+    ("mass_mismatch", "knob=level"),
+    ("mass_mismatch=1.2:1.5", "nominal level 1"),
+    ("mass_mismatch=1:x", "must be numbers"),
     ("delay=0:1.5", "whole periods"),
-    ("mass=1:2;mass=1:3", "twice"),
+    ("mass_mismatch=1:2;mass_mismatch=1:3", "twice"),
 ])
 def test_parse_grid_rejects(text, match):
     with pytest.raises(ValueError, match=match):
@@ -70,8 +70,8 @@ def _knob_level(job) -> tuple[str, float]:
 
 
 def test_jobs_share_the_nominal_episodes():
-    grid = {"mass": (1.0, 1.2), "delay": (0.0, 1.0, 2.0)}
-    assert cells(grid) == [(NOMINAL, 0.0), ("mass", 1.2), ("delay", 1.0), ("delay", 2.0)]
+    grid = {"mass_mismatch": (1.0, 1.2), "delay": (0.0, 1.0, 2.0)}
+    assert cells(grid) == [(NOMINAL, 0.0), ("mass_mismatch", 1.2), ("delay", 1.0), ("delay", 2.0)]
     agents = {"agent": [Path("a_1"), Path("a_2")]}
     jobs = build_jobs([REFERENCE, "agent"], grid, episodes=3, agents=agents,
                       episodes_per_run=2)
@@ -105,17 +105,18 @@ def _record(job, scaled: float, failed: bool = False, recoveries: int = 0) -> di
 #: Scaled RMSE by (knob, level, entry): the reference degrades fast with mass, the agent
 #: slowly; the agent fails at delay 1.
 TRUTH = {
-    ("mass", 1.2, REFERENCE): 0.05, ("mass", 1.5, REFERENCE): 0.2,
-    ("mass", 1.2, "agent"): 0.04, ("mass", 1.5, "agent"): 0.06,
-    ("outliers", 0.01, REFERENCE): 0.03, ("outliers", 0.1, REFERENCE): 0.06,
-    ("outliers", 0.01, "agent"): 0.05, ("outliers", 0.1, "agent"): 0.05,
+    ("mass_mismatch", 1.2, REFERENCE): 0.05, ("mass_mismatch", 1.5, REFERENCE): 0.2,
+    ("mass_mismatch", 1.2, "agent"): 0.04, ("mass_mismatch", 1.5, "agent"): 0.06,
+    ("outlier_probability", 0.01, REFERENCE): 0.03, ("outlier_probability", 0.1, REFERENCE): 0.06,
+    ("outlier_probability", 0.01, "agent"): 0.05, ("outlier_probability", 0.1, "agent"): 0.05,
     ("delay", 1.0, REFERENCE): 0.03, ("delay", 1.0, "agent"): 0.09,
 }
 NOMINAL_VALUE = {REFERENCE: 0.02, "agent": 0.03}
 
 
 def _synthetic_study():
-    grid = {"mass": (1.0, 1.2, 1.5), "outliers": (0.0, 0.01, 0.1), "delay": (0.0, 1.0)}
+    grid = {"mass_mismatch": (1.0, 1.2, 1.5), "outlier_probability": (0.0, 0.01, 0.1),
+            "delay": (0.0, 1.0)}
     agents = {"agent": [Path("a_1"), Path("a_2")]}
     jobs = build_jobs([REFERENCE, "agent"], grid, episodes=4, agents=agents,
                       episodes_per_run=2)
@@ -132,14 +133,14 @@ def _synthetic_study():
 
 def test_summary_tolerated_ranges_and_answers_by_hand():
     study = _synthetic_study()
-    cell = study["knobs"]["mass"]["cells"]["1.2"]
+    cell = study["knobs"]["mass_mismatch"]["cells"]["1.2"]
     assert cell[REFERENCE]["rmse_tracking_scaled"] == pytest.approx(0.05)
     assert cell[REFERENCE]["rmse_true_scaled"] == pytest.approx(1.7 * 0.05)
     assert cell[REFERENCE]["n"] == 4 and cell["agent"]["n"] == 2  # runs: seeds / training runs
     assert cell[REFERENCE]["recoveries"] == 3
-    assert study["knobs"]["mass"]["cells"]["1"][REFERENCE]["recoveries"] == 0
+    assert study["knobs"]["mass_mismatch"]["cells"]["1"][REFERENCE]["recoveries"] == 0
     # Tolerated: contiguous from the nominal level, below 0.1 and without failures.
-    assert study["tolerated"]["mass"] == {REFERENCE: [1.0, 1.2], "agent": [1.0, 1.5]}
+    assert study["tolerated"]["mass_mismatch"] == {REFERENCE: [1.0, 1.2], "agent": [1.0, 1.5]}
     assert study["tolerated"]["delay"] == {REFERENCE: [0.0, 1.0], "agent": [0.0, 0.0]}
     assert study["knobs"]["delay"]["cells"]["1"]["agent"]["failures"] == 2
     answers = study["answers"]
@@ -162,7 +163,8 @@ def test_report_writes_markdown_and_one_figure_per_knob(tmp_path):
     study = _synthetic_study()
     md, paths = write_study(study, tmp_path)
     assert [p.name for p in paths] == ["robustness.json", "robustness.md",
-                                       "robustness_mass.png", "robustness_outliers.png",
+                                       "robustness_mass_mismatch.png",
+                                       "robustness_outlier_probability.png",
                                        "robustness_delay.png"]
     assert all(p.stat().st_size > 0 for p in paths)
     assert "×1.2: agent 0.0400" in md
@@ -173,7 +175,7 @@ def test_report_writes_markdown_and_one_figure_per_knob(tmp_path):
 
 
 def test_validate_record_names_the_problem():
-    job = build_jobs([REFERENCE], {"mass": (1.0, 1.2)}, 1, {}, 1)[1]
+    job = build_jobs([REFERENCE], {"mass_mismatch": (1.0, 1.2)}, 1, {}, 1)[1]
     good = _record(job, 0.02)
     validate_record(job, good)
     with pytest.raises(ValueError, match="lacks field.s. rmse_true"):
@@ -188,11 +190,11 @@ def test_validate_record_names_the_problem():
 
 # ----------------------------------------------------------------------------- CLI
 @pytest.mark.parametrize(("argv", "match"), [
-    (["--knobs", "mass,weight"], "--knobs: unknown name 'weight'"),
+    (["--knobs", "mass_mismatch,weight"], "--knobs: unknown name 'weight'"),
     (["--knobs", ""], "--knobs is empty"),
-    (["--knobs", "mass", "--grid", "delay=0:1"], "--grid sets delay, not in --knobs"),
-    (["--grid", "mass=1.2:2"], "nominal level"),
-    (["--grid", "mass=1:-1"], "level -1 of mass is not a valid task"),
+    (["--knobs", "mass_mismatch", "--grid", "delay=0:1"], "--grid sets delay, not in --knobs"),
+    (["--grid", "mass_mismatch=1.2:2"], "nominal level"),
+    (["--grid", "mass_mismatch=1:-1"], "level -1 of mass_mismatch is not a valid task"),
     (["--grid", "speed=1:0"], "level 0 of speed is not a valid task"),
     (["--entries", "mpc-nonsense"], "unknown entry 'mpc-nonsense'"),
     (["--entries", "zero,zero"], "--entries names an item twice"),
@@ -231,7 +233,7 @@ def test_default_entries_take_the_best_agent_of_each_learned_family():
 
 
 # ----------------------------------------------------------------------------- resume
-ARGS = ["--knobs", "mass,delay", "--grid", "mass=1:1.2;delay=0:1", "--entries",
+ARGS = ["--knobs", "mass_mismatch,delay", "--grid", "mass_mismatch=1:1.2;delay=0:1", "--entries",
         "task-space-pd,zero", "--episodes", "2", "--no-progress", "--workers", "1"]
 
 
@@ -271,8 +273,8 @@ def test_a_study_killed_mid_run_resumes_to_the_same_numbers(tmp_path):
     assert _numbers(tmp_path / "killed") == _numbers(tmp_path / "whole")
     # The zero policy fails (terminates): counted, marked, not an exception.
     study = _numbers(tmp_path / "whole")
-    assert study["knobs"]["mass"]["cells"]["1"]["zero"]["failures"] == 2
-    assert study["tolerated"]["mass"]["zero"] is None
+    assert study["knobs"]["mass_mismatch"]["cells"]["1"]["zero"]["failures"] == 2
+    assert study["tolerated"]["mass_mismatch"]["zero"] is None
 
 
 # ----------------------------------------------------------------------------- recovery
@@ -302,3 +304,17 @@ def test_filters_survive_outliers_and_count_their_recoveries(entry):
     assert np.isfinite(diag.point).all()
     if "kalman" not in entry:  # a set that the outliers contradicted, and said so
         assert diag.inconsistencies >= 5
+
+
+@pytest.mark.parametrize(("old", "new"), sorted(__import__(
+    "experiments.robustness.grid", fromlist=["RENAMED"]).RENAMED.items()))
+def test_knobs_are_keyed_by_the_env_argument_and_old_names_say_so(old, new, capsys, tmp_path):
+    from experiments.robustness.grid import GRID
+
+    assert new in GRID and GRID[new].argument == new
+    assert GRID[new].env_kwargs(max(GRID[new].levels))[new] == max(GRID[new].levels)
+    with pytest.raises(ValueError, match=f"'{old}' is now '{new}'"):
+        parse_grid(f"{old}=1:2")
+    with pytest.raises(SystemExit):
+        cli.parse(["--out", str(tmp_path / "o"), "--knobs", old])
+    assert f"'{old}' is called '{new}' now" in capsys.readouterr().err

@@ -16,8 +16,8 @@ filter tolerates before its RMSE doubles, and what a one-step delay costs each f
 * :mod:`~experiments.robustness.cli` — the command line.
 """
 
-from experiments.robustness.grid import CONTROLLERS, KNOBS, THRESHOLD, Knob, parse_grid
+from experiments.robustness.grid import CONTROLLERS, GRID, THRESHOLD, Knob, parse_grid
 from experiments.robustness.study import build_jobs, study_job, summarize_study, tolerated
 
-__all__ = ["KNOBS", "CONTROLLERS", "THRESHOLD", "Knob", "parse_grid", "study_job",
+__all__ = ["GRID", "CONTROLLERS", "THRESHOLD", "Knob", "parse_grid", "study_job",
            "build_jobs", "summarize_study", "tolerated"]

@@ -23,7 +23,7 @@ from experiments.leaderboard import (
     is_builtin,
 )
 from experiments.provenance import metadata
-from experiments.robustness.grid import KNOBS, THRESHOLD, parse_grid
+from experiments.robustness.grid import GRID, RENAMED, THRESHOLD, parse_grid
 from experiments.robustness.report import write_study
 from experiments.robustness.study import (
     build_jobs,
@@ -41,7 +41,7 @@ examples:
   python -m experiments.robustness --workers 2                  # -> results/user/robustness
   python -m experiments.robustness --workers 2 --out results/robustness   # the committed one
   python -m experiments.robustness --knobs mass,delay --entries mpc-incremental-set-point
-  python -m experiments.robustness --grid "mass=1:1.5:2;outliers=0:0.2"
+  python -m experiments.robustness --grid "mass_mismatch=1:1.5:2;outlier_probability=0:0.2"
 
 Knobs, levels, the summary and the answers: docs/robustness.md."""
 
@@ -72,8 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_entries(parser, None, help="comma-separated built-in or agent names (default: "
                     "experiments.robustness.grid.CONTROLLERS and the best committed agent of "
                     "each learned family)")
-    cli.add_list(parser, "--knobs", list(KNOBS), choices=list(KNOBS),
-                 help=f"comma-separated, of {', '.join(KNOBS)} (default: all)")
+    cli.add_list(parser, "--knobs", list(GRID), choices=list(GRID), renamed=RENAMED,
+                 help="comma-separated knobs, by the environment argument they set")
     parser.add_argument("--grid", default="",
                         help="levels replacing the default ones: knob=l1:l2:...;knob=... "
                              "(each must include the knob's nominal level)")
@@ -108,7 +108,7 @@ def _check_levels(parser, levels: dict[str, tuple[float, ...]]) -> None:
                 parser.error(f"--grid: level {v!r} of {name} has more significant digits than "
                              f"the study's keys keep ({level_text(v)}); give at most 6")
             try:
-                TaskConfig(**KNOBS[name].env_kwargs(v))
+                TaskConfig(**GRID[name].env_kwargs(v))
             except (TypeError, ValueError) as exc:
                 parser.error(f"--grid: level {v:g} of {name} is not a valid task: {exc}")
 
@@ -196,7 +196,7 @@ def _check_outputs(parser, out: Path, knobs, jobs) -> None:
 def _previous_study(parser, out: Path, grid: dict, entries: list[str]) -> None:
     """Refuse to replace a study in ``out`` made with another grid or other entries (or one
     that cannot be read), unless ``--overwrite``; a rerun of the same study resumes."""
-    present = [p.name for p in (out / n for n in (*STUDY_FILES, *figure_names(KNOBS)))
+    present = [p.name for p in (out / n for n in (*STUDY_FILES, *figure_names(GRID)))
                if p.exists()]
     if not present:
         return
@@ -230,7 +230,7 @@ def parse(argv=None) -> dict:
     if set(override) - set(knobs):
         parser.error(f"--grid sets {', '.join(sorted(set(override) - set(knobs)))}, not in "
                      "--knobs")
-    levels = {k: override.get(k, KNOBS[k].levels) for k in knobs}
+    levels = {k: override.get(k, GRID[k].levels) for k in knobs}
     _check_levels(parser, levels)
     agents = discover_agents(args.agents)
     entries = _entries(parser, args, agents)
@@ -250,7 +250,7 @@ def parse(argv=None) -> dict:
 def remove_stale_figures(out: Path, written) -> list[Path]:
     """Delete every ``robustness_<knob>.png`` in ``out`` that this study did not write (an
     earlier study's, of another knob or from a run without matplotlib); returns them."""
-    stale = [out / n for n in figure_names(KNOBS)
+    stale = [out / n for n in figure_names(GRID)
              if out / n not in set(written) and (out / n).is_file()]
     for path in stale:
         path.unlink()

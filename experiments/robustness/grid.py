@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from controllers.families import LEARNED
 from pkm_env import DEFAULT_ERROR_SCALE
 from pkm_env.task import TaskConfig
@@ -42,16 +44,33 @@ THRESHOLD = float(math.fsum(r / math.sqrt(3) / s for r, s in
 SEED0 = 40_000
 
 
+def _default(argument: str) -> float:
+    """The default task's level of a knob: ``TaskConfig``'s default of the argument it sets
+    (the amplitude of a vector argument, the wrench)."""
+    value = getattr(TaskConfig(), argument)
+    return float(np.max(np.abs(value))) if np.ndim(value) else float(value)
+
+
 @dataclass(frozen=True)
 class Knob:
-    """One broken assumption: its levels (the nominal one among them, ordered), label and
-    unit, and how a level becomes environment arguments."""
+    """One broken assumption, keyed by the ``PKMTrack-v1`` argument its level sets
+    (``argument``; ``declared_delay`` sets ``delay`` and declares it): its levels (the
+    nominal one among them, ordered), label and unit, and how a level becomes environment
+    arguments.  The nominal level is ``TaskConfig``'s default of ``argument``."""
 
     name: str
     label: str
     unit: str
     levels: tuple[float, ...]
-    nominal: float
+    argument: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.argument:
+            object.__setattr__(self, "argument", self.name)
+
+    @property
+    def nominal(self) -> float:
+        return _default(self.argument)
 
     def env_kwargs(self, level: float) -> dict:
         """The ``PKMTrack-v1`` keyword arguments of ``level``; ``{}`` at the nominal level."""
@@ -61,34 +80,38 @@ class Knob:
 
 
 _KWARGS = {
-    "mass": lambda v: {"mass_mismatch": v},
-    "friction": lambda v: {"friction_mismatch": v},
-    "payload": lambda v: {"payload_mass": v, "payload_inertia": v * PAYLOAD_GYRATION**2},
+    "mass_mismatch": lambda v: {"mass_mismatch": v},
+    "friction_mismatch": lambda v: {"friction_mismatch": v},
+    "payload_mass": lambda v: {"payload_mass": v, "payload_inertia": v * PAYLOAD_GYRATION**2},
     "wrench": lambda v: {"wrench": (v, v, v * WRENCH_ARM), "wrench_profile": "random"},
-    "noise": lambda v: {"noise_scale": v},
-    "outliers": lambda v: {"outlier_probability": v, "outlier_size": OUTLIER_SIZE},
+    "noise_scale": lambda v: {"noise_scale": v},
+    "outlier_probability": lambda v: {"outlier_probability": v, "outlier_size": OUTLIER_SIZE},
     "speed": lambda v: {"speed": v},
     "delay": lambda v: {"delay": int(v)},
     "declared_delay": lambda v: {"delay": int(v), "declare_delay": True},
 }
 
-#: The default grid: every knob with its levels (the nominal one included).
-KNOBS: dict[str, Knob] = {k.name: k for k in (
-    Knob("mass", "mass and inertia of the machine (× nominal)", "×",
-         (0.8, 1.0, 1.2, 1.35, 1.5), 1.0),
-    Knob("friction", "viscous drive friction (× nominal)", "×", (0.5, 1.0, 2.0, 4.0), 1.0),
-    Knob("payload", "payload picked up at t = 3.5 s", "kg", (0.0, 0.25, 0.5, 1.0), 0.0),
+#: The default grid: every knob, by the environment argument it sets, with its levels (the
+#: nominal one included).
+GRID: dict[str, Knob] = {k.name: k for k in (
+    Knob("mass_mismatch", "mass and inertia of the machine (× nominal)", "×",
+         (0.8, 1.0, 1.2, 1.35, 1.5)),
+    Knob("friction_mismatch", "viscous drive friction (× nominal)", "×", (0.5, 1.0, 2.0, 4.0)),
+    Knob("payload_mass", "payload picked up at t = 3.5 s", "kg", (0.0, 0.25, 0.5, 1.0)),
     Knob("wrench", f"band-limited random wrench (|F| per axis, moment {WRENCH_ARM} m × F)",
-         "N", (0.0, 0.25, 0.5, 1.0), 0.0),
-    Knob("noise", "process and measurement noise bounds (× rho, r)", "×",
-         (0.5, 1.0, 2.0, 4.0), 1.0),
-    Knob("outliers", f"outlier probability per step (size {OUTLIER_SIZE:g} r)", "",
-         (0.0, 0.001, 0.003, 0.01, 0.03, 0.1), 0.0),
-    Knob("speed", "reference speed (× the paper's path)", "×", (0.5, 1.0, 1.5, 2.0), 1.0),
-    Knob("delay", "measurement delay", "periods", (0.0, 1.0, 2.0, 3.0), 0.0),
+         "N", (0.0, 0.25, 0.5, 1.0)),
+    Knob("noise_scale", "process and measurement noise bounds (× rho, r)", "×",
+         (0.5, 1.0, 2.0, 4.0)),
+    Knob("outlier_probability", f"outlier probability per step (size {OUTLIER_SIZE:g} r)", "",
+         (0.0, 0.001, 0.003, 0.01, 0.03, 0.1)),
+    Knob("speed", "reference speed (× the paper's path)", "×", (0.5, 1.0, 1.5, 2.0)),
+    Knob("delay", "measurement delay", "periods", (0.0, 1.0, 2.0, 3.0)),
     Knob("declared_delay", "measurement delay declared by the nominal model", "periods",
-         (0.0, 1.0, 2.0, 3.0), 0.0),
+         (0.0, 1.0, 2.0, 3.0), argument="delay"),
 )}
+#: The names the knobs had before pkm-track 0.4 -> their names now (the env argument).
+RENAMED = {"mass": "mass_mismatch", "friction": "friction_mismatch", "payload": "payload_mass",
+           "noise": "noise_scale", "outliers": "outlier_probability"}
 
 #: The built-in entries of a default study: the reference, the constrained reference, the
 #: reference with its filter's outlier gate, Exp. 1, the sound-filter entries, the tuned
@@ -119,9 +142,12 @@ def parse_grid(text: str) -> dict[str, tuple[float, ...]]:
     for part in filter(None, (p.strip() for p in text.split(";"))):
         name, sep, values = part.partition("=")
         name = name.strip()
-        if not sep or name not in KNOBS:
+        if name in RENAMED:
+            raise ValueError(f"--grid: the knob {name!r} is now {RENAMED[name]!r}, the "
+                             f"environment argument it sets")
+        if not sep or name not in GRID:
             raise ValueError(f"--grid: {part!r} is not knob=level:level:... with a knob of "
-                             f"{', '.join(KNOBS)}")
+                             f"{', '.join(GRID)}")
         try:
             # + 0.0: -0 is the level 0 (one key, one cell), not a level of its own.
             levels = tuple(sorted({float(v) + 0.0 for v in values.split(":") if v.strip()}))
@@ -131,9 +157,9 @@ def parse_grid(text: str) -> dict[str, tuple[float, ...]]:
         if not all(math.isfinite(v) for v in levels):
             raise ValueError(f"--grid: the levels of {name} must be finite numbers, got "
                              f"{values!r}")
-        if KNOBS[name].nominal not in levels:
+        if GRID[name].nominal not in levels:
             raise ValueError(f"--grid: the levels of {name} must include its nominal level "
-                             f"{KNOBS[name].nominal:g}, got {values!r}")
+                             f"{GRID[name].nominal:g}, got {values!r}")
         if name in ("delay", "declared_delay") and any(v != int(v) for v in levels):
             raise ValueError(f"--grid: {name} levels are whole periods, got {values!r}")
         if name in grid:

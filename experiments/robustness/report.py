@@ -26,7 +26,7 @@ def _answers(study: dict) -> list[str]:
     lines = ["## Answers", ""]
     mass = a.get("mass_learned_beats_reference", "absent")
     if mass is None:
-        top = max(study["knobs"]["mass"]["levels"])
+        top = max(study["knobs"]["mass_mismatch"]["levels"])
         lines.append(f"* **Mass mismatch at which a learned policy first beats the reference:** "
                      f"none on the grid (up to ×{top:g}).")
     elif mass != "absent":

@@ -26,7 +26,7 @@ from experiments.leaderboard import (
     make_policy,
     summarize,
 )
-from experiments.robustness.grid import CONTROLLERS, KNOBS, LEARNED_FAMILIES, SEED0, Knob
+from experiments.robustness.grid import CONTROLLERS, GRID, LEARNED_FAMILIES, SEED0, Knob
 
 #: The environment of every episode (the paper's reference, Table 1's track).
 ENV_ID = "PKMTrack-v1"
@@ -54,7 +54,7 @@ def study_job(entry: str, variant: str, knob: str, level: float, seed: int) -> E
     """One episode of the study (an :class:`~experiments.episodes.EpisodeJob`): entry,
     variant (an agent's run folder, ``""`` for a built-in entry), knob and level
     (``nominal``/0 for the shared default task), noise seed."""
-    kwargs = {} if knob == NOMINAL else KNOBS[knob].env_kwargs(level)
+    kwargs = {} if knob == NOMINAL else GRID[knob].env_kwargs(level)
     return EpisodeJob(entry, variant, ENV_ID, kwargs, seed, cell_name(knob, level))
 
 
@@ -63,7 +63,7 @@ def cells(grid: dict[str, tuple[float, ...]]) -> list[tuple[str, float]]:
     off-nominal level of every knob."""
     out = [(NOMINAL, 0.0)]
     for name, levels in grid.items():
-        out += [(name, v) for v in levels if v != KNOBS[name].nominal]
+        out += [(name, v) for v in levels if v != GRID[name].nominal]
     return out
 
 
@@ -140,7 +140,7 @@ def summarize_study(jobs: list[EpisodeJob], records: dict[str, dict],
 
     knobs: dict = {}
     for name, levels in grid.items():
-        knob = KNOBS[name]
+        knob = GRID[name]
         table: dict = {}
         for level in levels:
             cell = {}
@@ -207,9 +207,9 @@ def answers(study: dict) -> dict:
     does not contain the knob or the entries)."""
     fams, knobs = study["families"], study["knobs"]
     out: dict = {}
-    if "mass" in knobs and REFERENCE in fams:
+    if "mass_mismatch" in knobs and REFERENCE in fams:
         out["mass_learned_beats_reference"] = _mass_answer(study)
-    if "outliers" in knobs and REFERENCE in fams:
+    if "outlier_probability" in knobs and REFERENCE in fams:
         out["outliers_reference_doubles"] = _outliers_answer(study)
     if "delay" in knobs and 1.0 in knobs["delay"]["levels"]:
         out["delay_1_cost"] = _delay_answer(study)
@@ -221,12 +221,12 @@ def _mass_answer(study: dict) -> dict | None:
     scores better than the reference, and those entries; None if none does."""
     fams, knobs = study["families"], study["knobs"]
     learned = [e for e, f in fams.items() if f in LEARNED_FAMILIES]
-    levels, ref, ref_ci, _ = curve(study, "mass", REFERENCE)
+    levels, ref, ref_ci, _ = curve(study, "mass_mismatch", REFERENCE)
     first = None
-    for lvl in levels[levels >= knobs["mass"]["nominal"]]:
+    for lvl in levels[levels >= knobs["mass_mismatch"]["nominal"]]:
         i = int(np.flatnonzero(levels == lvl)[0])
         for entry in learned:
-            lv, mean, ci, fail = curve(study, "mass", entry)
+            lv, mean, ci, fail = curve(study, "mass_mismatch", entry)
             j = np.flatnonzero(lv == lvl)
             if len(j) and fail[j[0]] == 0 and mean[j[0]] < ref[i]:
                 first = first or {"level": float(lvl), "entries": []}
@@ -242,8 +242,8 @@ def _mass_answer(study: dict) -> dict | None:
 
 def _outliers_answer(study: dict) -> dict:
     """The outlier rate at which the reference's score doubles."""
-    levels, scaled, _, _ = curve(study, "outliers", REFERENCE)
-    base = scaled[levels == study["knobs"]["outliers"]["nominal"]][0]
+    levels, scaled, _, _ = curve(study, "outlier_probability", REFERENCE)
+    base = scaled[levels == study["knobs"]["outlier_probability"]["nominal"]][0]
     doubled = [float(v) for v, s in zip(levels, scaled, strict=True) if s <= 2 * base]
     return {"nominal": float(base), "largest_rate_below_double": max(doubled),
             "interpolated_rate": _crossing(levels, scaled, 2 * base)}
