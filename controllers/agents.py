@@ -7,15 +7,15 @@
 * :class:`AgentPolicy` — a trained agent (SB3 model + observation normalisation) behind the
   common ``predict`` signature, taking raw ``PKMTrack`` observations; for a residual agent it
   runs its MPC itself.
-* :func:`load_agent` — load a run directory written by ``experiments.train`` (RL Zoo's
-  format; and the earlier ``model.zip`` + ``normalization.json`` one).
+* :func:`load_agent` — load a run directory written by ``experiments.train`` or
+  ``rl_zoo3.train`` (RL Zoo's layout; :mod:`controllers.agent_runs` reads it into an
+  :class:`~controllers.agent_runs.AgentRun`, :meth:`AgentPolicy.from_run` loads that).
 
 stable-baselines3 and torch are imported lazily: they are the ``rl`` extra.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -24,6 +24,16 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from controllers.agent_runs import (
+    ALGORITHMS,
+    FRAMEWORKS,
+    JAX_ALGORITHMS,
+    REFERENCE_RESIDUAL_MPC,
+    RESIDUAL_BASES,
+    RESIDUAL_MPC,
+    AgentRun,
+    read_run,
+)
 from controllers.policies import MPCPolicy
 from controllers.policy_base import episode_starts, nominal_model_of
 from pkm_env.validation import rows
@@ -31,29 +41,6 @@ from pkm_env.validation import rows
 __all__ = ["ResidualMPCEnv", "AgentPolicy", "load_agent", "RESIDUAL_MPC", "ALGORITHMS",
            "RESIDUAL_BASES", "REFERENCE_RESIDUAL_MPC", "algorithm_class",
            "observation_features"]
-
-#: Algorithms by their RL Zoo names -> (module, class).  ``residual`` is SAC learning a
-#: correction of the MPC; ``ppo_lstm``, ``tqc`` and ``crossq`` come from sb3-contrib.
-ALGORITHMS = {
-    "ppo": ("stable_baselines3", "PPO"),
-    "sac": ("stable_baselines3", "SAC"),
-    "td3": ("stable_baselines3", "TD3"),
-    "residual": ("stable_baselines3", "SAC"),
-    "residual_ref": ("stable_baselines3", "SAC"),
-    "ppo_lstm": ("sb3_contrib", "RecurrentPPO"),
-    "tqc": ("sb3_contrib", "TQC"),
-    "crossq": ("sb3_contrib", "CrossQ"),
-}
-
-
-#: The same algorithms in sbx (JAX; the optional ``jax`` extra): several times faster for
-#: the off-policy learners on a CPU (measured here, 64x64 networks, one thread: SAC ~400
-#: against ~70 steps/s, TQC ~200 against ~27).  Runs record their framework.
-JAX_ALGORITHMS = {"ppo": "PPO", "sac": "SAC", "td3": "TD3", "tqc": "TQC", "crossq": "CrossQ",
-                  "residual": "SAC", "residual_ref": "SAC"}
-#: Frameworks of :func:`algorithm_class`.
-FRAMEWORKS = ("torch", "jax")
-
 
 def algorithm_class(algo: str, framework: str = "torch"):
     """The class of an algorithm of :data:`ALGORITHMS`: stable-baselines3 / sb3-contrib
@@ -80,18 +67,6 @@ def algorithm_class(algo: str, framework: str = "torch"):
         return getattr(sbx, JAX_ALGORITHMS[algo])
     module, name = ALGORITHMS[algo]
     return getattr(importlib.import_module(module), name)
-
-#: The MPC under the residual agent: the paper's positional algorithm with the point
-#: estimate (Exp. 1), the cheapest variant that tracks the default machine well.
-RESIDUAL_MPC = {"algorithm": "positional", "estimate": "point"}
-#: The MPC under ``residual_ref``: the reference policy (incremental, point estimate) with its
-#: increment taken from its own last output, so that the correction added after it is not
-#: integrated away as a disturbance (``MPCPolicy(increment_from="planned")``).
-REFERENCE_RESIDUAL_MPC = {"algorithm": "incremental", "estimate": "point",
-                          "increment_from": "planned"}
-#: Residual algorithms and the MPC each corrects.
-RESIDUAL_BASES = {"residual": RESIDUAL_MPC, "residual_ref": REFERENCE_RESIDUAL_MPC}
-
 
 class ResidualMPCEnv(gym.Wrapper):
     """Training wrapper: action = clip(MPC action + ``residual_scale`` × agent action).
@@ -199,6 +174,53 @@ class AgentPolicy:
         self._hidden = None
         self._hidden_rows = 0
 
+    @classmethod
+    def from_run(cls, run: AgentRun, env=None) -> AgentPolicy:
+        """The agent of a run (:func:`controllers.agent_runs.read_run`): its model, what it
+        observes (checked against the model's input size and ``env``'s observation), its
+        normalisation and, for a residual agent, its MPC rebuilt on ``env``'s nominal model.
+        Raises ``ValueError`` naming the file and the field that does not fit."""
+        if env is not None and not isinstance(getattr(env, "observation_space", None),
+                                              spaces.Box):
+            raise ValueError(f"env must be a PKMTrack environment (a Gymnasium env with a Box "
+                             f"observation space) or None, got {type(env).__name__}")
+        if run.residual and env is None:
+            raise ValueError("a residual agent needs env= to rebuild its MPC")
+        try:
+            model = algorithm_class(run.algo, run.framework).load(run.model_path, device="cpu")
+        except Exception as exc:  # zip, pickle, torch and SB3 errors all mean corrupt
+            raise ValueError(f"agent model {run.model_path} is corrupt: {exc!r}") from exc
+        size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))
+        features = _features(run)
+        raw = features.dim if features is not None else _raw_observation_size(run, env)
+        extra = 4 if run.residual else 0
+        expected = (raw + extra) * run.frame_stack
+        if size != expected:
+            raise ValueError(f"agent metadata {run.metadata_path}: field 'frame_stack' does not "
+                             f"match the model: it observes {size} values, {run.frame_stack} "
+                             f"frames of {raw + extra} would be {expected}, got "
+                             f"{run.frame_stack}")
+        if features is not None and env is not None and \
+                int(np.prod(env.observation_space.shape)) != features.source_dim:
+            raise ValueError(f"agent {run.path}: env observes {env.observation_space.shape}, "
+                             f"the agent was trained on observations of length "
+                             f"{features.source_dim}")
+        mean = var = None
+        clip_obs, epsilon = 10.0, 1e-8
+        if run.normalization is not None:
+            mean, var, clip_obs, epsilon = _vecnormalize_stats(run.normalization, size)
+        residual = None
+        if run.residual:
+            try:
+                mpc = MPCPolicy.from_env(env, **run.mpc)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"agent metadata {run.metadata_path}: field 'mpc' is not a "
+                                 f"valid set of MPCPolicy arguments ({exc}), got "
+                                 f"{run.mpc!r}") from exc
+            residual = (mpc, run.residual_scale)
+        return cls(model, mean, var, clip_obs, epsilon, residual, frame_stack=run.frame_stack,
+                   name=run.name, features=features, padding=run.frame_padding)
+
     def _normalize(self, obs: np.ndarray) -> np.ndarray:
         if self.obs_mean is None:
             return obs.astype(np.float32)
@@ -266,219 +288,19 @@ class AgentPolicy:
         return self._stack.copy()
 
 
-def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:  # noqa: C901 - exception: one reader per run format is issue 28 "Agents"
-    """Load a run written by ``experiments.train`` as a policy on the raw observation.
+def load_agent(run_dir: str | Path, env=None) -> AgentPolicy:
+    """Load a run written by ``experiments.train`` (or ``rl_zoo3.train``) as a policy on the
+    raw observation: :meth:`AgentPolicy.from_run` of :func:`controllers.agent_runs.read_run`.
 
-    Two formats:
-
-    * RL Zoo's (``metadata.json`` says ``"format": "rl-zoo"``): ``<env_id>.zip``,
-      ``<env_id>/vecnormalize.pkl`` (SB3's ``VecNormalize``), ``<env_id>/config.yml``; a
-      ``*Error-v1`` env id means the agent sees :class:`pkm_env.wrappers.TrackingErrorFeatures`
-      of the raw observation, ``frame_stack`` frames as Gymnasium's ``FrameStackObservation``.
-      The features are those of the training environment (``env_id``, ``env_kwargs``).
-      A run of ``rl_zoo3.train`` itself (no ``metadata.json``) is read from its
-      ``args.yml`` / ``config.yml``; one with a ``frame_stack`` entry (Zoo's
-      ``VecFrameStack``) is refused with a ``ValueError``.
-    * the earlier one (the agents committed before it): ``model.zip``,
-      ``normalization.json``, raw observations stacked as SB3's ``VecFrameStack``.
-
-    ``env`` (a ``PKMTrack`` environment) is needed for residual agents, whose MPC is rebuilt
-    from its nominal model.
-
-    Raises ``ValueError`` naming the file if one is missing or cannot be read, and naming
-    the file and the field for every bad metadata field: ``algo`` not one of ppo/sac/td3/
-    residual, ``frame_stack`` not a positive integer or not matching the model's input size,
-    ``normalize`` not a boolean, and for a residual agent ``residual_scale`` missing or
-    outside (0, 1] and ``mpc`` not an object of valid ``MPCPolicy`` arguments.
+    The agent sees what it saw in training: a ``*Error-v1`` id means
+    :class:`pkm_env.wrappers.TrackingErrorFeatures` of the raw observation, ``frame_stack``
+    frames as Gymnasium's ``FrameStackObservation``; a ``*Filtered-v1`` id the set filter's
+    features; observations normalised by the run's ``vecnormalize.pkl``.  ``env`` (a
+    ``PKMTrack`` environment) is needed for residual agents, whose MPC is rebuilt from its
+    nominal model.  Raises ``ValueError`` naming the file (and the field) that is missing,
+    corrupt or contradicts the model.
     """
-    if env is not None and not isinstance(getattr(env, "observation_space", None), spaces.Box):
-        raise ValueError(f"env must be a PKMTrack environment (a Gymnasium env with a Box "
-                         f"observation space) or None, got {type(env).__name__}")
-    run_dir = Path(run_dir)
-    meta_path = run_dir / "metadata.json"
-    if not meta_path.is_file():
-        zoo_run = _zoo_metadata(run_dir)  # a run of rl_zoo3.train itself
-        if zoo_run is None:
-            raise ValueError(f"agent checkpoint incomplete: {meta_path} is missing")
-        meta_path, meta = zoo_run
-    else:
-        try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"agent metadata {meta_path} is corrupt: {exc!r}") from exc
-    if not isinstance(meta, dict):
-        raise ValueError(f"agent metadata {meta_path} is corrupt: not a JSON object")
-
-    def bad(field: str, why: str) -> ValueError:
-        return ValueError(f"agent metadata {meta_path}: field {field!r} {why}, "
-                          f"got {meta.get(field, '<missing>')!r}")
-
-    zoo = meta.get("format") == "rl-zoo"
-    env_id = meta.get("env_id", "PKMTrack-v1")
-    if zoo:
-        if not isinstance(env_id, str) or meta.get("model") != f"{env_id}.zip":
-            raise bad("model", "must be '<env_id>.zip' in the rl-zoo format")
-        model_path = run_dir / meta["model"]
-    else:
-        model_path = run_dir / "model.zip"
-    if not model_path.is_file():
-        raise ValueError(f"agent checkpoint incomplete: {model_path} is missing")
-
-    algo = meta.get("algo")
-    if not isinstance(algo, str) or algo not in ALGORITHMS:
-        raise bad("algo", f"must be one of {sorted(ALGORITHMS)}")
-    frame_stack = meta.get("frame_stack", 1)
-    if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
-        raise bad("frame_stack", "must be a positive integer")
-    if not isinstance(meta.get("normalize", False), bool):
-        raise bad("normalize", "must be true or false")
-    framework = _framework(meta, algo, model_path, bad)
-    residual_scale = mpc_kwargs = None
-    if algo in RESIDUAL_BASES:
-        residual_scale = meta.get("residual_scale")
-        if (isinstance(residual_scale, bool) or not isinstance(residual_scale, int | float)
-                or not 0 < residual_scale <= 1):
-            raise bad("residual_scale", "must be a number in (0, 1] for a residual agent")
-        mpc_kwargs = meta.get("mpc", RESIDUAL_BASES[algo])
-        if not isinstance(mpc_kwargs, dict):
-            raise bad("mpc", "must be an object of MPCPolicy arguments")
-        if env is None:
-            raise ValueError("a residual agent needs env= to rebuild its MPC")
-    try:
-        model = algorithm_class(algo, framework).load(model_path, device="cpu")
-    except Exception as exc:  # zip, pickle, torch and SB3 errors all mean corrupt
-        raise ValueError(f"agent model {model_path} is corrupt: {exc!r}") from exc
-    size = int(np.prod(getattr(model.observation_space, "shape", None) or (0,)))
-    features = _features(meta, meta_path) if zoo else None
-    raw = features.dim if features is not None else _raw_observation_size(meta, env, meta_path)
-    extra = 4 if algo in RESIDUAL_BASES else 0
-    expected = (raw + extra) * frame_stack
-    if size != expected:
-        raise bad("frame_stack", f"does not match the model: it observes {size} values, "
-                  f"{frame_stack} frames of {raw + extra} would be {expected}")
-    if features is not None and env is not None and \
-            int(np.prod(env.observation_space.shape)) != features.source_dim:
-        raise ValueError(f"agent {run_dir}: env observes {env.observation_space.shape}, the "
-                         f"agent was trained on observations of length {features.source_dim}")
-    mean = var = None
-    clip_obs, epsilon = 10.0, 1e-8
-    if zoo and not meta.get("normalize") and (run_dir / env_id / "vecnormalize.pkl").exists():
-        raise bad("normalize", f"is false but {run_dir / env_id / 'vecnormalize.pkl'} exists "
-                  "(an agent trained with normalisation would be fed raw observations)")
-    if meta.get("normalize"):
-        if zoo:
-            mean, var, clip_obs, epsilon = _vecnormalize_stats(
-                run_dir / env_id / "vecnormalize.pkl", size)
-        else:
-            mean, var, clip_obs, epsilon = _json_stats(run_dir / "normalization.json", size)
-    residual = None
-    if algo in RESIDUAL_BASES:
-        try:
-            mpc = MPCPolicy.from_env(env, **mpc_kwargs)
-        except (TypeError, ValueError) as exc:
-            raise bad("mpc", f"is not a valid set of MPCPolicy arguments ({exc})") from exc
-        residual = (mpc, float(residual_scale))
-    name = f"{algo}-seed{meta.get('seed', '?')}"
-    return AgentPolicy(model, mean, var, clip_obs, epsilon, residual,
-                       frame_stack=frame_stack, name=name, features=features,
-                       padding="reset" if zoo else "zero")
-
-
-#: The policy modules' algorithm part (``stable_baselines3.<part>.policies``) of the classes
-#: whose policy module does not carry their name (the others: the class name lower-cased).
-_POLICY_MODULE_PARTS = {"PPO": "common", "RecurrentPPO": "common.recurrent"}
-
-
-def _saved_policy(model_path: Path) -> tuple[str, str] | None:
-    """``(package, algorithm part)`` of the policy module a saved model's ``data`` names
-    (``sbx.sac.policies`` -> ``("sbx", "sac")``); None if it does not say (the loader itself
-    reports a corrupt zip)."""
-    import zipfile
-
-    try:
-        with zipfile.ZipFile(model_path) as archive:
-            module = json.loads(archive.read("data"))["policy_class"]["__module__"]
-        package, part = module.removesuffix(".policies").split(".", 1)
-    except Exception:  # noqa: BLE001 - any unreadable entry: no evidence either way
-        return None
-    return package, part
-
-
-def _framework(meta: dict, algo: str, model_path: Path, bad) -> str:
-    """The run's framework: the metadata's (``torch`` if absent and the model does not say),
-    checked against the policy class the saved model holds, as its ``algo``."""
-    saved = _saved_policy(model_path)
-    default = "jax" if saved is not None and saved[0] == "sbx" else "torch"
-    framework = meta.get("framework", default)
-    if framework not in FRAMEWORKS:
-        raise bad("framework", f"must be one of {FRAMEWORKS}")
-    if saved is None:
-        return framework
-    if framework == "jax":
-        expected = ("sbx", JAX_ALGORITHMS.get(algo, algo).lower())
-    else:
-        package, name = ALGORITHMS[algo]
-        expected = (package, _POLICY_MODULE_PARTS.get(name, name.lower()))
-    if (saved[0] == "sbx") != (expected[0] == "sbx"):
-        raise bad("framework", f"does not match the model {model_path.name}, an "
-                  f"{'sbx (jax)' if saved[0] == 'sbx' else 'SB3 (torch)'} model")
-    if saved != expected:
-        raise bad("algo", f"does not match the model {model_path.name}, whose policy is "
-                  f"{saved[0]}.{saved[1]}'s")
-    return framework
-
-
-def _zoo_loader():
-    """A YAML loader for RL Zoo's files, which hold ``OrderedDict``s
-    (``!!python/object/apply``): it builds those and nothing else (``yaml.UnsafeLoader``, what
-    RL Zoo uses, would run arbitrary code).  pyyaml is imported lazily (the ``rl`` extra)."""
-    import yaml
-
-    class ZooLoader(yaml.SafeLoader):
-        pass
-
-    def ordered_dict(loader, node):
-        (pairs,) = loader.construct_sequence(node, deep=True)
-        return {k: v for k, v in pairs}
-
-    ZooLoader.add_constructor(
-        "tag:yaml.org,2002:python/object/apply:collections.OrderedDict", ordered_dict)
-    return ZooLoader
-
-
-def _zoo_metadata(run_dir: Path):
-    """``(args.yml path, metadata)`` of a run directory written by ``rl_zoo3.train``
-    (``<env>.zip``, ``<env>/args.yml``, ``<env>/config.yml``), or None if it is not one."""
-    import yaml
-
-    candidates = [p for p in run_dir.glob("*/args.yml")
-                  if (run_dir / f"{p.parent.name}.zip").is_file()]
-    if len(candidates) != 1:
-        return None
-    args_path = candidates[0]
-    env_id = args_path.parent.name
-    loader = _zoo_loader()
-    try:
-        args = yaml.load(args_path.read_text(), Loader=loader)  # noqa: S506 - safe subclass
-        config = yaml.load((args_path.parent / "config.yml").read_text(), Loader=loader)  # noqa: S506
-    except (OSError, ValueError, TypeError, yaml.YAMLError) as exc:
-        raise ValueError(f"RL Zoo run {args_path.parent}: cannot read args.yml/config.yml: "
-                         f"{exc}") from exc
-    if not isinstance(args, dict) or not isinstance(config, dict):
-        raise ValueError(f"RL Zoo run {args_path.parent}: args.yml/config.yml are not mappings")
-    if "frame_stack" in config:
-        raise ValueError(f"RL Zoo run {args_path.parent}: config.yml has frame_stack "
-                         "(VecFrameStack outside VecNormalize), which load_agent does not "
-                         "rebuild; train on a *Error-v1 id, which stacks inside the env")
-    from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS
-
-    env_kwargs = args.get("env_kwargs") or {}
-    stack = int(env_kwargs.get("frame_stack", DEFAULT_FRAME_STACK)) \
-        if _evaluated_id(env_id) in ERROR_IDS else 1
-    return args_path, {
-        "format": "rl-zoo", "model": f"{env_id}.zip", "algo": args.get("algo"),
-        "env_id": env_id, "env_kwargs": env_kwargs, "seed": args.get("seed"),
-        "normalize": bool(config.get("normalize", False)), "frame_stack": stack}
+    return AgentPolicy.from_run(read_run(run_dir), env)
 
 
 def observation_features(env_id: str, env_kwargs: dict | None = None):
@@ -518,15 +340,14 @@ def _evaluated_id(env_id):
         return env_id
 
 
-def _features(meta: dict, meta_path: Path):
+def _features(run: AgentRun):
     """The training env's observation transform (None for a raw-observation id)."""
-    env_id = meta.get("env_id")
-    kwargs = meta.get("env_kwargs") or {}
     try:
-        return observation_features(env_id, kwargs)
+        return observation_features(run.env_id, run.env_kwargs)
     except Exception as exc:  # any failure means the fields are bad
-        raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
-                         f"({env_id!r}, {kwargs!r}) do not make an environment: {exc}") from exc
+        raise ValueError(f"agent metadata {run.metadata_path}: fields 'env_id'/'env_kwargs' "
+                         f"({run.env_id!r}, {run.env_kwargs!r}) do not make an environment: "
+                         f"{exc}") from exc
 
 
 def _checked_stats(path: Path, size: int, mean, var, clip_obs, epsilon):
@@ -565,31 +386,16 @@ def _vecnormalize_stats(path: Path, size: int):
     return _checked_stats(path, size, mean, var, clip_obs, epsilon)
 
 
-def _json_stats(path: Path, size: int):
-    """``(mean, var, clip_obs, epsilon)`` of the earlier format's ``normalization.json``."""
-    if not path.is_file():
-        raise ValueError(f"agent checkpoint incomplete: {path} is missing")
+def _raw_observation_size(run: AgentRun, env) -> int:
+    """Size of one observation of ``env``, else of the env the run was trained on."""
+    if env is not None:
+        return int(np.prod(env.observation_space.shape))
     try:
-        stats = json.loads(path.read_text())
-        mean, var = np.asarray(stats["obs_mean"]), np.asarray(stats["obs_var"])
-        clip_obs, epsilon = float(stats["clip_obs"]), float(stats["epsilon"])
-    except (ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"agent normalisation {path} is corrupt: {exc!r}") from exc
-    return _checked_stats(path, size, mean, var, clip_obs, epsilon)
-
-
-def _raw_observation_size(meta: dict, env, meta_path: Path) -> int:
-    """Size of one observation of ``env``, else of the env the metadata names."""
-    if env is None:
-        env_id, kwargs = meta.get("env_id", "PKMTrack-v1"), meta.get("env_kwargs") or {}
-        try:
-            probe = gym.make(_evaluated_id(env_id), **kwargs)
-        except Exception as exc:  # any failure means the fields are bad
-            raise ValueError(f"agent metadata {meta_path}: fields 'env_id'/'env_kwargs' "
-                             f"({env_id!r}, {kwargs!r}) do not make an environment: "
-                             f"{exc}") from exc
-        space = probe.observation_space
-        probe.close()
-    else:
-        space = env.observation_space
-    return int(np.prod(space.shape))
+        probe = gym.make(_evaluated_id(run.env_id), **run.env_kwargs)
+    except Exception as exc:  # any failure means the fields are bad
+        raise ValueError(f"agent metadata {run.metadata_path}: fields 'env_id'/'env_kwargs' "
+                         f"({run.env_id!r}, {run.env_kwargs!r}) do not make an environment: "
+                         f"{exc}") from exc
+    size = int(np.prod(probe.observation_space.shape))
+    probe.close()
+    return size

@@ -546,9 +546,10 @@ def write_run(directory: Path, algo: str, **meta) -> Path:
     directory.mkdir(parents=True)
     frames = meta.pop("_model_frames", FRAMES)
     obs = (OBS_DIM + (4 if algo == "residual" else 0)) * frames
-    untrained(algo, obs).save(directory / "model.zip")
-    base = {"algo": algo, "env_id": "PKMTrack-v1", "seed": 0, "normalize": False,
-            "frame_stack": FRAMES, "env_kwargs": {}}
+    untrained(algo, obs).save(directory / "PKMTrack-v1.zip")
+    base = {"format": "rl-zoo", "model": "PKMTrack-v1.zip", "algo": algo,
+            "env_id": "PKMTrack-v1", "seed": 0, "normalize": False, "frame_stack": FRAMES,
+            "env_kwargs": {}}
     if algo == "residual":
         base.update(residual_scale=0.05, mpc={"algorithm": "positional", "estimate": "point"})
     (directory / "metadata.json").write_text(json.dumps({**base, **meta}))

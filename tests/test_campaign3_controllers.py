@@ -232,7 +232,7 @@ def test_load_agent_refuses_an_env_that_is_no_environment():
     from controllers.agents import load_agent
 
     with pytest.raises(ValueError, match="env must be a PKMTrack environment"):
-        load_agent("tests/data/agents-0.1/td3/seed0", env=object())
+        load_agent("tests/data/agents-0.1/td3/PKMTrackRandom-v0_1", env=object())
 
 
 def test_one_list_of_compiled_modules_matches_the_njit_sites():

@@ -460,15 +460,15 @@ def test_committed_agents_load_in_every_tool():
 
 
 def test_agents_of_release_0_1_still_load_and_act_as_trained():
-    """The 0.1 format (model.zip + normalization.json, raw observation stacked as SB3's
-    VecFrameStack) — a TD3 agent of release 0.1 kept in tests/data — loads through
+    """A TD3 agent of release 0.1 (raw observation stacked as SB3's VecFrameStack), kept in
+    tests/data converted to RL Zoo's layout (``frame_padding: zero``), loads through
     load_agent and reproduces the final evaluation recorded when it was trained (paper
     reference, evaluation seeds 900 000+; the kernels changed in the last bits since)."""
-    run = REPO / "tests" / "data" / "agents-0.1" / "td3" / "seed0"
+    run = REPO / "tests" / "data" / "agents-0.1" / "td3" / "PKMTrackRandom-v0_1"
     recorded = json.loads((run / "metadata.json").read_text())["final_eval"]
     env = gym.make(EVAL_ID)
     agent = load_agent(run, env)
-    assert agent.padding == "zero" and agent.features is None
+    assert agent.padding == "zero" and agent.features is None and agent.frame_stack == 8
     runs = [episode_metrics(run_episode(env, agent, EVAL_SEED + k)) for k in range(2)]
     assert np.mean([r["length"] for r in runs]) == recorded["mean_length"]
     assert np.mean([r["return"] for r in runs]) == pytest.approx(recorded["mean_return"],
@@ -561,3 +561,30 @@ def test_leaderboard_discovers_both_layouts(tmp_path):
     (tmp_path / "ppo" / "README_1").write_text("a file, not a run")
     found = discover_agents(tmp_path)
     assert [p.name for p in found["ppo"]] == [f"{ENV_ID}_1", f"{ENV_ID}_2", "seed0"]
+
+
+def test_a_run_of_the_0_1_format_is_refused_saying_how_to_convert_it(tmp_path):
+    """Issue 28: the legacy reader is gone; its format gets a message, not a traceback."""
+    from controllers.agent_runs import read_run
+
+    run = tmp_path / "seed0"
+    run.mkdir()
+    (run / "model.zip").write_bytes(b"weights")
+    (run / "normalization.json").write_text("{}")
+    with pytest.raises(ValueError, match="pkm-track 0.1.*vecnormalize.pkl.*frame_padding"):
+        read_run(run)
+    (run / "metadata.json").write_text(json.dumps({"algo": "td3", "env_id": "PKMTrack-v1"}))
+    with pytest.raises(ValueError, match="field 'format' must be 'rl-zoo'"):
+        load_agent(run)
+
+
+def test_a_run_is_read_into_one_frozen_description():
+    import dataclasses
+
+    from controllers.agent_runs import AgentRun, read_run
+
+    run = read_run(REPO / "tests" / "data" / "agents-0.1" / "td3" / "PKMTrackRandom-v0_1")
+    assert isinstance(run, AgentRun) and (run.algo, run.framework) == ("td3", "torch")
+    assert run.env_id == "PKMTrackRandom-v0" and run.normalization.name == "vecnormalize.pkl"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        run.algo = "sac"
