@@ -23,7 +23,7 @@ import functools  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from experiments import campaign, leaderboard  # noqa: E402
+from experiments import campaign, cli, leaderboard  # noqa: E402
 
 TARGET = 0.9
 
@@ -68,9 +68,11 @@ def timed(jobs, fn, **options) -> float:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=2, help="noise seeds per entry")
-    parser.add_argument("--noop-tasks", type=int, default=400)
-    parser.add_argument("--repeat", type=int, default=2, help="runs of each configuration")
+    parser.add_argument("--episodes", type=cli.int_at_least("--episodes"), default=2,
+                        help="noise seeds per entry")
+    parser.add_argument("--noop-tasks", type=cli.int_at_least("--noop-tasks"), default=400)
+    parser.add_argument("--repeat", type=cli.int_at_least("--repeat"), default=2,
+                        help="runs of each configuration")
     parser.add_argument("--no-ray", action="store_true")
     parser.add_argument("--agents", type=Path, default=Path("results/agents"),
                         help="committed agents to time one episode of (read only)")

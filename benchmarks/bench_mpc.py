@@ -32,6 +32,7 @@ from scipy.optimize import lsq_linear  # noqa: E402
 import pkm_env  # noqa: E402,F401
 from controllers.mpc import bvls  # noqa: E402
 from controllers.policies import MPCPolicy  # noqa: E402
+from experiments import cli  # noqa: E402
 from pkm_env.lsu import discretize  # noqa: E402
 from pkm_env.robot import PKMRobot, RobotParams  # noqa: E402
 
@@ -56,8 +57,9 @@ def _median_us(fun, repeat: int = 20) -> float:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=700, help="control steps per config")
-    parser.add_argument("--solver-samples", type=int, default=50,
+    parser.add_argument("--steps", type=cli.int_at_least("--steps"), default=700,
+                        help="control steps per config")
+    parser.add_argument("--solver-samples", type=cli.int_at_least("--solver-samples"), default=50,
                         help="steps at which the box-selection solvers are compared")
     args = parser.parse_args(argv)
     env = gym.make("PKMTrack-v1", robot_params=RobotParams(torque_limit=1e4))

@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import gymnasium as gym
 
 import pkm_env  # noqa: F401  (registers the environments)
+from experiments import cli
 from pkm_env.kernels_warmup import warmup
 
 TARGET_US = 15.0
@@ -68,9 +69,11 @@ def vector_us(env_id: str, kwargs: dict, num_envs: int, steps: int, seed: int = 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20000, help="steps per measurement")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--num-envs", type=int, default=8, help="copies of the vector env")
+    parser.add_argument("--steps", type=cli.int_at_least("--steps"), default=20000,
+                        help="steps per measurement")
+    parser.add_argument("--repeats", type=cli.int_at_least("--repeats"), default=5)
+    parser.add_argument("--num-envs", type=cli.int_at_least("--num-envs"), default=8,
+                        help="copies of the vector env")
     args = parser.parse_args(argv)
     if args.steps < 100 or args.repeats < 1 or args.num_envs < 1:
         parser.error("--steps >= 100, --repeats >= 1 and --num-envs >= 1")

@@ -25,6 +25,8 @@ import time  # noqa: E402
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments import cli  # noqa: E402
+
 
 def _venvs(env_id: str, n: int):
     from stable_baselines3.common.env_util import make_vec_env
@@ -96,10 +98,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="PKMTrackRandomError-v1")
-    parser.add_argument("--n-envs", type=int, default=8)
-    parser.add_argument("--step-steps", type=int, default=2000)
-    parser.add_argument("--ppo-steps", type=int, default=20_000)
-    parser.add_argument("--off-policy-steps", type=int, default=2000)
+    parser.add_argument("--n-envs", type=cli.int_at_least("--n-envs"), default=8)
+    parser.add_argument("--step-steps", type=cli.int_at_least("--step-steps"), default=2000)
+    parser.add_argument("--ppo-steps", type=cli.int_at_least("--ppo-steps"), default=20_000)
+    parser.add_argument("--off-policy-steps", type=cli.int_at_least("--off-policy-steps"),
+                        default=2000)
     args = parser.parse_args(argv)
     if args.env not in gym.registry:
         parser.error(f"--env {args.env!r} is not registered")

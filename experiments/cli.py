@@ -234,9 +234,12 @@ def add_tracks(parser, default: Sequence[str] = TRACK_NAMES,
              help=help or "comma-separated tracks")
 
 
-def add_entries(parser, default: Sequence[str] | None = None, help: str | None = None) -> None:  # noqa: A002 - argparse's name
-    """``--entries a,b`` (policy names of the registry; the command checks them)."""
-    add_list(parser, "--entries", default, help=help or "comma-separated entries")
+def add_entries(parser, default: Sequence[str] | None = None, help: str | None = None,  # noqa: A002 - argparse's name
+                convert: Callable[[str], str] | None = None) -> None:
+    """``--entries a,b`` (policy names of the registry; ``convert`` checks and maps each,
+    else the command checks them)."""
+    add_list(parser, "--entries", default, convert=convert,
+             help=help or "comma-separated entries")
 
 
 def policy_kwargs_json(parser, text: str) -> str:

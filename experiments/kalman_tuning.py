@@ -203,8 +203,9 @@ def main(argv=None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m experiments.kalman_tuning",
                                      description=__doc__.splitlines()[0])
-    cli.add_list(parser, "--policies", list(POLICIES), convert=_policy_name,
-                 help="registry names (or aliases), comma-separated")
+    cli.add_entries(parser, list(POLICIES), convert=_policy_name,
+                    help="registry names (or aliases), comma-separated")
+    cli.add_removed(parser, "--policies", "use --entries (every command's name for entries)")
     parser.add_argument("--pose-exponents", type=_exponents, default=[0, 2, 4, 6],
                         help="log10 of s_pose, comma-separated (default 0,2,4,6)")
     parser.add_argument("--velocity-exponents", type=_exponents, default=[0, 2, 4, 6, 8],
@@ -228,7 +229,7 @@ def main(argv=None) -> int:
     results = {name: search(name, args.pose_exponents, args.velocity_exponents, args.seeds,
                             refine=not args.no_refine, log=sys.stderr, progress=args.progress,
                             **execution)
-               for name in args.policies}
+               for name in args.entries}
     wall = time.perf_counter() - tic
     text = format_tables(results)
     print(text)

@@ -302,8 +302,11 @@ def main(argv=None) -> int:
                                                         "(default 0-2)")
     parser.add_argument("--timesteps", type=cli.int_at_least("--timesteps"), default=None,
                         help="default: n_timesteps of the hyperparameter file")
-    parser.add_argument("--grid", type=Path, default=None,
-                        help="YAML: hyperparameter name -> list of values (Cartesian product)")
+    parser.add_argument("--grid-file", type=Path, default=None,
+                        help="YAML file: hyperparameter name -> list of values (Cartesian "
+                             "product)")
+    cli.add_removed(parser, "--grid", "use --grid-file (a YAML file; --grid is a level "
+                                      "string in every other command)")
     parser.add_argument("--eval-freq", type=cli.int_at_least("--eval-freq"), default=10_000)
     parser.add_argument("--eval-episodes", type=cli.int_at_least("--eval-episodes"), default=2)
     cli.add_out(parser, "sweeps", help="root of <algo>/<env>_<seed + 1>/ and sweep.json")
@@ -323,7 +326,8 @@ def main(argv=None) -> int:
     cli.check_out_folder(parser, args.out, ["sweep.json"])
     seeds = args.seeds
     try:
-        grid = load_grid(args.grid, args.algo, args.env) if args.grid is not None else None
+        grid = None if args.grid_file is None else load_grid(args.grid_file, args.algo,
+                                                             args.env)
     except ValueError as exc:
         parser.error(str(exc))
     import gymnasium as gym

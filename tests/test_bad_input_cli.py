@@ -40,7 +40,7 @@ def board_args(out: Path, agents: Path, *extra) -> list[str]:
     return ["--out", str(out), "--agents", str(agents), "--tracks", "paper,heldout",
             "--episodes",
             str(EPISODES), "--workers", "1", "--no-progress", "--entries", ",".join(ENTRIES),
-            "--committed", str(agents / "no-committed-board.json"), *extra]
+            "--board", str(agents / "no-committed-board.json"), *extra]
 
 
 def check_args(out: Path, agents: Path, *extra) -> list[str]:

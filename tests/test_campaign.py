@@ -135,7 +135,7 @@ def test_training_sweep_is_the_same_on_every_backend(tmp_path, ray_instance):
     for name, extra in (("local1", ["--workers", "1"]), ("local2", ["--workers", "2"]),
                         ("ray", ["--backend", "ray", "--workers", "2"])):
         out = tmp_path / name
-        assert sweep.main([*SWEEP_ARGS, "--grid", str(grid), "--out", str(out), *extra]) == 0
+        assert sweep.main([*SWEEP_ARGS, "--grid-file", str(grid), "--out", str(out), *extra]) == 0
         views[name] = run_files(out)
         summary = json.loads((out / "sweep.json").read_text())
         assert [r["seed"] for r in summary["runs"]] == [0, 1]

@@ -364,7 +364,7 @@ def test_every_grid_point_is_checked_before_the_first_job(values, match, tmp_pat
 
     monkeypatch.setattr(campaign, "run_campaign", never)
     with pytest.raises(SystemExit) as exit_:
-        sweep.main(["--algo", "ppo", "--grid", str(grid), "--out", str(tmp_path / "out"),
+        sweep.main(["--algo", "ppo", "--grid-file", str(grid), "--out", str(tmp_path / "out"),
                     "--no-progress"])
     assert exit_.value.code == 2 and match in capsys.readouterr().err
 

@@ -43,7 +43,7 @@ def test_cli_validates_before_any_work(tmp_path, monkeypatch):
     for argv in (["--seeds", "20000-20000"], ["--seeds", "100,100"], ["--seeds", "100", "101"],
                  ["--seeds", "100"], ["--workers", "0"],
                  ["--pose-exponents", "a,b"], ["--velocity-exponents", ""],
-                 ["--policies", "zero"], ["--policies", "mpc-incremental-kalman-point"]):
+                 ["--entries", "zero"], ["--entries", "mpc-incremental-kalman-point"]):
         with pytest.raises(SystemExit):
             kalman_tuning.main([*argv, "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
@@ -51,7 +51,7 @@ def test_cli_validates_before_any_work(tmp_path, monkeypatch):
 
 def test_cli_runs_a_tiny_search_and_writes_both_files(tmp_path, capsys):
     out = tmp_path / "tuning"
-    assert kalman_tuning.main(["--policies", "computed-torque", "--pose-exponents", "0",
+    assert kalman_tuning.main(["--entries", "computed-torque", "--pose-exponents", "0",
                                "--velocity-exponents", "0,3", "--seeds", "100-100",
                                "--no-refine", "--out", str(out), "--no-progress"]) == 0
     data = json.loads((out / "kalman_tuning.json").read_text())
@@ -67,7 +67,7 @@ def test_cli_runs_a_tiny_search_and_writes_both_files(tmp_path, capsys):
 @pytest.mark.slow
 def test_the_search_runs_on_several_workers_with_the_same_rows(tmp_path):
     """--workers accepted only 1; the grid points are campaign jobs now."""
-    argv = ["--policies", "computed-torque", "--pose-exponents", "0", "--velocity-exponents",
+    argv = ["--entries", "computed-torque", "--pose-exponents", "0", "--velocity-exponents",
             "0,3", "--seeds", "100-100", "--no-refine", "--no-progress"]
     rows = []
     for workers in ("1", "2"):

@@ -401,7 +401,7 @@ def test_policy_board_copies_the_reference_of_an_old_board_under_its_new_name(
     out = tmp_path / "user"
     assert leaderboard.main(["--policy", f"{user_module[0]}:make", "--out", str(out),
                              "--agents", str(agents_dir), "--tracks", "paper", "--episodes",
-                             "1", "--no-progress", "--committed",
+                             "1", "--no-progress", "--board",
                              str(old / "leaderboard.json")]) == 0
     board = json.loads((out / "leaderboard.json").read_text())
     row = json.loads((old / "leaderboard.json").read_text())["tracks"]["paper"][OLD_REFERENCE]
@@ -516,7 +516,7 @@ def test_policy_board_never_goes_onto_the_committed_board(user_module, board_dir
     before = (board_dir / "leaderboard.json").read_bytes()
     with pytest.raises(SystemExit):
         leaderboard.main(["--policy", f"{user_module[0]}:make", "--out", str(board_dir),
-                          "--committed", str(board_dir / "leaderboard.json"),
+                          "--board", str(board_dir / "leaderboard.json"),
                           "--agents", str(agents_dir), "--no-progress"])
     assert (board_dir / "leaderboard.json").read_bytes() == before
 
@@ -539,7 +539,7 @@ def test_policy_cache_follows_the_source_and_the_kwargs(user_module, agents_dir,
 
     assert run() == 2
     assert run() == 0  # cached
-    assert run("--fresh") == 2  # cache ignored
+    assert run("--overwrite") == 2  # cache ignored
     assert run("--policy-kwargs", '{"level": 0.1}') == 2  # other kwargs, other records
     assert run("--policy-kwargs", '{"level": 0.1}') == 0
     path.write_text(USER_MODULE + "\n# edited\n")

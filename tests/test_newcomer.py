@@ -287,7 +287,7 @@ def test_editing_a_helper_module_of_a_policy_invalidates_its_records(tmp_path, m
 
 
 def test_fresh_deletes_the_records_of_a_spec_with_dot_dot(tmp_path):
-    """Defect 7: --fresh deleted an unescaped path, not the record the store wrote."""
+    """Defect 7: --overwrite deleted an unescaped path, not the record the store wrote."""
     from experiments.leaderboard.records import board_job, forget_user_records
 
     runs = tmp_path / "runs"

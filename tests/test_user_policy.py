@@ -179,7 +179,7 @@ def _parse_error(capsys, argv) -> str:
     return capsys.readouterr().err
 
 
-@pytest.mark.parametrize("extra", [["--policy", SPEC], ["--fresh"],
+@pytest.mark.parametrize("extra", [["--policy", SPEC], ["--overwrite"],
                                    ["--policy-kwargs", '{"kp": 50}']])
 def test_check_refuses_policy_options(capsys, extra):
     """Defect 13: ``--check`` ignored ``--policy`` without a word."""
@@ -267,7 +267,7 @@ def test_a_policy_that_writes_into_results_fails_the_run(tmp_path, monkeypatch, 
     policy.write_text(TAMPER)
     monkeypatch.setattr(common_cli, "REPO_ROOT", repo)
     base = ["--policy", f"{policy}:make", "--tracks", "paper", "--episodes", "1",
-            "--agents", str(repo / "results" / "agents"), "--committed", str(committed),
+            "--agents", str(repo / "results" / "agents"), "--board", str(committed),
             "--no-progress"]
     assert board_cli.main([*base, "--out", str(tmp_path / "honest")]) == 0
     board = json.loads((tmp_path / "honest" / "leaderboard.json").read_text())

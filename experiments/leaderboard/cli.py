@@ -108,15 +108,17 @@ def build_parser() -> argparse.ArgumentParser:
                              "training run; may be repeated (examples/README.md)")
     parser.add_argument("--policy-kwargs", default="{}",
                         help="JSON object of keyword arguments for the --policy factories")
-    parser.add_argument("--fresh", action="store_true",
-                        help="re-run the --policy episodes even if cached records exist")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="re-run the --policy episodes and replace their cached records")
+    cli.add_removed(parser, "--fresh", "use --overwrite (the same, under every command's name)",
+                    nargs=0)
     parser.add_argument("--episode-timeout", type=cli.finite_number(
                             "--episode-timeout must be a finite number of seconds > 0",
                             strict=True), default=None, metavar="S",
                         help="seconds an episode of a --policy may take before its worker is "
                              f"killed and the episode reported failed (default "
                              f"{_default_episode_timeout():g})")
-    parser.add_argument("--committed", type=Path,
+    parser.add_argument("--board", type=Path,
                         default=cli.repo_path("results/leaderboard.json"),
                         help=f"committed board whose {REFERENCE} row a --policy board shows "
                              "(default <repository>/results/leaderboard.json)")
@@ -154,7 +156,7 @@ def _default_out(args) -> Path:
 def _refuse_policy_check(parser, args) -> None:
     """``--check`` recomputes committed rows: the ``--policy`` options have no meaning there
     and are refused rather than ignored."""
-    given = [flag for flag, on in (("--policy", args.policy), ("--fresh", args.fresh),
+    given = [flag for flag, on in (("--policy", args.policy), ("--overwrite", args.overwrite),
                                    ("--policy-kwargs", args.policy_kwargs.strip() != "{}"))
              if on]
     if args.check and given:
@@ -266,8 +268,8 @@ def parse(argv=None) -> Settings:
         parser.error("--entries is empty")
     options = cli.policy_kwargs_json(parser, args.policy_kwargs)
     if args.policy and not args.check and (
-            args.out.resolve() == args.committed.resolve().parent):
-        parser.error(f"--out {args.out} holds the committed board {args.committed}: a "
+            args.out.resolve() == args.board.resolve().parent):
+        parser.error(f"--out {args.out} holds the committed board {args.board}: a "
                      "--policy board is written elsewhere (default results/user/<name>)")
     if args.episode_timeout is not None and not args.policy:
         parser.error("--episode-timeout applies to --policy episodes only")
@@ -283,8 +285,8 @@ def parse(argv=None) -> Settings:
                     entries_given=args.entries is not None, agents=agents,
                     agent_info=agent_info,
                     policies=list(args.policy), options=options, episodes=args.episodes,
-                    committed=args.committed, check=args.check,
-                    check_episodes=args.check_episodes, rtol=args.rtol, fresh=args.fresh,
+                    committed=args.board, check=args.check,
+                    check_episodes=args.check_episodes, rtol=args.rtol, fresh=args.overwrite,
                     progress=args.progress, execution=execution,
                     episode_timeout=args.episode_timeout, policy_sources=sources,
                     protected=protected)
@@ -296,7 +298,7 @@ def _run(settings: Settings, jobs: list[EpisodeJob]) -> dict[str, dict] | None:
     after reporting the jobs that failed."""
     if settings.fresh:
         deleted = episode_records.forget_user_records(jobs, settings.runs_dir)
-        print(f"--fresh: deleted {deleted} cached record(s) of the --policy episodes",
+        print(f"--overwrite: deleted {deleted} cached record(s) of the --policy episodes",
               file=sys.stderr)
     elif settings.policies:
         store = campaign.JsonStore(settings.runs_dir)
@@ -304,7 +306,7 @@ def _run(settings: Settings, jobs: list[EpisodeJob]) -> dict[str, dict] | None:
         if cached:
             print(f"reusing {cached} cached record(s) of the --policy episodes from "
                   f"{settings.runs_dir.resolve()} (keyed by the digest of the policy's files "
-                  "and kwargs); --fresh re-runs them", file=sys.stderr)
+                  "and kwargs); --overwrite re-runs them", file=sys.stderr)
     for run in episode_records.forget_retrained_agents(jobs, settings.runs_dir,
                                                        settings.agent_dir):
         print(f"{run}: the run changed since its records were made; evaluating it again",
@@ -416,7 +418,7 @@ def main(argv=None) -> int:
                       users)
     if settings.policies and not settings.committed.is_file():
         print(f"no committed board at {settings.committed}: the --policy board has no "
-              "reference row (--committed names it)", file=sys.stderr)
+              "reference row (--board names it)", file=sys.stderr)
     cli.announce_compilation()
     tic = time.perf_counter()
     records = _run(settings, jobs)

@@ -296,7 +296,7 @@ def forget_retrained_agents(jobs: list[EpisodeJob], runs_dir: Path, agent_dir: P
 
 
 def forget_user_records(jobs: list[EpisodeJob], runs_dir: Path) -> int:
-    """Delete the cached records of the user's ``--policy`` jobs (``--fresh``): the files the
+    """Delete the cached records of the user's ``--policy`` jobs (``--overwrite``): the files the
     store wrote (:func:`experiments.campaign.key_path`, which escapes ``..`` and ``%`` in a
     spec); returns how many were deleted."""
     store = campaign.JsonStore(runs_dir)
