@@ -74,7 +74,7 @@ TINY_TABLE = ["--episodes", "2", "--experiments", "Exp.1", "--no-progress"]
 #: the argv to run, or a string saying why the command is not run.
 PLAN = [
     (r"python3 -m venv .* -m experiments\.table1$", lambda a, t: [*a, *TINY_TABLE], False),
-    (r"python3 -m venv .* -m pytest$", "the test suite itself", False),
+    (r"python3 -m venv .* -m pytest( -n auto)?$", "the test suite itself", False),
     (r"^\.venv/bin/python -m pytest -m slow$", "the slow half of the test suite itself", False),
     (r"pip install", "an install (network)", False),
     (r"^ray (start|stop)", "starts or stops a Ray cluster", False),
@@ -170,7 +170,9 @@ def test_every_readme_command_is_planned():
     assert any("rl_zoo3.enjoy" in c and "--no-render" in c for c in COMMANDS)
 
 
-RUNNABLE = [pytest.param(c, marks=[pytest.mark.slow] if plan_of(c)[1] else [], id=c[:70])
+# Every run is a subprocess (2-6 s each, ~1 min in all): the slow suite's, by the marker's
+# definition; the quick suite checks that every command has its plan.
+RUNNABLE = [pytest.param(c, marks=[pytest.mark.slow], id=c[:70])
             for c in COMMANDS if callable(plan_of(c)[0])]
 
 
