@@ -69,14 +69,12 @@ def vector_us(env_id: str, kwargs: dict, num_envs: int, steps: int, seed: int = 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=cli.int_at_least("--steps"), default=20000,
-                        help="steps per measurement")
+    parser.add_argument("--steps", type=cli.int_at_least("--steps", 100), default=20000,
+                        help="steps per measurement (at least 100)")
     parser.add_argument("--repeats", type=cli.int_at_least("--repeats"), default=5)
     parser.add_argument("--num-envs", type=cli.int_at_least("--num-envs"), default=8,
                         help="copies of the vector env")
     args = parser.parse_args(argv)
-    if args.steps < 100 or args.repeats < 1 or args.num_envs < 1:
-        parser.error("--steps >= 100, --repeats >= 1 and --num-envs >= 1")
     warmup()
     for _, env_id, kwargs in CASES:  # compile and load everything once, untimed
         single_us(env_id, kwargs, 200)

@@ -40,7 +40,7 @@ from collections import deque
 import numpy as np
 
 from controllers import kernels as _kernels
-from controllers.estimators import BOX_SELECTIONS, check_estimator
+from controllers.estimators import BOX_SELECTIONS, FilterCounts, check_estimator
 from controllers.set_filter import ROUNDING_GUARD
 from pkm_env.knobs import delay_periods
 from pkm_env.nominal import NominalModel
@@ -54,7 +54,7 @@ _KERNEL_STRATEGIES = {"center": _kernels.CENTER, "vertices": _kernels.VERTICES,
                       "optimal": _kernels.OPTIMAL}
 
 
-class DelayCompensated:
+class DelayCompensated(FilterCounts):
     """An :class:`~controllers.estimators.Estimator` for measurements ``delay`` periods old:
     ``estimator`` run ``delay`` steps behind, its point and box predicted to the current
     time through the last ``delay`` inputs (the module's docstring has the method).
@@ -146,12 +146,8 @@ class DelayCompensated:
         return self._started()[2]
 
     @property
-    def inconsistencies(self) -> int:
-        return getattr(self.lagged, "inconsistencies", 0)
-
-    @property
-    def rejections(self) -> int:
-        return getattr(self.lagged, "rejections", 0)
+    def inner(self):
+        return self.lagged
 
     @property
     def selections(self) -> tuple[str, ...]:

@@ -205,7 +205,22 @@ def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
     return center - half, center + half
 
 
-class _FilterEstimator:
+class FilterCounts:
+    """``inconsistencies`` and ``rejections`` (the protocol's diagnostics) of the filter an
+    estimator wraps, ``inner`` (0 before it started, or for a filter that counts none)."""
+
+    inner: object = None
+
+    @property
+    def inconsistencies(self) -> int:
+        return getattr(self.inner, "inconsistencies", 0)
+
+    @property
+    def rejections(self) -> int:
+        return getattr(self.inner, "rejections", 0)
+
+
+class _FilterEstimator(FilterCounts):
     """An :class:`Estimator` around one filter object of :mod:`controllers` (``filter``).
 
     The prototype holds the model and the prior's velocity bound (``filter`` is None); a
@@ -260,12 +275,8 @@ class _FilterEstimator:
         return self._started().upper
 
     @property
-    def inconsistencies(self) -> int:
-        return getattr(self.filter, "inconsistencies", 0)
-
-    @property
-    def rejections(self) -> int:
-        return getattr(self.filter, "rejections", 0)
+    def inner(self):
+        return self.filter
 
     def __getattr__(self, attr):
         # Only reached for names the estimator lacks; never for the private ones (copy and

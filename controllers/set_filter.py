@@ -137,7 +137,24 @@ def _lp_box(lo, hi, C, y, r):
     return new_lo, new_hi
 
 
-class UniformSetFilter:
+class Dimensions:
+    """``nx`` and ``ny`` of a filter that keeps them as ``_nx`` and ``_ny``."""
+
+    _nx: int
+    _ny: int
+
+    @property
+    def nx(self) -> int:
+        """State dimension."""
+        return self._nx
+
+    @property
+    def ny(self) -> int:
+        """Output dimension."""
+        return self._ny
+
+
+class UniformSetFilter(Dimensions):
     """Approximate uniform Bayesian (set-membership) filter, paper eq. (15)-(19).
 
     The posterior is kept as the box ``[lower, upper]`` (eq. 17-18).  ``time_update`` maps
@@ -243,16 +260,6 @@ class UniformSetFilter:
         self.inconsistencies = 0
 
     # ------------------------------------------------------------------ properties
-    @property
-    def nx(self) -> int:
-        """State dimension."""
-        return self._nx
-
-    @property
-    def ny(self) -> int:
-        """Output dimension."""
-        return self._ny
-
     @property
     def uses_closed_form(self) -> bool:
         """True if ``C`` is exactly ``[I 0]`` and the data update is interval intersection."""

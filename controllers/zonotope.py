@@ -39,7 +39,7 @@ from controllers.kernels import (  # the set filters' status codes, the box filt
     FILTER_INCONSISTENT,
     FILTER_OK,
 )
-from controllers.set_filter import UniformSetFilter, time_update_arguments
+from controllers.set_filter import Dimensions, UniformSetFilter, time_update_arguments
 from controllers.zonotope_hull import GUARD
 from controllers.zonotope_hull import hull as _hull
 from controllers.zonotope_reduction import normalise_rows as _normalise_rows
@@ -298,7 +298,7 @@ def lp_contains(c, G, A, b, x, tol: float = 1e-9) -> bool:
 
 
 # ------------------------------------------------------------------------------ the filter
-class ConstrainedZonotopeFilter:
+class ConstrainedZonotopeFilter(Dimensions):
     """Sound set-membership filter with a constrained-zonotope set, ``C = [I 0]``.
 
     The interface of :class:`controllers.set_filter.UniformSetFilter` that
@@ -385,14 +385,6 @@ class ConstrainedZonotopeFilter:
         # The paper's filter (nominal rho) beside the set: its centre is the point estimate.
         self._paper = UniformSetFilter(self._rho, self._r, lo, hi, velocity_recovery=None
                                        if self._vrec < 0 else self._vrec)
-
-    @property
-    def nx(self) -> int:
-        return self._nx
-
-    @property
-    def ny(self) -> int:
-        return self._ny
 
     @property
     def sets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

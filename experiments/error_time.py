@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import campaign, cli
+from experiments.episodes import EpisodeJob
 from experiments.evaluation import SETTLING_STEPS, error_norm, run_episode
 from experiments.io import atomic_outputs, save_figure_atomic, write_json_atomic
 from experiments.leaderboard.entries import (
@@ -42,7 +43,7 @@ from experiments.leaderboard.entries import (
     is_oracle,
     make_policy,
 )
-from experiments.leaderboard.records import EpisodeJob, board_job, init_worker
+from experiments.leaderboard.records import board_job, init_worker
 from experiments.leaderboard.summary import ERROR_SCALE, FLOOR, SCHEMA
 from experiments.provenance import metadata
 

@@ -9,7 +9,7 @@ from pkm_env import kernels_task as kt
 from pkm_env import validation
 from pkm_env.nominal import NominalModel
 from pkm_env.params import N_DRIVES, POSE_DIM
-from pkm_env.task import TERMINATIONS, TaskConfig, TrackingTask
+from pkm_env.task import TERMINATIONS, TaskAttributes, TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackEnv", "NominalModel", "TrackingTask", "TaskConfig", "TERMINATIONS"]
@@ -18,7 +18,7 @@ __all__ = ["PKMTrackEnv", "NominalModel", "TrackingTask", "TaskConfig", "TERMINA
 _COPY_0 = np.zeros(1, dtype=np.int64)
 
 
-class PKMTrackEnv(gym.Env):
+class PKMTrackEnv(TaskAttributes, gym.Env):
     r"""Output-feedback tracking on a redundantly actuated planar parallel robot.
 
     ## Description
@@ -186,29 +186,6 @@ class PKMTrackEnv(gym.Env):
         self.action_space = self._task.action_space
         self.metadata = {**self.metadata, "render_fps": round(1 / self._task.config.Ts)}
         self._started = False
-
-    @property
-    def episode_steps(self) -> int:
-        """Steps of a complete episode: the configured reference's (700 by default,
-        ``round(7 / (Ts speed))`` for a built-in reference), where the episode truncates.
-        The registrations add no ``TimeLimit``; ``spec.max_episode_steps`` is ``None``."""
-        return self._task.config.episode_steps
-
-    @property
-    def nominal_model(self) -> NominalModel:
-        """The nominal model (parameters, Ts, rho, r, preview) — never the state."""
-        return self._task.nominal
-
-    @property
-    def error_scale(self) -> np.ndarray:
-        """Per-axis scale of the reward's tracking error, (3,) [m, m, rad] (read-only)."""
-        return self._task.config.error_scale
-
-    @property
-    def max_tracking_error(self) -> np.ndarray:
-        """Per-axis true error beyond which an episode terminates, (3,) [m, m, rad]
-        (read-only): the largest error a step of an episode that goes on can have."""
-        return self._task.config.max_tracking_error
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         seed = validation.seed(seed)

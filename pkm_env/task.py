@@ -25,9 +25,9 @@ from pkm_env.render import render_frame
 from pkm_env.robot import PKMRobot
 from pkm_env.trajectories import paper_reference, random_reference, validate_reference
 
-__all__ = ["TaskConfig", "TrackingTask", "TERMINATIONS", "RESET_OPTIONS", "DEFAULT_ERROR_SCALE",
-           "observation_bounds", "observation_limits", "check_observation", "round_up_float32",
-           "copy_generator", "MEASUREMENT_LIMIT"]
+__all__ = ["TaskConfig", "TrackingTask", "TaskAttributes", "TERMINATIONS", "RESET_OPTIONS",
+           "DEFAULT_ERROR_SCALE", "observation_bounds", "observation_limits", "check_observation",
+           "round_up_float32", "copy_generator", "MEASUREMENT_LIMIT"]
 
 #: Reasons an episode can end early, as reported in ``info["termination"]``.
 TERMINATIONS = ("workspace", "singularity", "tracking_error")
@@ -238,6 +238,38 @@ def round_up_float32(high) -> np.ndarray:
     low_side = high32.astype(np.float64) < high
     high32[low_side] = np.nextafter(high32[low_side], np.float32(np.inf))
     return high32
+
+
+class TaskAttributes:
+    """What a ``PKMTrack`` environment, single or vector, tells about its task (read-only;
+    never the state): the attributes both read from their :class:`TrackingTask`
+    ``self._task``."""
+
+    _task: TrackingTask
+
+    @property
+    def episode_steps(self) -> int:
+        """Steps of a complete episode: the configured reference's (700 by default,
+        ``round(7 / (Ts speed))`` for a built-in reference), where the episode truncates.
+        The registrations add no ``TimeLimit``; ``spec.max_episode_steps`` is ``None``."""
+        return self._task.config.episode_steps
+
+    @property
+    def nominal_model(self):
+        """The nominal model (parameters, Ts, rho, r, preview), shared by every copy — never
+        the state."""
+        return self._task.nominal
+
+    @property
+    def error_scale(self) -> np.ndarray:
+        """Per-axis scale of the reward's tracking error, (3,) [m, m, rad]."""
+        return self._task.config.error_scale
+
+    @property
+    def max_tracking_error(self) -> np.ndarray:
+        """Per-axis true error beyond which an episode terminates, (3,) [m, m, rad]: the
+        largest error a step of an episode that goes on can have."""
+        return self._task.config.max_tracking_error
 
 
 class TrackingTask:

@@ -12,7 +12,7 @@ from numba import typed
 from pkm_env import kernels_task as kt
 from pkm_env import validation
 from pkm_env.params import N_DRIVES
-from pkm_env.task import TaskConfig, TrackingTask
+from pkm_env.task import TaskAttributes, TaskConfig, TrackingTask
 from pkm_env.task import copy_generator as _copy_generator
 
 __all__ = ["PKMTrackVectorEnv"]
@@ -21,7 +21,7 @@ __all__ = ["PKMTrackVectorEnv"]
 _INFO_KEYS = tuple(key for key, _ in kt.R_BLOCKS) + ("clipped", "clip_count", "step")
 
 
-class PKMTrackVectorEnv(VectorEnv):
+class PKMTrackVectorEnv(TaskAttributes, VectorEnv):
     """``num_envs`` copies of :class:`~pkm_env.env.PKMTrackEnv` in one batched simulation.
 
     Bit-identical to ``num_envs`` single environments where sub-environment ``i`` is seeded
@@ -122,30 +122,9 @@ class PKMTrackVectorEnv(VectorEnv):
         self._typed_rngs = typed.List(self._rngs)
 
     @property
-    def episode_steps(self) -> int:
-        """Steps of the configured reference (as ``PKMTrackEnv.episode_steps``)."""
-        return self._task.config.episode_steps
-
-    @property
     def max_episode_steps(self) -> int:
         """The time limit [steps], or without one the steps of the configured reference."""
         return self._limit if self._limit is not None else self._task.config.episode_steps
-
-    @property
-    def nominal_model(self):
-        """The nominal model shared by every copy (see ``PKMTrackEnv.nominal_model``)."""
-        return self._task.nominal
-
-    @property
-    def error_scale(self) -> np.ndarray:
-        """Per-axis scale of the reward's tracking error, (3,) [m, m, rad] (read-only)."""
-        return self._task.config.error_scale
-
-    @property
-    def max_tracking_error(self) -> np.ndarray:
-        """Per-axis true error beyond which a copy's episode terminates, (3,) [m, m, rad]
-        (see ``PKMTrackEnv.max_tracking_error``; read-only)."""
-        return self._task.config.max_tracking_error
 
     @property
     def np_random_generators(self) -> list[np.random.Generator]:

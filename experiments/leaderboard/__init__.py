@@ -25,6 +25,14 @@ Modules: :mod:`~experiments.leaderboard.entries` (tracks, entries, agents, user 
 folder, nearest entries and the check that it left results/ alone).
 """
 
+from experiments.episodes import (
+    CONTAINMENT_LENGTH,
+    DETERMINISTIC,
+    RECORD_FIELDS,
+    EpisodeJob,
+    read_record,
+    validate_record,
+)
 from experiments.evaluation import episode_metrics
 from experiments.leaderboard.api import Evaluation, board_seeds, evaluate
 from experiments.leaderboard.check import (
@@ -59,19 +67,13 @@ from experiments.leaderboard.entries import (
 )
 from experiments.leaderboard.jobs import build_jobs
 from experiments.leaderboard.records import (
-    CONTAINMENT_LENGTH,
-    DETERMINISTIC,
     EPISODE_FIELDS,
-    RECORD_FIELDS,
-    EpisodeJob,
     board_job,
     forget_retrained_agents,
     forget_user_records,
     init_worker,
-    read_record,
     run_job,
     run_jobs,
-    validate_record,
 )
 from experiments.leaderboard.report import (
     family,

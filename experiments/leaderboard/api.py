@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from experiments import cli
+from experiments.episodes import validate_record
 from experiments.leaderboard.entries import (
     EPISODES,
     IN_PROCESS,
@@ -33,7 +34,7 @@ from experiments.leaderboard.entries import (
     canonical,
     is_builtin,
 )
-from experiments.leaderboard.records import board_job, run_job, validate_record
+from experiments.leaderboard.records import board_job, run_job
 from experiments.leaderboard.summary import add_scores, assemble, score_anchors_of
 
 __all__ = ["Evaluation", "board_seeds", "evaluate"]
@@ -48,7 +49,7 @@ AGENTS = "results/agents"
 class Evaluation:
     """What :func:`evaluate` measured: the ``track``, the ``entry`` name the board would
     give the policy, the ``seeds``, one record per episode (``episodes``, the fields of
-    :data:`~experiments.leaderboard.records.RECORD_FIELDS`, SI units) and the board's row
+    :data:`~experiments.episodes.RECORD_FIELDS`, SI units) and the board's row
     (``summary``, with ``score`` and ``score_ci``)."""
 
     track: str

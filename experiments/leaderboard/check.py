@@ -19,15 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from experiments import campaign
+from experiments.episodes import DETERMINISTIC, EpisodeJob, is_int
 from experiments.leaderboard import records as episode_records
 from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin
-from experiments.leaderboard.records import (
-    DETERMINISTIC,
-    EPISODE_FIELDS,
-    EpisodeJob,
-    board_job,
-    is_int,
-)
+from experiments.leaderboard.records import EPISODE_FIELDS, board_job
 from experiments.leaderboard.report import format_markdown
 from experiments.leaderboard.summary import SCHEMA, add_scores, assemble, score_anchors_of
 

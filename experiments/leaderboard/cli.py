@@ -12,6 +12,7 @@ from pathlib import Path
 
 from experiments import campaign, cli
 from experiments.cli import int_at_least
+from experiments.episodes import EpisodeJob
 from experiments.leaderboard import records as episode_records
 from experiments.leaderboard import user_board
 from experiments.leaderboard.check import run_check
@@ -32,7 +33,6 @@ from experiments.leaderboard.entries import (
     user_digest,
 )
 from experiments.leaderboard.jobs import build_jobs
-from experiments.leaderboard.records import EpisodeJob
 from experiments.leaderboard.report import write_board
 from experiments.leaderboard.summary import SCHEMA, add_scores, assemble, score_anchors_of
 from experiments.provenance import metadata

@@ -481,7 +481,7 @@ def load_user_policy(spec: str, env, kwargs: dict | None = None):
 
 
 def make_policy(job, env, agent_dir: Path):
-    """The policy of one episode ``job`` (:class:`~experiments.leaderboard.records.EpisodeJob`):
+    """The policy of one episode ``job`` (:class:`~experiments.episodes.EpisodeJob`):
     a built-in entry (or an alias) from the registry, a user's ``--policy`` (``job.options``:
     its keyword arguments as JSON), or the agent run ``<agent_dir>/<entry>/<variant>``."""
     if is_builtin(job.entry):

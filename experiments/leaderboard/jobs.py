@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from experiments.episodes import EpisodeJob
 from experiments.leaderboard.entries import TRACKS, USER, canonical, is_builtin, user_digest
-from experiments.leaderboard.records import EpisodeJob, board_job
+from experiments.leaderboard.records import board_job
 
 
 def build_jobs(entries: list[str], tracks: list[str], episodes: int,

@@ -18,12 +18,8 @@ import gymnasium as gym
 import pkm_env  # noqa: F401  (registers the environments)
 from experiments import campaign, episodes
 from experiments.episodes import (
-    CONTAINMENT_LENGTH,
     DETERMINISTIC,
-    PHASE_ERA,
-    RECORD_FIELDS,
     EpisodeJob,
-    is_int,
     make_record,
     read_record,
     validate_record,
@@ -39,10 +35,8 @@ from experiments.leaderboard.entries import (
 )
 from experiments.threads import one_thread_default
 
-__all__ = ["EpisodeJob", "board_job", "RECORD_FIELDS", "CONTAINMENT_LENGTH", "DETERMINISTIC",
-           "PHASE_ERA", "EPISODE_FIELDS", "EPISODE_TIMEOUT_S", "is_int", "make_record",
-           "read_record", "validate_record", "run_job", "run_jobs", "init_worker",
-           "plan_batches", "run_batch", "BatchJob", "BatchStore"]
+__all__ = ["board_job", "EPISODE_FIELDS", "EPISODE_TIMEOUT_S", "run_job", "run_jobs",
+           "init_worker", "plan_batches", "run_batch", "BatchJob", "BatchStore"]
 
 #: Seconds an episode of a user's ``--policy`` may take (``--episode-timeout``): an MPC
 #: episode takes ~0.3 s, a learned agent ~1 s; a first compilation in a worker ~20-60 s.

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from controllers.families import UNRANKED
+from experiments.episodes import EpisodeJob
 from experiments.leaderboard.entries import (
     REFERENCE,
     TRACKS,
@@ -22,7 +23,7 @@ from experiments.leaderboard.entries import (
     find_entry,
     is_builtin,
 )
-from experiments.leaderboard.records import EPISODE_FIELDS, EpisodeJob
+from experiments.leaderboard.records import EPISODE_FIELDS
 from experiments.stats import iqm, stratified_bootstrap
 from pkm_env import DEFAULT_ERROR_SCALE
 from pkm_env.task import TaskConfig
