@@ -198,14 +198,8 @@ class DelayCompensated(FilterCounts):
             point, lo, hi = _propagate(A, B, u, point, lo, hi, self._rho_g)
         self._prediction = (point, lo, hi)
 
-    def __getattr__(self, attr):
-        # Only reached for names the wrapper lacks; never for private ones (copy probes them).
-        if attr.startswith("_"):
-            raise AttributeError(attr)
-        inner = self.__dict__.get("lagged") or self.__dict__.get("estimator")
-        if inner is None:
-            raise AttributeError(f"{type(self).__name__!r} has no attribute {attr!r}")
-        return getattr(inner, attr)
+    def _forwarded(self):
+        return self.__dict__.get("lagged") or self.__dict__.get("estimator")
 
     def __repr__(self) -> str:
         state = "prototype" if self.lagged is None else "started"

@@ -207,7 +207,9 @@ def prior_box(y, r, velocity_bound) -> tuple[np.ndarray, np.ndarray]:
 
 class FilterCounts:
     """``inconsistencies`` and ``rejections`` (the protocol's diagnostics) of the filter an
-    estimator wraps, ``inner`` (0 before it started, or for a filter that counts none)."""
+    estimator wraps, ``inner`` (0 before it started, or for a filter that counts none); and
+    every other public attribute read from the object ``_forwarded()`` names, so that a
+    started estimator can be looked into as what it wraps."""
 
     inner: object = None
 
@@ -218,6 +220,19 @@ class FilterCounts:
     @property
     def rejections(self) -> int:
         return getattr(self.inner, "rejections", 0)
+
+    def _forwarded(self):  # pragma: no cover - each wrapper names its own
+        return None
+
+    def __getattr__(self, attr):
+        # Only reached for names the wrapper lacks; never for the private ones (copy and
+        # pickle probe those before __init__ ran).
+        if attr.startswith("_"):
+            raise AttributeError(attr)
+        target = self._forwarded()
+        if target is None:
+            raise AttributeError(f"{type(self).__name__!r} has no attribute {attr!r}")
+        return getattr(target, attr)
 
 
 class _FilterEstimator(FilterCounts):
@@ -278,15 +293,8 @@ class _FilterEstimator(FilterCounts):
     def inner(self):
         return self.filter
 
-    def __getattr__(self, attr):
-        # Only reached for names the estimator lacks; never for the private ones (copy and
-        # pickle probe those before __init__ ran).
-        if attr.startswith("_"):
-            raise AttributeError(attr)
-        wrapped = self.__dict__.get("filter")
-        if wrapped is None:
-            raise AttributeError(f"{type(self).__name__!r} has no attribute {attr!r}")
-        return getattr(wrapped, attr)
+    def _forwarded(self):
+        return self.__dict__.get("filter")
 
     def __repr__(self) -> str:
         state = "prototype" if self.filter is None else "started"
