@@ -162,6 +162,11 @@ class BasePolicy:
     """
 
     def __init__(self, model: NominalModel) -> None:
+        if not isinstance(model, NominalModel):
+            hint = (" (an environment: use from_env(env), or env.unwrapped.nominal_model)"
+                    if hasattr(model, "step") else "")
+            raise ValueError(f"model must be a NominalModel{hint}, got "
+                             f"{type(model).__name__}")
         self.model = model
         self._rows: dict[int, object] = {}
         self._high = observation_limits(model)

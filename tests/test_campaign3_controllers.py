@@ -186,6 +186,17 @@ def test_random_policy_seed_is_a_non_negative_integer(env_obs, seed):
     assert RandomPolicy.from_env(env_obs[0], seed=np.int64(3)).seed == 3
 
 
+@pytest.mark.parametrize("policy", ["RandomPolicy", "ZeroPolicy", "MPCPolicy"])
+def test_a_policy_given_an_env_for_its_model_says_so(env_obs, policy):
+    """Found re-running the campaign: RandomPolicy(env) died in numpy on
+    'OrderEnforcing' object has no attribute 'robot_params'."""
+    from controllers import baselines, policies
+
+    cls = getattr(baselines, policy, None) or getattr(policies, policy)
+    with pytest.raises(ValueError, match="model must be a NominalModel .*from_env"):
+        cls(env_obs[0])
+
+
 def test_reset_reference_refuses_what_numpy_would_convert():
     """Defect 19: reset(options={"reference": ...}) accepted complex (imaginary part dropped),
     bools, numeric strings and Decimals."""
