@@ -1,7 +1,7 @@
 """RL Zoo for the sbx (JAX) runs, ``python -m experiments.zoo {train,enjoy} <RL Zoo's
 arguments>``, and the model cards of the committed agents, ``python -m experiments.zoo cards``.
 
-    python -m experiments.zoo enjoy --algo sac --env PKMTrackRandomError-v1 \\
+    python -m experiments.zoo enjoy --algo sac --env PKMTrackRandomError-v0 \\
         --gym-packages pkm_env -f results/agents --exp-id 1 --no-render -n 700
     python -m experiments.zoo train --algo crossq --env PKMTrackRandomFiltered-v1 \\
         --gym-packages pkm_env --conf-file experiments/hyperparams/crossq.yml

@@ -140,7 +140,7 @@ def test_training_sweep_is_the_same_on_every_backend(tmp_path, ray_instance):
         summary = json.loads((out / "sweep.json").read_text())
         assert [r["seed"] for r in summary["runs"]] == [0, 1]
     point = "batch_size=32,learning_starts=100"
-    runs = [f"{point}/sac/PKMTrackRandomError-v0_1", f"{point}/sac/PKMTrackRandomError-v0_2"]
+    runs = [f"{point}/sac/PKMTrackRandomError-v1_1", f"{point}/sac/PKMTrackRandomError-v1_2"]
     assert sorted(views["local1"]) == runs
     run = views["local1"][runs[0]]
     assert run["hyperparameters"]["learning_starts"] == 100 and run["timesteps"] == 200

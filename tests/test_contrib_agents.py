@@ -157,8 +157,10 @@ def test_rl_zoo_trains_and_enjoys_sbx_runs_through_experiments_zoo(tmp_path):
     import sbx
 
     assert isinstance(sbx.SAC.load(run / f"{ERROR}.zip"), sbx.SAC)
-    for folder in (logs, REPO / "results" / "agents"):
-        out = _run("experiments.zoo", "enjoy", "--algo", "sac", "--env", ERROR,
+    # The committed runs were trained on -v0 and keep its name (-v1 is the same env).
+    for folder, env_id in ((logs, ERROR), (REPO / "results" / "agents",
+                                           "PKMTrackRandomError-v0")):
+        out = _run("experiments.zoo", "enjoy", "--algo", "sac", "--env", env_id,
                    "--gym-packages", "pkm_env", "-f", str(folder), "--exp-id", "1",
                    "--no-render", "-n", "50", "--deterministic", cwd=REPO)
         assert "Loading" in out
