@@ -174,11 +174,12 @@ def test_the_committed_study_is_not_replaced_by_a_subset():
 
 
 def test_remove_stale_figures_keeps_only_what_the_study_wrote(tmp_path):
-    for name in ("mass_mismatch", "delay", "noise_scale"):
+    for name in ("mass_mismatch", "delay", "noise_scale", "mass"):  # mass: 0.3's name
         (tmp_path / f"robustness_{name}.png").write_bytes(b"png")
     (tmp_path / "robustness_mine.png").write_bytes(b"not a knob's")
     removed = cli.remove_stale_figures(tmp_path, [tmp_path / "robustness_mass_mismatch.png"])
-    assert sorted(p.name for p in removed) == ["robustness_delay.png", "robustness_noise_scale.png"]
+    assert sorted(p.name for p in removed) == ["robustness_delay.png", "robustness_mass.png",
+                                               "robustness_noise_scale.png"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["robustness_mass_mismatch.png",
                                                           "robustness_mine.png"]
 

@@ -196,7 +196,8 @@ def _check_outputs(parser, out: Path, knobs, jobs) -> None:
 def _previous_study(parser, out: Path, grid: dict, entries: list[str]) -> None:
     """Refuse to replace a study in ``out`` made with another grid or other entries (or one
     that cannot be read), unless ``--overwrite``; a rerun of the same study resumes."""
-    present = [p.name for p in (out / n for n in (*STUDY_FILES, *figure_names(GRID)))
+    present = [p.name for p in (out / n for n in (*STUDY_FILES,
+                                                    *figure_names([*GRID, *RENAMED])))
                if p.exists()]
     if not present:
         return
@@ -249,8 +250,9 @@ def parse(argv=None) -> dict:
 
 def remove_stale_figures(out: Path, written) -> list[Path]:
     """Delete every ``robustness_<knob>.png`` in ``out`` that this study did not write (an
-    earlier study's, of another knob or from a run without matplotlib); returns them."""
-    stale = [out / n for n in figure_names(GRID)
+    earlier study's, of another knob, of a knob's name before 0.4, or from a run without
+    matplotlib); returns them."""
+    stale = [out / n for n in figure_names([*GRID, *RENAMED])
              if out / n not in set(written) and (out / n).is_file()]
     for path in stale:
         path.unlink()
