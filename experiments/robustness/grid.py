@@ -13,6 +13,7 @@ default task, the same episodes for every knob (run once, shared).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -44,6 +45,7 @@ THRESHOLD = float(math.fsum(r / math.sqrt(3) / s for r, s in
 SEED0 = 40_000
 
 
+@functools.cache
 def _default(argument: str) -> float:
     """The default task's level of a knob: ``TaskConfig``'s default of the argument it sets
     (the amplitude of a vector argument, the wrench)."""
