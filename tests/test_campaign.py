@@ -245,10 +245,18 @@ def _gather(driver: subprocess.Popen, children: set[int]) -> None:
     children.update(_descendants(driver.pid))
 
 
+#: The killed board: five batches (one per entry; the MPCs first, each ~1 s), so that a kill
+#: at the first record leaves work undone however fast the machine (with the two entries of
+#: BOARD_ARGS both batches could finish between two polls).
+KILLED_BOARD = ["--tracks", "paper", "--entries", "mpc-positional-set-point,"
+                "mpc-incremental-set-point,computed-torque,zero,random", "--episodes", "4",
+                "--no-progress"]
+
+
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
-def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, tmp_path):
+def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(agents, tmp_path):
     out = tmp_path / "board"
-    argv = ["--out", str(out), "--agents", str(agents), *BOARD_ARGS, "--workers", "2",
+    argv = ["--out", str(out), "--agents", str(agents), *KILLED_BOARD, "--workers", "2",
             "--chunk-size", "1"]
     driver = _start_board(argv)
     runs = out / "leaderboard_runs"
@@ -268,11 +276,14 @@ def test_killed_driver_leaves_no_workers_and_a_rerun_resumes(reference, agents, 
     assert len(children) >= 3, children  # two workers and multiprocessing's resource tracker
     _wait_until(lambda: not _alive(children), EXIT_DEADLINE_S, "workers outlived the driver",
                 poll_s=0.05)
-    assert 1 <= len(written) < 8, "the driver was not killed mid-campaign"
+    assert 1 <= len(written) < 20, "the driver was not killed mid-campaign"
     assert {p: p.read_bytes() for p in runs.rglob("*.json")} == written  # nobody wrote since
 
     assert leaderboard.main(argv) == 0  # the same command again
     assert not list(runs.rglob("*.tmp")), "a record half-written at the kill was left behind"
+    reference = tmp_path / "reference"  # the same board in one process, never killed
+    assert leaderboard.main(["--out", str(reference), "--agents", str(agents), *KILLED_BOARD,
+                             "--workers", "1"]) == 0
     assert board_view(out) == board_view(reference)
     # The records written before the kill were read back, not recomputed (their timings
     # would differ).
