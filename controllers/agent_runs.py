@@ -23,7 +23,7 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["AgentRun", "read_run", "read_project_run", "read_zoo_run", "ALGORITHMS",
+__all__ = ["AgentRun", "read_run", "evaluated_id", "read_project_run", "read_zoo_run", "ALGORITHMS",
            "JAX_ALGORITHMS", "FRAMEWORKS", "RESIDUAL_MPC", "REFERENCE_RESIDUAL_MPC",
            "RESIDUAL_BASES", "PADDINGS"]
 
@@ -115,6 +115,17 @@ def read_run(run_dir: str | Path) -> AgentRun:
     return zoo
 
 
+def evaluated_id(env_id):
+    """The id an agent trained on ``env_id`` is evaluated on: a deprecated pkm-track ``-v0``
+    id becomes its ``-v1`` (the same environment, :func:`pkm_env.current_id`); others stay."""
+    from pkm_env import current_id
+
+    try:
+        return current_id(env_id)
+    except ValueError:
+        return env_id
+
+
 def _bad(meta_path: Path, meta: dict):
     def bad(name: str, why: str) -> ValueError:
         return ValueError(f"agent metadata {meta_path}: field {name!r} {why}, "
@@ -201,7 +212,6 @@ def read_zoo_run(run_dir: Path) -> AgentRun | None:
     is refused: train on a ``*Error-v1`` id, which stacks inside the env."""
     import yaml
 
-    from pkm_env import current_id
     from pkm_env.wrappers import DEFAULT_FRAME_STACK, ERROR_IDS
 
     candidates = [p for p in run_dir.glob("*/args.yml")
@@ -224,10 +234,7 @@ def read_zoo_run(run_dir: Path) -> AgentRun | None:
                          "(VecFrameStack outside VecNormalize), which load_agent does not "
                          "rebuild; train on a *Error-v1 id, which stacks inside the env")
     env_kwargs = args.get("env_kwargs") or {}
-    try:
-        stacked = current_id(env_id) in ERROR_IDS
-    except ValueError:
-        stacked = False
+    stacked = evaluated_id(env_id) in ERROR_IDS
     stack = int(env_kwargs.get("frame_stack", DEFAULT_FRAME_STACK)) if stacked else 1
     return _describe(run_dir, args_path, {
         "format": "rl-zoo", "model": f"{env_id}.zip", "algo": args.get("algo"),

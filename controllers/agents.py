@@ -32,6 +32,7 @@ from controllers.agent_runs import (
     RESIDUAL_BASES,
     RESIDUAL_MPC,
     AgentRun,
+    evaluated_id,
     read_run,
 )
 from controllers.policies import MPCPolicy
@@ -313,7 +314,7 @@ def observation_features(env_id: str, env_kwargs: dict | None = None):
     from pkm_env.wrappers import ERROR_IDS, TrackingErrorFeatures
 
     kwargs = dict(env_kwargs or {})
-    env_id = _evaluated_id(env_id)
+    env_id = evaluated_id(env_id)
     if env_id in ERROR_IDS:
         kwargs.pop("frame_stack", None)
         probe = gym.make(ERROR_IDS[env_id], **kwargs)
@@ -327,17 +328,6 @@ def observation_features(env_id: str, env_kwargs: dict | None = None):
         return None
     probe.close()
     return features
-
-
-def _evaluated_id(env_id):
-    """The id an agent trained on ``env_id`` is evaluated on: a deprecated pkm-track ``-v0``
-    id becomes its ``-v1`` (the same environment, :func:`pkm_env.current_id`); others stay."""
-    from pkm_env import current_id
-
-    try:
-        return current_id(env_id)
-    except ValueError:
-        return env_id
 
 
 def _features(run: AgentRun):
@@ -391,7 +381,7 @@ def _raw_observation_size(run: AgentRun, env) -> int:
     if env is not None:
         return int(np.prod(env.observation_space.shape))
     try:
-        probe = gym.make(_evaluated_id(run.env_id), **run.env_kwargs)
+        probe = gym.make(evaluated_id(run.env_id), **run.env_kwargs)
     except Exception as exc:  # any failure means the fields are bad
         raise ValueError(f"agent metadata {run.metadata_path}: fields 'env_id'/'env_kwargs' "
                          f"({run.env_id!r}, {run.env_kwargs!r}) do not make an environment: "

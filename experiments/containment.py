@@ -34,8 +34,6 @@ __all__ = ["study_job", "summarize_containment", "TRACKS", "main"]
 #: The three tracks of the study, the board's (:mod:`experiments.tracks`): (env id, env kwargs).
 TRACKS = {name: (env_id, kwargs) for name, (env_id, kwargs, _) in _BOARD_TRACKS.items()}
 
-AXES = ("x", "y", "phi", "x_dot", "y_dot", "phi_dot")
-
 
 def study_job(track: str, algorithm: str, filt: str, incremental_form: str | None,
               seed: int) -> EpisodeJob:
